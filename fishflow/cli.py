@@ -1,0 +1,341 @@
+"""Command line: ``fishflow run | status | sweep | dag | export | gc | synth``."""
+from __future__ import annotations
+
+import argparse
+import csv
+import itertools
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import engine
+from .errors import FishflowError
+from .flow import load_flow
+from .params import load_params, parse_override, split_sweep_values
+from .store import Store
+
+__all__ = ["main"]
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _default(rel: str) -> str:
+    here = Path.cwd() / rel
+    return str(here if here.exists() else ROOT / rel)
+
+
+def _common(p: argparse.ArgumentParser, scheduler=True):
+    p.add_argument("-S", dest="set", action="append", default=[], metavar="KEY=VALUE",
+                   help="set a parameter, e.g. -S segment.threshold=30 (the value is read as YAML)")
+    p.add_argument("--params", action="append", default=None, metavar="FILE",
+                   help="parameter file(s); later ones override earlier ones (default: params.yaml)")
+    p.add_argument("--flow", default=None, metavar="FILE", help="flow file (default: flows/fish.yaml)")
+    p.add_argument("--store", default=None, metavar="PATH", help="store location (default: ./store)")
+    if scheduler:
+        p.add_argument("--scheduler", default="local", metavar="ADDR",
+                       help="'local' (a LocalCluster sized to the machine), 'threads', 'sync', or the "
+                            "address of a running dask scheduler (tcp://host:port)")
+        p.add_argument("--dashboard", action="store_true", help="serve and print the dask dashboard link")
+
+
+def _setup(args, overrides=None):
+    import fishflow.tasks  # noqa: F401  (registers the tasks)
+
+    flow = load_flow(args.flow or _default("flows/fish.yaml"))
+    files = args.params or [_default("params.yaml")]
+    if args.params and Path(_default("params.yaml")).exists() and _default("params.yaml") not in files:
+        files = [_default("params.yaml")] + files
+    ov = overrides if overrides is not None else [parse_override(s) for s in args.set]
+    params = load_params(files, ov)
+    store = Store(args.store or os.environ.get("FISHFLOW_STORE") or "store")
+    return flow, files, params, store
+
+
+def _connect(args, progress=True):
+    from .daskutil import connect
+
+    return connect(args.scheduler, dashboard=args.dashboard, progress=progress)
+
+
+def _report_ctx(runner, path):
+    import contextlib
+
+    if runner.client is None:
+        return contextlib.nullcontext()
+    from distributed import performance_report
+
+    return performance_report(filename=str(path))
+
+
+def cmd_run(args):
+    flow, files, params, store = _setup(args)
+    instances = engine.plan(flow, params, args.tasks or None)
+    store.clean_staging()
+    run_id = store.new_run_id()
+    record = {"run": run_id, "command": "run", "flow": flow.path, "params_files": files,
+              "overrides": args.set, "params": params.as_dict(), "started": time.time(),
+              "tasks": [], "status": "running"}
+    t0 = time.perf_counter()
+    report = store.run_path(run_id, "-dask-report.html")
+    try:
+        with _connect(args) as runner:
+            print(f"fishflow run {run_id}: {len(instances)} tasks, store {store.root}, scheduler "
+                  f"{args.scheduler}", flush=True)
+            if runner.dashboard_link:
+                print(f"dask dashboard: {runner.dashboard_link}", flush=True)
+            with _report_ctx(runner, report):
+                done = engine.execute(store, [instances], runner, log=lambda m: print(m, flush=True))
+        record["status"] = "ok"
+    except BaseException as e:
+        record["status"] = "failed"
+        record["error"] = engine.format_exception(e)
+        raise
+    finally:
+        record["seconds"] = time.perf_counter() - t0
+        for inst in instances.values():
+            out = locals().get("done", {}).get(inst.key)
+            record["tasks"].append({"id": inst.id, "key": inst.key,
+                                    "status": out.status if out else "not run",
+                                    "seconds": out.seconds if out else 0.0,
+                                    "reason": out.reason if out else None,
+                                    "metrics": out.metrics if out else {}})
+        if report.exists():
+            record["dask_report"] = str(report)
+        store.write_run(run_id, record)
+    ran = sum(o.status == "ran" for o in done.values())
+    print(f"done: {ran} ran, {len(done) - ran} cached in {record['seconds']:.1f}s; "
+          f"record {store.run_path(run_id)}")
+    return 0
+
+
+def cmd_status(args):
+    flow, files, params, store = _setup(args)
+    instances = engine.plan(flow, params, args.tasks or None)
+    stale = 0
+    for tid, why in engine.status(store, instances):
+        stale += why is not None
+        print(f"{tid:<16} {'up to date' if why is None else 'stale':<11} {instances[tid].key[:10]}"
+              f"{'  (' + why + ')' if why else ''}")
+    return 0
+
+
+def cmd_sweep(args):
+    fixed, axes = [], []
+    for s in args.set:
+        key, _, raw = s.partition("=")
+        values = split_sweep_values(raw)
+        if len(values) > 1:
+            axes.append([parse_override(f"{key}={v}") for v in values])
+        else:
+            fixed.append(parse_override(s))
+    if not axes:
+        raise FishflowError("sweep needs at least one -S key=v1,v2,... with several values")
+    points = [list(p) for p in itertools.product(*axes)]
+    groups = []
+    for pt in points:
+        flow, files, params, store = _setup(args, fixed + pt)
+        groups.append(engine.plan(flow, params, args.tasks or None))
+    store.clean_staging()
+    n_unique = len({i.key for g in groups for i in g.values()})
+    print(f"fishflow sweep: {len(points)} points, {sum(len(g) for g in groups)} task instances, "
+          f"{n_unique} unique", flush=True)
+    with _connect(args, progress=False) as runner:
+        done = engine.execute(store, groups, runner, log=lambda m: print(m, flush=True), parallel=True)
+    rows = []
+    for pt, g in zip(points, groups):
+        row = {k: v for k, v in pt}
+        for inst in g.values():
+            for m, v in done[inst.key].metrics.items():
+                row[f"{inst.id}.{m}"] = v
+        rows.append(row)
+    cols = list(dict.fromkeys(c for r in rows for c in r))
+    sweep_id = store.new_run_id()
+    path = store.root / "sweeps" / f"{sweep_id}.csv"
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(cols)
+        for r in rows:
+            w.writerow([_fmt(r.get(c, "")) for c in cols])
+    (store.root / "sweeps" / f"{sweep_id}.json").write_text(json.dumps(
+        {"sweep": sweep_id, "axes": [[k for k, _ in a][0] for a in axes], "rows": rows}, default=str))
+    print("  ".join(cols))
+    for r in rows:
+        print("  ".join(_fmt(r.get(c, "")) for c in cols))
+    print(f"sweep table: {path}")
+    return 0
+
+
+def _fmt(v):
+    if isinstance(v, (float, np.floating)):
+        return format(float(v), ".6g")
+    return json.dumps(v) if isinstance(v, (list, dict)) else str(v)
+
+
+def cmd_dag(args):
+    flow, _, params, store = _setup(args)
+    instances = engine.plan(flow, params)
+    st = dict(engine.status(store, instances))
+    if args.png:
+        _dag_png(flow, st, args.png)
+        print(f"wrote {args.png}")
+        return 0
+    for tid, ft in flow.tasks.items():
+        ins = ", ".join(f"{k}<-{v}" for k, v in ft.inputs.items()) or "-"
+        print(f"{tid:<16} [{'up to date' if st[tid] is None else 'stale'}] run={ft.run} inputs: {ins} "
+              f"-> {', '.join(ft.outputs)}")
+    return 0
+
+
+def _dag_png(flow, st, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import networkx as nx
+
+    g = flow.graph()
+    order = flow.order()
+    layer = {}
+    for n in order:
+        layer[n] = 1 + max([layer[u] for u in g.predecessors(n)], default=-1)
+    for n in g.nodes:
+        g.nodes[n]["layer"] = layer[n]
+    pos = nx.multipartite_layout(g, subset_key="layer", align="horizontal")
+    pos = {k: (v[0], -v[1]) for k, v in pos.items()}
+    fig, ax = plt.subplots(figsize=(10, 7))
+    colors = ["#9bd29b" if st.get(n) is None else "#f3c77b" for n in g.nodes]
+    nx.draw_networkx(g, pos, ax=ax, node_color=colors, node_size=1800, font_size=8, arrows=True)
+    ax.set_title("fishflow DAG (green: up to date, orange: stale)")
+    ax.axis("off")
+    fig.savefig(path, dpi=90, bbox_inches="tight")
+    plt.close(fig)
+
+
+def cmd_export(args):
+    flow, _, params, store = _setup(args)
+    tid, out = flow.find_output(args.name)
+    inst = engine.plan(flow, params, [tid])[tid]
+    c = store.committed(tid, inst.key)
+    if c is None:
+        raise FishflowError(f"'{tid}' is not up to date for these parameters: run 'fishflow run {tid}' first")
+    kind = c.kind(out)
+    dest = Path(args.out)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    if kind == "table":
+        write_csv(c.table(out), dest)
+    elif kind in ("array", "frames"):
+        arr = c.array(out)
+        if dest.suffix.lower() in (".mp4", ".avi"):
+            if arr.ndim != 4 or arr.dtype != np.uint8:
+                raise FishflowError(f"{tid}.{out} is not a frame array (t, row, col, channel); export .npy")
+            from .video import VideoWriter
+
+            fps = 25.0
+            with VideoWriter(dest, fps, (arr.shape[2], arr.shape[1])) as w:
+                for s in range(0, arr.shape[0], arr.chunks[0]):
+                    for f in arr[s:s + arr.chunks[0]]:
+                        w.write(f[..., :3])
+        else:
+            np.save(dest, arr[...], allow_pickle=False)
+    else:
+        dest.write_bytes(c.bytes(out))
+    print(f"wrote {dest} ({tid}.{out}, {kind})")
+    return 0
+
+
+def write_csv(table: dict, dest):
+    cols = list(table)
+    with open(dest, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(cols)
+        for i in range(len(table[cols[0]]) if cols else 0):
+            w.writerow([_fmt(table[c][i]) if not isinstance(table[c][i], (np.bool_, bool))
+                        else int(table[c][i]) for c in cols])
+
+
+def cmd_gc(args):
+    _, _, _, store = _setup(args)
+    removed = store.gc(keep_runs=args.keep)
+    for r in removed:
+        print(f"removed {r}")
+    print(f"gc: {len(removed)} entries removed")
+    return 0
+
+
+def cmd_synth(args):
+    from . import synthetic
+    from .video import VideoWriter
+
+    traj = synthetic.simulate(args.frames, width=args.width, height=args.height, seed=args.seed,
+                              fish_length=args.fish_length)
+    with VideoWriter(args.out, 25.0, (args.width, args.height)) as w:
+        for s in range(0, args.frames, 64):
+            frames, _ = synthetic.render(traj, s, min(args.frames, s + 64), color=args.color, seed=args.seed)
+            for f in frames:
+                w.write(f)
+    truth = Path(args.out).with_suffix(".truth.csv")
+    write_csv(synthetic.truth_table(traj), truth)
+    print(f"wrote {args.out} and {truth}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="fishflow", description="Video-based fish animation (Lee & Chen 2003) "
+                                 "as a YAML DAG of tasks on dask over a zarr store.")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    p = sub.add_parser("run", help="run the flow (or up to the named tasks)")
+    p.add_argument("tasks", nargs="*", metavar="TASK")
+    _common(p)
+    p.set_defaults(fn=cmd_run)
+    p = sub.add_parser("status", help="each task up to date or stale, and why")
+    p.add_argument("tasks", nargs="*", metavar="TASK")
+    _common(p, scheduler=False)
+    p.set_defaults(fn=cmd_status)
+    p = sub.add_parser("sweep", help="run the cartesian product of -S key=v1,v2,... as one plan")
+    p.add_argument("tasks", nargs="*", metavar="TASK")
+    _common(p)
+    p.set_defaults(fn=cmd_sweep)
+    p = sub.add_parser("dag", help="the task graph as text, or a PNG with --png")
+    p.add_argument("--png", metavar="FILE")
+    _common(p, scheduler=False)
+    p.set_defaults(fn=cmd_dag)
+    p = sub.add_parser("export", help="a task output to a file: tables to CSV, arrays to .npy, frames to mp4")
+    p.add_argument("name", metavar="TASK[.OUTPUT]")
+    p.add_argument("--out", required=True, metavar="FILE")
+    _common(p, scheduler=False)
+    p.set_defaults(fn=cmd_export)
+    p = sub.add_parser("gc", help="remove store entries that no recent run refers to")
+    p.add_argument("--keep", type=int, default=5, help="recent runs whose entries are kept (default 5)")
+    _common(p, scheduler=False)
+    p.set_defaults(fn=cmd_gc)
+    p = sub.add_parser("synth", help="write the built-in synthetic clip to a video file (+ truth CSV)")
+    p.add_argument("--out", required=True)
+    p.add_argument("--frames", type=int, default=600)
+    p.add_argument("--width", type=int, default=640)
+    p.add_argument("--height", type=int, default=480)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--color", default="dark")
+    p.add_argument("--fish-length", type=float, default=None)
+    p.set_defaults(fn=cmd_synth)
+    return ap
+
+
+def main(argv=None) -> int:
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    try:
+        return args.fn(args)
+    except FishflowError as e:
+        print(f"fishflow: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("fishflow: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

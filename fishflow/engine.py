@@ -1,0 +1,283 @@
+"""The engine: cache keys, staleness, and running a flow's tasks on dask over the store.
+
+A task's cache key hashes canonical JSON of: the flow task id, the registered task, its code
+fingerprint, the values of the parameters it declares (only those), the keys of its inputs, any input
+file fingerprint, and the engine schema version. A task whose key is committed in the store is skipped.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import threading
+import time
+import traceback
+from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
+from dataclasses import dataclass, field
+
+import dask
+
+from .errors import FishflowError
+from .flow import Flow
+from .params import Params
+from .registry import TASKS, code_fingerprint
+from .store import Committed, Store
+
+__all__ = ["SCHEMA_VERSION", "Instance", "plan", "status", "execute", "Context"]
+
+SCHEMA_VERSION = 1
+
+
+def _canon(obj) -> str:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
+
+
+class ParamView:
+    """The parameters a task declared, and only those: reading any other is a bug in the flow file."""
+
+    def __init__(self, section_obj, allowed: set | None):
+        object.__setattr__(self, "_obj", section_obj)
+        object.__setattr__(self, "_allowed", allowed)
+
+    def __getattr__(self, name):
+        allowed = object.__getattribute__(self, "_allowed")
+        obj = object.__getattribute__(self, "_obj")
+        if allowed is not None and name not in allowed:
+            raise FishflowError(f"task reads '{obj.section_name}.{name}' but the flow file does not "
+                                f"declare it in the task's params")
+        return getattr(obj, name)
+
+
+@dataclass
+class Instance:
+    """A flow task bound to parameter values: its key and what the key is made of."""
+
+    id: str
+    run: str
+    key: str
+    material: dict
+    inputs: dict  # input name -> (task id, key, output)
+    params: dict  # section -> ParamView
+    values: dict  # dotted name -> value (declared params)
+
+    @property
+    def spec(self):
+        return TASKS[self.run]
+
+
+def _declared(params: Params, names) -> tuple[dict, dict]:
+    values, views = {}, {}
+    by_section: dict[str, set | None] = {}
+    for name in names:
+        sec, _, key = name.partition(".")
+        if key:
+            if by_section.get(sec, set()) is not None:
+                by_section.setdefault(sec, set()).add(key)
+        else:
+            by_section[sec] = None
+    for sec, keys in by_section.items():
+        obj = params[sec]
+        d = dataclasses.asdict(obj)
+        for k in (d if keys is None else sorted(keys)):
+            values[f"{sec}.{k}"] = d[k]
+        views[sec] = ParamView(obj, keys)
+    return values, views
+
+
+def plan(flow: Flow, params: Params, targets=None) -> dict[str, Instance]:
+    """Bind every task (up to ``targets``) to ``params`` and compute its cache key, in order."""
+    for t in targets or ():
+        if t not in flow.tasks:
+            from .errors import did_you_mean
+
+            raise FishflowError(f"unknown task '{t}'{did_you_mean(t, flow.tasks)}")
+    out: dict[str, Instance] = {}
+    for tid in flow.order(targets):
+        ft = flow.tasks[tid]
+        spec = TASKS[ft.run]
+        values, views = _declared(params, ft.params)
+        inputs = {}
+        for name, ref in ft.inputs.items():
+            up, _, o = ref.partition(".")
+            o = o or flow.tasks[up].outputs[0]
+            inputs[name] = (up, out[up].key, o)
+        material = {
+            "task": tid,
+            "run": ft.run,
+            "code": code_fingerprint(spec),
+            "params": values,
+            "inputs": {n: f"{u}/{k}/{o}" for n, (u, k, o) in inputs.items()},
+            "extra": spec.fingerprint(views) if spec.fingerprint else None,
+            "schema": SCHEMA_VERSION,
+        }
+        key = hashlib.sha256(_canon(material).encode()).hexdigest()[:24]
+        out[tid] = Instance(tid, ft.run, key, material, inputs, views, values)
+    return out
+
+
+def why_stale(store: Store, inst: Instance) -> str | None:
+    """None if up to date, else the reason the task would run."""
+    if store.committed(inst.id, inst.key):
+        return None
+    ref = store.read_ref(inst.id)
+    if ref is None:
+        return "never run"
+    old = ref.get("material", {})
+    reasons = []
+    for k in sorted(set(old.get("params", {})) | set(inst.material["params"])):
+        a, b = old.get("params", {}).get(k, "<unset>"), inst.material["params"].get(k, "<unset>")
+        if a != b:
+            reasons.append(f"parameter {k} changed: {a!r} -> {b!r}")
+    for k in sorted(set(old.get("inputs", {})) | set(inst.material["inputs"])):
+        if old.get("inputs", {}).get(k) != inst.material["inputs"].get(k):
+            reasons.append(f"input {k} ({inst.material['inputs'].get(k, '?').split('/')[0]}) changed")
+    if old.get("code") != inst.material["code"]:
+        reasons.append("code changed")
+    if old.get("extra") != inst.material["extra"]:
+        reasons.append("input file changed")
+    if old.get("schema") != inst.material["schema"]:
+        reasons.append("engine schema changed")
+    return "; ".join(reasons) or "output missing"
+
+
+def status(store: Store, instances: dict[str, Instance]) -> list[tuple[str, str | None]]:
+    return [(tid, why_stale(store, inst)) for tid, inst in instances.items()]
+
+
+class Context:
+    """What a task function sees: its params, its inputs, its staging output, and the dask runner."""
+
+    def __init__(self, inst: Instance, store: Store, staging, runner, log):
+        self.inst, self.store, self.out, self.runner, self._log = inst, store, staging, runner, log
+        self.params = inst.params
+        self.metrics: dict[str, float] = {}
+        self.notes: list[str] = []
+        self._n = 0
+
+    @property
+    def name(self):
+        return self.inst.id
+
+    def committed(self, name) -> Committed:
+        up, key, _ = self.inst.inputs[name]
+        c = self.store.committed(up, key)
+        if c is None:
+            raise RuntimeError(f"input {name} of {self.name} is not committed")
+        return c
+
+    def input(self, name):
+        """The input ``name`` loaded: a table dict, a read-only zarr array, bytes or JSON."""
+        return self.committed(name).load(self.inst.inputs[name][2])
+
+    def input_location(self, name) -> str:
+        return self.committed(name).location(self.inst.inputs[name][2])
+
+    def input_meta(self, name) -> dict:
+        return self.committed(name).meta
+
+    def delayed(self, fn, *args, part="", **kwargs):
+        """``fn(*args)`` as a dask task whose key starts with this flow task's name."""
+        self._n += 1
+        label = f"{self.name}{'_' + part if part else ''}"
+        return dask.delayed(fn, pure=False)(*args, dask_key_name=f"{label}-{self._n:05d}-{self.inst.key[:8]}",
+                                            **kwargs)
+
+    def share(self, obj, part="data"):
+        """Put ``obj`` in the graph once, so many chunk tasks can use it without copies."""
+        self._n += 1
+        return dask.delayed(obj, name=f"{self.name}_{part}-{self._n:05d}-{self.inst.key[:8]}")
+
+    def map_chunks(self, fn, n, chunk, *args, **kwargs):
+        """Run ``fn(start, stop, *args)`` for every chunk of ``n`` frames, one dask task each."""
+        tasks = [self.delayed(fn, s, min(n, s + chunk), *args, **kwargs) for s in range(0, n, chunk)]
+        return self.compute(tasks)
+
+    def compute(self, delayeds, progress=None):
+        return self.runner.compute(delayeds, progress=progress)
+
+    def metric(self, name, value):
+        self.metrics[name] = float(value)
+
+    def note(self, msg):
+        self.notes.append(msg)
+        self._log(f"  {self.name}: {msg}")
+
+
+@dataclass
+class Outcome:
+    id: str
+    key: str
+    status: str  # ran | cached | failed
+    seconds: float = 0.0
+    reason: str | None = None
+    metrics: dict = field(default_factory=dict)
+    error: str | None = None
+
+
+def run_instance(store: Store, inst: Instance, runner, log) -> Outcome:
+    reason = why_stale(store, inst)
+    if reason is None:
+        meta = store.committed(inst.id, inst.key).meta
+        return Outcome(inst.id, inst.key, "cached", 0.0, None, meta.get("metrics", {}))
+    t0 = time.perf_counter()
+    staging = store.staging(inst.id, inst.key)
+    ctx = Context(inst, store, staging, runner, log)
+    try:
+        inst.spec.fn(ctx)
+        missing = [o for o in inst.spec.outputs if o not in staging.kinds]
+        if missing:
+            raise RuntimeError(f"task {inst.id} did not write outputs {missing}")
+        secs = time.perf_counter() - t0
+        staging.commit({"material": inst.material, "metrics": ctx.metrics, "seconds": secs,
+                        "notes": ctx.notes})
+    except BaseException:
+        staging.abort()
+        raise
+    store.write_ref(inst.id, {"key": inst.key, "material": inst.material})
+    return Outcome(inst.id, inst.key, "ran", secs, reason, ctx.metrics)
+
+
+def execute(store: Store, groups: list[dict[str, Instance]], runner, log=print, parallel=False):
+    """Run every instance of every group (a group = one parameter point), each unique key once.
+
+    Instances shared by several groups (same key) run once. With ``parallel``, independent instances run
+    at the same time (their dask work shares the cluster). Returns ``{key: Outcome}``.
+    """
+    unique: dict[str, Instance] = {}
+    deps: dict[str, set] = {}
+    for g in groups:
+        for inst in g.values():
+            unique.setdefault(inst.key, inst)
+            deps.setdefault(inst.key, set()).update(k for (_, k, _) in inst.inputs.values())
+    order = list(unique)
+    done: dict[str, Outcome] = {}
+    lock = threading.Lock()
+
+    def one(key):
+        inst = unique[key]
+        out = run_instance(store, inst, runner, log)
+        with lock:
+            tail = f"  ({out.reason})" if out.reason else ""
+            log(f"{inst.id:<16} {out.status:<7} {out.seconds:7.2f}s  {inst.key[:10]}{tail}")
+        return out
+
+    if not parallel:
+        for key in order:
+            done[key] = one(key)
+        return done
+    pending = set(order)
+    running = {}
+    with ThreadPoolExecutor(max_workers=4) as pool:
+        while pending or running:
+            for key in [k for k in order if k in pending and deps[k] <= set(done)]:
+                pending.discard(key)
+                running[pool.submit(one, key)] = key
+            finished, _ = wait(list(running), return_when=FIRST_COMPLETED)
+            for f in finished:
+                key = running.pop(f)
+                done[key] = f.result()
+    return done
+
+
+def format_exception(e: BaseException) -> str:
+    return "".join(traceback.format_exception_only(type(e), e)).strip()

@@ -1,0 +1,145 @@
+"""Flow files: a declarative YAML DAG of registered tasks, validated at load into plain data."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import networkx as nx
+import yaml
+
+from .errors import FishflowError, ProblemList, did_you_mean
+from .params import SECTIONS
+from .registry import TASKS
+
+__all__ = ["FlowTask", "Flow", "load_flow"]
+
+
+@dataclass(frozen=True)
+class FlowTask:
+    id: str
+    run: str
+    inputs: dict  # input name -> "task_id.output"
+    params: tuple  # params sections (or section.key) it reads
+    outputs: tuple
+
+    def upstream(self) -> list[str]:
+        return sorted({ref.partition(".")[0] for ref in self.inputs.values()})
+
+
+@dataclass(frozen=True)
+class Flow:
+    path: str
+    tasks: dict  # id -> FlowTask, in file order
+
+    def graph(self) -> nx.DiGraph:
+        g = nx.DiGraph()
+        for t in self.tasks.values():
+            g.add_node(t.id)
+            for up in t.upstream():
+                g.add_edge(up, t.id)
+        return g
+
+    def order(self, targets=None) -> list[str]:
+        """Task ids in a topological order; with ``targets``, only those and their ancestors."""
+        g = self.graph()
+        keep = set(g.nodes)
+        if targets:
+            keep = set()
+            for t in targets:
+                keep |= {t} | nx.ancestors(g, t)
+        return [n for n in nx.lexicographical_topological_sort(g, key=list(self.tasks).index) if n in keep]
+
+    def find_output(self, name: str) -> tuple[str, str]:
+        """Resolve ``task``, ``task.output`` or a unique output name to ``(task_id, output)``."""
+        tid, _, out = name.partition(".")
+        if tid in self.tasks:
+            t = self.tasks[tid]
+            out = out or t.outputs[0]
+            if out not in t.outputs:
+                raise FishflowError(f"task '{tid}' has no output '{out}'{did_you_mean(out, t.outputs)}")
+            return tid, out
+        owners = [(t.id, name) for t in self.tasks.values() if name in t.outputs]
+        if len(owners) == 1:
+            return owners[0]
+        everything = list(self.tasks) + [f"{t.id}.{o}" for t in self.tasks.values() for o in t.outputs]
+        if owners:
+            raise FishflowError(f"'{name}' is an output of several tasks: "
+                                + ", ".join(f"{a}.{b}" for a, b in owners))
+        raise FishflowError(f"no task or output named '{name}'{did_you_mean(name, everything)}")
+
+
+def load_flow(path) -> Flow:
+    """Read and validate a flow file; every problem is collected and reported together."""
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text())
+    except OSError as e:
+        raise FishflowError(f"cannot read flow file {path}: {e.strerror}") from None
+    except yaml.YAMLError as e:
+        raise FishflowError(f"flow file {path} is not valid YAML: {e}") from None
+    where = str(path)
+    if not isinstance(data, dict) or not isinstance(data.get("tasks"), list):
+        raise FishflowError(f"{where}: expected a mapping with a 'tasks' list")
+    problems: list[str] = []
+    tasks: dict[str, FlowTask] = {}
+    for i, raw in enumerate(data["tasks"]):
+        if not isinstance(raw, dict) or "id" not in raw:
+            problems.append(f"tasks[{i}] needs an 'id'")
+            continue
+        tid = str(raw["id"])
+        run = str(raw.get("run", tid))
+        unknown = set(raw) - {"id", "run", "inputs", "params", "outputs"}
+        for k in sorted(unknown):
+            problems.append(f"task '{tid}': unknown field '{k}'"
+                            f"{did_you_mean(k, ['id', 'run', 'inputs', 'params', 'outputs'])}")
+        if tid in tasks:
+            problems.append(f"task id '{tid}' is used twice")
+        if not tid.isidentifier():
+            problems.append(f"task id '{tid}' must be a name of letters, digits and '_'")
+        spec = TASKS.get(run)
+        if spec is None:
+            problems.append(f"task '{tid}': unknown task '{run}'{did_you_mean(run, TASKS)}")
+        inputs = raw.get("inputs") or {}
+        if not isinstance(inputs, dict):
+            problems.append(f"task '{tid}': inputs must map input names to 'task.output'")
+            inputs = {}
+        params = raw.get("params") or ()
+        params = (params,) if isinstance(params, str) else tuple(params)
+        outputs = tuple(raw.get("outputs") or (spec.outputs if spec else ()))
+        if spec is not None:
+            for name in spec.inputs:
+                if name not in inputs:
+                    problems.append(f"task '{tid}': missing input '{name}' (task '{run}' needs "
+                                    f"{', '.join(spec.inputs)})")
+            for name in inputs:
+                if name not in spec.inputs:
+                    problems.append(f"task '{tid}': unknown input '{name}'{did_you_mean(name, spec.inputs)}")
+            for o in outputs:
+                if o not in spec.outputs:
+                    problems.append(f"task '{tid}': unknown output '{o}'{did_you_mean(o, spec.outputs)}")
+            for p in params:
+                sec = p.partition(".")[0]
+                if sec not in SECTIONS:
+                    problems.append(f"task '{tid}': unknown params section '{p}'{did_you_mean(sec, SECTIONS)}")
+                elif sec not in spec.sections:
+                    problems.append(f"task '{tid}': task '{run}' does not read params '{p}' (it reads "
+                                    f"{', '.join(spec.sections) or 'none'})")
+        tasks[tid] = FlowTask(tid, run, {str(k): str(v) for k, v in inputs.items()}, params, outputs)
+    for t in tasks.values():
+        for name, ref in t.inputs.items():
+            up, dot, out = ref.partition(".")
+            if up not in tasks:
+                problems.append(f"task '{t.id}': input '{name}' names unknown task '{up}'"
+                                f"{did_you_mean(up, tasks)}")
+            elif dot and out not in tasks[up].outputs:
+                problems.append(f"task '{t.id}': input '{name}' names unknown output '{ref}'"
+                                f"{did_you_mean(out, tasks[up].outputs)}")
+    flow = Flow(where, tasks)
+    try:
+        cycle = nx.find_cycle(flow.graph())
+        problems.append("cycle: " + " -> ".join([a for a, _ in cycle] + [cycle[0][0]]))
+    except nx.NetworkXNoCycle:
+        pass
+    if problems:
+        raise ProblemList(where, problems)
+    return flow

@@ -1,0 +1,242 @@
+"""Parameters: one frozen dataclass per ``params.yaml`` section, built and validated in one place.
+
+``params.yaml`` holds every value with its meaning and unit; a test keeps it and these dataclasses in
+sync. Values given on the command line (``-S section.key=value``) are read as YAML.
+"""
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Optional, Union
+
+import yaml
+
+from .errors import FishflowError, ProblemList, did_you_mean
+
+__all__ = ["SECTIONS", "Params", "load_params", "parse_override", "split_sweep_values", "section"]
+
+SECTIONS: dict[str, type] = {}
+# Old parameter names kept working, with a warning: {"section.old": "section.new"}.
+RENAMED: dict[str, str] = {}
+
+
+def section(name: str):
+    """Register a frozen dataclass as the schema of ``params.yaml`` section ``name``."""
+
+    def deco(cls):
+        cls = dataclass(frozen=True)(cls)
+        SECTIONS[name] = cls
+        cls.section_name = name
+        return cls
+
+    return deco
+
+
+def _p(default, lo=None, hi=None, help=""):
+    return field(default=default, metadata={"min": lo, "max": hi, "help": help})
+
+
+# ---------------------------------------------------------------- ingest
+@section("source")
+class SourceParams:
+    path: Optional[str] = _p(None, help="video file or folder of numbered images; null = synthetic clip")
+    chunk: int = _p(32, 1, 4096, "frames per zarr chunk and per dask task")
+    start: int = _p(0, 0, None, "first frame to read")
+    stop: Optional[int] = _p(None, 0, None, "frame after the last one to read; null = to the end")
+
+
+@section("synthetic")
+class SyntheticParams:
+    frames: int = _p(1200, 1, 1_000_000, "clip length in frames")
+    width: int = _p(640, 64, 8192, "frame width, px")
+    height: int = _p(480, 64, 8192, "frame height, px")
+    seed: int = _p(0, 0, None, "random seed of the fish's path and the noise")
+    color: str = _p("dark", help="fish colour scheme")
+    fish_length: Optional[float] = _p(None, 8, None, "body length, px; null = 0.18 x min(width, height)")
+    fps: float = _p(25.0, 1, 1000, "frames per second")
+
+
+@section("background")
+class BackgroundParams:
+    samples: int = _p(50, 3, 10_000, "evenly spaced frames whose median is the clean tank plate")
+
+
+@section("segment")
+class SegmentParams:
+    polarity: Literal["dark", "light"] = _p("dark", help="dark fish on a light tank, or light on dark")
+    threshold: int = _p(25, 1, 255, "grey-level difference from the plate that marks a fish pixel")
+    edge_fraction: float = _p(0.5, 0.0, 1.0, "outline refinement: keep pixels above this fraction of the "
+                              "blob's own contrast (0 = off)")
+    open_radius: int = _p(1, 0, 20, "morphological opening radius, px (removes noise specks)")
+    close_radius: int = _p(1, 0, 20, "morphological closing radius, px (fills small holes)")
+    min_area: int = _p(60, 1, None, "smallest blob kept, px")
+    roi: Optional[list] = _p(None, help="region of interest [x0, y0, x1, y1] in px; null = whole frame")
+    wall_margin: int = _p(2, 0, None, "a blob within this many px of the ROI/frame border touches the wall")
+
+
+@section("track")
+class TrackParams:
+    fish: Union[str, int] = _p("largest", help="which fish: 'largest', 'longest' track, or a track id")
+    gate_px: float = _p(30.0, 1, None, "largest centroid jump between frames for one track, px")
+    merge_area_factor: float = _p(1.6, 1.0, None, "a blob this many times the typical area is merged fish")
+
+
+@section("sprites")
+class SpriteParams:
+    size: int = _p(0, 0, 1024, "sprite side, px; 0 = 1.3 x the median blob extent, rounded up to 8")
+    feather: float = _p(1.0, 0, 20, "alpha feather (Gaussian sigma), px")
+
+
+@dataclass(frozen=True)
+class Params:
+    """All sections, validated. ``values`` is the plain nested dict (for records and cache keys)."""
+
+    sections: dict
+
+    def __getitem__(self, name):
+        return self.sections[name]
+
+    def value(self, dotted: str):
+        sec, _, key = dotted.partition(".")
+        obj = self.sections[sec]
+        return dataclasses.asdict(obj) if not key else getattr(obj, key)
+
+    def as_dict(self) -> dict:
+        return {k: dataclasses.asdict(v) for k, v in self.sections.items()}
+
+
+def _type_ok(value, tp) -> tuple[bool, str]:
+    origin = typing.get_origin(tp)
+    if tp is Any:
+        return True, "any"
+    if origin is Literal:
+        allowed = typing.get_args(tp)
+        return value in allowed, "one of " + ", ".join(repr(a) for a in allowed)
+    if origin is Union:
+        results = [_type_ok(value, a) for a in typing.get_args(tp)]
+        return any(r[0] for r in results), " or ".join(r[1] for r in results)
+    if tp is type(None):
+        return value is None, "null"
+    if tp is bool:
+        return isinstance(value, bool), "true/false"
+    if tp is int:
+        return isinstance(value, int) and not isinstance(value, bool), "an integer"
+    if tp is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool), "a number"
+    if tp is str:
+        return isinstance(value, str), "a string"
+    if tp in (list, tuple) or origin in (list, tuple):
+        return isinstance(value, (list, tuple)), "a list"
+    if tp is dict or origin is dict:
+        return isinstance(value, dict), "a mapping"
+    return True, str(tp)
+
+
+def _check_value(sec: str, f: dataclasses.Field, value, hints, problems: list[str], where: str):
+    ok, allowed = _type_ok(value, hints[f.name])
+    if not ok:
+        problems.append(f"{where}: '{sec}.{f.name}' = {value!r} is not {allowed}")
+        return value
+    if isinstance(value, int) and not isinstance(value, bool) and hints[f.name] in (float, Optional[float]):
+        value = float(value)
+    lo, hi = f.metadata.get("min"), f.metadata.get("max")
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        if lo is not None and value < lo or hi is not None and value > hi:
+            rng = f"[{lo if lo is not None else '-inf'}, {hi if hi is not None else 'inf'}]"
+            problems.append(f"{where}: '{sec}.{f.name}' = {value!r} is out of range {rng}")
+    return value
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``"segment.threshold=30"`` -> ``("segment.threshold", 30)``; the value is read as YAML."""
+    key, eq, raw = text.partition("=")
+    if not eq or "." not in key:
+        raise FishflowError(f"-S {text!r}: expected section.key=value, e.g. -S segment.threshold=30")
+    try:
+        return key.strip(), yaml.safe_load(raw)
+    except yaml.YAMLError as e:
+        raise FishflowError(f"-S {text!r}: the value is not valid YAML ({e.problem})") from None
+
+
+def split_sweep_values(raw: str) -> list[str]:
+    """Split ``"1,2,[3,4]"`` on top-level commas only: ``['1', '2', '[3,4]']``."""
+    out, depth, cur = [], 0, ""
+    for ch in raw:
+        if ch in "[{":
+            depth += 1
+        elif ch in "]}":
+            depth -= 1
+        if ch == "," and depth == 0:
+            out.append(cur)
+            cur = ""
+        else:
+            cur += ch
+    out.append(cur)
+    return [v.strip() for v in out]
+
+
+def _read_yaml(path: Path) -> dict:
+    try:
+        text = Path(path).read_text()
+    except OSError as e:
+        raise FishflowError(f"cannot read parameters file {path}: {e.strerror}") from None
+    try:
+        data = yaml.safe_load(text) or {}
+    except yaml.YAMLError as e:
+        raise FishflowError(f"{path} is not valid YAML: {e}") from None
+    if not isinstance(data, dict):
+        raise FishflowError(f"{path}: expected a mapping of sections, got {type(data).__name__}")
+    return data
+
+
+def load_params(files, overrides=()) -> Params:
+    """Read parameter files (later ones override earlier ones) and ``-S`` overrides; validate all.
+
+    Every problem (unknown section or key, with a close match; wrong type; out of range) is collected and
+    raised once as a :class:`ProblemList`.
+    """
+    problems: list[str] = []
+    merged: dict[str, dict] = {name: {} for name in SECTIONS}
+    origin: dict[str, str] = {}
+    for path in files:
+        data = _read_yaml(Path(path))
+        for sec, body in data.items():
+            if sec not in SECTIONS:
+                problems.append(f"{path}: unknown section '{sec}'{did_you_mean(sec, SECTIONS)}")
+                continue
+            if body is None:
+                continue
+            if not isinstance(body, dict):
+                problems.append(f"{path}: section '{sec}' must be a mapping")
+                continue
+            for k, v in body.items():
+                merged[sec][k] = v
+                origin[f"{sec}.{k}"] = str(path)
+    for key, v in overrides:
+        key = RENAMED.get(key, key)
+        sec, _, k = key.partition(".")
+        merged.setdefault(sec, {})[k] = v
+        origin[key] = "-S"
+    sections = {}
+    for sec, body in merged.items():
+        if sec not in SECTIONS:
+            problems.append(f"-S: unknown section '{sec}'{did_you_mean(sec, SECTIONS)}")
+            continue
+        cls = SECTIONS[sec]
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        hints = typing.get_type_hints(cls)
+        kwargs = {}
+        for k, v in body.items():
+            where = origin.get(f"{sec}.{k}", "params")
+            if k not in fields:
+                problems.append(f"{where}: unknown parameter '{sec}.{k}'"
+                                f"{did_you_mean(f'{sec}.{k}', [f'{sec}.{n}' for n in fields])}")
+                continue
+            kwargs[k] = _check_value(sec, fields[k], v, hints, problems, where)
+        if not problems:
+            sections[sec] = cls(**kwargs)
+    if problems:
+        raise ProblemList("the parameters", problems)
+    return Params(sections)

@@ -1,0 +1,167 @@
+"""Segmentation stages (paper section 2.1): clean tank plate, background subtraction, fish blobs, sprites.
+
+Pure functions of arrays. Frames are uint8 (t, row, col, 3) BGR; masks bool (t, row, col).
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+__all__ = ["background_plate", "difference", "segment_frames", "BLOB_COLUMNS", "crop_sprites",
+           "sprite_size"]
+
+BLOB_COLUMNS = ("frame", "label", "x", "y", "area", "x0", "y0", "x1", "y1", "edge")
+
+
+def background_plate(frames: np.ndarray) -> np.ndarray:
+    """Median of sampled frames (k, row, col, 3) -> the clean tank plate (row, col, 3) uint8."""
+    return np.median(np.asarray(frames), axis=0).round().astype(np.uint8)
+
+
+def difference(frames: np.ndarray, plate: np.ndarray, polarity: str = "dark") -> np.ndarray:
+    """One-sided difference from the plate, the largest over colour channels: uint8 (t, row, col).
+
+    ``dark``: the fish is darker than the tank (plate - frame); ``light``: lighter (frame - plate).
+    """
+    f = np.asarray(frames)
+    if polarity == "dark":
+        d = cv2.subtract(np.broadcast_to(plate, f.shape).reshape(-1, 3), f.reshape(-1, 3))
+    else:
+        d = cv2.subtract(f.reshape(-1, 3), np.broadcast_to(plate, f.shape).reshape(-1, 3))
+    return d.reshape(f.shape).max(axis=-1)
+
+
+def _disk(r):
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+
+
+def segment_frames(frames, plate, *, polarity="dark", threshold=25, edge_fraction=0.5, open_radius=1,
+                   close_radius=1, min_area=60, roi=None, wall_margin=2, first_frame=0):
+    """Segment fish blobs by background subtraction.
+
+    Parameters
+    ----------
+    frames : ndarray of shape (t, row, col, 3), uint8
+    plate : ndarray of shape (row, col, 3), uint8
+        The clean tank (:func:`background_plate`).
+    polarity : {'dark', 'light'}
+    threshold : int
+        Grey-level difference that marks a fish pixel (detection).
+    edge_fraction : float
+        The outline is refined to pixels whose difference reaches this fraction of the blob's own
+        contrast (its 90th-percentile difference), so anti-aliased borders are split where the fish
+        really ends rather than where faint shading starts. 0 turns refinement off.
+    open_radius, close_radius : int
+        Morphological clean-up radii, px.
+    min_area : int
+        Smaller blobs are dropped.
+    roi : [x0, y0, x1, y1] or None
+        Pixels outside are ignored.
+    wall_margin : int
+        A blob whose box comes within this many px of the ROI or frame border is marked ``edge``.
+    first_frame : int
+        Frame number of ``frames[0]`` (for the table).
+
+    Returns
+    -------
+    labels : ndarray of shape (t, row, col), uint16
+        0 background, 1.. blobs, numbered by decreasing area within each frame.
+    blobs : dict of 1-D arrays
+        One row per blob: frame, label, x, y (centroid), area, x0, y0, x1, y1 (box, x1/y1 exclusive),
+        edge.
+    """
+    frames = np.asarray(frames)
+    t, h, w = frames.shape[:3]
+    x0r, y0r, x1r, y1r = (0, 0, w, h) if roi is None else [int(v) for v in roi]
+    x0r, y0r, x1r, y1r = max(0, x0r), max(0, y0r), min(w, x1r), min(h, y1r)
+    diff = difference(frames, plate, polarity)
+    labels = np.zeros((t, h, w), np.uint16)
+    rows = {c: [] for c in BLOB_COLUMNS}
+    k_open, k_close = _disk(open_radius) if open_radius else None, _disk(close_radius) if close_radius else None
+    for i in range(t):
+        d = np.zeros((h, w), np.uint8)
+        d[y0r:y1r, x0r:x1r] = diff[i, y0r:y1r, x0r:x1r]
+        fg = (d >= threshold).astype(np.uint8)
+        if k_open is not None:
+            fg = cv2.morphologyEx(fg, cv2.MORPH_OPEN, k_open)
+        if k_close is not None:
+            fg = cv2.morphologyEx(fg, cv2.MORPH_CLOSE, k_close)
+        n, lab, stats, _ = cv2.connectedComponentsWithStats(fg, connectivity=8)
+        keep = [j for j in range(1, n) if stats[j, cv2.CC_STAT_AREA] >= min_area]
+        blobs = []
+        for j in keep:
+            bx, by, bw, bh = stats[j, :4]
+            m = lab[by:by + bh, bx:bx + bw] == j
+            if edge_fraction > 0:
+                # Refine the outline at a fraction of this blob's own contrast, inside a 1-px ring.
+                contrast = np.percentile(d[by:by + bh, bx:bx + bw][m], 90)
+                cut = max(threshold * 0.5, edge_fraction * contrast)
+                ya, yb, xa, xb = max(0, by - 1), min(h, by + bh + 1), max(0, bx - 1), min(w, bx + bw + 1)
+                grown = cv2.dilate((lab[ya:yb, xa:xb] == j).astype(np.uint8), _disk(1)).astype(bool)
+                m = grown & (d[ya:yb, xa:xb] >= cut)
+                bx, by = xa, ya
+            if m.sum() < min_area:
+                continue
+            blobs.append((m, bx, by))
+        blobs.sort(key=lambda b: -int(b[0].sum()))
+        for lbl, (m, bx, by) in enumerate(blobs, start=1):
+            ys, xs = np.nonzero(m)
+            view = labels[i, by:by + m.shape[0], bx:bx + m.shape[1]]
+            view[m & (view == 0)] = lbl
+            gx, gy = xs + bx, ys + by
+            bx0, by0, bx1, by1 = gx.min(), gy.min(), gx.max() + 1, gy.max() + 1
+            edge = (bx0 - x0r < wall_margin + 1 or by0 - y0r < wall_margin + 1
+                    or x1r - bx1 < wall_margin + 1 or y1r - by1 < wall_margin + 1)
+            for c, v in zip(BLOB_COLUMNS, (first_frame + i, lbl, gx.mean(), gy.mean(), len(gx),
+                                           bx0, by0, bx1, by1, edge)):
+                rows[c].append(v)
+    dtypes = dict(frame=np.int64, label=np.int64, x=np.float64, y=np.float64, area=np.int64, x0=np.int64,
+                  y0=np.int64, x1=np.int64, y1=np.int64, edge=bool)
+    return labels, {c: np.asarray(rows[c], dtypes[c]) for c in BLOB_COLUMNS}
+
+
+def sprite_size(extent_px: float) -> int:
+    """Sprite side for a fish whose blob extent is ``extent_px``: 1.3x, rounded up to a multiple of 8."""
+    return int(max(16, 8 * np.ceil(1.3 * extent_px / 8)))
+
+
+def crop_sprites(frames, masks, cx, cy, valid, *, size, feather=1.0):
+    """Fixed-size RGBA crops centred on each fish's centroid, the feathered mask as alpha.
+
+    Parameters
+    ----------
+    frames : ndarray (t, row, col, 3) uint8
+    masks : ndarray (t, row, col) bool
+        The chosen fish in each frame.
+    cx, cy : ndarray (t,)
+        Centroids; the sprite's centre pixel (size//2, size//2) sits on the rounded centroid.
+    valid : ndarray (t,) bool
+        Invalid frames give an empty (all-zero) sprite.
+
+    Returns
+    -------
+    rgba : ndarray (t, size, size, 4) uint8
+    x0, y0 : ndarray (t,) int
+        World position of each crop's top-left pixel.
+    """
+    t, h, w = masks.shape
+    out = np.zeros((t, size, size, 4), np.uint8)
+    x0 = np.zeros(t, np.int64)
+    y0 = np.zeros(t, np.int64)
+    half = size // 2
+    for i in range(t):
+        if not valid[i] or not np.isfinite(cx[i]):
+            continue
+        x0[i], y0[i] = int(round(cx[i])) - half, int(round(cy[i])) - half
+        xa, ya = max(0, x0[i]), max(0, y0[i])
+        xb, yb = min(w, x0[i] + size), min(h, y0[i] + size)
+        if xa >= xb or ya >= yb:
+            continue
+        sx, sy = xa - x0[i], ya - y0[i]
+        out[i, sy:sy + yb - ya, sx:sx + xb - xa, :3] = frames[i, ya:yb, xa:xb]
+        alpha = masks[i, ya:yb, xa:xb].astype(np.float32)
+        if feather > 0:
+            alpha = cv2.GaussianBlur(alpha, (0, 0), feather)
+            alpha = np.maximum(alpha, masks[i, ya:yb, xa:xb] * 0.5)
+        out[i, sy:sy + yb - ya, sx:sx + xb - xa, 3] = np.clip(alpha * 255 + 0.5, 0, 255).astype(np.uint8)
+    return out, x0, y0

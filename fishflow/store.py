@@ -1,0 +1,323 @@
+"""The one module that owns the zarr store.
+
+Layout under the store root::
+
+    objects/<task>/<key>/        a committed task output: a zarr group, one member per output,
+                                 and the marker ``_fishflow.json`` (written last, before the rename)
+    staging/<task>-<key>-<host>-<pid>-<rand>/   an output being written; never read
+    refs/<task>.json             what the last run of each flow task used (for ``status``)
+    runs/<run>.json              run records; runs/<run>-dask-report.html
+    sweeps/<sweep>.csv           sweep metric tables
+
+An output is committed atomically: every chunk write finishes, the driver writes the marker, and the
+staging folder is renamed into ``objects/``. Only the driver writes metadata; dask tasks receive store
+*locations* (paths) and write chunk-aligned blocks with :func:`write_block`.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import socket
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+import zarr
+from zarr.codecs import BloscCodec
+
+from .errors import FishflowError
+
+__all__ = ["Store", "Staging", "Committed", "open_array", "read_block", "write_block", "MARKER"]
+
+MARKER = "_fishflow.json"
+OWNER = "_owner.json"
+_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+_KEY = re.compile(r"^[0-9a-f]{8,64}$")
+_COMPRESS = BloscCodec(cname="lz4", clevel=1, shuffle="bitshuffle")
+
+
+def _safe(name: str, what="name") -> str:
+    if not _NAME.match(str(name)):
+        raise FishflowError(f"invalid store {what} {name!r}: use letters, digits and '_'")
+    return name
+
+
+def _check_key(key: str) -> str:
+    if not _KEY.match(str(key)):
+        raise FishflowError(f"invalid store key {key!r}")
+    return key
+
+
+# ------------------------------------------------------------------ worker-side block I/O
+def open_array(location: str, mode: str = "r"):
+    """Open the zarr array at a store location (a path) — inside a dask task."""
+    return zarr.open_array(location, mode=mode)
+
+
+def read_block(location: str, start: int, stop: int) -> np.ndarray:
+    """Rows ``start:stop`` along the first axis of the array at ``location``."""
+    return open_array(location, "r")[start:stop]
+
+
+def write_block(location: str, start: int, data: np.ndarray) -> None:
+    """Write ``data`` at rows ``start:start+len(data)``; callers keep blocks chunk-aligned."""
+    arr = open_array(location, "r+")
+    arr[start:start + len(data)] = data
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+class Staging:
+    """A task output being written. Driver-side; hands out locations for workers."""
+
+    def __init__(self, store: "Store", task_id: str, key: str):
+        self.store, self.task_id, self.key = store, task_id, key
+        self.path = store.root / "staging" / f"{task_id}-{key}-{uuid.uuid4().hex[:8]}"
+        self.path.mkdir(parents=True)
+        self.group = zarr.open_group(str(self.path), mode="w")
+        (self.path / OWNER).write_text(json.dumps({"host": socket.gethostname(), "pid": os.getpid()}))
+        self.kinds: dict[str, str] = {}
+
+    def location(self, name: str) -> str:
+        return str(self.path / _safe(name, "output name"))
+
+    def create_array(self, name, shape, dtype, chunks, *, fill_value=0, compress=True, kind="array"):
+        """Create an empty chunked array and return its location for chunk writes."""
+        shape = tuple(int(s) for s in shape)
+        chunks = tuple(max(1, min(int(c), s if s else 1)) for c, s in zip(chunks, shape))
+        self.group.create_array(_safe(name, "output name"), shape=shape, dtype=dtype, chunks=chunks,
+                                fill_value=fill_value, compressors=_COMPRESS if compress else None)
+        self.kinds[name] = kind
+        return self.location(name)
+
+    def write_array(self, name, data, *, chunks=None, kind="array"):
+        data = np.asarray(data)
+        if chunks is None:
+            chunks = data.shape if data.nbytes < 64 << 20 else (max(1, (64 << 20) // max(1, data[0].nbytes)),
+                                                               *data.shape[1:])
+        loc = self.create_array(name, data.shape, data.dtype, chunks or data.shape, kind=kind)
+        if data.size:
+            open_array(loc, "r+")[...] = data
+        return loc
+
+    def write_table(self, name, table: dict):
+        """A table as a zarr group of 1-D columns; strings as utf-8 byte matrices."""
+        lengths = {k: len(v) for k, v in table.items()}
+        if len(set(lengths.values())) > 1:
+            raise ValueError(f"table {name}: columns differ in length {lengths}")
+        g = self.group.create_group(_safe(name, "output name"))
+        strings = []
+        for col, values in table.items():
+            _safe(col, "column name")
+            values = np.asarray(values)
+            if values.dtype.kind in "US" or values.dtype == object:
+                enc = [str(v).encode() for v in values]
+                width = max([len(e) for e in enc] + [1])
+                values = np.zeros((len(enc), width), np.uint8)
+                for i, e in enumerate(enc):
+                    values[i, :len(e)] = np.frombuffer(e, np.uint8)
+                strings.append(col)
+            g.create_array(col, shape=values.shape, dtype=values.dtype, chunks=values.shape or (1,),
+                           compressors=_COMPRESS)
+            if values.size:
+                g[col][...] = values
+        g.attrs.update({"columns": list(table), "strings": strings})
+        self.kinds[name] = "table"
+
+    def write_bytes(self, name, data: bytes, kind="png"):
+        (self.path / f"{_safe(name, 'output name')}.{kind}").write_bytes(data)
+        self.kinds[name] = kind
+
+    def write_json(self, name, obj):
+        self.write_bytes(name, json.dumps(obj, indent=1, default=_jsonable).encode(), kind="json")
+
+    def commit(self, meta: dict) -> "Committed":
+        """Write the marker last, then move the folder into place atomically."""
+        meta = dict(meta, task=self.task_id, key=self.key, outputs=self.kinds, committed=time.time())
+        (self.path / MARKER).write_text(json.dumps(meta, indent=1, default=_jsonable))
+        final = self.store.object_path(self.task_id, self.key)
+        final.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            os.rename(self.path, final)
+        except OSError:
+            if not (final / MARKER).exists():
+                raise
+            shutil.rmtree(self.path, ignore_errors=True)  # another run committed the same key first
+        return Committed(final)
+
+    def abort(self):
+        shutil.rmtree(self.path, ignore_errors=True)
+
+
+def _jsonable(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(type(o).__name__)
+
+
+class Committed:
+    """A committed task output, read-only."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self.meta = json.loads((self.path / MARKER).read_text())
+
+    def kind(self, name):
+        try:
+            return self.meta["outputs"][name]
+        except KeyError:
+            raise FishflowError(f"task '{self.meta['task']}' has no stored output '{name}'") from None
+
+    def location(self, name) -> str:
+        return str(self.path / _safe(name, "output name"))
+
+    def array(self, name):
+        return open_array(self.location(name), "r")
+
+    def table(self, name) -> dict:
+        g = zarr.open_group(self.location(name), mode="r")
+        strings = set(g.attrs.get("strings", []))
+        out = {}
+        for col in g.attrs["columns"]:
+            v = g[col][...]
+            if col in strings:
+                v = np.array([bytes(r).rstrip(b"\0").decode() for r in v], dtype=object)
+            out[col] = v
+        return out
+
+    def bytes(self, name) -> bytes:
+        return (self.path / f"{_safe(name, 'output name')}.{self.kind(name)}").read_bytes()
+
+    def json(self, name):
+        return json.loads(self.bytes(name))
+
+    def load(self, name):
+        kind = self.kind(name)
+        if kind == "table":
+            return self.table(name)
+        if kind in ("array", "frames"):
+            return self.array(name)
+        if kind == "json":
+            return self.json(name)
+        return self.bytes(name)
+
+
+class Store:
+    """A fishflow store at a local path (or ``file://`` URL) that every dask worker can reach."""
+
+    def __init__(self, root):
+        root = str(root)
+        if root.startswith("file://"):
+            root = root[len("file://"):]
+        elif "://" in root:
+            raise FishflowError(f"store {root!r}: only local or shared-filesystem paths (or file:// URLs) "
+                                "are supported")
+        self.root = Path(root).resolve()
+        try:
+            for sub in ("objects", "staging", "refs", "runs", "sweeps"):
+                (self.root / sub).mkdir(parents=True, exist_ok=True)
+            probe = self.root / "staging" / f".probe-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+            probe.write_text("ok")
+            probe.unlink()
+        except OSError as e:
+            raise FishflowError(f"store {self.root} is not writable: {e.strerror}") from None
+
+    # -- objects
+    def object_path(self, task_id, key) -> Path:
+        p = self.root / "objects" / _safe(task_id, "task id") / _check_key(key)
+        if self.root not in p.resolve().parents:
+            raise FishflowError(f"store key {task_id}/{key} escapes the store")
+        return p
+
+    def committed(self, task_id, key) -> Committed | None:
+        p = self.object_path(task_id, key)
+        return Committed(p) if (p / MARKER).is_file() else None
+
+    def staging(self, task_id, key) -> Staging:
+        return Staging(self, _safe(task_id, "task id"), _check_key(key))
+
+    def clean_staging(self) -> list[str]:
+        """Remove staging folders of runs that are no longer alive, and uncommitted objects."""
+        removed = []
+        host = socket.gethostname()
+        for p in (self.root / "staging").iterdir():
+            try:
+                owner = json.loads((p / OWNER).read_text())
+            except (OSError, ValueError):
+                owner = None  # a folder being created this instant, or debris: judge by age
+                if p.is_dir() and time.time() - p.stat().st_mtime < 3600:
+                    continue
+            if owner is None or (owner["host"] == host and not _pid_alive(int(owner["pid"]))):
+                shutil.rmtree(p, ignore_errors=True)
+                removed.append(p.name)
+        for tdir in (self.root / "objects").iterdir():
+            for p in tdir.iterdir() if tdir.is_dir() else ():
+                if not (p / MARKER).exists():
+                    shutil.rmtree(p, ignore_errors=True)
+                    removed.append(f"{tdir.name}/{p.name}")
+        return removed
+
+    # -- refs: what each flow task last ran with
+    def write_ref(self, task_id, info: dict):
+        p = self.root / "refs" / f"{_safe(task_id, 'task id')}.json"
+        tmp = p.with_suffix(f".tmp{os.getpid()}-{uuid.uuid4().hex[:6]}")
+        tmp.write_text(json.dumps(info, indent=1, default=_jsonable))
+        os.replace(tmp, p)
+
+    def read_ref(self, task_id) -> dict | None:
+        p = self.root / "refs" / f"{_safe(task_id, 'task id')}.json"
+        return json.loads(p.read_text()) if p.exists() else None
+
+    # -- run records
+    def new_run_id(self) -> str:
+        return time.strftime("%Y%m%d-%H%M%S", time.gmtime()) + f"-{os.getpid()}-{uuid.uuid4().hex[:4]}"
+
+    def run_path(self, run_id, suffix=".json") -> Path:
+        return self.root / "runs" / f"{run_id}{suffix}"
+
+    def write_run(self, run_id, record: dict):
+        p = self.run_path(run_id)
+        tmp = p.with_suffix(f".tmp{uuid.uuid4().hex[:6]}")
+        tmp.write_text(json.dumps(record, indent=1, default=_jsonable))
+        os.replace(tmp, p)
+
+    def runs(self) -> list[dict]:
+        out = []
+        for p in sorted((self.root / "runs").glob("*.json")):
+            try:
+                out.append(json.loads(p.read_text()))
+            except (OSError, ValueError):
+                continue
+        return out
+
+    def gc(self, keep_runs: int = 5) -> list[str]:
+        """Remove objects that neither the last ``keep_runs`` runs nor the refs refer to."""
+        live = set()
+        for rec in self.runs()[-keep_runs:]:
+            for t in rec.get("tasks", []):
+                live.add((t["id"], t["key"]))
+        for p in (self.root / "refs").glob("*.json"):
+            ref = json.loads(p.read_text())
+            live.add((p.stem, ref.get("key")))
+        removed = []
+        for tdir in sorted((self.root / "objects").iterdir()):
+            for p in sorted(tdir.iterdir()):
+                if (tdir.name, p.name) not in live:
+                    shutil.rmtree(p, ignore_errors=True)
+                    removed.append(f"{tdir.name}/{p.name}")
+        return removed + self.clean_staging()

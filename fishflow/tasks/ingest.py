@@ -1,0 +1,88 @@
+"""Tasks ``source`` and ``background``: a video (or the synthetic clip) into the store, and the plate."""
+from __future__ import annotations
+
+import numpy as np
+
+from .. import segment as seg
+from .. import synthetic, video
+from ..errors import FishflowError
+from ..registry import task
+from ..store import read_block, write_block
+
+
+def _source_fingerprint(p):
+    src = p["source"]
+    return video.fingerprint(src.path) if src.path else None
+
+
+def _render_chunk(start, stop, traj, color, seed, frames_loc, mask_loc, offset):
+    frames, masks = synthetic.render(traj, start + offset, stop + offset, color=color, seed=seed)
+    write_block(frames_loc, start, frames)
+    write_block(mask_loc, start, masks)
+
+
+def _decode_chunk(start, stop, info, frames_loc, offset):
+    write_block(frames_loc, start, video.read_range(info, start + offset, stop + offset))
+
+
+@task("source", outputs={"frames": "frames", "truth": "table", "truth_midline": "array",
+                         "truth_mask": "frames", "info": "json"},
+      sections=("source", "synthetic"), stages=("fishflow.video", "fishflow.synthetic"),
+      fingerprint=_source_fingerprint)
+def source(ctx):
+    """Read a video, an image folder or the built-in synthetic clip into the store (streaming)."""
+    p, s = ctx.params["source"], ctx.params["synthetic"]
+    chunk = p.chunk
+    if p.path:
+        info = video.probe(p.path)
+        start, stop = p.start, min(info.n_frames, p.stop if p.stop is not None else info.n_frames)
+        n = stop - start
+        if n <= 0:
+            raise FishflowError(f"source.start={p.start} / source.stop={p.stop} select no frames of "
+                                f"{p.path} ({info.n_frames} frames)")
+        loc = ctx.out.create_array("frames", (n, info.height, info.width, 3), "uint8",
+                                   (chunk, info.height, info.width, 3), kind="frames")
+        ctx.map_chunks(_decode_chunk, n, chunk, ctx.share(info, "info"), loc, start)
+        ctx.out.write_table("truth", {"frame": np.zeros(0, np.int64)})
+        ctx.out.write_array("truth_midline", np.zeros((0, 16, 2), np.float32))
+        ctx.out.create_array("truth_mask", (0, info.height, info.width), "bool", (chunk, 1, 1), kind="frames")
+        fps, size, name = info.fps, (info.width, info.height), p.path
+    else:
+        if s.color not in synthetic.COLORS:
+            raise FishflowError(f"synthetic.color = {s.color!r} is not one of {', '.join(synthetic.COLORS)}")
+        total = s.frames
+        start, stop = p.start, min(total, p.stop if p.stop is not None else total)
+        n = stop - start
+        if n <= 0:
+            raise FishflowError(f"source.start/stop select no frames of the {total}-frame synthetic clip")
+        traj = synthetic.simulate(total, width=s.width, height=s.height, fish_length=s.fish_length,
+                                  seed=s.seed, fps=s.fps)
+        floc = ctx.out.create_array("frames", (n, s.height, s.width, 3), "uint8", (chunk, s.height, s.width, 3),
+                                    kind="frames")
+        mloc = ctx.out.create_array("truth_mask", (n, s.height, s.width), "bool", (chunk, s.height, s.width),
+                                    kind="frames")
+        ctx.map_chunks(_render_chunk, n, chunk, ctx.share(traj, "traj"), s.color, s.seed, floc, mloc, start)
+        truth = synthetic.truth_table(traj)
+        truth = {k: np.asarray(v)[start:stop] for k, v in truth.items()}
+        truth["frame"] = np.arange(n)
+        ctx.out.write_table("truth", truth)
+        ctx.out.write_array("truth_midline", np.asarray(traj.midline, np.float32)[start:stop])
+        fps, size, name = s.fps, (s.width, s.height), f"synthetic(seed={s.seed}, color={s.color})"
+    ctx.out.write_json("info", {"fps": fps, "width": size[0], "height": size[1], "n_frames": n,
+                                "source": name, "first_frame": start})
+    ctx.note(f"{n} frames {size[0]}x{size[1]} at {fps:g} fps from {name}")
+
+
+def _sample_plate(frames_loc, idx):
+    return seg.background_plate(np.stack([read_block(frames_loc, i, i + 1)[0] for i in idx]))
+
+
+@task("background", inputs=("frames",), outputs={"plate": "array"}, sections=("background",),
+      stages=("fishflow.segment",))
+def background(ctx):
+    """The clean tank plate: the median of evenly sampled frames."""
+    frames = ctx.input("frames")
+    n = frames.shape[0]
+    idx = np.unique(np.linspace(0, n - 1, min(n, ctx.params["background"].samples)).round().astype(int))
+    plate, = ctx.compute([ctx.delayed(_sample_plate, ctx.input_location("frames"), idx)], progress=False)
+    ctx.out.write_array("plate", plate)

@@ -1,0 +1,136 @@
+"""Tasks ``segment``, ``track`` and ``sprites``: fish blobs per frame, the chosen fish, its sprites."""
+from __future__ import annotations
+
+import numpy as np
+
+from .. import segment as seg
+from .. import tracking
+from ..errors import FishflowError
+from ..registry import task
+from ..store import read_block, write_block
+
+
+def _segment_chunk(start, stop, frames_loc, plate, labels_loc, kw):
+    labels, blobs = seg.segment_frames(read_block(frames_loc, start, stop), plate, first_frame=start, **kw)
+    write_block(labels_loc, start, labels)
+    return blobs
+
+
+def _concat(tables):
+    return {k: np.concatenate([t[k] for t in tables]) for k in tables[0]}
+
+
+@task("segment", inputs=("frames", "plate"), outputs={"labels": "frames", "blobs": "table"},
+      sections=("segment",), stages=("fishflow.segment",))
+def segment(ctx):
+    """Background subtraction, clean-up and connected components: every fish blob of every frame."""
+    p = ctx.params["segment"]
+    frames = ctx.input("frames")
+    n, h, w = frames.shape[:3]
+    if p.roi is not None:
+        if len(p.roi) != 4 or not (0 <= p.roi[0] < p.roi[2] and 0 <= p.roi[1] < p.roi[3]):
+            raise FishflowError(f"segment.roi = {p.roi!r}: expected [x0, y0, x1, y1] with x0 < x1, y0 < y1 "
+                                f"inside the {w}x{h} frame")
+    kw = dict(polarity=p.polarity, threshold=p.threshold, edge_fraction=p.edge_fraction,
+              open_radius=p.open_radius, close_radius=p.close_radius, min_area=p.min_area, roi=p.roi,
+              wall_margin=p.wall_margin)
+    chunk = frames.chunks[0]
+    loc = ctx.out.create_array("labels", (n, h, w), "uint16", (chunk, h, w), kind="frames")
+    plate = ctx.share(np.asarray(ctx.input("plate")), "plate")
+    blobs = _concat(ctx.map_chunks(_segment_chunk, n, chunk, ctx.input_location("frames"), plate, loc, kw))
+    found = len(np.unique(blobs["frame"]))
+    if found == 0:
+        raise FishflowError(f"no fish found in any of the {n} frames (segment.polarity={p.polarity}, "
+                            f"segment.threshold={p.threshold}, segment.min_area={p.min_area}): try the other "
+                            "polarity, a lower threshold or a smaller min_area")
+    ctx.out.write_table("blobs", blobs)
+    ctx.metric("frames_with_fish", found / n)
+    ctx.metric("blobs_per_frame", len(blobs["frame"]) / n)
+
+
+def _mask_chunk(start, stop, labels_loc, label, mask_loc, truth_loc, truth_xy):
+    labels = read_block(labels_loc, start, stop)
+    lab = label[start:stop]
+    masks = (labels == lab[:, None, None].astype(labels.dtype)) & (lab[:, None, None] > 0)
+    write_block(mask_loc, start, masks)
+    if truth_loc is None:
+        return None
+    truth = read_block(truth_loc, start, stop)
+    inter = (masks & truth).sum(axis=(1, 2))
+    union = (masks | truth).sum(axis=(1, 2))
+    iou = np.where(union > 0, inter / np.maximum(union, 1), np.nan)
+    ys, xs = np.mgrid[:masks.shape[1], :masks.shape[2]]
+    area = masks.sum(axis=(1, 2))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cx = (masks * xs).sum(axis=(1, 2)) / area
+        cy = (masks * ys).sum(axis=(1, 2)) / area
+    err = np.hypot(cx - truth_xy[0][start:stop], cy - truth_xy[1][start:stop])
+    return iou, err
+
+
+@task("track", inputs=("labels", "blobs", "truth", "truth_mask"),
+      outputs={"fish": "table", "tracks": "table", "mask": "frames"},
+      sections=("track",), stages=("fishflow.tracking",))
+def track(ctx):
+    """Track blobs over time and choose the fish: per-frame fish table and its mask."""
+    p = ctx.params["track"]
+    labels = ctx.input("labels")
+    n, h, w = labels.shape
+    blobs = ctx.input("blobs")
+    tracks = tracking.track_blobs(blobs, gate_px=p.gate_px, merge_area_factor=p.merge_area_factor)
+    choice = p.fish
+    if isinstance(choice, str) and choice not in ("largest", "longest"):
+        raise FishflowError(f"track.fish = {choice!r}: use 'largest', 'longest' or a track id")
+    if not isinstance(choice, str) and choice not in set(tracks["track"].tolist()):
+        raise FishflowError(f"track.fish = {choice}: no such track (there are "
+                            f"{len(np.unique(tracks['track']))} tracks)")
+    fish = tracking.choose_fish(tracks, blobs, n, choice=choice)
+    chunk = labels.chunks[0]
+    mloc = ctx.out.create_array("mask", (n, h, w), "bool", (chunk, h, w), kind="frames")
+    truth = ctx.input("truth")
+    has_truth = len(truth.get("x", ())) == n and n > 0
+    tloc = ctx.input_location("truth_mask") if has_truth else None
+    txy = ctx.share((truth["x"], truth["y"]) if has_truth else None, "truth_xy")
+    res = ctx.map_chunks(_mask_chunk, n, chunk, ctx.input_location("labels"),
+                         ctx.share(np.asarray(fish["label"]), "label"), mloc, tloc, txy)
+    ctx.out.write_table("fish", fish)
+    ctx.out.write_table("tracks", tracks)
+    valid = np.asarray(fish["valid"], bool)
+    ctx.metric("valid_fraction", valid.mean())
+    ctx.metric("tracks", len(np.unique(tracks["track"])))
+    if has_truth:
+        iou = np.concatenate([r[0] for r in res])
+        err = np.concatenate([r[1] for r in res])
+        ctx.metric("mask_iou_median", np.nanmedian(iou[valid]) if valid.any() else np.nan)
+        ctx.metric("centroid_err_median", np.nanmedian(err[valid]) if valid.any() else np.nan)
+
+
+def _sprite_chunk(start, stop, frames_loc, mask_loc, fish, size, feather, rgba_loc):
+    sl = slice(start, stop)
+    rgba, x0, y0 = seg.crop_sprites(read_block(frames_loc, start, stop), read_block(mask_loc, start, stop),
+                                    fish["x"][sl], fish["y"][sl], fish["valid"][sl], size=size,
+                                    feather=feather)
+    write_block(rgba_loc, start, rgba)
+    return x0, y0
+
+
+@task("sprites", inputs=("frames", "mask", "fish"), outputs={"rgba": "frames", "offset": "table"},
+      sections=("sprites",), stages=("fishflow.segment",))
+def sprites(ctx):
+    """Fixed-size RGBA crops centred on the fish, the feathered mask as alpha, with their offsets."""
+    p = ctx.params["sprites"]
+    fish = ctx.input("fish")
+    valid = np.asarray(fish["valid"], bool)
+    if not valid.any():
+        raise FishflowError("no valid fish frame to cut sprites from (see 'fishflow status' / track)")
+    n = len(valid)
+    extent = np.maximum(fish["x1"] - fish["x0"], fish["y1"] - fish["y0"])[valid]
+    size = p.size or seg.sprite_size(float(np.percentile(extent, 90)))
+    chunk = ctx.input("mask").chunks[0]
+    loc = ctx.out.create_array("rgba", (n, size, size, 4), "uint8", (chunk, size, size, 4), kind="frames")
+    cols = ctx.share({k: np.asarray(fish[k]) for k in ("x", "y", "valid")}, "fish")
+    res = ctx.map_chunks(_sprite_chunk, n, chunk, ctx.input_location("frames"), ctx.input_location("mask"),
+                         cols, size, p.feather, loc)
+    ctx.out.write_table("offset", {"frame": np.arange(n), "x0": np.concatenate([r[0] for r in res]),
+                                   "y0": np.concatenate([r[1] for r in res])})
+    ctx.metric("sprite_size", size)

@@ -1,0 +1,171 @@
+"""The one module that owns video I/O (OpenCV capture and writing).
+
+A source is a video file OpenCV can read (avi, mp4, mov, ...) or a folder of numbered images. Frames are
+uint8 BGR arrays (row, col, 3).
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .errors import FishflowError
+
+__all__ = ["VideoInfo", "probe", "fingerprint", "read_range", "VideoWriter", "IMAGE_EXTS"]
+
+IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+
+
+@dataclass(frozen=True)
+class VideoInfo:
+    path: str
+    kind: str  # "video" or "images"
+    n_frames: int
+    width: int
+    height: int
+    fps: float
+    files: tuple = ()
+
+
+def _numbered_images(folder: Path) -> list[Path]:
+    files = [p for p in folder.iterdir() if p.suffix.lower() in IMAGE_EXTS]
+
+    def num(p):
+        m = re.findall(r"\d+", p.stem)
+        return (int(m[-1]) if m else -1, p.name)
+
+    return sorted(files, key=num)
+
+
+def probe(path, fps_default: float = 25.0) -> VideoInfo:
+    """Open a source and check that every frame it claims can be read.
+
+    Raises
+    ------
+    FishflowError
+        Missing path, not a video, zero frames, or a truncated file (fewer readable frames than its
+        header says).
+    """
+    p = Path(path)
+    if not p.exists():
+        raise FishflowError(f"source video {p} does not exist (give a video file or a folder of numbered "
+                            f"images: source.path)")
+    if p.is_dir():
+        files = _numbered_images(p)
+        if not files:
+            raise FishflowError(f"source folder {p} has no images ({', '.join(IMAGE_EXTS)})")
+        first = cv2.imread(str(files[0]), cv2.IMREAD_COLOR)
+        if first is None:
+            raise FishflowError(f"source image {files[0]} cannot be read")
+        return VideoInfo(str(p), "images", len(files), first.shape[1], first.shape[0], fps_default,
+                         tuple(str(f) for f in files))
+    cap = cv2.VideoCapture(str(p))
+    try:
+        if not cap.isOpened():
+            raise FishflowError(f"source {p} is not a video OpenCV can read (avi, mp4, mov, ... or a "
+                                "folder of numbered images)")
+        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
+        w, h = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        fps = float(cap.get(cv2.CAP_PROP_FPS) or 0) or fps_default
+        ok, frame = cap.read()
+        if n <= 0 or not ok:
+            raise FishflowError(f"source {p} has zero readable frames")
+        # Verify the header's count: the last frame must be readable (truncated files fail here).
+        if n > 1:
+            cap.set(cv2.CAP_PROP_POS_FRAMES, n - 1)
+            ok, _ = cap.read()
+            if not ok:
+                readable = _count_sequential(p)
+                raise FishflowError(f"source {p} is truncated or corrupt: its header says {n} frames, "
+                                    f"only {readable} can be read")
+        return VideoInfo(str(p), "video", n, w or frame.shape[1], h or frame.shape[0], fps)
+    finally:
+        cap.release()
+
+
+def _count_sequential(p: Path) -> int:
+    cap = cv2.VideoCapture(str(p))
+    n = 0
+    while cap.grab():
+        n += 1
+    cap.release()
+    return n
+
+
+def fingerprint(path) -> dict:
+    """Size plus a hash of sampled content: replacing the file changes it, reading it is cheap."""
+    p = Path(path)
+    files = _numbered_images(p) if p.is_dir() else [p]
+    h = hashlib.sha256()
+    total = 0
+    for f in files if len(files) <= 64 else files[:: max(1, len(files) // 64)] + [files[-1]]:
+        size = f.stat().st_size
+        total += size
+        h.update(f.name.encode() + str(size).encode())
+        with open(f, "rb") as fh:
+            for off in np.linspace(0, max(0, size - 65536), 16 if size > 1 << 20 else 1).astype(np.int64):
+                fh.seek(int(off))
+                h.update(fh.read(65536))
+    if p.is_dir():
+        total = sum(f.stat().st_size for f in files)
+    return {"size": total, "n_files": len(files), "sha256_sampled": h.hexdigest()[:32]}
+
+
+def read_range(info: VideoInfo, start: int, stop: int) -> np.ndarray:
+    """Frames ``start:stop`` as uint8 (n, row, col, 3); seeks, and verifies the position it reached."""
+    out = np.empty((stop - start, info.height, info.width, 3), np.uint8)
+    if info.kind == "images":
+        for i, f in enumerate(info.files[start:stop]):
+            img = cv2.imread(f, cv2.IMREAD_COLOR)
+            if img is None or img.shape[:2] != (info.height, info.width):
+                raise FishflowError(f"source image {f} cannot be read or has another size")
+            out[i] = img
+        return out
+    cap = cv2.VideoCapture(info.path)
+    try:
+        if start:
+            cap.set(cv2.CAP_PROP_POS_FRAMES, start)
+            if int(cap.get(cv2.CAP_PROP_POS_FRAMES)) != start:  # inexact seek: decode forward instead
+                cap.release()
+                cap = cv2.VideoCapture(info.path)
+                for _ in range(start):
+                    cap.grab()
+        for i in range(stop - start):
+            ok, frame = cap.read()
+            if not ok:
+                raise FishflowError(f"source {info.path}: frame {start + i} cannot be read (truncated?)")
+            if frame.ndim == 2:
+                frame = cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
+            out[i] = frame
+    finally:
+        cap.release()
+    return out
+
+
+class VideoWriter:
+    """Write BGR frames to a video file: mp4 (mp4v), or avi (MJPG)."""
+
+    def __init__(self, path, fps, size):
+        path = str(path)
+        fourcc = cv2.VideoWriter_fourcc(*("MJPG" if path.lower().endswith(".avi") else "mp4v"))
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        self._w = cv2.VideoWriter(path, fourcc, float(fps), (int(size[0]), int(size[1])))
+        if not self._w.isOpened():
+            raise FishflowError(f"cannot write video {path}")
+
+    def write(self, frame):
+        self._w.write(np.ascontiguousarray(frame[..., :3]))
+
+    def close(self):
+        self._w.release()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

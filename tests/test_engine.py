@@ -1,0 +1,243 @@
+"""The engine: flow validation, parameters, cache keys, staleness, atomic commits, sweeps, schedulers."""
+import dataclasses
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+import fishflow.tasks  # noqa: F401
+from fishflow import engine
+from fishflow.errors import FishflowError, ProblemList
+from fishflow.flow import load_flow
+from fishflow.params import SECTIONS, load_params, split_sweep_values
+from fishflow.store import Store
+
+from conftest import ROOT, fishflow
+
+SMALL = ["-S", "synthetic.frames=64", "-S", "synthetic.width=320", "-S", "synthetic.height=240",
+         "-S", "source.chunk=16"]
+
+
+def _write_flow(tmp_path, tasks):
+    p = tmp_path / "flow.yaml"
+    p.write_text(yaml.safe_dump({"tasks": tasks}))
+    return p
+
+
+BASE = [
+    {"id": "source", "run": "source", "params": ["source", "synthetic"]},
+    {"id": "background", "run": "background", "inputs": {"frames": "source.frames"}, "params": ["background"]},
+]
+
+
+def test_params_yaml_matches_dataclasses():
+    data = yaml.safe_load((ROOT / "params.yaml").read_text())
+    for name, cls in SECTIONS.items():
+        assert name in data, f"section '{name}' is missing from params.yaml: add it there"
+        fields = {f.name: f.default for f in dataclasses.fields(cls)}
+        assert set(data[name]) == set(fields), (
+            f"params.yaml section '{name}' and {cls.__name__} in fishflow/params.py differ: "
+            f"{set(data[name]) ^ set(fields)}; edit params.yaml (values) or params.py (schema)")
+        for k, v in data[name].items():
+            assert v == fields[k], f"params.yaml {name}.{k} = {v!r} but the dataclass default is {fields[k]!r}"
+    assert set(data) == set(SECTIONS), f"params.yaml has sections without a dataclass: {set(data) - set(SECTIONS)}"
+
+
+def test_flow_file_is_valid_and_every_task_declares_its_params():
+    flow = load_flow(ROOT / "flows" / "fish.yaml")
+    assert flow.order()[0] == "source"
+
+
+def test_cycle_is_printed(tmp_path):
+    p = _write_flow(tmp_path, BASE + [
+        {"id": "a", "run": "background", "inputs": {"frames": "b.plate"}},
+        {"id": "b", "run": "background", "inputs": {"frames": "a.plate"}}])
+    with pytest.raises(ProblemList, match=r"cycle: (a -> b -> a|b -> a -> b)"):
+        load_flow(p)
+
+
+def test_all_flow_problems_reported_together(tmp_path):
+    p = _write_flow(tmp_path, BASE + [
+        {"id": "seg", "run": "segmnt", "inputs": {"frames": "source.frames"}},
+        {"id": "bg2", "run": "background", "inputs": {"frames": "sorce.frames"}},
+        {"id": "bg3", "run": "background", "inputs": {"frames": "source.frame"}, "params": ["backgrond"]}])
+    with pytest.raises(ProblemList) as e:
+        load_flow(p)
+    msg = str(e.value)
+    assert msg.startswith("4 problems in")
+    assert "unknown task 'segmnt'; did you mean 'segment'?" in msg
+    assert "names unknown task 'sorce'; did you mean 'source'?" in msg
+    assert "unknown output 'source.frame'; did you mean 'frames'?" in msg
+    assert "unknown params section 'backgrond'" in msg
+
+
+def test_unknown_and_mistyped_parameters(tmp_path):
+    p = tmp_path / "p.yaml"
+    p.write_text("segment:\n  treshold: 30\n  polarity: green\n  min_area: -5\nsegmnt: {}\n")
+    with pytest.raises(ProblemList) as e:
+        load_params([ROOT / "params.yaml", p])
+    msg = str(e.value)
+    assert "4 problems" in msg
+    assert "unknown parameter 'segment.treshold'; did you mean 'segment.threshold'?" in msg
+    assert "'segment.polarity' = 'green' is not one of 'dark', 'light'" in msg
+    assert "out of range" in msg
+    assert "unknown section 'segmnt'; did you mean 'segment'?" in msg
+
+
+def test_sweep_value_split_respects_brackets():
+    assert split_sweep_values("1,2,[3,4]") == ["1", "2", "[3,4]"]
+
+
+def _keys(overrides):
+    flow = load_flow(ROOT / "flows" / "fish.yaml")
+    params = load_params([ROOT / "params.yaml"], overrides)
+    return {k: v.key for k, v in engine.plan(flow, params).items()}
+
+
+def test_cache_key_depends_only_on_declared_params_and_inputs():
+    a = _keys([])
+    b = _keys([("segment.threshold", 30)])
+    assert a["source"] == b["source"] and a["background"] == b["background"]
+    assert a["segment"] != b["segment"] and a["track"] != b["track"] and a["sprites"] != b["sprites"]
+    c = _keys([("track.gate_px", 10.0)])
+    assert c["segment"] == a["segment"] and c["track"] != a["track"]
+
+
+def _task_lines(out):
+    return {line.split()[0]: line.split()[1] for line in out.splitlines()
+            if line.split() and line.split()[0] in ("source", "background", "segment", "track", "sprites")
+            and len(line.split()) > 1 and line.split()[1] in ("ran", "cached")}
+
+
+def test_rerun_is_cached_and_param_change_reruns_only_downstream(tmp_path):
+    store = tmp_path / "store"
+    r1 = fishflow("run", *SMALL, "--scheduler", "sync", store=store, check=0)
+    assert set(_task_lines(r1.stdout).values()) == {"ran"}
+    r2 = fishflow("run", *SMALL, "--scheduler", "sync", store=store, check=0)
+    assert set(_task_lines(r2.stdout).values()) == {"cached"}, r2.stdout
+    st = fishflow("status", *SMALL, "-S", "segment.threshold=31", store=store, check=0)
+    assert "parameter segment.threshold changed: 25 -> 31" in st.stdout, st.stdout
+    assert [l.split()[1] for l in st.stdout.splitlines() if l.startswith(("source", "background"))] == \
+        ["up", "up"]
+    r3 = fishflow("run", *SMALL, "-S", "segment.threshold=31", "--scheduler", "sync", store=store, check=0)
+    lines = _task_lines(r3.stdout)
+    assert lines == {"source": "cached", "background": "cached", "segment": "ran", "track": "ran",
+                     "sprites": "ran"}, r3.stdout
+    rec = json.loads(sorted((store / "runs").glob("*.json"))[-1].read_text())
+    assert rec["status"] == "ok" and {t["id"] for t in rec["tasks"]} >= {"source", "sprites"}
+
+
+def _committed_objects(store):
+    return sorted(str(p.relative_to(store)) for p in (Path(store) / "objects").glob("*/*")
+                  if (p / "_fishflow.json").exists())
+
+
+def test_sigkill_midrun_then_resume(tmp_path):
+    store = tmp_path / "store"
+    args = ["run", "-S", "synthetic.frames=400", "-S", "source.chunk=16", "--scheduler", "sync",
+            "--store", str(store)]
+    p = subprocess.Popen([sys.executable, "-m", "fishflow", *args], cwd=ROOT, stdout=subprocess.PIPE,
+                         stderr=subprocess.STDOUT, text=True)
+    # Kill once 'source' has committed, while later tasks are at work.
+    deadline = time.time() + 240
+    while time.time() < deadline:
+        if list((store / "objects" / "background").glob("*/_fishflow.json")) if (store / "objects").exists() \
+                else False:
+            break
+        time.sleep(0.05)
+    time.sleep(0.3)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    before = _committed_objects(store)
+    assert any(o.startswith("objects/source/") for o in before)
+    assert len(before) < 5, "the kill came too late to test anything"
+    r = fishflow(*args, check=0)
+    lines = _task_lines(r.stdout)
+    for o in before:
+        assert lines[o.split("/")[1]] == "cached", r.stdout
+    assert not any((store / "staging").iterdir()), "staging debris of the killed run was not cleaned"
+    # Every committed output reads back whole.
+    s = Store(store)
+    for o in _committed_objects(store):
+        _, tid, key = o.split("/")
+        c = s.committed(tid, key)
+        for name in c.meta["outputs"]:
+            v = c.load(name)
+            if hasattr(v, "shape"):
+                np.asarray(v[...])
+
+
+def test_two_concurrent_runs_agree(tmp_path):
+    store = tmp_path / "store"
+    args = [sys.executable, "-m", "fishflow", "run", *SMALL, "--scheduler", "sync", "--store", str(store)]
+    procs = [subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for _ in range(2)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    s = Store(store)
+    keys = _keys([("synthetic.frames", 64), ("synthetic.width", 320), ("synthetic.height", 240),
+                  ("source.chunk", 16)])
+    for tid, key in keys.items():
+        assert s.committed(tid, key) is not None
+    assert len(_committed_objects(store)) == len(keys)
+    m = s.committed("sprites", keys["sprites"]).array("rgba")
+    assert m.shape[0] == 64
+
+
+def test_sweep_shares_upstream(tmp_path):
+    store = tmp_path / "store"
+    r = fishflow("sweep", *SMALL, "-S", "segment.threshold=20,25,30,35", "--scheduler", "sync",
+                 store=store, check=0)
+    lines = [l for l in r.stdout.splitlines() if l.split() and l.split()[0] in ("source", "background")]
+    assert len(lines) == 2, r.stdout  # each ran exactly once for the four points
+    assert len(list((store / "objects" / "segment").iterdir())) == 4
+    assert "track.mask_iou_median" in r.stdout
+    assert len(list((store / "sweeps").glob("*.csv"))) == 1
+
+
+def test_external_scheduler_gives_same_outputs(tmp_path):
+    port = _free_port()
+    env = {**os.environ, "DASK_DISTRIBUTED__WORKER__DAEMON": "False"}
+    sched = subprocess.Popen(["dask", "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                              "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    workers = []
+    try:
+        time.sleep(2)
+        workers = [subprocess.Popen(["dask", "worker", f"tcp://127.0.0.1:{port}", "--nthreads", "1",
+                                     "--no-dashboard", "--host", "127.0.0.1"], stdout=subprocess.DEVNULL,
+                                    stderr=subprocess.DEVNULL, env=env) for _ in range(2)]
+        time.sleep(3)
+        a, b = tmp_path / "a", tmp_path / "b"
+        fishflow("run", *SMALL, "--scheduler", f"tcp://127.0.0.1:{port}", store=a, check=0)
+        fishflow("run", *SMALL, "--scheduler", "sync", store=b, check=0)
+        sa, sb = Store(a), Store(b)
+        for tid, key in _keys([("synthetic.frames", 64), ("synthetic.width", 320),
+                               ("synthetic.height", 240), ("source.chunk", 16)]).items():
+            ca, cb = sa.committed(tid, key), sb.committed(tid, key)
+            for name, kind in ca.meta["outputs"].items():
+                va, vb = ca.load(name), cb.load(name)
+                if kind == "table":
+                    for col in va:
+                        np.testing.assert_array_equal(va[col], vb[col])
+                elif kind in ("array", "frames"):
+                    np.testing.assert_array_equal(va[...], vb[...])
+    finally:
+        for w in workers:
+            w.terminate()
+        sched.terminate()
+        for p in workers + [sched]:
+            p.wait(timeout=30)
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
