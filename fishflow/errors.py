@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import difflib
 
-__all__ = ["FishflowError", "ProblemList", "did_you_mean"]
+__all__ = ["FishflowError", "ProblemList", "did_you_mean", "yaml_problem"]
 
 
 class FishflowError(Exception):
@@ -30,3 +30,10 @@ def did_you_mean(name: str, choices) -> str:
     if len(choices) <= 12:
         return f" (allowed: {', '.join(choices)})"
     return ""
+
+
+def yaml_problem(e) -> str:
+    """A YAML parse error on one line: ``line 3, column 7: found unexpected end of stream``."""
+    mark = getattr(e, "problem_mark", None)
+    where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
+    return where + str(getattr(e, "problem", None) or e).replace("\n", " ")

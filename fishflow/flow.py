@@ -7,7 +7,7 @@ from pathlib import Path
 import networkx as nx
 import yaml
 
-from .errors import FishflowError, ProblemList, did_you_mean
+from .errors import FishflowError, ProblemList, did_you_mean, yaml_problem
 from .params import SECTIONS
 from .registry import TASKS
 
@@ -76,7 +76,7 @@ def load_flow(path) -> Flow:
     except OSError as e:
         raise FishflowError(f"cannot read flow file {path}: {e.strerror}") from None
     except yaml.YAMLError as e:
-        raise FishflowError(f"flow file {path} is not valid YAML: {e}") from None
+        raise FishflowError(f"flow file {path} is not valid YAML: {yaml_problem(e)}") from None
     where = str(path)
     if not isinstance(data, dict) or not isinstance(data.get("tasks"), list):
         raise FishflowError(f"{where}: expected a mapping with a 'tasks' list")

@@ -13,7 +13,7 @@ from typing import Any, Literal, Optional, Union
 
 import yaml
 
-from .errors import FishflowError, ProblemList, did_you_mean
+from .errors import FishflowError, ProblemList, did_you_mean, yaml_problem
 
 __all__ = ["SECTIONS", "Params", "load_params", "parse_override", "split_sweep_values", "section"]
 
@@ -185,7 +185,7 @@ def _read_yaml(path: Path) -> dict:
     try:
         data = yaml.safe_load(text) or {}
     except yaml.YAMLError as e:
-        raise FishflowError(f"{path} is not valid YAML: {e}") from None
+        raise FishflowError(f"{path} is not valid YAML: {yaml_problem(e)}") from None
     if not isinstance(data, dict):
         raise FishflowError(f"{path}: expected a mapping of sections, got {type(data).__name__}")
     return data

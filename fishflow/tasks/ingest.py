@@ -12,7 +12,10 @@ from ..store import read_block, write_block
 
 def _source_fingerprint(p):
     src = p["source"]
-    return video.fingerprint(src.path) if src.path else None
+    if not src.path:
+        return None
+    info = video.probe(src.path)  # bad input is reported before anything runs
+    return {**video.fingerprint(src.path), "n_frames": info.n_frames}
 
 
 def _render_chunk(start, stop, traj, color, seed, frames_loc, mask_loc, offset):
