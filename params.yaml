@@ -32,8 +32,36 @@ segment:
 track:
   fish: largest       # which fish: largest (per frame), longest (track), or a track id (integer)
   gate_px: 30.0       # largest centroid jump between consecutive frames within one track, px
+  max_gap: 2          # frames a track may go unseen (missed detection) and still continue
   merge_area_factor: 1.6  # a blob this many times the typical single-fish area is merged fish
 
 sprites:
   size: 0             # sprite side, px; 0 = 1.3 x the 90th-percentile blob extent, rounded up to 8
   feather: 1.0        # alpha feather (Gaussian sigma), px
+
+posture:
+  method: skimage     # thinning: skimage (skeletonize) or cv2 (ximgproc.thinning)
+  delta: 5            # window of the swimming mode and the controls of Eq. 3, frames
+  threshold_deg: 10.0 # heading change over delta that counts as turning, deg
+  centred: true       # swimming mode from a window centred on the frame (false: forward window)
+  fps_motion_px: 1.5  # speed above which the head must point along the motion, px/frame
+  contact_frames: 12  # frames drawn on the contact sheet
+
+features:
+  size: 48            # side of the downsampled, alpha-masked sprite, px (feature length = size^2 x channels)
+  channels: grey      # grey (alpha-weighted shading) or grey_alpha (shading plus silhouette)
+
+distance:
+  tile: 512           # tile side of the parallel full distance map, rows
+  gated_tile: 64      # tile side of the gated map, rows (smaller tiles skip more failing pairs)
+  area_threshold: 0.02  # Eq. 6-c: largest motion-area difference of a compared pair (area / length^2)
+  filter_m: 2         # dynamics filter half-window m: binomial weights over 2m frames (0 = off)
+
+loops:
+  min_length: 10      # shortest loop, frames
+  threshold_factor: 1.5   # jump cost threshold, in typical consecutive-frame distances
+  neighbourhood: 5    # a kept jump is the cost minimum in this square window, cells
+  alpha: 0.99         # future-cost discount (Video Textures)
+  p: 2.0              # future-cost exponent
+  use_gate: true      # find loops on the Eq. 6 gated map (false: on the full map)
+  table_max_frames: null  # position table: only pairs at most this many frames apart; null = all

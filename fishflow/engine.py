@@ -16,6 +16,7 @@ from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 
 import dask
+import numpy as np
 
 from .errors import FishflowError
 from .flow import Flow
@@ -171,6 +172,12 @@ class Context:
 
     def input_location(self, name) -> str:
         return self.committed(name).location(self.inst.inputs[name][2])
+
+    def out_array(self, name):
+        """An output already written in this task's staging folder, read back in full."""
+        from .store import open_array
+
+        return np.asarray(open_array(self.out.location(name), "r")[...])
 
     def input_meta(self, name) -> dict:
         return self.committed(name).meta

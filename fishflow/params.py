@@ -80,6 +80,7 @@ class SegmentParams:
 class TrackParams:
     fish: Union[str, int] = _p("largest", help="which fish: 'largest', 'longest' track, or a track id")
     gate_px: float = _p(30.0, 1, None, "largest centroid jump between frames for one track, px")
+    max_gap: int = _p(2, 0, 100, "frames a track may go unseen and still continue")
     merge_area_factor: float = _p(1.6, 1.0, None, "a blob this many times the typical area is merged fish")
 
 
@@ -87,6 +88,43 @@ class TrackParams:
 class SpriteParams:
     size: int = _p(0, 0, 1024, "sprite side, px; 0 = 1.3 x the median blob extent, rounded up to 8")
     feather: float = _p(1.0, 0, 20, "alpha feather (Gaussian sigma), px")
+
+
+# ---------------------------------------------------------------- motion parameters
+@section("posture")
+class PostureParams:
+    method: Literal["skimage", "cv2"] = _p("skimage", help="thinning: scikit-image skeletonize or OpenCV")
+    delta: int = _p(5, 1, 100, "window of the swimming mode and the controls (Eq. 3), frames")
+    threshold_deg: float = _p(10.0, 0, 180, "heading change over delta that counts as turning, deg")
+    centred: bool = _p(True, help="swimming mode from a window centred on the frame (else forward)")
+    fps_motion_px: float = _p(1.5, 0, None, "speed above which the head must point along the motion, px/frame")
+    contact_frames: int = _p(12, 1, 100, "frames drawn on the contact sheet")
+
+
+# ---------------------------------------------------------------- video loops
+@section("features")
+class FeatureParams:
+    size: int = _p(48, 8, 256, "side of the downsampled, alpha-masked sprite, px")
+    channels: Literal["grey", "grey_alpha"] = _p("grey", help="grey shading, or shading plus silhouette")
+
+
+@section("distance")
+class DistanceParams:
+    tile: int = _p(512, 16, 8192, "tile side of the parallel full distance map, rows")
+    gated_tile: int = _p(64, 8, 8192, "tile side of the gated map (smaller tiles skip more failing pairs)")
+    area_threshold: float = _p(0.02, 0, None, "Eq. 6-c: largest motion-area difference of a compared pair")
+    filter_m: int = _p(2, 0, 8, "dynamics filter half-window m (binomial weights over 2m frames)")
+
+
+@section("loops")
+class LoopParams:
+    min_length: int = _p(10, 2, None, "shortest loop, frames")
+    threshold_factor: float = _p(1.5, 0, None, "jump cost threshold, in typical consecutive-frame distances")
+    neighbourhood: int = _p(5, 1, 51, "a kept jump is the cost minimum in this square window")
+    alpha: float = _p(0.99, 0, 1, "future-cost discount")
+    p: float = _p(2.0, 0.5, 4, "future-cost exponent")
+    use_gate: bool = _p(True, help="find loops on the Eq. 6 gated map (else on the full map)")
+    table_max_frames: Optional[int] = _p(None, 1, None, "position table: pairs at most this many frames apart")
 
 
 @dataclass(frozen=True)

@@ -24,15 +24,58 @@ def difference(frames: np.ndarray, plate: np.ndarray, polarity: str = "dark") ->
     ``dark``: the fish is darker than the tank (plate - frame); ``light``: lighter (frame - plate).
     """
     f = np.asarray(frames)
-    if polarity == "dark":
-        d = cv2.subtract(np.broadcast_to(plate, f.shape).reshape(-1, 3), f.reshape(-1, 3))
-    else:
-        d = cv2.subtract(f.reshape(-1, 3), np.broadcast_to(plate, f.shape).reshape(-1, 3))
-    return d.reshape(f.shape).max(axis=-1)
+    out = np.empty(f.shape[:3], np.uint8)
+    for i in range(len(f)):
+        d = cv2.subtract(plate, f[i]) if polarity == "dark" else cv2.subtract(f[i], plate)
+        b, g, r = cv2.split(d)
+        out[i] = cv2.max(cv2.max(b, g), r)
+    return out
 
 
 def _disk(r):
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+
+
+_CELL = 8  # coarse cell side: full-frame work is one threshold; the rest runs on crops around fish
+
+
+def _blobs_in_frame(d, *, threshold, edge_fraction, k_open, k_close, min_area, pad):
+    """Blob masks (mask crop, x, y) of one difference image ``d`` (row, col) uint8."""
+    h, w = d.shape
+    fg = cv2.threshold(d, threshold - 1, 255, cv2.THRESH_BINARY)[1]
+    ch, cw = -(-h // _CELL), -(-w // _CELL)
+    padded = cv2.copyMakeBorder(fg, 0, ch * _CELL - h, 0, cw * _CELL - w, cv2.BORDER_CONSTANT, value=0)
+    coarse = cv2.resize(padded, (cw, ch), interpolation=cv2.INTER_AREA)  # any fg pixel -> >= 4
+    n, clab, stats, _ = cv2.connectedComponentsWithStats((coarse > 0).astype(np.uint8), connectivity=8)
+    found = []
+    for k in range(1, n):
+        cx, cy, cwk, chk, cells = stats[k]
+        if cells * _CELL * _CELL < min_area:
+            continue
+        # The crop: the coarse component's cells, grown by one cell and the clean-up radius.
+        xa, ya = max(0, (cx - 1) * _CELL - pad), max(0, (cy - 1) * _CELL - pad)
+        xb, yb = min(w, (cx + cwk + 1) * _CELL + pad), min(h, (cy + chk + 1) * _CELL + pad)
+        own = np.repeat(np.repeat(clab == k, _CELL, 0), _CELL, 1)[ya:yb, xa:xb]
+        m = fg[ya:yb, xa:xb] & (own.astype(np.uint8) * 255)
+        if k_open is not None:
+            m = cv2.morphologyEx(m, cv2.MORPH_OPEN, k_open)
+        if k_close is not None:
+            m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, k_close)
+        nb, lab, bstats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+        dc = d[ya:yb, xa:xb]
+        for j in range(1, nb):
+            if bstats[j, cv2.CC_STAT_AREA] < min_area:
+                continue
+            blob = lab == j
+            if edge_fraction > 0:
+                # Refine the outline at a fraction of this blob's own contrast, within a 1-px ring.
+                contrast = np.percentile(dc[blob], 90)
+                cut = max(threshold * 0.5, edge_fraction * contrast)
+                blob = cv2.dilate(blob.astype(np.uint8), _disk(1)).astype(bool) & (dc >= cut)
+                if blob.sum() < min_area:
+                    continue
+            found.append((blob, xa, ya))
+    return found
 
 
 def segment_frames(frames, plate, *, polarity="dark", threshold=25, edge_fraction=0.5, open_radius=1,
@@ -69,40 +112,29 @@ def segment_frames(frames, plate, *, polarity="dark", threshold=25, edge_fractio
     blobs : dict of 1-D arrays
         One row per blob: frame, label, x, y (centroid), area, x0, y0, x1, y1 (box, x1/y1 exclusive),
         edge.
+
+    Notes
+    -----
+    Only the threshold touches the whole frame; a coarse grid of 8-px cells finds where the
+    foreground is, and clean-up, connected components and refinement run on crops around it.
     """
     frames = np.asarray(frames)
     t, h, w = frames.shape[:3]
     x0r, y0r, x1r, y1r = (0, 0, w, h) if roi is None else [int(v) for v in roi]
     x0r, y0r, x1r, y1r = max(0, x0r), max(0, y0r), min(w, x1r), min(h, y1r)
     diff = difference(frames, plate, polarity)
+    if roi is not None:
+        keep = np.zeros((h, w), np.uint8)
+        keep[y0r:y1r, x0r:x1r] = 255
+        diff = np.stack([cv2.bitwise_and(d, keep) for d in diff])
     labels = np.zeros((t, h, w), np.uint16)
     rows = {c: [] for c in BLOB_COLUMNS}
-    k_open, k_close = _disk(open_radius) if open_radius else None, _disk(close_radius) if close_radius else None
+    k_open = _disk(open_radius) if open_radius else None
+    k_close = _disk(close_radius) if close_radius else None
+    pad = 2 * max(open_radius, close_radius, 1)
     for i in range(t):
-        d = np.zeros((h, w), np.uint8)
-        d[y0r:y1r, x0r:x1r] = diff[i, y0r:y1r, x0r:x1r]
-        fg = (d >= threshold).astype(np.uint8)
-        if k_open is not None:
-            fg = cv2.morphologyEx(fg, cv2.MORPH_OPEN, k_open)
-        if k_close is not None:
-            fg = cv2.morphologyEx(fg, cv2.MORPH_CLOSE, k_close)
-        n, lab, stats, _ = cv2.connectedComponentsWithStats(fg, connectivity=8)
-        keep = [j for j in range(1, n) if stats[j, cv2.CC_STAT_AREA] >= min_area]
-        blobs = []
-        for j in keep:
-            bx, by, bw, bh = stats[j, :4]
-            m = lab[by:by + bh, bx:bx + bw] == j
-            if edge_fraction > 0:
-                # Refine the outline at a fraction of this blob's own contrast, inside a 1-px ring.
-                contrast = np.percentile(d[by:by + bh, bx:bx + bw][m], 90)
-                cut = max(threshold * 0.5, edge_fraction * contrast)
-                ya, yb, xa, xb = max(0, by - 1), min(h, by + bh + 1), max(0, bx - 1), min(w, bx + bw + 1)
-                grown = cv2.dilate((lab[ya:yb, xa:xb] == j).astype(np.uint8), _disk(1)).astype(bool)
-                m = grown & (d[ya:yb, xa:xb] >= cut)
-                bx, by = xa, ya
-            if m.sum() < min_area:
-                continue
-            blobs.append((m, bx, by))
+        blobs = _blobs_in_frame(diff[i], threshold=threshold, edge_fraction=edge_fraction, k_open=k_open,
+                                k_close=k_close, min_area=min_area, pad=pad)
         blobs.sort(key=lambda b: -int(b[0].sum()))
         for lbl, (m, bx, by) in enumerate(blobs, start=1):
             ys, xs = np.nonzero(m)

@@ -101,6 +101,11 @@ class Staging:
         self.kinds[name] = kind
         return self.location(name)
 
+    def adopt(self, name, kind="array"):
+        """Record an output that a stage adapter created itself at :meth:`location`."""
+        self.kinds[_safe(name, "output name")] = kind
+        return self.location(name)
+
     def write_array(self, name, data, *, chunks=None, kind="array"):
         data = np.asarray(data)
         if chunks is None:

@@ -26,3 +26,29 @@ tasks:
     inputs: {frames: source.frames, mask: track.mask, fish: track.fish}
     params: [sprites]
     outputs: [rgba, offset]
+  - id: posture
+    run: posture
+    inputs: {mask: track.mask, fish: track.fish, frames: source.frames, truth: source.truth}
+    params: [posture]
+    outputs: [motion, backbone, ctrl, plot_area, plot_mode, contact]
+  - id: features
+    run: features
+    inputs: {rgba: sprites.rgba, motion: posture.motion}
+    params: [features]
+    outputs: [x, frames]
+  - id: distance_map
+    run: distance_map
+    inputs: {x: features.x, frames: features.frames, motion: posture.motion}
+    params: [distance]
+    outputs: [full, gated, gate_order, gate_features, png_full, png_gated]
+  - id: loops
+    run: loops
+    inputs: {full: distance_map.full, gated: distance_map.gated, gate_order: distance_map.gate_order,
+             frames: features.frames, motion: posture.motion}
+    params: [loops, distance.filter_m]
+    outputs: [loops, plot_map, plot_arrows]
+  - id: position_table
+    run: position_table
+    inputs: {loops: loops.loops, motion: posture.motion}
+    params: [loops.table_max_frames]
+    outputs: [table, plot]

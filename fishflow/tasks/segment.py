@@ -77,7 +77,8 @@ def track(ctx):
     labels = ctx.input("labels")
     n, h, w = labels.shape
     blobs = ctx.input("blobs")
-    tracks = tracking.track_blobs(blobs, gate_px=p.gate_px, merge_area_factor=p.merge_area_factor)
+    tracks = tracking.track_blobs(blobs, gate_px=p.gate_px, max_gap=p.max_gap,
+                                   merge_area_factor=p.merge_area_factor)
     choice = p.fish
     if isinstance(choice, str) and choice not in ("largest", "longest"):
         raise FishflowError(f"track.fish = {choice!r}: use 'largest', 'longest' or a track id")

@@ -1,0 +1,180 @@
+"""Distance-map benchmark: tiled dask/zarr map vs bare numpy GEMM vs scipy cdist.
+
+Every figure is a ratio against a baseline timed in the same run (best of ``--repeat``).
+Features are random normal float32 (GEMM time does not depend on the values). The gate
+uses synthetic but fish-like motion: heading as a smooth random walk (about 4 degrees per
+frame), mode from the turn rate, motion area as a slow random walk around 600 px^2.
+
+    python bench/distance.py --sizes 1000 2000 4480 9000
+"""
+from __future__ import annotations
+
+import argparse
+import ctypes
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+
+import dask
+import numpy as np
+import zarr
+from scipy.spatial.distance import cdist
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+from fishflow import distance as d  # noqa: E402
+from fishflow.geometry import angle_diff, orientation_bin  # noqa: E402
+from fishflow.tiled import create_distance_array, tiled_distance  # noqa: E402
+
+
+def blas_report():
+    """BLAS threads as threadpoolctl reports them, or from OpenBLAS itself when it is absent."""
+    lines = [f"OPENBLAS_CORETYPE={os.environ.get('OPENBLAS_CORETYPE', '<unset>')}, "
+             f"OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS', '<unset>')}"]
+    try:
+        from threadpoolctl import threadpool_info
+        for info in threadpool_info():
+            lines.append(f"threadpoolctl: {info.get('internal_api')} {info.get('version')} "
+                         f"threads={info.get('num_threads')} arch={info.get('architecture')}")
+    except ImportError:
+        lines.append("threadpoolctl: not installed; asking numpy's OpenBLAS directly")
+        path = next((ln.split()[-1] for ln in open("/proc/self/maps") if "openblas" in ln.lower()), None)
+        if path:
+            lib = ctypes.CDLL(path)
+            for suffix in ("64_", ""):
+                get = getattr(lib, f"scipy_openblas_get_num_threads{suffix}", None)
+                core = getattr(lib, f"scipy_openblas_get_corename{suffix}", None)
+                if get and core:
+                    core.restype = ctypes.c_char_p
+                    lines.append(f"OpenBLAS {os.path.basename(path)}: threads={get()} "
+                                 f"core={core().decode()}")
+                    break
+    return "\n".join(lines)
+
+
+def fish_gate(n, seed=0):
+    rng = np.random.default_rng(seed)
+    heading = np.cumsum(rng.normal(0, 4.0, n)) % 360
+    turn = angle_diff(np.roll(heading, -1), heading)
+    mode = np.where(turn > 2.0, 1, np.where(turn < -2.0, -1, 0))
+    area = 600 + np.cumsum(rng.normal(0, 5.0, n))
+    return d.Gate(orientation_bin(heading), mode, area, 0.1 * float(np.median(area)))
+
+
+def best(runs, repeat):
+    """Best time of each run, the runs interleaved so that load from other processes hits all alike."""
+    times = {k: [] for k in runs}
+    for _ in range(repeat):
+        for k, fn in runs.items():
+            t = time.perf_counter()
+            fn()
+            times[k].append(time.perf_counter() - t)
+    return {k: min(v) for k, v in times.items()}
+
+
+def one_blas_thread(fn, *args, **kw):
+    from threadpoolctl import threadpool_limits
+    with threadpool_limits(limits=1, user_api="blas"):
+        return fn(*args, **kw)
+
+
+def run_tiled(feats, out, n, tile, gate, scheduler, **kw):
+    create_distance_array(out, n, tile=tile)
+    sorted_feats = None if gate is None else out + ".gate_features"
+    dask.compute(*tiled_distance(feats, out, tile=tile, gate=gate, gate_features=sorted_feats),
+                 scheduler=scheduler, **kw)
+
+
+def _vm_hwm_mb():
+    line = next(ln for ln in open("/proc/self/status") if ln.startswith("VmHWM"))
+    return int(line.split()[1]) / 1024
+
+
+def peak_child(feats, out, n, tile):
+    """Peak RSS (VmHWM) of a fresh process that only builds the map (threaded scheduler, 2 threads)."""
+    code = (f"import sys; sys.path.insert(0, {os.path.dirname(os.path.abspath(__file__))!r});"
+            "import distance as b;"
+            "base = b._vm_hwm_mb();"
+            f"b.run_tiled({feats!r}, {out!r}, {n}, {tile}, None, 'threads', num_workers=2);"
+            "print(base, b._vm_hwm_mb())")
+    base, peak = map(float, subprocess.check_output([sys.executable, "-c", code]).split())
+    return base, peak
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--sizes", type=int, nargs="+", default=[1000, 2000, 4480, 9000])
+    p.add_argument("--features", type=int, default=2304, help="feature size (48 x 48 grey = 2304)")
+    p.add_argument("--tile", type=int, default=1024)
+    p.add_argument("--gated-tile", type=int, default=256)
+    p.add_argument("--repeat", type=int, default=3)
+    p.add_argument("--cdist-rows", type=int, default=1000)
+    p.add_argument("--cluster", action="store_true", help="also time a LocalCluster(2 workers x 1 thread)")
+    a = p.parse_args()
+    print(blas_report())
+    client = None
+    if a.cluster:
+        from distributed import Client, LocalCluster
+        client = Client(LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None))
+        for worker, report in client.run(blas_report).items():
+            print(f"worker {worker}: " + report.replace("\n", "; "))
+    rng = np.random.default_rng(0)
+    tmp = tempfile.mkdtemp(prefix="fishflow-bench-")
+    print(f"features: random normal float32, F={a.features}; tile={a.tile}, gated tile={a.gated_tile}; "
+          f"best of {a.repeat}; store {tmp}")
+    for n in a.sizes:
+        X = rng.standard_normal((n, a.features), dtype=np.float32)
+        feats, out = f"{tmp}/x{n}.zarr", f"{tmp}/d{n}.zarr"
+        z = zarr.create_array(store=feats, shape=X.shape, chunks=(256, a.features), dtype="float32",
+                              compressors=None, overwrite=True)
+        z[:] = X
+        gate = fish_gate(n)
+        gout = f"{tmp}/g{n}.zarr"
+        runs = {"numpy": lambda: X @ X.T,
+                "threads x2": lambda: run_tiled(feats, out, n, a.tile, None, "threads", num_workers=2),
+                "threads x1": lambda: run_tiled(feats, out, n, a.tile, None, "threads", num_workers=1)}
+        runs["threads x2, BLAS 1"] = lambda: one_blas_thread(
+            run_tiled, feats, out, n, a.tile, None, "threads", num_workers=2)
+        if client is not None:
+            runs["LocalCluster 2x1"] = lambda: run_tiled(feats, out, n, a.tile, None, None)
+        runs["gated"] = lambda: run_tiled(feats, gout, n, a.gated_tile, gate, "threads", num_workers=2)
+        t_runs = best(runs, a.repeat)
+        t_np, t_gated = t_runs.pop("numpy"), t_runs.pop("gated")
+        sched, t_full = min(t_runs.items(), key=lambda kv: kv[1])
+        D = zarr.open_array(out, mode="r")
+        rows = np.sort(rng.choice(n, 200, replace=False))
+        sample = D.get_orthogonal_selection((rows, rows))
+        err = np.abs(sample - cdist(X[rows].astype(float), X[rows].astype(float))) / sample.max()
+        m = min(n, a.cdist_rows)
+        t_cd = best({"cdist": lambda: cdist(X[:m], X[:m])}, 1)["cdist"] * (n / m) ** 2
+        _, _, saved = d.tile_plan(n, tile=a.gated_tile, gate=gate)
+        P = gate.take(slice(None))
+        pair_pass = float(d.gate_pass(*P, *P, area_threshold=gate.area_threshold).mean())
+        print(f"\nN={n}  map {n * n * 4 / 1e6:.0f} MB, features {X.nbytes / 1e6:.0f} MB")
+        print(f"  numpy X @ X.T               {t_np:7.3f} s")
+        for k, t in t_runs.items():
+            print(f"  tiled -> zarr, {k:18s} {t:7.3f} s  = {t / t_np:.2f} x numpy")
+        print(f"  best tiled ({sched})   vs numpy {t_full / t_np:.2f} x (target <= 1.25)")
+        print(f"  cdist (timed on {m} rows, scaled by pairs) {t_cd:8.2f} s  -> tiled is {t_cd / t_full:.1f} x faster "
+              f"(target >= 10)")
+        print(f"  gated (threads x2, tile {a.gated_tile}) {t_gated:7.3f} s = {t_gated / t_full:.2f} x full tiled; "
+              f"work saved {saved:.1%} (pairs passing Eq. 6: {pair_pass:.1%})")
+        print(f"  max |tiled - cdist| / max distance on a 200 x 200 sample: {err.max():.1e}")
+        if n >= 4480:
+            base, peak = peak_child(feats, out, n, a.tile)
+            print(f"  peak RSS of a process building the map: {peak:.0f} MB (after imports {base:.0f} MB); "
+                  f"map + features = {(n * n * 4 + X.nbytes) / 2**20:.0f} MiB")
+        del X
+        for path in (feats, out, gout, gout + ".gate_features"):
+            shutil.rmtree(path)
+    if client is not None:
+        client.close()
+    os.rmdir(tmp)
+    print(f"\nmax RSS of this process: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
+
+
+if __name__ == "__main__":
+    main()

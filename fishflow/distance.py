@@ -1,0 +1,298 @@
+"""Distance map between fish images (paper section 4.1, Eqs. 5-6) and its dynamics filter.
+
+Pure numpy kernels. The map is built tile by tile from a BLAS GEMM,
+``D_ij = sqrt(max(|a_i|^2 + |b_j|^2 - 2 a_i . b_j, 0))``, on mean-centred float32
+features (Video Textures, Schödl et al. 2000). ``fishflow.tiled`` runs the same tiles as
+dask tasks over zarr arrays.
+
+Gating (Eq. 6): a pair (i, j) is compared only if both frames have the same orientation
+bin and swimming mode (6-b) and their motion areas differ by at most a threshold (6-c).
+Every other cell holds ``MAX``, which is ``+inf`` here rather than the float32 maximum,
+so a gated cell can never pass a threshold or a minimum, and the dynamics filter keeps it
+infinite without overflow. Sorting the rows by ``gate_order`` groups equal
+(bin, mode) frames together, so whole tiles fail and are never computed.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from math import comb
+
+import numpy as np
+
+__all__ = [
+    "MAX",
+    "Gate",
+    "center",
+    "sq_norms",
+    "distance_tile",
+    "tile_distances",
+    "distance_matrix",
+    "gate_order",
+    "gate_pass",
+    "gated_tiles",
+    "tile_plan",
+    "tile_spans",
+    "from_gate_order",
+    "filter_dynamics",
+]
+
+MAX = np.float32(np.inf)
+
+
+@dataclass(frozen=True, eq=False)
+class Gate:
+    """Per-row motion parameters for Eq. 6, in feature-row order.
+
+    Parameters
+    ----------
+    orientation_bin, mode : ndarray of shape (n,), int
+        Head orientation bin (0..23) and swimming mode (-1, 0, +1) of each row.
+    motion_area : ndarray of shape (n,), float
+        Motion area of each row (pixels).
+    area_threshold : float
+        Largest allowed ``|MA(i) - MA(j)|`` (Eq. 6-c).
+    """
+
+    orientation_bin: np.ndarray
+    mode: np.ndarray
+    motion_area: np.ndarray
+    area_threshold: float
+
+    def order(self):
+        """``gate_order`` of these rows."""
+        return gate_order(self.orientation_bin, self.mode, self.motion_area)
+
+    def take(self, rows):
+        """``(orientation_bin, mode, motion_area)`` of ``rows``."""
+        return (np.asarray(self.orientation_bin)[rows], np.asarray(self.mode)[rows],
+                np.asarray(self.motion_area)[rows])
+
+
+def center(X):
+    """Mean-centred float32 copy of ``X`` (n, F), C order.
+
+    Centring leaves distances unchanged but shrinks ``|a|^2`` so the float32 GEMM form
+    loses less precision to cancellation.
+    """
+    X = np.asarray(X, np.float32)
+    return np.ascontiguousarray(X - X.mean(axis=0, dtype=np.float64).astype(np.float32))
+
+
+def sq_norms(X):
+    """Squared row norms of ``X`` (n, F), accumulated in float64, returned as float32."""
+    return np.einsum("ij,ij->i", X, X, dtype=np.float64).astype(np.float32)
+
+
+def distance_tile(A, B, a_sq, b_sq, *, diagonal=False):
+    """Euclidean distances between the rows of ``A`` (p, F) and ``B`` (q, F).
+
+    Parameters
+    ----------
+    A, B : ndarray, float32, C order
+        Feature rows. Pass the same object twice for a diagonal tile: numpy then runs
+        a symmetric rank-k update (half the work of a GEMM).
+    a_sq, b_sq : ndarray of shape (p,) and (q,)
+        Squared row norms (``sq_norms``).
+    diagonal : bool
+        The tile lies on the map's diagonal (``A`` is ``B``): its diagonal is set to
+        exactly 0, which float32 rounding would otherwise leave as noise.
+
+    Returns
+    -------
+    ndarray of shape (p, q), float32
+        ``sqrt(max(a_sq + b_sq - 2 A B^T, 0))``; exactly symmetric when ``diagonal``.
+    """
+    G = np.dot(A, B.T)
+    G *= -2.0
+    # the outer sum is formed first so that a diagonal tile stays exactly symmetric
+    G += np.add.outer(np.asarray(a_sq, np.float32), np.asarray(b_sq, np.float32))
+    np.maximum(G, 0.0, out=G)
+    np.sqrt(G, out=G)
+    if diagonal:
+        np.fill_diagonal(G, 0.0)
+    return G
+
+
+def tile_distances(A, B=None, *, passing=None):
+    """One tile of the map from centred features; ``B=None`` means the diagonal tile of ``A``.
+
+    ``passing`` (p, q) bool marks the pairs that pass the gate; the others are set to ``MAX``.
+    """
+    diagonal = B is None
+    B = A if diagonal else B
+    a_sq = sq_norms(A)
+    D = distance_tile(A, B, a_sq, a_sq if diagonal else sq_norms(B), diagonal=diagonal)
+    if passing is not None:
+        D[~passing] = MAX
+    return D
+
+
+def gate_order(orientation_bin, mode, motion_area):
+    """Permutation of the rows sorted by (orientation bin, mode, motion area).
+
+    Equal (bin, mode) rows become contiguous and, inside a group, similar motion areas
+    sit together, so the pairs that pass Eq. 6 cluster in a few tiles near the diagonal.
+
+    Returns
+    -------
+    ndarray of shape (n,), int64
+        ``rows[order]`` is the gate order; the sort is stable.
+    """
+    return np.lexsort((np.asarray(motion_area), np.asarray(mode), np.asarray(orientation_bin)))
+
+
+def gate_pass(bin_i, mode_i, area_i, bin_j, mode_j, area_j, *, area_threshold):
+    """Which pairs pass Eq. 6: same bin and mode (6-b) and close motion areas (6-c).
+
+    Returns
+    -------
+    ndarray of shape (len(bin_i), len(bin_j)), bool
+    """
+    same = np.equal.outer(np.asarray(bin_i), np.asarray(bin_j))
+    same &= np.equal.outer(np.asarray(mode_i), np.asarray(mode_j))
+    same &= np.abs(np.subtract.outer(np.asarray(area_i, float), np.asarray(area_j, float))) <= area_threshold
+    return same
+
+
+def tile_spans(n, tile):
+    """Row spans ``(start, stop)`` of the tiles of an n-row map."""
+    return [(a, min(a + tile, n)) for a in range(0, n, tile)]
+
+
+def gated_tiles(orientation_bin, mode, motion_area, *, tile, area_threshold):
+    """Tiles (on or above the diagonal) that contain at least one pair passing Eq. 6.
+
+    The rows are taken in the order given; pass them in ``gate_order`` to make whole
+    tiles fail.
+
+    Returns
+    -------
+    tiles : ndarray of shape (k, 2), int
+        Block indices ``(I, J)``, ``I <= J``, of the tiles to compute.
+    work_saved : float
+        Fraction of the n x n pair distances that need not be computed.
+    """
+    b, m, a = (np.asarray(v) for v in (orientation_bin, mode, motion_area))
+    blocks = tile_spans(len(b), tile)
+    keep, done = [], 0
+    for I, (i0, i1) in enumerate(blocks):
+        for J in range(I, len(blocks)):
+            j0, j1 = blocks[J]
+            if gate_pass(b[i0:i1], m[i0:i1], a[i0:i1], b[j0:j1], m[j0:j1], a[j0:j1],
+                         area_threshold=area_threshold).any():
+                keep.append((I, J))
+                done += (i1 - i0) * (j1 - j0) * (1 if I == J else 2)
+    return np.array(keep, dtype=np.int64).reshape(-1, 2), 1.0 - done / max(len(b) ** 2, 1)
+
+
+def tile_plan(n, *, tile, gate=None):
+    """Which tiles of an n x n map to compute, and in which row order.
+
+    Returns
+    -------
+    order : ndarray of shape (n,) or None
+        Gate order of the map's rows (None without a gate: row order).
+    tiles : ndarray of shape (k, 2), int
+        Block indices ``(I, J)``, ``I <= J``.
+    work_saved : float
+        Fraction of pair distances skipped (0 without a gate).
+    """
+    if gate is None:
+        nb = len(tile_spans(n, tile))
+        I, J = np.triu_indices(nb)
+        return None, np.stack([I, J], axis=1).astype(np.int64), 0.0
+    order = gate.order()
+    tiles, saved = gated_tiles(*gate.take(order), tile=tile, area_threshold=gate.area_threshold)
+    return order, tiles, saved
+
+
+def from_gate_order(D, order):
+    """Reorder a map computed in gate order (``order``) back to feature-row order."""
+    inv = np.argsort(order)
+    return D[np.ix_(inv, inv)]
+
+
+def distance_matrix(X, *, tile=1024, gate=None):
+    """The full distance map (Eq. 5), or the gated map (Eq. 6), in memory.
+
+    Parameters
+    ----------
+    X : ndarray of shape (n, F)
+        Feature rows (``features.x``).
+    tile : int
+        Tile side; the result does not depend on it beyond float32 rounding.
+    gate : Gate, optional
+        With a gate, pairs failing Eq. 6-b/6-c are ``MAX`` (+inf) and tiles holding no
+        passing pair are never computed.
+
+    Returns
+    -------
+    ndarray of shape (n, n), float32
+        In the row order of ``X``; symmetric, zero diagonal.
+    """
+    Xc = center(X)
+    n = len(Xc)
+    order, tiles, _ = tile_plan(n, tile=tile, gate=gate)
+    if order is not None:
+        Xc = Xc[order]
+        g = gate.take(order)
+    blocks = tile_spans(n, tile)
+    D = np.full((n, n), MAX, np.float32)
+    for I, J in tiles:
+        (i0, i1), (j0, j1) = blocks[I], blocks[J]
+        passing = None
+        if order is not None:
+            passing = gate_pass(*(v[i0:i1] for v in g), *(v[j0:j1] for v in g),
+                                area_threshold=gate.area_threshold)
+        T = tile_distances(Xc[i0:i1], None if I == J else Xc[j0:j1], passing=passing)
+        D[i0:i1, j0:j1] = T
+        if I != J:
+            D[j0:j1, i0:i1] = T.T
+    return D if order is None else from_gate_order(D, order)
+
+
+def filter_dynamics(D, *, m=2, contiguous=None, chunk=1024):
+    """Dynamics-preserving filter: ``D'_ij = sum_{k=-m}^{m-1} w_k D_{i+k, j+k}``.
+
+    Parameters
+    ----------
+    D : ndarray of shape (n, n)
+        Distance map in feature-row (time) order.
+    m : int
+        Half window; the 2m binomial weights are ``C(2m-1, k) / 2^(2m-1)``
+        (m=2: [1, 3, 3, 1] / 8).
+    contiguous : ndarray of shape (n - 1,), bool, optional
+        ``contiguous[r]`` is True when row r + 1 is the source frame right after row r
+        (``np.diff(frames) == 1``). Default: all rows contiguous.
+    chunk : int
+        Rows filtered at a time (bounds the temporary memory).
+
+    Returns
+    -------
+    ndarray of shape (n, n), float32
+        ``+inf`` where the window of row i or column j leaves the matrix or spans a
+        non-contiguous pair of rows; gated (infinite) cells stay infinite.
+    """
+    D = np.asarray(D, np.float32)
+    n = len(D)
+    w = np.array([comb(2 * m - 1, k) for k in range(2 * m)], np.float32) / 2 ** (2 * m - 1)
+    ok = np.zeros(n, bool)
+    lo, hi = m, n - m + 1  # rows i with i - m >= 0 and i + m - 1 <= n - 1
+    ok[lo:hi] = True
+    if contiguous is not None:
+        breaks = np.concatenate([[0], np.cumsum(~np.asarray(contiguous, bool))])
+        if len(breaks) != n:
+            raise ValueError(f"contiguous must have n - 1 = {n - 1} entries; got {len(breaks) - 1}")
+        i = np.arange(lo, hi)
+        ok[lo:hi] = breaks[i + m - 1] == breaks[i - m]
+    out = np.full((n, n), np.inf, np.float32)
+    with np.errstate(over="ignore", invalid="ignore"):
+        for r0 in range(lo, hi, chunk):
+            r1 = min(r0 + chunk, hi)
+            view = out[r0:r1, lo:hi]
+            view[...] = 0.0
+            for k, wk in zip(range(-m, m), w):
+                view += wk * D[r0 + k:r1 + k, lo + k:hi + k]
+    out[~ok, :] = np.inf
+    out[:, ~ok] = np.inf
+    return out

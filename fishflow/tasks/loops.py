@@ -1,0 +1,137 @@
+"""Tasks ``features``, ``distance_map``, ``loops``, ``position_table`` (paper section 4.1-4.2)."""
+from __future__ import annotations
+
+import numpy as np
+
+from .. import distance, features, loops as lp, plots, tiled
+from ..errors import FishflowError
+from ..registry import task
+from ..store import read_block
+
+
+def _features_chunk(start, stop, rgba_loc, valid, size, channels):
+    rows = np.flatnonzero(valid[start:stop])
+    if not len(rows):
+        return rows, None
+    rgba = read_block(rgba_loc, start, stop)[rows]
+    return rows + start, features.sprite_features(rgba, size=size, channels=channels)
+
+
+@task("features", inputs=("rgba", "motion"), outputs={"x": "array", "frames": "array"},
+      sections=("features",), stages=("fishflow.features",))
+def features_task(ctx):
+    """One float32 vector per valid frame: the alpha-masked sprite, downsampled (section 4.1)."""
+    p = ctx.params["features"]
+    motion = ctx.input("motion")
+    valid = np.asarray(motion["valid"], bool)
+    if valid.sum() < 2:
+        raise FishflowError(f"only {int(valid.sum())} measurable fish frames: too few for video loops")
+    rgba = ctx.input("rgba")
+    parts = ctx.map_chunks(_features_chunk, len(valid), rgba.chunks[0], ctx.input_location("rgba"),
+                           ctx.share(valid, "valid"), p.size, p.channels)
+    frames = np.concatenate([r[0] for r in parts])
+    X = np.concatenate([r[1] for r in parts if r[1] is not None])
+    ctx.out.write_array("x", X, chunks=(min(len(X), 512), X.shape[1]))
+    ctx.out.write_array("frames", frames.astype(np.int64))
+    ctx.metric("n_rows", len(frames))
+    ctx.metric("feature_size", X.shape[1])
+
+
+def _gate(motion, frames, area_threshold):
+    return distance.Gate(np.asarray(motion["orientation_bin"])[frames], np.asarray(motion["mode"])[frames],
+                         np.asarray(motion["motion_area"])[frames], float(area_threshold))
+
+
+@task("distance_map", inputs=("x", "frames", "motion"),
+      outputs={"full": "array", "gated": "array", "gate_order": "array", "gate_features": "array",
+               "png_full": "png", "png_gated": "png"},
+      sections=("distance",), stages=("fishflow.distance", "fishflow.tiled", "fishflow.plots"))
+def distance_map(ctx):
+    """D_ij (Eq. 5) and the gated map (Eq. 6) as parallel GEMM tiles written straight into zarr."""
+    p = ctx.params["distance"]
+    X = ctx.input("x")
+    n = X.shape[0]
+    tile = min(p.tile, n)
+    frames = np.asarray(ctx.input("frames")[...])
+    full = ctx.out.create_array("full", (n, n), "float32", (tile, tile), fill_value=np.inf, compress=False)
+    ctx.compute(tiled.tiled_distance(ctx.input_location("x"), full, tile=tile, name=ctx.name))
+    gate = _gate(ctx.input("motion"), frames, p.area_threshold)
+    gtile = min(p.gated_tile, n)
+    order, tiles, saved = distance.tile_plan(n, tile=gtile, gate=gate)
+    gated = ctx.out.create_array("gated", (n, n), "float32", (gtile, gtile), fill_value=np.inf, compress=False)
+    gf = ctx.out.adopt("gate_features")
+    ctx.compute(tiled.tiled_distance(ctx.input_location("x"), gated, tile=gtile, name=f"{ctx.name}_gated",
+                                     gate=gate, gate_features=gf))
+    ctx.out.write_array("gate_order", order.astype(np.int64))
+    D = ctx.out_array("full")
+    G = distance.from_gate_order(ctx.out_array("gated"), order)
+    pair_pass = np.isfinite(G).mean()
+    ctx.metric("work_saved", saved)
+    ctx.metric("pairs_passing_gate", pair_pass)
+    r = np.arange(1, n)
+    cons = D[r, r - 1][np.diff(frames) == 1]
+    ctx.metric("typical_consecutive", float(np.median(cons)) if cons.size else float("nan"))
+    ctx.out.write_bytes("png_full", plots.map_png(D, title="Distance map, Eq. 5 (Fig. 5a)"))
+    ctx.out.write_bytes("png_gated", plots.map_png(G, title=f"Gated map, Eq. 6 (Fig. 5b): {saved:.0%} work saved"))
+
+
+@task("loops", inputs=("full", "gated", "gate_order", "frames", "motion"),
+      outputs={"loops": "table", "plot_map": "png", "plot_arrows": "png"},
+      sections=("loops", "distance"), stages=("fishflow.loops", "fishflow.distance", "fishflow.plots"))
+def loops_task(ctx):
+    """Video loops: local minima of the filtered jump cost under a threshold, with the future cost."""
+    p, dp = ctx.params["loops"], ctx.params["distance"]
+    frames = np.asarray(ctx.input("frames")[...])
+    contiguous = np.diff(frames) == 1
+    D = np.asarray(ctx.input("full")[...])
+    Dp_full = distance.filter_dynamics(D, m=dp.filter_m, contiguous=contiguous) if dp.filter_m else D
+    r = np.arange(1, len(frames))
+    cons = Dp_full[r, r - 1][contiguous & np.isfinite(Dp_full[r, r - 1])]
+    if not cons.size:
+        raise FishflowError("no two consecutive measurable frames: cannot find video loops")
+    typical = float(np.median(cons))
+    kw = dict(min_length=p.min_length, threshold_factor=p.threshold_factor, neighbourhood=p.neighbourhood,
+              typical=typical, alpha=p.alpha, p=p.p)
+    G = distance.from_gate_order(np.asarray(ctx.input("gated")[...]), np.asarray(ctx.input("gate_order")[...]))
+    Dp_gated = distance.filter_dynamics(G, m=dp.filter_m, contiguous=contiguous) if dp.filter_m else G
+    from_full = lp.find_loops(Dp_full, frames, **kw)
+    from_gated = lp.find_loops(Dp_gated, frames, **kw)
+    row = {f: k for k, f in enumerate(frames)}
+    passing = {(s, e) for s, e in zip(from_full["start"], from_full["end"])
+               if np.isfinite(Dp_gated[row[e] + 1, row[s]])}
+    found = set(zip(from_gated["start"], from_gated["end"]))
+    ctx.metric("loops_full", len(from_full["id"]))
+    ctx.metric("gated_recall_of_full_passing", len(passing & found) / len(passing) if passing else 1.0)
+    ctx.metric("gated_extra", len(found - passing))
+    table = from_gated if p.use_gate else from_full
+    Dp = Dp_gated if p.use_gate else Dp_full
+    motion = ctx.input("motion")
+    dx, dy, turn = lp.loop_motion(table, motion["x"], motion["y"], motion["heading_deg"])
+    table = dict(table, dx=dx, dy=dy, turn_deg=turn)
+    ctx.out.write_table("loops", table)
+    n = len(table["id"])
+    ctx.metric("n_loops", n)
+    ctx.metric("typical_consecutive", typical)
+    if n:
+        ctx.metric("cost_in_consecutive_range", float(np.mean((table["cost"] >= cons.min())
+                                                              & (table["cost"] <= cons.max()))))
+    marks = np.array([[row[e] + 1, row[s]] for s, e in zip(table["start"], table["end"])]).reshape(-1, 2)
+    ctx.out.write_bytes("plot_map", plots.map_png(Dp, title=f"Filtered map with {n} loops (Fig. 5)", marks=marks))
+    ctx.out.write_bytes("plot_arrows", plots.arrows_png(dx, dy, title="Loop displacements (Fig. 7a)"))
+
+
+@task("position_table", inputs=("loops", "motion"), outputs={"table": "table", "plot": "png"},
+      sections=("loops",), stages=("fishflow.loops", "fishflow.plots"))
+def position_table(ctx):
+    """The video loop position table (Fig. 7): quadrant of the later position relative to the earlier."""
+    p = ctx.params["loops"]
+    motion = ctx.input("motion")
+    table = lp.position_table(ctx.input("loops"), motion["x"], motion["y"], valid=np.asarray(motion["valid"]),
+                              max_frames=p.table_max_frames)
+    ctx.out.write_table("table", table)
+    counts = np.bincount(np.asarray(table["quadrant"], np.int64), minlength=5)[1:]
+    for q in range(4):
+        ctx.metric(f"quadrant_{q + 1}", int(counts[q]))
+    ctx.metric("quadrants_covered", int((counts > 0).sum()))
+    ctx.out.write_bytes("plot", plots.arrows_png(table["dx"], table["dy"],
+                                                 title="Position table displacements (Fig. 7)"))

@@ -1,0 +1,227 @@
+import dask
+import numpy as np
+import pytest
+import zarr
+from hypothesis import given, settings, strategies as st
+from scipy.spatial.distance import cdist
+
+from fishflow import distance as d
+from fishflow.features import sprite_features
+from fishflow.tiled import create_distance_array, tiled_distance
+
+
+def features(n, f, seed, offset=3.0):
+    rng = np.random.default_rng(seed)
+    return (rng.normal(size=(n, f)) + offset).astype(np.float32)
+
+
+def reference(X):
+    X = np.asarray(X, np.float64)
+    return cdist(X, X)
+
+
+def random_gate(n, seed, n_bins=4, threshold=2.0):
+    rng = np.random.default_rng(seed)
+    return d.Gate(rng.integers(0, n_bins, n), rng.integers(-1, 2, n), rng.uniform(0, 10, n), threshold)
+
+
+def passing(gate):
+    g = gate.take(slice(None))
+    return d.gate_pass(*g, *g, area_threshold=gate.area_threshold)
+
+
+def assert_close(D, ref, rtol=1e-4):
+    np.testing.assert_allclose(D, ref, rtol=rtol, atol=rtol * ref.max())
+
+
+@pytest.mark.parametrize("n, f, seed, tile", [(50, 30, 0, 16), (37, 7, 1, 50), (64, 200, 2, 64), (5, 3, 3, 2)])
+def test_distance_matrix_matches_cdist(n, f, seed, tile):
+    X = features(n, f, seed)
+    D = d.distance_matrix(X, tile=tile)
+    assert D.dtype == np.float32 and D.shape == (n, n)
+    assert_close(D, reference(X))
+    assert np.array_equal(D, D.T)
+    assert np.all(np.diag(D) == 0)
+
+
+def test_distance_tile_off_diagonal():
+    A, B = features(20, 11, 4), features(9, 11, 5)
+    D = d.distance_tile(A, B, d.sq_norms(A), d.sq_norms(B))
+    assert_close(D, cdist(A.astype(float), B.astype(float)))
+
+
+def test_center_keeps_distances():
+    X = features(30, 5, 6, offset=100.0)
+    Xc = d.center(X)
+    assert np.abs(Xc.mean(axis=0)).max() < 1e-4
+    assert_close(reference(Xc), reference(X), rtol=1e-5)
+
+
+@settings(max_examples=25, deadline=None)
+@given(n=st.integers(1, 60), f=st.integers(1, 40), t1=st.integers(1, 70), t2=st.integers(1, 70),
+       seed=st.integers(0, 2**16), gated=st.booleans())
+def test_result_does_not_depend_on_tile_size(n, f, t1, t2, seed, gated):
+    X = features(n, f, seed)
+    gate = random_gate(n, seed) if gated else None
+    D1, D2 = d.distance_matrix(X, tile=t1, gate=gate), d.distance_matrix(X, tile=t2, gate=gate)
+    assert np.array_equal(np.isinf(D1), np.isinf(D2))
+    fin = np.isfinite(D1)
+    np.testing.assert_allclose(D1[fin], D2[fin], rtol=1e-5, atol=1e-5 * max(D1[fin].max(initial=0), 1))
+
+
+def test_gate_pass_hand_worked():
+    P = d.gate_pass([3, 3, 4], [0, 1, 0], [10, 10, 10], [3, 4], [0, 0], [12.5, 10], area_threshold=2.0)
+    # (3,0,10) vs (3,0,12.5): area differs by 2.5 > 2; vs (4,0,10): other bin
+    assert P.tolist() == [[False, False], [False, False], [False, True]]
+
+
+@pytest.mark.parametrize("seed, tile", [(0, 8), (1, 5), (2, 64)])
+def test_gated_map_is_full_map_where_gate_passes(seed, tile):
+    n = 60
+    X, gate = features(n, 12, seed), random_gate(n, seed)
+    full, gated = d.distance_matrix(X, tile=tile), d.distance_matrix(X, tile=tile, gate=gate)
+    P = passing(gate)
+    assert P.any() and (~P).any()
+    assert_close(gated[P], full[P])
+    assert np.all(gated[~P] == d.MAX) and d.MAX == np.inf
+
+
+def test_gated_tiles_never_drop_a_passing_pair_and_save_work():
+    n, tile = 300, 16
+    rng = np.random.default_rng(7)
+    gate = d.Gate(rng.integers(0, 24, n), rng.integers(-1, 2, n), rng.uniform(0, 50, n), 5.0)
+    order = gate.order()
+    g = gate.take(order)
+    tiles, saved = d.gated_tiles(*g, tile=tile, area_threshold=gate.area_threshold)
+    P = d.gate_pass(*g, *g, area_threshold=gate.area_threshold)
+    r, c = np.nonzero(P)
+    needed = {(min(a, b), max(a, b)) for a, b in zip(r // tile, c // tile)}
+    assert needed == {tuple(t) for t in tiles}
+    _, saved_unsorted = d.gated_tiles(*gate.take(slice(None)), tile=tile, area_threshold=5.0)
+    assert saved > 0.7 > saved_unsorted  # sorting is what makes whole tiles fail
+
+
+def test_from_gate_order_inverts_the_order():
+    D = np.arange(16.0).reshape(4, 4)
+    order = np.array([2, 0, 3, 1])
+    assert np.array_equal(d.from_gate_order(D[np.ix_(order, order)], order), D)
+
+
+def slow_filter(D, m, contiguous):
+    n = len(D)
+    w = {1: [1, 1], 2: [1, 3, 3, 1]}[m]
+    w = np.array(w) / sum(w)
+    out = np.full((n, n), np.inf)
+    linked = lambda r: r - m >= 0 and r + m - 1 < n and all(contiguous[r - m:r + m - 1])
+    for i in range(n):
+        for j in range(n):
+            if linked(i) and linked(j):
+                out[i, j] = sum(w[k + m] * D[i + k, j + k] for k in range(-m, m))
+    return out
+
+
+@pytest.mark.parametrize("m", [1, 2])
+@pytest.mark.parametrize("gap", [None, 9])
+def test_filter_dynamics(m, gap):
+    n = 20
+    D = d.distance_matrix(features(n, 6, m))
+    contiguous = np.ones(n - 1, bool)
+    if gap is not None:
+        contiguous[gap] = False
+    Dp = d.filter_dynamics(D, m=m, contiguous=None if gap is None else contiguous, chunk=7)
+    expected = slow_filter(D, m, contiguous)
+    assert np.array_equal(np.isinf(Dp), np.isinf(expected))
+    fin = np.isfinite(expected)
+    np.testing.assert_allclose(Dp[fin], expected[fin], rtol=1e-6)
+    # boundary rows/columns: window leaves the matrix
+    assert np.all(np.isinf(Dp[:m])) and np.all(np.isinf(Dp[n - m + 1:]))
+    assert np.all(np.isinf(Dp[:, :m])) and np.all(np.isinf(Dp[:, n - m + 1:]))
+    if gap is not None:  # rows whose window straddles the break between rows 9 and 10
+        assert np.all(np.isinf(Dp[gap + 1 - m + 1:gap + m + 1]))
+        assert np.isfinite(Dp[gap - m + 1, gap - m + 1]) and np.isfinite(Dp[gap + m + 1, gap + m + 1])
+
+
+def test_filter_keeps_gated_cells_infinite():
+    D = d.distance_matrix(features(12, 4, 0))
+    D[6, 3] = D[3, 6] = d.MAX
+    Dp = d.filter_dynamics(D, m=2)
+    assert np.isinf(Dp[6, 3]) and np.isinf(Dp[7, 4]) and np.isfinite(Dp[8, 3])
+
+
+def write_features(path, X, rows_per_chunk=7):
+    z = zarr.create_array(store=str(path), shape=X.shape, chunks=(rows_per_chunk, X.shape[1]), dtype="float32")
+    z[:] = X
+    return str(path)
+
+
+@pytest.mark.parametrize("n, tile", [(50, 16), (33, 33), (40, 7)])
+def test_tiled_through_zarr_equals_reference(tmp_path, n, tile):
+    X = features(n, 25, n)
+    feats = write_features(tmp_path / "x.zarr", X)
+    out = str(tmp_path / "d.zarr")
+    create_distance_array(out, n, tile=tile)
+    tasks = tiled_distance(feats, out, tile=tile)
+    nb = -(-n // tile)
+    assert len(tasks) == nb * (nb + 1) // 2
+    assert all(t.key.startswith("distance_map-") for t in tasks)
+    dask.compute(*tasks, scheduler="synchronous")
+    D = zarr.open_array(out, mode="r")[:]
+    assert_close(D, reference(X))
+    np.testing.assert_allclose(D, d.distance_matrix(X, tile=tile), rtol=1e-6, atol=1e-6)
+    assert np.array_equal(D, D.T) and np.all(np.diag(D) == 0)
+
+
+def test_tiled_gated_through_zarr(tmp_path):
+    n, tile = 80, 8
+    X = features(n, 10, 1)
+    rng = np.random.default_rng(1)
+    gate = d.Gate(rng.integers(0, 6, n), rng.integers(-1, 2, n), rng.uniform(0, 10, n), 2.0)
+    feats = write_features(tmp_path / "x.zarr", X)
+    out = ("%s" % (tmp_path / "store.zarr"), "distance_map/gated")
+    zarr.open_group(out[0], mode="w")
+    create_distance_array(out, n, tile=tile)
+    with pytest.raises(ValueError, match="gate_features"):
+        tiled_distance(feats, out, tile=tile, gate=gate)
+    tasks = tiled_distance(feats, out, tile=tile, gate=gate, name="gated",
+                           gate_features=(out[0], "distance_map/gate_features"), permute_rows=20)
+    _, tiles, saved = d.tile_plan(n, tile=tile, gate=gate)
+    assert len(tasks) == len(tiles) < (n // tile) * (n // tile + 1) // 2 and saved > 0
+    graph = {k: v for t in tasks for k, v in dict(t.__dask_graph__()).items()}
+    assert all(str(k).startswith("gated-") for k in graph)
+    assert sum("_permute_task" in str(v) for v in graph.values()) == 5  # 80 rows, 16 per task
+    dask.compute(*tasks, scheduler="synchronous")
+    Dg = d.from_gate_order(zarr.open_array(out[0], path=out[1], mode="r")[:], gate.order())
+    expected = d.distance_matrix(X, tile=tile, gate=gate)
+    assert np.array_equal(np.isinf(Dg), np.isinf(expected))
+    P = passing(gate)
+    assert np.all(np.isinf(Dg[~P]))
+    assert_close(Dg[P], reference(X)[P])
+
+
+def test_tiled_rejects_misaligned_output(tmp_path):
+    feats = write_features(tmp_path / "x.zarr", features(20, 3, 0))
+    out = str(tmp_path / "d.zarr")
+    create_distance_array(out, 20, tile=8)
+    with pytest.raises(ValueError, match=r"chunks \(5, 5\)"):
+        tiled_distance(feats, out, tile=5)
+
+
+def test_sprite_features_ignore_background_and_have_the_documented_size():
+    rng = np.random.default_rng(0)
+    rgba = rng.integers(0, 256, (3, 64, 64, 4), dtype=np.uint8)
+    rgba[..., 3] = 0
+    rgba[:, 16:48, 20:44, 3] = 255
+    other = rgba.copy()
+    outside = rgba[..., 3] == 0
+    other[..., :3][outside] = rng.integers(0, 256, (outside.sum(), 3), dtype=np.uint8)
+    F = sprite_features(rgba)
+    assert F.shape == (3, 48 * 48) and F.dtype == np.float32
+    np.testing.assert_array_equal(F, sprite_features(other))
+    assert sprite_features(rgba, channels="grey_alpha", size=40).shape == (3, 40 * 40 * 2)
+    white = np.full((1, 96, 96, 4), 255, np.uint8)
+    np.testing.assert_allclose(sprite_features(white), 1.0, atol=1e-6)
+    half = white.copy()
+    half[..., 3] = 0
+    half[:, :, 48:, 3] = 255  # right half of the fish only
+    f = sprite_features(half).reshape(48, 48)
+    assert np.all(f[:, :24] == 0) and np.allclose(f[:, 24:], 1.0)

@@ -1,0 +1,423 @@
+"""The browser player: protocol, refusals, several viewers, and a real headless Chromium page."""
+import asyncio
+import base64
+import json
+import re
+import shutil
+import statistics
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from tornado.httpclient import HTTPClientError, HTTPRequest
+from tornado.httpserver import HTTPServer
+from tornado.testing import bind_unused_port
+from tornado.websocket import websocket_connect
+
+from fishflow.geometry import unit_vector
+from fishflow.graph import build_graph, largest_scc
+from fishflow.planner import HybridPlanner
+from fishflow.player import World, make_app
+from fishflow.render import composite
+from test_planner import circle_world, make_db, make_gateways, make_nn_step, position_table
+
+CHROMIUM, CHROMEDRIVER = shutil.which("chromium"), "/usr/bin/chromedriver"
+LEGAL, BODY, FPS, S = (20.0, 20.0, 380.0, 280.0), 15.0, 30.0, 31
+
+
+def toy_world():
+    """The planner tests' circle world in a 400 x 300 tank, with drawn fish sprites."""
+    motion, loops = circle_world()
+    dbt = make_db()
+    G = largest_scc(build_graph(motion, loops, make_gateways(motion, dbt), dbt, play_cost=0.01))[0]
+    ptab = position_table(motion, loops, max_len=12)  # fewer segments: a light planner for 2 cores
+    rng = np.random.default_rng(0)
+    plate = np.empty((300, 400, 3), np.uint8)
+    plate[...] = np.linspace([90, 70, 30], [150, 120, 60], 300)[:, None, :]
+    plate += rng.integers(0, 12, plate.shape, dtype=np.uint8)
+    heading = {f"v:{f}": h for f, h in zip(motion["frame"], motion["heading_deg"])}
+    heading.update({f"d:{i}": h for i, h in zip(dbt["image"], dbt["heading_deg"])})
+
+    def sprite(node):
+        img = np.zeros((S, S, 4), np.uint8)
+        c = S // 2
+        colour = (40, 140, 255, 255) if node.startswith("v:") else (255, 170, 60, 255)
+        cv2.ellipse(img, (c, c), (12, 5), -heading[node], 0, 360, colour, -1)
+        hx, hy = c + 8 * unit_vector(heading[node])
+        cv2.circle(img, (int(round(hx)), int(round(hy))), 2, (0, 0, 0, 255), -1)
+        return img
+
+    def make_planner():
+        return HybridPlanner(G, motion, loops, ptab, make_nn_step(dbt), legal=LEGAL, body_length=BODY,
+                             cost_bound=2.0, horizon=60)
+
+    return World(plate=plate, fps=FPS, legal=LEGAL, body_length=BODY, sprite=sprite,
+                 make_planner=make_planner, start_node="v:0", start_xy=(200.0, 150.0))
+
+
+@pytest.fixture(scope="module")
+def world():
+    return toy_world()
+
+
+@pytest.fixture(scope="module")
+def port(world):
+    """The player served from a background thread on a free port."""
+    sock, port = bind_unused_port()
+    box, ready = {}, threading.Event()
+
+    def run():
+        loop = asyncio.new_event_loop()
+        asyncio.set_event_loop(loop)
+
+        async def start():
+            box["server"] = HTTPServer(make_app(world))
+            box["server"].add_sockets([sock])
+            ready.set()
+
+        loop.run_until_complete(start())
+        box["loop"] = loop
+        loop.run_forever()
+        loop.run_until_complete(box["server"].close_all_connections())
+        loop.run_until_complete(loop.shutdown_default_executor())
+        loop.close()
+
+    thread = threading.Thread(target=run, name="player-server", daemon=True)
+    thread.start()
+    assert ready.wait(10)
+    yield port
+    box["loop"].call_soon_threadsafe(box["server"].stop)
+    box["loop"].call_soon_threadsafe(box["loop"].stop)
+    thread.join(10)
+
+
+async def connect(port, **kw):
+    conn = await websocket_connect(HTTPRequest(f"ws://127.0.0.1:{port}/ws", **kw))
+    hello = json.loads(await conn.read_message())
+    assert hello["type"] == "world"
+    return conn, hello
+
+
+async def ask(conn, msg):
+    await conn.write_message(msg if isinstance(msg, (str, bytes)) else json.dumps(msg), binary=isinstance(msg, bytes))
+    reply = await conn.read_message()
+    assert reply is not None, "the server closed the connection"
+    return json.loads(reply)
+
+
+def test_page_and_plate_are_served(port, world):
+    page = urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=5).read().decode()
+    assert 'id="tank"' in page and "/static/player.js" in page
+    js = urllib.request.urlopen(f"http://127.0.0.1:{port}/static/player.js", timeout=5).read().decode()
+    assert "fishflowState" in js
+    png = urllib.request.urlopen(f"http://127.0.0.1:{port}/plate.png", timeout=5).read()
+    assert np.array_equal(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR), world.plate)
+
+
+def test_frames_follow_the_planner_and_each_sprite_is_sent_once(port, world):
+    goal = (330.0, 90.0)
+
+    async def run():
+        conn, hello = await connect(port)
+        assert hello["fps"] == FPS and hello["legal"] == list(LEGAL) and hello["width"] == 400
+        assert (await ask(conn, {"type": "goal", "x": goal[0], "y": goal[1]}))["goals"] == [list(goal)]
+        replies = [await ask(conn, {"type": "next", "n": 30}) for _ in range(12)]
+        conn.close()
+        return replies
+
+    replies = asyncio.run(run())
+    ref = world.make_planner()  # the same planner, run directly, is the ground truth
+    ref.reset(world.start_node, world.start_xy)
+    ref.set_goals([goal])
+    rows = [r for rep in replies for r in rep["frames"]]
+    assert len(rows) == 360
+    for k, row in enumerate(rows):
+        want = ref.next_frame()
+        assert row["frame"] == k and row["node"] == want["node"] and row["mode"] == want["mode"]
+        assert row["x"] == pytest.approx(want["x"], abs=0.006) and row["y"] == pytest.approx(want["y"], abs=0.006)
+    reached = [k for k, r in enumerate(rows) if "goals" in r]
+    assert len(reached) == 1 and rows[reached[0]]["goals"] == []
+    assert np.hypot(rows[reached[0]]["x"] - goal[0], rows[reached[0]]["y"] - goal[1]) <= BODY
+    assert all(np.hypot(r["x"] - goal[0], r["y"] - goal[1]) > BODY for r in rows[: reached[0]])
+
+    seen = set()
+    for rep in replies:
+        new = {r["node"] for r in rep["frames"]} - seen
+        assert set(rep["sprites"]) == new  # exactly the nodes not sent before, each once
+        for node, b64 in rep["sprites"].items():
+            img = cv2.imdecode(np.frombuffer(base64.b64decode(b64), np.uint8), cv2.IMREAD_UNCHANGED)
+            assert np.array_equal(img, world.sprite(node))
+        seen |= new
+    print(f"\n360 frames used {len(seen)} distinct sprites; goal reached at frame {reached[0]}")
+
+
+BAD = [
+    ("{not json", "malformed JSON"),
+    ("[1, 2]", "must be a JSON object"),
+    ('{"x": 1}', "unknown message type None"),
+    ('{"type": "gaol", "x": 100, "y": 100}', "did you mean 'goal'"),
+    ('{"type": "goal", "x": 5000, "y": 100}', "outside the legal area"),
+    ('{"type": "goal", "x": 10, "y": 100}', "outside the legal area"),
+    ('{"type": "goal", "x": "left", "y": 100}', "'x' must be a finite number"),
+    ('{"type": "goal", "x": 100, "y": NaN}', "'y' must be a finite number"),
+    ('{"type": "goal", "x": true, "y": 100}', "'x' must be a finite number"),
+    ('{"type": "goal", "x": 100}', "'y' must be a finite number"),
+    ('{"type": "goal", "x": 100, "y": 100, "queue": "yes"}', "'queue' must be true or false"),
+    ('{"type": "next", "n": 0}', "'n' must be an integer in 1..64"),
+    ('{"type": "next", "n": 100000}', "'n' must be an integer"),
+    ('{"type": "next", "n": 2.5}', "'n' must be an integer"),
+    ('{"type": "next", "n": "3"}', "'n' must be an integer"),
+    ('{"type": "next", "n": 3, "speed": 9}', r"unknown key\(s\) \['speed'\]"),
+    (b"\x00\x01binary", "binary messages are not accepted"),
+]
+
+
+@pytest.mark.parametrize("bad, match", BAD)
+def test_a_bad_message_is_refused_and_the_next_good_one_answered(port, bad, match):
+    async def run():
+        conn, _ = await connect(port)
+        goals = (await ask(conn, {"type": "goal", "x": 300, "y": 100}))["goals"]
+        err = await ask(conn, bad)
+        after = await ask(conn, {"type": "goal", "x": 100, "y": 200, "queue": True})
+        frames = await ask(conn, {"type": "next", "n": 2})
+        conn.close()
+        return goals, err, after, frames
+
+    goals, err, after, frames = asyncio.run(run())
+    assert err["type"] == "error"
+    assert re.search(match, err["message"]), err["message"]
+    assert after["goals"] == goals + [[100, 200]]  # the refused message changed nothing
+    assert frames["type"] == "frames" and [r["frame"] for r in frames["frames"]] == [0, 1]
+
+
+def test_too_many_goals_are_refused(port):
+    async def run():
+        conn, hello = await connect(port)
+        replies = [await ask(conn, {"type": "goal", "x": 40 + 30 * k, "y": 60, "queue": True})
+                   for k in range(hello["max_goals"] + 1)]
+        replies.append(await ask(conn, {"type": "goal", "x": 200, "y": 200}))  # replacing is fine
+        conn.close()
+        return hello["max_goals"], replies
+
+    m, replies = asyncio.run(run())
+    assert [len(r["goals"]) for r in replies[:m]] == list(range(1, m + 1))
+    assert replies[m]["type"] == "error" and "too many goals: at most 8" in replies[m]["message"]
+    assert replies[m + 1]["goals"] == [[200, 200]]
+
+
+def test_a_flood_is_rate_limited_and_the_connection_recovers(port):
+    async def run():
+        conn, hello = await connect(port)
+        for _ in range(300):
+            await conn.write_message('{"type": "clear"}')
+        replies = [json.loads(await conn.read_message()) for _ in range(300)]
+        await asyncio.sleep(0.5)
+        later = await ask(conn, {"type": "next", "n": 1})
+        conn.close()
+        return replies, later
+
+    replies, later = asyncio.run(run())
+    answered = [r for r in replies if r["type"] == "goals"]
+    refused = [r for r in replies if r["type"] == "error"]
+    print(f"\nflood of 300 messages: {len(answered)} answered, {len(refused)} refused")
+    assert len(answered) + len(refused) == 300 and len(answered) >= 60 and len(refused) >= 100
+    assert all("too many messages: at most 30 per second" in r["message"] for r in refused)
+    assert [r["gv"] for r in answered] == list(range(1, len(answered) + 1))  # refused ones did nothing
+    assert later["type"] == "frames" and later["frames"][0]["frame"] == 0
+
+
+def test_oversized_message_closes_only_that_connection(port):
+    async def run():
+        conn, _ = await connect(port)
+        await conn.write_message(json.dumps({"type": "clear", "pad": "x" * 10000}))
+        closed = await conn.read_message()
+        other, _ = await connect(port)
+        frames = await ask(other, {"type": "next", "n": 1})
+        other.close()
+        return closed, frames
+
+    closed, frames = asyncio.run(run())
+    assert closed is None and frames["type"] == "frames"
+
+
+def test_cross_origin_websocket_is_refused(port):
+    with pytest.raises(HTTPClientError, match="403"):
+        asyncio.run(connect(port, headers={"Origin": "http://elsewhere.example"}))
+
+
+# ---- headless Chromium --------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def browser(tmp_path_factory):
+    if not CHROMIUM or not Path(CHROMEDRIVER).exists():
+        pytest.skip("chromium / chromedriver not installed")
+    webdriver = pytest.importorskip("selenium.webdriver")
+    from selenium.webdriver.chrome.service import Service
+
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = CHROMIUM
+    for a in ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+              "--disable-component-update", "--disable-sync", "--no-first-run", "--window-size=900,700",
+              f"--user-data-dir={tmp_path_factory.mktemp('chromium')}"]:
+        opts.add_argument(a)
+    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
+    yield driver
+    driver.quit()
+
+
+def page_state(driver):
+    return driver.execute_script("return Object.assign({now: performance.now()}, window.fishflowState)")
+
+
+def open_page(driver, port):
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    driver.get(f"http://127.0.0.1:{port}/")
+    WebDriverWait(driver, 15, 0.05).until(lambda d: (page_state(d) or {}).get("played", 0) > 5)
+    return driver.find_element("id", "tank")
+
+
+def click_at(driver, canvas, x, y, shift=False):
+    from selenium.webdriver.common.action_chains import ActionChains
+    from selenium.webdriver.common.keys import Keys
+
+    size = canvas.size
+    chain = ActionChains(driver).move_to_element_with_offset(canvas, int(x - size["width"] / 2),
+                                                             int(y - size["height"] / 2))
+    if shift:
+        chain = chain.key_down(Keys.SHIFT).click().key_up(Keys.SHIFT)
+    else:
+        chain = chain.click()
+    chain.perform()
+
+
+@pytest.mark.browser
+def test_page_fish_chases_a_clicked_goal_at_the_source_frame_rate(port, browser):
+    from selenium.webdriver.common.keys import Keys
+
+    canvas = open_page(browser, port)
+    assert canvas.size == {"width": 400, "height": 300}
+    goal = (80.0, 80.0)
+    click_at(browser, canvas, *goal)
+    time.sleep(0.1)
+    st = page_state(browser)
+    assert st["goal"] == pytest.approx(goal, abs=1.5)
+    d0 = np.hypot(st["x"] - goal[0], st["y"] - goal[1])
+    start, samples, dists = st, [], []
+    for _ in range(60):  # up to 12 s
+        time.sleep(0.2)
+        st = page_state(browser)
+        samples.append(st["fps"])
+        dists.append(np.hypot(st["x"] - goal[0], st["y"] - goal[1]))
+        if not st["goals"] and len(samples) >= 15:
+            break
+    rate = 1000 * (st["drawn"] - start["drawn"]) / (st["now"] - start["now"])
+    mode_text = browser.find_element("id", "mode").text
+    print(f"\nbrowser: distance {d0:.0f} -> {min(dists):.0f} px in {len(samples) * 0.2:.1f} s; "
+          f"drawn {rate:.1f} fps over {(st['now'] - start['now']) / 1000:.1f} s, in-page fps median "
+          f"{statistics.median(samples[5:]):.0f} min {min(samples[5:])}; stalls {st['stalls'] - start['stalls']}; "
+          f"{st['sprites']} sprites cached; mode shown '{mode_text}'")
+    assert min(dists) <= BODY + 1 and min(dists) < d0 - 3 * BODY
+    assert not st["goals"] and st["goal"] is None  # reached, and the page knows it
+    assert rate >= 25 and statistics.median(samples[5:]) >= 25
+    assert mode_text in ("video loop", "neural network") and st["mode"] in ("video", "nn")
+
+    click_at(browser, canvas, 100, 220)
+    click_at(browser, canvas, 300, 240, shift=True)
+    time.sleep(0.1)
+    assert np.allclose(page_state(browser)["goals"], [[100, 220], [300, 240]], atol=1.5)
+
+    before = page_state(browser)
+    canvas.send_keys(Keys.ARROW_UP)
+    time.sleep(0.1)
+    st = page_state(browser)
+    assert len(st["goals"]) == 1  # steering replaces the goals
+    assert st["goal"][0] == pytest.approx(before["x"], abs=12)
+    assert st["goal"][1] == pytest.approx(max(LEGAL[1], before["y"] - 2 * BODY), abs=12)
+
+
+async def realtime_viewer(port, goal, seconds):
+    """A scripted viewer that pulls like the page: refill to lead_frames when a third has played."""
+    conn, hello = await connect(port)
+    await ask(conn, {"type": "goal", "x": goal[0], "y": goal[1]})
+    lead, fps = hello["lead_frames"], hello["fps"]
+    received, rtts, underruns, last = 0, [], 0, None
+    t0 = time.perf_counter()
+    while (el := time.perf_counter() - t0) < seconds:
+        played = int(el * fps)
+        if received < played:
+            underruns += 1
+            played = received
+        if 3 * (received - played) <= 2 * lead:
+            t = time.perf_counter()
+            rep = await ask(conn, {"type": "next", "n": lead - (received - played)})
+            rtts.append(1000 * (time.perf_counter() - t))
+            received += len(rep["frames"])
+            last = rep["frames"][-1]
+        else:
+            await asyncio.sleep(0.5 / fps)
+    conn.close()
+    return {"fps": received / seconds, "frames": received, "rtt": rtts, "underruns": underruns, "last": last}
+
+
+@pytest.mark.browser
+def test_four_viewers_at_once(port, browser, world):
+    open_page(browser, port)
+    click_at(browser, browser.find_element("id", "tank"), 60, 60)
+    goals = [(350, 60), (50, 250), (350, 250), (60, 60)]
+    out = {}
+    seconds = 4.0
+
+    def clients():
+        async def all4():
+            return await asyncio.gather(*(realtime_viewer(port, g, seconds) for g in goals))
+        out["viewers"] = asyncio.run(all4())
+
+    thread = threading.Thread(target=clients)
+    start, cpu = page_state(browser), time.process_time()
+    thread.start()
+    samples = []
+    while thread.is_alive():
+        time.sleep(0.25)
+        samples.append(page_state(browser)["fps"])
+    thread.join()
+    end, cpu = page_state(browser), time.process_time() - cpu
+    browser_rate = 1000 * (end["drawn"] - start["drawn"]) / (end["now"] - start["now"])
+    served = sum(v["frames"] for v in out["viewers"]) + end["played"] - start["played"]
+
+    # What streaming rendered frames instead would cost the server per frame and viewer.
+    plate, spr = world.plate, world.sprite("v:0")
+    t = time.perf_counter()
+    jpegs = [cv2.imencode(".jpg", composite(plate, spr, 200 + k, 150), [cv2.IMWRITE_JPEG_QUALITY, 85])[1]
+             for k in range(50)]
+    render_ms = 1000 * (time.perf_counter() - t) / 50
+    row_bytes = len(json.dumps(out["viewers"][0]["last"], separators=(",", ":")))
+
+    print(f"\n4 websocket viewers + 1 browser tab, {seconds:.0f} s:")
+    for g, v in zip(goals, out["viewers"]):
+        r = v["rtt"]
+        print(f"  viewer goal {g}: {v['fps']:.1f} frames/s delivered, pull round trip median "
+              f"{statistics.median(r):.1f} ms, p95 {np.percentile(r, 95):.1f} ms, max {max(r):.1f} ms, "
+              f"underruns {v['underruns']}, fish at ({v['last']['x']:.0f}, {v['last']['y']:.0f})")
+    print(f"  browser tab meanwhile: drawn {browser_rate:.1f} fps, in-page fps median "
+          f"{statistics.median(samples):.0f} min {min(samples)}; stalls (a frame due but not there yet) "
+          f"{end['stalls'] - start['stalls']}, of which waiting for a sprite to decode "
+          f"{end['spriteStalls'] - start['spriteStalls']}; its pull round trip median "
+          f"{statistics.median(end['pullMs']):.1f} ms, max {max(end['pullMs']):.1f} ms")
+    print(f"  CPU of this process (server + the 4 scripted clients): {1000 * cpu / served:.2f} ms per served "
+          f"frame, {cpu / seconds:.0%} of one core for {served} frames")
+    print(f"  per frame: play-list row ~{row_bytes} B; a rendered 400x300 JPEG would be "
+          f"{np.mean([len(j) for j in jpegs]) / 1000:.1f} kB and {render_ms:.2f} ms of server CPU")
+    # Timings on a shared machine are printed, not asserted; what must hold is that every
+    # viewer was served in real time and chased its own goal with its own fish.
+    for g, v in zip(goals, out["viewers"]):
+        assert v["fps"] >= 0.9 * FPS
+        d0 = np.hypot(g[0] - world.start_xy[0], g[1] - world.start_xy[1])
+        assert np.hypot(g[0] - v["last"]["x"], g[1] - v["last"]["y"]) < d0 - 2 * BODY
+    ends = np.array([[v["last"]["x"], v["last"]["y"]] for v in out["viewers"]])
+    assert len({tuple(np.round(e)) for e in ends}) == 4
+    assert end["played"] > start["played"] + 2 * FPS

@@ -1,0 +1,302 @@
+"""The run report and the sweep report: built from a small store written exactly as the engine writes it,
+checked as HTML and in headless Chromium (no console errors, every image decodes, no empty figure)."""
+import io
+import json
+import shutil
+import tempfile
+from html.parser import HTMLParser
+from pathlib import Path
+
+import numpy as np
+import pytest
+from matplotlib.figure import Figure
+from PIL import Image
+
+from fishflow.errors import FishflowError
+from fishflow.flow import Flow, FlowTask
+from fishflow.report import build_report, build_sweep_report
+from fishflow.store import Store
+
+RUN = "20260101-000000-1-abcd"
+CHROMIUM, CHROMEDRIVER = Path("/usr/bin/chromium"), Path("/usr/bin/chromedriver")
+
+
+def _png(kind: int) -> bytes:
+    fig = Figure(figsize=(3, 2), dpi=60)
+    ax = fig.add_subplot()
+    x = np.linspace(0, 6, 50)
+    ax.plot(x, np.sin(x * (kind + 1)))
+    ax.set_title(f"figure {kind}")
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    return buf.getvalue()
+
+
+def _gif() -> bytes:
+    frames = []
+    for t in range(6):
+        a = np.full((40, 60, 3), 230, np.uint8)
+        a[15:25, 5 + 8 * t:15 + 8 * t] = (40, 40, 40)  # a dark "fish" swimming right
+        frames.append(Image.fromarray(a))
+    buf = io.BytesIO()
+    frames[0].save(buf, format="GIF", save_all=True, append_images=frames[1:], duration=100, loop=0)
+    return buf.getvalue()
+
+
+def _flow():
+    t = lambda tid, ups, outs: FlowTask(tid, tid, {u: f"{u}.x" for u in ups}, (), tuple(outs))  # noqa: E731
+    return Flow("flows/test.yaml", {
+        "source": t("source", [], ["frames"]),
+        "posture": t("posture", ["source"], ["motion", "plot_area", "plot_mode"]),
+        "position_table": t("position_table", ["posture"], ["table", "plot"]),
+        "render": t("render", ["position_table"], ["anim", "still"]),
+        "plan": t("plan", ["posture"], ["play", "plot"]),
+    })
+
+
+def _commit(store, tid, key, write, metrics):
+    st = store.staging(tid, key)
+    write(st)
+    st.commit({"metrics": metrics, "seconds": 1.0})
+
+
+@pytest.fixture
+def run(tmp_path):
+    """A store with four committed tasks and one that did not run, and the run's record."""
+    store = Store(tmp_path / "store")
+    n = 30
+    pos = {"from": np.arange(n) + 10, "to": np.arange(n), "quadrant": np.arange(n) % 4 + 1,
+           "dx": np.linspace(-5, 5, n), "dy": np.linspace(3, -3, n)}
+    _commit(store, "source", "a" * 24, lambda s: s.write_array("frames", np.zeros((4, 8, 8, 3), np.uint8),
+                                                                kind="frames"), {})
+    _commit(store, "posture", "b" * 24, lambda s: (s.write_table("motion", {"frame": np.arange(4)}),
+                                                   s.write_bytes("plot_area", _png(0), kind="png"),
+                                                   s.write_bytes("plot_mode", _png(1), kind="png")),
+            {"valid_fraction": 0.9})
+    _commit(store, "position_table", "c" * 24, lambda s: (s.write_table("table", pos),
+                                                          s.write_bytes("plot", _png(2), kind="png")),
+            {"loops": 30.0})
+    _commit(store, "render", "d" * 24, lambda s: (s.write_bytes("anim", _gif(), kind="gif"),
+                                                  s.write_bytes("still", _png(3), kind="png")), {})
+    dask = store.run_path(RUN, "-dask-report.html")
+    dask.write_text("<html><body>dask report</body></html>")
+    tasks = [("source", "a", "ran", 1.25, "new"), ("posture", "b", "cached", 0.0, None),
+             ("position_table", "c", "ran", 2.5, "input <script>alert(1)</script> changed"),
+             ("render", "d", "ran", 0.5, "new"), ("plan", "e", "not run", 0.0, None)]
+    record = {"run": RUN, "command": "run", "flow": "flows/test.yaml", "params_files": ["params.yaml"],
+              "overrides": ["segment.threshold=25"], "started": 1767225600.0, "seconds": 4.5, "status": "ok",
+              "params": {"segment": {"threshold": 25, "polarity": "<b>dark</b>"}, "track": {"gate_px": 30.0}},
+              "tasks": [{"id": i, "key": k * 24, "status": s, "seconds": sec, "reason": why,
+                         "metrics": store.committed(i, k * 24).meta["metrics"] if s != "not run" else {}}
+                        for i, k, s, sec, why in tasks],
+              "dask_report": str(dask)}
+    store.write_run(RUN, record)
+    return store, record
+
+
+class _Page(HTMLParser):
+    """The parts of a page the tests look at: image sources, captions, links, table rows per table."""
+
+    def __init__(self):
+        super().__init__()
+        self.imgs, self.videos, self.links, self.captions, self.tables = [], [], [], [], []
+        self._cap, self._cell = None, False
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        if tag == "img":
+            self.imgs.append(a["src"])
+        elif tag == "video":
+            self.videos.append(a["src"])
+        elif tag == "a":
+            self.links.append(a["href"])
+        elif tag == "figcaption":
+            self._cap = ""
+        elif tag == "table":
+            self.tables.append([])
+        elif tag == "tr":
+            self.tables[-1].append([])
+        elif tag in ("td", "th"):
+            self.tables[-1][-1].append("")
+            self._cell = True
+
+    def handle_endtag(self, tag):
+        if tag == "figcaption":
+            self.captions.append(self._cap.strip())
+            self._cap = None
+        elif tag in ("td", "th"):
+            self._cell = False
+
+    def handle_data(self, data):
+        if self._cap is not None:
+            self._cap += data
+        elif self._cell:
+            self.tables[-1][-1][-1] += data
+
+
+def _parse(path):
+    p = _Page()
+    p.feed(path.read_text())
+    return p
+
+
+def _table_with(page, header):
+    return next(t for t in page.tables if t and t[0][:len(header)] == list(header))
+
+
+def test_report_holds_every_figure_table_and_missing_piece(run):
+    store, record = run
+    path = build_report(store, record, _flow())
+    assert path == store.root / "reports" / RUN / "index.html"
+    page = _parse(path)
+    expected = {"posture.plot_area.png": ("posture", "plot_area"),
+                "posture.plot_mode.png": ("posture", "plot_mode"),
+                "position_table.plot.png": ("position_table", "plot"), "render.still.png": ("render", "still"),
+                "render.anim.gif": ("render", "anim")}
+    assert sorted(page.imgs) == sorted(["dag.svg", *expected])
+    for src, (tid, name) in expected.items():
+        key = next(t["key"] for t in record["tasks"] if t["id"] == tid)
+        assert (path.parent / src).read_bytes() == store.committed(tid, key).bytes(name)
+    assert page.captions == ["Fig. 4a motion area posture.plot_area", "Fig. 4b swimming mode posture.plot_mode",
+                             "Fig. 7 loop displacements position_table.plot", "render.still render.still",
+                             "render.anim render.anim"]
+    text = path.read_text()
+    assert "Task &#x27;plan&#x27; has not run (status: not run); its outputs, Fig. 12 hybrid play," in text
+
+    pos = _table_with(page, ["from", "to", "quadrant", "dx", "dy"])
+    assert len(pos) == 1 + 20 and "first 20 of 30 rows" in text
+    assert pos[1] == ["10", "0", "1", "-5", "3"] and pos[20][:3] == ["29", "19", "4"]
+    metrics = _table_with(page, ["task", "metric", "value"])
+    assert metrics[1:] == [["posture", "valid_fraction", "0.9"], ["position_table", "loops", "30"]]
+    tasks = _table_with(page, ["task", "status", "seconds"])
+    assert [r[:3] for r in tasks[1:]] == [["source", "ran", "1.25"], ["posture", "cached", "0"],
+                                         ["position_table", "ran", "2.5"], ["render", "ran", "0.5"],
+                                         ["plan", "not run", "0"]]
+    params = _table_with(page, ["parameter", "value", "overridden"])
+    assert ["segment.threshold", "25", "yes"] in params and ["track.gate_px", "30.0", ""] in params
+
+    dask = next(h for h in page.links if h.endswith("-dask-report.html"))
+    assert (path.parent / dask).resolve() == Path(record["dask_report"]).resolve()
+    # data is escaped: the reason and the parameter value appear as text, never as markup
+    assert "<script>" not in text and "<b>dark" not in text
+    assert "&lt;script&gt;alert(1)&lt;/script&gt;" in text and "&lt;b&gt;dark&lt;/b&gt;" in text
+
+
+def test_dag_shows_each_task_status_and_time(run):
+    store, record = run
+    svg = (build_report(store, record, _flow()).parent / "dag.svg").read_text()
+    for line in ("source", "ran  1.2 s", "posture", "cached  0.0 s", "ran  2.5 s", "plan", "not run"):
+        assert f">{line}<" in svg, line
+    assert svg.count("fill: #8fd18f") >= 3 + 1  # three ran boxes and the legend
+
+
+def test_report_says_plainly_what_is_missing(tmp_path):
+    store = Store(tmp_path / "store")
+    record = {"run": "r1", "status": "failed", "error": "FishflowError: <boom>", "params": {},
+              "tasks": [{"id": "position_table", "key": "f" * 24, "status": "not run", "seconds": 0.0,
+                         "reason": None, "metrics": {}}]}
+    page = build_report(store, record).read_text()
+    for said in ("No task of this run produced a figure.", "Position table (loops by quadrant of displacement): "
+                 "task &#x27;position_table&#x27; has not run (status: not run).",
+                 "No task of this run rendered an animation", "No task of this run reported metrics.",
+                 "The run record holds no parameters.", "No dask performance report",
+                 "FishflowError: &lt;boom&gt;"):
+        assert said in page, said
+    assert "<img src=\"dag.svg\"" in page and page.count("<img") == 1
+    record["dask_report"] = str(tmp_path / "gone.html")
+    assert "but the file is gone" in build_report(store, record).read_text()
+    with pytest.raises(FishflowError, match="invalid report name '../x'"):
+        build_report(store, dict(record, run="../x"))
+
+
+def _sweep(store):
+    sweep = {"sweep": "s1", "axes": ["segment.threshold"],
+             "rows": [{"segment.threshold": t, "segment.frames_with_fish": f, "track.valid": v}
+                      for t, f, v in [(30, 0.8, 0.7), (20, 1.0, 0.9), (25, 0.95, 0.85)]]}
+    (store.root / "sweeps" / "s1.json").write_text(json.dumps(sweep))
+    (store.root / "sweeps" / "s1.csv").write_text("segment.threshold,...\n")
+    return sweep
+
+
+def test_sweep_report_has_one_plot_per_metric(tmp_path):
+    store = Store(tmp_path / "store")
+    _sweep(store)
+    path = build_sweep_report(store, "s1")
+    page = _parse(path)
+    assert page.imgs == ["metric-0.png", "metric-1.png"]
+    assert page.captions == ["segment.frames_with_fish", "track.valid"]
+    for src in page.imgs:
+        img = np.asarray(Image.open(path.parent / src).convert("L"))
+        assert img.shape == (320, 420) and img.std() > 10
+    table = _table_with(page, ["segment.threshold", "segment.frames_with_fish", "track.valid"])
+    assert table[1:] == [["30", "0.8", "0.7"], ["20", "1", "0.9"], ["25", "0.95", "0.85"]]
+    assert (path.parent / page.links[0]).resolve() == store.root / "sweeps" / "s1.csv"
+    with pytest.raises(FishflowError, match="no sweep 'nope'"):
+        build_sweep_report(store, "nope")
+
+
+def test_sweep_report_over_two_axes_one_categorical(tmp_path):
+    store = Store(tmp_path / "store")
+    rows = [{"segment.polarity": p, "segment.threshold": t, "segment.blobs": t / 10 + (p == "dark")}
+            for p in ("dark", "light") for t in (20, 30)]
+    path = build_sweep_report(store, {"sweep": "s2", "axes": ["segment.polarity", "segment.threshold"],
+                                      "rows": rows})
+    page = _parse(path)
+    assert page.imgs == ["metric-0.png"]
+    assert Image.open(path.parent / "metric-0.png").size == (840, 320)  # one panel per swept parameter
+
+
+# ------------------------------------------------------------------ in the browser
+@pytest.fixture(scope="module")
+def browser():
+    webdriver = pytest.importorskip("selenium.webdriver")
+    if not (CHROMIUM.exists() and CHROMEDRIVER.exists()):
+        pytest.skip("chromium / chromedriver not installed")
+    from selenium.webdriver.chrome.service import Service
+
+    profile = tempfile.mkdtemp(prefix="fishflow-chromium-")
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = str(CHROMIUM)
+    for a in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+              "--disable-component-update", "--disable-sync", "--no-first-run", f"--user-data-dir={profile}",
+              "--window-size=1280,900"):
+        opts.add_argument(a)
+    opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})
+    driver = webdriver.Chrome(service=Service(str(CHROMEDRIVER)), options=opts)
+    try:
+        yield driver
+    finally:
+        driver.quit()
+        shutil.rmtree(profile, ignore_errors=True)
+
+
+def _open(driver, path):
+    driver.get(path.as_uri())
+    driver.execute_async_script("""const done = arguments[arguments.length - 1];
+        Promise.all([...document.images].map(i => i.complete ? 0 : new Promise(r => i.onload = i.onerror = r)))
+               .then(() => done());""")
+    severe = [e for e in driver.get_log("browser") if e["level"] == "SEVERE"]
+    assert severe == []
+    imgs = driver.execute_script("return [...document.images].map(i => [i.getAttribute('src'), i.naturalWidth])")
+    assert imgs and all(w > 0 for _, w in imgs), imgs
+    figures = driver.execute_script("""return [...document.querySelectorAll('figure')].map(f => {
+        const m = f.querySelector('img,video'); const r = m ? m.getBoundingClientRect() : {width: 0, height: 0};
+        return [f.textContent.trim(), r.width, r.height];});""")
+    assert all(w > 20 and h > 20 for _, w, h in figures), figures
+    return imgs, figures
+
+
+def test_reports_render_in_chromium(run, browser, tmp_path):
+    store, record = run
+    path = build_report(store, record, _flow())
+    imgs, figures = _open(browser, path)
+    assert len(imgs) == 6 and len(figures) == 5
+    height = browser.execute_script("return document.documentElement.scrollHeight")
+    browser.set_window_size(1280, min(int(height) + 200, 6000))
+    browser.save_screenshot("/tmp/report_screenshot.png")
+    browser.set_window_size(1280, 900)
+
+    _sweep(store)
+    imgs, figures = _open(browser, build_sweep_report(store, "s1"))
+    assert [s for s, _ in imgs] == ["metric-0.png", "metric-1.png"] and len(figures) == 2
+    browser.save_screenshot("/tmp/sweep_report_screenshot.png")
