@@ -65,3 +65,45 @@ loops:
   p: 2.0              # future-cost exponent
   use_gate: true      # find loops on the Eq. 6 gated map (false: on the full map)
   table_max_frames: null  # position table: only pairs at most this many frames apart; null = all
+
+model:                # the motion model: a 3-layer back-propagation network (section 3, Fig. 10)
+  hidden: 20          # hidden units
+  epochs: 200         # training epochs
+  lr: 0.5             # SGD learning rate (the paper's)
+  momentum: 0.5       # SGD momentum (the paper's)
+  batch_size: 32      # samples per SGD step
+  val_fraction: 0.2   # share of samples held out for validation
+  n_blocks: 5         # contiguous blocks of time making up the validation share
+  seed: 0             # seed of the weights, the batches and the split
+
+synth_db:             # synthetic fish database (section 3.3)
+  per_cell: 4         # source images per swimming mode, spread over the motion areas seen
+  min_per_cell: 2     # fewest images in every (orientation bin, mode) cell of a mode the video shows
+
+nn_play:
+  budget_factor: 3.0  # frames allowed per goal, in multiples of distance / speed (plus a turn-around)
+
+gateways:
+  threshold_factor: 3.0  # gateway distance limit, in typical consecutive-frame distances
+
+graph:
+  play_cost: 0.01     # cost of playing on one frame
+  jump_cost: cost     # loop jump edge cost: cost (filtered distance) or future_cost
+
+plan:                 # goals and the hybrid planner (sections 4.3, 5.2)
+  goals: null         # goal positions [[x, y], ...], px; null = the scenario A-B-C placed in the frame
+  random_goals: 0     # instead of goals: this many random goals inside the legal area
+  seed: 0             # seed of random goals and of the NN mode's speed draws
+  legal: null         # legal area [x0, y0, x1, y1], px; null = the frame (or segment.roi) minus a margin
+  legal_margin: 0.6   # margin of the default legal area, in body lengths
+  cost_bound: 2.0     # largest graph cost of the way to a loop or gateway
+  horizon: 150        # most frames of one committed plan
+  max_turn_deg: 135.0 # a jump or segment turning the fish more than this is refused (Fig. 9)
+  min_nn_frames: 8    # frames in NN mode before switching back to video is considered
+  max_frames: 20000   # most output frames
+
+render:
+  crossfade: 3        # frames of crossfade at jumps and mode switches
+  gif_stride: 2       # GIF preview: every n-th frame
+  gif_scale: 0.5      # GIF preview: scale
+  gif_max_frames: 300 # GIF preview: most frames

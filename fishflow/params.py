@@ -127,6 +127,63 @@ class LoopParams:
     table_max_frames: Optional[int] = _p(None, 1, None, "position table: pairs at most this many frames apart")
 
 
+# ---------------------------------------------------------------- motion model and NN play
+@section("model")
+class ModelParams:
+    hidden: int = _p(20, 1, 1000, "hidden units of the 3-layer back-propagation network")
+    epochs: int = _p(200, 1, 100_000, "training epochs")
+    lr: float = _p(0.5, 0, 10, "SGD learning rate")
+    momentum: float = _p(0.5, 0, 1, "SGD momentum")
+    batch_size: int = _p(32, 1, 100_000, "samples per SGD step")
+    val_fraction: float = _p(0.2, 0.01, 0.9, "share of samples held out for validation")
+    n_blocks: int = _p(5, 1, 1000, "contiguous blocks of time that make up the validation share")
+    seed: int = _p(0, 0, None, "seed of the weights, the batches and the split")
+
+
+@section("synth_db")
+class SynthDbParams:
+    per_cell: int = _p(4, 1, 100, "source images per swimming mode, spread over the motion areas seen")
+    min_per_cell: int = _p(2, 1, 100, "fewest images in every (orientation, mode) cell of a mode seen")
+
+
+@section("nn_play")
+class NNPlayParams:
+    budget_factor: float = _p(3.0, 1, 100, "frames allowed per goal, in multiples of distance / speed")
+
+
+@section("gateways")
+class GatewayParams:
+    threshold_factor: float = _p(3.0, 0, None, "gateway distance limit, in typical consecutive-frame distances")
+
+
+@section("graph")
+class GraphParams:
+    play_cost: float = _p(0.01, 0, None, "cost of playing on one frame")
+    jump_cost: Literal["cost", "future_cost"] = _p("cost", help="loop jump edge cost: jump cost or future cost")
+
+
+@section("plan")
+class PlanParams:
+    goals: Optional[list] = _p(None, help="goal positions [[x, y], ...], px; null = scenario A-B-C")
+    random_goals: int = _p(0, 0, 10_000, "instead of goals: this many random goals in the legal area")
+    seed: int = _p(0, 0, None, "seed of random goals and of the NN mode's speed draws")
+    legal: Optional[list] = _p(None, help="legal area [x0, y0, x1, y1], px; null = frame (or ROI) minus margin")
+    legal_margin: float = _p(0.6, 0, 10, "margin of the default legal area, in body lengths")
+    cost_bound: float = _p(2.0, 0, None, "largest graph cost of the way to a loop or gateway")
+    horizon: int = _p(150, 1, 100_000, "most frames of one committed plan")
+    max_turn_deg: float = _p(135.0, 0, 180, "a jump or segment turning the fish more than this is refused")
+    min_nn_frames: int = _p(8, 0, 10_000, "frames in NN mode before switching back is considered")
+    max_frames: int = _p(20000, 1, None, "most output frames")
+
+
+@section("render")
+class RenderParams:
+    crossfade: int = _p(3, 0, 100, "frames of crossfade at jumps and mode switches")
+    gif_stride: int = _p(2, 1, 100, "GIF preview: every n-th frame")
+    gif_scale: float = _p(0.5, 0.05, 1, "GIF preview: scale")
+    gif_max_frames: int = _p(300, 1, 100_000, "GIF preview: most frames")
+
+
 @dataclass(frozen=True)
 class Params:
     """All sections, validated. ``values`` is the plain nested dict (for records and cache keys)."""

@@ -127,12 +127,12 @@ def _parse(text):
         raise BadMessage("binary messages are not accepted; send JSON text")
     try:
         msg = json.loads(text)
-    except ValueError as e:
+    except (ValueError, RecursionError) as e:
         raise BadMessage(f"malformed JSON: {e}") from None
     if not isinstance(msg, dict):
         raise BadMessage(f"a message must be a JSON object with a 'type'; got {type(msg).__name__}")
     kind = msg.get("type")
-    if kind not in _KEYS:
+    if not isinstance(kind, str) or kind not in _KEYS:
         near = difflib.get_close_matches(str(kind), list(_KEYS), n=1)
         hint = f"; did you mean '{near[0]}'?" if near else ""
         raise BadMessage(f"unknown message type {kind!r}; expected one of {', '.join(sorted(_KEYS))}{hint}")
@@ -160,9 +160,15 @@ class _Viewer(tornado.websocket.WebSocketHandler):
         self.tokens, self.stamp = float(self.opts["burst"]), time.monotonic()
         self.goals, self.gv, self.sent = [], 0, set()
         w = self.world
-        # A planner can take a while to build on real data; keep the loop serving the others.
-        planner = await IOLoop.current().run_in_executor(None, w.make_planner)
-        planner.reset(w.start_node, w.start_xy)
+        try:
+            # A planner can take a while to build on real data; keep the loop serving the others.
+            planner = await IOLoop.current().run_in_executor(None, w.make_planner)
+            planner.reset(w.start_node, w.start_xy)
+        except Exception as e:
+            log.exception("player: could not start a planner")
+            self._send({"type": "error", "request": None, "message": f"could not start the fish: {e}"})
+            self.close(1011, "planner failed")
+            return
         self.planner = planner
         H, W = np.asarray(w.plate).shape[:2]
         self._send({"type": "world", "width": W, "height": H, "fps": w.fps, "legal": list(w.legal),

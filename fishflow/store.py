@@ -140,6 +140,23 @@ class Staging:
         g.attrs.update({"columns": list(table), "strings": strings})
         self.kinds[name] = "table"
 
+    def write_arrays(self, name, arrays: dict):
+        """Named arrays of any shapes as one zarr group (e.g. model weights): no pickles."""
+        g = self.group.create_group(_safe(name, "output name"))
+        for k, v in arrays.items():
+            v = np.asarray(v)
+            g.create_array(_safe(k, "array name"), shape=v.shape, dtype=v.dtype, chunks=v.shape or (1,),
+                           compressors=None)
+            if v.size:
+                g[k][...] = v
+        g.attrs["names"] = list(arrays)
+        self.kinds[name] = "arrays"
+
+    def file(self, name, kind) -> str:
+        """Path of a file output (e.g. ``mp4``) for a writer to fill in place; registered as ``kind``."""
+        self.kinds[_safe(name, "output name")] = kind
+        return str(self.path / f"{name}.{kind}")
+
     def write_bytes(self, name, data: bytes, kind="png"):
         (self.path / f"{_safe(name, 'output name')}.{kind}").write_bytes(data)
         self.kinds[name] = kind
@@ -205,6 +222,17 @@ class Committed:
             out[col] = v
         return out
 
+    def arrays(self, name) -> dict:
+        g = zarr.open_group(self.location(name), mode="r")
+        out = {}
+        for k in g.attrs.get("names", []):
+            try:
+                out[k] = np.asarray(g[k][...])
+            except Exception as e:  # a damaged entry must not pass for data
+                raise FishflowError(f"stored array '{name}/{k}' in {self.path} cannot be read: "
+                                    f"{type(e).__name__}") from None
+        return out
+
     def bytes(self, name) -> bytes:
         return (self.path / f"{_safe(name, 'output name')}.{self.kind(name)}").read_bytes()
 
@@ -219,6 +247,8 @@ class Committed:
             return self.array(name)
         if kind == "json":
             return self.json(name)
+        if kind == "arrays":
+            return self.arrays(name)
         return self.bytes(name)
 
 

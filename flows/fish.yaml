@@ -52,3 +52,40 @@ tasks:
     inputs: {loops: loops.loops, motion: posture.motion}
     params: [loops.table_max_frames]
     outputs: [table, plot]
+  - id: train_model
+    run: train_model
+    inputs: {motion: posture.motion}
+    params: [model, posture.delta]
+    outputs: [weights, plot_loss]
+  - id: synth_db
+    run: synth_db
+    inputs: {rgba: sprites.rgba, motion: posture.motion}
+    params: [synth_db]
+    outputs: [rgba, table, sheet]
+  - id: nn_play
+    run: nn_play
+    inputs: {weights: train_model.weights, db: synth_db.table, motion: posture.motion, info: source.info}
+    params: [nn_play, plan.goals, plan.random_goals, plan.seed, plan.legal, plan.legal_margin, posture.delta]
+    outputs: [play, plot]
+  - id: gateways
+    run: gateways
+    inputs: {db: synth_db.rgba, db_table: synth_db.table, x: features.x, frames: features.frames,
+             motion: posture.motion}
+    params: [gateways, features]
+    outputs: [table]
+  - id: graph
+    run: graph
+    inputs: {motion: posture.motion, loops: loops.loops, gateways: gateways.table, db_table: synth_db.table}
+    params: [graph]
+    outputs: [graph, report]
+  - id: plan
+    run: plan
+    inputs: {graph: graph.graph, motion: posture.motion, loops: loops.loops, table: position_table.table,
+             weights: train_model.weights, db_table: synth_db.table, info: source.info}
+    params: [plan, posture.delta]
+    outputs: [play, plot, switches]
+  - id: render
+    run: render
+    inputs: {play: plan.play, plate: background.plate, rgba: sprites.rgba, db: synth_db.rgba, info: source.info}
+    params: [render]
+    outputs: [mp4, gif]

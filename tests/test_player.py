@@ -2,6 +2,7 @@
 import asyncio
 import base64
 import json
+import math
 import re
 import shutil
 import statistics
@@ -159,6 +160,8 @@ BAD = [
     ("{not json", "malformed JSON"),
     ("[1, 2]", "must be a JSON object"),
     ('{"x": 1}', "unknown message type None"),
+    ('{"type": ["goal"]}', r"unknown message type \['goal'\]"),
+    ("[" * 2000 + "]" * 2000, "malformed JSON"),
     ('{"type": "gaol", "x": 100, "y": 100}', "did you mean 'goal'"),
     ('{"type": "goal", "x": 5000, "y": 100}', "outside the legal area"),
     ('{"type": "goal", "x": 10, "y": 100}', "outside the legal area"),
@@ -320,7 +323,8 @@ def test_page_fish_chases_a_clicked_goal_at_the_source_frame_rate(port, browser)
     print(f"\nbrowser: distance {d0:.0f} -> {min(dists):.0f} px in {len(samples) * 0.2:.1f} s; "
           f"drawn {rate:.1f} fps over {(st['now'] - start['now']) / 1000:.1f} s, in-page fps median "
           f"{statistics.median(samples[5:]):.0f} min {min(samples[5:])}; stalls {st['stalls'] - start['stalls']}; "
-          f"{st['sprites']} sprites cached; mode shown '{mode_text}'")
+          f"{st['sprites']} sprites cached; mode shown '{mode_text}'; pull round trip max "
+          f"{max(ms for t, ms in st['pulls'] if t > start['now']):.1f} ms")
     assert min(dists) <= BODY + 1 and min(dists) < d0 - 3 * BODY
     assert not st["goals"] and st["goal"] is None  # reached, and the page knows it
     assert rate >= 25 and statistics.median(samples[5:]) >= 25
@@ -341,20 +345,23 @@ def test_page_fish_chases_a_clicked_goal_at_the_source_frame_rate(port, browser)
 
 
 async def realtime_viewer(port, goal, seconds):
-    """A scripted viewer that pulls like the page: refill to lead_frames when a third has played."""
+    """A scripted viewer that plays at the source rate and pulls with the page's rule (player.js)."""
     conn, hello = await connect(port)
     await ask(conn, {"type": "goal", "x": goal[0], "y": goal[1]})
-    lead, fps = hello["lead_frames"], hello["fps"]
+    lead, fps, most = hello["lead_frames"], hello["fps"], hello["max_frames"]
+    step = -(-lead // 3)
     received, rtts, underruns, last = 0, [], 0, None
     t0 = time.perf_counter()
     while (el := time.perf_counter() - t0) < seconds:
         played = int(el * fps)
-        if received < played:
+        if received < played:  # the frame clock waits, as the page's does
             underruns += 1
+            t0 = time.perf_counter() - received / fps
             played = received
-        if 3 * (received - played) <= 2 * lead:
+        low = min(most - step, max(lead - step, math.ceil(1.5 * max(rtts[-20:], default=0) * fps / 1000)))
+        if received - played <= low:
             t = time.perf_counter()
-            rep = await ask(conn, {"type": "next", "n": lead - (received - played)})
+            rep = await ask(conn, {"type": "next", "n": min(most, low + step - (received - played))})
             rtts.append(1000 * (time.perf_counter() - t))
             received += len(rep["frames"])
             last = rep["frames"][-1]
@@ -387,6 +394,7 @@ def test_four_viewers_at_once(port, browser, world):
     thread.join()
     end, cpu = page_state(browser), time.process_time() - cpu
     browser_rate = 1000 * (end["drawn"] - start["drawn"]) / (end["now"] - start["now"])
+    rtt = [ms for t, ms in end["pulls"] if t > start["now"]]
     served = sum(v["frames"] for v in out["viewers"]) + end["played"] - start["played"]
 
     # What streaming rendered frames instead would cost the server per frame and viewer.
@@ -407,7 +415,7 @@ def test_four_viewers_at_once(port, browser, world):
           f"{statistics.median(samples):.0f} min {min(samples)}; stalls (a frame due but not there yet) "
           f"{end['stalls'] - start['stalls']}, of which waiting for a sprite to decode "
           f"{end['spriteStalls'] - start['spriteStalls']}; its pull round trip median "
-          f"{statistics.median(end['pullMs']):.1f} ms, max {max(end['pullMs']):.1f} ms")
+          f"{statistics.median(rtt):.1f} ms, max {max(rtt):.1f} ms")
     print(f"  CPU of this process (server + the 4 scripted clients): {1000 * cpu / served:.2f} ms per served "
           f"frame, {cpu / seconds:.0%} of one core for {served} frames")
     print(f"  per frame: play-list row ~{row_bytes} B; a rendered 400x300 JPEG would be "

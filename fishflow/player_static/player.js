@@ -11,7 +11,7 @@
   // Read by the tests; also handy from the console.
   const state = window.fishflowState = {
     connected: false, world: null, x: null, y: null, heading: null, node: null, mode: null, frame: -1,
-    goal: null, goals: [], gv: 0, fps: 0, played: 0, drawn: 0, stalls: 0, spriteStalls: 0, buffered: 0, sprites: 0, errors: [], pullMs: [],
+    goal: null, goals: [], gv: 0, fps: 0, played: 0, drawn: 0, stalls: 0, spriteStalls: 0, buffered: 0, sprites: 0, errors: [], pulls: [], low: 0,
   };
   const sprites = new Map(); // node -> decoded Image (null if it failed to decode)
   const buffer = [];         // rows received, not yet shown
@@ -30,14 +30,19 @@
     state.goals = goals; state.gv = gv; state.goal = goals.length ? goals[0] : null;
   }
 
+  // Jitter buffer: refill once a third of lead_frames has played, or earlier when recent
+  // answers were slow (a busy server), so that the slowest of the last pulls would still
+  // arrive in time. More buffer means a new goal shows later, so it only grows when needed.
   function pull() {
     const w = state.world;
     state.buffered = buffer.length;
-    // Keep at most lead_frames buffered (a new goal shows within lead_s) and refill after a
-    // third of it has played, so a slow answer has two thirds of lead_s to arrive.
-    if (!w || inflight || 3 * buffer.length > 2 * w.lead_frames) return;
+    if (!w || inflight) return;
+    const step = Math.ceil(w.lead_frames / 3);
+    const worst = Math.max(0, ...state.pulls.slice(-20).map((p) => p[1]));
+    state.low = Math.min(w.max_frames - step, Math.max(w.lead_frames - step, Math.ceil((1.5 * worst * w.fps) / 1000)));
+    if (buffer.length > state.low) return;
     inflight = performance.now();
-    send({ type: "next", n: Math.min(w.max_frames, w.lead_frames - buffer.length) });
+    send({ type: "next", n: Math.min(w.max_frames, state.low + step - buffer.length) });
   }
 
   function addSprite(node, b64) {
@@ -56,8 +61,9 @@
     } else if (msg.type === "frames") {
       for (const [node, b64] of Object.entries(msg.sprites)) addSprite(node, b64);
       buffer.push(...msg.frames);
-      state.pullMs.push(performance.now() - inflight);
-      if (state.pullMs.length > 100) state.pullMs.shift();
+      const now = performance.now();
+      state.pulls.push([now, now - inflight]); // [when answered, round trip ms]
+      if (state.pulls.length > 200) state.pulls.shift();
       inflight = false;
       pull();
     } else if (msg.type === "goals") {

@@ -1,0 +1,187 @@
+"""Tasks ``gateways``, ``graph``, ``plan`` and ``render``: the hybrid play (sections 4.3, 5.2)."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from .. import features as ft
+from .. import gateways as gw
+from .. import graph as gr
+from .. import nnplay, plots, render as rd
+from ..errors import FishflowError
+from ..planner import HybridPlanner
+from ..registry import task
+from ..store import open_array
+from ..video import VideoWriter
+from .model import world_of
+
+
+def _db_features(db_loc, size, channels):
+    return ft.sprite_features(np.asarray(open_array(db_loc, "r")[...]), size=size, channels=channels)
+
+
+@task("gateways", inputs=("db", "db_table", "x", "frames", "motion"), outputs={"table": "table"},
+      sections=("gateways", "features"), stages=("fishflow.gateways", "fishflow.features"))
+def gateways(ctx):
+    """Source frames that look like each synthetic image (same features and metric): gateways both ways."""
+    p, fp = ctx.params["gateways"], ctx.params["features"]
+    dbf, = ctx.compute([ctx.delayed(_db_features, ctx.input_location("db"), fp.size, fp.channels,
+                                    part="features")], progress=False)
+    X = np.asarray(ctx.input("x")[...])
+    frames = np.asarray(ctx.input("frames")[...])
+    motion = ctx.input("motion")
+    r = np.flatnonzero(np.diff(frames) == 1)
+    typical = float(np.median(np.linalg.norm(X[r + 1] - X[r], axis=1))) if len(r) else float("nan")
+    rows = {"orientation_bin": np.asarray(motion["orientation_bin"])[frames],
+            "mode": np.asarray(motion["mode"])[frames]}
+    table = gw.find_gateways(dbf, ctx.input("db_table"), X, rows, frames, threshold=p.threshold_factor * typical)
+    ctx.out.write_table("table", table)
+    ctx.metric("gateways", len(table["image"]))
+    ctx.metric("images_with_gateway", len(np.unique(table["image"])) / max(1, len(ctx.input("db_table")["image"])))
+    ctx.metric("threshold", p.threshold_factor * typical)
+
+
+@task("graph", inputs=("motion", "loops", "gateways", "db_table"), outputs={"graph": "arrays", "report": "json"},
+      sections=("graph",), stages=("fishflow.graph",))
+def graph(ctx):
+    """The networkx transition graph, cut to the largest strongly connected video component."""
+    p = ctx.params["graph"]
+    G = gr.build_graph(ctx.input("motion"), ctx.input("loops"), ctx.input("gateways"), ctx.input("db_table"),
+                       play_cost=p.play_cost, jump_cost=p.jump_cost)
+    kept, report = gr.largest_scc(G)
+    if report["n_video_kept"] < 2:
+        raise FishflowError("the largest strongly connected part of the video graph has fewer than 2 frames: "
+                            "no usable video loops (try a larger loops.threshold_factor)")
+    ctx.out.write_arrays("graph", gr.to_arrays(kept))
+    ctx.out.write_json("report", report)
+    ctx.metric("video_nodes_kept", report["n_video_kept"])
+    ctx.metric("video_nodes_cut", report["n_video"] - report["n_video_kept"])
+    ctx.metric("loops_cut", len(report["cut_loops"]))
+    ctx.metric("edges", kept.number_of_edges())
+
+
+def make_planner(G, motion, loops, table, weights, db_table, *, legal, length, speeds, turn, delta, pp, seed):
+    """A hybrid planner over graph ``G`` with the neural-network mode stepped by the motion model."""
+    player = nnplay.NNPlayer(weights, db_table, speeds=speeds, turn_limit_deg=turn, legal=legal,
+                             body_length=length, delta=delta, rng=np.random.default_rng(seed))
+    return HybridPlanner(G, motion, loops, table, player.step, legal=legal, body_length=length,
+                         cost_bound=pp.cost_bound, horizon=pp.horizon, max_turn_deg=pp.max_turn_deg,
+                         min_nn_frames=pp.min_nn_frames)
+
+
+def start_of(G, motion, legal):
+    """The earliest kept video frame, placed at its own position (or the legal area's centre)."""
+    frames = sorted(int(n[2:]) for n, k in G.nodes(data="kind") if k == "video")
+    f = frames[0]
+    x, y = float(motion["x"][f]), float(motion["y"][f])
+    x0, y0, x1, y1 = legal
+    if not (x0 <= x <= x1 and y0 <= y <= y1):
+        x, y = (x0 + x1) / 2, (y0 + y1) / 2
+    return gr.video_node(f), (x, y)
+
+
+def goal_report(play, goals, length):
+    """Per goal: reached (within one body length) and frames spent on it."""
+    gi = np.asarray(play["goal"])
+    x, y = np.asarray(play["x"], float), np.asarray(play["y"], float)
+    reached, spent = [], []
+    for g, (gx, gy) in enumerate(goals):
+        sel = gi == g
+        d = np.hypot(x[sel] - gx, y[sel] - gy)
+        nxt = np.flatnonzero(gi == (g + 1 if g + 1 < len(goals) else -1))
+        if len(nxt):
+            d = np.append(d, np.hypot(x[nxt[0]] - gx, y[nxt[0]] - gy))
+        reached.append(bool(d.size and d.min() <= length * 1.001))
+        spent.append(int(sel.sum()))
+    return np.array(reached), np.array(spent)
+
+
+@task("plan", inputs=("graph", "motion", "loops", "table", "weights", "db_table", "info"),
+      outputs={"play": "table", "plot": "png", "switches": "table"},
+      sections=("plan", "posture"), stages=("fishflow.planner", "fishflow.goals", "fishflow.nnplay"))
+def plan(ctx):
+    """Hybrid play toward the goals: video loops where they lead the right way, the NN mode where not."""
+    pp = ctx.params["plan"]
+    motion, info = ctx.input("motion"), ctx.input("info")
+    length, speeds, turn, legal, goals = world_of(ctx, motion, info)
+    G = gr.from_arrays(ctx.input("graph"))
+    planner = make_planner(G, motion, ctx.input("loops"), ctx.input("table"), ctx.input("weights"),
+                           ctx.input("db_table"), legal=legal, length=length, speeds=speeds, turn=turn,
+                           delta=ctx.params["posture"].delta, pp=pp, seed=pp.seed)
+    node, xy = start_of(G, motion, legal)
+    play = planner.plan(node, xy, goals, max_frames=pp.max_frames)
+    play["goal_x"] = np.array([goals[g][0] if g >= 0 else np.nan for g in play["goal"]])
+    play["goal_y"] = np.array([goals[g][1] if g >= 0 else np.nan for g in play["goal"]])
+    ctx.out.write_table("play", play)
+    sw = planner.switches
+    ctx.out.write_table("switches", {k: np.array([s[k] for s in sw], dtype=object if k in ("to", "via", "reason")
+                                                  else np.int64) for k in ("frame", "to", "via", "reason")})
+    ctx.out.write_bytes("plot", plots.trajectory_png(play["x"], play["y"], goals=goals, legal=legal,
+                                                     mode=np.asarray(play["mode"]),
+                                                     title="Hybrid play (Fig. 12): video / NN mode",
+                                                     size=(info["width"], info["height"])))
+    reached, spent = goal_report(play, goals, length)
+    x0, y0, x1, y1 = legal
+    x, y = np.asarray(play["x"]), np.asarray(play["y"])
+    ctx.metric("goals", len(goals))
+    ctx.metric("goals_reached", reached.mean())
+    ctx.metric("frames", len(x))
+    ctx.metric("frames_outside_legal", int(np.sum((x < x0) | (x > x1) | (y < y0) | (y > y1))))
+    ctx.metric("video_share", float(np.mean(np.asarray(play["mode"]) == "video")))
+    ctx.metric("mode_switches", len(sw))
+    ctx.metric("seams", int(np.sum(play["seam"])))
+    ctx.metric("body_length", length)
+
+
+def _render(play, plate, rgba_loc, db_loc, fps, mp4_path, gif_path, crossfade, stride, scale, max_gif):
+    import imageio.v2 as imageio
+
+    sprites = np.asarray(open_array(rgba_loc, "r")[...])
+    db = np.asarray(open_array(db_loc, "r")[...])
+
+    def get_sprite(node):
+        kind, idx = node.split(":")
+        return sprites[int(idx)] if kind == "v" else db[int(idx)]
+
+    seams = np.asarray(play["seam"], bool)
+    mode = np.asarray(play["mode"])
+    nodes = list(play["node"])
+    diffs, gif = [], []
+    prev = None
+    h, w = plate.shape[:2]
+    with VideoWriter(mp4_path, fps, (w, h)) as out:
+        for k, frame in enumerate(rd.render_play(plate, play, get_sprite, crossfade=crossfade)):
+            out.write(frame)
+            if prev is not None:
+                diffs.append(float(cv2.absdiff(frame, prev).mean()))
+            if k % stride == 0 and len(gif) < max_gif:
+                small = cv2.resize(frame, (int(w * scale), int(h * scale)), interpolation=cv2.INTER_AREA)
+                gif.append(cv2.cvtColor(small, cv2.COLOR_BGR2RGB))
+            prev = frame
+    imageio.mimsave(gif_path, gif, duration=1.0 / fps * stride * 1000, loop=0)
+    diffs = np.array(diffs)
+    # Consecutive source frames played on: video rows whose node is the previous row's frame + 1.
+    plain = np.array([mode[k] == "video" and mode[k - 1] == "video" and not seams[k]
+                      and int(nodes[k][2:]) == int(nodes[k - 1][2:]) + 1 for k in range(1, len(nodes))], bool)
+    return diffs, plain, seams[1:]
+
+
+@task("render", inputs=("play", "plate", "rgba", "db", "info"), outputs={"mp4": "mp4", "gif": "gif"},
+      sections=("render",), stages=("fishflow.render",))
+def render(ctx):
+    """Composite every frame's sprite on the clean tank, crossfading at seams; mp4 and a GIF preview."""
+    p = ctx.params["render"]
+    play, info = ctx.input("play"), ctx.input("info")
+    if not len(play["frame"]):
+        raise FishflowError("the play list is empty: nothing to render")
+    mp4, gif = ctx.out.file("mp4", "mp4"), ctx.out.file("gif", "gif")
+    (diffs, plain, seams), = ctx.compute([ctx.delayed(
+        _render, play, np.asarray(ctx.input("plate")), ctx.input_location("rgba"), ctx.input_location("db"),
+        float(info["fps"]), mp4, gif, p.crossfade, p.gif_stride, p.gif_scale, p.gif_max_frames,
+        part="frames")], progress=False)
+    base = float(np.percentile(diffs[plain], 95)) if plain.any() else float("nan")
+    at_seams = diffs[seams]
+    ctx.metric("frames", len(play["frame"]))
+    ctx.metric("consecutive_p95", base)
+    ctx.metric("seam_worst", float(at_seams.max()) if at_seams.size else 0.0)
+    ctx.metric("seams_within_p95", float(np.mean(at_seams <= base)) if at_seams.size else 1.0)
