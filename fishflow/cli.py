@@ -85,7 +85,7 @@ def cmd_run(args):
         with _connect(args) as runner:
             print(f"fishflow run {run_id}: {len(instances)} tasks, store {store.root}, scheduler "
                   f"{args.scheduler}", flush=True)
-            if runner.dashboard_link:
+            if args.dashboard and runner.dashboard_link:
                 print(f"dask dashboard: {runner.dashboard_link}", flush=True)
             with _report_ctx(runner, report):
                 done = engine.execute(store, [instances], runner, log=lambda m: print(m, flush=True))
@@ -266,6 +266,36 @@ def cmd_gc(args):
     return 0
 
 
+def cmd_play(args):
+    from .player import serve
+    from .tasks.play import load_world
+
+    flow, _, params, store = _setup(args)
+    world = load_world(store, flow, params)
+    serve(world, host=args.host, port=args.port)
+    return 0
+
+
+def cmd_report(args):
+    from .report import build_report, build_sweep_report
+
+    flow, _, _, store = _setup(args)
+    if args.sweep:
+        path = build_sweep_report(store, args.sweep, flow)
+    else:
+        runs = store.runs()
+        if args.run:
+            runs = [r for r in runs if r.get("run") == args.run]
+            if not runs:
+                raise FishflowError(f"no run '{args.run}' in {store.root / 'runs'}")
+        runs = [r for r in runs if r.get("command") == "run"]
+        if not runs:
+            raise FishflowError(f"no run recorded in {store.root / 'runs'}: run 'fishflow run' first")
+        path = build_report(store, runs[-1], flow)
+    print(f"report: {path}")
+    return 0
+
+
 def cmd_synth(args):
     from . import synthetic
     from .video import VideoWriter
@@ -312,6 +342,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keep", type=int, default=5, help="recent runs whose entries are kept (default 5)")
     _common(p, scheduler=False)
     p.set_defaults(fn=cmd_gc)
+    p = sub.add_parser("play", help="serve the interactive player for a finished run (127.0.0.1)")
+    p.add_argument("--port", type=int, default=8765, help="port (default 8765; 0 = any free port)")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1, this machine only)")
+    _common(p, scheduler=False)
+    p.set_defaults(fn=cmd_play)
+    p = sub.add_parser("report", help="write the HTML report of the last run (or --run ID, --sweep ID)")
+    p.add_argument("--run", metavar="ID")
+    p.add_argument("--sweep", metavar="ID")
+    _common(p, scheduler=False)
+    p.set_defaults(fn=cmd_report)
     p = sub.add_parser("synth", help="write the built-in synthetic clip to a video file (+ truth CSV)")
     p.add_argument("--out", required=True)
     p.add_argument("--frames", type=int, default=600)

@@ -113,8 +113,11 @@ class BadMessage(ValueError):
 
 def _number(msg, key):
     v = msg.get(key)
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise BadMessage(f"'{key}' must be a finite number; got {v!r}")
+    try:
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise OverflowError
+    except OverflowError:  # also an integer too large for a float
+        raise BadMessage(f"'{key}' must be a finite number; got {repr(v)[:20]}") from None
     return float(v)
 
 

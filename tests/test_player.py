@@ -168,6 +168,7 @@ BAD = [
     ('{"type": "goal", "x": "left", "y": 100}', "'x' must be a finite number"),
     ('{"type": "goal", "x": 100, "y": NaN}', "'y' must be a finite number"),
     ('{"type": "goal", "x": true, "y": 100}', "'x' must be a finite number"),
+    ('{"type": "goal", "x": 1' + "0" * 400 + ', "y": 100}', "'x' must be a finite number"),
     ('{"type": "goal", "x": 100}', "'y' must be a finite number"),
     ('{"type": "goal", "x": 100, "y": 100, "queue": "yes"}', "'queue' must be true or false"),
     ('{"type": "next", "n": 0}', "'n' must be an integer in 1..64"),

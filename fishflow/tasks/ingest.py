@@ -76,16 +76,17 @@ def source(ctx):
     ctx.note(f"{n} frames {size[0]}x{size[1]} at {fps:g} fps from {name}")
 
 
-def _sample_plate(frames_loc, idx):
-    return seg.background_plate(np.stack([read_block(frames_loc, i, i + 1)[0] for i in idx]))
+def _sample_chunk(start, stop, frames_loc, idx):
+    rows = [i - start for i in idx if start <= i < stop]
+    return read_block(frames_loc, start, stop)[rows] if rows else None
 
 
 @task("background", inputs=("frames",), outputs={"plate": "array"}, sections=("background",),
       stages=("fishflow.segment",))
 def background(ctx):
-    """The clean tank plate: the median of evenly sampled frames."""
+    """The clean tank plate: the median of evenly sampled frames (each chunk read once, in parallel)."""
     frames = ctx.input("frames")
     n = frames.shape[0]
     idx = np.unique(np.linspace(0, n - 1, min(n, ctx.params["background"].samples)).round().astype(int))
-    plate, = ctx.compute([ctx.delayed(_sample_plate, ctx.input_location("frames"), idx)], progress=False)
-    ctx.out.write_array("plate", plate)
+    parts = ctx.map_chunks(_sample_chunk, n, frames.chunks[0], ctx.input_location("frames"), idx)
+    ctx.out.write_array("plate", seg.background_plate(np.concatenate([p for p in parts if p is not None])))

@@ -68,9 +68,8 @@ def synth_db(ctx):
     ctx.metric("orientation_coverage", len(cells) / (24 * len(modes)))
 
 
-def world_of(ctx, motion, info):
-    """Body length, speeds, turn limit, legal area and goals shared by the play tasks."""
-    pp = ctx.params["plan"]
+def world_of(pp, motion, info):
+    """Body length, speeds, turn limit, legal area and goals shared by the play tasks (``pp``: plan params)."""
     length, speeds, turn = gl.motion_limits(motion)
     try:
         legal = gl.legal_area(info["width"], info["height"], legal=pp.legal, margin=pp.legal_margin * length)
@@ -90,7 +89,7 @@ def world_of(ctx, motion, info):
 def nn_play(ctx):
     """Neural-network play mode: the motion model chases the goals A, B, C ... in turn (Fig. 11)."""
     motion, info = ctx.input("motion"), ctx.input("info")
-    length, speeds, turn, legal, goals = world_of(ctx, motion, info)
+    length, speeds, turn, legal, goals = world_of(ctx.params["plan"], motion, info)
     v = np.flatnonzero(motion["valid"])
     i = v[len(v) // 2]
     cx, cy = (legal[0] + legal[2]) / 2, (legal[1] + legal[3]) / 2

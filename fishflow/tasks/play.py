@@ -8,6 +8,7 @@ from .. import features as ft
 from .. import gateways as gw
 from .. import graph as gr
 from .. import nnplay, plots, render as rd
+from ..engine import plan as engine_plan
 from ..errors import FishflowError
 from ..planner import HybridPlanner
 from ..registry import task
@@ -103,7 +104,7 @@ def plan(ctx):
     """Hybrid play toward the goals: video loops where they lead the right way, the NN mode where not."""
     pp = ctx.params["plan"]
     motion, info = ctx.input("motion"), ctx.input("info")
-    length, speeds, turn, legal, goals = world_of(ctx, motion, info)
+    length, speeds, turn, legal, goals = world_of(pp, motion, info)
     G = gr.from_arrays(ctx.input("graph"))
     planner = make_planner(G, motion, ctx.input("loops"), ctx.input("table"), ctx.input("weights"),
                            ctx.input("db_table"), legal=legal, length=length, speeds=speeds, turn=turn,
@@ -185,3 +186,42 @@ def render(ctx):
     ctx.metric("consecutive_p95", base)
     ctx.metric("seam_worst", float(at_seams.max()) if at_seams.size else 0.0)
     ctx.metric("seams_within_p95", float(np.mean(at_seams <= base)) if at_seams.size else 1.0)
+
+
+def load_world(store, flow, params):
+    """The interactive player's :class:`fishflow.player.World` from a finished run in the store."""
+    from ..player import World
+
+    inst = engine_plan(flow, params, ["plan"])
+    need = ("background", "source", "sprites", "posture", "loops", "position_table", "train_model", "synth_db",
+            "graph")
+    got = {}
+    for tid in need:
+        c = store.committed(tid, inst[tid].key)
+        if c is None:
+            raise FishflowError(f"task '{tid}' has not run with these parameters: run 'fishflow run plan' "
+                                "(with the same -S/--params) first")
+        got[tid] = c
+    pp = params["plan"]
+    motion, info = got["posture"].table("motion"), got["source"].json("info")
+    length, speeds, turn, legal, _ = world_of(pp, motion, info)
+    G = gr.from_arrays(got["graph"].arrays("graph"))
+    loops, table = got["loops"].table("loops"), got["position_table"].table("table")
+    weights, db_table = got["train_model"].arrays("weights"), got["synth_db"].table("table")
+    sprites = np.asarray(got["sprites"].array("rgba")[...])
+    db = np.asarray(got["synth_db"].array("rgba")[...])
+    delta = params["posture"].delta
+    seeds = iter(range(pp.seed, pp.seed + 1_000_000))
+
+    def sprite(node):
+        kind, idx = node.split(":")
+        return sprites[int(idx)] if kind == "v" else db[int(idx)]
+
+    def new_planner():
+        return make_planner(G, motion, loops, table, weights, db_table, legal=legal, length=length,
+                            speeds=speeds, turn=turn, delta=delta, pp=pp, seed=next(seeds))
+
+    node, xy = start_of(G, motion, legal)
+    return World(plate=np.asarray(got["background"].array("plate")[...]), fps=float(info["fps"]),
+                 legal=legal, body_length=length, sprite=sprite, make_planner=new_planner,
+                 start_node=node, start_xy=xy)

@@ -1,0 +1,101 @@
+"""Ingest benchmark: source + background + segment frames per second against a bare OpenCV decode loop
+of the same file, and peak resident memory of the whole run (driver + dask workers).
+
+    python bench/ingest.py [--frames 4480] [--width 640] [--height 480] [--scheduler local]
+
+The clip is the built-in synthetic fish written to an MJPG AVI first (not timed).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import psutil
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def decode_loop(path) -> tuple[float, int]:
+    cap = cv2.VideoCapture(str(path))
+    n = 0
+    t0 = time.perf_counter()
+    while True:
+        ok, _ = cap.read()
+        if not ok:
+            break
+        n += 1
+    return time.perf_counter() - t0, n
+
+
+def tree_rss(proc: psutil.Process) -> int:
+    total = 0
+    for p in [proc] + proc.children(recursive=True):
+        try:
+            total += p.memory_info().rss
+        except psutil.Error:
+            pass
+    return total
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--frames", type=int, default=4480)
+    ap.add_argument("--width", type=int, default=640)
+    ap.add_argument("--height", type=int, default=480)
+    ap.add_argument("--scheduler", default="local")
+    ap.add_argument("--workdir", default=None)
+    args = ap.parse_args()
+    work = Path(args.workdir or tempfile.mkdtemp(prefix="fishflow-bench-"))
+    clip = work / "clip.avi"
+    if not clip.exists():
+        subprocess.run([sys.executable, "-m", "fishflow", "synth", "--out", str(clip), "--frames", str(args.frames),
+                        "--width", str(args.width), "--height", str(args.height)], check=True, cwd=ROOT,
+                       stdout=subprocess.DEVNULL)
+    raw = args.frames * args.width * args.height * 3
+    print(f"clip: {clip} ({clip.stat().st_size / 1e6:.0f} MB on disk, {raw / 2**30:.2f} GiB raw), "
+          f"{args.frames} frames {args.width}x{args.height}")
+    decode_s, n = decode_loop(clip)
+    print(f"bare OpenCV decode loop: {decode_s:.2f} s = {n / decode_s:.0f} frames/s")
+    store = work / "store"
+    cmd = [sys.executable, "-m", "fishflow", "run", "segment", "--store", str(store), "--scheduler", args.scheduler,
+           "-S", f"source.path={clip}"]
+    t0 = time.perf_counter()
+    proc = psutil.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    peak = [0]
+
+    def watch():
+        while proc.poll() is None:
+            peak[0] = max(peak[0], tree_rss(proc))
+            time.sleep(0.05)
+
+    th = threading.Thread(target=watch, daemon=True)
+    th.start()
+    out, _ = proc.communicate()
+    wall = time.perf_counter() - t0
+    th.join()
+    if proc.returncode:
+        print(out)
+        sys.exit(proc.returncode)
+    rec = json.loads(sorted((store / "runs").glob("*.json"))[-1].read_text())
+    tasks = {t["id"]: t["seconds"] for t in rec["tasks"]}
+    work_s = sum(tasks[k] for k in ("source", "background", "segment"))
+    print("task seconds: " + ", ".join(f"{k} {v:.2f}" for k, v in tasks.items()))
+    print(f"source+background+segment: {work_s:.2f} s = {n / work_s:.0f} frames/s "
+          f"(whole command incl. start-up and cluster: {wall:.2f} s = {n / wall:.0f} frames/s)")
+    print(f"ratio to bare decode (task time): {decode_s / work_s:.2f}  (target >= 0.5)")
+    print(f"ratio to bare decode (whole command): {decode_s / wall:.2f}")
+    print(f"peak resident memory, driver + workers: {peak[0] / 2**30:.2f} GiB (target <= 1.5 GB; raw clip "
+          f"{raw / 2**30:.2f} GiB)")
+    print(f"CPU cores: {os.cpu_count()}, scheduler: {args.scheduler}")
+
+
+if __name__ == "__main__":
+    main()
