@@ -45,6 +45,7 @@ posture:
   threshold_deg: 10.0 # heading change over delta that counts as turning, deg
   centred: true       # swimming mode from a window centred on the frame (false: forward window)
   fps_motion_px: 1.5  # speed above which the head must point along the motion, px/frame
+  max_jump_deg: 90.0  # a frame whose heading turned more than this since the previous frame is not used, deg
   contact_frames: 12  # frames drawn on the contact sheet
 
 features:

@@ -161,7 +161,7 @@ def _backprop(params, x, y):
 
 
 def train(X, Y, *, hidden=20, epochs=200, lr=0.5, momentum=0.5, batch_size=32, seed=0,
-          train_idx, val_idx):
+          anneal=True, train_idx, val_idx):
     """Train the back-propagation motion model (Eq. 4; section 5.1.1).
 
     Parameters
@@ -180,6 +180,9 @@ def train(X, Y, *, hidden=20, epochs=200, lr=0.5, momentum=0.5, batch_size=32, s
         Mini-batch size.
     seed : int
         Seed of the weight initialisation and the batch order.
+    anneal : bool
+        Lower the learning rate linearly from ``lr`` in the first epoch to ``lr / epochs``
+        in the last (else keep it at ``lr``).
     train_idx, val_idx : ndarray of int
         Rows of X/Y to train on and to validate on (``split_blocks``); ``val_idx`` may be
         empty, then ``loss_val`` is NaN.
@@ -201,9 +204,14 @@ def train(X, Y, *, hidden=20, epochs=200, lr=0.5, momentum=0.5, batch_size=32, s
     Network: normalised input -> sigmoid hidden layer -> linear output, loss = mean
     squared error on normalised targets. Gradients are back-propagated explicitly (the
     generalised delta rule of [4] in the paper); the update is PyTorch's SGD with
-    momentum, ``v = momentum * v + grad; w -= lr * v``. Inputs and targets are
-    standardised with the training rows' mean and std. Runs single-threaded, so the same
+    momentum, ``v = momentum * v + grad; w -= lr_e * v`` with ``lr_e`` the epoch's rate.
+    Inputs and targets are standardised with the training rows' mean and std. Runs single-threaded, so the same
     seed gives identical weights.
+
+    At a constant ``lr = momentum = 0.5`` the weights after the last epoch carry the
+    mini-batch noise of the last steps: the validation error of the motion area then
+    varies by up to ~25 % with the seed alone. Annealing (the default) lets the last epochs
+    settle, and the result no longer depends on which epoch training stops at.
     """
     import torch
 
@@ -235,13 +243,14 @@ def train(X, Y, *, hidden=20, epochs=200, lr=0.5, momentum=0.5, batch_size=32, s
         loss_train = np.zeros(epochs)
         loss_val = np.full(epochs, np.nan)
         for e in range(epochs):
+            lr_e = lr * (1.0 - e / epochs) if anneal else lr
             perm = tr[torch.randperm(len(tr), generator=gen)]
             xe, ye = xn[perm], yn[perm]
             for k in range(0, len(perm), batch_size):
                 grads = _backprop(params, xe[k:k + batch_size], ye[k:k + batch_size])
                 for p, v, g in zip(params, velocity, grads):
                     v.mul_(momentum).add_(g)
-                    p.sub_(lr * v)
+                    p.sub_(lr_e * v)
             loss_train[e] = _mse(params, xn[tr], yn[tr])
             if not np.isfinite(loss_train[e]):
                 raise ValueError(f"training diverged at epoch {e + 1} (lr={lr}, momentum="

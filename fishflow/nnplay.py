@@ -17,7 +17,7 @@ import numpy as np
 from fishflow.geometry import angle_diff, orientation_bin, screen_angle, unit_vector
 from fishflow.model import check_weights, predict
 
-__all__ = ["NNPlayer", "play", "trajectory_png"]
+__all__ = ["NNPlayer", "play", "goal_trials", "random_trials", "trajectory_png"]
 
 
 def _as_state(s):
@@ -202,14 +202,11 @@ def play(weights, db_table, start, goals, *, speeds, turn_limit_deg, legal, body
     player = NNPlayer(weights, db_table, speeds=speeds, turn_limit_deg=turn_limit_deg,
                       legal=legal, body_length=body_length, delta=delta,
                       rng=np.random.default_rng(seed))
-    speed = max(float(player.speeds.mean()) / player.delta, 1e-6)
-    turn_frames = 180.0 / (player.turn_limit / player.delta)
     state = _as_state(start)
     rows = []
     for g, goal in enumerate(np.asarray(goals, float).reshape(-1, 2)):
         dist = math.hypot(goal[0] - state["x"], goal[1] - state["y"])
-        budget = math.ceil(budget_factor * (dist / speed + turn_frames))
-        for _ in range(budget):
+        for _ in range(_budget(player, dist, budget_factor)):
             if math.hypot(goal[0] - state["x"], goal[1] - state["y"]) <= body_length:
                 break
             state = player.step(state, goal)
@@ -223,6 +220,100 @@ def play(weights, db_table, start, goals, *, speeds, turn_limit_deg, legal, body
             "mode": np.asarray(cols[4], np.int64),
             "motion_area": np.asarray(cols[5], float),
             "goal": np.asarray(cols[6], np.int64)}
+
+
+def _budget(player, dist, budget_factor):
+    """Frames allowed for a goal ``dist`` px away: distance at the mean speed plus a half turn."""
+    speed = max(float(player.speeds.mean()) / player.delta, 1e-6)
+    turn_frames = 180.0 / (player.turn_limit / player.delta)
+    return math.ceil(budget_factor * (dist / speed + turn_frames))
+
+
+def random_trials(motion, legal, n, *, seed):
+    """``n`` random (start, goal) pairs in a legal rectangle, for ``goal_trials``.
+
+    Parameters
+    ----------
+    motion : dict of 1-D ndarray
+        ``posture.motion`` table; each start takes ``motion_area`` and ``mode`` of a random
+        valid frame with a finite motion area.
+    legal : (x0, y0, x1, y1)
+    n : int
+    seed : int
+
+    Returns
+    -------
+    starts : list of dict
+        ``x, y`` uniform in the rectangle, ``heading_deg`` uniform in [0, 360),
+        ``motion_area, mode``.
+    goals : ndarray of shape (n, 2)
+        Uniform in the rectangle.
+    """
+    x0, y0, x1, y1 = (float(v) for v in legal)
+    area = np.asarray(motion["motion_area"], float)
+    rows = np.flatnonzero(np.asarray(motion["valid"], bool) & np.isfinite(area))
+    if len(rows) == 0:
+        raise ValueError("motion: no valid frame with a finite motion area to start from")
+    rng = np.random.default_rng(seed)
+    pos = rng.uniform((x0, y0), (x1, y1), size=(n, 2))
+    goals = rng.uniform((x0, y0), (x1, y1), size=(n, 2))
+    heading = rng.uniform(0.0, 360.0, n)
+    pick = rng.choice(rows, n)
+    starts = [{"x": float(p[0]), "y": float(p[1]), "heading_deg": float(h),
+               "motion_area": float(area[r]), "mode": int(motion["mode"][r])}
+              for p, h, r in zip(pos, heading, pick)]
+    return starts, goals
+
+
+def goal_trials(weights, db_table, starts, goals, *, speeds, turn_limit_deg, legal, body_length,
+                delta=1, seed=0, budget_factor=3.0):
+    """Independent chases, start i -> goal i, each from a fresh state, scored.
+
+    Parameters
+    ----------
+    weights, db_table, speeds, turn_limit_deg, legal, body_length, delta, seed, budget_factor
+        As for ``play``; trial i draws its speeds with seed ``seed + i``.
+    starts : sequence of mapping
+        Start states (``x, y, heading_deg, motion_area, mode``), one per trial.
+    goals : ndarray of shape (n, 2)
+        Goal (x, y) of each trial.
+
+    Returns
+    -------
+    dict of 1-D ndarray
+        One row per trial: ``trial``, ``distance`` (start to goal, px), ``frames`` played,
+        ``budget`` (frames allowed, as in ``play``), ``reached`` (bool: the last position,
+        or the start if no frame was played, lies within ``body_length`` of the goal),
+        ``final_distance`` (px), ``outside`` (played frames outside the legal area),
+        ``frames_per_straight`` (frames over distance / mean speed per frame).
+    """
+    goals = np.asarray(goals, float).reshape(-1, 2)
+    if len(starts) != len(goals):
+        raise ValueError(f"{len(starts)} starts but {len(goals)} goals: one goal per start")
+    player = NNPlayer(weights, db_table, speeds=speeds, turn_limit_deg=turn_limit_deg,
+                      legal=legal, body_length=body_length, delta=delta,
+                      rng=np.random.default_rng(seed))
+    speed = max(float(player.speeds.mean()) / player.delta, 1e-6)
+    cols = {k: [] for k in ("distance", "frames", "budget", "reached", "final_distance",
+                            "outside", "frames_per_straight")}
+    for i, (start, goal) in enumerate(zip(starts, goals)):
+        tab = play(weights, db_table, start, goal[None], speeds=speeds,
+                   turn_limit_deg=turn_limit_deg, legal=legal, body_length=body_length,
+                   delta=delta, seed=seed + i, budget_factor=budget_factor)
+        dist = math.hypot(goal[0] - start["x"], goal[1] - start["y"])
+        end = (tab["x"][-1], tab["y"][-1]) if len(tab["x"]) else (start["x"], start["y"])
+        final = math.hypot(goal[0] - end[0], goal[1] - end[1])
+        outside = sum(not player.is_legal(x, y) for x, y in zip(tab["x"], tab["y"]))
+        for k, v in zip(cols, (dist, len(tab["x"]), _budget(player, dist, budget_factor),
+                               final <= body_length, final, outside,
+                               len(tab["x"]) / max(dist / speed, 1e-9))):
+            cols[k].append(v)
+    out = {"trial": np.arange(len(goals), dtype=np.int64)}
+    for k, v in cols.items():
+        dtype = bool if k == "reached" else (np.int64 if k in ("frames", "budget", "outside")
+                                             else float)
+        out[k] = np.asarray(v, dtype)
+    return out
 
 
 def trajectory_png(play_table, goals, legal):

@@ -98,6 +98,8 @@ class PostureParams:
     threshold_deg: float = _p(10.0, 0, 180, "heading change over delta that counts as turning, deg")
     centred: bool = _p(True, help="swimming mode from a window centred on the frame (else forward)")
     fps_motion_px: float = _p(1.5, 0, None, "speed above which the head must point along the motion, px/frame")
+    max_jump_deg: float = _p(90.0, 1, 180, "a frame whose heading turned more than this since the previous "
+                             "frame is not used, deg")
     contact_frames: int = _p(12, 1, 100, "frames drawn on the contact sheet")
 
 

@@ -3,28 +3,40 @@
 The fish lives at a world position (x right, y down, pixels). In video mode it plays
 source frames along the play graph (:mod:`fishflow.graph`): a play edge moves it by the
 source displacement, a jump only changes the image (controlled video sprites). At each
-decision point the planner looks at the quadrant of the goal seen from the fish
-(paper Fig. 7), searches the graph (Dijkstra, cost-bounded) for a segment or loop whose
-displacement carries the fish into that quadrant, and commits the way there up to the
-closest approach to the goal (search, commit, re-plan, as in Motion Graphs). When no
-such segment is reachable, when it would turn the fish to the opposite orientation
-(Fig. 9) or leave the legal area, the fish switches to the neural-network mode through
-the nearest gateway and switches back when a gateway offers a segment heading the right
-way (section 4.3, Fig. 12).
+decision point the planner looks at the quadrant of the goal seen from the fish (paper
+Fig. 7) and searches the graph (Dijkstra, cost-bounded) for a segment whose displacement
+carries the fish into that quadrant. A segment starts at the current frame or at an
+entry of the position table (a loop endpoint, reached by playing on and jumping) and is
+played for any number of frames up to the horizon. The plan that reaches the goal soonest
+(frames spent plus the remaining distance at the typical source speed) is committed up to
+the goal or its closest approach, then the planner re-plans (search, commit, re-plan, as
+in Motion Graphs). When no segment serves the quadrant, when every one would turn the
+fish to the opposite orientation (Fig. 9), leave the legal area or approach the goal too
+slowly, the fish switches to the neural-network mode through a gateway and switches back
+when a gateway offers a segment heading the right way (section 4.3, Fig. 12).
+
+Speed: the graph is held as a sparse matrix (``scipy.sparse.csgraph.dijkstra`` with the
+cost bound as ``limit``); each source frame's search result (cost, fish offset, frames and
+the bounding box of the way there, by pointer jumping over the predecessor tree) is
+cached; displacements along play runs are differences of the source positions, and the
+segments from every table entry are precomputed, so scoring every (entry, length)
+candidate is a handful of array operations.
 """
 from __future__ import annotations
 
 from collections import OrderedDict, deque
 
-import networkx as nx
 import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
 
-from .geometry import angle_diff, orientation_bin, quadrant, screen_angle
+from .geometry import angle_diff, orientation_bin, screen_angle
 from .graph import video_node
 
 __all__ = ["HybridPlanner", "PLAY_COLUMNS"]
 
 PLAY_COLUMNS = ("frame", "node", "mode", "x", "y", "heading_deg", "goal", "seam")
+_EPS = 1e-6  # plans keep this far inside the legal area, against rounding of summed steps
 
 
 class HybridPlanner:
@@ -36,13 +48,13 @@ class HybridPlanner:
         Play graph from :func:`fishflow.graph.build_graph` (usually after
         :func:`fishflow.graph.largest_scc`), built from ``motion``.
     motion : table
-        ``posture.motion`` (frame, x, y, heading_deg): positions and headings of the
-        candidate segments.
+        ``posture.motion`` (frame, x, y): source positions, whose differences along a play
+        run are the fish's displacements.
     loops : table
-        ``loops.loops`` (start, end): every loop j..i is a candidate segment.
+        ``loops.loops`` (start, end): loop endpoints are segment entries.
     position_table : table
-        ``position_table.table`` (from, to): every row ``from < to`` is a candidate segment
-        played from frame ``from`` to frame ``to``.
+        ``position_table.table`` (from): its ``from`` frames (the loop endpoints) are the
+        segment entries; a segment is scored for every end frame, not only the table's.
     nn_step : callable
         ``nn_step(state, goal) -> state``; state is a dict with x, y, heading_deg,
         motion_area, mode, image (``fishflow.nnplay.NNPlayer.step``).
@@ -53,12 +65,13 @@ class HybridPlanner:
     cost_bound : float
         Largest graph cost (:mod:`fishflow.graph` units) of the way to a segment or gateway.
     horizon : int
-        Most frames of a plan (the way to a segment plus the segment up to its closest
-        approach to the goal); the plan is played in full, then the planner re-plans.
+        Most frames of a plan (the way to a segment plus the segment up to the goal or its
+        closest approach); the plan is played in full, then the planner re-plans.
     max_turn_deg : float
-        A jump, gateway or segment that turns the fish by more than this is refused.
+        A jump, gateway or played segment that turns the fish by more than this is refused.
     min_progress : float, optional
-        A segment must bring the fish this much closer to the goal (default a quarter body length).
+        A plan must bring the fish this much closer to the goal (default a quarter body
+        length) unless it reaches it.
     min_nn_frames : int
         Frames played in neural-network mode before switching back is considered.
     max_gateways : int
@@ -67,6 +80,18 @@ class HybridPlanner:
         A segment serves a quadrant when its displacement angle lies in the quadrant
         widened by this much on each side, so a segment straight along an axis serves
         both quadrants it borders.
+    min_rate : float
+        A plan must approach the goal at no less than this fraction of the median source
+        speed (per frame, counting the way to the segment and the jumps), or be expected
+        to arrive (its frames plus the remaining distance at that speed) no later than the
+        neural-network mode would (turning toward the goal at ``turn_rate``, then swimming
+        straight); slower video gives way to the neural-network mode.
+    check_every : int
+        In neural-network mode, switching back is tried on every ``check_every``-th frame.
+    nn_lookahead : float, optional
+        The network is steered at a point this far along the straight line to the goal
+        (pure pursuit; default a quarter body length), which keeps its wall look-ahead short
+        so it can turn toward a goal that lies near a wall.
 
     Attributes
     ----------
@@ -77,6 +102,13 @@ class HybridPlanner:
     clamped_frames : int
         Neural-network frames of the current run whose stepped position left the legal
         area and was clamped back onto its border.
+    speed : float
+        Median fish displacement per played source frame, px.
+    turn_rate : float
+        95th percentile of the fish's heading change per played source frame (at least 1),
+        deg: the pace at which the neural-network mode is assumed to turn around.
+    decisions : int
+        Video searches run in the current run (a diagnostic of the planning cost).
 
     Notes
     -----
@@ -87,7 +119,7 @@ class HybridPlanner:
 
     def __init__(self, G, motion, loops, position_table, nn_step, *, legal, body_length, cost_bound,
                  horizon=150, max_turn_deg=135.0, min_progress=None, min_nn_frames=8, max_gateways=4,
-                 quadrant_slack_deg=15.0):
+                 quadrant_slack_deg=15.0, min_rate=0.5, check_every=2, nn_lookahead=None):
         x0, y0, x1, y1 = (float(v) for v in legal)
         if G.number_of_nodes() == 0:
             raise ValueError("the play graph has no nodes")
@@ -95,184 +127,258 @@ class HybridPlanner:
             raise ValueError(f"legal must be (x0, y0, x1, y1) with x0 < x1 and y0 < y1; got {legal}")
         self.G, self.nn_step = G, nn_step
         self.legal = (x0, y0, x1, y1)
+        self._lo, self._hi = np.array([x0, y0]) + _EPS, np.array([x1, y1]) - _EPS
         self.body_length, self.cost_bound = float(body_length), float(cost_bound)
-        self.horizon, self.max_turn_deg = int(horizon), float(max_turn_deg)
+        self.horizon, self.max_turn_deg = max(1, int(horizon)), float(max_turn_deg)
         self.min_progress = 0.25 * self.body_length if min_progress is None else float(min_progress)
         self.min_nn_frames, self.max_gateways = int(min_nn_frames), int(max_gateways)
-        self.quadrant_slack_deg = float(quadrant_slack_deg)
-
-        video = [n for n, k in G.nodes(data="kind") if k == "video"]
-        self._vid = {n: k for k, n in enumerate(video)}
-        self._Gv = G.subgraph(video).copy()
-        self.refused_jumps = [(u, v) for u, v, a in self._Gv.edges(data=True)
-                              if a["kind"] == "jump" and self._turn(u, v) > self.max_turn_deg]
-        self._Gv.remove_edges_from(self.refused_jumps)
-        self._gw_in = {}
-        best_out = {}
-        for u, v, a in G.edges(data=True):
-            if a["kind"] == "gateway" and G.nodes[u]["kind"] == "db":
-                self._gw_in.setdefault(u, []).append((a["cost"], v))
-            elif a["kind"] == "gateway" and u in self._vid and a["cost"] < best_out.get(u, (np.inf,))[0]:
-                best_out[u] = (a["cost"], v)
-        for lst in self._gw_in.values():
-            lst.sort()
-        self._gw_v = np.array([self._vid[u] for u in best_out], np.int64)
-        self._gw_cost = np.array([c for c, _ in best_out.values()], float)
-        self._gw_pairs = list(best_out.items())
-        db = [n for n, k in G.nodes(data="kind") if k == "db"]
-        self._db = (db, np.array([G.nodes[n]["orientation_bin"] for n in db], np.int64),
-                    np.array([G.nodes[n]["mode"] for n in db], np.int64))
-        self._build_segments(motion, loops, position_table)
+        self.quadrant_slack_deg, self.min_rate = float(quadrant_slack_deg), float(min_rate)
+        self.check_every = max(1, int(check_every))
+        self.nn_lookahead = 0.25 * self.body_length if nn_lookahead is None else float(nn_lookahead)
+        self._index_graph(G, motion)
+        self._entries = self._entry_nodes(loops, position_table)
+        self._ent = self._segments(self._entries)
         self._cache = OrderedDict()
-        self.reset(video[0] if video else db[0], ((x0 + x1) / 2, (y0 + y1) / 2))
+        start = self._names[0] if self._names else next(n for n, k in G.nodes(data="kind") if k == "db")
+        self.reset(start, ((x0 + x1) / 2, (y0 + y1) / 2))
 
     # ---- static data -------------------------------------------------------------------
-    def _turn(self, u, v):
-        return abs(float(angle_diff(self.G.nodes[v]["heading_deg"], self.G.nodes[u]["heading_deg"])))
+    def _index_graph(self, G, motion):
+        video = sorted((a["index"], n) for n, a in G.nodes(data=True) if a["kind"] == "video")
+        self._names = [n for _, n in video]
+        self._vid = {n: i for i, n in enumerate(self._names)}
+        n = len(video)
+        frame = np.array([f for f, _ in video], np.int64)
+        row_of = {int(f): r for r, f in enumerate(np.asarray(motion["frame"], np.int64).tolist())}
+        rows = np.array([row_of[int(f)] for f in frame], np.int64)
+        self._pos = np.column_stack([np.asarray(motion["x"], float)[rows], np.asarray(motion["y"], float)[rows]]
+                                    ) if n else np.zeros((0, 2))
+        self._heading = np.array([G.nodes[m]["heading_deg"] for m in self._names], float)
+        nxt = np.full(n, -1, np.int64)
+        src, dst, cost, self.refused_jumps = [], [], [], []
+        self._gw_in, gw_out = {}, {}
+        for u, v, a in G.edges(data=True):
+            kind, iu, iv = a["kind"], self._vid.get(u), self._vid.get(v)
+            if kind == "play" and iu is not None and iv is not None:
+                if iv != iu + 1:
+                    raise ValueError(f"play edge {u} -> {v} does not lead to the next frame")
+                nxt[iu] = iv
+            elif kind == "jump" and iu is not None and iv is not None:
+                if abs(float(angle_diff(self._heading[iv], self._heading[iu]))) > self.max_turn_deg:
+                    self.refused_jumps.append((u, v))
+                    continue
+            elif kind == "gateway" and iu is None and iv is not None:
+                self._gw_in.setdefault(u, []).append((a["cost"], v))
+                continue
+            elif kind == "gateway" and iu is not None and iv is None:
+                if a["cost"] < gw_out.get(iu, (np.inf,))[0]:
+                    gw_out[iu] = (a["cost"], v)
+                continue
+            else:
+                continue
+            src.append(iu)
+            dst.append(iv)
+            cost.append(max(float(a["cost"]), 1e-12))  # csgraph reads an explicit 0 as "no edge"
+        for lst in self._gw_in.values():
+            lst.sort()
+        self._csr = csr_matrix((np.array(cost, float), (np.array(src, np.int64), np.array(dst, np.int64))),
+                               shape=(n, n))
+        self._nxt = nxt
+        # Last frame of each play run, and the heading unwrapped along runs (cumulative turn).
+        self._run_end = np.arange(n)
+        for i in range(n - 2, -1, -1):
+            if nxt[i] == i + 1:
+                self._run_end[i] = self._run_end[i + 1]
+        step_turn = np.zeros(n)
+        has = nxt[:-1] == np.arange(1, n)
+        step_turn[1:][has] = angle_diff(self._heading[1:][has], self._heading[:-1][has])
+        self._unwrapped = np.cumsum(step_turn)
+        steps = np.flatnonzero(has)
+        d = np.hypot(*(self._pos[steps + 1] - self._pos[steps]).T)
+        self.speed = float(np.median(d)) if len(d) and np.median(d) > 0 else 1.0
+        turns = np.abs(step_turn[1:][has])
+        self.turn_rate = max(float(np.percentile(turns, 95)) if len(turns) else 0.0, 1.0)
+        self._gw_v = np.array(sorted(gw_out), np.int64)
+        self._gw_cost = np.array([gw_out[i][0] for i in self._gw_v], float)
+        self._gw_db = [gw_out[i][1] for i in self._gw_v]
+        db = [m for m, k in G.nodes(data="kind") if k == "db"]
+        self._db = (db, np.array([G.nodes[m]["orientation_bin"] for m in db], np.int64),
+                    np.array([G.nodes[m]["mode"] for m in db], np.int64))
 
-    def _build_segments(self, motion, loops, position_table):
-        frame = np.asarray(motion["frame"], np.int64)
-        row_of = {int(f): r for r, f in enumerate(frame)}
-        x, y, h = (np.asarray(motion[k], float) for k in ("x", "y", "heading_deg"))
-        pairs = list(zip(np.asarray(position_table["from"]).tolist(), np.asarray(position_table["to"]).tolist()))
-        pairs += list(zip(np.asarray(loops["start"]).tolist(), np.asarray(loops["end"]).tolist()))
-        seen, segs = set(), []
-        for f, t in pairs:
-            f, t = int(f), int(t)
-            if t <= f or (f, t) in seen:
-                continue
-            seen.add((f, t))
-            if not all(self._Gv.has_edge(video_node(n), video_node(n + 1)) for n in range(f, t)):
-                continue
-            rows = np.array([row_of[n] for n in range(f, t + 1)])
-            rel = np.stack([x[rows] - x[rows[0]], y[rows] - y[rows[0]]], axis=1)
-            if not np.any(rel[-1]):
-                continue
-            cost = sum(self._Gv.edges[video_node(n), video_node(n + 1)]["cost"] for n in range(f, t))
-            turn = float(np.sum(angle_diff(h[rows[1:]], h[rows[:-1]])))
-            segs.append((f, t, rel, cost, turn, float(screen_angle(*rel[-1]))))
-        n_max = max((t - f for f, t, *_ in segs), default=0)
-        self._seg_rel = np.full((len(segs), n_max + 1, 2), np.nan)
-        for k, (f, t, rel, *_) in enumerate(segs):
-            self._seg_rel[k, : t - f + 1] = rel
-        self._seg_from = np.array([s[0] for s in segs], np.int64)
-        self._seg_start = np.array([self._vid[video_node(s[0])] for s in segs], np.int64)
-        self._seg_len = np.array([s[1] - s[0] for s in segs], np.int64)
-        self._seg_cost = np.array([s[3] for s in segs], float)
-        self._seg_turn = np.array([s[4] for s in segs], float)
-        self._seg_angle = np.array([s[5] for s in segs], float)
+    def _entry_nodes(self, loops, position_table):
+        frames = np.concatenate([np.asarray(position_table["from"], np.int64).ravel(),
+                                 np.asarray(loops["start"], np.int64).ravel(),
+                                 np.asarray(loops["end"], np.int64).ravel()])
+        idx = [self._vid.get(video_node(f)) for f in np.unique(frames).tolist()]
+        return np.array(sorted(i for i in idx if i is not None), np.int64)
 
-    def _reach(self, source):
-        """Cost-bounded Dijkstra from ``source``: costs, fish offsets and paths (cached)."""
-        if source in self._cache:
-            self._cache.move_to_end(source)
-            return self._cache[source]
-        dist, paths = nx.single_source_dijkstra(self._Gv, source, cutoff=self.cost_bound, weight="cost")
-        cost = np.full(len(self._vid), np.inf)
-        off = np.zeros((len(self._vid), 2))
-        n_steps = np.zeros(len(self._vid), np.int64)
-        for v, d in dist.items():  # finalisation order: a node's predecessor comes first
-            cost[self._vid[v]] = d
-            n_steps[self._vid[v]] = len(paths[v]) - 1
-            if len(paths[v]) > 1:
-                e = self._Gv.edges[paths[v][-2], v]
-                off[self._vid[v]] = off[self._vid[paths[v][-2]]] + (e["dx"], e["dy"])
-        self._cache[source] = (cost, off, n_steps, paths)
-        if len(self._cache) > 64:
+    def _segments(self, entries):
+        """Play-on segments from each entry, for lengths k = 0..horizon (arrays over (entry, k)):
+        ``rel`` fish displacement (E, K, 2); ``box`` running bounding box of it (E, K, 4: min x, min y,
+        max x, max y); ``valid`` within the play run; ``calm`` valid and turning the fish by at most
+        ``max_turn_deg``."""
+        k = np.arange(self.horizon + 1)
+        end = entries[:, None] + k[None, :]
+        valid = end <= self._run_end[entries][:, None]
+        end = np.minimum(end, self._run_end[entries][:, None])
+        rel = self._pos[end] - self._pos[entries][:, None, :]
+        turn = np.abs(self._unwrapped[end] - self._unwrapped[entries][:, None])
+        box = np.concatenate([np.minimum.accumulate(rel, axis=1), np.maximum.accumulate(rel, axis=1)], axis=2)
+        return rel, box, valid, valid & (turn <= self.max_turn_deg)
+
+    def _reach(self, s):
+        """Cost-bounded Dijkstra from video node ``s``, with the fish offset, frames and bounding box
+        of the way to every reached node (cached per source)."""
+        if s in self._cache:
+            self._cache.move_to_end(s)
+            return self._cache[s]
+        n = len(self._names)
+        dist, pred = dijkstra(self._csr, directed=True, indices=s, limit=self.cost_bound,
+                              return_predecessors=True)
+        me = np.arange(n)
+        par = np.where(pred >= 0, pred, me)
+        play = par == me - 1  # jumps always lead back in time, so a step to the next frame is a play edge
+        off = np.where(play[:, None], self._pos - self._pos[par], 0.0)
+        steps = (par != me).astype(np.int64)
+        anc = par.copy()
+        while not np.array_equal(anc, par[anc]):  # pointer jumping up the predecessor tree
+            off, steps = off + off[anc], steps + steps[anc]
+            anc = anc[anc]
+        anc = par.copy()
+        lo, hi = off.copy(), off.copy()
+        while True:
+            lo, hi = np.minimum(lo, lo[anc]), np.maximum(hi, hi[anc])
+            if np.array_equal(anc, par[anc]):
+                break
+            anc = anc[anc]
+        out = {"dist": dist, "pred": pred, "off": off, "steps": steps, "lo": lo, "hi": hi}
+        self._cache[s] = out
+        if len(self._cache) > 256:
             self._cache.popitem(last=False)
-        return self._cache[source]
+        return out
+
+    def _path(self, R, s, v):
+        """Video node indices of the way from ``s`` to ``v`` (excluding ``s``)."""
+        path = []
+        while v != s:
+            path.append(v)
+            v = int(R["pred"][v])
+        return path[::-1]
 
     def _inside(self, pts):
-        x0, y0, x1, y1 = self.legal
-        return (pts[..., 0] >= x0) & (pts[..., 0] <= x1) & (pts[..., 1] >= y0) & (pts[..., 1] <= y1)
+        return np.all((pts >= self._lo) & (pts <= self._hi), axis=-1)
 
     # ---- decisions ---------------------------------------------------------------------
-    def _video_plan(self, source, xy, goal):
-        """Nodes to play after ``source`` toward ``goal`` (None: any legal segment), or (None, reason).
+    def _video_plan(self, s, xy, goal):
+        """Video node indices to play after ``s`` toward ``goal`` (None: anywhere legal), or (None, reason).
 
-        Among the segments that serve the goal's quadrant, the one that brings the fish
-        closer to the goal fastest (progress per played frame, counting the way there)
-        wins; it is played up to its closest approach.
+        Candidates are (entry, k): the way to a reached entry, then k frames played on. A
+        candidate must serve the goal's quadrant, turn the fish by at most ``max_turn_deg``,
+        stay legal and approach the goal at ``min_rate`` of the source speed; the one with
+        the least frames plus remaining distance / speed wins and is cut at the goal.
         """
-        cost, off, n_steps, paths = self._reach(source)
+        R = self._reach(s)
         xy = np.asarray(xy, float)
-        ok = np.isfinite(cost[self._seg_start])
-        if goal is not None:
-            lo = 90.0 * (int(quadrant(*(goal - xy))) - 1)
-            a = np.mod(self._seg_angle - lo + self.quadrant_slack_deg, 360.0)
-            ok &= a <= 90.0 + 2 * self.quadrant_slack_deg
-        if not ok.any():
-            return None, "no segment toward the goal within the cost bound"
-        ok &= np.abs(self._seg_turn) <= self.max_turn_deg
-        if not ok.any():
-            return None, "every segment toward the goal turns the fish around"
-        idx = np.flatnonzero(ok)
-        pos = xy + off[self._seg_start[idx]][:, None, :] + self._seg_rel[idx]
-        rows = np.arange(len(idx))
-        if goal is None:
-            k = self._seg_len[idx]
-            good = np.ones(len(idx), bool)
-            score = cost[self._seg_start[idx]] + self._seg_cost[idx]
+        rows = np.flatnonzero(np.isfinite(R["dist"][self._entries]))
+        idx = self._entries[rows]
+        rel, box, valid, calm = (a[rows] for a in self._ent)
+        if s not in idx:
+            one = self._segments(np.array([s]))
+            idx = np.append(idx, s)
+            rel, box, valid, calm = (np.concatenate([a, b]) for a, b in zip((rel, box, valid, calm), one))
+        base = xy + R["off"][idx]  # fish position at each entry
+        frames = R["steps"][idx][:, None] + np.arange(self.horizon + 1)[None, :]
+        ok = valid & (frames <= self.horizon)
+        ok[:, 0] = False
+        free = goal is None
+        if free:
+            goal = np.array(self.legal).reshape(2, 2).mean(0)
+        goal = np.asarray(goal, float)
+        to_goal = goal - xy
+        d0 = max(float(np.hypot(*to_goal)) - self.body_length, 0.0)
+        disp = (base - xy)[:, None, :] + rel  # fish displacement of each candidate
+        rem = np.maximum(np.hypot(disp[..., 0] - to_goal[0], disp[..., 1] - to_goal[1]) - self.body_length, 0.0)
+        progress = d0 - rem
+        path_ok = (self._inside(xy + R["lo"][idx]) & self._inside(xy + R["hi"][idx]))[:, None]
+        legal = path_ok & np.all(base[:, None, :] + box[..., :2] >= self._lo, -1) \
+            & np.all(base[:, None, :] + box[..., 2:] <= self._hi, -1)
+        if free:
+            ok &= legal
+            if not ok.any():
+                return None, "no legal segment within the cost bound"
         else:
-            d = np.hypot(*np.moveaxis(pos - goal, -1, 0))
-            d[np.isnan(d)] = np.inf
-            hit = d <= self.body_length
-            k = np.where(hit.any(1), hit.argmax(1), d.argmin(1))
-            progress = np.hypot(*(goal - xy)) - d[rows, k]
-            good = hit.any(1) | (progress >= self.min_progress)
-            score = -progress / (n_steps[self._seg_start[idx]] + np.maximum(k, 1))
-        legal_prefix = np.cumprod(self._inside(pos), axis=1).astype(bool)[rows, k]
-        good &= (k > 0) & (n_steps[self._seg_start[idx]] + k <= self.horizon)
-        cand = good & legal_prefix
-        if not cand.any():
-            if good.any():
+            # the position table's test: the displacement lies in the goal's quadrant (widened by the
+            # slack), i.e. between the two bounding directions a and b (on-screen angles, b - a < 180)
+            a = np.radians(90.0 * (float(screen_angle(*to_goal)) // 90.0) - self.quadrant_slack_deg)
+            b = a + np.radians(90.0 + 2 * self.quadrant_slack_deg)
+            X, Y = disp[..., 0], -disp[..., 1]
+            serves = (np.cos(a) * Y - np.sin(a) * X >= 0) & (X * np.sin(b) - Y * np.cos(b) >= 0)
+            hit = rem <= 0.0
+            ok &= (serves | hit) & (hit | (progress >= self.min_progress))
+            if not ok.any():
+                return None, "no segment toward the goal within the cost bound"
+            ok &= calm
+            if not ok.any():
+                return None, "every segment toward the goal turns the fish around"
+            ok &= legal
+            if not ok.any():
                 return None, "it would leave the legal area"
-            return None, "no segment makes progress within the horizon"
-        for c in np.flatnonzero(cand)[np.argsort(score[cand], kind="stable")]:
-            path = paths[video_node(self._seg_from[idx[c]])]
-            if not self._inside(xy + off[[self._vid[n] for n in path]]).all():
-                continue
-            f = int(self._seg_from[idx[c]])
-            nodes = path[1:] + [video_node(f + s) for s in range(1, int(k[c]) + 1)]
-            return self._truncate(source, xy, goal, nodes), ""
-        return None, "the way to every segment leaves the legal area"
+            # fast enough, or no slower than the network would be after turning toward the goal
+            nn_frames = (abs(float(angle_diff(screen_angle(*to_goal), self._heading[s]))) / self.turn_rate
+                         + d0 / self.speed)
+            ok &= (progress >= self.min_rate * self.speed * frames) | (frames + rem / self.speed <= nn_frames)
+            if not ok.any():
+                return None, "no segment makes progress within the horizon"
+        score = np.where(ok, frames + rem / self.speed, np.inf)
+        e, k = np.unravel_index(np.argmin(score), score.shape)
+        v = int(idx[e])
+        nodes = self._path(R, s, v) + list(range(v + 1, v + int(k) + 1))
+        return self._truncate(s, xy, None if free else goal, nodes), ""
 
-    def _truncate(self, source, xy, goal, nodes):
+    def _truncate(self, s, xy, goal, nodes):
         """Cut a plan at the first frame within a body length of the goal."""
-        if goal is not None:
-            steps = [self._Gv.edges[u, v] for u, v in zip([source] + nodes[:-1], nodes)]
-            pos = xy + np.cumsum([(e["dx"], e["dy"]) for e in steps], axis=0)
-            hit = np.flatnonzero(np.hypot(*(pos - goal).T) <= self.body_length)
-            if len(hit):
-                nodes = nodes[: hit[0] + 1]
-        return nodes
+        if goal is None:
+            return nodes
+        prev = np.array([s] + nodes[:-1])
+        cur = np.array(nodes)
+        step = np.where((cur == prev + 1)[:, None], self._pos[cur] - self._pos[prev], 0.0)
+        pos = xy + np.cumsum(step, axis=0)
+        hit = np.flatnonzero(np.hypot(*(pos - goal).T) <= self.body_length)
+        return nodes[: hit[0] + 1] if len(hit) else nodes
 
-    def _nn_entry(self, source, xy):
-        """Nodes to play to the nearest legal gateway, ending on its database image."""
-        cost, off, _, paths = self._reach(source)
-        total = cost[self._gw_v] + self._gw_cost
-        for g in np.argsort(total, kind="stable"):
-            if not np.isfinite(total[g]):
-                break
-            (v, (_, d)) = self._gw_pairs[g]
-            if self._inside(np.asarray(xy) + off[[self._vid[n] for n in paths[v]]]).all():
-                return paths[v][1:] + [d], "gateway"
+    def _nn_entry(self, s, xy, goal):
+        """Nodes to play to the legal gateway that leaves the fish soonest at the goal, ending on its
+        database image."""
+        R = self._reach(s)
+        xy = np.asarray(xy, float)
+        if len(self._gw_v):
+            v = self._gw_v
+            ok = np.isfinite(R["dist"][v]) & self._inside(xy + R["lo"][v]) & self._inside(xy + R["hi"][v])
+            if ok.any():
+                target = goal if goal is not None else np.array(self.legal).reshape(2, 2).mean(0)
+                rest = np.hypot(*(xy + R["off"][v] - target).T)
+                score = np.where(ok, R["steps"][v] + rest / self.speed, np.inf)
+                g = int(np.lexsort((self._gw_cost, score))[0])
+                names = [self._names[i] for i in self._path(R, s, int(v[g]))]
+                return names + [self._gw_db[g]], "gateway"
         names, bins, modes = self._db
-        a = self.G.nodes[source]
-        bin_gap = np.abs((bins - int(orientation_bin(a["heading_deg"])) + 12) % 24 - 12)
-        return [names[np.lexsort((modes != a["mode"], bin_gap))[0]]], "no gateway within the cost bound"
+        h = self._heading[s]
+        bin_gap = np.abs((bins - int(orientation_bin(h)) + 12) % 24 - 12)
+        mode = self.G.nodes[self._names[s]]["mode"]
+        return [names[np.lexsort((modes != mode, bin_gap))[0]]], "no gateway within the cost bound"
 
     # ---- interactive API ---------------------------------------------------------------
     def reset(self, start_node, xy):
         """Start a new run at ``start_node`` ("v:<frame>" or "d:<image>") at world position ``xy``."""
         xy = np.asarray(xy, float)
-        if not self._inside(xy):
+        x0, y0, x1, y1 = self.legal
+        if not (x0 <= xy[0] <= x1 and y0 <= xy[1] <= y1):
             raise ValueError(f"start position {tuple(xy)} is outside the legal area {self.legal}")
         if start_node not in self.G:
             raise ValueError(f"start node {start_node!r} is not in the graph")
         self._node, self._xy, self._t = start_node, xy, 0
         self._queue, self._goals, self._goal_idx = deque(), [], 0
-        self._nn_frames, self.switches, self.clamped_frames = 0, [], 0
+        self._nn_frames, self.switches, self.clamped_frames, self.decisions = 0, [], 0, 0
         self._mode = "video" if start_node in self._vid else "nn"
         self._state = self._db_state(start_node) if self._mode == "nn" else None
         self._pending = self._row(seam=False)
@@ -326,45 +432,68 @@ class HybridPlanner:
                 "motion_area": a["motion_area"], "mode": a["mode"], "image": a["index"]}
 
     def _row(self, seam):
-        heading = self._state["heading_deg"] if self._mode == "nn" else self.G.nodes[self._node]["heading_deg"]
+        if self._mode == "nn":
+            heading = self._state["heading_deg"]
+        else:
+            heading = self._heading[self._vid[self._node]]
         return {"frame": self._t, "node": self._node, "mode": self._mode, "x": float(self._xy[0]),
                 "y": float(self._xy[1]), "heading_deg": float(heading),
                 "goal": self._goal_idx if self._goal_idx < len(self._goals) else -1, "seam": bool(seam)}
 
     def _video_frame(self):
+        s = self._vid[self._node]
         if not self._queue:
-            nodes, reason = self._video_plan(self._node, self._xy, self._goal())
+            self.decisions += 1
+            nodes, reason = self._video_plan(s, self._xy, self._goal())
             if nodes is None:
-                nodes, how = self._nn_entry(self._node, self._xy)
+                names, how = self._nn_entry(s, self._xy, self._goal())
                 self._why_nn = f"{reason}; {how}"
-            self._queue.extend(nodes)
+                self._queue.extend(names)
+            else:
+                self._queue.extend(self._names[i] for i in nodes)
         node = self._queue.popleft()
-        if node not in self._vid:
+        v = self._vid.get(node)
+        if v is None:
             self._node, self._mode, self._nn_frames = node, "nn", 0
             self._state = self._db_state(node)
             self.switches.append({"frame": self._t, "to": "nn", "via": node, "reason": self._why_nn})
             return self._row(seam=True)
-        e = self._Gv.edges[self._node, node]
-        self._xy = self._xy + (e["dx"], e["dy"])
+        play = v == s + 1 and self._nxt[s] == v
+        if play:
+            a = self.G.nodes[self._node]
+            self._xy = self._xy + (a["dx"], a["dy"])
         self._node = node
-        return self._row(seam=e["kind"] != "play")
+        return self._row(seam=not play)
+
+    def _switch_back(self, goal):
+        for _, v in self._gw_in.get(self._node, [])[: self.max_gateways]:
+            iv = self._vid.get(v)
+            if iv is None or abs(float(angle_diff(self._heading[iv], self._state["heading_deg"]))) > self.max_turn_deg:
+                continue
+            self.decisions += 1
+            nodes, _ = self._video_plan(iv, self._xy, goal)
+            if nodes:
+                return v, nodes
+        return None, None
 
     def _nn_frame(self):
         goal = self._goal()
-        if self._nn_frames >= self.min_nn_frames:
-            for _, v in self._gw_in.get(self._node, [])[: self.max_gateways]:
-                if v not in self._vid or abs(float(angle_diff(self.G.nodes[v]["heading_deg"],
-                                                              self._state["heading_deg"]))) > self.max_turn_deg:
-                    continue
-                nodes, _ = self._video_plan(v, self._xy, goal)
-                if nodes:
-                    self._node, self._mode, self._state = v, "video", None
-                    self._queue = deque(nodes)
-                    self.switches.append({"frame": self._t, "to": "video", "via": v,
-                                          "reason": "a gateway leads to a segment toward the goal"})
-                    return self._row(seam=True)
+        if self._nn_frames >= self.min_nn_frames and (self._nn_frames - self.min_nn_frames) % self.check_every == 0:
+            v, nodes = self._switch_back(goal)
+            if v is not None:
+                self._node, self._mode, self._state = v, "video", None
+                self._queue = deque(self._names[i] for i in nodes)
+                self.switches.append({"frame": self._t, "to": "video", "via": v,
+                                      "reason": "a gateway leads to a segment toward the goal"})
+                return self._row(seam=True)
         x0, y0, x1, y1 = self.legal
         target = goal if goal is not None else np.array([(x0 + x1) / 2, (y0 + y1) / 2])
+        # Pure pursuit: the network chases a point at most nn_lookahead along the line to the goal, so
+        # its wall look-ahead stays short and it can turn toward a goal near a wall.
+        ahead = target - self._xy
+        dist = float(np.hypot(*ahead))
+        if dist > self.nn_lookahead > 0:
+            target = self._xy + ahead * (self.nn_lookahead / dist)
         state = dict(self.nn_step(dict(self._state), target))
         # The network steers toward the goal but does not know the tank walls.
         inside = (x0 <= state["x"] <= x1) and (y0 <= state["y"] <= y1)

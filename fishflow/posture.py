@@ -35,6 +35,7 @@ __all__ = [
     "measure_sequence",
     "CTRL_FRACTIONS",
     "REASONS",
+    "heading_gate",
 ]
 
 #: Arc-length fractions of the six control points of section 2.2 (head ... tail).
@@ -615,8 +616,26 @@ def controls(x, y, heading_deg, valid, *, delta=5):
     return disp, turn
 
 
+def heading_gate(heading_deg, valid, *, max_jump_deg=90.0):
+    """Frames whose heading turned more than ``max_jump_deg`` since the frame before (both measured).
+
+    A turn that fast between two frames cannot be followed at the clip's frame rate (a C-start, or a
+    head/tail error), so, as stytra's tracking gate does, the later frame is not used.
+
+    >>> heading_gate(np.array([10.0, 20.0, 140.0, 150.0]), np.ones(4, bool)).tolist()
+    [False, False, True, False]
+    """
+    h = np.asarray(heading_deg, float)
+    valid = np.asarray(valid, bool)
+    out = np.zeros(len(h), bool)
+    if len(h) > 1:
+        both = valid[1:] & valid[:-1]
+        out[1:] = both & (np.abs(angle_diff(h[1:], h[:-1])) > max_jump_deg)
+    return out
+
+
 def measure_sequence(points, thickness, centroid, valid, *, darkness=None, frame=None, delta=5,
-                     threshold_deg=10.0, centred=True, fps_motion_px=1.5):
+                     threshold_deg=10.0, centred=True, fps_motion_px=1.5, max_jump_deg=90.0):
     """The motion table of a sequence of backbones (``posture.motion`` of docs/design.md).
 
     Parameters
@@ -661,6 +680,11 @@ def measure_sequence(points, thickness, centroid, valid, *, darkness=None, frame
         area[i] = motion_area(ctrl[i])
         length[i] = _arclength(backbone[i])[-1]
     head = heading(backbone)
+    jumped = heading_gate(head, valid, max_jump_deg=max_jump_deg)
+    if jumped.any():
+        valid = valid & ~jumped
+        backbone[jumped], ctrl[jumped] = np.nan, np.nan
+        area[jumped] = length[jumped] = head[jumped] = np.nan
     mode = swim_mode(head, valid, delta=delta, threshold_deg=threshold_deg, centred=centred)
     disp, turn = controls(centroid[:, 0], centroid[:, 1], head, valid, delta=delta)
     motion = dict(

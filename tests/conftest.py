@@ -27,3 +27,44 @@ def real_clip():
     if not REAL_CLIP.exists():
         pytest.skip(f"real clip {REAL_CLIP} not present")
     return REAL_CLIP
+
+
+def run_record(store):
+    """The newest run record of a store, with tasks keyed by id."""
+    import json
+
+    rec = json.loads(sorted((Path(store) / "runs").glob("*.json"))[-1].read_text())
+    rec["by_id"] = {t["id"]: t for t in rec["tasks"]}
+    return rec
+
+
+def committed(store, task_id):
+    """The committed output of ``task_id`` that the newest run including it used."""
+    import json
+
+    from fishflow.store import Store
+
+    for p in sorted((Path(store) / "runs").glob("*.json"), reverse=True):
+        for t in json.loads(p.read_text())["tasks"]:
+            if t["id"] == task_id:
+                return Store(store).committed(task_id, t["key"])
+    raise KeyError(f"no run in {store} included {task_id}")
+
+
+@pytest.fixture(scope="session")
+def real_store(tmp_path_factory):
+    """The flow up to ``plan`` on the shared real clip (eight zebrafish), run once per session."""
+    if not REAL_CLIP.exists():
+        pytest.skip(f"real clip {REAL_CLIP} not present")
+    store = tmp_path_factory.mktemp("real") / "store"
+    fishflow("run", "plan", "--params", "flows/idtracker.params.yaml", "-S", f"source.path={REAL_CLIP}",
+             store=store, check=0)
+    return store
+
+
+@pytest.fixture(scope="session")
+def synthetic_store(tmp_path_factory):
+    """The whole default flow (1200-frame synthetic clip, through ``render``) on the default scheduler."""
+    store = tmp_path_factory.mktemp("synthetic") / "store"
+    fishflow("run", "render", store=store, check=0)
+    return store

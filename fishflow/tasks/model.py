@@ -41,6 +41,8 @@ def train_model(ctx):
     ctx.metric("samples", len(X))
     for k, v in model.evaluate(w, X, Y, val_idx, train_idx).items():
         ctx.metric(k, v)
+    if len(w["loss_train"]) >= 20:  # Fig. 10: the error has flattened after about 20 epochs
+        ctx.metric("loss_epoch20_over_final", float(w["loss_train"][19] / w["loss_train"][-1]))
 
 
 def _build_db(rgba_loc, motion, frames, min_per_cell):
@@ -109,3 +111,13 @@ def nn_play(ctx):
             reached += 1
     ctx.metric("goals_reached", reached / len(goals))
     ctx.metric("frames", len(table["frame"]))
+    # Independent chases from random starts to random goals (the acceptance test of NN play).
+    starts, targets = nnplay.random_trials(motion, legal, N_TRIALS, seed=ctx.params["plan"].seed)
+    trials = nnplay.goal_trials(ctx.input("weights"), ctx.input("db"), starts, targets, speeds=speeds,
+                                turn_limit_deg=turn, legal=legal, body_length=length,
+                                delta=ctx.params["posture"].delta, seed=ctx.params["plan"].seed,
+                                budget_factor=ctx.params["nn_play"].budget_factor)
+    ctx.metric("trials", N_TRIALS)
+    ctx.metric("trials_reached", float(np.mean(trials["reached"])))
+    ctx.metric("trials_frames_outside_legal", int(trials["outside"].sum()))
+    ctx.metric("trials_frames_per_straight_max", float(trials["frames_per_straight"].max()))

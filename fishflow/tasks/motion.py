@@ -91,7 +91,7 @@ def posture_task(ctx):
     res = posture.measure_sequence(bb["points"], bb["thickness"], np.stack([fish["x"], fish["y"]], 1), valid,
                                    darkness=bb["darkness"], frame=np.asarray(fish["frame"]), delta=p.delta,
                                    threshold_deg=p.threshold_deg, centred=p.centred,
-                                   fps_motion_px=p.fps_motion_px)
+                                   fps_motion_px=p.fps_motion_px, max_jump_deg=p.max_jump_deg)
     motion = res["motion"]
     if "track" in fish:
         motion["track"] = np.asarray(fish["track"])
@@ -112,6 +112,7 @@ def posture_task(ctx):
                              progress=False)
     ctx.out.write_bytes("contact", sheet)
     ctx.metric("valid_fraction", float(np.mean(motion["valid"])))
+    ctx.metric("heading_jump_frames", int(np.sum(valid & ~np.asarray(motion["valid"], bool))))
     reasons = np.bincount(bb["reason"], minlength=len(posture.REASONS))
     ctx.note("unmeasured frames: " + ", ".join(f"{posture.REASONS[i]} {c}" for i, c in enumerate(reasons)
                                                if c and i))

@@ -1,0 +1,65 @@
+"""The whole default flow on the built-in synthetic clip: what a user gets from README's first command."""
+import csv
+
+import cv2
+import numpy as np
+
+from conftest import committed, fishflow, run_record
+
+
+def test_default_flow_accuracy_and_outputs(synthetic_store, tmp_path):
+    rec = run_record(synthetic_store)
+    assert rec["status"] == "ok" and rec.get("dask_report")
+    m = rec["by_id"]
+    tr, po = m["track"]["metrics"], m["posture"]["metrics"]
+    assert tr["mask_iou_median"] >= 0.95 and tr["centroid_err_median"] <= 1.0
+    assert po["heading_err_median"] <= 5 and po["heading_err_p95"] <= 15
+    assert po["head_tail_swaps"] <= 0.01 and po["mode_agreement"] >= 0.9 and po["area_bend_spearman"] >= 0.8
+    lo = m["loops"]["metrics"]
+    print(f"loops on the 1200-frame default: {lo['n_loops']:.0f}; gated map saved "
+          f"{m['distance_map']['metrics']['work_saved']:.0%} of the pair work")
+    assert lo["n_loops"] >= 20 and lo["cost_in_consecutive_range"] == 1.0
+    assert lo["gated_recall_of_full_passing"] == 1.0
+    assert m["position_table"]["metrics"]["quadrants_covered"] == 4
+    assert m["synth_db"]["metrics"]["orientation_coverage"] == 1.0
+    assert m["plan"]["metrics"]["goals_reached"] == 1.0
+    assert m["plan"]["metrics"]["frames_outside_legal"] == 0
+    assert m["render"]["metrics"]["seams_within_p95"] == 1.0
+
+
+def test_exports_have_the_documented_columns(synthetic_store, tmp_path):
+    want = {
+        "motion": ["frame", "valid", "x", "y", "head_x", "head_y", "tail_x", "tail_y", "heading_deg",
+                   "orientation_bin", "motion_area", "mode", "displacement", "turn_deg"],
+        "tracks": ["frame", "track", "x", "y"],
+        "loops": ["start", "end", "cost", "dx", "dy", "turn_deg"],
+        "position_table": ["from", "to", "quadrant", "dx", "dy"],
+        "nn_play": ["frame", "image", "x", "y", "heading_deg", "mode", "motion_area"],
+        "plan": ["frame", "node", "mode", "x", "y", "heading_deg", "goal"],
+    }
+    fishflow("run", "nn_play", store=synthetic_store, check=0)
+    for name, cols in want.items():
+        out = tmp_path / f"{name}.csv"
+        fishflow("export", name, "--out", str(out), store=synthetic_store, check=0)
+        with open(out) as fh:
+            rows = list(csv.reader(fh))
+        assert set(cols) <= set(rows[0]), (name, rows[0])
+        assert len(rows) > 1
+    video = tmp_path / "render.mp4"
+    fishflow("export", "render.mp4", "--out", str(video), store=synthetic_store, check=0)
+    cap = cv2.VideoCapture(str(video))
+    n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+    assert n == len(committed(synthetic_store, "plan").table("play")["frame"])
+    ok, frame = cap.read()
+    assert ok and frame.shape == (480, 640, 3)
+    arr = tmp_path / "plate.npy"
+    fishflow("export", "background", "--out", str(arr), store=synthetic_store, check=0)
+    assert np.load(arr).shape == (480, 640, 3)
+
+
+def test_second_run_is_all_cached(synthetic_store):
+    r = fishflow("run", "render", store=synthetic_store, check=0)
+    lines = [l.split() for l in r.stdout.splitlines() if len(l.split()) > 2 and l.split()[1] in ("ran", "cached")]
+    assert lines and all(l[1] == "cached" for l in lines), r.stdout
+    r = fishflow("report", store=synthetic_store, check=0)
+    assert "report:" in r.stdout

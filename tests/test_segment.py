@@ -1,0 +1,76 @@
+"""Segmentation stages: hand-made frames with known answers, and accuracy against synthetic ground truth."""
+import numpy as np
+import pytest
+
+from fishflow import segment as seg
+from fishflow import synthetic
+
+
+def _tank(h=60, w=80, value=200):
+    return np.full((h, w, 3), value, np.uint8)
+
+
+def test_one_dark_rectangle_gives_its_exact_box_centroid_and_area():
+    plate = _tank()
+    f = plate.copy()
+    f[10:20, 30:50] = 60  # 10 x 20 px fish, centroid (39.5, 14.5)
+    labels, b = seg.segment_frames(f[None], plate, min_area=20, edge_fraction=0.5)
+    assert list(b["label"]) == [1]
+    assert (b["x0"][0], b["y0"][0], b["x1"][0], b["y1"][0]) == (30, 10, 50, 20)
+    assert b["area"][0] == 200 and (labels[0] == 1).sum() == 200
+    assert b["x"][0] == pytest.approx(39.5) and b["y"][0] == pytest.approx(14.5)
+    assert not b["edge"][0]
+
+
+def test_polarity_roi_wall_margin_and_min_area():
+    plate = _tank(value=50)
+    f = plate.copy()
+    f[30:40, 2:12] = 220  # light blob near the left wall
+    f[5:8, 60:63] = 220  # 9 px speck
+    f[20:30, 70:80] = 220  # outside the ROI below
+    _, b = seg.segment_frames(f[None], plate, polarity="dark", min_area=20)
+    assert len(b["frame"]) == 0  # a light fish is invisible to the dark polarity
+    _, b = seg.segment_frames(f[None], plate, polarity="light", min_area=20, roi=[0, 0, 65, 60], wall_margin=3)
+    assert len(b["frame"]) == 1 and b["area"][0] == 100 and bool(b["edge"][0])
+
+
+def test_blobs_are_numbered_by_area_and_frames_by_first_frame():
+    plate = _tank()
+    f = plate.copy()
+    f[5:10, 5:10] = 0
+    f[30:50, 40:60] = 0
+    _, b = seg.segment_frames(np.stack([plate, f]), plate, min_area=10, first_frame=100)
+    assert list(b["frame"]) == [101, 101] and list(b["area"]) == [400, 25] and list(b["label"]) == [1, 2]
+
+
+@pytest.mark.parametrize("size,seed,color", [((640, 480), 0, "dark"), ((640, 480), 1, "koi"),
+                                             ((1280, 720), 2, "dark"), ((1280, 720), 3, "koi")])
+def test_accuracy_against_ground_truth(size, seed, color):
+    w, h = size
+    traj = synthetic.simulate(240, width=w, height=h, seed=seed)
+    sample, _ = synthetic.render(traj, 0, 240, color=color, seed=seed)
+    plate = seg.background_plate(sample[::5])
+    frames, truth = sample[::4], _[::4]
+    labels, b = seg.segment_frames(frames, plate, polarity="dark" if color == "dark" else "light")
+    masks = labels == 1
+    iou = (masks & truth).sum((1, 2)) / (masks | truth).sum((1, 2))
+    ys, xs = np.mgrid[:h, :w]
+    cx = (masks * xs).sum((1, 2)) / masks.sum((1, 2))
+    cy = (masks * ys).sum((1, 2)) / masks.sum((1, 2))
+    tt = synthetic.truth_table(traj)
+    err = np.hypot(cx - tt["x"][::4], cy - tt["y"][::4])
+    print(f"{w}x{h} seed {seed} {color}: median IoU {np.median(iou):.3f}, median centroid error "
+          f"{np.median(err):.2f} px")
+    assert np.median(iou) >= 0.95
+    assert np.median(err) <= 1.0
+
+
+def test_sprites_are_centred_and_alpha_is_the_mask():
+    frames = np.zeros((1, 50, 60, 3), np.uint8)
+    frames[0, 20:30, 25:35] = 255
+    masks = frames[..., 0] > 0
+    rgba, x0, y0 = seg.crop_sprites(frames, masks, np.array([29.5]), np.array([24.5]), np.array([True]),
+                                    size=16, feather=0)
+    assert (x0[0], y0[0]) == (30 - 8, 24 - 8) or (x0[0], y0[0]) == (29 - 8, 24 - 8)
+    a = rgba[0, ..., 3] > 0
+    assert a.sum() == 100 and (rgba[0, ..., :3][a] == 255).all()
