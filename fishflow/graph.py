@@ -191,16 +191,17 @@ def to_arrays(G):
 def from_arrays(arrays):
     """Rebuild the graph written by :func:`to_arrays` (same node and edge order and attributes)."""
     kinds = [NODE_KINDS[k] for k in np.asarray(arrays["node_kind"]).tolist()]
-    cols = {name: np.asarray(arrays[f"node_{name}"]).tolist() for name in NODE_ATTRS}
-    G = nx.DiGraph()
-    names = []
+    cols = [(name, typ, np.asarray(arrays[f"node_{name}"]).tolist()) for name, typ in NODE_ATTRS.items()]
+    nodes = []
     for k, kind in enumerate(kinds):
-        attrs = {name: typ(cols[name][k]) for name, typ in NODE_ATTRS.items()}
-        names.append(f"{_PREFIX[kind]}:{attrs['index']}")
-        G.add_node(names[-1], kind=kind, **attrs)
-    ecols = {name: np.asarray(arrays[f"edge_{name}"]).tolist() for name in EDGE_ATTRS}
+        attrs = {name: typ(col[k]) for name, typ, col in cols}
+        nodes.append((f"{_PREFIX[kind]}:{attrs['index']}", {"kind": kind, **attrs}))
+    names = [n for n, _ in nodes]
+    ecols = [(name, typ, np.asarray(arrays[f"edge_{name}"]).tolist()) for name, typ in EDGE_ATTRS.items()]
     src, dst = (np.asarray(arrays[k]).tolist() for k in ("edge_src", "edge_dst"))
-    for k, code in enumerate(np.asarray(arrays["edge_kind"]).tolist()):
-        G.add_edge(names[src[k]], names[dst[k]], kind=EDGE_KINDS[code],
-                   **{name: typ(ecols[name][k]) for name, typ in EDGE_ATTRS.items()})
+    G = nx.DiGraph()
+    G.add_nodes_from(nodes)
+    G.add_edges_from((names[src[k]], names[dst[k]],
+                      {"kind": EDGE_KINDS[code], **{name: typ(col[k]) for name, typ, col in ecols}})
+                     for k, code in enumerate(np.asarray(arrays["edge_kind"]).tolist()))
     return G

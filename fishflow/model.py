@@ -205,8 +205,8 @@ def train(X, Y, *, hidden=20, epochs=200, lr=0.5, momentum=0.5, batch_size=32, s
     squared error on normalised targets. Gradients are back-propagated explicitly (the
     generalised delta rule of [4] in the paper); the update is PyTorch's SGD with
     momentum, ``v = momentum * v + grad; w -= lr_e * v`` with ``lr_e`` the epoch's rate.
-    Inputs and targets are standardised with the training rows' mean and std. Runs single-threaded, so the same
-    seed gives identical weights.
+    Inputs and targets are standardised with the training rows' mean and std. Runs
+    single-threaded, so the same seed gives identical weights.
 
     At a constant ``lr = momentum = 0.5`` the weights after the last epoch carry the
     mini-batch noise of the last steps: the validation error of the motion area then

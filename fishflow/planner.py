@@ -237,7 +237,7 @@ class HybridPlanner:
                               return_predecessors=True)
         me = np.arange(n)
         par = np.where(pred >= 0, pred, me)
-        play = par == me - 1  # jumps always lead back in time, so a step to the next frame is a play edge
+        play = (par == me - 1) & (self._nxt[par] == me)
         off = np.where(play[:, None], self._pos - self._pos[par], 0.0)
         steps = (par != me).astype(np.int64)
         anc = par.copy()
@@ -341,7 +341,8 @@ class HybridPlanner:
             return nodes
         prev = np.array([s] + nodes[:-1])
         cur = np.array(nodes)
-        step = np.where((cur == prev + 1)[:, None], self._pos[cur] - self._pos[prev], 0.0)
+        play = (cur == prev + 1) & (self._nxt[prev] == cur)
+        step = np.where(play[:, None], self._pos[cur] - self._pos[prev], 0.0)
         pos = xy + np.cumsum(step, axis=0)
         hit = np.flatnonzero(np.hypot(*(pos - goal).T) <= self.body_length)
         return nodes[: hit[0] + 1] if len(hit) else nodes

@@ -241,3 +241,33 @@ def _free_port():
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def test_gc_keeps_what_recent_runs_use(tmp_path):
+    store = tmp_path / "store"
+    fishflow("run", "segment", *SMALL, "--scheduler", "sync", store=store, check=0)
+    fishflow("run", "segment", *SMALL, "-S", "segment.threshold=40", "--scheduler", "sync", store=store, check=0)
+    assert len(list((store / "objects" / "segment").iterdir())) == 2
+    r = fishflow("gc", "--keep", "1", store=store, check=0)
+    assert "gc: 1 entries removed" in r.stdout, r.stdout
+    left = list((store / "objects" / "segment").iterdir())
+    assert len(left) == 1 and (store / "objects" / "source").exists()
+    st = fishflow("status", *SMALL, "-S", "segment.threshold=40", store=store, check=0)
+    assert all(" up to date" in l for l in st.stdout.splitlines() if l.split()[0] in ("source", "segment"))
+
+
+def test_dag_text_and_png(tmp_path):
+    r = fishflow("dag", store=tmp_path / "s", check=0)
+    assert "segment" in r.stdout and "inputs: frames<-source.frames" in r.stdout
+    png = tmp_path / "dag.png"
+    fishflow("dag", "--png", str(png), store=tmp_path / "s", check=0)
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_dashboard_link_and_dask_keys_named_after_tasks(tmp_path):
+    store = tmp_path / "store"
+    r = fishflow("run", "background", *SMALL, "--dashboard", store=store, check=0)
+    assert "dask dashboard: http://127.0.0.1:" in r.stdout, r.stdout
+    rec = json.loads(sorted((store / "runs").glob("*.json"))[-1].read_text())
+    report = Path(rec["dask_report"]).read_text()
+    assert "source" in report and "background" in report

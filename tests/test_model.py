@@ -82,6 +82,33 @@ def test_learns_linear_relation():
     assert m["rmse_area_linear"] < 1e-3 < m["rmse_area_model"] < 0.1 * m["rmse_area_persistence"]
 
 
+def test_beats_both_baselines_on_a_nonlinear_relation():
+    # The next motion area grows with the size of the turn whatever its sign (a V that no
+    # straight line fits); persistence ignores the turn altogether.
+    rng = np.random.default_rng(1)
+    n = 800
+    turn = rng.uniform(-40, 40, n)
+    X = np.column_stack([rng.normal(0, 0.02, n), rng.integers(-1, 2, n), rng.uniform(5, 30, n), turn])
+    Y = np.column_stack([0.5 * X[:, 0] + 0.002 * np.abs(turn) + rng.normal(0, 0.002, n), np.sign(turn)])
+    tr, va = model.split_blocks(np.arange(n), seed=0)
+    w = model.train(X, Y, epochs=60, train_idx=tr, val_idx=va)
+    m = model.evaluate(w, X, Y, va, tr)
+    assert m["rmse_area_model"] < 0.5 * m["rmse_area_linear"] < 0.5 * m["rmse_area_persistence"], m
+    assert m["mode_acc_model"] > 0.8 > m["mode_acc_linear"] > m["mode_acc_persistence"], m
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_annealing_settles_the_last_epochs(seed):
+    X, Y = _linear_data(400, seed)
+    Y = Y + np.random.default_rng(seed).normal(0, 1.0, Y.shape) * Y.std(axis=0)  # R^2 ~ 0.5
+    tr, va = model.split_blocks(np.arange(400), seed=seed)
+    runs = {a: model.train(X, Y, epochs=40, seed=seed, anneal=a, train_idx=tr, val_idx=va)
+            for a in (True, False)}
+    spread = {a: np.ptp(w["loss_train"][-10:]) for a, w in runs.items()}
+    assert spread[True] < 0.5 * spread[False], spread
+    np.testing.assert_array_equal(runs[True]["loss_train"][0], runs[False]["loss_train"][0])
+
+
 def test_weights_shapes_and_repeatable():
     X, Y = _linear_data(200)
     tr, va = model.split_blocks(np.arange(200), seed=0)

@@ -151,3 +151,36 @@ def test_bad_setup_is_reported(trained, bad, match):
     args.update(bad)
     with pytest.raises(ValueError, match=match):
         nnplay.NNPlayer(w, db, **args)
+
+
+def test_random_trials_inside_the_rectangle_and_seeded():
+    m = _motion_table(50)
+    m["valid"][:25] = False
+    starts, goals = nnplay.random_trials(m, RECT, 30, seed=5)
+    again, goals2 = nnplay.random_trials(m, RECT, 30, seed=5)
+    assert starts == again and np.array_equal(goals, goals2)
+    xy = np.array([[s["x"], s["y"]] for s in starts])
+    for p in (xy, goals):
+        assert ((p >= 0) & (p < [320, 240])).all()
+    areas = {s["motion_area"] for s in starts}
+    assert areas <= set(m["motion_area"][25:]) and len(areas) > 1
+    with pytest.raises(ValueError, match="no valid frame"):
+        nnplay.random_trials({**m, "valid": np.zeros(50, bool)}, RECT, 3, seed=0)
+
+
+def test_goal_trials_scores_each_chase(trained):
+    w, db, kw = trained
+    starts = [dict(x=50.0, y=50.0, heading_deg=0.0, motion_area=110.0, mode=0),
+              dict(x=100.0, y=100.0, heading_deg=180.0, motion_area=110.0, mode=0)]
+    goals = np.array([[60.0, 50.0], [250.0, 180.0]])  # the first is within one body length already
+    t = nnplay.goal_trials(w, db, starts, goals, legal=RECT, **kw)
+    assert t["frames"][0] == 0 and t["reached"][0] and t["final_distance"][0] == pytest.approx(10.0)
+    assert t["distance"][1] == pytest.approx(np.hypot(150, 80))
+    assert t["reached"][1] and 0 < t["frames"][1] <= t["budget"][1] and t["final_distance"][1] <= BODY
+    assert (t["outside"] == 0).all()
+    # Turning round first costs frames beyond the straight run, but not many.
+    assert 0.5 < t["frames_per_straight"][1] < 2.0
+    one = nnplay.play(w, db, starts[1], goals[1:], legal=RECT, seed=1, **kw)
+    assert len(one["x"]) == t["frames"][1]  # trial i uses seed + i
+    with pytest.raises(ValueError, match="one goal per start"):
+        nnplay.goal_trials(w, db, starts, goals[:1], legal=RECT, **kw)

@@ -1,3 +1,4 @@
+import networkx as nx
 import numpy as np
 import pytest
 
@@ -120,6 +121,16 @@ def check_play(G, play, legal):
             assert play["seam"][k] and step == (0.0, 0.0)
 
 
+def check_budget(play, goals, start, speed, k=2.0, c=25.0):
+    """Frames spent on each goal <= k x (distance from where its chase began) / speed + c."""
+    prev = np.asarray(start, float)
+    for g, goal in enumerate(goals):
+        sel = np.flatnonzero(play["goal"] == g)
+        d = float(np.hypot(*(np.asarray(goal) - prev)))
+        assert len(sel) <= k * d / speed + c, f"goal {g}: {len(sel)} frames for {d:.0f} px"
+        prev = np.array([play["x"][sel[-1]], play["y"][sel[-1]]])
+
+
 def goals_reached(play, goals, body):
     first = []
     for g, goal in enumerate(goals):
@@ -143,6 +154,8 @@ def test_planner_reaches_goals_in_circle_world():
           f"{int(play['seam'].sum())} seams, switches {[s['to'] for s in planner.switches]}")
     assert video > 0.5
     assert (play["seam"] & (play["mode"] == "video")).sum() > 3  # the loops are used
+    assert planner.speed == pytest.approx(SPEED)
+    check_budget(play, goals, (200, 150), SPEED)  # heads for each goal instead of wandering
 
 
 def test_planner_never_leaves_a_small_legal_area():
@@ -155,6 +168,32 @@ def test_planner_never_leaves_a_small_legal_area():
     print(f"small legal area: {len(play['node'])} frames, video {np.mean(play['mode'] == 'video'):.0%}, "
           f"{planner.clamped_frames} clamped nn frames")
     assert None not in goals_reached(play, goals, 15.0)
+    check_budget(play, goals, (180, 140), SPEED)
+
+
+def test_reach_matches_networkx_and_a_walk_of_the_path():
+    motion, loops = circle_world()
+    G, planner = build(motion, loops, cost_bound=0.25)
+    video = G.subgraph([n for n in G if n.startswith("v:")]).copy()
+    video.remove_edges_from(planner.refused_jumps)
+    for source in ("v:0", "v:37", "v:100", "v:150"):
+        s = planner._vid[source]
+        R = planner._reach(s)
+        ref = nx.single_source_dijkstra_path_length(video, source, cutoff=0.25, weight="cost")
+        got = {planner._names[i]: R["dist"][i] for i in np.flatnonzero(np.isfinite(R["dist"]))}
+        assert set(got) == set(ref) and 10 < len(got) < len(planner._names)
+        assert all(got[n] == pytest.approx(ref[n]) for n in ref)
+        for n in ref:  # offsets, frames and bounding box by walking the path edge by edge
+            path = [source] + [planner._names[i] for i in planner._path(R, s, planner._vid[n])]
+            xy = np.zeros((len(path), 2))
+            for k in range(1, len(path)):
+                e = video.edges[path[k - 1], path[k]]
+                xy[k] = xy[k - 1] + (e["dx"], e["dy"])
+            v = planner._vid[n]
+            assert R["steps"][v] == len(path) - 1
+            np.testing.assert_allclose(R["off"][v], xy[-1], atol=1e-9)
+            np.testing.assert_allclose(R["lo"][v], xy.min(0), atol=1e-9)
+            np.testing.assert_allclose(R["hi"][v], xy.max(0), atol=1e-9)
 
 
 def straight_world():

@@ -70,6 +70,9 @@ def synth_db(ctx):
     ctx.metric("orientation_coverage", len(cells) / (24 * len(modes)))
 
 
+N_TRIALS = 20  # random start -> random goal chases scored by nn_play
+
+
 def world_of(pp, motion, info):
     """Body length, speeds, turn limit, legal area and goals shared by the play tasks (``pp``: plan params)."""
     length, speeds, turn = gl.motion_limits(motion)
