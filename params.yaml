@@ -76,6 +76,7 @@ model:                # the motion model: a 3-layer back-propagation network (se
   val_fraction: 0.2   # share of samples held out for validation
   n_blocks: 5         # contiguous blocks of time making up the validation share
   seed: 0             # seed of the weights, the batches and the split
+  anneal: true        # the learning rate falls linearly from lr to lr/epochs over training
 
 synth_db:             # synthetic fish database (section 3.3)
   per_cell: 4         # source images per swimming mode, spread over the motion areas seen

@@ -140,6 +140,7 @@ class ModelParams:
     val_fraction: float = _p(0.2, 0.01, 0.9, "share of samples held out for validation")
     n_blocks: int = _p(5, 1, 1000, "contiguous blocks of time that make up the validation share")
     seed: int = _p(0, 0, None, "seed of the weights, the batches and the split")
+    anneal: bool = _p(True, help="learning rate falls linearly from lr to lr/epochs over training")
 
 
 @section("synth_db")

@@ -65,7 +65,8 @@ tasks:
   - id: nn_play
     run: nn_play
     inputs: {weights: train_model.weights, db: synth_db.table, motion: posture.motion, info: source.info}
-    params: [nn_play, plan.goals, plan.random_goals, plan.seed, plan.legal, plan.legal_margin, posture.delta]
+    params: [nn_play, plan.goals, plan.random_goals, plan.seed, plan.legal, plan.legal_margin, posture.delta,
+             segment.roi]
     outputs: [play, plot]
   - id: gateways
     run: gateways
@@ -82,7 +83,7 @@ tasks:
     run: plan
     inputs: {graph: graph.graph, motion: posture.motion, loops: loops.loops, table: position_table.table,
              weights: train_model.weights, db_table: synth_db.table, info: source.info}
-    params: [plan, posture.delta]
+    params: [plan, posture.delta, segment.roi]
     outputs: [play, plot, switches]
   - id: render
     run: render

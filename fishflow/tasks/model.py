@@ -33,7 +33,7 @@ def train_model(ctx):
     train_idx, val_idx = model.split_blocks(t, val_fraction=p.val_fraction, n_blocks=p.n_blocks, seed=p.seed,
                                             gap=delta)
     kw = dict(hidden=p.hidden, epochs=p.epochs, lr=p.lr, momentum=p.momentum, batch_size=p.batch_size,
-              seed=p.seed)
+              seed=p.seed, anneal=p.anneal)
     (w, secs), = ctx.compute([ctx.delayed(_train, X, Y, train_idx, val_idx, kw, part="fit")], progress=False)
     ctx.out.write_arrays("weights", w)
     ctx.out.write_bytes("plot_loss", model.loss_plot_png(w["loss_train"], w["loss_val"]))
@@ -73,11 +73,13 @@ def synth_db(ctx):
 N_TRIALS = 20  # random start -> random goal chases scored by nn_play
 
 
-def world_of(pp, motion, info):
-    """Body length, speeds, turn limit, legal area and goals shared by the play tasks (``pp``: plan params)."""
+def world_of(pp, motion, info, roi=None):
+    """Body length, speeds, turn limit, legal area and goals shared by the play tasks (``pp``: plan params;
+    ``roi``: the segmentation's region of interest, which bounds the default legal area)."""
     length, speeds, turn = gl.motion_limits(motion)
     try:
-        legal = gl.legal_area(info["width"], info["height"], legal=pp.legal, margin=pp.legal_margin * length)
+        legal = gl.legal_area(info["width"], info["height"], roi=roi, legal=pp.legal,
+                              margin=pp.legal_margin * length)
     except ValueError as e:
         raise FishflowError(f"plan.legal / plan.legal_margin: {e}") from None
     goals = gl.make_goals(legal, goals=pp.goals, random_goals=pp.random_goals, seed=pp.seed)
@@ -90,11 +92,11 @@ def world_of(pp, motion, info):
 
 
 @task("nn_play", inputs=("weights", "db", "motion", "info"), outputs={"play": "table", "plot": "png"},
-      sections=("nn_play", "plan", "posture"), stages=("fishflow.nnplay", "fishflow.goals"))
+      sections=("nn_play", "plan", "posture", "segment"), stages=("fishflow.nnplay", "fishflow.goals"))
 def nn_play(ctx):
     """Neural-network play mode: the motion model chases the goals A, B, C ... in turn (Fig. 11)."""
     motion, info = ctx.input("motion"), ctx.input("info")
-    length, speeds, turn, legal, goals = world_of(ctx.params["plan"], motion, info)
+    length, speeds, turn, legal, goals = world_of(ctx.params["plan"], motion, info, ctx.params["segment"].roi)
     v = np.flatnonzero(motion["valid"])
     i = v[len(v) // 2]
     cx, cy = (legal[0] + legal[2]) / 2, (legal[1] + legal[3]) / 2

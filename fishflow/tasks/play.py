@@ -99,12 +99,12 @@ def goal_report(play, goals, length):
 
 @task("plan", inputs=("graph", "motion", "loops", "table", "weights", "db_table", "info"),
       outputs={"play": "table", "plot": "png", "switches": "table"},
-      sections=("plan", "posture"), stages=("fishflow.planner", "fishflow.goals", "fishflow.nnplay"))
+      sections=("plan", "posture", "segment"), stages=("fishflow.planner", "fishflow.goals", "fishflow.nnplay"))
 def plan(ctx):
     """Hybrid play toward the goals: video loops where they lead the right way, the NN mode where not."""
     pp = ctx.params["plan"]
     motion, info = ctx.input("motion"), ctx.input("info")
-    length, speeds, turn, legal, goals = world_of(pp, motion, info)
+    length, speeds, turn, legal, goals = world_of(pp, motion, info, ctx.params["segment"].roi)
     G = gr.from_arrays(ctx.input("graph"))
     planner = make_planner(G, motion, ctx.input("loops"), ctx.input("table"), ctx.input("weights"),
                            ctx.input("db_table"), legal=legal, length=length, speeds=speeds, turn=turn,
@@ -204,7 +204,7 @@ def load_world(store, flow, params):
         got[tid] = c
     pp = params["plan"]
     motion, info = got["posture"].table("motion"), got["source"].json("info")
-    length, speeds, turn, legal, _ = world_of(pp, motion, info)
+    length, speeds, turn, legal, _ = world_of(pp, motion, info, params["segment"].roi)
     G = gr.from_arrays(got["graph"].arrays("graph"))
     loops, table = got["loops"].table("loops"), got["position_table"].table("table")
     weights, db_table = got["train_model"].arrays("weights"), got["synth_db"].table("table")
