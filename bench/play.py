@@ -139,7 +139,8 @@ def main(argv=None):
     n_video = sum(1 for _, k in G.nodes(data="kind") if k == "video")
     print(f"world: {info['source']}, {wd}x{h}, {n_video} video nodes, {G.number_of_edges()} edges, "
           f"body length {length:.1f} px, median speed {planner.speed:.2f} px/frame")
-    print(f"goals: {len(goals)} random (seed {a.seed}); reached {reached.mean():.0%}; frames {n}; "
+    kind = f"random (seed {a.seed})" if a.random_goals else "(scenario A-B-C)"
+    print(f"goals: {len(goals)} {kind}; reached {reached.mean():.0%}; frames {n}; "
           f"outside legal {outside}; video share {np.mean(np.asarray(play['mode']) == 'video'):.1%}; "
           f"mode switches {len(planner.switches)}")
     print(f"budget frames <= {BUDGET_K:g} x distance / speed + {BUDGET_C:g}: "

@@ -134,8 +134,11 @@ class HybridPlanner:
         self.min_nn_frames, self.max_gateways = int(min_nn_frames), int(max_gateways)
         self.quadrant_slack_deg, self.min_rate = float(quadrant_slack_deg), float(min_rate)
         self.check_every = max(1, int(check_every))
-        self.nn_lookahead = 0.25 * self.body_length if nn_lookahead is None else float(nn_lookahead)
         self._index_graph(G, motion)
+        # Pure pursuit needs a look-ahead beyond the turning circle, or the fish orbits its target.
+        radius = self.speed / np.radians(self.turn_rate)
+        self.nn_lookahead = (max(0.25 * self.body_length, 3.0 * radius) if nn_lookahead is None
+                             else float(nn_lookahead))
         self._entries = self._entry_nodes(loops, position_table)
         self._ent = self._segments(self._entries)
         self._cache = OrderedDict()

@@ -96,10 +96,10 @@ def test_sweep_value_split_respects_brackets():
     assert split_sweep_values("1,2,[3,4]") == ["1", "2", "[3,4]"]
 
 
-def _keys(overrides):
+def _keys(overrides, targets=None):
     flow = load_flow(ROOT / "flows" / "fish.yaml")
     params = load_params([ROOT / "params.yaml"], overrides)
-    return {k: v.key for k, v in engine.plan(flow, params).items()}
+    return {k: v.key for k, v in engine.plan(flow, params, targets).items()}
 
 
 def test_cache_key_depends_only_on_declared_params_and_inputs():
@@ -119,15 +119,15 @@ def _task_lines(out):
 
 def test_rerun_is_cached_and_param_change_reruns_only_downstream(tmp_path):
     store = tmp_path / "store"
-    r1 = fishflow("run", *SMALL, "--scheduler", "sync", store=store, check=0)
+    r1 = fishflow("run", "sprites", *SMALL, "--scheduler", "sync", store=store, check=0)
     assert set(_task_lines(r1.stdout).values()) == {"ran"}
-    r2 = fishflow("run", *SMALL, "--scheduler", "sync", store=store, check=0)
+    r2 = fishflow("run", "sprites", *SMALL, "--scheduler", "sync", store=store, check=0)
     assert set(_task_lines(r2.stdout).values()) == {"cached"}, r2.stdout
-    st = fishflow("status", *SMALL, "-S", "segment.threshold=31", store=store, check=0)
+    st = fishflow("status", "sprites", *SMALL, "-S", "segment.threshold=31", store=store, check=0)
     assert "parameter segment.threshold changed: 25 -> 31" in st.stdout, st.stdout
     assert [l.split()[1] for l in st.stdout.splitlines() if l.startswith(("source", "background"))] == \
         ["up", "up"]
-    r3 = fishflow("run", *SMALL, "-S", "segment.threshold=31", "--scheduler", "sync", store=store, check=0)
+    r3 = fishflow("run", "sprites", *SMALL, "-S", "segment.threshold=31", "--scheduler", "sync", store=store, check=0)
     lines = _task_lines(r3.stdout)
     assert lines == {"source": "cached", "background": "cached", "segment": "ran", "track": "ran",
                      "sprites": "ran"}, r3.stdout
@@ -142,7 +142,7 @@ def _committed_objects(store):
 
 def test_sigkill_midrun_then_resume(tmp_path):
     store = tmp_path / "store"
-    args = ["run", "-S", "synthetic.frames=400", "-S", "source.chunk=16", "--scheduler", "sync",
+    args = ["run", "sprites", "-S", "synthetic.frames=400", "-S", "source.chunk=16", "--scheduler", "sync",
             "--store", str(store)]
     p = subprocess.Popen([sys.executable, "-m", "fishflow", *args], cwd=ROOT, stdout=subprocess.PIPE,
                          stderr=subprocess.STDOUT, text=True)
@@ -177,14 +177,14 @@ def test_sigkill_midrun_then_resume(tmp_path):
 
 def test_two_concurrent_runs_agree(tmp_path):
     store = tmp_path / "store"
-    args = [sys.executable, "-m", "fishflow", "run", *SMALL, "--scheduler", "sync", "--store", str(store)]
+    args = [sys.executable, "-m", "fishflow", "run", "sprites", *SMALL, "--scheduler", "sync", "--store", str(store)]
     procs = [subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
              for _ in range(2)]
     outs = [p.communicate(timeout=300) for p in procs]
     assert [p.returncode for p in procs] == [0, 0], outs
     s = Store(store)
     keys = _keys([("synthetic.frames", 64), ("synthetic.width", 320), ("synthetic.height", 240),
-                  ("source.chunk", 16)])
+                  ("source.chunk", 16)], ["sprites"])
     for tid, key in keys.items():
         assert s.committed(tid, key) is not None
     assert len(_committed_objects(store)) == len(keys)
@@ -194,7 +194,7 @@ def test_two_concurrent_runs_agree(tmp_path):
 
 def test_sweep_shares_upstream(tmp_path):
     store = tmp_path / "store"
-    r = fishflow("sweep", *SMALL, "-S", "segment.threshold=20,25,30,35", "--scheduler", "sync",
+    r = fishflow("sweep", "track", *SMALL, "-S", "segment.threshold=20,25,30,35", "--scheduler", "sync",
                  store=store, check=0)
     lines = [l for l in r.stdout.splitlines() if l.split() and l.split()[0] in ("source", "background")]
     assert len(lines) == 2, r.stdout  # each ran exactly once for the four points
@@ -216,11 +216,11 @@ def test_external_scheduler_gives_same_outputs(tmp_path):
                                     stderr=subprocess.DEVNULL, env=env) for _ in range(2)]
         time.sleep(3)
         a, b = tmp_path / "a", tmp_path / "b"
-        fishflow("run", *SMALL, "--scheduler", f"tcp://127.0.0.1:{port}", store=a, check=0)
-        fishflow("run", *SMALL, "--scheduler", "sync", store=b, check=0)
+        fishflow("run", "sprites", *SMALL, "--scheduler", f"tcp://127.0.0.1:{port}", store=a, check=0)
+        fishflow("run", "sprites", *SMALL, "--scheduler", "sync", store=b, check=0)
         sa, sb = Store(a), Store(b)
         for tid, key in _keys([("synthetic.frames", 64), ("synthetic.width", 320),
-                               ("synthetic.height", 240), ("source.chunk", 16)]).items():
+                               ("synthetic.height", 240), ("source.chunk", 16)], ["sprites"]).items():
             ca, cb = sa.committed(tid, key), sb.committed(tid, key)
             for name, kind in ca.meta["outputs"].items():
                 va, vb = ca.load(name), cb.load(name)
@@ -252,7 +252,7 @@ def test_gc_keeps_what_recent_runs_use(tmp_path):
     assert "gc: 1 entries removed" in r.stdout, r.stdout
     left = list((store / "objects" / "segment").iterdir())
     assert len(left) == 1 and (store / "objects" / "source").exists()
-    st = fishflow("status", *SMALL, "-S", "segment.threshold=40", store=store, check=0)
+    st = fishflow("status", "sprites", *SMALL, "-S", "segment.threshold=40", store=store, check=0)
     assert all(" up to date" in l for l in st.stdout.splitlines() if l.split()[0] in ("source", "segment"))
 
 

@@ -351,7 +351,7 @@ async def realtime_viewer(port, goal, seconds):
     await ask(conn, {"type": "goal", "x": goal[0], "y": goal[1]})
     lead, fps, most = hello["lead_frames"], hello["fps"], hello["max_frames"]
     step = -(-lead // 3)
-    received, rtts, underruns, last = 0, [], 0, None
+    received, rtts, underruns, last, best = 0, [], 0, None, math.inf
     t0 = time.perf_counter()
     while (el := time.perf_counter() - t0) < seconds:
         played = int(el * fps)
@@ -366,10 +366,12 @@ async def realtime_viewer(port, goal, seconds):
             rtts.append(1000 * (time.perf_counter() - t))
             received += len(rep["frames"])
             last = rep["frames"][-1]
+            best = min([best] + [math.hypot(f["x"] - goal[0], f["y"] - goal[1]) for f in rep["frames"]])
         else:
             await asyncio.sleep(0.5 / fps)
     conn.close()
-    return {"fps": received / seconds, "frames": received, "rtt": rtts, "underruns": underruns, "last": last}
+    return {"fps": received / seconds, "frames": received, "rtt": rtts, "underruns": underruns, "last": last,
+            "best": best}
 
 
 @pytest.mark.browser
@@ -426,7 +428,7 @@ def test_four_viewers_at_once(port, browser, world):
     for g, v in zip(goals, out["viewers"]):
         assert v["fps"] >= 0.9 * FPS
         d0 = np.hypot(g[0] - world.start_xy[0], g[1] - world.start_xy[1])
-        assert np.hypot(g[0] - v["last"]["x"], g[1] - v["last"]["y"]) < d0 - 2 * BODY
+        assert v["best"] < d0 - 2 * BODY  # it came closer (after reaching a goal it swims on)
     ends = np.array([[v["last"]["x"], v["last"]["y"]] for v in out["viewers"]])
     assert len({tuple(np.round(e)) for e in ends}) == 4
     assert end["played"] > start["played"] + 2 * FPS

@@ -1,0 +1,114 @@
+"""The report and the player on a real run of the default flow (not hand-made data)."""
+import asyncio
+import json
+import threading
+import time
+
+import numpy as np
+import pytest
+from tornado.httpserver import HTTPServer
+from tornado.testing import bind_unused_port
+
+import fishflow.tasks  # noqa: F401
+from fishflow.flow import load_flow
+from fishflow.params import load_params
+from fishflow.player import make_app
+from fishflow.store import Store
+from fishflow.tasks.play import load_world
+
+from conftest import ROOT, fishflow
+from test_player import ask, connect, open_page, page_state, click_at, browser  # noqa: F401
+from test_report import _open
+
+
+@pytest.fixture(scope="module")
+def real_world(synthetic_store):
+    return load_world(Store(synthetic_store), load_flow(ROOT / "flows" / "fish.yaml"),
+                      load_params([ROOT / "params.yaml"]))
+
+
+@pytest.fixture(scope="module")
+def port(real_world):
+    sock, port = bind_unused_port()
+    box, ready = {}, threading.Event()
+
+    def run():
+        loop = asyncio.new_event_loop()
+        asyncio.set_event_loop(loop)
+
+        async def start():
+            box["server"] = HTTPServer(make_app(real_world))
+            box["server"].add_sockets([sock])
+            ready.set()
+
+        loop.run_until_complete(start())
+        box["loop"] = loop
+        loop.run_forever()
+        loop.run_until_complete(box["server"].close_all_connections())
+        loop.close()
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    assert ready.wait(10)
+    yield port
+    box["loop"].call_soon_threadsafe(box["server"].stop)
+    box["loop"].call_soon_threadsafe(box["loop"].stop)
+    thread.join(10)
+
+
+def test_report_of_the_default_run_renders(synthetic_store, browser):  # noqa: F811
+    r = fishflow("report", store=synthetic_store, check=0)
+    path = r.stdout.split("report:")[-1].strip()
+    from pathlib import Path
+
+    imgs, figures = _open(browser, Path(path))
+    names = " ".join(src for src, _ in imgs)
+    for fig in ("posture.plot_area", "posture.plot_mode", "distance_map.png_full", "loops.plot_map",
+                "position_table.plot", "train_model.plot_loss", "plan.plot", "render.gif"):
+        assert fig in names, (fig, names)
+    height = browser.execute_script("return document.documentElement.scrollHeight")
+    browser.set_window_size(1280, min(int(height) + 200, 8000))
+    browser.save_screenshot("/tmp/report_default_run.png")
+    browser.set_window_size(900, 700)
+
+
+def test_websocket_viewer_chases_a_goal_in_the_real_world(port, real_world):
+    async def go():
+        conn, hello = await connect(port)
+        x0, y0, x1, y1 = real_world.legal
+        goal = (x0 + 0.1 * (x1 - x0), y0 + 0.1 * (y1 - y0))
+        await ask(conn, {"type": "goal", "x": goal[0], "y": goal[1]})
+        dist, t0, n = [], time.perf_counter(), 0
+        while n < 900 and (not dist or dist[-1] > real_world.body_length):
+            rep = await ask(conn, {"type": "next", "n": 30})
+            for f in rep["frames"]:
+                dist.append(np.hypot(f["x"] - goal[0], f["y"] - goal[1]))
+            n += len(rep["frames"])
+        conn.close()
+        return dist, n / (time.perf_counter() - t0)
+
+    dist, rate = asyncio.run(go())
+    print(f"real world: distance {dist[0]:.0f} -> {min(dist):.0f} px in {len(dist)} frames; served {rate:.0f} "
+          f"frames/s")
+    assert min(dist) <= real_world.body_length
+    assert rate >= 25
+
+
+@pytest.mark.browser
+def test_browser_page_on_the_real_world(port, real_world, browser):  # noqa: F811
+    canvas = open_page(browser, port)
+    x0, y0, x1, y1 = real_world.legal
+    goal = (x1 - 0.1 * (x1 - x0), y1 - 0.1 * (y1 - y0))
+    scale = canvas.size["width"] / real_world.plate.shape[1]
+    click_at(browser, canvas, goal[0] * scale, goal[1] * scale)
+    time.sleep(0.2)
+    st0 = page_state(browser)
+    d0 = np.hypot(st0["x"] - goal[0], st0["y"] - goal[1])
+    best = d0
+    for _ in range(40):
+        time.sleep(0.25)
+        st = page_state(browser)
+        best = min(best, np.hypot(st["x"] - goal[0], st["y"] - goal[1]))
+    rate = 1000 * (st["drawn"] - st0["drawn"]) / (st["now"] - st0["now"])
+    print(f"browser, real world: distance {d0:.0f} -> {best:.0f} px; drawn {rate:.1f} fps")
+    assert best < d0 and rate >= 25
