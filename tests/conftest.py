@@ -13,7 +13,7 @@ REAL_CLIP = SHARED / "data" / "idtracker_test_A.avi"
 def fishflow(*args, store=None, check=None, timeout=600, env=None):
     """Run the fishflow CLI in a subprocess; returns CompletedProcess (text)."""
     cmd = [sys.executable, "-m", "fishflow", *args]
-    if store is not None and args and args[0] in ("run", "status", "sweep", "export", "gc", "dag"):
+    if store is not None and args and args[0] in ("run", "status", "sweep", "export", "gc", "dag", "report", "play"):
         cmd += ["--store", str(store)]
     p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout,
                        env={**os.environ, **(env or {})})

@@ -63,6 +63,7 @@ def test_report_of_the_default_run_renders(synthetic_store, browser):  # noqa: F
 
     imgs, figures = _open(browser, Path(path))
     names = " ".join(src for src, _ in imgs)
+    print(r.stdout, names)
     for fig in ("posture.plot_area", "posture.plot_mode", "distance_map.png_full", "loops.plot_map",
                 "position_table.plot", "train_model.plot_loss", "plan.plot", "render.gif"):
         assert fig in names, (fig, names)
@@ -110,5 +111,6 @@ def test_browser_page_on_the_real_world(port, real_world, browser):  # noqa: F81
         st = page_state(browser)
         best = min(best, np.hypot(st["x"] - goal[0], st["y"] - goal[1]))
     rate = 1000 * (st["drawn"] - st0["drawn"]) / (st["now"] - st0["now"])
-    print(f"browser, real world: distance {d0:.0f} -> {best:.0f} px; drawn {rate:.1f} fps")
-    assert best < d0 and rate >= 25
+    print(f"browser, real world: distance {d0:.0f} -> {best:.0f} px; drawn {rate:.1f} fps "
+          f"(source {real_world.fps:g} fps)")
+    assert best < d0 and rate >= 0.95 * real_world.fps

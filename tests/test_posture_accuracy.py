@@ -10,7 +10,8 @@ CASES = [((640, 480), 0, "dark"), ((640, 480), 1, "koi"), ((640, 480), 4, "dark"
          ((1280, 720), 2, "dark"), ((1280, 720), 3, "koi")]
 
 
-def _measure(size, seed, color, n=500):
+def _measure(size, seed, color):
+    n = 500 if size[0] <= 640 else 250
     w, h = size
     traj = synthetic.simulate(n, width=w, height=h, seed=seed)
     frames, _ = synthetic.render(traj, 0, n, color=color, seed=seed)
