@@ -4,6 +4,7 @@
 source:
   path: null          # video file (avi, mp4, mov, ...) or folder of numbered images; null = synthetic clip
   chunk: 32           # frames per zarr chunk and per dask task
+  compress: false     # compress the stored frames (smaller store, about 2x slower ingest)
   start: 0            # first frame to read
   stop: null          # frame after the last one to read; null = to the end
 

@@ -52,6 +52,7 @@ def main():
     ap.add_argument("--height", type=int, default=480)
     ap.add_argument("--scheduler", default="local")
     ap.add_argument("--workdir", default=None)
+    ap.add_argument("--store", default=None, help="store location (default: WORKDIR/store)")
     args = ap.parse_args()
     work = Path(args.workdir or tempfile.mkdtemp(prefix="fishflow-bench-"))
     clip = work / "clip.avi"
@@ -64,7 +65,11 @@ def main():
           f"{args.frames} frames {args.width}x{args.height}")
     decode_s, n = decode_loop(clip)
     print(f"bare OpenCV decode loop: {decode_s:.2f} s = {n / decode_s:.0f} frames/s")
-    store = work / "store"
+    store = Path(args.store) if args.store else work / "store"
+    if store.exists():
+        import shutil
+
+        shutil.rmtree(store)
     cmd = [sys.executable, "-m", "fishflow", "run", "segment", "--store", str(store), "--scheduler", args.scheduler,
            "-S", f"source.path={clip}"]
     t0 = time.perf_counter()

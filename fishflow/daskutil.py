@@ -68,6 +68,12 @@ def connect(scheduler: str = "local", *, dashboard: bool = False, progress: bool
 
     logging.getLogger("distributed").setLevel(logging.ERROR)
     if scheduler == "local":
+        # distributed sets MALLOC_TRIM_THRESHOLD_=65536 in workers, which also switches off glibc's
+        # dynamic mmap threshold: every frame-sized array is then a fresh mmap that page-faults in
+        # (measured: ~15-25% of ingest time). Keep big arrays on the heap and trim lazily instead.
+        dask.config.set({"distributed.nanny.pre-spawn-environ": {
+            "OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1, "OPENBLAS_NUM_THREADS": 1,
+            "MALLOC_MMAP_THRESHOLD_": 1 << 28, "MALLOC_TRIM_THRESHOLD_": 1 << 30}})
         n = n_workers or os.cpu_count() or 1
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
                                dashboard_address="127.0.0.1:8787" if dashboard else "127.0.0.1:0",

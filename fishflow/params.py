@@ -43,6 +43,7 @@ def _p(default, lo=None, hi=None, help=""):
 class SourceParams:
     path: Optional[str] = _p(None, help="video file or folder of numbered images; null = synthetic clip")
     chunk: int = _p(32, 1, 4096, "frames per zarr chunk and per dask task")
+    compress: bool = _p(False, help="compress the stored frames (smaller store, about 2x slower ingest)")
     start: int = _p(0, 0, None, "first frame to read")
     stop: Optional[int] = _p(None, 0, None, "frame after the last one to read; null = to the end")
 

@@ -37,6 +37,9 @@ OWNER = "_owner.json"
 _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 _KEY = re.compile(r"^[0-9a-f]{8,64}$")
 _COMPRESS = BloscCodec(cname="lz4", clevel=1, shuffle="bitshuffle")
+# Every chunk is written, empty or not: zarr's emptiness check costs as much as the write itself, and
+# completeness never rests on chunk counts anyway (the marker says what finished).
+_ARRAY_CONFIG = {"write_empty_chunks": True}
 
 
 def _safe(name: str, what="name") -> str:
@@ -97,7 +100,8 @@ class Staging:
         shape = tuple(int(s) for s in shape)
         chunks = tuple(max(1, min(int(c), s if s else 1)) for c, s in zip(chunks, shape))
         self.group.create_array(_safe(name, "output name"), shape=shape, dtype=dtype, chunks=chunks,
-                                fill_value=fill_value, compressors=_COMPRESS if compress else None)
+                                fill_value=fill_value, compressors=_COMPRESS if compress else None,
+                                config=_ARRAY_CONFIG)
         self.kinds[name] = kind
         return self.location(name)
 

@@ -44,7 +44,7 @@ def source(ctx):
             raise FishflowError(f"source.start={p.start} / source.stop={p.stop} select no frames of "
                                 f"{p.path} ({info.n_frames} frames)")
         loc = ctx.out.create_array("frames", (n, info.height, info.width, 3), "uint8",
-                                   (chunk, info.height, info.width, 3), kind="frames")
+                                   (chunk, info.height, info.width, 3), kind="frames", compress=p.compress)
         ctx.map_chunks(_decode_chunk, n, chunk, ctx.share(info, "info"), loc, start)
         ctx.out.write_table("truth", {"frame": np.zeros(0, np.int64)})
         ctx.out.write_array("truth_midline", np.zeros((0, 16, 2), np.float32))
@@ -61,7 +61,7 @@ def source(ctx):
         traj = synthetic.simulate(total, width=s.width, height=s.height, fish_length=s.fish_length,
                                   seed=s.seed, fps=s.fps)
         floc = ctx.out.create_array("frames", (n, s.height, s.width, 3), "uint8", (chunk, s.height, s.width, 3),
-                                    kind="frames")
+                                    kind="frames", compress=p.compress)
         mloc = ctx.out.create_array("truth_mask", (n, s.height, s.width), "bool", (chunk, s.height, s.width),
                                     kind="frames")
         ctx.map_chunks(_render_chunk, n, chunk, ctx.share(traj, "traj"), s.color, s.seed, floc, mloc, start)
