@@ -15,7 +15,7 @@ import yaml
 
 import fishflow.tasks  # noqa: F401
 from fishflow import engine
-from fishflow.errors import FishflowError, ProblemList
+from fishflow.errors import ProblemList
 from fishflow.flow import load_flow
 from fishflow.params import SECTIONS, load_params, split_sweep_values
 from fishflow.store import Store

@@ -1,23 +1,18 @@
 """The report and the player on a real run of the default flow (not hand-made data)."""
 import asyncio
-import json
-import threading
 import time
 
 import numpy as np
 import pytest
-from tornado.httpserver import HTTPServer
-from tornado.testing import bind_unused_port
 
 import fishflow.tasks  # noqa: F401
 from fishflow.flow import load_flow
 from fishflow.params import load_params
-from fishflow.player import make_app
 from fishflow.store import Store
 from fishflow.tasks.play import load_world
 
 from conftest import ROOT, fishflow
-from test_player import ask, connect, open_page, page_state, click_at, browser  # noqa: F401
+from test_player import ask, browser, click_at, connect, open_page, page_state, serve_in_thread  # noqa: F401
 from test_report import _open
 
 
@@ -29,31 +24,7 @@ def real_world(synthetic_store):
 
 @pytest.fixture(scope="module")
 def port(real_world):
-    sock, port = bind_unused_port()
-    box, ready = {}, threading.Event()
-
-    def run():
-        loop = asyncio.new_event_loop()
-        asyncio.set_event_loop(loop)
-
-        async def start():
-            box["server"] = HTTPServer(make_app(real_world))
-            box["server"].add_sockets([sock])
-            ready.set()
-
-        loop.run_until_complete(start())
-        box["loop"] = loop
-        loop.run_forever()
-        loop.run_until_complete(box["server"].close_all_connections())
-        loop.close()
-
-    thread = threading.Thread(target=run, daemon=True)
-    thread.start()
-    assert ready.wait(10)
-    yield port
-    box["loop"].call_soon_threadsafe(box["server"].stop)
-    box["loop"].call_soon_threadsafe(box["loop"].stop)
-    thread.join(10)
+    yield from serve_in_thread(real_world)
 
 
 def test_report_of_the_default_run_renders(synthetic_store, browser):  # noqa: F811

@@ -65,9 +65,8 @@ def world():
     return toy_world()
 
 
-@pytest.fixture(scope="module")
-def port(world):
-    """The player served from a background thread on a free port."""
+def serve_in_thread(world):
+    """Serve the player for ``world`` from a background thread on a free port; yields the port."""
     sock, port = bind_unused_port()
     box, ready = {}, threading.Event()
 
@@ -94,6 +93,12 @@ def port(world):
     box["loop"].call_soon_threadsafe(box["server"].stop)
     box["loop"].call_soon_threadsafe(box["loop"].stop)
     thread.join(10)
+
+
+@pytest.fixture(scope="module")
+def port(world):
+    """The player served from a background thread on a free port."""
+    yield from serve_in_thread(world)
 
 
 async def connect(port, **kw):
