@@ -41,7 +41,7 @@ sprites:
   feather: 1.0        # alpha feather (Gaussian sigma), px
 
 posture:
-  method: skimage     # thinning: skimage (skeletonize) or cv2 (ximgproc.thinning)
+  method: skimage     # thinning: skimage (skeletonize) or opencv (cv2.ximgproc.thinning)
   delta: 5            # window of the swimming mode and the controls of Eq. 3, frames
   threshold_deg: 10.0 # heading change over delta that counts as turning, deg
   centred: true       # swimming mode from a window centred on the frame (false: forward window)

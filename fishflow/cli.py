@@ -80,6 +80,7 @@ def cmd_run(args):
               "overrides": args.set, "params": params.as_dict(), "started": time.time(),
               "tasks": [], "status": "running"}
     t0 = time.perf_counter()
+    done: dict = {}
     report = store.run_path(run_id, "-dask-report.html")
     try:
         with _connect(args) as runner:
@@ -88,7 +89,7 @@ def cmd_run(args):
             if args.dashboard and runner.dashboard_link:
                 print(f"dask dashboard: {runner.dashboard_link}", flush=True)
             with _report_ctx(runner, report):
-                done = engine.execute(store, [instances], runner, log=lambda m: print(m, flush=True))
+                engine.execute(store, [instances], runner, log=lambda m: print(m, flush=True), done=done)
         record["status"] = "ok"
     except BaseException as e:
         record["status"] = "failed"
@@ -97,7 +98,7 @@ def cmd_run(args):
     finally:
         record["seconds"] = time.perf_counter() - t0
         for inst in instances.values():
-            out = locals().get("done", {}).get(inst.key)
+            out = done.get(inst.key)
             record["tasks"].append({"id": inst.id, "key": inst.key,
                                     "status": out.status if out else "not run",
                                     "seconds": out.seconds if out else 0.0,
@@ -143,8 +144,14 @@ def cmd_sweep(args):
     n_unique = len({i.key for g in groups for i in g.values()})
     print(f"fishflow sweep: {len(points)} points, {sum(len(g) for g in groups)} task instances, "
           f"{n_unique} unique", flush=True)
+    run_id = store.new_run_id()
+    t0 = time.perf_counter()
     with _connect(args, progress=False) as runner:
         done = engine.execute(store, groups, runner, log=lambda m: print(m, flush=True), parallel=True)
+    store.write_run(run_id, {"run": run_id, "command": "sweep", "flow": flow.path, "overrides": args.set,
+                             "started": time.time(), "seconds": time.perf_counter() - t0, "status": "ok",
+                             "tasks": [{"id": o.id, "key": k, "status": o.status, "seconds": o.seconds,
+                                        "reason": o.reason, "metrics": o.metrics} for k, o in done.items()]})
     rows = []
     for pt, g in zip(points, groups):
         row = {k: v for k, v in pt}
@@ -241,6 +248,8 @@ def cmd_export(args):
                         w.write(f[..., :3])
         else:
             np.save(dest, arr[...], allow_pickle=False)
+    elif kind == "arrays":
+        np.savez(dest, **c.arrays(out))
     else:
         dest.write_bytes(c.bytes(out))
     print(f"wrote {dest} ({tid}.{out}, {kind})")

@@ -82,7 +82,7 @@ def connect(scheduler: str = "local", *, dashboard: bool = False, progress: bool
     else:
         try:
             client = Client(scheduler, timeout="10s")
-        except (OSError, TimeoutError) as e:
+        except (OSError, TimeoutError, ValueError) as e:
             raise FishflowError(f"cannot reach dask scheduler {scheduler!r}: {e} (give host:port of a "
                                 "running 'dask scheduler', or 'local')") from None
         cluster = None

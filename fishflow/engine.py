@@ -26,7 +26,7 @@ from .store import Committed, Store
 
 __all__ = ["SCHEMA_VERSION", "Instance", "plan", "status", "execute", "Context"]
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 1  # bump when the store layout or the engine's handling of outputs changes
 
 
 def _canon(obj) -> str:
@@ -66,8 +66,13 @@ class Instance:
         return TASKS[self.run]
 
 
+class _Sections(dict):
+    def __missing__(self, sec):
+        raise FishflowError(f"task reads params section '{sec}' but the flow file does not declare it")
+
+
 def _declared(params: Params, names) -> tuple[dict, dict]:
-    values, views = {}, {}
+    values, views = {}, _Sections()
     by_section: dict[str, set | None] = {}
     for name in names:
         sec, _, key = name.partition(".")
@@ -151,6 +156,9 @@ class Context:
     def __init__(self, inst: Instance, store: Store, staging, runner, log):
         self.inst, self.store, self.out, self.runner, self._log = inst, store, staging, runner, log
         self.params = inst.params
+        # Dask key suffix unique to this attempt: two runs of one task on a shared scheduler must not
+        # be merged into one computation (the second one's chunk writes would never happen).
+        self._tok = staging.path.name.rsplit("-", 1)[1]
         self.metrics: dict[str, float] = {}
         self.notes: list[str] = []
         self._n = 0
@@ -179,20 +187,17 @@ class Context:
 
         return np.asarray(open_array(self.out.location(name), "r")[...])
 
-    def input_meta(self, name) -> dict:
-        return self.committed(name).meta
-
     def delayed(self, fn, *args, part="", **kwargs):
         """``fn(*args)`` as a dask task whose key starts with this flow task's name."""
         self._n += 1
         label = f"{self.name}{'_' + part if part else ''}"
-        return dask.delayed(fn, pure=False)(*args, dask_key_name=f"{label}-{self._n:05d}-{self.inst.key[:8]}",
+        return dask.delayed(fn, pure=False)(*args, dask_key_name=f"{label}-{self._n:05d}-{self._tok}",
                                             **kwargs)
 
     def share(self, obj, part="data"):
         """Put ``obj`` in the graph once, so many chunk tasks can use it without copies."""
         self._n += 1
-        return dask.delayed(obj, name=f"{self.name}_{part}-{self._n:05d}-{self.inst.key[:8]}")
+        return dask.delayed(obj, name=f"{self.name}_{part}-{self._n:05d}-{self._tok}")
 
     def map_chunks(self, fn, n, chunk, *args, **kwargs):
         """Run ``fn(start, stop, *args)`` for every chunk of ``n`` frames, one dask task each."""
@@ -244,11 +249,12 @@ def run_instance(store: Store, inst: Instance, runner, log) -> Outcome:
     return Outcome(inst.id, inst.key, "ran", secs, reason, ctx.metrics)
 
 
-def execute(store: Store, groups: list[dict[str, Instance]], runner, log=print, parallel=False):
+def execute(store: Store, groups: list[dict[str, Instance]], runner, log=print, parallel=False, done=None):
     """Run every instance of every group (a group = one parameter point), each unique key once.
 
     Instances shared by several groups (same key) run once. With ``parallel``, independent instances run
-    at the same time (their dask work shares the cluster). Returns ``{key: Outcome}``.
+    at the same time (their dask work shares the cluster). Returns ``{key: Outcome}``; ``done``, if given,
+    is filled as tasks finish, so a caller still knows what finished when a later task fails.
     """
     unique: dict[str, Instance] = {}
     deps: dict[str, set] = {}
@@ -257,7 +263,7 @@ def execute(store: Store, groups: list[dict[str, Instance]], runner, log=print, 
             unique.setdefault(inst.key, inst)
             deps.setdefault(inst.key, set()).update(k for (_, k, _) in inst.inputs.values())
     order = list(unique)
-    done: dict[str, Outcome] = {}
+    done = {} if done is None else done
     lock = threading.Lock()
 
     def one(key):

@@ -1,6 +1,7 @@
 """Flow files: a declarative YAML DAG of registered tasks, validated at load into plain data."""
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -104,7 +105,11 @@ def load_flow(path) -> Flow:
             problems.append(f"task '{tid}': inputs must map input names to 'task.output'")
             inputs = {}
         params = raw.get("params") or ()
-        params = (params,) if isinstance(params, str) else tuple(params)
+        params = (params,) if isinstance(params, str) else params
+        if not isinstance(params, (list, tuple)) or not all(isinstance(p, str) for p in params):
+            problems.append(f"task '{tid}': params must be a list of section or section.key names")
+            params = ()
+        params = tuple(params)
         outputs = tuple(raw.get("outputs") or (spec.outputs if spec else ()))
         if spec is not None:
             for name in spec.inputs:
@@ -118,9 +123,12 @@ def load_flow(path) -> Flow:
                 if o not in spec.outputs:
                     problems.append(f"task '{tid}': unknown output '{o}'{did_you_mean(o, spec.outputs)}")
             for p in params:
-                sec = p.partition(".")[0]
+                sec, _, key = p.partition(".")
                 if sec not in SECTIONS:
                     problems.append(f"task '{tid}': unknown params section '{p}'{did_you_mean(sec, SECTIONS)}")
+                elif key and key not in {f.name for f in dataclasses.fields(SECTIONS[sec])}:
+                    names = [f"{sec}.{f.name}" for f in dataclasses.fields(SECTIONS[sec])]
+                    problems.append(f"task '{tid}': unknown parameter '{p}'{did_you_mean(p, names)}")
                 elif sec not in spec.sections:
                     problems.append(f"task '{tid}': task '{run}' does not read params '{p}' (it reads "
                                     f"{', '.join(spec.sections) or 'none'})")

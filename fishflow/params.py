@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import typing
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Optional, Union
@@ -94,7 +95,7 @@ class SpriteParams:
 # ---------------------------------------------------------------- motion parameters
 @section("posture")
 class PostureParams:
-    method: Literal["skimage", "cv2"] = _p("skimage", help="thinning: scikit-image skeletonize or OpenCV")
+    method: Literal["skimage", "opencv"] = _p("skimage", help="thinning: scikit-image skeletonize or OpenCV")
     delta: int = _p(5, 1, 100, "window of the swimming mode and the controls (Eq. 3), frames")
     threshold_deg: float = _p(10.0, 0, 180, "heading change over delta that counts as turning, deg")
     centred: bool = _p(True, help="swimming mode from a window centred on the frame (else forward)")
@@ -196,11 +197,6 @@ class Params:
 
     def __getitem__(self, name):
         return self.sections[name]
-
-    def value(self, dotted: str):
-        sec, _, key = dotted.partition(".")
-        obj = self.sections[sec]
-        return dataclasses.asdict(obj) if not key else getattr(obj, key)
 
     def as_dict(self) -> dict:
         return {k: dataclasses.asdict(v) for k, v in self.sections.items()}
@@ -314,7 +310,9 @@ def load_params(files, overrides=()) -> Params:
                 merged[sec][k] = v
                 origin[f"{sec}.{k}"] = str(path)
     for key, v in overrides:
-        key = RENAMED.get(key, key)
+        if key in RENAMED:
+            warnings.warn(f"parameter '{key}' is now '{RENAMED[key]}'; please use the new name", stacklevel=2)
+            key = RENAMED[key]
         sec, _, k = key.partition(".")
         merged.setdefault(sec, {})[k] = v
         origin[key] = "-S"

@@ -45,16 +45,29 @@ def task(name, *, inputs=(), outputs, sections=(), stages=(), fingerprint=None):
     return deco
 
 
-def _module_source(mod) -> bytes:
-    if isinstance(mod, str):
-        mod = sys.modules[mod]
-    assert isinstance(mod, ModuleType)
-    return inspect.getsource(mod).encode()
+def _fishflow_modules(roots) -> list[ModuleType]:
+    """``roots`` and every fishflow module they reach through their globals (imports, functions, classes)."""
+    seen: dict[str, ModuleType] = {}
+    todo = [sys.modules[r] if isinstance(r, str) else r for r in roots]
+    while todo:
+        mod = todo.pop()
+        if mod.__name__ in seen:
+            continue
+        seen[mod.__name__] = mod
+        for v in vars(mod).values():
+            name = v.__name__ if isinstance(v, ModuleType) else getattr(v, "__module__", None)
+            if isinstance(name, str) and name.split(".")[0] == "fishflow" and name in sys.modules:
+                todo.append(sys.modules[name])
+    # The engine's own machinery is versioned by SCHEMA_VERSION, not by its source.
+    skip = {"fishflow.registry", "fishflow.engine", "fishflow.errors", "fishflow.params", "fishflow.flow",
+            "fishflow.store", "fishflow.daskutil", "fishflow.cli"}
+    return [seen[k] for k in sorted(seen) if k not in skip]
 
 
 def code_fingerprint(spec: TaskSpec) -> str:
-    """Hash of the task's module and the stage modules it declares."""
+    """Hash of the source of the task's module, its declared stage modules, and every fishflow module
+    they use (so editing a shared helper, e.g. the orientation bins, makes the tasks using it stale)."""
     h = hashlib.sha256()
-    for mod in (spec.fn.__module__, *spec.stages):
-        h.update(_module_source(mod))
+    for mod in _fishflow_modules((spec.fn.__module__, *spec.stages)):
+        h.update(mod.__name__.encode() + b"\0" + inspect.getsource(mod).encode())
     return h.hexdigest()[:16]

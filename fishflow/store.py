@@ -4,7 +4,7 @@ Layout under the store root::
 
     objects/<task>/<key>/        a committed task output: a zarr group, one member per output,
                                  and the marker ``_fishflow.json`` (written last, before the rename)
-    staging/<task>-<key>-<host>-<pid>-<rand>/   an output being written; never read
+    staging/<task>-<key>-<rand>/  an output being written (owner host and pid in _owner.json); never read
     refs/<task>.json             what the last run of each flow task used (for ``status``)
     runs/<run>.json              run records; runs/<run>-dask-report.html
     sweeps/<sweep>.csv           sweep metric tables
@@ -43,13 +43,13 @@ _ARRAY_CONFIG = {"write_empty_chunks": True}
 
 
 def _safe(name: str, what="name") -> str:
-    if not _NAME.match(str(name)):
+    if not _NAME.fullmatch(str(name)):
         raise FishflowError(f"invalid store {what} {name!r}: use letters, digits and '_'")
     return name
 
 
 def _check_key(key: str) -> str:
-    if not _KEY.match(str(key)):
+    if not _KEY.fullmatch(str(key)):
         raise FishflowError(f"invalid store key {key!r}")
     return key
 
@@ -149,8 +149,8 @@ class Staging:
         g = self.group.create_group(_safe(name, "output name"))
         for k, v in arrays.items():
             v = np.asarray(v)
-            g.create_array(_safe(k, "array name"), shape=v.shape, dtype=v.dtype, chunks=v.shape or (1,),
-                           compressors=None)
+            g.create_array(_safe(k, "array name"), shape=v.shape, dtype=v.dtype,
+                           chunks=tuple(max(1, s) for s in v.shape), compressors=None)
             if v.size:
                 g[k][...] = v
         g.attrs["names"] = list(arrays)
@@ -285,7 +285,10 @@ class Store:
 
     def committed(self, task_id, key) -> Committed | None:
         p = self.object_path(task_id, key)
-        return Committed(p) if (p / MARKER).is_file() else None
+        try:
+            return Committed(p)
+        except FileNotFoundError:  # never committed, or just taken out by gc
+            return None
 
     def staging(self, task_id, key) -> Staging:
         return Staging(self, _safe(task_id, "task id"), _check_key(key))
@@ -307,7 +310,7 @@ class Store:
         for tdir in (self.root / "objects").iterdir():
             for p in tdir.iterdir() if tdir.is_dir() else ():
                 if not (p / MARKER).exists():
-                    shutil.rmtree(p, ignore_errors=True)
+                    self._delete(p)
                     removed.append(f"{tdir.name}/{p.name}")
         return removed
 
@@ -357,6 +360,12 @@ class Store:
         for tdir in sorted((self.root / "objects").iterdir()):
             for p in sorted(tdir.iterdir()):
                 if (tdir.name, p.name) not in live:
-                    shutil.rmtree(p, ignore_errors=True)
+                    self._delete(p)
                     removed.append(f"{tdir.name}/{p.name}")
         return removed + self.clean_staging()
+
+    def _delete(self, p: Path):
+        """Take an object out of objects/ atomically (its marker goes with it), then delete it."""
+        gone = self.root / "staging" / f"gc-{uuid.uuid4().hex[:8]}"
+        os.rename(p, gone)
+        shutil.rmtree(gone, ignore_errors=True)

@@ -102,21 +102,26 @@ def _count_sequential(p: Path) -> int:
 
 
 def fingerprint(path) -> dict:
-    """Size plus a hash of sampled content: replacing the file changes it, reading it is cheap."""
+    """Size plus a content hash: whole files up to 4 MiB, 16 sampled 64 KiB blocks of larger ones; for a
+    folder, every file's name, size and modification time plus the content of a sample of files.
+    Replacing the input changes it; reading it stays cheap."""
     p = Path(path)
     files = _numbered_images(p) if p.is_dir() else [p]
     h = hashlib.sha256()
     total = 0
+    for f in files:
+        st = f.stat()
+        total += st.st_size
+        h.update(f"{f.name}\0{st.st_size}\0{st.st_mtime_ns if p.is_dir() else ''}\0".encode())
     for f in files if len(files) <= 64 else files[:: max(1, len(files) // 64)] + [files[-1]]:
         size = f.stat().st_size
-        total += size
-        h.update(f.name.encode() + str(size).encode())
         with open(f, "rb") as fh:
-            for off in np.linspace(0, max(0, size - 65536), 16 if size > 1 << 20 else 1).astype(np.int64):
+            if size <= 4 << 20:
+                h.update(fh.read())
+                continue
+            for off in np.linspace(0, size - 65536, 16).astype(np.int64):
                 fh.seek(int(off))
                 h.update(fh.read(65536))
-    if p.is_dir():
-        total = sum(f.stat().st_size for f in files)
     return {"size": total, "n_files": len(files), "sha256_sampled": h.hexdigest()[:32]}
 
 

@@ -271,3 +271,33 @@ def test_dashboard_link_and_dask_keys_named_after_tasks(tmp_path):
     rec = json.loads(sorted((store / "runs").glob("*.json"))[-1].read_text())
     report = Path(rec["dask_report"]).read_text()
     assert "source" in report and "background" in report
+
+
+def test_flow_params_keys_are_checked(tmp_path):
+    p = _write_flow(tmp_path, BASE + [
+        {"id": "seg", "run": "segment", "inputs": {"frames": "source.frames", "plate": "background.plate"},
+         "params": ["segment.threshhold"]},
+        {"id": "seg2", "run": "segment", "inputs": {"frames": "source.frames", "plate": "background.plate"},
+         "params": 5}])
+    with pytest.raises(ProblemList) as e:
+        load_flow(p)
+    assert "unknown parameter 'segment.threshhold'; did you mean 'segment.threshold'?" in str(e.value)
+    assert "params must be a list" in str(e.value)
+
+
+def test_code_fingerprint_follows_shared_helpers():
+    from fishflow.registry import TASKS, _fishflow_modules
+
+    for name in ("posture", "loops", "train_model", "plan"):
+        spec = TASKS[name]
+        mods = {m.__name__ for m in _fishflow_modules((spec.fn.__module__, *spec.stages))}
+        assert "fishflow.geometry" in mods, (name, mods)
+    spec = TASKS["plan"]
+    assert {"fishflow.graph", "fishflow.model", "fishflow.tasks.model"} <= {
+        m.__name__ for m in _fishflow_modules((spec.fn.__module__, *spec.stages))}
+
+
+def test_thinning_choice_is_validated():
+    assert load_params([ROOT / "params.yaml"], [("posture.method", "opencv")])["posture"].method == "opencv"
+    with pytest.raises(ProblemList, match="'posture.method' = 'cv2' is not one of 'skimage', 'opencv'"):
+        load_params([ROOT / "params.yaml"], [("posture.method", "cv2")])

@@ -52,6 +52,10 @@ def test_exports_have_the_documented_columns(synthetic_store, tmp_path):
     assert n == len(committed(synthetic_store, "plan").table("play")["frame"])
     ok, frame = cap.read()
     assert ok and frame.shape == (480, 640, 3)
+    w = tmp_path / "weights.npz"
+    fishflow("export", "train_model.weights", "--out", str(w), store=synthetic_store, check=0)
+    with np.load(w, allow_pickle=False) as z:
+        assert z["W1"].shape == (20, 4)
     arr = tmp_path / "plate.npy"
     fishflow("export", "background", "--out", str(arr), store=synthetic_store, check=0)
     assert np.load(arr).shape == (480, 640, 3)

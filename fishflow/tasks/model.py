@@ -17,7 +17,11 @@ def _train(X, Y, train_idx, val_idx, kw):
 
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    w = model.train(X, Y, train_idx=train_idx, val_idx=val_idx, **kw)
+    try:
+        w = model.train(X, Y, train_idx=train_idx, val_idx=val_idx, **kw)
+    except ValueError as e:  # training diverged: the parameters, not a bug
+        raise FishflowError(f"train_model: {e} (model.lr={kw['lr']}, model.momentum={kw['momentum']}, "
+                            f"model.batch_size={kw['batch_size']})") from None
     return w, time.perf_counter() - t0
 
 
@@ -96,13 +100,14 @@ def world_of(pp, motion, info, roi=None):
 def nn_play(ctx):
     """Neural-network play mode: the motion model chases the goals A, B, C ... in turn (Fig. 11)."""
     motion, info = ctx.input("motion"), ctx.input("info")
+    weights, db = ctx.input("weights"), ctx.input("db")
     length, speeds, turn, legal, goals = world_of(ctx.params["plan"], motion, info, ctx.params["segment"].roi)
     v = np.flatnonzero(motion["valid"])
     i = v[len(v) // 2]
     cx, cy = (legal[0] + legal[2]) / 2, (legal[1] + legal[3]) / 2
     start = {"x": cx, "y": cy, "heading_deg": float(motion["heading_deg"][i]),
              "motion_area": float(motion["motion_area"][i]), "mode": int(motion["mode"][i])}
-    table = nnplay.play(ctx.input("weights"), ctx.input("db"), start, goals, speeds=speeds, turn_limit_deg=turn,
+    table = nnplay.play(weights, db, start, goals, speeds=speeds, turn_limit_deg=turn,
                         legal=legal, body_length=length, delta=ctx.params["posture"].delta,
                         seed=ctx.params["plan"].seed, budget_factor=ctx.params["nn_play"].budget_factor)
     ctx.out.write_table("play", table)
@@ -118,7 +123,7 @@ def nn_play(ctx):
     ctx.metric("frames", len(table["frame"]))
     # Independent chases from random starts to random goals (the acceptance test of NN play).
     starts, targets = nnplay.random_trials(motion, legal, N_TRIALS, seed=ctx.params["plan"].seed)
-    trials = nnplay.goal_trials(ctx.input("weights"), ctx.input("db"), starts, targets, speeds=speeds,
+    trials = nnplay.goal_trials(weights, db, starts, targets, speeds=speeds,
                                 turn_limit_deg=turn, legal=legal, body_length=length,
                                 delta=ctx.params["posture"].delta, seed=ctx.params["plan"].seed,
                                 budget_factor=ctx.params["nn_play"].budget_factor)

@@ -35,10 +35,11 @@ def gateways(ctx):
     typical = float(np.median(np.linalg.norm(X[r + 1] - X[r], axis=1))) if len(r) else float("nan")
     rows = {"orientation_bin": np.asarray(motion["orientation_bin"])[frames],
             "mode": np.asarray(motion["mode"])[frames]}
-    table = gw.find_gateways(dbf, ctx.input("db_table"), X, rows, frames, threshold=p.threshold_factor * typical)
+    db_table = ctx.input("db_table")
+    table = gw.find_gateways(dbf, db_table, X, rows, frames, threshold=p.threshold_factor * typical)
     ctx.out.write_table("table", table)
     ctx.metric("gateways", len(table["image"]))
-    ctx.metric("images_with_gateway", len(np.unique(table["image"])) / max(1, len(ctx.input("db_table")["image"])))
+    ctx.metric("images_with_gateway", len(np.unique(table["image"])) / max(1, len(db_table["image"])))
     ctx.metric("threshold", p.threshold_factor * typical)
 
 
@@ -134,15 +135,21 @@ def plan(ctx):
     ctx.metric("body_length", length)
 
 
-def _render(play, plate, rgba_loc, db_loc, fps, mp4_path, gif_path, crossfade, stride, scale, max_gif):
-    import imageio.v2 as imageio
-
-    sprites = np.asarray(open_array(rgba_loc, "r")[...])
-    db = np.asarray(open_array(db_loc, "r")[...])
+def sprite_lookup(sprites, db):
+    """``node -> sprite``: "v:<frame>" from the source sprites, "d:<image>" from the database."""
 
     def get_sprite(node):
         kind, idx = node.split(":")
         return sprites[int(idx)] if kind == "v" else db[int(idx)]
+
+    return get_sprite
+
+
+def _render(play, plate, rgba_loc, db_loc, fps, mp4_path, gif_path, crossfade, stride, scale, max_gif):
+    import imageio.v2 as imageio
+
+    get_sprite = sprite_lookup(np.asarray(open_array(rgba_loc, "r")[...]),
+                               np.asarray(open_array(db_loc, "r")[...]))
 
     seams = np.asarray(play["seam"], bool)
     mode = np.asarray(play["mode"])
@@ -208,14 +215,10 @@ def load_world(store, flow, params):
     G = gr.from_arrays(got["graph"].arrays("graph"))
     loops, table = got["loops"].table("loops"), got["position_table"].table("table")
     weights, db_table = got["train_model"].arrays("weights"), got["synth_db"].table("table")
-    sprites = np.asarray(got["sprites"].array("rgba")[...])
-    db = np.asarray(got["synth_db"].array("rgba")[...])
+    sprite = sprite_lookup(np.asarray(got["sprites"].array("rgba")[...]),
+                           np.asarray(got["synth_db"].array("rgba")[...]))
     delta = params["posture"].delta
     seeds = iter(range(pp.seed, pp.seed + 1_000_000))
-
-    def sprite(node):
-        kind, idx = node.split(":")
-        return sprites[int(idx)] if kind == "v" else db[int(idx)]
 
     def new_planner():
         return make_planner(G, motion, loops, table, weights, db_table, legal=legal, length=length,
