@@ -116,9 +116,7 @@ def cmd_run(args):
 def cmd_status(args):
     flow, files, params, store = _setup(args)
     instances = engine.plan(flow, params, args.tasks or None)
-    stale = 0
     for tid, why in engine.status(store, instances):
-        stale += why is not None
         print(f"{tid:<16} {'up to date' if why is None else 'stale':<11} {instances[tid].key[:10]}"
               f"{'  (' + why + ')' if why else ''}")
     return 0
@@ -137,9 +135,10 @@ def cmd_sweep(args):
         raise FishflowError("sweep needs at least one -S key=v1,v2,... with several values")
     points = [list(p) for p in itertools.product(*axes)]
     groups = []
+    flow, files, _, store = _setup(args, fixed + points[0])
+    # Flow, files and store are the same for every point: only the parameters differ.
     for pt in points:
-        flow, files, params, store = _setup(args, fixed + pt)
-        groups.append(engine.plan(flow, params, args.tasks or None))
+        groups.append(engine.plan(flow, load_params(files, fixed + pt), args.tasks or None))
     store.clean_staging()
     n_unique = len({i.key for g in groups for i in g.values()})
     print(f"fishflow sweep: {len(points)} points, {sum(len(g) for g in groups)} task instances, "
