@@ -94,21 +94,22 @@ def _vm_hwm_mb():
 
 
 def peak_child(feats, out, n, tile):
-    """Peak RSS (VmHWM) of a fresh process that only builds the map (threaded scheduler, 2 threads)."""
+    """Peak RSS (VmHWM) of a fresh process that only builds the map: threaded scheduler, 2 threads of
+    1 BLAS thread each (as each flow worker runs it)."""
     code = (f"import sys; sys.path.insert(0, {os.path.dirname(os.path.abspath(__file__))!r});"
             "import distance as b;"
-            "base = b._vm_hwm_mb();"
-            f"b.run_tiled({feats!r}, {out!r}, {n}, {tile}, None, 'threads', num_workers=2);"
-            "print(base, b._vm_hwm_mb())")
-    base, peak = map(float, subprocess.check_output([sys.executable, "-c", code]).split())
-    return base, peak
+            "import tracemalloc; tracemalloc.start(); base = b._vm_hwm_mb();"
+            f"b.one_blas_thread(b.run_tiled, {feats!r}, {out!r}, {n}, {tile}, None, 'threads', num_workers=2);"
+            "print(base, b._vm_hwm_mb(), tracemalloc.get_traced_memory()[1] / 2**20)")
+    base, peak, traced = map(float, subprocess.check_output([sys.executable, "-c", code]).split())
+    return base, peak, traced
 
 
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sizes", type=int, nargs="+", default=[1000, 2000, 4480, 9000])
     p.add_argument("--features", type=int, default=2304, help="feature size (48 x 48 grey = 2304)")
-    p.add_argument("--tile", type=int, default=1024)
+    p.add_argument("--tile", type=int, default=0, help="tile side; 0 = distance.auto_tile(n, 2), as the flow does")
     p.add_argument("--gated-tile", type=int, default=256)
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--cdist-rows", type=int, default=1000)
@@ -123,7 +124,7 @@ def main():
             print(f"worker {worker}: " + report.replace("\n", "; "))
     rng = np.random.default_rng(0)
     tmp = tempfile.mkdtemp(prefix="fishflow-bench-")
-    print(f"features: random normal float32, F={a.features}; tile={a.tile}, gated tile={a.gated_tile}; "
+    print(f"features: random normal float32, F={a.features}; tile={a.tile or 'auto'}, gated tile={a.gated_tile}; "
           f"best of {a.repeat}; store {tmp}")
     for n in a.sizes:
         X = rng.standard_normal((n, a.features), dtype=np.float32)
@@ -131,15 +132,16 @@ def main():
         z = zarr.create_array(store=feats, shape=X.shape, chunks=(256, a.features), dtype="float32",
                               compressors=None, overwrite=True)
         z[:] = X
+        tile = a.tile or d.auto_tile(n, 2)
         gate = fish_gate(n)
         gout = f"{tmp}/g{n}.zarr"
         runs = {"numpy": lambda: X @ X.T,
-                "threads x2": lambda: run_tiled(feats, out, n, a.tile, None, "threads", num_workers=2),
-                "threads x1": lambda: run_tiled(feats, out, n, a.tile, None, "threads", num_workers=1)}
+                "threads x2": lambda: run_tiled(feats, out, n, tile, None, "threads", num_workers=2),
+                "threads x1": lambda: run_tiled(feats, out, n, tile, None, "threads", num_workers=1)}
         runs["threads x2, BLAS 1"] = lambda: one_blas_thread(
-            run_tiled, feats, out, n, a.tile, None, "threads", num_workers=2)
+            run_tiled, feats, out, n, tile, None, "threads", num_workers=2)
         if client is not None:
-            runs["LocalCluster 2x1"] = lambda: run_tiled(feats, out, n, a.tile, None, None)
+            runs["LocalCluster 2x1"] = lambda: run_tiled(feats, out, n, tile, None, None)
         runs["gated"] = lambda: run_tiled(feats, gout, n, a.gated_tile, gate, "threads", num_workers=2)
         t_runs = best(runs, a.repeat)
         t_np, t_gated = t_runs.pop("numpy"), t_runs.pop("gated")
@@ -153,7 +155,7 @@ def main():
         _, _, saved = d.tile_plan(n, tile=a.gated_tile, gate=gate)
         P = gate.take(slice(None))
         pair_pass = float(d.gate_pass(*P, *P, area_threshold=gate.area_threshold).mean())
-        print(f"\nN={n}  map {n * n * 4 / 1e6:.0f} MB, features {X.nbytes / 1e6:.0f} MB")
+        print(f"\nN={n}  map {n * n * 4 / 1e6:.0f} MB, features {X.nbytes / 1e6:.0f} MB, tile {tile}")
         print(f"  numpy X @ X.T               {t_np:7.3f} s")
         for k, t in t_runs.items():
             print(f"  tiled -> zarr, {k:18s} {t:7.3f} s  = {t / t_np:.2f} x numpy")
@@ -164,8 +166,9 @@ def main():
               f"work saved {saved:.1%} (pairs passing Eq. 6: {pair_pass:.1%})")
         print(f"  max |tiled - cdist| / max distance on a 200 x 200 sample: {err.max():.1e}")
         if n >= 4480:
-            base, peak = peak_child(feats, out, n, a.tile)
-            print(f"  peak RSS of a process building the map: {peak:.0f} MB (after imports {base:.0f} MB); "
+            base, peak, traced = peak_child(feats, out, n, tile)
+            print(f"  peak RSS of a process building the map: {peak:.0f} MB (after imports {base:.0f} MB; "
+                  f"peak of live Python/numpy allocations {traced:.0f} MB); "
                   f"map + features = {(n * n * 4 + X.nbytes) / 2**20:.0f} MiB")
         del X
         for path in (feats, out, gout, gout + ".gate_features"):

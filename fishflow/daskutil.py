@@ -53,6 +53,16 @@ class Runner:
         return self.client.gather(futures)
 
     @property
+    def parallelism(self) -> int:
+        """How many tasks run at once: the cluster's worker threads, or this machine's cores."""
+        if self.client is not None:
+            try:
+                return max(1, sum(self.client.nthreads().values()))
+            except Exception:  # noqa: BLE001 - a scheduler that cannot answer: assume one machine
+                pass
+        return 1 if self.scheduler == "sync" else (os.cpu_count() or 1)
+
+    @property
     def dashboard_link(self):
         return getattr(self.client, "dashboard_link", None) if self.client else None
 

@@ -185,6 +185,25 @@ def gated_tiles(orientation_bin, mode, motion_area, *, tile, area_threshold):
     return np.array(keep, dtype=np.int64).reshape(-1, 2), 1.0 - done / max(len(b) ** 2, 1)
 
 
+def auto_tile(n, workers=2, *, per_worker=4, smallest=1024, largest=1536):
+    """Tile side for an n x n map on ``workers`` parallel workers.
+
+    The fewest row blocks k whose k(k+1)/2 upper tiles give each worker ``per_worker``
+    tasks (so the diagonal tiles, half the work of the others, balance out), with the
+    side kept within ``[smallest, largest]``: big enough for GEMM to run at full rate
+    and to read each feature row few times, small enough to bound memory per task.
+    """
+    n, workers = max(1, int(n)), max(1, int(workers))
+    k = 1
+    while k * (k + 1) // 2 < per_worker * workers:
+        k += 1
+    side = -(-n // k)
+    side = min(largest, max(smallest, side))
+    if side < largest:
+        return min(side, n)
+    return -(-n // -(-n // largest))  # equal blocks of at most ``largest`` rows
+
+
 def tile_plan(n, *, tile, gate=None):
     """Which tiles of an n x n map to compute, and in which row order.
 

@@ -56,8 +56,14 @@ def _check_key(key: str) -> str:
 
 # ------------------------------------------------------------------ worker-side block I/O
 def open_array(location: str, mode: str = "r"):
-    """Open the zarr array at a store location (a path) — inside a dask task."""
-    return zarr.open_array(location, mode=mode)
+    """Open the zarr array at a store location (a path) — inside a dask task.
+
+    Runtime config is not stored in the array's metadata, so a writer re-applies
+    ``write_empty_chunks=True`` here (without it, zarr compares every chunk with the fill
+    value before writing it: measured 5-10x the cost of the write itself).
+    """
+    arr = zarr.open_array(location, mode=mode)
+    return arr if mode == "r" else arr.with_config(_ARRAY_CONFIG)
 
 
 def read_block(location: str, start: int, stop: int) -> np.ndarray:

@@ -1,8 +1,8 @@
 """Dask adapter for the distance map: one delayed task per tile, zarr in and zarr out.
 
 Each task reads only its two row blocks of the features array and writes its tile and
-the mirrored tile, so memory per task is about ``2 * tile * F + 3 * tile**2`` floats
-whatever n. A gated map first writes the features in gate order (a few tasks of
+the mirrored tile, so memory per task is about ``2 * tile * F + 2 * tile**2`` floats
+whatever n; the row norms (n floats) come from one statistics task that every tile shares. A gated map first writes the features in gate order (a few tasks of
 ``permute_rows`` rows each), so its tiles read contiguous blocks as well.
 Tasks receive store *locations*, never open handles: a location is a path to a zarr
 array, or a ``(store_path, array_path)`` pair for an array inside a group.
@@ -14,7 +14,7 @@ import numpy as np
 import zarr
 from dask.base import tokenize
 
-from .distance import MAX, tile_spans, gate_pass, tile_distances, tile_plan
+from .distance import MAX, distance_tile, gate_pass, sq_norms, tile_plan, tile_spans
 
 __all__ = ["create_distance_array", "tiled_distance"]
 
@@ -22,8 +22,12 @@ __all__ = ["create_distance_array", "tiled_distance"]
 def _open(location, mode):
     if isinstance(location, tuple):
         store, path = location
-        return zarr.open_array(store=str(store), path=path, mode=mode)
-    return zarr.open_array(store=str(location), mode=mode)
+        arr = zarr.open_array(store=str(store), path=path, mode=mode)
+    else:
+        arr = zarr.open_array(store=str(location), mode=mode)
+    # runtime config is not kept in the metadata: without this, zarr compares every tile with
+    # the fill value before writing it (several times the cost of the write)
+    return arr if mode == "r" else arr.with_config({"write_empty_chunks": True})
 
 
 def create_distance_array(location, n, *, tile):
@@ -33,12 +37,29 @@ def create_distance_array(location, n, *, tile):
                              dtype="float32", compressors=None, fill_value=MAX, overwrite=True)
 
 
-def _column_mean(features, block):
+def _row_stats(features, block, order=None):
+    """Column mean of the features and squared norms of the mean-centred rows, in one task.
+
+    Every tile centres its rows with this mean and takes their norms from here, so no tile
+    recomputes them. Two streaming passes of ``block`` rows, sums in float64. With
+    ``order`` (a gate order) the norms are returned in that order.
+    """
     X = _open(features, "r")
+    n = X.shape[0]
+    if n <= block:  # one read serves both passes
+        rows = np.ascontiguousarray(X[...], np.float32)
+        mean = rows.mean(axis=0, dtype=np.float64).astype(np.float32)
+        rows -= mean
+        norms = sq_norms(rows)
+        return mean, (norms if order is None else norms[order])
     total = np.zeros(X.shape[1], np.float64)
-    for r0 in range(0, X.shape[0], block):
+    for r0 in range(0, n, block):
         total += X[r0:r0 + block].sum(axis=0, dtype=np.float64)
-    return (total / max(X.shape[0], 1)).astype(np.float32)
+    mean = (total / n).astype(np.float32)
+    norms = np.empty(n, np.float32)
+    for r0 in range(0, n, block):
+        norms[r0:r0 + block] = sq_norms(_read_rows(X, slice(r0, r0 + block), mean))
+    return mean, (norms if order is None else norms[order])
 
 
 def _read_rows(X, rows, mean):
@@ -52,15 +73,22 @@ def _permute_task(features, permuted, rows, r0):
     _open(permuted, "r+")[r0:r0 + len(rows)] = X.get_orthogonal_selection((rows, slice(None)))
 
 
-def _tile_task(features, out, mean, spans, passing_args, *_after):
+def _tile_task(features, out, stats, spans, passing_args, *_after):
     X = _open(features, "r")
     (i0, i1), (j0, j1) = spans
     diagonal = spans[0] == spans[1]
-    A = _read_rows(X, slice(i0, i1), mean)
-    B = None if diagonal else _read_rows(X, slice(j0, j1), mean)
-    passing = None if passing_args is None else gate_pass(*passing_args[0], *passing_args[1],
-                                                         area_threshold=passing_args[2])
-    D = tile_distances(A, B, passing=passing)
+    if stats is None:  # the whole map is this one diagonal tile: its own rows give the statistics
+        A = np.ascontiguousarray(X[i0:i1], np.float32)
+        A -= A.mean(axis=0, dtype=np.float64).astype(np.float32)
+        norms = sq_norms(A)
+        D = distance_tile(A, A, norms, norms, diagonal=True)
+    else:
+        mean, norms = stats
+        A = _read_rows(X, slice(i0, i1), mean)
+        B = A if diagonal else _read_rows(X, slice(j0, j1), mean)
+        D = distance_tile(A, B, norms[i0:i1], norms[j0:j1], diagonal=diagonal)
+    if passing_args is not None:
+        D[~gate_pass(*passing_args[0], *passing_args[1], area_threshold=passing_args[2])] = MAX
     Z = _open(out, "r+")
     Z[i0:i1, j0:j1] = D
     if not diagonal:
@@ -99,8 +127,9 @@ def tiled_distance(features_zarr, out_zarr, *, tile, name="distance_map", gate=N
     list of dask.delayed.Delayed
         One task per computed tile on or above the diagonal; each returns its
         ``((i0, i1), (j0, j1))`` row spans. Their dependencies (also keyed
-        ``<name>-<token>``) are one task computing the column mean used for centring
-        and, with a gate, the tasks writing the sorted features.
+        ``<name>-<token>``) are one task computing the column mean used for centring and
+        the centred rows' squared norms (n floats, shared by every tile) and, with a
+        gate, the tasks writing the sorted features.
 
     Raises
     ------
@@ -121,7 +150,9 @@ def tiled_distance(features_zarr, out_zarr, *, tile, name="distance_map", gate=N
     token = tokenize(features_zarr, out_zarr, tile, None if gate is None else
                      (gate_features, order, *gate.take(order), gate.area_threshold))
     key = lambda *parts: f"{name}-{tokenize(token, *parts)}"
-    mean = dask.delayed(_column_mean)(features_zarr, tile, dask_key_name=key("mean"))
+    stats_rows = max(256, (32 << 20) // max(1, 4 * n_features))  # ~32 MB of features per read
+    stats = None if len(blocks) == 1 else \
+        dask.delayed(_row_stats)(features_zarr, stats_rows, order, dask_key_name=key("stats"))
     source, written = features_zarr, {}
     if gate is not None:
         store, path = gate_features if isinstance(gate_features, tuple) else (gate_features, "")
@@ -141,6 +172,6 @@ def tiled_distance(features_zarr, out_zarr, *, tile, name="distance_map", gate=N
             passing_args = (gate.take(order[slice(*spans[0])]), gate.take(order[slice(*spans[1])]),
                             gate.area_threshold)
         after = {t.key: t for t in (written.get(I), written.get(J)) if t is not None}.values()
-        tasks.append(dask.delayed(_tile_task)(source, out_zarr, mean, spans, passing_args, *after,
+        tasks.append(dask.delayed(_tile_task)(source, out_zarr, stats, spans, passing_args, *after,
                                               dask_key_name=key(int(I), int(J))))
     return tasks

@@ -51,7 +51,10 @@ def distance_map(ctx):
     p = ctx.params["distance"]
     X = ctx.input("x")
     n = X.shape[0]
-    tile = min(p.tile, n)
+    if 0 < p.tile < 16:
+        raise FishflowError(f"distance.tile = {p.tile}: use 0 (auto) or a tile side of at least 16 rows")
+    tile = min(p.tile, n) if p.tile else distance.auto_tile(n, ctx.runner.parallelism)
+    ctx.metric("tile", tile)
     frames = np.asarray(ctx.input("frames")[...])
     full = ctx.out.create_array("full", (n, n), "float32", (tile, tile), fill_value=np.inf, compress=False)
     ctx.compute(tiled.tiled_distance(ctx.input_location("x"), full, tile=tile, name=ctx.name))
