@@ -35,6 +35,24 @@ def decode_loop(path) -> tuple[float, int]:
     return time.perf_counter() - t0, n
 
 
+def raw_write(work, frame_bytes, chunk, n) -> float:
+    """Seconds to write ``n`` frames of zeros-free bytes as ``chunk``-frame files (page cache, fsync-free)."""
+    import numpy as np
+
+    block = np.random.default_rng(0).integers(0, 256, chunk * frame_bytes, dtype=np.uint8)
+    folder = Path(work) / "rawwrite"
+    folder.mkdir(exist_ok=True)
+    t0 = time.perf_counter()
+    for i in range(0, n, chunk):
+        with open(folder / f"{i}", "wb") as f:
+            f.write(memoryview(block)[:min(chunk, n - i) * frame_bytes])
+    seconds = time.perf_counter() - t0
+    import shutil
+
+    shutil.rmtree(folder)
+    return seconds
+
+
 def tree_rss(proc: psutil.Process) -> int:
     total = 0
     for p in [proc] + proc.children(recursive=True):
@@ -65,6 +83,13 @@ def main():
           f"{args.frames} frames {args.width}x{args.height}")
     decode_s, n = decode_loop(clip)
     print(f"bare OpenCV decode loop: {decode_s:.2f} s = {n / decode_s:.0f} frames/s")
+    write_s = raw_write(work, args.width * args.height * 3, 32, n)
+    print(f"bare write of the raw frames to new files beside the store: {write_s:.2f} s = "
+          f"{raw / write_s / 1e9:.2f} GB/s (what storing the frames costs this filesystem, one writer)")
+    # The files just deleted leave their page-cache memory freshly touched, and the run below would
+    # write into it several times faster than into memory the VM has not touched yet. Freed pages
+    # go back to the host after about 2 s (free page reporting), so wait before timing the run.
+    time.sleep(5)
     store = Path(args.store) if args.store else work / "store"
     if store.exists():
         import shutil
@@ -96,6 +121,9 @@ def main():
     print(f"source+background+segment: {work_s:.2f} s = {n / work_s:.0f} frames/s "
           f"(whole command incl. start-up and cluster: {wall:.2f} s = {n / wall:.0f} frames/s)")
     print(f"ratio to bare decode (task time): {decode_s / work_s:.2f}  (target >= 0.5)")
+    floor = (decode_s + write_s) / (os.cpu_count() or 1)
+    print(f"floor for decoding and storing the frames alone, split over {os.cpu_count()} cores: {floor:.2f} s; "
+          f"source+background+segment take {work_s / floor:.2f} x that")
     print(f"ratio to bare decode (whole command): {decode_s / wall:.2f}")
     print(f"peak resident memory, driver + workers: {peak[0] / 2**30:.2f} GiB (target <= 1.5 GB; raw clip "
           f"{raw / 2**30:.2f} GiB)")

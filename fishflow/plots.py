@@ -3,13 +3,25 @@ from __future__ import annotations
 
 import io
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import numpy as np
 
 __all__ = ["series_png", "map_png", "arrows_png", "trajectory_png", "to_png"]
+
+
+class _Pyplot:
+    """``matplotlib.pyplot`` (Agg), imported on first use: dask workers that never draw a figure
+    (every per-frame task) then skip its half-second import."""
+
+    def __getattr__(self, name):
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot
+
+        return getattr(matplotlib.pyplot, name)
+
+
+plt = _Pyplot()
 
 
 def to_png(fig) -> bytes:

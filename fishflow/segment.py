@@ -36,6 +36,17 @@ def _disk(r):
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
 
 
+def _percentile(values, q):
+    """``np.percentile(values, q)`` (linear interpolation) by partial sort: same value, less overhead."""
+    v = np.asarray(values).ravel()
+    pos = (len(v) - 1) * q / 100.0
+    lo = int(np.floor(pos))
+    hi = min(lo + 1, len(v) - 1)
+    part = np.partition(v, (lo, hi))
+    a, b = float(part[lo]), float(part[hi])
+    return a + (b - a) * (pos - lo)
+
+
 _CELL = 8  # coarse cell side: full-frame work is one threshold; the rest runs on crops around fish
 
 
@@ -55,7 +66,11 @@ def _blobs_in_frame(d, *, threshold, edge_fraction, k_open, k_close, min_area, p
         # The crop: the coarse component's cells, grown by one cell and the clean-up radius.
         xa, ya = max(0, (cx - 1) * _CELL - pad), max(0, (cy - 1) * _CELL - pad)
         xb, yb = min(w, (cx + cwk + 1) * _CELL + pad), min(h, (cy + chk + 1) * _CELL + pad)
-        own = np.repeat(np.repeat(clab == k, _CELL, 0), _CELL, 1)[ya:yb, xa:xb]
+        # this component's cells, upsampled over the crop only (cells ca.., ra.. cover it)
+        ca, ra = xa // _CELL, ya // _CELL
+        cells_k = clab[ra:-(-yb // _CELL), ca:-(-xb // _CELL)] == k
+        own = np.repeat(np.repeat(cells_k, _CELL, 0), _CELL, 1)[ya - ra * _CELL:yb - ra * _CELL,
+                                                                xa - ca * _CELL:xb - ca * _CELL]
         m = fg[ya:yb, xa:xb] & (own.astype(np.uint8) * 255)
         if k_open is not None:
             m = cv2.morphologyEx(m, cv2.MORPH_OPEN, k_open)
@@ -69,7 +84,7 @@ def _blobs_in_frame(d, *, threshold, edge_fraction, k_open, k_close, min_area, p
             blob = lab == j
             if edge_fraction > 0:
                 # Refine the outline at a fraction of this blob's own contrast, within a 1-px ring.
-                contrast = np.percentile(dc[blob], 90)
+                contrast = _percentile(dc[blob], 90)
                 cut = max(threshold * 0.5, edge_fraction * contrast)
                 blob = cv2.dilate(blob.astype(np.uint8), _disk(1)).astype(bool) & (dc >= cut)
                 if blob.sum() < min_area:

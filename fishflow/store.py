@@ -36,7 +36,7 @@ MARKER = "_fishflow.json"
 OWNER = "_owner.json"
 _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 _KEY = re.compile(r"^[0-9a-f]{8,64}$")
-_COMPRESS = BloscCodec(cname="lz4", clevel=1, shuffle="bitshuffle")
+_COMPRESS = BloscCodec(cname="lz4", clevel=1, shuffle="shuffle")  # byte shuffle: 2-4x faster than bit shuffle here
 # Every chunk is written, empty or not: zarr's emptiness check costs as much as the write itself, and
 # completeness never rests on chunk counts anyway (the marker says what finished).
 _ARRAY_CONFIG = {"write_empty_chunks": True}

@@ -145,12 +145,13 @@ def read_range(info: VideoInfo, start: int, stop: int) -> np.ndarray:
                 for _ in range(start):
                     cap.grab()
         for i in range(stop - start):
-            ok, frame = cap.read()
+            ok, frame = cap.read(out[i])  # decodes in place when the frame is BGR of this size
             if not ok:
                 raise FishflowError(f"source {info.path}: frame {start + i} cannot be read (truncated?)")
             if frame.ndim == 2:
                 frame = cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
-            out[i] = frame
+            if not np.shares_memory(frame, out[i]):
+                out[i] = frame
     finally:
         cap.release()
     return out

@@ -225,3 +225,26 @@ def test_sprite_features_ignore_background_and_have_the_documented_size():
     half[:, :, 48:, 3] = 255  # right half of the fish only
     f = sprite_features(half).reshape(48, 48)
     assert np.all(f[:, :24] == 0) and np.allclose(f[:, 24:], 1.0)
+
+
+@pytest.mark.parametrize("n, workers", [(300, 2), (1000, 2), (2000, 2), (4480, 2), (9000, 2), (9000, 8), (50000, 2)])
+def test_auto_tile_gives_every_worker_tiles_of_a_bounded_side(n, workers):
+    side = d.auto_tile(n, workers)
+    nb = -(-n // side)
+    if n <= 1024:
+        assert side == n  # one tile: splitting a small map only adds fixed costs
+    else:
+        assert 1024 <= side <= 1536
+        assert nb * (nb + 1) // 2 >= min(4 * workers, (-(-n // 1024)) * (-(-n // 1024) + 1) // 2)
+    assert (nb - 1) * side < n <= nb * side
+
+
+def test_tile_writers_skip_zarrs_emptiness_check(tmp_path):
+    # zarr keeps runtime config out of the metadata, so each task's open must re-apply
+    # write_empty_chunks; without it zarr compares every tile with the fill value first
+    from fishflow.tiled import _open
+
+    out = str(tmp_path / "d.zarr")
+    create_distance_array(out, 8, tile=4)
+    assert _open(out, "r+").config.write_empty_chunks
+    assert _open((str(tmp_path), "d.zarr"), "r+").config.write_empty_chunks

@@ -1,6 +1,7 @@
 """Segmentation stages: hand-made frames with known answers, and accuracy against synthetic ground truth."""
 import numpy as np
 import pytest
+import zarr
 
 from fishflow import segment as seg
 from fishflow import synthetic
@@ -74,3 +75,26 @@ def test_sprites_are_centred_and_alpha_is_the_mask():
     assert (x0[0], y0[0]) == (30 - 8, 24 - 8) or (x0[0], y0[0]) == (29 - 8, 24 - 8)
     a = rgba[0, ..., 3] > 0
     assert a.sum() == 100 and (rgba[0, ..., :3][a] == 255).all()
+
+
+def test_background_median_by_row_bands_equals_the_whole_median():
+    from fishflow.tasks.ingest import _median_band
+
+    rng = np.random.default_rng(0)
+    parts = [rng.integers(0, 256, (k, 37, 11, 3), dtype=np.uint8) for k in (3, 1, 4)]
+    whole = seg.background_plate(np.concatenate(parts))
+    edges = [0, 5, 20, 37]
+    bands = np.concatenate([_median_band(parts, a, b) for a, b in zip(edges, edges[1:])])
+    assert np.array_equal(bands, whole)
+
+
+def test_worker_writes_keep_every_chunk(tmp_path):
+    # zarr keeps runtime config out of the metadata: a worker's open must re-apply
+    # write_empty_chunks, or chunks equal to the fill value are silently not written
+    from fishflow.store import open_array, write_block
+
+    z = zarr.create_array(store=str(tmp_path / "a"), shape=(8, 4), chunks=(2, 4), dtype="uint8", fill_value=0)
+    assert open_array(str(tmp_path / "a"), "r+").config.write_empty_chunks
+    write_block(str(tmp_path / "a"), 0, np.zeros((8, 4), np.uint8))
+    assert len(list((tmp_path / "a" / "c").rglob("*"))) >= 4
+    assert z.nchunks_initialized == 4

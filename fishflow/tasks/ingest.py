@@ -78,15 +78,28 @@ def source(ctx):
 
 def _sample_chunk(start, stop, frames_loc, idx):
     rows = [i - start for i in idx if start <= i < stop]
-    return read_block(frames_loc, start, stop)[rows] if rows else None
+    return read_block(frames_loc, start, stop)[rows]
+
+
+def _median_band(parts, r0, r1):
+    return seg.background_plate(np.concatenate([p[:, r0:r1] for p in parts]))
 
 
 @task("background", inputs=("frames",), outputs={"plate": "array"}, sections=("background",),
       stages=("fishflow.segment",))
 def background(ctx):
-    """The clean tank plate: the median of evenly sampled frames (each chunk read once, in parallel)."""
+    """The clean tank plate: the median of evenly sampled frames.
+
+    Only the chunks holding a sample are read, each once, in parallel; the median itself runs
+    as one task per band of image rows, so it is split over the workers too.
+    """
     frames = ctx.input("frames")
-    n = frames.shape[0]
+    n, h = frames.shape[:2]
+    chunk = frames.chunks[0]
     idx = np.unique(np.linspace(0, n - 1, min(n, ctx.params["background"].samples)).round().astype(int))
-    parts = ctx.map_chunks(_sample_chunk, n, frames.chunks[0], ctx.input_location("frames"), idx)
-    ctx.out.write_array("plate", seg.background_plate(np.concatenate([p for p in parts if p is not None])))
+    loc = ctx.input_location("frames")
+    parts = [ctx.delayed(_sample_chunk, s, min(n, s + chunk), loc, idx, part="sample")
+             for s in sorted({int(i) // chunk * chunk for i in idx})]
+    edges = np.linspace(0, h, min(h, max(1, ctx.runner.parallelism)) + 1).round().astype(int)
+    bands = [ctx.delayed(_median_band, parts, int(a), int(b), part="median") for a, b in zip(edges, edges[1:])]
+    ctx.out.write_array("plate", np.concatenate(ctx.compute(bands), axis=0))

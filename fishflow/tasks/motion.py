@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-from scipy.stats import spearmanr
 
 from .. import plots, posture
 from ..geometry import angle_diff
@@ -65,6 +64,8 @@ def truth_metrics(motion, truth, *, stable=3) -> dict:
         ok[:-k] &= tm[:-k] == tm[k:]
     ok[:stable] = ok[-stable:] = False
     sel = ok & v
+    from scipy.stats import spearmanr  # here, not at import: workers need not load scipy.stats
+
     rho = spearmanr(motion["motion_area"][v], truth["bend"][v]).statistic
     cerr = np.hypot(motion["x"][v] - truth["x"][v], motion["y"][v] - truth["y"][v])
     return {"heading_err_median": float(np.median(err)), "heading_err_p95": float(np.percentile(err, 95)),
