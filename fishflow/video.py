@@ -20,7 +20,7 @@ import numpy as np  # noqa: E402
 
 from .errors import FishflowError
 
-__all__ = ["VideoInfo", "probe", "fingerprint", "read_range", "VideoWriter", "IMAGE_EXTS"]
+__all__ = ["VideoInfo", "probe", "fingerprint", "read_range", "iter_blocks", "VideoWriter", "IMAGE_EXTS"]
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
@@ -127,14 +127,33 @@ def fingerprint(path) -> dict:
 
 def read_range(info: VideoInfo, start: int, stop: int) -> np.ndarray:
     """Frames ``start:stop`` as uint8 (n, row, col, 3); seeks, and verifies the position it reached."""
-    out = np.empty((stop - start, info.height, info.width, 3), np.uint8)
+    if stop <= start:
+        return np.empty((0, info.height, info.width, 3), np.uint8)
+    blocks = iter_blocks(info, start, stop, stop - start)
+    try:
+        return next(blocks)  # the only block: nothing else will overwrite its buffer
+    finally:
+        blocks.close()
+
+
+def iter_blocks(info: VideoInfo, start: int, stop: int, block: int):
+    """Frames ``start:stop`` in consecutive blocks of ``block`` frames (the last may be shorter).
+
+    The file is opened and seeked once; every block is decoded into the same buffer, which is
+    yielded and overwritten by the next block, so a consumer must use (or copy) a block before
+    asking for the next one. Seeking is verified; an inexact seek decodes forward instead.
+    """
+    buf = np.empty((min(block, max(0, stop - start)), info.height, info.width, 3), np.uint8)
     if info.kind == "images":
-        for i, f in enumerate(info.files[start:stop]):
-            img = cv2.imread(f, cv2.IMREAD_COLOR)
-            if img is None or img.shape[:2] != (info.height, info.width):
-                raise FishflowError(f"source image {f} cannot be read or has another size")
-            out[i] = img
-        return out
+        for b0 in range(start, stop, block):
+            out = buf[:min(block, stop - b0)]
+            for i, f in enumerate(info.files[b0:b0 + len(out)]):
+                img = cv2.imread(f, cv2.IMREAD_COLOR)
+                if img is None or img.shape[:2] != (info.height, info.width):
+                    raise FishflowError(f"source image {f} cannot be read or has another size")
+                out[i] = img
+            yield out
+        return
     cap = cv2.VideoCapture(info.path)
     try:
         if start:
@@ -144,17 +163,19 @@ def read_range(info: VideoInfo, start: int, stop: int) -> np.ndarray:
                 cap = cv2.VideoCapture(info.path)
                 for _ in range(start):
                     cap.grab()
-        for i in range(stop - start):
-            ok, frame = cap.read(out[i])  # decodes in place when the frame is BGR of this size
-            if not ok:
-                raise FishflowError(f"source {info.path}: frame {start + i} cannot be read (truncated?)")
-            if frame.ndim == 2:
-                frame = cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
-            if not np.shares_memory(frame, out[i]):
-                out[i] = frame
+        for b0 in range(start, stop, block):
+            out = buf[:min(block, stop - b0)]
+            for i in range(len(out)):
+                ok, frame = cap.read(out[i])  # decodes in place when the frame is BGR of this size
+                if not ok:
+                    raise FishflowError(f"source {info.path}: frame {b0 + i} cannot be read (truncated?)")
+                if frame.ndim == 2:
+                    frame = cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
+                if not np.shares_memory(frame, out[i]):
+                    out[i] = frame
+            yield out
     finally:
         cap.release()
-    return out
 
 
 class VideoWriter:

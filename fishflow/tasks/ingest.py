@@ -24,8 +24,14 @@ def _render_chunk(start, stop, traj, color, seed, frames_loc, mask_loc, offset):
     write_block(mask_loc, start, masks)
 
 
-def _decode_chunk(start, stop, info, frames_loc, offset):
-    write_block(frames_loc, start, video.read_range(info, start + offset, stop + offset))
+def _decode_span(start, stop, info, frames_loc, offset, chunk):
+    """Decode frames ``start:stop`` (several zarr chunks): one open and seek, one chunk buffer."""
+    for i, block in enumerate(video.iter_blocks(info, start + offset, stop + offset, chunk)):
+        write_block(frames_loc, start + i * chunk, block)
+
+
+# Chunks per decode task: one open and seek of the file (~12 ms for an AVI) serves several chunks.
+_CHUNKS_PER_DECODE = 4
 
 
 @task("source", outputs={"frames": "frames", "truth": "table", "truth_midline": "array",
@@ -45,7 +51,8 @@ def source(ctx):
                                 f"{p.path} ({info.n_frames} frames)")
         loc = ctx.out.create_array("frames", (n, info.height, info.width, 3), "uint8",
                                    (chunk, info.height, info.width, 3), kind="frames", compress=p.compress)
-        ctx.map_chunks(_decode_chunk, n, chunk, ctx.share(info, "info"), loc, start)
+        span = chunk * max(1, min(_CHUNKS_PER_DECODE, -(-n // (chunk * 4 * ctx.runner.parallelism))))
+        ctx.map_chunks(_decode_span, n, span, ctx.share(info, "info"), loc, start, chunk)
         ctx.out.write_table("truth", {"frame": np.zeros(0, np.int64)})
         ctx.out.write_array("truth_midline", np.zeros((0, 16, 2), np.float32))
         ctx.out.create_array("truth_mask", (0, info.height, info.width), "bool", (chunk, 1, 1), kind="frames")

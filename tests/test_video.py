@@ -1,0 +1,42 @@
+"""The video reader: a file and a folder of numbered images give the same frames, in any blocks."""
+import cv2
+import numpy as np
+import pytest
+
+from fishflow import synthetic, video
+
+
+@pytest.fixture(scope="module")
+def clip(tmp_path_factory):
+    d = tmp_path_factory.mktemp("clip")
+    traj = synthetic.simulate(40, width=320, height=240, seed=3, fps=25)
+    frames, _ = synthetic.render(traj, 0, 40, color="dark", seed=3)
+    folder = d / "images"
+    folder.mkdir()
+    for i, f in enumerate(frames):  # lossless, so the folder holds exactly these frames
+        cv2.imwrite(str(folder / f"frame_{i + 1}.png"), f)
+    w = video.VideoWriter(d / "clip.avi", 25, (320, 240))
+    for f in frames:
+        w.write(f)
+    w.close()
+    return frames, folder, d / "clip.avi"
+
+
+@pytest.mark.parametrize("start, stop, block", [(0, 40, 40), (0, 40, 16), (7, 33, 5), (39, 40, 8)])
+def test_blocks_concatenate_to_the_range(clip, start, stop, block):
+    frames, folder, avi = clip
+    img = video.probe(folder)
+    got = np.concatenate([b.copy() for b in video.iter_blocks(img, start, stop, block)])
+    assert np.array_equal(got, frames[start:stop])  # numbered 1..40, read in numeric order
+    vid = video.probe(avi)
+    whole = video.read_range(vid, start, stop)
+    blocks = np.concatenate([b.copy() for b in video.iter_blocks(vid, start, stop, block)])
+    assert np.array_equal(blocks, whole)  # the same decoded frames, however they are split
+    assert np.abs(whole.astype(int) - frames[start:stop]).mean() < 6  # MJPG: close to the source
+
+
+def test_blocks_reuse_one_buffer(clip):
+    _, folder, _ = clip
+    blocks = list(video.iter_blocks(video.probe(folder), 0, 20, 8))
+    assert [len(b) for b in blocks] == [8, 8, 4]
+    assert np.shares_memory(blocks[0], blocks[1])  # documented: use a block before the next one
