@@ -111,7 +111,7 @@ def plan(flow: Flow, params: Params, targets=None) -> dict[str, Instance]:
             "task": tid,
             "run": ft.run,
             "code": code_fingerprint(spec),
-            "params": values,
+            "params": spec.key_params(values) if spec.key_params else values,
             "inputs": {n: f"{u}/{k}/{o}" for n, (u, k, o) in inputs.items()},
             "extra": spec.fingerprint(views) if spec.fingerprint else None,
             "schema": SCHEMA_VERSION,

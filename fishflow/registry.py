@@ -19,6 +19,8 @@ class TaskSpec:
     along t), ``table`` (dict of columns), ``png`` (image bytes), ``json``.
     ``stages`` are the pure modules it calls; their source is part of the code fingerprint.
     ``fingerprint`` optionally maps the task's params to extra key material (an input file's content).
+    ``key_params`` optionally drops declared params that cannot affect this run's outputs (given all
+    declared values, returns the ones to key on), so changing them leaves the task cached.
     """
 
     name: str
@@ -29,17 +31,18 @@ class TaskSpec:
     stages: tuple = ()
     fingerprint: Callable | None = None
     doc: str = field(default="", compare=False)
+    key_params: Callable | None = None
 
 
 TASKS: dict[str, TaskSpec] = {}
 
 
-def task(name, *, inputs=(), outputs, sections=(), stages=(), fingerprint=None):
+def task(name, *, inputs=(), outputs, sections=(), stages=(), fingerprint=None, key_params=None):
     """Register ``fn(ctx, **inputs)`` as the task ``name``."""
 
     def deco(fn):
         TASKS[name] = TaskSpec(name, fn, tuple(inputs), dict(outputs), tuple(sections), tuple(stages),
-                               fingerprint, (fn.__doc__ or "").strip().split("\n")[0])
+                               fingerprint, (fn.__doc__ or "").strip().split("\n")[0], key_params)
         return fn
 
     return deco

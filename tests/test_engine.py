@@ -135,6 +135,27 @@ def test_rerun_is_cached_and_param_change_reruns_only_downstream(tmp_path):
     assert rec["status"] == "ok" and {t["id"] for t in rec["tasks"]} >= {"source", "sprites"}
 
 
+def test_synthetic_settings_do_not_key_a_real_video(tmp_path):
+    from fishflow import synthetic, video
+
+    traj = synthetic.simulate(20, width=320, height=240, seed=1, fps=25)
+    frames, _ = synthetic.render(traj, 0, 20, color="dark", seed=1)
+    clip = tmp_path / "clip.avi"
+    with video.VideoWriter(clip, 25, (320, 240)) as w:
+        for f in frames:
+            w.write(f)
+    store, src = tmp_path / "store", ["-S", f"source.path={clip}"]
+    fishflow("run", "source", *src, "--scheduler", "sync", store=store, check=0)
+    st = fishflow("status", "source", *src, "-S", "synthetic.seed=7", "-S", "synthetic.frames=99", store=store,
+                  check=0)
+    line = next(ln for ln in st.stdout.splitlines() if ln.startswith("source "))
+    assert "up to date" in line and "synthetic" not in line, st.stdout
+    # without a video the synthetic settings are the source: changing one re-runs it
+    fishflow("run", "source", *SMALL, "--scheduler", "sync", store=store, check=0)
+    st = fishflow("status", "source", *SMALL, "-S", "synthetic.seed=7", store=store, check=0)
+    assert "parameter synthetic.seed changed: 0 -> 7" in st.stdout, st.stdout
+
+
 def _committed_objects(store):
     return sorted(str(p.relative_to(store)) for p in (Path(store) / "objects").glob("*/*")
                   if (p / "_fishflow.json").exists())

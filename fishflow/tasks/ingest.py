@@ -18,6 +18,13 @@ def _source_fingerprint(p):
     return {**video.fingerprint(src.path), "n_frames": info.n_frames}
 
 
+def _source_key_params(values):
+    """A real video's frames do not depend on the synthetic clip's settings: drop them from its key."""
+    if values.get("source.path"):
+        return {k: v for k, v in values.items() if not k.startswith("synthetic.")}
+    return values
+
+
 def _render_chunk(start, stop, traj, color, seed, frames_loc, mask_loc, offset):
     frames, masks = synthetic.render(traj, start + offset, stop + offset, color=color, seed=seed)
     write_block(frames_loc, start, frames)
@@ -37,7 +44,7 @@ _CHUNKS_PER_DECODE = 4
 @task("source", outputs={"frames": "frames", "truth": "table", "truth_midline": "array",
                          "truth_mask": "frames", "info": "json"},
       sections=("source", "synthetic"), stages=("fishflow.video", "fishflow.synthetic"),
-      fingerprint=_source_fingerprint)
+      fingerprint=_source_fingerprint, key_params=_source_key_params)
 def source(ctx):
     """Read a video, an image folder or the built-in synthetic clip into the store (streaming)."""
     p, s = ctx.params["source"], ctx.params["synthetic"]
