@@ -190,8 +190,13 @@ def auto_tile(n, workers=2, *, per_worker=4, smallest=1024, largest=1536):
 
     The fewest row blocks k whose k(k+1)/2 upper tiles give each worker ``per_worker``
     tasks (so the diagonal tiles, half the work of the others, balance out), with the
-    side kept within ``[smallest, largest]``: big enough for GEMM to run at full rate
-    and to read each feature row few times, small enough to bound memory per task.
+    side kept within ``[smallest, largest]``: big enough that a tile's GEMM outweighs its
+    fixed costs (opening, reading and writing zarr chunks, scheduling) and that each
+    feature row is read few times, small enough to bound memory per task. A map of
+    ``n <= smallest`` rows is one tile of side n (splitting it would only add fixed costs).
+
+    The side depends on ``workers``, so the same features give the same map on another
+    cluster only to float32 rounding (which pairs sit on diagonal tiles differs).
     """
     n, workers = max(1, int(n)), max(1, int(workers))
     k = 1

@@ -12,13 +12,17 @@ class _Pyplot:
     """``matplotlib.pyplot`` (Agg), imported on first use: dask workers that never draw a figure
     (every per-frame task) then skip its half-second import."""
 
+    _module = None
+
     def __getattr__(self, name):
-        import matplotlib
+        if _Pyplot._module is None:
+            import matplotlib
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot
+            matplotlib.use("Agg")  # once, at first use: a backend the caller picks later stays theirs
+            import matplotlib.pyplot
 
-        return getattr(matplotlib.pyplot, name)
+            _Pyplot._module = matplotlib.pyplot
+        return getattr(_Pyplot._module, name)
 
 
 plt = _Pyplot()

@@ -37,14 +37,16 @@ def _disk(r):
 
 
 def _percentile(values, q):
-    """``np.percentile(values, q)`` (linear interpolation) by partial sort: same value, less overhead."""
+    """``np.percentile(values, q)`` (linear method) by partial sort: the same value, bit for bit, with
+    less overhead; numpy's own interpolation formula is kept, since the cut it feeds is compared exactly."""
     v = np.asarray(values).ravel()
-    pos = (len(v) - 1) * q / 100.0
+    pos = (len(v) - 1) * (q / 100)
     lo = int(np.floor(pos))
     hi = min(lo + 1, len(v) - 1)
     part = np.partition(v, (lo, hi))
     a, b = float(part[lo]), float(part[hi])
-    return a + (b - a) * (pos - lo)
+    t = pos - lo
+    return b - (b - a) * (1 - t) if t >= 0.5 else a + (b - a) * t
 
 
 _CELL = 8  # coarse cell side: full-frame work is one threshold; the rest runs on crops around fish

@@ -147,7 +147,11 @@ def iter_blocks(info: VideoInfo, start: int, stop: int, block: int):
     if info.kind == "images":
         for b0 in range(start, stop, block):
             out = buf[:min(block, stop - b0)]
-            for i, f in enumerate(info.files[b0:b0 + len(out)]):
+            files = info.files[b0:b0 + len(out)]
+            if len(files) < len(out):
+                raise FishflowError(f"source folder {info.path} has {len(info.files)} images; frame "
+                                    f"{b0 + len(files)} was asked for")
+            for i, f in enumerate(files):
                 img = cv2.imread(f, cv2.IMREAD_COLOR)
                 if img is None or img.shape[:2] != (info.height, info.width):
                     raise FishflowError(f"source image {f} cannot be read or has another size")

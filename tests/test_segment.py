@@ -98,3 +98,13 @@ def test_worker_writes_keep_every_chunk(tmp_path):
     write_block(str(tmp_path / "a"), 0, np.zeros((8, 4), np.uint8))
     assert len(list((tmp_path / "a" / "c").rglob("*"))) >= 4
     assert z.nchunks_initialized == 4
+
+
+def test_partial_sort_percentile_is_numpys_bit_for_bit():
+    # the outline cut is compared exactly with grey levels, so even the last bit must agree
+    from fishflow.segment import _percentile
+
+    rng = np.random.default_rng(0)
+    for n in list(range(1, 60)) + rng.integers(60, 3000, 300).tolist():
+        v = rng.integers(0, 256, n).astype(np.uint8)
+        assert _percentile(v, 90) == np.percentile(v, 90), n

@@ -29,10 +29,24 @@ def test_blocks_concatenate_to_the_range(clip, start, stop, block):
     got = np.concatenate([b.copy() for b in video.iter_blocks(img, start, stop, block)])
     assert np.array_equal(got, frames[start:stop])  # numbered 1..40, read in numeric order
     vid = video.probe(avi)
-    whole = video.read_range(vid, start, stop)
+    cap, decoded = cv2.VideoCapture(str(avi)), []
+    while True:  # a plain sequential decode, no seeking: what frames start:stop really are
+        ok, f = cap.read()
+        if not ok:
+            break
+        decoded.append(f)
+    cap.release()
+    expected = np.stack(decoded)[start:stop]
+    assert np.array_equal(video.read_range(vid, start, stop), expected)
     blocks = np.concatenate([b.copy() for b in video.iter_blocks(vid, start, stop, block)])
-    assert np.array_equal(blocks, whole)  # the same decoded frames, however they are split
-    assert np.abs(whole.astype(int) - frames[start:stop]).mean() < 6  # MJPG: close to the source
+    assert np.array_equal(blocks, expected)  # the same decoded frames, however they are split
+
+
+def test_image_folder_too_short_is_an_error(clip):
+    _, folder, _ = clip
+    info = video.probe(folder)
+    with pytest.raises(video.FishflowError, match="has 40 images"):
+        list(video.iter_blocks(info, 30, 45, 8))
 
 
 def test_blocks_reuse_one_buffer(clip):

@@ -1,6 +1,8 @@
 """Tasks ``source`` and ``background``: a video (or the synthetic clip) into the store, and the plate."""
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 
 from .. import segment as seg
@@ -33,8 +35,9 @@ def _render_chunk(start, stop, traj, color, seed, frames_loc, mask_loc, offset):
 
 def _decode_span(start, stop, info, frames_loc, offset, chunk):
     """Decode frames ``start:stop`` (several zarr chunks): one open and seek, one chunk buffer."""
-    for i, block in enumerate(video.iter_blocks(info, start + offset, stop + offset, chunk)):
-        write_block(frames_loc, start + i * chunk, block)
+    with contextlib.closing(video.iter_blocks(info, start + offset, stop + offset, chunk)) as blocks:
+        for i, block in enumerate(blocks):  # closing: a failed write releases the capture at once
+            write_block(frames_loc, start + i * chunk, block)
 
 
 # Chunks per decode task: one open and seek of the file (~12 ms for an AVI) serves several chunks.
