@@ -61,6 +61,14 @@ def _connect(args, progress=True):
     return connect(args.scheduler, dashboard=args.dashboard, progress=progress)
 
 
+def _idle_runner():
+    import contextlib
+
+    from .daskutil import Runner
+
+    return contextlib.nullcontext(Runner(None, "sync", progress=False))
+
+
 def _report_ctx(runner, path):
     import contextlib
 
@@ -82,10 +90,12 @@ def cmd_run(args):
     t0 = time.perf_counter()
     done: dict = {}
     report = store.run_path(run_id, "-dask-report.html")
+    # Nothing stale: answer from the store without starting (or reaching) a dask cluster.
+    idle = all(store.committed(i.id, i.key) for i in instances.values())
     try:
-        with _connect(args) as runner:
+        with _idle_runner() if idle else _connect(args) as runner:
             print(f"fishflow run {run_id}: {len(instances)} tasks, store {store.root}, scheduler "
-                  f"{args.scheduler}", flush=True)
+                  f"{'none needed (every task is cached)' if idle else args.scheduler}", flush=True)
             if args.dashboard and runner.dashboard_link:
                 print(f"dask dashboard: {runner.dashboard_link}", flush=True)
             with _report_ctx(runner, report):

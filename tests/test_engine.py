@@ -135,6 +135,16 @@ def test_rerun_is_cached_and_param_change_reruns_only_downstream(tmp_path):
     assert rec["status"] == "ok" and {t["id"] for t in rec["tasks"]} >= {"source", "sprites"}
 
 
+def test_cached_run_needs_no_cluster(tmp_path):
+    store = tmp_path / "store"
+    fishflow("run", "background", *SMALL, "--scheduler", "sync", store=store, check=0)
+    # every task cached: the answer comes from the store, so even an unreachable scheduler is fine
+    r = fishflow("run", "background", *SMALL, "--scheduler", "tcp://127.0.0.1:9", store=store, check=0)
+    assert "none needed" in r.stdout and set(_task_lines(r.stdout).values()) == {"cached"}, r.stdout
+    r = fishflow("run", "segment", *SMALL, "--scheduler", "tcp://127.0.0.1:9", store=store)
+    assert r.returncode == 2 and "cannot reach dask scheduler" in r.stderr, r.stderr
+
+
 def test_synthetic_settings_do_not_key_a_real_video(tmp_path):
     from fishflow import synthetic, video
 
