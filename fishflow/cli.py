@@ -155,7 +155,8 @@ def cmd_sweep(args):
           f"{n_unique} unique", flush=True)
     run_id = store.new_run_id()
     t0 = time.perf_counter()
-    with _connect(args, progress=False) as runner:
+    idle = all(store.committed(i.id, i.key) for g in groups for i in g.values())
+    with _idle_runner() if idle else _connect(args, progress=False) as runner:
         done = engine.execute(store, groups, runner, log=lambda m: print(m, flush=True), parallel=True)
     store.write_run(run_id, {"run": run_id, "command": "sweep", "flow": flow.path, "overrides": args.set,
                              "started": time.time(), "seconds": time.perf_counter() - t0, "status": "ok",

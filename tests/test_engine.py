@@ -232,6 +232,11 @@ def test_sweep_shares_upstream(tmp_path):
     assert len(list((store / "objects" / "segment").iterdir())) == 4
     assert "track.mask_iou_median" in r.stdout
     assert len(list((store / "sweeps").glob("*.csv"))) == 1
+    # the same sweep again is all cached: its table comes from the store, no cluster needed
+    again = fishflow("sweep", "track", *SMALL, "-S", "segment.threshold=20,25,30,35", "--scheduler",
+                     "tcp://127.0.0.1:9", store=store, check=0)
+    table = lambda out: [l for l in out.splitlines() if l.startswith(("20 ", "25 ", "30 ", "35 "))]
+    assert table(again.stdout) == table(r.stdout) and len(table(r.stdout)) == 4, again.stdout
 
 
 def test_external_scheduler_gives_same_outputs(tmp_path):
