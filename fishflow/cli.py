@@ -61,12 +61,16 @@ def _connect(args, progress=True):
     return connect(args.scheduler, dashboard=args.dashboard, progress=progress)
 
 
-def _idle_runner():
+def _runner_for(args, store, instances, progress=True):
+    """``(runner context, idle)``: the dask connection, or none when every instance is committed
+    (a run with nothing stale answers from the store without starting or reaching a cluster)."""
     import contextlib
 
     from .daskutil import Runner
 
-    return contextlib.nullcontext(Runner(None, "sync", progress=False))
+    idle = all(store.committed(i.id, i.key) for i in instances)
+    return (contextlib.nullcontext(Runner(None, "sync", progress=False)) if idle
+            else _connect(args, progress=progress)), idle
 
 
 def _report_ctx(runner, path):
@@ -90,10 +94,9 @@ def cmd_run(args):
     t0 = time.perf_counter()
     done: dict = {}
     report = store.run_path(run_id, "-dask-report.html")
-    # Nothing stale: answer from the store without starting (or reaching) a dask cluster.
-    idle = all(store.committed(i.id, i.key) for i in instances.values())
+    runner_ctx, idle = _runner_for(args, store, instances.values())
     try:
-        with _idle_runner() if idle else _connect(args) as runner:
+        with runner_ctx as runner:
             print(f"fishflow run {run_id}: {len(instances)} tasks, store {store.root}, scheduler "
                   f"{'none needed (every task is cached)' if idle else args.scheduler}", flush=True)
             if args.dashboard and runner.dashboard_link:
@@ -155,8 +158,8 @@ def cmd_sweep(args):
           f"{n_unique} unique", flush=True)
     run_id = store.new_run_id()
     t0 = time.perf_counter()
-    idle = all(store.committed(i.id, i.key) for g in groups for i in g.values())
-    with _idle_runner() if idle else _connect(args, progress=False) as runner:
+    runner_ctx, _ = _runner_for(args, store, [i for g in groups for i in g.values()], progress=False)
+    with runner_ctx as runner:
         done = engine.execute(store, groups, runner, log=lambda m: print(m, flush=True), parallel=True)
     store.write_run(run_id, {"run": run_id, "command": "sweep", "flow": flow.path, "overrides": args.set,
                              "started": time.time(), "seconds": time.perf_counter() - t0, "status": "ok",

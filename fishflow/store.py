@@ -36,10 +36,17 @@ MARKER = "_fishflow.json"
 OWNER = "_owner.json"
 _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 _KEY = re.compile(r"^[0-9a-f]{8,64}$")
-_COMPRESS = BloscCodec(cname="lz4", clevel=1, shuffle="shuffle")  # byte shuffle: 2-4x faster than bit shuffle here
-# Every chunk is written, empty or not: zarr's emptiness check costs as much as the write itself, and
+# lz4 at level 1. Measured on this project's arrays: byte shuffle encodes labels and masks 2-4x faster
+# than bit shuffle at the same ratio, but float arrays 3x slower, so floats keep bit shuffle.
+_COMPRESS_FLOAT = BloscCodec(cname="lz4", clevel=1, shuffle="bitshuffle")
+_COMPRESS_OTHER = BloscCodec(cname="lz4", clevel=1, shuffle="shuffle")
+# Every chunk is written, empty or not: zarr's emptiness check cost 5-12x the write itself (measured), and
 # completeness never rests on chunk counts anyway (the marker says what finished).
 _ARRAY_CONFIG = {"write_empty_chunks": True}
+
+
+def _compressor(dtype):
+    return _COMPRESS_FLOAT if np.dtype(dtype).kind == "f" else _COMPRESS_OTHER
 
 
 def _safe(name: str, what="name") -> str:
@@ -55,14 +62,19 @@ def _check_key(key: str) -> str:
 
 
 # ------------------------------------------------------------------ worker-side block I/O
-def open_array(location: str, mode: str = "r"):
-    """Open the zarr array at a store location (a path) — inside a dask task.
+def open_array(location, mode: str = "r"):
+    """Open the zarr array at a store location — inside a dask task.
 
-    Runtime config is not stored in the array's metadata, so a writer re-applies
-    ``write_empty_chunks=True`` here (without it, zarr compares every chunk with the fill
-    value before writing it: measured 5-10x the cost of the write itself).
+    ``location`` is a path to an array, or a ``(store_path, array_path)`` pair for an array
+    inside a group. Runtime config is not stored in the array's metadata, so a writer
+    re-applies ``write_empty_chunks=True`` here (without it, zarr compares every chunk with
+    the fill value before writing it).
     """
-    arr = zarr.open_array(location, mode=mode)
+    if isinstance(location, tuple):
+        store, path = location
+        arr = zarr.open_array(store=str(store), path=path, mode=mode)
+    else:
+        arr = zarr.open_array(str(location), mode=mode)
     return arr if mode == "r" else arr.with_config(_ARRAY_CONFIG)
 
 
@@ -106,7 +118,7 @@ class Staging:
         shape = tuple(int(s) for s in shape)
         chunks = tuple(max(1, min(int(c), s if s else 1)) for c, s in zip(chunks, shape))
         self.group.create_array(_safe(name, "output name"), shape=shape, dtype=dtype, chunks=chunks,
-                                fill_value=fill_value, compressors=_COMPRESS if compress else None,
+                                fill_value=fill_value, compressors=_compressor(dtype) if compress else None,
                                 config=_ARRAY_CONFIG)
         self.kinds[name] = kind
         return self.location(name)
@@ -144,7 +156,7 @@ class Staging:
                     values[i, :len(e)] = np.frombuffer(e, np.uint8)
                 strings.append(col)
             g.create_array(col, shape=values.shape, dtype=values.dtype, chunks=values.shape or (1,),
-                           compressors=_COMPRESS)
+                           compressors=_compressor(values.dtype))
             if values.size:
                 g[col][...] = values
         g.attrs.update({"columns": list(table), "strings": strings})

@@ -2,10 +2,12 @@
 
 Each task reads only its two row blocks of the features array and writes its tile and
 the mirrored tile, so memory per task is about ``2 * tile * F + 2 * tile**2`` floats
-whatever n; the row norms (n floats) come from one statistics task that every tile shares. A gated map first writes the features in gate order (a few tasks of
+whatever n; the row norms (n floats) come from one statistics task that every tile
+shares. A gated map first writes the features in gate order (a few tasks of
 ``permute_rows`` rows each), so its tiles read contiguous blocks as well.
 Tasks receive store *locations*, never open handles: a location is a path to a zarr
-array, or a ``(store_path, array_path)`` pair for an array inside a group.
+array, or a ``(store_path, array_path)`` pair for an array inside a group, opened with
+``store.open_array``.
 """
 from __future__ import annotations
 
@@ -15,19 +17,9 @@ import zarr
 from dask.base import tokenize
 
 from .distance import MAX, distance_tile, gate_pass, sq_norms, tile_plan, tile_spans
+from .store import open_array as _open
 
 __all__ = ["create_distance_array", "tiled_distance"]
-
-
-def _open(location, mode):
-    if isinstance(location, tuple):
-        store, path = location
-        arr = zarr.open_array(store=str(store), path=path, mode=mode)
-    else:
-        arr = zarr.open_array(store=str(location), mode=mode)
-    # runtime config is not kept in the metadata: without this, zarr compares every tile with
-    # the fill value before writing it (several times the cost of the write)
-    return arr if mode == "r" else arr.with_config({"write_empty_chunks": True})
 
 
 def create_distance_array(location, n, *, tile):
@@ -47,10 +39,7 @@ def _row_stats(features, block, order=None):
     X = _open(features, "r")
     n = X.shape[0]
     if n <= block:  # one read serves both passes
-        rows = np.ascontiguousarray(X[...], np.float32)
-        mean = rows.mean(axis=0, dtype=np.float64).astype(np.float32)
-        rows -= mean
-        norms = sq_norms(rows)
+        mean, _, norms = _centre(X[...])
         return mean, (norms if order is None else norms[order])
     total = np.zeros(X.shape[1], np.float64)
     for r0 in range(0, n, block):
@@ -60,6 +49,15 @@ def _row_stats(features, block, order=None):
     for r0 in range(0, n, block):
         norms[r0:r0 + block] = sq_norms(_read_rows(X, slice(r0, r0 + block), mean))
     return mean, (norms if order is None else norms[order])
+
+
+def _centre(rows):
+    """Rows centred on their own mean: ``(mean, centred rows, squared norms)``. A float32
+    C-order ``rows`` (a fresh read) is centred in place."""
+    rows = np.ascontiguousarray(rows, np.float32)
+    mean = rows.mean(axis=0, dtype=np.float64).astype(np.float32)
+    rows -= mean
+    return mean, rows, sq_norms(rows)
 
 
 def _read_rows(X, rows, mean):
@@ -78,9 +76,7 @@ def _tile_task(features, out, stats, spans, passing_args, *_after):
     (i0, i1), (j0, j1) = spans
     diagonal = spans[0] == spans[1]
     if stats is None:  # the whole map is this one diagonal tile: its own rows give the statistics
-        A = np.ascontiguousarray(X[i0:i1], np.float32)
-        A -= A.mean(axis=0, dtype=np.float64).astype(np.float32)
-        norms = sq_norms(A)
+        _, A, norms = _centre(X[i0:i1])
         D = distance_tile(A, A, norms, norms, diagonal=True)
     else:
         mean, norms = stats
