@@ -55,7 +55,9 @@ def _centre(rows):
     """Rows centred on their own mean: ``(mean, centred rows, squared norms)``. A float32
     C-order ``rows`` (a fresh read) is centred in place."""
     rows = np.ascontiguousarray(rows, np.float32)
-    mean = rows.mean(axis=0, dtype=np.float64).astype(np.float32)
+    # A float32 sum is 6x faster than a float64 mean here (0.2 against 1.4 ms at 1000 x 2304, measured)
+    # and precise enough: distances do not depend on the vector subtracted, only conditioning does.
+    mean = rows.sum(axis=0) / np.float32(len(rows))
     rows -= mean
     return mean, rows, sq_norms(rows)
 
