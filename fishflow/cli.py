@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
+import io
 import itertools
 import json
 import os
@@ -16,7 +18,7 @@ from . import engine
 from .errors import FishflowError
 from .flow import load_flow
 from .params import load_params, parse_override, split_sweep_values
-from .store import Store
+from .store import RemoteStore, open_store
 
 __all__ = ["main"]
 
@@ -34,7 +36,9 @@ def _common(p: argparse.ArgumentParser, scheduler=True):
     p.add_argument("--params", action="append", default=None, metavar="FILE",
                    help="parameter file(s); later ones override earlier ones (default: params.yaml)")
     p.add_argument("--flow", default=None, metavar="FILE", help="flow file (default: flows/fish.yaml)")
-    p.add_argument("--store", default=None, metavar="PATH", help="store location (default: ./store)")
+    p.add_argument("--store", default=None, metavar="PATH|URL",
+                   help="store location: a path, or an fsspec URL every worker can reach such as "
+                        "s3://bucket/store (default: ./store, or $FISHFLOW_STORE)")
     if scheduler:
         p.add_argument("--scheduler", default="local", metavar="ADDR",
                        help="'local' (a LocalCluster sized to the machine), 'threads', 'sync', or the "
@@ -51,7 +55,7 @@ def _setup(args, overrides=None):
         files = [_default("params.yaml")] + files
     ov = overrides if overrides is not None else [parse_override(s) for s in args.set]
     params = load_params(files, ov)
-    store = Store(args.store or os.environ.get("FISHFLOW_STORE") or "store")
+    store = open_store(args.store or os.environ.get("FISHFLOW_STORE") or "store")
     return flow, files, params, store
 
 
@@ -64,8 +68,6 @@ def _connect(args, progress=True):
 def _runner_for(args, store, instances, progress=True):
     """``(runner context, idle)``: the dask connection, or none when every instance is committed
     (a run with nothing stale answers from the store without starting or reaching a cluster)."""
-    import contextlib
-
     from .daskutil import Runner
 
     idle = all(store.committed(i.id, i.key) for i in instances)
@@ -73,14 +75,26 @@ def _runner_for(args, store, instances, progress=True):
             else _connect(args, progress=progress)), idle
 
 
-def _report_ctx(runner, path):
-    import contextlib
-
+@contextlib.contextmanager
+def _dask_report(runner, store, run_id):
+    """Record a dask performance report of the run into ``runs/<run>-dask-report.html``; yields a list
+    that holds the report's location once it is stored (written locally, then put in the store)."""
+    stored: list[str] = []
     if runner.client is None:
-        return contextlib.nullcontext()
+        yield stored
+        return
+    import tempfile
+
     from distributed import performance_report
 
-    return performance_report(filename=str(path))
+    with tempfile.TemporaryDirectory(prefix="fishflow-report-") as tmp:
+        local = os.path.join(tmp, "report.html")
+        try:
+            with performance_report(filename=local):
+                yield stored
+        finally:
+            if os.path.exists(local):
+                stored.append(store.put_file(local, f"runs/{run_id}-dask-report.html"))
 
 
 def cmd_run(args):
@@ -93,15 +107,15 @@ def cmd_run(args):
               "tasks": [], "status": "running"}
     t0 = time.perf_counter()
     done: dict = {}
-    report = store.run_path(run_id, "-dask-report.html")
+    report: list[str] = []
     runner_ctx, idle = _runner_for(args, store, instances.values())
     try:
         with runner_ctx as runner:
-            print(f"fishflow run {run_id}: {len(instances)} tasks, store {store.root}, scheduler "
+            print(f"fishflow run {run_id}: {len(instances)} tasks, store {store.url_root}, scheduler "
                   f"{'none needed (every task is cached)' if idle else args.scheduler}", flush=True)
             if args.dashboard and runner.dashboard_link:
                 print(f"dask dashboard: {runner.dashboard_link}", flush=True)
-            with _report_ctx(runner, report):
+            with _dask_report(runner, store, run_id) as report:
                 engine.execute(store, [instances], runner, log=lambda m: print(m, flush=True), done=done)
         record["status"] = "ok"
     except BaseException as e:
@@ -117,8 +131,8 @@ def cmd_run(args):
                                     "seconds": out.seconds if out else 0.0,
                                     "reason": out.reason if out else None,
                                     "metrics": out.metrics if out else {}})
-        if report.exists():
-            record["dask_report"] = str(report)
+        if report:
+            record["dask_report"] = report[0]
         store.write_run(run_id, record)
     ran = sum(o.status == "ran" for o in done.values())
     print(f"done: {ran} ran, {len(done) - ran} cached in {record['seconds']:.1f}s; "
@@ -174,13 +188,13 @@ def cmd_sweep(args):
         rows.append(row)
     cols = list(dict.fromkeys(c for r in rows for c in r))
     sweep_id = store.new_run_id()
-    path = store.root / "sweeps" / f"{sweep_id}.csv"
-    with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(cols)
-        for r in rows:
-            w.writerow([_fmt(r.get(c, "")) for c in cols])
-    (store.root / "sweeps" / f"{sweep_id}.json").write_text(json.dumps(
+    table = io.StringIO(newline="")
+    w = csv.writer(table)
+    w.writerow(cols)
+    for r in rows:
+        w.writerow([_fmt(r.get(c, "")) for c in cols])
+    path = store.put_text(f"sweeps/{sweep_id}.csv", table.getvalue())
+    store.put_text(f"sweeps/{sweep_id}.json", json.dumps(
         {"sweep": sweep_id, "axes": [[k for k, _ in a][0] for a in axes], "rows": rows}, default=str))
     print("  ".join(cols))
     for r in rows:
@@ -302,6 +316,9 @@ def cmd_report(args):
     from .report import build_report, build_sweep_report
 
     flow, _, _, store = _setup(args)
+    if isinstance(store, RemoteStore):
+        raise FishflowError(f"report: the HTML report is written beside a local store; {store.url_root} is "
+                            "a URL store (run, status, sweep, export, gc and play work on it)")
     if args.sweep:
         path = build_sweep_report(store, args.sweep, flow)
     else:

@@ -158,7 +158,7 @@ class Context:
         self.params = inst.params
         # Dask key suffix unique to this attempt: two runs of one task on a shared scheduler must not
         # be merged into one computation (the second one's chunk writes would never happen).
-        self._tok = staging.path.name.rsplit("-", 1)[1]
+        self._tok = staging.token
         self.metrics: dict[str, float] = {}
         self.notes: list[str] = []
         self._n = 0

@@ -11,15 +11,27 @@ Layout under the store root::
 
 An output is committed atomically: every chunk write finishes, the driver writes the marker, and the
 staging folder is renamed into ``objects/``. Only the driver writes metadata; dask tasks receive store
-*locations* (paths) and write chunk-aligned blocks with :func:`write_block`.
+*locations* (paths or URLs) and write chunk-aligned blocks with :func:`write_block`.
+
+A store at an fsspec URL (``s3://bucket/store``; :func:`open_store`) has no atomic rename, so each
+attempt writes straight into its own folder and the marker, one object written last, commits it::
+
+    objects/<task>/<key>/<attempt>/     attempt = <time ns, hex>-<rand>; ``_owner.json`` first,
+                                        the outputs, then ``_fishflow.json``
+    refs/, runs/, sweeps/               as above, each file written whole (object puts are atomic)
+
+An attempt without the marker is never read; the earliest committed attempt of a key is the output
+(two runs racing on one key write identical data, and ``gc`` drops the later copy).
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
 import shutil
 import socket
+import tempfile
 import time
 import uuid
 from pathlib import Path
@@ -30,7 +42,8 @@ from zarr.codecs import BloscCodec
 
 from .errors import FishflowError
 
-__all__ = ["Store", "Staging", "Committed", "open_array", "read_block", "write_block", "MARKER"]
+__all__ = ["Store", "RemoteStore", "open_store", "Staging", "Committed", "open_array", "read_block",
+           "write_block", "local_output", "MARKER"]
 
 MARKER = "_fishflow.json"
 OWNER = "_owner.json"
@@ -53,6 +66,14 @@ def _safe(name: str, what="name") -> str:
     if not _NAME.fullmatch(str(name)):
         raise FishflowError(f"invalid store {what} {name!r}: use letters, digits and '_'")
     return name
+
+
+def _check_rel(rel: str) -> str:
+    """A file beside the objects: ``runs/<name>`` or ``sweeps/<name>``, never a path out of the store."""
+    sub, _, name = str(rel).partition("/")
+    if sub not in ("runs", "sweeps") or not re.fullmatch(r"[A-Za-z0-9_.\-]+", name) or name.startswith("."):
+        raise FishflowError(f"invalid store file {rel!r}: use runs/<name> or sweeps/<name>")
+    return rel
 
 
 def _check_key(key: str) -> str:
@@ -89,6 +110,27 @@ def write_block(location: str, start: int, data: np.ndarray) -> None:
     arr[start:start + len(data)] = data
 
 
+def is_url(location) -> bool:
+    """True for an fsspec URL other than ``file://`` (those stores have no atomic rename)."""
+    return isinstance(location, str) and "://" in location and not location.startswith("file://")
+
+
+@contextlib.contextmanager
+def local_output(location: str):
+    """A local path for a writer that needs a real file (an mp4 encoder): ``location`` itself, or a
+    temporary file that is uploaded to the URL ``location`` when the writer finishes without error."""
+    if not is_url(location):
+        yield location
+        return
+    import fsspec
+
+    with tempfile.TemporaryDirectory(prefix="fishflow-out-") as tmp:
+        path = os.path.join(tmp, location.rsplit("/", 1)[-1])
+        yield path
+        fs, remote = fsspec.core.url_to_fs(location)
+        fs.put_file(path, remote)
+
+
 def _pid_alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -104,7 +146,8 @@ class Staging:
 
     def __init__(self, store: "Store", task_id: str, key: str):
         self.store, self.task_id, self.key = store, task_id, key
-        self.path = store.root / "staging" / f"{task_id}-{key}-{uuid.uuid4().hex[:8]}"
+        self.token = uuid.uuid4().hex[:8]  # unique to this attempt (engine: dask key suffix)
+        self.path = store.root / "staging" / f"{task_id}-{key}-{self.token}"
         self.path.mkdir(parents=True)
         self.group = zarr.open_group(str(self.path), mode="w")
         (self.path / OWNER).write_text(json.dumps({"host": socket.gethostname(), "pid": os.getpid()}))
@@ -285,6 +328,7 @@ class Store:
             raise FishflowError(f"store {root!r}: only local or shared-filesystem paths (or file:// URLs) "
                                 "are supported")
         self.root = Path(root).resolve()
+        self.url_root = str(self.root)
         try:
             for sub in ("objects", "staging", "refs", "runs", "sweeps"):
                 (self.root / sub).mkdir(parents=True, exist_ok=True)
@@ -343,6 +387,24 @@ class Store:
         p = self.root / "refs" / f"{_safe(task_id, 'task id')}.json"
         return json.loads(p.read_text()) if p.exists() else None
 
+    # -- small files beside the objects (sweep tables): written whole, atomically
+    def put_text(self, rel: str, text: str) -> str:
+        """Write ``text`` to ``<root>/<rel>`` (``rel`` like ``sweeps/<id>.csv``); returns where it went."""
+        p = self._rel(rel)
+        tmp = p.with_name(f".{p.name}.tmp{uuid.uuid4().hex[:6]}")
+        tmp.write_text(text)
+        os.replace(tmp, p)
+        return str(p)
+
+    def put_file(self, local: str, rel: str) -> str:
+        p = self._rel(rel)
+        if Path(local).resolve() != p.resolve():
+            shutil.copyfile(local, p)
+        return str(p)
+
+    def _rel(self, rel: str) -> Path:
+        return self.root / _check_rel(rel)
+
     # -- run records
     def new_run_id(self) -> str:
         return time.strftime("%Y%m%d-%H%M%S", time.gmtime()) + f"-{os.getpid()}-{uuid.uuid4().hex[:4]}"
@@ -387,3 +449,200 @@ class Store:
         gone = self.root / "staging" / f"gc-{uuid.uuid4().hex[:8]}"
         os.rename(p, gone)
         shutil.rmtree(gone, ignore_errors=True)
+
+
+# ------------------------------------------------------------------ stores at fsspec URLs
+def open_store(root) -> "Store":
+    """The store at ``root``: a local path or ``file://`` URL (:class:`Store`), or an fsspec URL such as
+    ``s3://bucket/store`` that every worker can reach (:class:`RemoteStore`)."""
+    return RemoteStore(root) if is_url(str(root)) else Store(root)
+
+
+def _attempt_name() -> str:
+    return f"{time.time_ns():016x}-{uuid.uuid4().hex[:8]}"
+
+
+class _RemoteStaging(Staging):
+    """An attempt written in place under ``objects/<task>/<key>/``; the marker written last commits it."""
+
+    def __init__(self, store: "RemoteStore", task_id: str, key: str):
+        self.store, self.task_id, self.key = store, task_id, key
+        attempt = _attempt_name()
+        self.token = attempt.rsplit("-", 1)[1]
+        self.path = f"{store.key_dir(task_id, key)}/{attempt}"
+        # the owner first: an attempt that has any object has an owner, so one without is debris
+        store.fs.pipe_file(f"{self.path}/{OWNER}",
+                           json.dumps({"host": socket.gethostname(), "pid": os.getpid(),
+                                       "started": time.time()}).encode())
+        self.group = zarr.open_group(store.url(self.path), mode="a")  # "w" would delete the owner again
+        self.kinds = {}
+
+    def location(self, name: str) -> str:
+        return self.store.url(f"{self.path}/{_safe(name, 'output name')}")
+
+    def file(self, name, kind) -> str:
+        """URL of a file output; a writer fills it through :func:`local_output`."""
+        self.kinds[_safe(name, "output name")] = kind
+        return self.store.url(f"{self.path}/{name}.{kind}")
+
+    def write_bytes(self, name, data: bytes, kind="png"):
+        self.store.fs.pipe_file(f"{self.path}/{_safe(name, 'output name')}.{kind}", data)
+        self.kinds[name] = kind
+
+    def commit(self, meta: dict) -> "Committed":
+        meta = dict(meta, task=self.task_id, key=self.key, outputs=self.kinds, committed=time.time())
+        self.store.fs.pipe_file(f"{self.path}/{MARKER}", json.dumps(meta, indent=1, default=_jsonable).encode())
+        return self.store.committed(self.task_id, self.key)
+
+    def abort(self):
+        self.store._rm(self.path)
+
+
+class _RemoteCommitted(Committed):
+    def __init__(self, store: "RemoteStore", path: str, meta: dict):
+        self.store, self.path, self.meta = store, path, meta
+
+    def location(self, name) -> str:
+        return self.store.url(f"{self.path}/{_safe(name, 'output name')}")
+
+    def bytes(self, name) -> bytes:
+        return self.store.fs.cat_file(f"{self.path}/{_safe(name, 'output name')}.{self.kind(name)}")
+
+
+class RemoteStore(Store):
+    """A fishflow store at an fsspec URL (``s3://bucket/store``, ``gs://...``) that every worker reaches.
+
+    Credentials and endpoints come from the filesystem's own configuration (for S3: the AWS
+    environment variables or config files, ``AWS_ENDPOINT_URL`` for a non-AWS server), so that
+    a location is a plain URL any worker can open.
+    """
+
+    def __init__(self, url):
+        import fsspec
+
+        self.url_root = str(url).rstrip("/")
+        try:
+            self.fs, self.root = fsspec.core.url_to_fs(self.url_root)
+        except (ImportError, ValueError) as e:
+            raise FishflowError(f"store {url!r}: {e}") from None
+        self.root = self.root.rstrip("/")
+        probe = f"{self.root}/staging/.probe-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+        try:
+            self.fs.pipe_file(probe, b"ok")
+            self.fs.rm_file(probe)
+        except Exception as e:  # the filesystem's own error types: no bucket, no credentials, refused
+            raise FishflowError(f"store {url!r} is not writable: {type(e).__name__}: {e}") from None
+
+    def url(self, path: str) -> str:
+        return self.fs.unstrip_protocol(path)
+
+    def key_dir(self, task_id, key) -> str:
+        return f"{self.root}/objects/{_safe(task_id, 'task id')}/{_check_key(key)}"
+
+    def object_path(self, task_id, key) -> str:
+        c = self.committed(task_id, key)
+        return c.path if c else self.key_dir(task_id, key)
+
+    def _ls(self, path) -> list[str]:
+        try:
+            return sorted(p.rstrip("/").rsplit("/", 1)[-1] for p in self.fs.ls(path, detail=False, refresh=True))
+        except FileNotFoundError:
+            return []
+
+    def _read_json(self, path):
+        try:
+            return json.loads(self.fs.cat_file(path))
+        except FileNotFoundError:
+            return None
+
+    def _rm(self, path):
+        try:
+            self.fs.rm(path, recursive=True)
+        except FileNotFoundError:
+            pass
+
+    def _attempts(self, task_id, key):
+        """``[(attempt path, marker or None)]`` of a key, earliest first."""
+        d = self.key_dir(task_id, key)
+        return [(f"{d}/{a}", self._read_json(f"{d}/{a}/{MARKER}")) for a in self._ls(d)]
+
+    def committed(self, task_id, key) -> Committed | None:
+        for path, meta in self._attempts(task_id, key):
+            if meta is not None:
+                return _RemoteCommitted(self, path, meta)
+        return None
+
+    def staging(self, task_id, key) -> Staging:
+        return _RemoteStaging(self, _safe(task_id, "task id"), _check_key(key))
+
+    def _each_key(self):
+        for tid in self._ls(f"{self.root}/objects"):
+            if _NAME.fullmatch(tid):
+                for key in self._ls(f"{self.root}/objects/{tid}"):
+                    if _KEY.fullmatch(key):
+                        yield tid, key
+
+    def clean_staging(self) -> list[str]:
+        """Remove attempts without a marker whose run is no longer alive (or that have no owner)."""
+        removed, host = [], socket.gethostname()
+        for tid, key in self._each_key():
+            for path, meta in self._attempts(tid, key):
+                if meta is not None:
+                    continue
+                owner = self._read_json(f"{path}/{OWNER}")
+                if owner is None or (owner["host"] == host and not _pid_alive(int(owner["pid"]))):
+                    self._rm(path)
+                    removed.append(f"{tid}/{key}/{path.rsplit('/', 1)[1]}")
+        return removed
+
+    def write_ref(self, task_id, info: dict):
+        self.fs.pipe_file(f"{self.root}/refs/{_safe(task_id, 'task id')}.json",
+                          json.dumps(info, indent=1, default=_jsonable).encode())
+
+    def read_ref(self, task_id) -> dict | None:
+        return self._read_json(f"{self.root}/refs/{_safe(task_id, 'task id')}.json")
+
+    def run_path(self, run_id, suffix=".json") -> str:
+        return self.url(f"{self.root}/runs/{run_id}{suffix}")
+
+    def write_run(self, run_id, record: dict):
+        self.put_text(f"runs/{run_id}.json", json.dumps(record, indent=1, default=_jsonable))
+
+    def runs(self) -> list[dict]:
+        out = []
+        for name in self._ls(f"{self.root}/runs"):
+            if name.endswith(".json"):
+                rec = self._read_json(f"{self.root}/runs/{name}")
+                if rec is not None:
+                    out.append(rec)
+        return out
+
+    def put_text(self, rel: str, text: str) -> str:
+        p = self._remote_rel(rel)
+        self.fs.pipe_file(p, text.encode())
+        return self.url(p)
+
+    def put_file(self, local: str, rel: str) -> str:
+        p = self._remote_rel(rel)
+        self.fs.put_file(local, p)
+        return self.url(p)
+
+    def _remote_rel(self, rel: str) -> str:
+        return f"{self.root}/{_check_rel(rel)}"
+
+    def gc(self, keep_runs: int = 5) -> list[str]:
+        """Remove objects that neither the last ``keep_runs`` runs nor the refs refer to, and the later
+        copies of a key that two racing runs both committed."""
+        live = {(t["id"], t["key"]) for rec in self.runs()[-keep_runs:] for t in rec.get("tasks", [])}
+        for name in self._ls(f"{self.root}/refs"):
+            ref = self._read_json(f"{self.root}/refs/{name}") if name.endswith(".json") else None
+            if ref:
+                live.add((name[:-len(".json")], ref.get("key")))
+        removed = []
+        for tid, key in self._each_key():
+            committed = [p for p, meta in self._attempts(tid, key) if meta is not None]
+            for path in committed if (tid, key) not in live else committed[1:]:
+                self.fs.rm_file(f"{path}/{MARKER}")  # no longer committed before any data goes
+                self._rm(path)
+                removed.append(f"{tid}/{key}/{path.rsplit('/', 1)[1]}")
+        return removed + self.clean_staging()

@@ -12,7 +12,7 @@ from ..engine import plan as engine_plan
 from ..errors import FishflowError
 from ..planner import HybridPlanner
 from ..registry import task
-from ..store import open_array
+from ..store import local_output, open_array
 from ..video import VideoWriter
 from .model import world_of
 
@@ -157,7 +157,7 @@ def _render(play, plate, rgba_loc, db_loc, fps, mp4_path, gif_path, crossfade, s
     diffs, gif = [], []
     prev = None
     h, w = plate.shape[:2]
-    with VideoWriter(mp4_path, fps, (w, h)) as out:
+    with local_output(mp4_path) as mp4_file, VideoWriter(mp4_file, fps, (w, h)) as out:
         for k, frame in enumerate(rd.render_play(plate, play, get_sprite, crossfade=crossfade)):
             out.write(frame)
             if prev is not None:
@@ -166,7 +166,8 @@ def _render(play, plate, rgba_loc, db_loc, fps, mp4_path, gif_path, crossfade, s
                 small = cv2.resize(frame, (int(w * scale), int(h * scale)), interpolation=cv2.INTER_AREA)
                 gif.append(cv2.cvtColor(small, cv2.COLOR_BGR2RGB))
             prev = frame
-    imageio.mimsave(gif_path, gif, duration=1.0 / fps * stride * 1000, loop=0)
+    with local_output(gif_path) as gif_file:
+        imageio.mimsave(gif_file, gif, duration=1.0 / fps * stride * 1000, loop=0)
     diffs = np.array(diffs)
     # Consecutive source frames played on: video rows whose node is the previous row's frame + 1.
     plain = np.array([mode[k] == "video" and mode[k - 1] == "video" and not seams[k]

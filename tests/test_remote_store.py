@@ -1,0 +1,184 @@
+"""A store at an fsspec URL (S3, served by a local moto server on loopback): commits without a rename,
+workers that reach the store by URL, and the same outputs as a local store."""
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from conftest import fishflow
+from test_engine import SMALL, _keys
+
+pytest.importorskip("s3fs")
+pytest.importorskip("moto.server")
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def s3():
+    """A moto S3 server on 127.0.0.1 and the environment that points boto at it."""
+    port = _free_port()
+    server = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    env = {"AWS_ENDPOINT_URL": f"http://127.0.0.1:{port}", "AWS_ACCESS_KEY_ID": "fishflow",
+           "AWS_SECRET_ACCESS_KEY": "fishflow", "AWS_DEFAULT_REGION": "us-east-1"}
+    old = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        for _ in range(100):
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+                break
+            except OSError:
+                time.sleep(0.1)
+        import s3fs
+
+        s3fs.S3FileSystem.clear_instance_cache()
+        s3fs.S3FileSystem().mkdir("fish")
+        yield env
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+        server.terminate()
+        server.wait(timeout=30)
+
+
+def _same_outputs(ca, cb):
+    assert ca.meta["outputs"] == cb.meta["outputs"]
+    for name, kind in ca.meta["outputs"].items():
+        va, vb = ca.load(name), cb.load(name)
+        if kind == "table":
+            for col in va:
+                np.testing.assert_array_equal(va[col], vb[col])
+        elif kind in ("array", "frames"):
+            np.testing.assert_array_equal(va[...], vb[...])
+        elif kind == "json":
+            assert {k: v for k, v in va.items() if k != "seconds"} == {k: v for k, v in vb.items() if k != "seconds"}
+
+
+def test_flow_on_s3_store_with_separate_workers(s3, tmp_path):
+    from fishflow.store import RemoteStore, Store
+
+    port = _free_port()
+    env = {**os.environ, **s3, "DASK_DISTRIBUTED__WORKER__DAEMON": "False"}
+    sched = subprocess.Popen(["dask", "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    workers = []
+    url = "s3://fish/run1"
+    try:
+        time.sleep(2)
+        # the workers run in a scratch folder: they reach the store by its URL only
+        workers = [subprocess.Popen(["dask", "worker", f"tcp://127.0.0.1:{port}", "--nthreads", "1",
+                                     "--no-dashboard", "--host", "127.0.0.1"], cwd=tmp_path,
+                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+                   for _ in range(2)]
+        time.sleep(3)
+        r = fishflow("run", "sprites", *SMALL, "--scheduler", f"tcp://127.0.0.1:{port}", store=url, env=s3,
+                     check=0)
+        assert f"store {url}" in r.stdout, r.stdout
+        fishflow("run", "sprites", *SMALL, "--scheduler", "sync", store=tmp_path / "local", check=0)
+        remote, local = RemoteStore(url), Store(tmp_path / "local")
+        keys = _keys([("synthetic.frames", 64), ("synthetic.width", 320), ("synthetic.height", 240),
+                      ("source.chunk", 16)], ["sprites"])
+        for tid, key in keys.items():
+            ca = remote.committed(tid, key)
+            assert ca is not None and ca.location("x").startswith("s3://fish/run1/objects/"), tid
+            _same_outputs(ca, local.committed(tid, key))
+        # the run record and the dask performance report are in the bucket
+        rec = remote.runs()[-1]
+        assert rec["status"] == "ok" and rec["dask_report"].startswith("s3://fish/run1/runs/")
+        assert remote.fs.exists(rec["dask_report"])
+    finally:
+        for w in workers:
+            w.terminate()
+        sched.terminate()
+        for p in workers + [sched]:
+            p.wait(timeout=30)
+    # nothing changed: every task cached, no cluster needed; status reads the refs from the bucket
+    again = fishflow("run", "sprites", *SMALL, "--scheduler", "tcp://127.0.0.1:9", store=url, env=s3, check=0)
+    assert "none needed" in again.stdout and " ran" not in again.stdout.replace("0 ran", ""), again.stdout
+    st = fishflow("status", "sprites", *SMALL, "-S", "segment.threshold=31", store=url, env=s3, check=0)
+    assert "parameter segment.threshold changed: 25 -> 31" in st.stdout, st.stdout
+    out = tmp_path / "track.csv"
+    fishflow("export", "track.fish", *SMALL, "--out", str(out), store=url, env=s3, check=0)
+    fish = remote.committed("track", keys["track"]).table("fish")
+    lines = out.read_text().splitlines()
+    assert lines[0].split(",") == list(fish) and len(lines) == 1 + len(fish[lines[0].split(",")[0]])
+    rep = fishflow("report", store=url, env=s3)
+    assert rep.returncode == 2 and "local store" in rep.stderr and "Traceback" not in rep.stderr, rep.stderr
+
+
+def test_remote_commit_is_the_marker(s3):
+    """An attempt without its marker is never read; a dead run's attempt is cleaned; two committed
+    attempts of one key read as the earlier one and gc drops the later; names cannot leave the store."""
+    from fishflow.errors import FishflowError
+    from fishflow.store import RemoteStore
+
+    st = RemoteStore("s3://fish/unit")
+    key = "ab" * 16
+    a = st.staging("demo", key)
+    a.write_array("x", np.arange(10))
+    assert st.committed("demo", key) is None  # written but not committed
+    # a run that died mid-write (same host, a pid that is gone)
+    dead = st.staging("demo", key)
+    dead.write_array("x", np.zeros(3))
+    st.fs.pipe_file(f"{dead.path}/_owner.json", json.dumps({"host": socket.gethostname(), "pid": 2**22 + 7}).encode())
+    c = a.commit({"material": {}})
+    assert np.array_equal(c.array("x")[...], np.arange(10))
+    b = st.staging("demo", key)  # a second run racing on the same key commits too
+    b.write_array("x", np.arange(10))
+    b.commit({"material": {}})
+    assert st.committed("demo", key).path == a.path
+    live = st.staging("demo", "cd" * 16)  # an attempt of this live process stays
+    removed = st.clean_staging()
+    assert [r.rsplit("/", 1)[1] for r in removed] == [dead.path.rsplit("/", 1)[1]]
+    st.write_ref("demo", {"key": key, "material": {}})
+    assert st.read_ref("demo")["key"] == key
+    assert [r.rsplit("/", 1)[1] for r in st.gc()] == [b.path.rsplit("/", 1)[1]]
+    assert st.committed("demo", key).path == a.path and st.fs.exists(live.path)
+    with pytest.raises(FishflowError):
+        st.put_text("../escape.txt", "x")
+    with pytest.raises(FishflowError):
+        st.staging("../demo", key)
+    with pytest.raises(FishflowError):
+        st.committed("demo", "../" + key)
+
+
+def test_unreachable_bucket_is_one_clear_error(s3, tmp_path):
+    r = fishflow("run", "source", *SMALL, "--scheduler", "sync", store="s3://no-such-bucket/store", env=s3)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert "store 's3://no-such-bucket/store' is not writable" in r.stderr, r.stderr
+
+
+def test_file_outputs_reach_the_bucket_only_when_whole(s3):
+    """A writer that needs a real file (the mp4 encoder) writes locally; the upload follows a clean
+    finish, so a failed writer leaves nothing behind."""
+    from fishflow.store import RemoteStore, local_output
+
+    st = RemoteStore("s3://fish/files")
+    stg = st.staging("demo", "ef" * 16)
+    url = stg.file("clip", "mp4")
+    with local_output(url) as path:
+        assert not path.startswith("s3://")
+        with open(path, "wb") as fh:
+            fh.write(b"\x00video")
+    bad = stg.file("broken", "mp4")
+    with pytest.raises(RuntimeError):
+        with local_output(bad) as path:
+            open(path, "wb").write(b"half")
+            raise RuntimeError("encoder failed")
+    assert not st.fs.exists(bad)
+    stg.kinds.pop("broken")
+    assert stg.commit({"material": {}}).bytes("clip") == b"\x00video"
