@@ -89,21 +89,17 @@ def run_tiled(feats, out, n, tile, gate, scheduler, **kw):
 
 
 def in_memory_tiles(X, tile):
-    """The same tiles as the flow computes, on arrays in memory: the map's compute with no zarr I/O."""
+    """The flow's tiles computed from arrays in memory, one after another, results dropped: the map's
+    compute (centring, GEMM, norms, clamp, sqrt) without zarr I/O and without assembling the map."""
     n = len(X)
     Xc = X - X.mean(axis=0)
     norms = d.sq_norms(Xc)
     _, tiles, _ = d.tile_plan(n, tile=tile)
     spans = d.tile_spans(n, tile)
-    D = np.empty((n, n), np.float32)
     for I, J in tiles:
         (i0, i1), (j0, j1) = spans[I], spans[J]
         A = Xc[i0:i1]
-        T = d.distance_tile(A, A if I == J else Xc[j0:j1], norms[i0:i1], norms[j0:j1], diagonal=I == J)
-        D[i0:i1, j0:j1] = T
-        if I != J:
-            D[j0:j1, i0:i1] = T.T
-    return D
+        d.distance_tile(A, A if I == J else Xc[j0:j1], norms[i0:i1], norms[j0:j1], diagonal=I == J)
 
 
 def _vm_hwm_mb():
@@ -161,12 +157,14 @@ def main():
         if client is not None:
             runs["LocalCluster 2x1"] = lambda: run_tiled(feats, out, n, tile, None, None)
         runs["gated"] = lambda: run_tiled(feats, gout, n, a.gated_tile, gate, "threads", num_workers=2)
-        M = np.empty((n, n), np.float32)
-        runs["in memory"] = lambda: in_memory_tiles(X, tile)
-        runs["zarr read"] = lambda: zarr.open_array(feats, mode="r")[...]
-        runs["zarr write"] = lambda: create_distance_array(out, n, tile=tile).__setitem__(Ellipsis, M)
         t_runs = best(runs, a.repeat)
-        t_mem, t_read, t_write = (t_runs.pop(k) for k in ("in memory", "zarr read", "zarr write"))
+        # where the time goes, timed after the comparison above so that it cannot disturb it
+        M, wout = np.ones((n, n), np.float32), f"{tmp}/w{n}.zarr"
+        t_mem, t_read, t_write = best({
+            "in memory": lambda: in_memory_tiles(X, tile),
+            "zarr read": lambda: zarr.open_array(feats, mode="r")[...],
+            "zarr write": lambda: create_distance_array(wout, n, tile=tile).__setitem__(Ellipsis, M)},
+            a.repeat).values()
         t_np, t_gated = t_runs.pop("numpy"), t_runs.pop("gated")
         sched, t_full = min(t_runs.items(), key=lambda kv: kv[1])
         D = zarr.open_array(out, mode="r")
@@ -183,8 +181,8 @@ def main():
         for k, t in t_runs.items():
             print(f"  tiled -> zarr, {k:18s} {t:7.3f} s  = {t / t_np:.2f} x numpy")
         print(f"  best tiled ({sched})   vs numpy {t_full / t_np:.2f} x (target <= 1.25)")
-        print(f"  where it goes: the same tiles in memory {t_mem / t_np:.2f} x numpy; bare zarr read of the "
-              f"features {t_read / t_np:.2f} x, bare zarr write of the map {t_write / t_np:.2f} x")
+        print(f"  where it goes: the same tiles computed in memory, one after another, {t_mem / t_np:.2f} x numpy; "
+              f"bare zarr read of the features {t_read / t_np:.2f} x; bare zarr write of the map {t_write / t_np:.2f} x")
         print(f"  cdist (timed on {m} rows, scaled by pairs) {t_cd:8.2f} s  -> tiled is {t_cd / t_full:.1f} x faster "
               f"(target >= 10)")
         print(f"  gated (threads x2, tile {a.gated_tile}) {t_gated:7.3f} s = {t_gated / t_full:.2f} x full tiled; "
@@ -196,7 +194,7 @@ def main():
                   f"peak of live Python/numpy allocations {traced:.0f} MB); "
                   f"map + features = {(n * n * 4 + X.nbytes) / 2**20:.0f} MiB")
         X = M = None  # free before the next size
-        for path in (feats, out, gout, gout + ".gate_features"):
+        for path in (feats, out, gout, gout + ".gate_features", wout):
             shutil.rmtree(path)
     if client is not None:
         client.close()
