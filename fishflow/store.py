@@ -539,10 +539,6 @@ class RemoteStore(Store):
     def key_dir(self, task_id, key) -> str:
         return f"{self.root}/objects/{_safe(task_id, 'task id')}/{_check_key(key)}"
 
-    def object_path(self, task_id, key) -> str:
-        c = self.committed(task_id, key)
-        return c.path if c else self.key_dir(task_id, key)
-
     def _ls(self, path) -> list[str]:
         try:
             return sorted(p.rstrip("/").rsplit("/", 1)[-1] for p in self.fs.ls(path, detail=False, refresh=True))

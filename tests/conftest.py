@@ -68,3 +68,21 @@ def synthetic_store(tmp_path_factory):
     store = tmp_path_factory.mktemp("synthetic") / "store"
     fishflow("run", "render", store=store, check=0)
     return store
+
+
+def assert_same_outputs(ca, cb):
+    """Two committed outputs of one task hold equal tables, arrays and JSON (run times aside)."""
+    import numpy as np
+
+    assert ca.meta["outputs"] == cb.meta["outputs"]
+    for name, kind in ca.meta["outputs"].items():
+        va, vb = ca.load(name), cb.load(name)
+        if kind == "table":
+            assert list(va) == list(vb), name
+            for col in va:
+                np.testing.assert_array_equal(va[col], vb[col])
+        elif kind in ("array", "frames"):
+            np.testing.assert_array_equal(va[...], vb[...])
+        elif kind == "json":
+            drop = lambda d: {k: v for k, v in d.items() if k != "seconds"} if isinstance(d, dict) else d
+            assert drop(va) == drop(vb), name

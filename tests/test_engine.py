@@ -20,7 +20,7 @@ from fishflow.flow import load_flow
 from fishflow.params import SECTIONS, load_params, split_sweep_values
 from fishflow.store import Store
 
-from conftest import ROOT, fishflow
+from conftest import ROOT, assert_same_outputs, fishflow
 
 SMALL = ["-S", "synthetic.frames=64", "-S", "synthetic.width=320", "-S", "synthetic.height=240",
          "-S", "source.chunk=16"]
@@ -257,14 +257,7 @@ def test_external_scheduler_gives_same_outputs(tmp_path):
         sa, sb = Store(a), Store(b)
         for tid, key in _keys([("synthetic.frames", 64), ("synthetic.width", 320),
                                ("synthetic.height", 240), ("source.chunk", 16)], ["sprites"]).items():
-            ca, cb = sa.committed(tid, key), sb.committed(tid, key)
-            for name, kind in ca.meta["outputs"].items():
-                va, vb = ca.load(name), cb.load(name)
-                if kind == "table":
-                    for col in va:
-                        np.testing.assert_array_equal(va[col], vb[col])
-                elif kind in ("array", "frames"):
-                    np.testing.assert_array_equal(va[...], vb[...])
+            assert_same_outputs(sa.committed(tid, key), sb.committed(tid, key))
     finally:
         for w in workers:
             w.terminate()

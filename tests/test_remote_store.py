@@ -10,17 +10,11 @@ import time
 import numpy as np
 import pytest
 
-from conftest import fishflow
-from test_engine import SMALL, _keys
+from conftest import assert_same_outputs, fishflow
+from test_engine import SMALL, _free_port, _keys
 
 pytest.importorskip("s3fs")
 pytest.importorskip("moto.server")
-
-
-def _free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
@@ -55,19 +49,6 @@ def s3():
         server.wait(timeout=30)
 
 
-def _same_outputs(ca, cb):
-    assert ca.meta["outputs"] == cb.meta["outputs"]
-    for name, kind in ca.meta["outputs"].items():
-        va, vb = ca.load(name), cb.load(name)
-        if kind == "table":
-            for col in va:
-                np.testing.assert_array_equal(va[col], vb[col])
-        elif kind in ("array", "frames"):
-            np.testing.assert_array_equal(va[...], vb[...])
-        elif kind == "json":
-            assert {k: v for k, v in va.items() if k != "seconds"} == {k: v for k, v in vb.items() if k != "seconds"}
-
-
 def test_flow_on_s3_store_with_separate_workers(s3, tmp_path):
     from fishflow.store import RemoteStore, Store
 
@@ -95,7 +76,7 @@ def test_flow_on_s3_store_with_separate_workers(s3, tmp_path):
         for tid, key in keys.items():
             ca = remote.committed(tid, key)
             assert ca is not None and ca.location("x").startswith("s3://fish/run1/objects/"), tid
-            _same_outputs(ca, local.committed(tid, key))
+            assert_same_outputs(ca, local.committed(tid, key))
         # the run record and the dask performance report are in the bucket
         rec = remote.runs()[-1]
         assert rec["status"] == "ok" and rec["dask_report"].startswith("s3://fish/run1/runs/")
