@@ -526,6 +526,7 @@ class RemoteStore(Store):
         except (ImportError, ValueError) as e:
             raise FishflowError(f"store {url!r}: {e}") from None
         self.root = self.root.rstrip("/")
+        self._seen: dict = {}
         probe = f"{self.root}/staging/.probe-{os.getpid()}-{uuid.uuid4().hex[:6]}"
         try:
             self.fs.pipe_file(probe, b"ok")
@@ -563,9 +564,14 @@ class RemoteStore(Store):
         return [(f"{d}/{a}", self._read_json(f"{d}/{a}/{MARKER}")) for a in self._ls(d)]
 
     def committed(self, task_id, key) -> Committed | None:
+        # A committed attempt never changes, so one lookup (a LIST and a GET per attempt) serves every
+        # later call in this process; gc clears it.
+        if (task_id, key) in self._seen:
+            return self._seen[task_id, key]
         for path, meta in self._attempts(task_id, key):
             if meta is not None:
-                return _RemoteCommitted(self, path, meta)
+                self._seen[task_id, key] = c = _RemoteCommitted(self, path, meta)
+                return c
         return None
 
     def staging(self, task_id, key) -> Staging:
@@ -635,6 +641,7 @@ class RemoteStore(Store):
             if ref:
                 live.add((name[:-len(".json")], ref.get("key")))
         removed = []
+        self._seen.clear()
         for tid, key in self._each_key():
             committed = [p for p, meta in self._attempts(tid, key) if meta is not None]
             for path in committed if (tid, key) not in live else committed[1:]:
