@@ -163,3 +163,72 @@ def test_file_outputs_reach_the_bucket_only_when_whole(s3):
     assert not st.fs.exists(bad)
     stg.kinds.pop("broken")
     assert stg.commit({"material": {}}).bytes("clip") == b"\x00video"
+
+
+def _committed_attempts(st):
+    return {(tid, key): [p for p, meta in st._attempts(tid, key) if meta is not None] for tid, key in st._each_key()}
+
+
+def test_sigkill_then_resume_on_s3(s3):
+    """A run killed mid-flow on an S3 store: the next run reuses what was committed, removes the dead
+    run's attempts, and every committed output reads back whole."""
+    import signal
+
+    from conftest import ROOT
+    from fishflow.store import RemoteStore
+
+    url = "s3://fish/killed"
+    args = ["run", "sprites", "-S", "synthetic.frames=400", "-S", "source.chunk=16", "--scheduler", "sync",
+            "--store", url]
+    p = subprocess.Popen([sys.executable, "-m", "fishflow", *args], cwd=ROOT, stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL, env={**os.environ, **s3})
+    st = RemoteStore(url)
+    deadline = time.time() + 240
+    while time.time() < deadline and not any(tid == "background" for tid, _ in _committed_attempts(st)):
+        time.sleep(0.1)
+    time.sleep(0.3)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    before = {k for k, v in _committed_attempts(st).items() if v}
+    assert ("source" in {t for t, _ in before}) and len(before) < 5, before
+    debris = [(k, path) for k in _committed_attempts(st) for path, meta in st._attempts(*k) if meta is None]
+    r = fishflow(*args, env=s3, check=0)
+    for tid, _ in before:
+        assert any(ln.split()[:2] == [tid, "cached"] for ln in r.stdout.splitlines()), r.stdout
+    for k, path in debris:
+        assert not st.fs.exists(f"{path}/_owner.json"), f"attempt {path} of the killed run was not cleaned"
+    st = RemoteStore(url)
+    for (tid, key), attempts in _committed_attempts(st).items():
+        assert len(attempts) == 1
+        c = st.committed(tid, key)
+        for name in c.meta["outputs"]:
+            v = c.load(name)
+            if hasattr(v, "shape"):
+                np.asarray(v[...])
+
+
+def test_two_concurrent_runs_on_s3_agree(s3):
+    from conftest import ROOT
+    from fishflow.store import RemoteStore
+
+    url = "s3://fish/race"
+    cmd = [sys.executable, "-m", "fishflow", "run", "sprites", *SMALL, "--scheduler", "sync", "--store", url]
+    procs = [subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                              env={**os.environ, **s3}) for _ in range(2)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    st = RemoteStore(url)
+    keys = _keys([("synthetic.frames", 64), ("synthetic.width", 320), ("synthetic.height", 240),
+                  ("source.chunk", 16)], ["sprites"])
+    attempts = _committed_attempts(st)
+    for tid, key in keys.items():
+        copies = attempts[tid, key]
+        assert copies, tid
+        for extra in copies[1:]:  # both runs committed this key: the copies hold the same data
+            from fishflow.store import _RemoteCommitted
+
+            assert_same_outputs(_RemoteCommitted(st, copies[0], st._read_json(f"{copies[0]}/_fishflow.json")),
+                                _RemoteCommitted(st, extra, st._read_json(f"{extra}/_fishflow.json")))
+    st.gc()
+    assert all(len(v) == 1 for v in _committed_attempts(RemoteStore(url)).values())
+    assert RemoteStore(url).committed("sprites", keys["sprites"]).array("rgba").shape[0] == 64
