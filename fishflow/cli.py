@@ -18,7 +18,7 @@ from . import engine
 from .errors import FishflowError
 from .flow import load_flow
 from .params import load_params, parse_override, split_sweep_values
-from .store import RemoteStore, open_store
+from .store import open_store
 
 __all__ = ["main"]
 
@@ -316,9 +316,6 @@ def cmd_report(args):
     from .report import build_report, build_sweep_report
 
     flow, _, _, store = _setup(args)
-    if isinstance(store, RemoteStore):
-        raise FishflowError(f"report: the HTML report is written beside a local store; {store.url_root} is "
-                            "a URL store (run, status, sweep, export, gc and play work on it)")
     if args.sweep:
         path = build_sweep_report(store, args.sweep, flow)
     else:
@@ -326,10 +323,10 @@ def cmd_report(args):
         if args.run:
             runs = [r for r in runs if r.get("run") == args.run]
             if not runs:
-                raise FishflowError(f"no run '{args.run}' in {store.root / 'runs'}")
+                raise FishflowError(f"no run '{args.run}' in {store.url_root}/runs")
         runs = [r for r in runs if r.get("command") == "run"]
         if not runs:
-            raise FishflowError(f"no run recorded in {store.root / 'runs'}: run 'fishflow run' first")
+            raise FishflowError(f"no run recorded in {store.url_root}/runs: run 'fishflow run' first")
         path = build_report(store, runs[-1], flow)
     print(f"report: {path}")
     return 0

@@ -7,6 +7,8 @@ Layout under the store root::
                                       dask performance report; images and videos are copied beside it
     reports/sweep-<sweep>/index.html  a sweep: one plot per metric against each swept parameter
 
+In a store at a URL the page is built in a local scratch folder and uploaded there whole
+(``Store.report_dir``); its links stay relative, so the folder works wherever the store is served.
 The report reads committed objects through :class:`fishflow.store.Store` only; it never writes
 objects. Everything that comes from data (names, values, reasons, paths) is HTML-escaped.
 """
@@ -17,7 +19,6 @@ import json
 import math
 import os
 import re
-import shutil
 import time
 from pathlib import Path
 
@@ -83,15 +84,6 @@ def _page(title: str, body: list[str]) -> str:
             "<link rel=\"icon\" href=\"data:,\">"  # no favicon request, so no console error
             f"<title>{_e(title)}</title><style>{_CSS}</style></head><body>\n"
             + "\n".join(body) + "\n</body></html>\n")
-
-
-def _fresh_dir(store, name: str) -> Path:
-    if not _RUN_ID.match(str(name)):
-        raise FishflowError(f"invalid report name {name!r}: use letters, digits, '_', '-' and '.'")
-    out = store.root / "reports" / name
-    shutil.rmtree(out, ignore_errors=True)
-    out.mkdir(parents=True)
-    return out
 
 
 def _table(header, rows, numeric=()) -> str:
@@ -228,7 +220,12 @@ def build_report(store, record: dict, flow=None) -> Path:
         ``store/reports/<run>/index.html``; the DAG (``dag.svg``) and every image and video are files
         beside it, so the folder can be copied or served on its own.
     """
-    out = _fresh_dir(store, record["run"])
+    with store.report_dir(record["run"]) as out:
+        _run_page(store, record, flow, out)
+    return store.report_page(record["run"])
+
+
+def _run_page(store, record, flow, out: Path) -> None:
     tasks = {t["id"]: t for t in record.get("tasks", [])}
     committed = {}
     for t in tasks.values():
@@ -301,9 +298,10 @@ def build_report(store, record: dict, flow=None) -> Path:
 
     body.append("<h2 id=\"dask\">Dask performance report</h2>")
     dask = record.get("dask_report")
-    if dask and Path(dask).is_file():
-        rel = Path(os.path.relpath(Path(dask).resolve(), out)).as_posix()
-        body.append(f"<p><a href=\"{_e(rel)}\">{_e(Path(dask).name)}</a> (task stream, worker profile "
+    rel = _stored_file(store, dask, "runs") if dask else None
+    if rel:
+        # runs/ and reports/<name>/ sit side by side in every store, local or remote
+        body.append(f"<p><a href=\"../../{_e(rel)}\">{_e(rel[5:])}</a> (task stream, worker profile "
                     "and bandwidth of this run)</p>")
     elif dask:
         body.append(_missing(f"The run wrote a dask performance report to {dask}, but the file is gone."))
@@ -311,9 +309,19 @@ def build_report(store, record: dict, flow=None) -> Path:
         body.append(_missing("No dask performance report: it is written only when the run uses a "
                              "dask distributed scheduler."))
 
-    page = out / "index.html"
-    page.write_text(_page(f"fishflow run {record['run']}", body), encoding="utf-8")
-    return page
+    (out / "index.html").write_text(_page(f"fishflow run {record['run']}", body), encoding="utf-8")
+
+
+def _stored_file(store, location, sub: str) -> str | None:
+    """``<sub>/<name>`` when ``location`` is that file of ``store`` and it exists; else None."""
+    location = str(location)
+    try:
+        rel = f"{sub}/{location.replace(os.sep, '/').rsplit('/', 1)[-1]}"
+        here = store.file_location(rel)
+    except FishflowError:  # not a name the store could hold
+        return None
+    same = location == here or ("://" not in location + here and Path(location).resolve() == Path(here).resolve())
+    return rel if same and store.has_file(rel) else None
 
 
 # ------------------------------------------------------------------ the sweep report
@@ -370,12 +378,17 @@ def build_sweep_report(store, sweep, flow=None) -> Path:
         against each swept parameter; then the table of every point.
     """
     if isinstance(sweep, str):
-        p = store.root / "sweeps" / f"{sweep}.json"
-        if not _RUN_ID.match(sweep) or not p.is_file():
-            raise FishflowError(f"no sweep {sweep!r} in {store.root / 'sweeps'}")
-        sweep = json.loads(p.read_text())
+        if not _RUN_ID.match(sweep) or not store.has_file(f"sweeps/{sweep}.json"):
+            raise FishflowError(f"no sweep {sweep!r} in {store.url_root}/sweeps")
+        sweep = json.loads(store.read_text(f"sweeps/{sweep}.json"))
+    name = f"sweep-{sweep['sweep']}"
+    with store.report_dir(name) as out:
+        _sweep_page(store, sweep, flow, out)
+    return store.report_page(name)
+
+
+def _sweep_page(store, sweep, flow, out: Path) -> None:
     axes, rows = list(sweep["axes"]), list(sweep["rows"])
-    out = _fresh_dir(store, f"sweep-{sweep['sweep']}")
     metrics = list(dict.fromkeys(c for r in rows for c in r if c not in axes))
     if flow is not None:
         order = list(flow.tasks)
@@ -383,10 +396,9 @@ def build_sweep_report(store, sweep, flow=None) -> Path:
                      else len(order))
     body = [f"<h1>fishflow sweep {_e(sweep['sweep'])}</h1>",
             f"<p>{len(rows)} points over " + ", ".join(f"<code>{_e(a)}</code>" for a in axes) + "</p>"]
-    csv = store.root / "sweeps" / f"{sweep['sweep']}.csv"
-    if csv.is_file():
-        body.append(f"<p>table as CSV: <a href=\"{_e(Path(os.path.relpath(csv, out)).as_posix())}\">"
-                    f"{_e(csv.name)}</a></p>")
+    csv = f"sweeps/{sweep['sweep']}.csv"
+    if _RUN_ID.match(str(sweep["sweep"])) and store.has_file(csv):
+        body.append(f"<p>table as CSV: <a href=\"../../{_e(csv)}\">{_e(csv[7:])}</a></p>")
     body.append("<h2 id=\"plots\">Metrics against the swept parameters</h2>")
     for i, m in enumerate(metrics):
         if all(math.isnan(_as_float(r.get(m))) for r in rows):
@@ -402,6 +414,4 @@ def build_sweep_report(store, sweep, flow=None) -> Path:
     body.append(_table(cols, [[json.dumps(r[c], default=str) if isinstance(r.get(c), (list, dict))
                                else r.get(c, "") for c in cols] for r in rows],
                        numeric=set(range(len(axes), len(cols)))))
-    page = out / "index.html"
-    page.write_text(_page(f"fishflow sweep {sweep['sweep']}", body), encoding="utf-8")
-    return page
+    (out / "index.html").write_text(_page(f"fishflow sweep {sweep['sweep']}", body), encoding="utf-8")

@@ -76,6 +76,15 @@ def _check_rel(rel: str) -> str:
     return rel
 
 
+_REPORT = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
+
+
+def _check_report(name: str) -> str:
+    if not _REPORT.fullmatch(str(name)):
+        raise FishflowError(f"invalid report name {name!r}: use letters, digits, '_', '-' and '.'")
+    return name
+
+
 def _check_key(key: str) -> str:
     if not _KEY.fullmatch(str(key)):
         raise FishflowError(f"invalid store key {key!r}")
@@ -405,6 +414,28 @@ class Store:
     def _rel(self, rel: str) -> Path:
         return self.root / _check_rel(rel)
 
+    def file_location(self, rel: str) -> str:
+        """Where ``runs/<name>`` or ``sweeps/<name>`` lives (a path here, a URL in a remote store)."""
+        return str(self._rel(rel))
+
+    def has_file(self, rel: str) -> bool:
+        return self._rel(rel).is_file()
+
+    def read_text(self, rel: str) -> str:
+        return self._rel(rel).read_text()
+
+    # -- HTML reports: built in a local folder, which for this store is their home
+    @contextlib.contextmanager
+    def report_dir(self, name: str):
+        """A fresh local folder for the report ``reports/<name>/``; in place for a local store."""
+        out = self.root / "reports" / _check_report(name)
+        shutil.rmtree(out, ignore_errors=True)
+        out.mkdir(parents=True)
+        yield out
+
+    def report_page(self, name: str):
+        return self.root / "reports" / _check_report(name) / "index.html"
+
     # -- run records
     def new_run_id(self) -> str:
         return time.strftime("%Y%m%d-%H%M%S", time.gmtime()) + f"-{os.getpid()}-{uuid.uuid4().hex[:4]}"
@@ -631,6 +662,29 @@ class RemoteStore(Store):
 
     def _remote_rel(self, rel: str) -> str:
         return f"{self.root}/{_check_rel(rel)}"
+
+    def file_location(self, rel: str) -> str:
+        return self.url(self._remote_rel(rel))
+
+    def has_file(self, rel: str) -> bool:
+        return self.fs.isfile(self._remote_rel(rel))
+
+    def read_text(self, rel: str) -> str:
+        return self.fs.cat_file(self._remote_rel(rel)).decode()
+
+    @contextlib.contextmanager
+    def report_dir(self, name: str):
+        """A local scratch folder for the report; uploaded to ``reports/<name>/`` (replacing an older
+        one) when it is built without error."""
+        dest = f"{self.root}/reports/{_check_report(name)}"
+        with tempfile.TemporaryDirectory(prefix="fishflow-report-") as tmp:
+            yield Path(tmp)
+            self._rm(dest)
+            for f in sorted(Path(tmp).iterdir()):
+                self.fs.put_file(str(f), f"{dest}/{f.name}")
+
+    def report_page(self, name: str) -> str:
+        return self.url(f"{self.root}/reports/{_check_report(name)}/index.html")
 
     def gc(self, keep_runs: int = 5) -> list[str]:
         """Remove objects that neither the last ``keep_runs`` runs nor the refs refer to, and the later

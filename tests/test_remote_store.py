@@ -97,8 +97,13 @@ def test_flow_on_s3_store_with_separate_workers(s3, tmp_path):
     fish = remote.committed("track", keys["track"]).table("fish")
     lines = out.read_text().splitlines()
     assert lines[0].split(",") == list(fish) and len(lines) == 1 + len(fish[lines[0].split(",")[0]])
-    rep = fishflow("report", store=url, env=s3)
-    assert rep.returncode == 2 and "local store" in rep.stderr and "Traceback" not in rep.stderr, rep.stderr
+    # the HTML report is built locally and uploaded beside the run records; its links stay in the bucket
+    rep = fishflow("report", "--run", rec["run"], store=url, env=s3, check=0)
+    page_url = rep.stdout.split("report: ", 1)[1].strip()
+    assert page_url == f"{url}/reports/{rec['run']}/index.html", rep.stdout
+    page = remote.fs.cat_file(page_url).decode()
+    assert f'href="../../runs/{rec["run"]}-dask-report.html"' in page
+    assert remote.fs.exists(f"{url}/reports/{rec['run']}/dag.svg")
 
 
 def test_remote_commit_is_the_marker(s3):
