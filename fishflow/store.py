@@ -523,10 +523,12 @@ class _RemoteStaging(Staging):
     def commit(self, meta: dict) -> "Committed":
         meta = dict(meta, task=self.task_id, key=self.key, outputs=self.kinds, committed=time.time())
         self.store.fs.pipe_file(f"{self.path}/{MARKER}", json.dumps(meta, indent=1, default=_jsonable).encode())
+        self._committed = True
         return self.store.committed(self.task_id, self.key)
 
     def abort(self):
-        self.store._rm(self.path)
+        if not getattr(self, "_committed", False):  # once the marker is stored, others may be reading it
+            self.store._rm(self.path)
 
 
 class _RemoteCommitted(Committed):
@@ -580,7 +582,7 @@ class RemoteStore(Store):
     def _read_json(self, path):
         try:
             return json.loads(self.fs.cat_file(path))
-        except FileNotFoundError:
+        except (FileNotFoundError, ValueError):  # absent, or a torn write: never read as data
             return None
 
     def _rm(self, path):
@@ -590,20 +592,46 @@ class RemoteStore(Store):
             pass
 
     def _attempts(self, task_id, key):
-        """``[(attempt path, marker or None)]`` of a key, earliest first."""
+        """``[(attempt path, marker or None)]`` of a key, in name (start) order."""
         d = self.key_dir(task_id, key)
         return [(f"{d}/{a}", self._read_json(f"{d}/{a}/{MARKER}")) for a in self._ls(d)]
 
+    def _commit_time(self, path, meta) -> float:
+        """When the marker was stored, by the storage server's clock where it tells (S3 LastModified),
+        so that hosts with skewed clocks agree; else the committing host's time."""
+        try:
+            info = self.fs.info(f"{path}/{MARKER}")
+        except FileNotFoundError:
+            return float("inf")
+        for k in ("LastModified", "mtime", "updated", "created"):
+            v = info.get(k)
+            try:
+                if hasattr(v, "timestamp"):
+                    return float(int(v.timestamp()))  # whole seconds whatever the backend reports
+                if v is not None:
+                    return float(v)
+            except (TypeError, ValueError):
+                continue
+        return float(meta.get("committed", 0.0))
+
+    def _committed_attempts(self, task_id, key):
+        """``[(path, marker)]`` of the committed attempts of a key, the first to commit first."""
+        done = [(p, m) for p, m in self._attempts(task_id, key) if m is not None]
+        if len(done) > 1:
+            # the server's clock may count whole seconds (S3): the committing hosts' clocks break ties
+            done.sort(key=lambda pm: (self._commit_time(*pm), float(pm[1].get("committed", 0.0)), pm[0]))
+        return done
+
     def committed(self, task_id, key) -> Committed | None:
-        # A committed attempt never changes, so one lookup (a LIST and a GET per attempt) serves every
-        # later call in this process; gc clears it.
+        # A committed attempt never changes, so one lookup serves every later call in this process;
+        # gc clears it. The first attempt to commit stays the output: a later one never displaces it.
         if (task_id, key) in self._seen:
             return self._seen[task_id, key]
-        for path, meta in self._attempts(task_id, key):
-            if meta is not None:
-                self._seen[task_id, key] = c = _RemoteCommitted(self, path, meta)
-                return c
-        return None
+        done = self._committed_attempts(task_id, key)
+        if not done:
+            return None
+        self._seen[task_id, key] = c = _RemoteCommitted(self, *done[0])
+        return c
 
     def staging(self, task_id, key) -> Staging:
         return _RemoteStaging(self, _safe(task_id, "task id"), _check_key(key))
@@ -688,7 +716,8 @@ class RemoteStore(Store):
 
     def gc(self, keep_runs: int = 5) -> list[str]:
         """Remove objects that neither the last ``keep_runs`` runs nor the refs refer to, and the later
-        copies of a key that two racing runs both committed."""
+        copies of a key that two racing runs both committed. Like a local ``gc``, meant for a store
+        that no run is using."""
         live = {(t["id"], t["key"]) for rec in self.runs()[-keep_runs:] for t in rec.get("tasks", [])}
         for name in self._ls(f"{self.root}/refs"):
             ref = self._read_json(f"{self.root}/refs/{name}") if name.endswith(".json") else None
@@ -697,7 +726,7 @@ class RemoteStore(Store):
         removed = []
         self._seen.clear()
         for tid, key in self._each_key():
-            committed = [p for p, meta in self._attempts(tid, key) if meta is not None]
+            committed = [p for p, _ in self._committed_attempts(tid, key)]
             for path in committed if (tid, key) not in live else committed[1:]:
                 self.fs.rm_file(f"{path}/{MARKER}")  # no longer committed before any data goes
                 self._rm(path)

@@ -33,7 +33,8 @@ def _row_stats(features, block, order=None):
     """Column mean of the features and squared norms of the mean-centred rows, in one task.
 
     Every tile centres its rows with this mean and takes their norms from here, so no tile
-    recomputes them. Two streaming passes of ``block`` rows, sums in float64. With
+    recomputes them. Two streaming passes of ``block`` rows, sums in float64 (one read and a
+    float32 sum when the features fit in one block). With
     ``order`` (a gate order) the norms are returned in that order.
     """
     X = _open(features, "r")

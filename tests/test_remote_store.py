@@ -134,6 +134,16 @@ def test_remote_commit_is_the_marker(s3):
     assert st.read_ref("demo")["key"] == key
     assert [r.rsplit("/", 1)[1] for r in st.gc()] == [b.path.rsplit("/", 1)[1]]
     assert st.committed("demo", key).path == a.path and st.fs.exists(live.path)
+    # an attempt that started earlier but commits later never displaces the output others already use
+    first, second = st.staging("demo", "12" * 16), st.staging("demo", "12" * 16)
+    second.write_array("x", np.arange(3))
+    second.commit({"material": {}})
+    time.sleep(1.1)  # S3 dates commits in whole seconds
+    first.write_array("x", np.arange(3))
+    first.commit({"material": {}})
+    assert first.path < second.path and RemoteStore("s3://fish/unit").committed("demo", "12" * 16).path == second.path
+    first.abort()  # after its marker is stored, an attempt is never deleted by abort
+    assert st.fs.exists(f"{first.path}/_fishflow.json")
     with pytest.raises(FishflowError):
         st.put_text("../escape.txt", "x")
     with pytest.raises(FishflowError):
