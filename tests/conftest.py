@@ -1,3 +1,4 @@
+import contextlib
 import os
 import subprocess
 import sys
@@ -86,3 +87,40 @@ def assert_same_outputs(ca, cb):
         elif kind == "json":
             drop = lambda d: {k: v for k, v in d.items() if k != "seconds"} if isinstance(d, dict) else d
             assert drop(va) == drop(vb), name
+
+
+def assert_reads_back(c):
+    """Every output of a committed task loads, and every array reads whole."""
+    import numpy as np
+
+    for name in c.meta["outputs"]:
+        v = c.load(name)
+        if hasattr(v, "shape"):
+            np.asarray(v[...])
+
+
+@contextlib.contextmanager
+def dask_processes(env=None, cwd=None, workers=2):
+    """A ``dask scheduler`` and ``workers`` single-threaded ``dask worker`` processes on loopback,
+    started as separate processes; yields the scheduler address."""
+    import socket
+    import time
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {**os.environ, **(env or {}), "DASK_DISTRIBUTED__WORKER__DAEMON": "False"}
+    quiet = dict(stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    procs = [subprocess.Popen(["dask", "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+                              **quiet)]
+    try:
+        time.sleep(2)
+        procs += [subprocess.Popen(["dask", "worker", f"tcp://127.0.0.1:{port}", "--nthreads", "1", "--no-dashboard",
+                                    "--host", "127.0.0.1"], cwd=cwd, **quiet) for _ in range(workers)]
+        time.sleep(3)
+        yield f"tcp://127.0.0.1:{port}"
+    finally:
+        for p in procs[::-1]:
+            p.terminate()
+        for p in procs:
+            p.wait(timeout=30)

@@ -1,7 +1,6 @@
 """The engine: flow validation, parameters, cache keys, staleness, atomic commits, sweeps, schedulers."""
 import dataclasses
 import json
-import os
 import signal
 import socket
 import subprocess
@@ -9,7 +8,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 import yaml
 
@@ -20,7 +18,7 @@ from fishflow.flow import load_flow
 from fishflow.params import SECTIONS, load_params, split_sweep_values
 from fishflow.store import Store
 
-from conftest import ROOT, assert_same_outputs, fishflow
+from conftest import ROOT, assert_reads_back, assert_same_outputs, dask_processes, fishflow
 
 SMALL = ["-S", "synthetic.frames=64", "-S", "synthetic.width=320", "-S", "synthetic.height=240",
          "-S", "source.chunk=16"]
@@ -199,11 +197,7 @@ def test_sigkill_midrun_then_resume(tmp_path):
     s = Store(store)
     for o in _committed_objects(store):
         _, tid, key = o.split("/")
-        c = s.committed(tid, key)
-        for name in c.meta["outputs"]:
-            v = c.load(name)
-            if hasattr(v, "shape"):
-                np.asarray(v[...])
+        assert_reads_back(s.committed(tid, key))
 
 
 def test_two_concurrent_runs_agree(tmp_path):
@@ -240,30 +234,14 @@ def test_sweep_shares_upstream(tmp_path):
 
 
 def test_external_scheduler_gives_same_outputs(tmp_path):
-    port = _free_port()
-    env = {**os.environ, "DASK_DISTRIBUTED__WORKER__DAEMON": "False"}
-    sched = subprocess.Popen(["dask", "scheduler", "--host", "127.0.0.1", "--port", str(port),
-                              "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
-    workers = []
-    try:
-        time.sleep(2)
-        workers = [subprocess.Popen(["dask", "worker", f"tcp://127.0.0.1:{port}", "--nthreads", "1",
-                                     "--no-dashboard", "--host", "127.0.0.1"], stdout=subprocess.DEVNULL,
-                                    stderr=subprocess.DEVNULL, env=env) for _ in range(2)]
-        time.sleep(3)
-        a, b = tmp_path / "a", tmp_path / "b"
-        fishflow("run", "sprites", *SMALL, "--scheduler", f"tcp://127.0.0.1:{port}", store=a, check=0)
-        fishflow("run", "sprites", *SMALL, "--scheduler", "sync", store=b, check=0)
-        sa, sb = Store(a), Store(b)
-        for tid, key in _keys([("synthetic.frames", 64), ("synthetic.width", 320),
-                               ("synthetic.height", 240), ("source.chunk", 16)], ["sprites"]).items():
-            assert_same_outputs(sa.committed(tid, key), sb.committed(tid, key))
-    finally:
-        for w in workers:
-            w.terminate()
-        sched.terminate()
-        for p in workers + [sched]:
-            p.wait(timeout=30)
+    a, b = tmp_path / "a", tmp_path / "b"
+    with dask_processes() as address:
+        fishflow("run", "sprites", *SMALL, "--scheduler", address, store=a, check=0)
+    fishflow("run", "sprites", *SMALL, "--scheduler", "sync", store=b, check=0)
+    sa, sb = Store(a), Store(b)
+    for tid, key in _keys([("synthetic.frames", 64), ("synthetic.width", 320),
+                           ("synthetic.height", 240), ("source.chunk", 16)], ["sprites"]).items():
+        assert_same_outputs(sa.committed(tid, key), sb.committed(tid, key))
 
 
 def _free_port():

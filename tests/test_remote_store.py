@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import assert_same_outputs, fishflow
+from conftest import assert_reads_back, assert_same_outputs, dask_processes, fishflow
 from test_engine import SMALL, _free_port, _keys
 
 pytest.importorskip("s3fs")
@@ -52,41 +52,23 @@ def s3():
 def test_flow_on_s3_store_with_separate_workers(s3, tmp_path):
     from fishflow.store import RemoteStore, Store
 
-    port = _free_port()
-    env = {**os.environ, **s3, "DASK_DISTRIBUTED__WORKER__DAEMON": "False"}
-    sched = subprocess.Popen(["dask", "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
-                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
-    workers = []
     url = "s3://fish/run1"
-    try:
-        time.sleep(2)
-        # the workers run in a scratch folder: they reach the store by its URL only
-        workers = [subprocess.Popen(["dask", "worker", f"tcp://127.0.0.1:{port}", "--nthreads", "1",
-                                     "--no-dashboard", "--host", "127.0.0.1"], cwd=tmp_path,
-                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
-                   for _ in range(2)]
-        time.sleep(3)
-        r = fishflow("run", "sprites", *SMALL, "--scheduler", f"tcp://127.0.0.1:{port}", store=url, env=s3,
-                     check=0)
-        assert f"store {url}" in r.stdout, r.stdout
-        fishflow("run", "sprites", *SMALL, "--scheduler", "sync", store=tmp_path / "local", check=0)
-        remote, local = RemoteStore(url), Store(tmp_path / "local")
-        keys = _keys([("synthetic.frames", 64), ("synthetic.width", 320), ("synthetic.height", 240),
-                      ("source.chunk", 16)], ["sprites"])
-        for tid, key in keys.items():
-            ca = remote.committed(tid, key)
-            assert ca is not None and ca.location("x").startswith("s3://fish/run1/objects/"), tid
-            assert_same_outputs(ca, local.committed(tid, key))
-        # the run record and the dask performance report are in the bucket
-        rec = remote.runs()[-1]
-        assert rec["status"] == "ok" and rec["dask_report"].startswith("s3://fish/run1/runs/")
-        assert remote.fs.exists(rec["dask_report"])
-    finally:
-        for w in workers:
-            w.terminate()
-        sched.terminate()
-        for p in workers + [sched]:
-            p.wait(timeout=30)
+    # the workers run in a scratch folder: they reach the store by its URL only
+    with dask_processes(env=s3, cwd=tmp_path) as address:
+        r = fishflow("run", "sprites", *SMALL, "--scheduler", address, store=url, env=s3, check=0)
+    assert f"store {url}" in r.stdout, r.stdout
+    fishflow("run", "sprites", *SMALL, "--scheduler", "sync", store=tmp_path / "local", check=0)
+    remote, local = RemoteStore(url), Store(tmp_path / "local")
+    keys = _keys([("synthetic.frames", 64), ("synthetic.width", 320), ("synthetic.height", 240),
+                  ("source.chunk", 16)], ["sprites"])
+    for tid, key in keys.items():
+        ca = remote.committed(tid, key)
+        assert ca is not None and ca.location("x").startswith("s3://fish/run1/objects/"), tid
+        assert_same_outputs(ca, local.committed(tid, key))
+    # the run record and the dask performance report are in the bucket
+    rec = remote.runs()[-1]
+    assert rec["status"] == "ok" and rec["dask_report"].startswith("s3://fish/run1/runs/")
+    assert remote.fs.exists(rec["dask_report"])
     # nothing changed: every task cached, no cluster needed; status reads the refs from the bucket
     again = fishflow("run", "sprites", *SMALL, "--scheduler", "tcp://127.0.0.1:9", store=url, env=s3, check=0)
     assert "none needed" in again.stdout and " ran" not in again.stdout.replace("0 ran", ""), again.stdout
@@ -215,11 +197,7 @@ def test_sigkill_then_resume_on_s3(s3):
     st = RemoteStore(url)
     for (tid, key), attempts in _committed_attempts(st).items():
         assert len(attempts) == 1
-        c = st.committed(tid, key)
-        for name in c.meta["outputs"]:
-            v = c.load(name)
-            if hasattr(v, "shape"):
-                np.asarray(v[...])
+        assert_reads_back(st.committed(tid, key))
 
 
 def test_two_concurrent_runs_on_s3_agree(s3):
