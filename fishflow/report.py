@@ -18,7 +18,6 @@ import html
 import json
 import math
 import os
-import re
 import time
 from pathlib import Path
 
@@ -52,7 +51,6 @@ TABLES = {"position_table.table": "Position table (loops by quadrant of displace
 PREVIEW_ROWS = 20
 _COLORS = {"ran": "#8fd18f", "cached": "#9cc3e6", "failed": "#f08c8c", "not run": "#dddddd",
            None: "#ffffff"}
-_RUN_ID = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
 _CSS = """
 body{font-family:sans-serif;margin:1.5em;max-width:1200px;color:#222}
 h1{font-size:1.4em} h2{font-size:1.15em;border-bottom:1px solid #ccc;margin-top:1.6em}
@@ -315,13 +313,12 @@ def _run_page(store, record, flow, out: Path) -> None:
 def _stored_file(store, location, sub: str) -> str | None:
     """``<sub>/<name>`` when ``location`` is that file of ``store`` and it exists; else None."""
     location = str(location)
-    try:
-        rel = f"{sub}/{location.replace(os.sep, '/').rsplit('/', 1)[-1]}"
-        here = store.file_location(rel)
-    except FishflowError:  # not a name the store could hold
+    rel = f"{sub}/{location.replace(os.sep, '/').rsplit('/', 1)[-1]}"
+    if not store.has_file(rel):
         return None
+    here = store.file_location(rel)
     same = location == here or ("://" not in location + here and Path(location).resolve() == Path(here).resolve())
-    return rel if same and store.has_file(rel) else None
+    return rel if same else None
 
 
 # ------------------------------------------------------------------ the sweep report
@@ -378,7 +375,7 @@ def build_sweep_report(store, sweep, flow=None) -> Path:
         against each swept parameter; then the table of every point.
     """
     if isinstance(sweep, str):
-        if not _RUN_ID.match(sweep) or not store.has_file(f"sweeps/{sweep}.json"):
+        if not store.has_file(f"sweeps/{sweep}.json"):
             raise FishflowError(f"no sweep {sweep!r} in {store.url_root}/sweeps")
         sweep = json.loads(store.read_text(f"sweeps/{sweep}.json"))
     name = f"sweep-{sweep['sweep']}"
@@ -397,7 +394,7 @@ def _sweep_page(store, sweep, flow, out: Path) -> None:
     body = [f"<h1>fishflow sweep {_e(sweep['sweep'])}</h1>",
             f"<p>{len(rows)} points over " + ", ".join(f"<code>{_e(a)}</code>" for a in axes) + "</p>"]
     csv = f"sweeps/{sweep['sweep']}.csv"
-    if _RUN_ID.match(str(sweep["sweep"])) and store.has_file(csv):
+    if store.has_file(csv):
         body.append(f"<p>table as CSV: <a href=\"../../{_e(csv)}\">{_e(csv[7:])}</a></p>")
     body.append("<h2 id=\"plots\">Metrics against the swept parameters</h2>")
     for i, m in enumerate(metrics):

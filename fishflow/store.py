@@ -68,19 +68,24 @@ def _safe(name: str, what="name") -> str:
     return name
 
 
+# run ids, report and sweep names, file names under runs/ and sweeps/: never '/', never a leading '.'
+_FILE_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
+
+
+def _valid_rel(rel: str) -> bool:
+    sub, _, name = str(rel).partition("/")
+    return sub in ("runs", "sweeps") and bool(_FILE_NAME.fullmatch(name))
+
+
 def _check_rel(rel: str) -> str:
     """A file beside the objects: ``runs/<name>`` or ``sweeps/<name>``, never a path out of the store."""
-    sub, _, name = str(rel).partition("/")
-    if sub not in ("runs", "sweeps") or not re.fullmatch(r"[A-Za-z0-9_.\-]+", name) or name.startswith("."):
+    if not _valid_rel(rel):
         raise FishflowError(f"invalid store file {rel!r}: use runs/<name> or sweeps/<name>")
     return rel
 
 
-_REPORT = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
-
-
 def _check_report(name: str) -> str:
-    if not _REPORT.fullmatch(str(name)):
+    if not _FILE_NAME.fullmatch(str(name)):
         raise FishflowError(f"invalid report name {name!r}: use letters, digits, '_', '-' and '.'")
     return name
 
@@ -407,8 +412,7 @@ class Store:
 
     def put_file(self, local: str, rel: str) -> str:
         p = self._rel(rel)
-        if Path(local).resolve() != p.resolve():
-            shutil.copyfile(local, p)
+        shutil.copyfile(local, p)
         return str(p)
 
     def _rel(self, rel: str) -> Path:
@@ -419,7 +423,8 @@ class Store:
         return str(self._rel(rel))
 
     def has_file(self, rel: str) -> bool:
-        return self._rel(rel).is_file()
+        """Whether ``rel`` is there; a name the store could not hold is simply not there."""
+        return _valid_rel(rel) and self._rel(rel).is_file()
 
     def read_text(self, rel: str) -> str:
         return self._rel(rel).read_text()
@@ -507,6 +512,7 @@ class _RemoteStaging(Staging):
                                        "started": time.time()}).encode())
         self.group = zarr.open_group(store.url(self.path), mode="a")  # "w" would delete the owner again
         self.kinds = {}
+        self._committed = False
 
     def location(self, name: str) -> str:
         return self.store.url(f"{self.path}/{_safe(name, 'output name')}")
@@ -527,7 +533,7 @@ class _RemoteStaging(Staging):
         return self.store.committed(self.task_id, self.key)
 
     def abort(self):
-        if not getattr(self, "_committed", False):  # once the marker is stored, others may be reading it
+        if not self._committed:  # once the marker is stored, others may be reading it
             self.store._rm(self.path)
 
 
@@ -695,7 +701,7 @@ class RemoteStore(Store):
         return self.url(self._remote_rel(rel))
 
     def has_file(self, rel: str) -> bool:
-        return self.fs.isfile(self._remote_rel(rel))
+        return _valid_rel(rel) and self.fs.isfile(self._remote_rel(rel))
 
     def read_text(self, rel: str) -> str:
         return self.fs.cat_file(self._remote_rel(rel)).decode()

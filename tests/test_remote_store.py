@@ -163,7 +163,7 @@ def test_file_outputs_reach_the_bucket_only_when_whole(s3):
 
 
 def _committed_attempts(st):
-    return {(tid, key): [p for p, meta in st._attempts(tid, key) if meta is not None] for tid, key in st._each_key()}
+    return {(tid, key): [p for p, _ in st._committed_attempts(tid, key)] for tid, key in st._each_key()}
 
 
 def test_sigkill_then_resume_on_s3(s3):
