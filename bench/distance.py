@@ -27,6 +27,7 @@ from scipy.spatial.distance import cdist
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from fishflow import distance as d  # noqa: E402
 from fishflow.geometry import angle_diff, orientation_bin  # noqa: E402
+from fishflow.store import read_symmetric  # noqa: E402
 from fishflow.tiled import create_distance_array, tiled_distance  # noqa: E402
 
 
@@ -81,25 +82,36 @@ def one_blas_thread(fn, *args, **kw):
         return fn(*args, **kw)
 
 
-def run_tiled(feats, out, n, tile, gate, scheduler, **kw):
+def run_tiled(feats, out, n, tile, gate, scheduler, centre=None, **kw):
+    """The flow's distance map: ``centre`` is the features' column mean, which the features task
+    stores beside them (``features.mean``); None sums the features first, in parallel tasks."""
     create_distance_array(out, n, tile=tile)
     sorted_feats = None if gate is None else out + ".gate_features"
-    dask.compute(*tiled_distance(feats, out, tile=tile, gate=gate, gate_features=sorted_feats),
+    dask.compute(*tiled_distance(feats, out, tile=tile, gate=gate, gate_features=sorted_feats, centre=centre),
                  scheduler=scheduler, **kw)
 
 
-def in_memory_tiles(X, tile):
+def in_memory_tiles(X, tile, centre):
     """The flow's tiles computed from arrays in memory, one after another, results dropped: the map's
-    compute (centring, GEMM, norms, clamp, sqrt) without zarr I/O and without assembling the map."""
+    compute (centring, norms, GEMM, clamp, sqrt) without zarr I/O and without assembling the map."""
     n = len(X)
-    Xc = X - X.mean(axis=0)
-    norms = d.sq_norms(Xc)
     _, tiles, _ = d.tile_plan(n, tile=tile)
     spans = d.tile_spans(n, tile)
     for I, J in tiles:
         (i0, i1), (j0, j1) = spans[I], spans[J]
-        A = Xc[i0:i1]
-        d.distance_tile(A, A if I == J else Xc[j0:j1], norms[i0:i1], norms[j0:j1], diagonal=I == J)
+        A = X[i0:i1] - centre
+        B = A if I == J else X[j0:j1] - centre
+        a_sq = d.sq_norms(A)
+        d.distance_tile(A, B, a_sq, a_sq if I == J else d.sq_norms(B), diagonal=I == J)
+
+
+def write_upper(path, M, tile):
+    """Bare zarr write of the tiles the flow stores (on or above the diagonal), from memory."""
+    Z = create_distance_array(path, len(M), tile=tile)
+    spans = d.tile_spans(len(M), tile)
+    for I, J in d.tile_plan(len(M), tile=tile)[1]:
+        (i0, i1), (j0, j1) = spans[I], spans[J]
+        Z[i0:i1, j0:j1] = M[i0:i1, j0:j1]
 
 
 def _vm_hwm_mb():
@@ -113,7 +125,8 @@ def peak_child(feats, out, n, tile):
     code = (f"import sys; sys.path.insert(0, {os.path.dirname(os.path.abspath(__file__))!r});"
             "import distance as b;"
             "import tracemalloc; tracemalloc.start(); base = b._vm_hwm_mb();"
-            f"b.one_blas_thread(b.run_tiled, {feats!r}, {out!r}, {n}, {tile}, None, 'threads', num_workers=2);"
+            f"import numpy; c = numpy.load({os.path.join(os.path.dirname(feats), f'mean{n}.npy')!r});"
+            f"b.one_blas_thread(b.run_tiled, {feats!r}, {out!r}, {n}, {tile}, None, 'threads', c, num_workers=2);"
             "print(base, b._vm_hwm_mb(), tracemalloc.get_traced_memory()[1] / 2**20)")
     base, peak, traced = map(float, subprocess.check_output([sys.executable, "-c", code]).split())
     return base, peak, traced
@@ -149,27 +162,33 @@ def main():
         tile = a.tile or d.auto_tile(n, 2)
         gate = fish_gate(n)
         gout = f"{tmp}/g{n}.zarr"
+        centre = d.column_mean(X)  # what the features task stores beside the features (features.mean)
+        np.save(f"{tmp}/mean{n}.npy", centre)
         runs = {"numpy": lambda: X @ X.T,
-                "threads x2": lambda: run_tiled(feats, out, n, tile, None, "threads", num_workers=2),
-                "threads x1": lambda: run_tiled(feats, out, n, tile, None, "threads", num_workers=1)}
+                "threads x2": lambda: run_tiled(feats, out, n, tile, None, "threads", centre, num_workers=2),
+                "threads x1": lambda: run_tiled(feats, out, n, tile, None, "threads", centre, num_workers=1)}
         runs["threads x2, BLAS 1"] = lambda: one_blas_thread(
-            run_tiled, feats, out, n, tile, None, "threads", num_workers=2)
+            run_tiled, feats, out, n, tile, None, "threads", centre, num_workers=2)
         if client is not None:
-            runs["LocalCluster 2x1"] = lambda: run_tiled(feats, out, n, tile, None, None)
-        runs["gated"] = lambda: run_tiled(feats, gout, n, a.gated_tile, gate, "threads", num_workers=2)
+            runs["LocalCluster 2x1"] = lambda: run_tiled(feats, out, n, tile, None, None, centre)
+        runs["gated"] = lambda: run_tiled(feats, gout, n, a.gated_tile, gate, "threads", centre, num_workers=2)
+        runs["no stored mean"] = lambda: one_blas_thread(
+            run_tiled, feats, out, n, tile, None, "threads", None, num_workers=2)
         t_runs = best(runs, a.repeat)
         # where the time goes, timed after the comparison above so that it cannot disturb it
         M, wout = np.ones((n, n), np.float32), f"{tmp}/w{n}.zarr"
         t_mem, t_read, t_write = best({
-            "in memory": lambda: in_memory_tiles(X, tile),
+            "in memory": lambda: in_memory_tiles(X, tile, centre),
             "zarr read": lambda: zarr.open_array(feats, mode="r")[...],
-            "zarr write": lambda: create_distance_array(wout, n, tile=tile).__setitem__(Ellipsis, M)},
+            "zarr write": lambda: write_upper(wout, M, tile)},
             a.repeat).values()
-        t_np, t_gated = t_runs.pop("numpy"), t_runs.pop("gated")
+        t_back = best({"read back": lambda: read_symmetric(zarr.open_array(out, mode="r"))}, a.repeat)["read back"]
+        t_np, t_gated, t_nomean = t_runs.pop("numpy"), t_runs.pop("gated"), t_runs.pop("no stored mean")
         sched, t_full = min(t_runs.items(), key=lambda kv: kv[1])
-        D = zarr.open_array(out, mode="r")
+        D = read_symmetric(zarr.open_array(out, mode="r"))
         rows = np.sort(rng.choice(n, 200, replace=False))
-        sample = D.get_orthogonal_selection((rows, rows))
+        sample = D[np.ix_(rows, rows)]
+        D = None
         err = np.abs(sample - cdist(X[rows].astype(float), X[rows].astype(float))) / sample.max()
         m = min(n, a.cdist_rows)
         t_cd = best({"cdist": lambda: cdist(X[:m], X[:m])}, 1)["cdist"] * (n / m) ** 2
@@ -180,9 +199,15 @@ def main():
         print(f"  numpy X @ X.T               {t_np:7.3f} s")
         for k, t in t_runs.items():
             print(f"  tiled -> zarr, {k:18s} {t:7.3f} s  = {t / t_np:.2f} x numpy")
-        print(f"  best tiled ({sched})   vs numpy {t_full / t_np:.2f} x (target <= 1.25)")
+        print(f"  best tiled ({sched})   vs numpy {t_full / t_np:.2f} x (target <= 1.25); every tile "
+              f"subtracts the column mean stored with the features (features.mean)")
+        print(f"  without a stored mean (parallel tasks sum the features first; threads x2, BLAS 1): "
+              f"{t_nomean:.3f} s = {t_nomean / t_np:.2f} x numpy")
         print(f"  where it goes: the same tiles computed in memory, one after another, {t_mem / t_np:.2f} x numpy; "
-              f"bare zarr read of the features {t_read / t_np:.2f} x; bare zarr write of the map {t_write / t_np:.2f} x")
+              f"bare zarr read of the features {t_read / t_np:.2f} x; bare zarr write of the stored tiles "
+              f"(on or above the diagonal) {t_write / t_np:.2f} x")
+        print(f"  reading the stored map back whole (store.read_symmetric mirrors the tiles below the diagonal): "
+              f"{t_back:.3f} s = {t_back / t_np:.2f} x numpy (paid by each reader, not part of the map time)")
         print(f"  cdist (timed on {m} rows, scaled by pairs) {t_cd:8.2f} s  -> tiled is {t_cd / t_full:.1f} x faster "
               f"(target >= 10)")
         print(f"  gated (threads x2, tile {a.gated_tile}) {t_gated:7.3f} s = {t_gated / t_full:.2f} x full tiled; "
@@ -196,6 +221,7 @@ def main():
         X = M = None  # free before the next size
         for path in (feats, out, gout, gout + ".gate_features", wout):
             shutil.rmtree(path)
+        os.remove(f"{tmp}/mean{n}.npy")
     if client is not None:
         client.close()
     os.rmdir(tmp)

@@ -275,6 +275,8 @@ def cmd_export(args):
                         w.write(f[..., :3])
         else:
             np.save(dest, arr[...], allow_pickle=False)
+    elif kind == "symmetric":
+        np.save(dest, c.load(out), allow_pickle=False)
     elif kind == "arrays":
         np.savez(dest, **c.arrays(out))
     else:

@@ -23,6 +23,7 @@ __all__ = [
     "MAX",
     "Gate",
     "center",
+    "column_mean",
     "sq_norms",
     "distance_tile",
     "tile_distances",
@@ -33,6 +34,8 @@ __all__ = [
     "tile_plan",
     "tile_spans",
     "from_gate_order",
+    "tile_tasks",
+    "gated_tasks",
     "filter_dynamics",
 ]
 
@@ -75,12 +78,31 @@ def center(X):
     loses less precision to cancellation.
     """
     X = np.asarray(X, np.float32)
-    return np.ascontiguousarray(X - X.mean(axis=0, dtype=np.float64).astype(np.float32))
+    return np.ascontiguousarray(X - column_mean(X))
 
 
-def sq_norms(X):
-    """Squared row norms of ``X`` (n, F), accumulated in float64, returned as float32."""
-    return np.einsum("ij,ij->i", X, X, dtype=np.float64).astype(np.float32)
+def column_mean(X):
+    """The float32 column mean of ``X`` (n, F), accumulated in float64: the one vector every tile of
+    a map subtracts (the features task stores it as ``features.mean``)."""
+    return np.asarray(X, np.float32).mean(axis=0, dtype=np.float64).astype(np.float32)
+
+
+def sq_norms(X, *, chunk=256):
+    """Squared row norms of ``X`` (n, F), accumulated in float64, returned as float32.
+
+    Float32 dot products over ``chunk`` columns at a time, added in float64: 0.43 ms for
+    1120 x 2304 against 1.8 ms for a float64 ``einsum``, with a largest relative error of
+    4.5e-8 (measured), under float32's own rounding. The norms of near-duplicate frames
+    are where the GEMM form cancels most, so they must not carry float32 accumulation error.
+    """
+    X = np.asarray(X, np.float32)
+    if X.ndim != 2 or X.shape[1] <= chunk:
+        return np.einsum("ij,ij->i", X, X, dtype=np.float64).astype(np.float32)
+    total = np.zeros(len(X), np.float64)
+    for k in range(0, X.shape[1], chunk):
+        part = X[:, k:k + chunk]
+        total += np.vecdot(part, part)
+    return total.astype(np.float32)
 
 
 def distance_tile(A, B, a_sq, b_sq, *, diagonal=False):
@@ -104,8 +126,12 @@ def distance_tile(A, B, a_sq, b_sq, *, diagonal=False):
     """
     G = np.dot(A, B.T)
     G *= -2.0
-    # the outer sum is formed first so that a diagonal tile stays exactly symmetric
-    G += np.add.outer(np.asarray(a_sq, np.float32), np.asarray(b_sq, np.float32))
+    a_sq, b_sq = np.asarray(a_sq, np.float32), np.asarray(b_sq, np.float32)
+    # g + (|a|^2 + |b|^2): the norms' sum is formed first, so a pair rounds alike in whichever tile it
+    # falls (full or gated map, any tile side) and a diagonal tile stays exactly symmetric; in bands of
+    # 128 rows, so the temporary is small
+    for r0 in range(0, len(G), 128):
+        G[r0:r0 + 128] += np.add.outer(a_sq[r0:r0 + 128], b_sq)
     np.maximum(G, 0.0, out=G)
     np.sqrt(G, out=G)
     if diagonal:
@@ -185,28 +211,87 @@ def gated_tiles(orientation_bin, mode, motion_area, *, tile, area_threshold):
     return np.array(keep, dtype=np.int64).reshape(-1, 2), 1.0 - done / max(len(b) ** 2, 1)
 
 
-def auto_tile(n, workers=2, *, per_worker=4, smallest=1024, largest=1536):
+def tile_tasks(tiles):
+    """Group the tiles of a plan into tasks of about equal work.
+
+    A diagonal tile is a symmetric rank-k update, half the work of an off-diagonal tile,
+    so diagonal tiles go two to a task: every task then costs about one GEMM tile (one
+    diagonal tile is left alone when their number is odd), and equal tasks balance over
+    the workers without a tail. Each task reads two row blocks, as an off-diagonal tile does.
+
+    Returns
+    -------
+    list of list of (I, J)
+        Off-diagonal tiles first, one per task, then the paired diagonal tiles.
+    """
+    tiles = [(int(I), int(J)) for I, J in np.asarray(tiles).reshape(-1, 2)]
+    off = [[t] for t in tiles if t[0] != t[1]]
+    diag = [t for t in tiles if t[0] == t[1]]
+    return off + [diag[k:k + 2] for k in range(0, len(diag), 2)]
+
+
+def gated_tasks(tiles, spans, *, workers=2, per_worker=4, largest_pairs=1536 ** 2, largest_rows=3072):
+    """Group the (small) tiles of a gated map into tasks that share row blocks.
+
+    A gated map's tiles are small (so whole tiles fail the gate) and cluster near the diagonal
+    in gate order; one task per tile would pay a task's fixed costs and two block reads for a
+    GEMM of a few milliseconds. Tiles are taken in (I, J) order and added to a task while its
+    work stays under a share of the whole (``per_worker`` tasks per worker, at most
+    ``largest_pairs`` pair distances) and the rows it reads under ``largest_rows``, which bounds
+    its memory. A task reads each of its row blocks once.
+
+    Returns
+    -------
+    list of list of (I, J)
+    """
+    tiles = [(int(I), int(J)) for I, J in np.asarray(tiles).reshape(-1, 2)]
+    size = lambda b: spans[b][1] - spans[b][0]
+    cost = lambda t: size(t[0]) * size(t[1]) / (2 if t[0] == t[1] else 1)
+    total = sum(map(cost, tiles))
+    budget = min(largest_pairs, max(total / max(1, per_worker * workers), max(map(cost, tiles), default=0)))
+    groups, group, work, blocks = [], [], 0.0, set()
+    for t in sorted(tiles):
+        rows = sum(size(b) for b in blocks | set(t))
+        if group and (work + cost(t) > budget or rows > largest_rows):
+            groups.append(group)
+            group, work, blocks = [], 0.0, set()
+        group.append(t)
+        work += cost(t)
+        blocks |= set(t)
+    return groups + ([group] if group else [])
+
+
+def _balance(k, workers):
+    """Makespan of the tasks of a k-block map over ``workers``, as a multiple of a perfect split
+    (largest task first to the least loaded worker)."""
+    costs = sorted([1.0] * (k * (k - 1) // 2) + [1.0] * (k // 2) + [0.5] * (k % 2), reverse=True)
+    loads = [0.0] * workers
+    for c in costs:
+        loads[loads.index(min(loads))] += c
+    return max(loads) / (sum(costs) / workers)
+
+
+def auto_tile(n, workers=2, *, smallest=1024, largest=1536, slack=1.05):
     """Tile side for an n x n map on ``workers`` parallel workers.
 
-    The fewest row blocks k whose k(k+1)/2 upper tiles give each worker ``per_worker``
-    tasks (so the diagonal tiles, half the work of the others, balance out), with the
-    side kept within ``[smallest, largest]``: big enough that a tile's GEMM outweighs its
-    fixed costs (opening, reading and writing zarr chunks, scheduling) and that each
-    feature row is read few times, small enough to bound memory per task. A map of
-    ``n <= smallest`` rows is one tile of side n (splitting it would only add fixed costs).
+    The fewest row blocks k such that the side is at most ``largest`` and the ``tile_tasks``
+    of the map keep every worker busy to within ``slack`` of a perfect split. Fewer blocks
+    mean bigger GEMMs and fewer reads (each feature row is read about k times); ``largest``
+    bounds the memory of a task, about ``2 * side * F + side**2`` floats whatever n. Measured
+    on 2 workers at n = 9000, F = 2304: sides 2250 and 1500 took the same time, with peak
+    resident memory of 350-390 MB and 280-300 MB. A map of ``n <= smallest`` rows is one
+    tile of side n (splitting it would only add fixed costs).
 
     The side depends on ``workers``, so the same features give the same map on another
     cluster only to float32 rounding (which pairs sit on diagonal tiles differs).
     """
     n, workers = max(1, int(n)), max(1, int(workers))
-    k = 1
-    while k * (k + 1) // 2 < per_worker * workers:
+    if n <= smallest:
+        return n
+    k = max(2, -(-n // largest))
+    while -(-n // (k + 1)) >= smallest and _balance(k, workers) > slack:
         k += 1
-    side = -(-n // k)
-    side = min(largest, max(smallest, side))
-    if side < largest:
-        return min(side, n)
-    return -(-n // -(-n // largest))  # equal blocks of at most ``largest`` rows
+    return -(-n // k)
 
 
 def tile_plan(n, *, tile, gate=None):

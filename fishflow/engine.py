@@ -183,9 +183,10 @@ class Context:
 
     def out_array(self, name):
         """An output already written in this task's staging folder, read back in full."""
-        from .store import open_array
+        from .store import open_array, read_symmetric
 
-        return np.asarray(open_array(self.out.location(name), "r")[...])
+        arr = open_array(self.out.location(name), "r")
+        return read_symmetric(arr) if self.out.kinds.get(name) == "symmetric" else np.asarray(arr[...])
 
     def delayed(self, fn, *args, part="", **kwargs):
         """``fn(*args)`` as a dask task whose key starts with this flow task's name."""

@@ -43,7 +43,7 @@ from zarr.codecs import BloscCodec
 from .errors import FishflowError
 
 __all__ = ["Store", "RemoteStore", "open_store", "Staging", "Committed", "open_array", "read_block",
-           "write_block", "local_output", "MARKER"]
+           "read_symmetric", "write_block", "local_output", "MARKER"]
 
 MARKER = "_fishflow.json"
 OWNER = "_owner.json"
@@ -116,6 +116,24 @@ def open_array(location, mode: str = "r"):
 def read_block(location: str, start: int, stop: int) -> np.ndarray:
     """Rows ``start:stop`` along the first axis of the array at ``location``."""
     return open_array(location, "r")[start:stop]
+
+
+def read_symmetric(arr) -> np.ndarray:
+    """The whole (n, n) matrix from an array of kind ``symmetric``, read into memory.
+
+    A symmetric output stores its square chunks on or above the diagonal only (half the
+    writes); each chunk below is the transpose of its mirror, which is copied here. Chunks
+    never written (a gated map's skipped tiles) read as the fill value on both sides.
+    """
+    D = np.asarray(arr[...])
+    n, t = D.shape[0], arr.chunks[0]
+    if D.shape != (n, n) or arr.chunks != (t, t):
+        raise ValueError(f"a symmetric array must be square with square chunks; got shape {D.shape}, "
+                         f"chunks {arr.chunks}")
+    for i0 in range(0, n, t):
+        for j0 in range(i0 + t, n, t):
+            D[j0:j0 + t, i0:i0 + t] = D[i0:i0 + t, j0:j0 + t].T
+    return D
 
 
 def write_block(location: str, start: int, data: np.ndarray) -> None:
@@ -324,6 +342,8 @@ class Committed:
             return self.table(name)
         if kind in ("array", "frames"):
             return self.array(name)
+        if kind == "symmetric":
+            return read_symmetric(self.array(name))
         if kind == "json":
             return self.json(name)
         if kind == "arrays":

@@ -1,10 +1,14 @@
 """Dask adapter for the distance map: one delayed task per tile, zarr in and zarr out.
 
-Each task reads only its two row blocks of the features array and writes its tile and
-the mirrored tile, so memory per task is about ``2 * tile * F + 2 * tile**2`` floats
-whatever n; the row norms (n floats) come from one statistics task that every tile
-shares. A gated map first writes the features in gate order (a few tasks of
-``permute_rows`` rows each), so its tiles read contiguous blocks as well.
+The map is symmetric, so it is stored once: each task reads only its two row blocks of
+the features and writes its tile on or above the diagonal; the tiles below are never
+written and :func:`fishflow.store.read_symmetric` mirrors them on read (the store's
+``symmetric`` output kind). Memory per task is about ``2 * tile * F + 2 * tile**2``
+floats whatever n. Every tile subtracts one vector, the features' column mean (stored by
+the ``features`` task, or summed here by a few parallel tasks), and takes the squared
+norms of its own rows, so with a stored mean no task reads the whole feature array
+before the tiles start. A gated map first writes the features in gate order (a few tasks
+of ``permute_rows`` rows each), so its tiles read contiguous blocks as well.
 Tasks receive store *locations*, never open handles: a location is a path to a zarr
 array, or a ``(store_path, array_path)`` pair for an array inside a group, opened with
 ``store.open_array``.
@@ -16,57 +20,42 @@ import numpy as np
 import zarr
 from dask.base import tokenize
 
-from .distance import MAX, distance_tile, gate_pass, sq_norms, tile_plan, tile_spans
+from .distance import (MAX, column_mean, distance_tile, gate_pass, gated_tasks, sq_norms, tile_plan, tile_spans,
+                       tile_tasks)
 from .store import open_array as _open
 
 __all__ = ["create_distance_array", "tiled_distance"]
 
 
 def create_distance_array(location, n, *, tile):
-    """Create the (n, n) float32 output array with chunks (tile, tile), uncompressed, filled with MAX."""
+    """Create the (n, n) float32 output array with chunks (tile, tile), uncompressed, filled with MAX.
+
+    Only the tiles on or above the diagonal get written; read the map back whole with
+    :func:`fishflow.store.read_symmetric`.
+    """
     store, path = location if isinstance(location, tuple) else (location, "")
     return zarr.create_array(store=str(store), name=path or None, shape=(n, n), chunks=(tile, tile),
                              dtype="float32", compressors=None, fill_value=MAX, overwrite=True)
 
 
-def _row_stats(features, block, order=None):
-    """Column mean of the features and squared norms of the mean-centred rows, in one task.
-
-    Every tile centres its rows with this mean and takes their norms from here, so no tile
-    recomputes them. Two streaming passes of ``block`` rows, sums in float64 (one read and a
-    float32 sum when the features fit in one block). With
-    ``order`` (a gate order) the norms are returned in that order.
-    """
-    X = _open(features, "r")
-    n = X.shape[0]
-    if n <= block:  # one read serves both passes
-        mean, _, norms = _centre(X[...])
-        return mean, (norms if order is None else norms[order])
-    total = np.zeros(X.shape[1], np.float64)
-    for r0 in range(0, n, block):
-        total += X[r0:r0 + block].sum(axis=0, dtype=np.float64)
-    mean = (total / n).astype(np.float32)
-    norms = np.empty(n, np.float32)
-    for r0 in range(0, n, block):
-        norms[r0:r0 + block] = sq_norms(_read_rows(X, slice(r0, r0 + block), mean))
-    return mean, (norms if order is None else norms[order])
+def _rows(X, i0, i1):
+    return np.ascontiguousarray(X[i0:i1], np.float32)
 
 
-def _centre(rows):
-    """Rows centred on their own mean: ``(mean, centred rows, squared norms)``. A float32
-    C-order ``rows`` (a fresh read) is centred in place."""
-    rows = np.ascontiguousarray(rows, np.float32)
-    # A float32 sum is 6x faster than a float64 mean here (0.2 against 1.4 ms at 1000 x 2304, measured)
-    # and precise enough: distances do not depend on the vector subtracted, only conditioning does.
-    mean = rows.sum(axis=0) / np.float32(len(rows))
-    rows -= mean
-    return mean, rows, sq_norms(rows)
+def _block_sum(features, r0, r1):
+    """Column sum of feature rows ``r0:r1``, accumulated in float64."""
+    return _open(features, "r")[r0:r1].sum(axis=0, dtype=np.float64)
 
 
-def _read_rows(X, rows, mean):
-    block = np.ascontiguousarray(X[rows], np.float32)
-    block -= mean
-    return block
+def _mean_task(sums, n):
+    return (np.sum(np.stack(sums), axis=0) / n).astype(np.float32)
+
+
+def _read_centred(X, i0, i1, centre):
+    """Feature rows ``i0:i1`` as float32, centred on ``centre``, and their squared norms."""
+    block = _rows(X, i0, i1)
+    block -= centre
+    return block, sq_norms(block)
 
 
 def _permute_task(features, permuted, rows, r0):
@@ -74,29 +63,35 @@ def _permute_task(features, permuted, rows, r0):
     _open(permuted, "r+")[r0:r0 + len(rows)] = X.get_orthogonal_selection((rows, slice(None)))
 
 
-def _tile_task(features, out, stats, spans, passing_args, *_after):
+def _tile_task(features, out, centre, tiles, *_after):
+    """Compute and write ``tiles``, a list of ``(spans, passing_args)``; each row block is read once."""
     X = _open(features, "r")
-    (i0, i1), (j0, j1) = spans
-    diagonal = spans[0] == spans[1]
-    if stats is None:  # the whole map is this one diagonal tile: its own rows give the statistics
-        _, A, norms = _centre(X[i0:i1])
-        D = distance_tile(A, A, norms, norms, diagonal=True)
-    else:
-        mean, norms = stats
-        A = _read_rows(X, slice(i0, i1), mean)
-        B = A if diagonal else _read_rows(X, slice(j0, j1), mean)
-        D = distance_tile(A, B, norms[i0:i1], norms[j0:j1], diagonal=diagonal)
-    if passing_args is not None:
-        D[~gate_pass(*passing_args[0], *passing_args[1], area_threshold=passing_args[2])] = MAX
     Z = _open(out, "r+")
-    Z[i0:i1, j0:j1] = D
-    if not diagonal:
-        Z[j0:j1, i0:i1] = D.T
-    return spans
+    if centre is None:  # the whole map is one diagonal tile: its own rows give the mean
+        (i0, i1), _ = tiles[0][0]
+        centre = column_mean(X[i0:i1])
+    blocks = {}
+
+    def rows(span):
+        if span not in blocks:
+            blocks[span] = _read_centred(X, *span, centre)
+        return blocks[span]
+
+    for spans, passing_args in tiles:
+        diagonal = spans[0] == spans[1]
+        (A, a_sq), (B, b_sq) = rows(spans[0]), rows(spans[1])
+        D = distance_tile(A, B, a_sq, b_sq, diagonal=diagonal)
+        A = B = None
+        if passing_args is not None:
+            D[~gate_pass(*passing_args[0], *passing_args[1], area_threshold=passing_args[2])] = MAX
+        (i0, i1), (j0, j1) = spans
+        Z[i0:i1, j0:j1] = D
+        D = None  # free before the next tile
+    return [spans for spans, _ in tiles]
 
 
 def tiled_distance(features_zarr, out_zarr, *, tile, name="distance_map", gate=None, gate_features=None,
-                   permute_rows=2048):
+                   permute_rows=2048, centre=None, workers=2):
     """Delayed tasks that fill ``out_zarr`` with the distance map of ``features_zarr``.
 
     Parameters
@@ -120,15 +115,24 @@ def tiled_distance(features_zarr, out_zarr, *, tile, name="distance_map", gate=N
         group are spread over the whole clip, so tiles read this sorted copy instead.
     permute_rows : int
         Rows per task that writes the sorted copy (rounded to whole tiles).
+    centre : ndarray of shape (F,), optional
+        The vector every tile subtracts from its rows before the GEMM form (for precision;
+        distances do not depend on it): the features' column mean, which the ``features``
+        task stores (``distance.column_mean``). Without it, a few parallel tasks sum blocks
+        of the features first.
+    workers : int
+        Parallel workers the tasks will run on: a gated map's small tiles are grouped into
+        about 4 tasks per worker (``distance.gated_tasks``).
 
     Returns
     -------
     list of dask.delayed.Delayed
-        One task per computed tile on or above the diagonal; each returns its
-        ``((i0, i1), (j0, j1))`` row spans. Their dependencies (also keyed
-        ``<name>-<token>``) are one task computing the column mean used for centring and
-        the centred rows' squared norms (n floats, shared by every tile) and, with a
-        gate, the tasks writing the sorted features.
+        One task per group of ``distance.tile_tasks`` (an off-diagonal tile, or two
+        diagonal tiles, half the work each) or, with a gate, of ``distance.gated_tasks``
+        (tiles sharing row blocks), all on or above the diagonal; each writes only its
+        tiles and returns their ``((i0, i1), (j0, j1))`` row spans. Their
+        dependencies (also keyed ``<name>-<token>``): with a gate, the tasks writing the
+        sorted features; without ``centre``, the tasks summing the features.
 
     Raises
     ------
@@ -146,12 +150,18 @@ def tiled_distance(features_zarr, out_zarr, *, tile, name="distance_map", gate=N
         raise ValueError("a gate needs gate_features=<location> for the features in gate order")
     order, tiles, _ = tile_plan(n, tile=tile, gate=gate)
     blocks = tile_spans(n, tile)
-    token = tokenize(features_zarr, out_zarr, tile, None if gate is None else
+    token = tokenize(features_zarr, out_zarr, tile, centre, None if gate is None else
                      (gate_features, order, *gate.take(order), gate.area_threshold))
     key = lambda *parts: f"{name}-{tokenize(token, *parts)}"
-    stats_rows = max(256, (32 << 20) // max(1, 4 * n_features))  # ~32 MB of features per read
-    stats = None if len(blocks) == 1 else \
-        dask.delayed(_row_stats)(features_zarr, stats_rows, order, dask_key_name=key("stats"))
+    if centre is not None:
+        centre = np.asarray(centre, np.float32)
+        if centre.shape != (n_features,):
+            raise ValueError(f"centre must have shape ({n_features},); got {centre.shape}")
+    elif len(blocks) > 1:  # blocks of whole tiles, at least 1024 rows: a few parallel reads of the features
+        step = tile * -(-1024 // tile)
+        sums = [dask.delayed(_block_sum)(features_zarr, r0, min(n, r0 + step), dask_key_name=key("sum", r0))
+                for r0 in range(0, n, step)]
+        centre = dask.delayed(_mean_task)(sums, n, dask_key_name=key("mean"))
     source, written = features_zarr, {}
     if gate is not None:
         store, path = gate_features if isinstance(gate_features, tuple) else (gate_features, "")
@@ -164,13 +174,17 @@ def tiled_distance(features_zarr, out_zarr, *, tile, name="distance_map", gate=N
             written.update((I, task) for I in range(r0 // tile, (r0 + step) // tile))
         source = gate_features
     tasks = []
-    for I, J in tiles:
-        spans = (blocks[I], blocks[J])
-        passing_args = None
-        if gate is not None:
-            passing_args = (gate.take(order[slice(*spans[0])]), gate.take(order[slice(*spans[1])]),
-                            gate.area_threshold)
-        after = {t.key: t for t in (written.get(I), written.get(J)) if t is not None}.values()
-        tasks.append(dask.delayed(_tile_task)(source, out_zarr, stats, spans, passing_args, *after,
-                                              dask_key_name=key(int(I), int(J))))
+    groups = tile_tasks(tiles) if gate is None else gated_tasks(tiles, blocks, workers=workers)
+    for group in groups:
+        work, deps = [], {}
+        for I, J in group:
+            spans = (blocks[I], blocks[J])
+            passing_args = None
+            if gate is not None:
+                passing_args = (gate.take(order[slice(*spans[0])]), gate.take(order[slice(*spans[1])]),
+                                gate.area_threshold)
+            work.append((spans, passing_args))
+            deps.update((t.key, t) for t in (written.get(I), written.get(J)) if t is not None)
+        tasks.append(dask.delayed(_tile_task)(source, out_zarr, centre, work, *deps.values(),
+                                              dask_key_name=key(*(int(b) for t in group for b in t))))
     return tasks

@@ -35,10 +35,10 @@ tasks:
     run: features
     inputs: {rgba: sprites.rgba, motion: posture.motion}
     params: [features]
-    outputs: [x, frames]
+    outputs: [x, frames, mean]
   - id: distance_map
     run: distance_map
-    inputs: {x: features.x, frames: features.frames, motion: posture.motion}
+    inputs: {x: features.x, mean: features.mean, frames: features.frames, motion: posture.motion}
     params: [distance]
     outputs: [full, gated, gate_order, gate_features, png_full, png_gated]
   - id: loops

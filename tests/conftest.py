@@ -82,7 +82,7 @@ def assert_same_outputs(ca, cb):
             assert list(va) == list(vb), name
             for col in va:
                 np.testing.assert_array_equal(va[col], vb[col])
-        elif kind in ("array", "frames"):
+        elif kind in ("array", "frames", "symmetric"):
             np.testing.assert_array_equal(va[...], vb[...])
         elif kind == "json":
             drop = lambda d: {k: v for k, v in d.items() if k != "seconds"} if isinstance(d, dict) else d

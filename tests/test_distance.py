@@ -7,6 +7,7 @@ from scipy.spatial.distance import cdist
 
 from fishflow import distance as d
 from fishflow.features import sprite_features
+from fishflow.store import read_symmetric
 from fishflow.tiled import create_distance_array, tiled_distance
 
 
@@ -162,10 +163,14 @@ def test_tiled_through_zarr_equals_reference(tmp_path, n, tile):
     create_distance_array(out, n, tile=tile)
     tasks = tiled_distance(feats, out, tile=tile)
     nb = -(-n // tile)
-    assert len(tasks) == nb * (nb + 1) // 2
+    assert len(tasks) == nb * (nb - 1) // 2 + -(-nb // 2)  # diagonal tiles go two to a task
     assert all(t.key.startswith("distance_map-") for t in tasks)
     dask.compute(*tasks, scheduler="synchronous")
-    D = zarr.open_array(out, mode="r")[:]
+    Z = zarr.open_array(out, mode="r")
+    assert Z.nchunks_initialized == nb * (nb + 1) // 2  # the tiles below the diagonal are never written
+    if nb > 1:
+        assert np.all(np.isinf(Z[tile:2 * tile, :tile]))
+    D = read_symmetric(Z)
     assert_close(D, reference(X))
     np.testing.assert_allclose(D, d.distance_matrix(X, tile=tile), rtol=1e-6, atol=1e-6)
     assert np.array_equal(D, D.T) and np.all(np.diag(D) == 0)
@@ -185,12 +190,13 @@ def test_tiled_gated_through_zarr(tmp_path):
     tasks = tiled_distance(feats, out, tile=tile, gate=gate, name="gated",
                            gate_features=(out[0], "distance_map/gate_features"), permute_rows=20)
     _, tiles, saved = d.tile_plan(n, tile=tile, gate=gate)
-    assert len(tasks) == len(tiles) < (n // tile) * (n // tile + 1) // 2 and saved > 0
+    groups = d.gated_tasks(tiles, d.tile_spans(n, tile), workers=2)
+    assert len(tasks) == len(groups) < len(tiles) < (n // tile) * (n // tile + 1) // 2 and saved > 0
     graph = {k: v for t in tasks for k, v in dict(t.__dask_graph__()).items()}
     assert all(str(k).startswith("gated-") for k in graph)
     assert sum("_permute_task" in str(v) for v in graph.values()) == 5  # 80 rows, 16 per task
     dask.compute(*tasks, scheduler="synchronous")
-    Dg = d.from_gate_order(zarr.open_array(out[0], path=out[1], mode="r")[:], gate.order())
+    Dg = d.from_gate_order(read_symmetric(zarr.open_array(out[0], path=out[1], mode="r")), gate.order())
     expected = d.distance_matrix(X, tile=tile, gate=gate)
     assert np.array_equal(np.isinf(Dg), np.isinf(expected))
     P = passing(gate)
@@ -227,16 +233,29 @@ def test_sprite_features_ignore_background_and_have_the_documented_size():
     assert np.all(f[:, :24] == 0) and np.allclose(f[:, 24:], 1.0)
 
 
-@pytest.mark.parametrize("n, workers", [(300, 2), (1000, 2), (2000, 2), (4480, 2), (9000, 2), (9000, 8), (50000, 2)])
-def test_auto_tile_gives_every_worker_tiles_of_a_bounded_side(n, workers):
+@pytest.mark.parametrize("n, workers", [(300, 2), (1000, 2), (2000, 2), (4480, 2), (9000, 2), (9000, 8),
+                                        (50000, 2), (5000, 3)])
+def test_auto_tile_takes_the_fewest_blocks_that_balance_the_workers(n, workers):
     side = d.auto_tile(n, workers)
     nb = -(-n // side)
+    assert (nb - 1) * side < n <= nb * side
     if n <= 1024:
         assert side == n  # one tile: splitting a small map only adds fixed costs
-    else:
-        assert 1024 <= side <= 1536
-        assert nb * (nb + 1) // 2 >= min(4 * workers, (-(-n // 1024)) * (-(-n // 1024) + 1) // 2)
-    assert (nb - 1) * side < n <= nb * side
+        return
+    tasks = d.tile_tasks(d.tile_plan(n, tile=side)[1])
+    work = sorted((sum(0.5 if I == J else 1.0 for I, J in t) for t in tasks), reverse=True)
+    assert max(work) == 1.0 and len(tasks) >= workers  # equal tasks, enough for every worker
+    loads = [0.0] * workers
+    for w in work:
+        loads[loads.index(min(loads))] += w
+    balanced = max(loads) <= 1.05 * sum(work) / workers
+    assert side <= 1536 and (balanced or -(-n // (nb + 1)) < 1024)
+    fewer = nb - 1  # one block fewer: the side would exceed 1536, or the workers would not balance
+    assert fewer < 2 or -(-n // fewer) > 1536 or d._balance(fewer, workers) > 1.05
+
+
+def test_auto_tile_for_the_benchmark_sizes_on_two_workers():
+    assert [d.auto_tile(n, 2) for n in (1000, 2000, 4480, 9000)] == [1000, 1000, 1120, 1500]
 
 
 def test_tile_writers_skip_zarrs_emptiness_check(tmp_path):
@@ -248,3 +267,48 @@ def test_tile_writers_skip_zarrs_emptiness_check(tmp_path):
     create_distance_array(out, 8, tile=4)
     assert _open(out, "r+").config.write_empty_chunks
     assert _open((str(tmp_path), "d.zarr"), "r+").config.write_empty_chunks
+
+
+@settings(max_examples=25, deadline=None)
+@given(n=st.integers(2, 45), f=st.integers(1, 20), tile=st.integers(1, 50), seed=st.integers(0, 2**16),
+       gated=st.booleans())
+def test_tiled_zarr_map_does_not_depend_on_tile_size(n, f, tile, seed, gated):
+    """The dask/zarr path (block sums, per-tile norms, upper tiles only, mirrored on read) at any tile
+    side equals the float64 reference where Eq. 6 passes, and is +inf exactly where it fails."""
+    import tempfile
+
+    X = features(n, f, seed)
+    gate = random_gate(n, seed) if gated else None
+    with tempfile.TemporaryDirectory() as tmp:
+        feats, out = write_features(f"{tmp}/x.zarr", X), f"{tmp}/d.zarr"
+        create_distance_array(out, n, tile=tile)
+        dask.compute(*tiled_distance(feats, out, tile=tile, gate=gate, gate_features=f"{tmp}/g.zarr"),
+                     scheduler="synchronous")
+        D = read_symmetric(zarr.open_array(out, mode="r"))
+    if gate is not None:
+        D = d.from_gate_order(D, gate.order())
+    P = passing(gate) if gate is not None else np.ones((n, n), bool)
+    assert np.all(np.isinf(D[~P])) and np.all(np.isfinite(D[P]))
+    ref = reference(X)
+    np.testing.assert_allclose(D[P], ref[P], rtol=1e-4, atol=1e-4 * max(ref.max(), 1))
+    assert np.array_equal(D, D.T) and np.all(np.diag(D) == 0)
+
+
+@pytest.mark.parametrize("n, tile, workers", [(4480, 64, 2), (1200, 64, 2), (9000, 256, 8), (300, 64, 2)])
+def test_gated_tasks_group_tiles_that_share_rows_within_bounds(n, tile, workers):
+    rng = np.random.default_rng(n)
+    heading = np.cumsum(rng.normal(0, 4.0, n)) % 360
+    gate = d.Gate((((heading + 7.5) % 360) // 15).astype(int), rng.integers(-1, 2, n) * 0,
+                  600 + np.cumsum(rng.normal(0, 5.0, n)), 30.0)
+    _, tiles, _ = d.tile_plan(n, tile=tile, gate=gate)
+    spans = d.tile_spans(n, tile)
+    groups = d.gated_tasks(tiles, spans, workers=workers)
+    flat = [t for g in groups for t in g]
+    assert sorted(flat) == sorted(map(tuple, tiles.tolist()))  # every tile once
+    rows = [sum(spans[b][1] - spans[b][0] for b in {x for t in g for x in t}) for g in groups]
+    assert max(rows) <= 3072
+    cost = lambda t: (spans[t[0]][1] - spans[t[0]][0]) * (spans[t[1]][1] - spans[t[1]][0]) / (1 + (t[0] == t[1]))
+    work = [sum(map(cost, g)) for g in groups]
+    assert len(groups) >= min(len(flat), 2 * workers)  # enough tasks to keep the workers busy
+    assert len(groups) < len(flat) or len(flat) <= 2 * workers  # and fewer tasks than tiles
+    assert max(work) <= max(sum(work) / (4 * workers), max(map(cost, flat))) + 1e-9

@@ -59,6 +59,12 @@ def test_exports_have_the_documented_columns(synthetic_store, tmp_path):
     arr = tmp_path / "plate.npy"
     fishflow("export", "background", "--out", str(arr), store=synthetic_store, check=0)
     assert np.load(arr).shape == (480, 640, 3)
+    # the distance map is stored as its tiles on or above the diagonal; export gives the whole map
+    dm = tmp_path / "full.npy"
+    fishflow("export", "distance_map.full", "--out", str(dm), store=synthetic_store, check=0)
+    D = np.load(dm)
+    n = len(committed(synthetic_store, "features").load("frames")[...])
+    assert D.shape == (n, n) and np.array_equal(D, D.T) and np.all(np.diag(D) == 0) and np.isfinite(D).all()
 
 
 def test_second_run_is_all_cached(synthetic_store):

@@ -17,7 +17,7 @@ def _features_chunk(start, stop, rgba_loc, valid, size, channels):
     return rows + start, features.sprite_features(rgba, size=size, channels=channels)
 
 
-@task("features", inputs=("rgba", "motion"), outputs={"x": "array", "frames": "array"},
+@task("features", inputs=("rgba", "motion"), outputs={"x": "array", "frames": "array", "mean": "array"},
       sections=("features",), stages=("fishflow.features",))
 def features_task(ctx):
     """One float32 vector per valid frame: the alpha-masked sprite, downsampled (section 4.1)."""
@@ -33,6 +33,9 @@ def features_task(ctx):
     X = np.concatenate([r[1] for r in parts if r[1] is not None])
     ctx.out.write_array("x", X, chunks=(min(len(X), 512), X.shape[1]))
     ctx.out.write_array("frames", frames.astype(np.int64))
+    # the vector every distance-map tile subtracts (precision of the GEMM form), taken here where X is
+    # in memory, so that no distance task has to read all the features before its tiles start
+    ctx.out.write_array("mean", distance.column_mean(X))
     ctx.metric("n_rows", len(frames))
     ctx.metric("feature_size", X.shape[1])
 
@@ -42,8 +45,8 @@ def _gate(motion, frames, area_threshold):
                          np.asarray(motion["motion_area"])[frames], float(area_threshold))
 
 
-@task("distance_map", inputs=("x", "frames", "motion"),
-      outputs={"full": "array", "gated": "array", "gate_order": "array", "gate_features": "array",
+@task("distance_map", inputs=("x", "mean", "frames", "motion"),
+      outputs={"full": "symmetric", "gated": "symmetric", "gate_order": "array", "gate_features": "array",
                "png_full": "png", "png_gated": "png"},
       sections=("distance",), stages=("fishflow.distance", "fishflow.tiled", "fishflow.plots"))
 def distance_map(ctx):
@@ -56,15 +59,18 @@ def distance_map(ctx):
     tile = min(p.tile, n) if p.tile else distance.auto_tile(n, ctx.runner.parallelism)
     ctx.metric("tile", tile)
     frames = np.asarray(ctx.input("frames")[...])
-    full = ctx.out.create_array("full", (n, n), "float32", (tile, tile), fill_value=np.inf, compress=False)
-    ctx.compute(tiled.tiled_distance(ctx.input_location("x"), full, tile=tile, name=ctx.name))
+    full = ctx.out.create_array("full", (n, n), "float32", (tile, tile), fill_value=np.inf, compress=False,
+                                kind="symmetric")
+    centre = np.asarray(ctx.input("mean")[...])
+    ctx.compute(tiled.tiled_distance(ctx.input_location("x"), full, tile=tile, name=ctx.name, centre=centre))
     gate = _gate(ctx.input("motion"), frames, p.area_threshold)
     gtile = min(p.gated_tile, n)
     order, tiles, saved = distance.tile_plan(n, tile=gtile, gate=gate)
-    gated = ctx.out.create_array("gated", (n, n), "float32", (gtile, gtile), fill_value=np.inf, compress=False)
+    gated = ctx.out.create_array("gated", (n, n), "float32", (gtile, gtile), fill_value=np.inf, compress=False,
+                                 kind="symmetric")
     gf = ctx.out.adopt("gate_features")
     ctx.compute(tiled.tiled_distance(ctx.input_location("x"), gated, tile=gtile, name=f"{ctx.name}_gated",
-                                     gate=gate, gate_features=gf))
+                                     gate=gate, gate_features=gf, centre=centre, workers=ctx.runner.parallelism))
     ctx.out.write_array("gate_order", order.astype(np.int64))
     D = ctx.out_array("full")
     G = distance.from_gate_order(ctx.out_array("gated"), order)
@@ -86,7 +92,7 @@ def loops_task(ctx):
     p, dp = ctx.params["loops"], ctx.params["distance"]
     frames = np.asarray(ctx.input("frames")[...])
     contiguous = np.diff(frames) == 1
-    D = np.asarray(ctx.input("full")[...])
+    D = ctx.input("full")
     Dp_full = distance.filter_dynamics(D, m=dp.filter_m, contiguous=contiguous) if dp.filter_m else D
     r = np.arange(1, len(frames))
     cons = Dp_full[r, r - 1][contiguous & np.isfinite(Dp_full[r, r - 1])]
@@ -95,7 +101,7 @@ def loops_task(ctx):
     typical = float(np.median(cons))
     kw = dict(min_length=p.min_length, threshold_factor=p.threshold_factor, neighbourhood=p.neighbourhood,
               typical=typical, alpha=p.alpha, p=p.p)
-    G = distance.from_gate_order(np.asarray(ctx.input("gated")[...]), np.asarray(ctx.input("gate_order")[...]))
+    G = distance.from_gate_order(ctx.input("gated"), np.asarray(ctx.input("gate_order")[...]))
     Dp_gated = distance.filter_dynamics(G, m=dp.filter_m, contiguous=contiguous) if dp.filter_m else G
     from_full = lp.find_loops(Dp_full, frames, **kw)
     from_gated = lp.find_loops(Dp_gated, frames, **kw)
