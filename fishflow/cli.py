@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from . import engine
-from .errors import FishflowError
+from .errors import FishflowError, io_cause
 from .flow import load_flow
 from .params import load_params, parse_override, split_sweep_values
 from .store import open_store
@@ -89,12 +89,20 @@ def _dask_report(runner, store, run_id):
 
     with tempfile.TemporaryDirectory(prefix="fishflow-report-") as tmp:
         local = os.path.join(tmp, "report.html")
+        failed = False
         try:
             with performance_report(filename=local):
                 yield stored
+        except BaseException:
+            failed = True
+            raise
         finally:
             if os.path.exists(local):
-                stored.append(store.put_file(local, f"runs/{run_id}-dask-report.html"))
+                try:
+                    stored.append(store.put_file(local, f"runs/{run_id}-dask-report.html"))
+                except Exception as e:
+                    if not failed or io_cause(e) is None:
+                        raise  # a failed run's own error (most likely the same store) is the one to report
 
 
 def cmd_run(args):
@@ -133,7 +141,12 @@ def cmd_run(args):
                                     "metrics": out.metrics if out else {}})
         if report:
             record["dask_report"] = report[0]
-        store.write_run(run_id, record)
+        try:
+            store.write_run(run_id, record)
+        except Exception as e:
+            if record["status"] == "ok" or io_cause(e) is None:
+                raise
+            # the run failed, most likely on this same store: its own error is the one to report
     ran = sum(o.status == "ran" for o in done.values())
     print(f"done: {ran} ran, {len(done) - ran} cached in {record['seconds']:.1f}s; "
           f"record {store.run_path(run_id)}")
@@ -409,6 +422,12 @@ def main(argv=None) -> int:
         return args.fn(args)
     except FishflowError as e:
         print(f"fishflow: error: {e}", file=sys.stderr)
+        return 2
+    except Exception as e:
+        cause = io_cause(e)
+        if cause is None:
+            raise  # a bug: the traceback is for us
+        print(f"fishflow: error: I/O error: {engine.format_exception(cause)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("fishflow: interrupted", file=sys.stderr)

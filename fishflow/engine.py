@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import dask
 import numpy as np
 
-from .errors import FishflowError
+from .errors import FishflowError, io_cause
 from .flow import Flow
 from .params import Params
 from .registry import TASKS, code_fingerprint
@@ -228,6 +228,20 @@ class Outcome:
 
 
 def run_instance(store: Store, inst: Instance, runner, log) -> Outcome:
+    """Run ``inst`` unless its output is committed. An I/O failure (the store or a file went away)
+    becomes one clear error naming the task; what finished before it stays committed."""
+    try:
+        return _run_instance(store, inst, runner, log)
+    except Exception as e:
+        cause = io_cause(e)
+        if cause is None:
+            raise
+        raise FishflowError(f"task '{inst.id}' stopped on an I/O error ({format_exception(cause)}); store "
+                            f"{store.url_root}: the tasks committed before it are kept; fix the cause and run "
+                            f"again to resume") from e
+
+
+def _run_instance(store: Store, inst: Instance, runner, log) -> Outcome:
     reason = why_stale(store, inst)
     if reason is None:
         meta = store.committed(inst.id, inst.key).meta
@@ -244,7 +258,10 @@ def run_instance(store: Store, inst: Instance, runner, log) -> Outcome:
         staging.commit({"material": inst.material, "metrics": ctx.metrics, "seconds": secs,
                         "notes": ctx.notes})
     except BaseException:
-        staging.abort()
+        try:
+            staging.abort()
+        except Exception:  # a store that failed may fail the clean-up too; clean_staging removes it later
+            pass
         raise
     store.write_ref(inst.id, {"key": inst.key, "material": inst.material})
     return Outcome(inst.id, inst.key, "ran", secs, reason, ctx.metrics)
@@ -294,4 +311,5 @@ def execute(store: Store, groups: list[dict[str, Instance]], runner, log=print, 
 
 
 def format_exception(e: BaseException) -> str:
-    return "".join(traceback.format_exception_only(type(e), e)).strip()
+    """``Type: message`` on one line."""
+    return " ".join("".join(traceback.format_exception_only(type(e), e)).split())

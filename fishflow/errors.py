@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import difflib
 
-__all__ = ["FishflowError", "ProblemList", "did_you_mean", "yaml_problem"]
+__all__ = ["FishflowError", "ProblemList", "did_you_mean", "io_cause", "yaml_problem"]
 
 
 class FishflowError(Exception):
@@ -37,3 +37,22 @@ def yaml_problem(e) -> str:
     mark = getattr(e, "problem_mark", None)
     where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
     return where + str(getattr(e, "problem", None) or e).replace("\n", " ")
+
+
+# Storage clients raise their own types over the socket's OSError (botocore's EndpointConnectionError
+# over aiohttp's), and an exception sent back from a dask worker loses its cause chain on the way.
+_IO_MODULES = ("botocore", "aiobotocore", "aiohttp", "s3fs", "gcsfs", "adlfs")
+
+
+def io_cause(e: BaseException):
+    """The I/O failure behind ``e``: ``e`` itself or the first exception in its cause/context chain
+    that is an OSError or comes from a storage client; None for anything else (a bug, bad input)."""
+    seen = set()
+    while e is not None and id(e) not in seen:
+        if isinstance(e, FishflowError):
+            return None
+        if isinstance(e, OSError) or type(e).__module__.split(".")[0] in _IO_MODULES:
+            return e
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return None

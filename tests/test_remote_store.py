@@ -1,5 +1,6 @@
 """A store at an fsspec URL (S3, served by a local moto server on loopback): commits without a rename,
 workers that reach the store by URL, and the same outputs as a local store."""
+import contextlib
 import json
 import os
 import socket
@@ -17,16 +18,14 @@ pytest.importorskip("s3fs")
 pytest.importorskip("moto.server")
 
 
-@pytest.fixture(scope="module")
-def s3():
-    """A moto S3 server on 127.0.0.1 and the environment that points boto at it."""
+@contextlib.contextmanager
+def moto_server(bucket):
+    """A moto S3 server on 127.0.0.1 holding an empty ``bucket``; yields (environment for boto, server)."""
     port = _free_port()
     server = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     env = {"AWS_ENDPOINT_URL": f"http://127.0.0.1:{port}", "AWS_ACCESS_KEY_ID": "fishflow",
            "AWS_SECRET_ACCESS_KEY": "fishflow", "AWS_DEFAULT_REGION": "us-east-1"}
-    old = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
     try:
         for _ in range(100):
             try:
@@ -37,16 +36,29 @@ def s3():
         import s3fs
 
         s3fs.S3FileSystem.clear_instance_cache()
-        s3fs.S3FileSystem().mkdir("fish")
-        yield env
+        s3fs.S3FileSystem(endpoint_url=env["AWS_ENDPOINT_URL"], key="fishflow", secret="fishflow").mkdir(bucket)
+        s3fs.S3FileSystem.clear_instance_cache()
+        yield env, server
     finally:
-        for k, v in old.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-        server.terminate()
+        if server.poll() is None:
+            server.terminate()
         server.wait(timeout=30)
+
+
+@pytest.fixture(scope="module")
+def s3():
+    """A moto S3 server on 127.0.0.1 with a bucket ``fish``, and the environment pointing boto at it."""
+    with moto_server("fish") as (env, _):
+        old = {k: os.environ.get(k) for k in env}
+        os.environ.update(env)
+        try:
+            yield env
+        finally:
+            for k, v in old.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
 
 
 def test_flow_on_s3_store_with_separate_workers(s3, tmp_path):
@@ -225,3 +237,27 @@ def test_two_concurrent_runs_on_s3_agree(s3):
     st.gc()
     assert all(len(v) == 1 for v in _committed_attempts(RemoteStore(url)).values())
     assert RemoteStore(url).committed("sprites", keys["sprites"]).array("rgba").shape[0] == 64
+
+
+def test_store_lost_mid_run_is_one_clear_error(tmp_path):
+    """The S3 server dies after the first task committed: one line naming the task and the I/O error,
+    exit status 2, no traceback; the store's own clean-up failing too does not bury that line."""
+    with moto_server("lost") as (env, server):
+        cmd = [sys.executable, "-m", "fishflow", "run", "sprites", *SMALL, "--scheduler", "sync",
+               "--store", "s3://lost/run"]
+        proc = subprocess.Popen(cmd, env={**os.environ, **env}, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True, cwd=tmp_path)
+        seen = []
+        for line in proc.stdout:
+            seen.append(line)
+            if " ran " in line:  # a task committed: now the store goes away
+                server.kill()
+                server.wait(timeout=30)
+                break
+        out, err = proc.communicate(timeout=300)
+    assert any(" ran " in ln for ln in seen), "".join(seen) + out + err
+    assert proc.returncode == 2, "".join(seen) + out + err
+    assert "Traceback" not in err, err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("fishflow: error: task '"), err
+    assert "I/O error" in lines[0] and "s3://lost/run" in lines[0] and "run again to resume" in lines[0], err
