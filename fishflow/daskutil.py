@@ -4,12 +4,14 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import sys
+import time
 
 import dask
 
 from .errors import FishflowError
 
-__all__ = ["connect", "Runner"]
+__all__ = ["connect", "Runner", "check_environment", "text_progress"]
 
 
 def _one_thread_plugin():
@@ -32,6 +34,63 @@ def _one_thread_plugin():
     return OneThread()
 
 
+def text_progress(futures, width=40, interval=0.1, out=None):
+    """A text progress bar over distributed futures, until every one is done (finished or erred).
+
+    ``distributed.progress`` waits for the keys to reach the scheduler's task table, so it hangs
+    for good when the scheduler rejects the graph (one that cannot unpickle fishflow's functions);
+    a future the scheduler rejects is done, in error, so this bar ends and ``gather`` raises.
+    """
+    out = out or sys.stdout
+    n, t0 = len(futures), time.perf_counter()
+    while True:
+        done = sum(f.done() for f in futures)
+        filled = width * done // max(n, 1)
+        out.write(f"\r[{'#' * filled}{' ' * (width - filled)}] | {100 * done // max(n, 1):3d}% Completed | "
+                  f"{time.perf_counter() - t0:5.1f}s")
+        out.flush()
+        if done == n:
+            out.write("\n")
+            out.flush()
+            return
+        time.sleep(interval)
+
+
+# Sent as code (its module exists nowhere, so cloudpickle pickles it by value): the remote process
+# runs it even when it cannot import fishflow, which is what it finds out.
+_PROBE = """
+def fishflow_version():
+    try:
+        import fishflow
+        return fishflow.__version__
+    except Exception as e:
+        return "cannot import fishflow (" + type(e).__name__ + ": " + str(e) + ")"
+"""
+
+
+def _probe():
+    ns = {"__name__": "fishflow_probe"}
+    exec(_PROBE, ns)
+    return ns["fishflow_version"]
+
+
+def check_environment(client, address):
+    """Every scheduler and worker process imports the fishflow this process runs (the task graphs
+    name its functions); otherwise one clear error instead of a graph the scheduler cannot read."""
+    from . import __version__
+
+    probe = _probe()
+    found = [("the scheduler", client.run_on_scheduler(probe))]
+    found += sorted((f"worker {w}", v) for w, v in client.run(probe, on_error="return").items())
+    wrong = [(where, v) for where, v in found if v != __version__]
+    if wrong:
+        where, got = wrong[0]
+        has = got if isinstance(got, str) and got.startswith("cannot") else f"runs fishflow {got}"
+        more = f" (and {len(wrong) - 1} more)" if len(wrong) > 1 else ""
+        raise FishflowError(f"dask scheduler {address!r}: {where}{more} {has}, this process fishflow "
+                            f"{__version__}; install the same fishflow where the scheduler and its workers run")
+
+
 class Runner:
     """Runs lists of dask delayed objects on the chosen scheduler, with a progress bar."""
 
@@ -46,10 +105,7 @@ class Runner:
             return list(dask.compute(*delayeds, scheduler=self.scheduler))
         futures = self.client.compute(delayeds)
         if self.progress if progress is None else progress:
-            from distributed import progress as dprogress
-
-            dprogress(futures)
-            print(flush=True)
+            text_progress(futures)
         return self.client.gather(futures)
 
     @property
@@ -96,6 +152,11 @@ def connect(scheduler: str = "local", *, dashboard: bool = False, progress: bool
             raise FishflowError(f"cannot reach dask scheduler {scheduler!r}: {e} (give host:port of a "
                                 "running 'dask scheduler', or 'local')") from None
         cluster = None
+        try:
+            check_environment(client, scheduler)
+        except BaseException:
+            client.close()
+            raise
     try:
         client.register_plugin(_one_thread_plugin(), name="fishflow-one-thread")
         yield Runner(client, "distributed", progress)

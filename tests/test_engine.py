@@ -244,6 +244,42 @@ def test_external_scheduler_gives_same_outputs(tmp_path):
         assert_same_outputs(sa.committed(tid, key), sb.committed(tid, key))
 
 
+def test_scheduler_without_fishflow_is_one_clear_error(tmp_path):
+    """A cluster whose processes cannot import fishflow cannot read its task graphs: one line naming
+    the scheduler and what to install, exit status 2, nothing committed (not a hang)."""
+    shadow = tmp_path / "shadow" / "fishflow"
+    shadow.mkdir(parents=True)
+    (shadow / "__init__.py").write_text("raise ImportError('fishflow is not installed here')\n")
+    with dask_processes(env={"PYTHONPATH": str(shadow.parent)}) as address:
+        r = fishflow("run", "source", *SMALL, "--scheduler", address, store=tmp_path / "s", check=None)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert "Traceback" not in r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and f"dask scheduler '{address}'" in lines[0], r.stderr
+    assert "the scheduler (and 2 more) cannot import fishflow" in lines[0], r.stderr
+    assert "fishflow is not installed here" in lines[0] and "install the same fishflow" in lines[0], r.stderr
+    assert not (tmp_path / "s" / "objects").exists() or not any((tmp_path / "s" / "objects").rglob("_fishflow.json"))
+
+
+def test_progress_bar_ends_when_the_scheduler_errs_a_task():
+    """The bar counts erred futures as done, so a rejected or failing graph ends it (gather raises)."""
+    import io
+
+    from distributed import Client
+
+    from fishflow.daskutil import text_progress
+
+    def boom(x):
+        raise ValueError(x)
+
+    with Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=None) as c:
+        futures = [c.submit(boom, 1), c.submit(lambda: 2)]
+        buf = io.StringIO()
+        text_progress(futures, out=buf, interval=0.02)
+        assert "100% Completed" in buf.getvalue()
+        assert futures[0].status == "error" and futures[1].result() == 2
+
+
 def _free_port():
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
