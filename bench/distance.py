@@ -172,8 +172,8 @@ def main():
         if client is not None:
             runs["LocalCluster 2x1"] = lambda: run_tiled(feats, out, n, tile, None, None, centre)
         runs["gated"] = lambda: run_tiled(feats, gout, n, a.gated_tile, gate, "threads", centre, num_workers=2)
-        runs["no stored mean"] = lambda: one_blas_thread(
-            run_tiled, feats, out, n, tile, None, "threads", None, num_workers=2)
+        runs["no stored mean"] = lambda: one_blas_thread(  # its own output: the error check reads `out`
+            run_tiled, feats, out + ".nomean", n, tile, None, "threads", None, num_workers=2)
         t_runs = best(runs, a.repeat)
         # where the time goes, timed after the comparison above so that it cannot disturb it
         M, wout = np.ones((n, n), np.float32), f"{tmp}/w{n}.zarr"
@@ -219,7 +219,7 @@ def main():
                   f"peak of live Python/numpy allocations {traced:.0f} MB); "
                   f"map + features = {(n * n * 4 + X.nbytes) / 2**20:.0f} MiB")
         X = M = None  # free before the next size
-        for path in (feats, out, gout, gout + ".gate_features", wout):
+        for path in (feats, out, out + ".nomean", gout, gout + ".gate_features", wout):
             shutil.rmtree(path)
         os.remove(f"{tmp}/mean{n}.npy")
     if client is not None:

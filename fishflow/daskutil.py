@@ -35,60 +35,83 @@ def _one_thread_plugin():
 
 
 def text_progress(futures, width=40, interval=0.1, out=None):
-    """A text progress bar over distributed futures, until every one is done (finished or erred).
+    """A text progress bar over distributed futures, until every one has finished or one has failed.
 
     ``distributed.progress`` waits for the keys to reach the scheduler's task table, so it hangs
-    for good when the scheduler rejects the graph (one that cannot unpickle fishflow's functions);
-    a future the scheduler rejects is done, in error, so this bar ends and ``gather`` raises.
+    for good when the scheduler rejects the graph (one that cannot unpickle fishflow's functions).
+    Here a failed (or rejected, or cancelled) future ends the bar at once, and ``gather`` raises
+    its error without waiting for the rest of the work.
     """
     out = out or sys.stdout
-    n, t0 = len(futures), time.perf_counter()
+    live = getattr(out, "isatty", lambda: False)()  # a log file gets a redraw only when the count moves
+    n, t0, shown = len(futures), time.perf_counter(), -1
     while True:
         done = sum(f.done() for f in futures)
-        filled = width * done // max(n, 1)
-        out.write(f"\r[{'#' * filled}{' ' * (width - filled)}] | {100 * done // max(n, 1):3d}% Completed | "
-                  f"{time.perf_counter() - t0:5.1f}s")
-        out.flush()
-        if done == n:
+        failed = any(f.status in ("error", "cancelled") for f in futures)
+        if live or done != shown or failed:
+            filled = width * done // max(n, 1)
+            out.write(f"\r[{'#' * filled}{' ' * (width - filled)}] | {100 * done // max(n, 1):3d}% Completed | "
+                      f"{time.perf_counter() - t0:5.1f}s")
+            out.flush()
+            shown = done
+        if done == n or failed:
             out.write("\n")
             out.flush()
             return
         time.sleep(interval)
 
 
-# Sent as code (its module exists nowhere, so cloudpickle pickles it by value): the remote process
-# runs it even when it cannot import fishflow, which is what it finds out.
-_PROBE = """
-def fishflow_version():
+# Sent as code (its module exists nowhere, so cloudpickle pickles it by value): the remote process runs
+# it even when it cannot import fishflow, which is what it finds out. The hash covers every source file
+# of the package: task results are stored under the driver's code fingerprint, so a worker running
+# other code (an older checkout with the same version number) must not compute them.
+_PROBE = r"""
+def fishflow_source():
+    import hashlib, os
     try:
         import fishflow
-        return fishflow.__version__
     except Exception as e:
         return "cannot import fishflow (" + type(e).__name__ + ": " + str(e) + ")"
+    root = os.path.dirname(os.path.abspath(fishflow.__file__))
+    h = hashlib.sha256()
+    for folder, dirs, files in sorted(os.walk(root)):
+        dirs.sort()
+        for name in sorted(files):
+            if name.endswith(".py"):
+                path = os.path.join(folder, name)
+                h.update(os.path.relpath(path, root).encode() + b"\0")
+                with open(path, "rb") as f:
+                    h.update(f.read() + b"\0")
+    return "fishflow " + fishflow.__version__ + " source " + h.hexdigest()[:12]
 """
 
 
 def _probe():
     ns = {"__name__": "fishflow_probe"}
     exec(_PROBE, ns)
-    return ns["fishflow_version"]
+    return ns["fishflow_source"]
 
 
 def check_environment(client, address):
-    """Every scheduler and worker process imports the fishflow this process runs (the task graphs
-    name its functions); otherwise one clear error instead of a graph the scheduler cannot read."""
-    from . import __version__
+    """The scheduler and every connected worker import the fishflow this process runs, the same
+    source files (the task graphs name its functions, and outputs are keyed by this process's code);
+    otherwise one clear error instead of a graph the scheduler cannot read or outputs from other code.
 
+    A worker that cannot answer (closing or restarting) is skipped; workers that join later are not
+    probed.
+    """
     probe = _probe()
+    mine = probe()
     found = [("the scheduler", client.run_on_scheduler(probe))]
-    found += sorted((f"worker {w}", v) for w, v in client.run(probe, on_error="return").items())
-    wrong = [(where, v) for where, v in found if v != __version__]
+    found += sorted((f"worker {w}", v) for w, v in client.run(probe, on_error="return").items()
+                    if isinstance(v, str))
+    wrong = [(where, v) for where, v in found if v != mine]
     if wrong:
         where, got = wrong[0]
-        has = got if isinstance(got, str) and got.startswith("cannot") else f"runs fishflow {got}"
+        has = got if got.startswith("cannot") else f"runs {got}"
         more = f" (and {len(wrong) - 1} more)" if len(wrong) > 1 else ""
-        raise FishflowError(f"dask scheduler {address!r}: {where}{more} {has}, this process fishflow "
-                            f"{__version__}; install the same fishflow where the scheduler and its workers run")
+        raise FishflowError(f"dask scheduler {address!r}: {where}{more} {has}, this process {mine}; "
+                            "install the same fishflow where the scheduler and its workers run")
 
 
 class Runner:

@@ -88,12 +88,14 @@ def column_mean(X):
 
 
 def sq_norms(X, *, chunk=256):
-    """Squared row norms of ``X`` (n, F), accumulated in float64, returned as float32.
+    """Squared row norms of ``X`` (n, F), returned as float32.
 
     Float32 dot products over ``chunk`` columns at a time, added in float64: 0.43 ms for
     1120 x 2304 against 1.8 ms for a float64 ``einsum``, with a largest relative error of
-    4.5e-8 (measured), under float32's own rounding. The norms of near-duplicate frames
-    are where the GEMM form cancels most, so they must not carry float32 accumulation error.
+    1.0e-7 at F = 2304 and 1.8e-7 at F = 257, against up to 8.2e-7 for a float32 sum over all
+    columns at once and 5.9e-8 (the final rounding) for float64 (measured, normal rows).
+    The GEMM form cancels most for near-duplicate frames, so the norms must stay close to
+    exact; up to ``chunk`` columns the sum runs in float64 throughout.
     """
     X = np.asarray(X, np.float32)
     if X.ndim != 2 or X.shape[1] <= chunk:
@@ -274,8 +276,10 @@ def _balance(k, workers):
 def auto_tile(n, workers=2, *, smallest=1024, largest=1536, slack=1.05):
     """Tile side for an n x n map on ``workers`` parallel workers.
 
-    The fewest row blocks k such that the side is at most ``largest`` and the ``tile_tasks``
-    of the map keep every worker busy to within ``slack`` of a perfect split. Fewer blocks
+    The fewest row blocks k (at least 2 on several workers) such that the side is at most
+    ``largest`` and the ``tile_tasks`` of the map keep every worker busy to within ``slack``
+    of a perfect split, or, when that takes a side under ``smallest``, the blocks just before
+    the side would drop under it. Fewer blocks
     mean bigger GEMMs and fewer reads (each feature row is read about k times); ``largest``
     bounds the memory of a task, about ``2 * side * F + side**2`` floats whatever n. Measured
     on 2 workers at n = 9000, F = 2304: sides 2250 and 1500 took the same time, with peak
@@ -286,9 +290,9 @@ def auto_tile(n, workers=2, *, smallest=1024, largest=1536, slack=1.05):
     cluster only to float32 rounding (which pairs sit on diagonal tiles differs).
     """
     n, workers = max(1, int(n)), max(1, int(workers))
-    if n <= smallest:
+    if n <= smallest or (workers == 1 and n <= largest):
         return n
-    k = max(2, -(-n // largest))
+    k = max(2 if workers > 1 else 1, -(-n // largest))
     while -(-n // (k + 1)) >= smallest and _balance(k, workers) > slack:
         k += 1
     return -(-n // k)

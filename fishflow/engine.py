@@ -260,8 +260,10 @@ def _run_instance(store: Store, inst: Instance, runner, log) -> Outcome:
     except BaseException:
         try:
             staging.abort()
-        except Exception:  # a store that failed may fail the clean-up too; clean_staging removes it later
-            pass
+        except Exception as e:
+            if io_cause(e) is None:
+                raise
+            # a store that failed fails the clean-up too; clean_staging removes the attempt later
         raise
     store.write_ref(inst.id, {"key": inst.key, "material": inst.material})
     return Outcome(inst.id, inst.key, "ran", secs, reason, ctx.metrics)

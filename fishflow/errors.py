@@ -40,19 +40,35 @@ def yaml_problem(e) -> str:
 
 
 # Storage clients raise their own types over the socket's OSError (botocore's EndpointConnectionError
-# over aiohttp's), and an exception sent back from a dask worker loses its cause chain on the way.
+# over aiohttp's), s3fs turns a refused request into a PermissionError with the client's error as its
+# cause, and an exception sent back from a dask worker loses its cause chain on the way.
 _IO_MODULES = ("botocore", "aiobotocore", "aiohttp", "s3fs", "gcsfs", "adlfs")
 
 
+def _from_storage_client(e):
+    return type(e).__module__.split(".")[0] in _IO_MODULES
+
+
 def io_cause(e: BaseException):
-    """The I/O failure behind ``e``: ``e`` itself or the first exception in its cause/context chain
-    that is an OSError or comes from a storage client; None for anything else (a bug, bad input)."""
+    """The I/O failure behind ``e``, or None for anything else (a bug, bad input, a lost scheduler).
+
+    An I/O failure is an exception from a storage client, or an OSError that a system call
+    raised (it carries an errno: a disk that is full, a file or folder that went away, a refused
+    connection), or an OSError caused by a storage client. An OSError without an errno that no
+    storage client caused is a library's report about its own data (zarr's FileNotFoundError for
+    an array name it does not know) and stays a bug. The chain is followed through ``__cause__``,
+    and through ``__context__`` unless the raiser suppressed it (``raise ... from None``).
+    """
     seen = set()
     while e is not None and id(e) not in seen:
+        seen.add(id(e))
         if isinstance(e, FishflowError):
             return None
-        if isinstance(e, OSError) or type(e).__module__.split(".")[0] in _IO_MODULES:
+        if _from_storage_client(e):
             return e
-        seen.add(id(e))
-        e = e.__cause__ or e.__context__
+        if isinstance(e, OSError) and type(e).__module__.split(".")[0] != "distributed":
+            cause = e.__cause__
+            if e.errno is not None or (cause is not None and _from_storage_client(cause)):
+                return e
+        e = e.__cause__ if e.__cause__ is not None else (None if e.__suppress_context__ else e.__context__)
     return None

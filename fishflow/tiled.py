@@ -67,10 +67,14 @@ def _tile_task(features, out, centre, tiles, *_after):
     """Compute and write ``tiles``, a list of ``(spans, passing_args)``; each row block is read once."""
     X = _open(features, "r")
     Z = _open(out, "r+")
-    if centre is None:  # the whole map is one diagonal tile: its own rows give the mean
-        (i0, i1), _ = tiles[0][0]
-        centre = column_mean(X[i0:i1])
     blocks = {}
+    if centre is None:  # the whole map is one diagonal tile: its own rows give the mean
+        span = tiles[0][0][0]
+        A = _rows(X, *span)
+        centre = column_mean(A)
+        A -= centre
+        blocks[span] = (A, sq_norms(A))
+        A = None
 
     def rows(span):
         if span not in blocks:

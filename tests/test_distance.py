@@ -234,13 +234,13 @@ def test_sprite_features_ignore_background_and_have_the_documented_size():
 
 
 @pytest.mark.parametrize("n, workers", [(300, 2), (1000, 2), (2000, 2), (4480, 2), (9000, 2), (9000, 8),
-                                        (50000, 2), (5000, 3)])
+                                        (50000, 2), (5000, 3), (1100, 1), (3000, 1)])
 def test_auto_tile_takes_the_fewest_blocks_that_balance_the_workers(n, workers):
     side = d.auto_tile(n, workers)
     nb = -(-n // side)
     assert (nb - 1) * side < n <= nb * side
-    if n <= 1024:
-        assert side == n  # one tile: splitting a small map only adds fixed costs
+    if n <= 1024 or (workers == 1 and n <= 1536):
+        assert side == n  # one tile: splitting a small map (or one for one worker) only adds fixed costs
         return
     tasks = d.tile_tasks(d.tile_plan(n, tile=side)[1])
     work = sorted((sum(0.5 if I == J else 1.0 for I, J in t) for t in tasks), reverse=True)

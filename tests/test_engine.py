@@ -244,25 +244,39 @@ def test_external_scheduler_gives_same_outputs(tmp_path):
         assert_same_outputs(sa.committed(tid, key), sb.committed(tid, key))
 
 
-def test_scheduler_without_fishflow_is_one_clear_error(tmp_path):
-    """A cluster whose processes cannot import fishflow cannot read its task graphs: one line naming
-    the scheduler and what to install, exit status 2, nothing committed (not a hang)."""
+@pytest.mark.parametrize("cluster", ["no fishflow", "other source"])
+def test_scheduler_without_this_fishflow_is_one_clear_error(tmp_path, cluster):
+    """A cluster whose processes cannot import fishflow cannot read its task graphs, and one that runs
+    other fishflow code (same version number) would store its results under this code's keys: one line
+    naming the scheduler and what to install, exit status 2, nothing committed (not a hang)."""
+    import shutil
+
     shadow = tmp_path / "shadow" / "fishflow"
-    shadow.mkdir(parents=True)
-    (shadow / "__init__.py").write_text("raise ImportError('fishflow is not installed here')\n")
+    if cluster == "no fishflow":
+        shadow.mkdir(parents=True)
+        (shadow / "__init__.py").write_text("raise ImportError('fishflow is not installed here')\n")
+    else:
+        shutil.copytree(ROOT / "fishflow", shadow, ignore=shutil.ignore_patterns("__pycache__"))
+        with open(shadow / "segment.py", "a") as f:
+            f.write("\n# an older checkout\n")
     with dask_processes(env={"PYTHONPATH": str(shadow.parent)}) as address:
         r = fishflow("run", "source", *SMALL, "--scheduler", address, store=tmp_path / "s", check=None)
     assert r.returncode == 2, r.stdout + r.stderr
     assert "Traceback" not in r.stderr
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and f"dask scheduler '{address}'" in lines[0], r.stderr
-    assert "the scheduler (and 2 more) cannot import fishflow" in lines[0], r.stderr
-    assert "fishflow is not installed here" in lines[0] and "install the same fishflow" in lines[0], r.stderr
-    assert not (tmp_path / "s" / "objects").exists() or not any((tmp_path / "s" / "objects").rglob("_fishflow.json"))
+    assert "install the same fishflow" in lines[0], r.stderr
+    if cluster == "no fishflow":
+        assert "the scheduler (and 2 more) cannot import fishflow" in lines[0], r.stderr
+        assert "fishflow is not installed here" in lines[0], r.stderr
+    else:
+        assert "the scheduler (and 2 more) runs fishflow 0.1.0 source " in lines[0], r.stderr
+    assert not any((tmp_path / "s").rglob("_fishflow.json"))
 
 
-def test_progress_bar_ends_when_the_scheduler_errs_a_task():
-    """The bar counts erred futures as done, so a rejected or failing graph ends it (gather raises)."""
+def test_progress_bar_ends_at_the_first_failed_task():
+    """A failed (or rejected) future ends the bar at once, so gather raises without waiting for the
+    rest of the work."""
     import io
 
     from distributed import Client
@@ -272,12 +286,48 @@ def test_progress_bar_ends_when_the_scheduler_errs_a_task():
     def boom(x):
         raise ValueError(x)
 
-    with Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=None) as c:
-        futures = [c.submit(boom, 1), c.submit(lambda: 2)]
-        buf = io.StringIO()
+    def slow():
+        time.sleep(5)
+        return 2
+
+    with Client(processes=False, n_workers=2, threads_per_worker=1, dashboard_address=None) as c:
+        futures = [c.submit(slow), c.submit(boom, 1)]
+        buf, t0 = io.StringIO(), time.perf_counter()
         text_progress(futures, out=buf, interval=0.02)
-        assert "100% Completed" in buf.getvalue()
-        assert futures[0].status == "error" and futures[1].result() == 2
+        assert time.perf_counter() - t0 < 3 and futures[1].status == "error" and not futures[0].done()
+        assert buf.getvalue().endswith("\n") and "Completed" in buf.getvalue()
+        ok = [c.submit(lambda: 1), c.submit(lambda: 2)]
+        buf = io.StringIO()
+        text_progress(ok, out=buf, interval=0.02)
+        assert "100% Completed" in buf.getvalue() and c.gather(ok) == [1, 2]
+
+
+def test_io_cause_tells_io_failures_from_bugs():
+    import errno
+
+    from fishflow.errors import FishflowError, io_cause
+
+    assert io_cause(OSError(errno.ENOSPC, "No space left on device")) is not None
+    assert io_cause(FileNotFoundError(errno.ENOENT, "No such file", "/store/x")) is not None
+    assert io_cause(FileNotFoundError("No array found at 'x'")) is None  # a library's report, no errno
+    assert io_cause(ValueError("bad")) is None and io_cause(FishflowError("bad input")) is None
+    try:
+        try:
+            raise OSError(errno.EIO, "I/O error")
+        except OSError:
+            raise ValueError("a bug while handling it, cause suppressed") from None
+    except ValueError as e:
+        assert io_cause(e) is None
+    try:
+        try:
+            raise OSError(errno.EIO, "I/O error")
+        except OSError as inner:
+            raise RuntimeError("task failed") from inner
+    except RuntimeError as e:
+        assert io_cause(e).errno == errno.EIO
+    from distributed.comm.core import CommClosedError
+
+    assert io_cause(CommClosedError("scheduler went away")) is None
 
 
 def _free_port():
