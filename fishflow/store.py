@@ -32,6 +32,7 @@ import re
 import shutil
 import socket
 import tempfile
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -173,6 +174,48 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+# A running attempt rewrites its owner file every HEARTBEAT seconds. An uncommitted attempt whose owner
+# ran on another host (so its pid cannot be checked) and has not beaten for STALE_AFTER seconds belongs
+# to a run that died: clean_staging removes it. STALE_AFTER allows for clocks a few minutes apart.
+HEARTBEAT = 60.0
+STALE_AFTER = 900.0
+
+
+def _owner_record(started):
+    return json.dumps({"host": socket.gethostname(), "pid": os.getpid(), "started": started,
+                       "alive": time.time()})
+
+
+def _is_dead(owner, host, now=None) -> bool:
+    """Whether the run that owns an uncommitted attempt is gone (``owner`` None: debris)."""
+    if owner is None:
+        return True
+    if owner.get("host") == host:
+        return not _pid_alive(int(owner["pid"]))
+    alive = owner.get("alive")  # owners written before heartbeats existed have none: kept
+    return alive is not None and (now or time.time()) - float(alive) > STALE_AFTER
+
+
+class _Heartbeat:
+    """Calls ``beat`` every ``HEARTBEAT`` seconds in a daemon thread until stopped."""
+
+    def __init__(self, beat):
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, args=(beat,), daemon=True, name="fishflow-heartbeat")
+        self._thread.start()
+
+    def _run(self, beat):
+        while not self._stop.wait(HEARTBEAT):
+            try:
+                beat()
+            except Exception:  # noqa: BLE001 - a store that failed: the run itself reports it
+                pass
+
+    def stop(self):
+        self._stop.set()
+        self._thread.join(timeout=30)
+
+
 class Staging:
     """A task output being written. Driver-side; hands out locations for workers."""
 
@@ -182,8 +225,24 @@ class Staging:
         self.path = store.root / "staging" / f"{task_id}-{key}-{self.token}"
         self.path.mkdir(parents=True)
         self.group = zarr.open_group(str(self.path), mode="w")
-        (self.path / OWNER).write_text(json.dumps({"host": socket.gethostname(), "pid": os.getpid()}))
+        self._started = time.time()
+        self._beat()
+        self._heartbeat = _Heartbeat(self._beat)
         self.kinds: dict[str, str] = {}
+
+    def _beat(self):
+        owner = self.path / OWNER
+        tmp = self.path / f".{OWNER}.tmp"
+        if self.path.is_dir():
+            tmp.write_text(_owner_record(self._started))
+            os.replace(tmp, owner)
+
+    def _check_owned(self):
+        """Refuse to commit an attempt that another run removed as stale while this one was away."""
+        if not (self.path / OWNER).exists():
+            raise FishflowError(f"the output of task '{self.task_id}' was removed while it was being written "
+                                f"(another run took this attempt for dead: no heartbeat for {STALE_AFTER:.0f} s); "
+                                "run again")
 
     def location(self, name: str) -> str:
         return str(self.path / _safe(name, "output name"))
@@ -263,6 +322,8 @@ class Staging:
 
     def commit(self, meta: dict) -> "Committed":
         """Write the marker last, then move the folder into place atomically."""
+        self._heartbeat.stop()
+        self._check_owned()
         meta = dict(meta, task=self.task_id, key=self.key, outputs=self.kinds, committed=time.time())
         (self.path / MARKER).write_text(json.dumps(meta, indent=1, default=_jsonable))
         final = self.store.object_path(self.task_id, self.key)
@@ -276,6 +337,7 @@ class Staging:
         return Committed(final)
 
     def abort(self):
+        self._heartbeat.stop()
         shutil.rmtree(self.path, ignore_errors=True)
 
 
@@ -390,7 +452,11 @@ class Store:
         return Staging(self, _safe(task_id, "task id"), _check_key(key))
 
     def clean_staging(self) -> list[str]:
-        """Remove staging folders of runs that are no longer alive, and uncommitted objects."""
+        """Remove staging folders of runs that are no longer alive, and uncommitted objects.
+
+        A run is gone when its process on this host is dead, or, for a run on another host sharing
+        the store, when its heartbeat (the owner file, rewritten every ``HEARTBEAT`` s) is older
+        than ``STALE_AFTER`` s."""
         removed = []
         host = socket.gethostname()
         for p in (self.root / "staging").iterdir():
@@ -400,7 +466,7 @@ class Store:
                 owner = None  # a folder being created this instant, or debris: judge by age
                 if p.is_dir() and time.time() - p.stat().st_mtime < 3600:
                     continue
-            if owner is None or (owner["host"] == host and not _pid_alive(int(owner["pid"]))):
+            if _is_dead(owner, host):
                 shutil.rmtree(p, ignore_errors=True)
                 removed.append(p.name)
         for tdir in (self.root / "objects").iterdir():
@@ -527,12 +593,21 @@ class _RemoteStaging(Staging):
         self.token = attempt.rsplit("-", 1)[1]
         self.path = f"{store.key_dir(task_id, key)}/{attempt}"
         # the owner first: an attempt that has any object has an owner, so one without is debris
-        store.fs.pipe_file(f"{self.path}/{OWNER}",
-                           json.dumps({"host": socket.gethostname(), "pid": os.getpid(),
-                                       "started": time.time()}).encode())
+        self._started = time.time()
+        self._beat()
         self.group = zarr.open_group(store.url(self.path), mode="a")  # "w" would delete the owner again
         self.kinds = {}
         self._committed = False
+        self._heartbeat = _Heartbeat(self._beat)
+
+    def _beat(self):
+        self.store.fs.pipe_file(f"{self.path}/{OWNER}", _owner_record(self._started).encode())
+
+    def _check_owned(self):
+        if self.store._read_json(f"{self.path}/{OWNER}") is None:
+            raise FishflowError(f"the output of task '{self.task_id}' was removed while it was being written "
+                                f"(another run took this attempt for dead: no heartbeat for {STALE_AFTER:.0f} s); "
+                                "run again")
 
     def location(self, name: str) -> str:
         return self.store.url(f"{self.path}/{_safe(name, 'output name')}")
@@ -547,12 +622,15 @@ class _RemoteStaging(Staging):
         self.kinds[name] = kind
 
     def commit(self, meta: dict) -> "Committed":
+        self._heartbeat.stop()
+        self._check_owned()
         meta = dict(meta, task=self.task_id, key=self.key, outputs=self.kinds, committed=time.time())
         self.store.fs.pipe_file(f"{self.path}/{MARKER}", json.dumps(meta, indent=1, default=_jsonable).encode())
         self._committed = True
         return self.store.committed(self.task_id, self.key)
 
     def abort(self):
+        self._heartbeat.stop()
         if not self._committed:  # once the marker is stored, others may be reading it
             self.store._rm(self.path)
 
@@ -670,14 +748,15 @@ class RemoteStore(Store):
                         yield tid, key
 
     def clean_staging(self) -> list[str]:
-        """Remove attempts without a marker whose run is no longer alive (or that have no owner)."""
+        """Remove attempts without a marker whose run is no longer alive (or that have no owner): a dead
+        process on this host, or another host's run whose heartbeat is older than ``STALE_AFTER`` s."""
         removed, host = [], socket.gethostname()
         for tid, key in self._each_key():
             for path, meta in self._attempts(tid, key):
                 if meta is not None:
                     continue
                 owner = self._read_json(f"{path}/{OWNER}")
-                if owner is None or (owner["host"] == host and not _pid_alive(int(owner["pid"]))):
+                if _is_dead(owner, host):
                     self._rm(path)
                     removed.append(f"{tid}/{key}/{path.rsplit('/', 1)[1]}")
         return removed

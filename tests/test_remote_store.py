@@ -261,3 +261,49 @@ def test_store_lost_mid_run_is_one_clear_error(tmp_path):
     lines = [ln for ln in err.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("fishflow: error: task '"), err
     assert "I/O error" in lines[0] and "s3://lost/run" in lines[0] and "run again to resume" in lines[0], err
+
+
+def _other_host_owner(alive):
+    return json.dumps({"host": "some-other-host", "pid": 1, "started": alive - 5, "alive": alive})
+
+
+@pytest.mark.parametrize("where", ["local", "s3"])
+def test_attempts_of_dead_runs_on_other_hosts_are_cleaned_by_heartbeat(where, tmp_path, request, monkeypatch):
+    """A run on another host sharing the store cannot be checked by pid: its attempt is dead once its
+    heartbeat is older than STALE_AFTER; a beating one (or one written before heartbeats) is kept, and
+    an attempt that was cleaned as dead refuses to commit."""
+    from fishflow import store as sm
+    from fishflow.errors import FishflowError
+
+    monkeypatch.setattr(sm, "HEARTBEAT", 0.2)
+    if where == "s3":
+        request.getfixturevalue("s3")
+        st = sm.RemoteStore(f"s3://fish/beat-{tmp_path.name}")
+        put = lambda a, text: st.fs.pipe_file(f"{a.path}/_owner.json", text.encode())
+        get = lambda a: st._read_json(f"{a.path}/_owner.json")
+        exists = lambda a: st.fs.exists(f"{a.path}/_owner.json")
+    else:
+        st = sm.Store(tmp_path / "store")
+        put = lambda a, text: (a.path / "_owner.json").write_text(text)
+        get = lambda a: json.loads((a.path / "_owner.json").read_text())
+        exists = lambda a: a.path.exists()
+    ours = st.staging("demo", "ab" * 16)
+    first = get(ours)["alive"]
+    time.sleep(1.0)
+    assert get(ours)["alive"] > first  # the heartbeat rewrites the owner while the attempt runs
+    attempts = {name: st.staging("demo", "cd" * 16) for name in ("stale", "beating", "old_format")}
+    for a in attempts.values():
+        a._heartbeat.stop()  # they stand for other hosts' runs: their owners are written by hand below
+    now = time.time()
+    put(attempts["stale"], _other_host_owner(now - sm.STALE_AFTER - 60))
+    put(attempts["beating"], _other_host_owner(now - 30))
+    put(attempts["old_format"], json.dumps({"host": "some-other-host", "pid": 1}))
+    removed = st.clean_staging()
+    assert len(removed) == 1 and not exists(attempts["stale"])
+    assert exists(attempts["beating"]) and exists(attempts["old_format"]) and exists(ours)
+    with pytest.raises(FishflowError, match="removed while it was being written"):  # its run comes back
+        attempts["stale"].commit({"material": {}})
+    ours.write_array("x", np.arange(4))
+    c = ours.commit({"material": {}})
+    assert np.array_equal(c.array("x")[...], np.arange(4))
+    assert not ours._heartbeat._thread.is_alive()  # stopped at commit
