@@ -115,8 +115,8 @@ def posture_task(ctx):
     ctx.metric("valid_fraction", float(np.mean(motion["valid"])))
     ctx.metric("heading_jump_frames", int(np.sum(valid & ~np.asarray(motion["valid"], bool))))
     reasons = np.bincount(bb["reason"], minlength=len(posture.REASONS))
-    ctx.note("unmeasured frames: " + ", ".join(f"{posture.REASONS[i]} {c}" for i, c in enumerate(reasons)
-                                               if c and i))
+    unmeasured = ", ".join(f"{posture.REASONS[i]} {c}" for i, c in enumerate(reasons) if c and i)
+    ctx.note(f"unmeasured frames: {unmeasured or 'none'}")
     truth = ctx.input("truth")
     if len(truth.get("heading_deg", ())) == n:
         for k, v in truth_metrics(motion, truth).items():
