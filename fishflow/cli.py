@@ -108,7 +108,7 @@ def _dask_report(runner, store, run_id):
 def cmd_run(args):
     flow, files, params, store = _setup(args)
     instances = engine.plan(flow, params, args.tasks or None)
-    store.clean_staging()
+    store.clean_staging([(i.id, i.key) for i in instances.values()])
     run_id = store.new_run_id()
     record = {"run": run_id, "command": "run", "flow": flow.path, "params_files": files,
               "overrides": args.set, "params": params.as_dict(), "started": time.time(),
@@ -179,7 +179,7 @@ def cmd_sweep(args):
     # Flow, files and store are the same for every point: only the parameters differ.
     for pt in points:
         groups.append(engine.plan(flow, load_params(files, fixed + pt), args.tasks or None))
-    store.clean_staging()
+    store.clean_staging([(i.id, i.key) for g in groups for i in g.values()])
     n_unique = len({i.key for g in groups for i in g.values()})
     print(f"fishflow sweep: {len(points)} points, {sum(len(g) for g in groups)} task instances, "
           f"{n_unique} unique", flush=True)

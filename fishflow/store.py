@@ -451,8 +451,11 @@ class Store:
     def staging(self, task_id, key) -> Staging:
         return Staging(self, _safe(task_id, "task id"), _check_key(key))
 
-    def clean_staging(self) -> list[str]:
+    def clean_staging(self, keys=None) -> list[str]:
         """Remove staging folders of runs that are no longer alive, and uncommitted objects.
+
+        ``keys`` (``(task_id, key)`` pairs) is accepted for the URL store's sake; the local
+        staging folder is one listing, so all of it is checked.
 
         A run is gone when its process on this host is dead, or, for a run on another host sharing
         the store, when its heartbeat (the owner file, rewritten every ``HEARTBEAT`` s) is older
@@ -747,11 +750,16 @@ class RemoteStore(Store):
                     if _KEY.fullmatch(key):
                         yield tid, key
 
-    def clean_staging(self) -> list[str]:
+    def clean_staging(self, keys=None) -> list[str]:
         """Remove attempts without a marker whose run is no longer alive (or that have no owner): a dead
-        process on this host, or another host's run whose heartbeat is older than ``STALE_AFTER`` s."""
+        process on this host, or another host's run whose heartbeat is older than ``STALE_AFTER`` s.
+
+        ``keys`` (``(task_id, key)`` pairs, the ones a run is about to compute) limits the check to
+        those keys: one listing each, instead of listing the whole store at every run start (debris
+        of other keys is never read, and ``gc`` checks every key).
+        """
         removed, host = [], socket.gethostname()
-        for tid, key in self._each_key():
+        for tid, key in (self._each_key() if keys is None else sorted(set(keys))):
             for path, meta in self._attempts(tid, key):
                 if meta is not None:
                     continue

@@ -122,7 +122,8 @@ def test_remote_commit_is_the_marker(s3):
     b.commit({"material": {}})
     assert st.committed("demo", key).path == a.path
     live = st.staging("demo", "cd" * 16)  # an attempt of this live process stays
-    removed = st.clean_staging()
+    assert st.clean_staging([("demo", "cd" * 16)]) == []  # a run start checks only the keys it plans
+    removed = st.clean_staging([("demo", key), ("demo", "cd" * 16)])
     assert [r.rsplit("/", 1)[1] for r in removed] == [dead.path.rsplit("/", 1)[1]]
     st.write_ref("demo", {"key": key, "material": {}})
     assert st.read_ref("demo")["key"] == key
