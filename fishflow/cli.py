@@ -8,6 +8,7 @@ import io
 import itertools
 import json
 import os
+import socket
 import sys
 import time
 from pathlib import Path
@@ -112,7 +113,9 @@ def cmd_run(args):
     run_id = store.new_run_id()
     record = {"run": run_id, "command": "run", "flow": flow.path, "params_files": files,
               "overrides": args.set, "params": params.as_dict(), "started": time.time(),
-              "tasks": [], "status": "running"}
+              "host": socket.gethostname(), "pid": os.getpid(), "status": "running",
+              "tasks": [{"id": i.id, "key": i.key, "status": "planned"} for i in instances.values()]}
+    store.write_run(run_id, record)  # first as "running": gc keeps what a run in progress uses
     t0 = time.perf_counter()
     done: dict = {}
     report: list[str] = []
@@ -132,6 +135,7 @@ def cmd_run(args):
         raise
     finally:
         record["seconds"] = time.perf_counter() - t0
+        record["tasks"] = []
         for inst in instances.values():
             out = done.get(inst.key)
             record["tasks"].append({"id": inst.id, "key": inst.key,
@@ -184,12 +188,18 @@ def cmd_sweep(args):
     print(f"fishflow sweep: {len(points)} points, {sum(len(g) for g in groups)} task instances, "
           f"{n_unique} unique", flush=True)
     run_id = store.new_run_id()
+    planned = {i.key: i for g in groups for i in g.values()}
+    store.write_run(run_id, {"run": run_id, "command": "sweep", "flow": flow.path, "overrides": args.set,
+                             "started": time.time(), "host": socket.gethostname(), "pid": os.getpid(),
+                             "status": "running",  # gc keeps what a run in progress uses
+                             "tasks": [{"id": i.id, "key": k, "status": "planned"} for k, i in planned.items()]})
     t0 = time.perf_counter()
     runner_ctx, _ = _runner_for(args, store, [i for g in groups for i in g.values()], progress=False)
     with runner_ctx as runner:
         done = engine.execute(store, groups, runner, log=lambda m: print(m, flush=True), parallel=True)
     store.write_run(run_id, {"run": run_id, "command": "sweep", "flow": flow.path, "overrides": args.set,
-                             "started": time.time(), "seconds": time.perf_counter() - t0, "status": "ok",
+                             "started": time.time(), "host": socket.gethostname(), "pid": os.getpid(),
+                             "seconds": time.perf_counter() - t0, "status": "ok",
                              "tasks": [{"id": o.id, "key": k, "status": o.status, "seconds": o.seconds,
                                         "reason": o.reason, "metrics": o.metrics} for k, o in done.items()]})
     rows = []
@@ -309,6 +319,8 @@ def write_csv(table: dict, dest):
 
 
 def cmd_gc(args):
+    if args.keep < 0:
+        raise FishflowError(f"--keep {args.keep}: give the number of recent runs to keep, 0 or more")
     _, _, _, store = _setup(args)
     removed = store.gc(keep_runs=args.keep)
     for r in removed:

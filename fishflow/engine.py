@@ -170,8 +170,9 @@ class Context:
     def committed(self, name) -> Committed:
         up, key, _ = self.inst.inputs[name]
         c = self.store.committed(up, key)
-        if c is None:
-            raise RuntimeError(f"input {name} of {self.name} is not committed")
+        if c is None:  # it was there when the run was planned: removed since (gc, or by hand)
+            raise FishflowError(f"input '{name}' of task '{self.name}' (the output of '{up}') is no longer in "
+                                f"the store {self.store.url_root}; run again to recompute it")
         return c
 
     def input(self, name):

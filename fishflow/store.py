@@ -196,6 +196,24 @@ def _is_dead(owner, host, now=None) -> bool:
     return alive is not None and (now or time.time()) - float(alive) > STALE_AFTER
 
 
+RUN_MAX_AGE = 86400.0  # a "running" record of another host older than this is a run that died
+
+
+def _running_keys(records, host=None, now=None):
+    """``(task, key)`` pairs planned by runs still in progress: records with status ``running`` whose
+    process is alive (this host) or that started less than ``RUN_MAX_AGE`` s ago (another host)."""
+    host, now = host or socket.gethostname(), now or time.time()
+    keys = set()
+    for rec in records:
+        if rec.get("status") != "running" or "pid" not in rec:
+            continue
+        alive = (_pid_alive(int(rec["pid"])) if rec.get("host") == host
+                 else now - float(rec.get("started", 0)) < RUN_MAX_AGE)
+        if alive:
+            keys.update((t["id"], t["key"]) for t in rec.get("tasks", []))
+    return keys
+
+
 class _Heartbeat:
     """Calls ``beat`` every ``HEARTBEAT`` seconds in a daemon thread until stopped."""
 
@@ -553,20 +571,24 @@ class Store:
         return out
 
     def gc(self, keep_runs: int = 5) -> list[str]:
-        """Remove objects that neither the last ``keep_runs`` runs nor the refs refer to."""
+        """Remove objects that neither the last ``keep_runs`` runs, nor a run still in progress (its
+        record is written first with every key it plans), nor the refs refer to."""
         live = set()
-        for rec in self.runs()[-keep_runs:]:
+        for rec in self.runs()[-keep_runs:] if keep_runs > 0 else []:
             for t in rec.get("tasks", []):
                 live.add((t["id"], t["key"]))
         for p in (self.root / "refs").glob("*.json"):
             ref = json.loads(p.read_text())
             live.add((p.stem, ref.get("key")))
+        live |= _running_keys(self.runs())
+        doomed = [(tdir.name, p) for tdir in sorted((self.root / "objects").iterdir())
+                  for p in sorted(tdir.iterdir()) if (tdir.name, p.name) not in live]
+        live |= _running_keys(self.runs())  # a run that started meanwhile
         removed = []
-        for tdir in sorted((self.root / "objects").iterdir()):
-            for p in sorted(tdir.iterdir()):
-                if (tdir.name, p.name) not in live:
-                    self._delete(p)
-                    removed.append(f"{tdir.name}/{p.name}")
+        for tid, p in doomed:
+            if (tid, p.name) not in live:
+                self._delete(p)
+                removed.append(f"{tid}/{p.name}")
         return removed + self.clean_staging()
 
     def _delete(self, p: Path):
@@ -828,19 +850,26 @@ class RemoteStore(Store):
         return self.url(f"{self.root}/reports/{_check_report(name)}/index.html")
 
     def gc(self, keep_runs: int = 5) -> list[str]:
-        """Remove objects that neither the last ``keep_runs`` runs nor the refs refer to, and the later
-        copies of a key that two racing runs both committed. Like a local ``gc``, meant for a store
-        that no run is using."""
-        live = {(t["id"], t["key"]) for rec in self.runs()[-keep_runs:] for t in rec.get("tasks", [])}
+        """Remove objects that neither the last ``keep_runs`` runs, nor a run still in progress (its
+        record is written first with every key it plans), nor the refs refer to; and the later copies
+        of a key that two racing runs both committed (readers use the first)."""
+        runs = self.runs()
+        live = {(t["id"], t["key"]) for rec in (runs[-keep_runs:] if keep_runs > 0 else []) for t in rec.get("tasks", [])}
+        live |= _running_keys(runs)
         for name in self._ls(f"{self.root}/refs"):
             ref = self._read_json(f"{self.root}/refs/{name}") if name.endswith(".json") else None
             if ref:
                 live.add((name[:-len(".json")], ref.get("key")))
-        removed = []
         self._seen.clear()
+        doomed = []
         for tid, key in self._each_key():
             committed = [p for p, _ in self._committed_attempts(tid, key)]
-            for path in committed if (tid, key) not in live else committed[1:]:
+            doomed += [(tid, key, path, (tid, key) in live) for path in
+                       (committed if (tid, key) not in live else committed[1:])]
+        live |= _running_keys(self.runs())  # a run that started meanwhile
+        removed = []
+        for tid, key, path, extra_copy in doomed:
+            if extra_copy or (tid, key) not in live:
                 self.fs.rm_file(f"{path}/{MARKER}")  # no longer committed before any data goes
                 self._rm(path)
                 removed.append(f"{tid}/{key}/{path.rsplit('/', 1)[1]}")

@@ -1,6 +1,7 @@
 """The engine: flow validation, parameters, cache keys, staleness, atomic commits, sweeps, schedulers."""
 import dataclasses
 import json
+import os
 import signal
 import socket
 import subprocess
@@ -347,6 +348,33 @@ def test_gc_keeps_what_recent_runs_use(tmp_path):
     assert len(left) == 1 and (store / "objects" / "source").exists()
     st = fishflow("status", "sprites", *SMALL, "-S", "segment.threshold=40", store=store, check=0)
     assert all(" up to date" in l for l in st.stdout.splitlines() if l.split()[0] in ("source", "segment"))
+
+
+def test_gc_keeps_what_a_run_in_progress_uses(tmp_path):
+    """A run's record is written first, as running, with every key it plans: gc keeps those while its
+    process lives, however many runs came after it; once the process is gone, they go."""
+    store = tmp_path / "store"
+    fishflow("run", "segment", *SMALL, "--scheduler", "sync", store=store, check=0)
+    st = Store(store)
+    first = {t["id"]: t["key"] for t in st.runs()[-1]["tasks"]}
+    running = st.new_run_id()  # a run in progress (this test's own process) that uses the first keys
+    st.write_run(running, {"run": running, "status": "running", "host": socket.gethostname(),
+                           "pid": os.getpid(), "started": time.time(),
+                           "tasks": [{"id": "segment", "key": first["segment"], "status": "planned"}]})
+    time.sleep(1.1)  # run ids are dated in seconds
+    fishflow("run", "segment", *SMALL, "-S", "segment.threshold=40", "--scheduler", "sync", store=store, check=0)
+    rec = st.runs()[-1]
+    assert rec["status"] == "ok" and rec["pid"] != os.getpid() and rec["tasks"][0]["status"] in ("ran", "cached")
+    r = fishflow("gc", "--keep", "1", store=store, check=0)
+    assert "gc: 0 entries removed" in r.stdout, r.stdout
+    assert st.committed("segment", first["segment"]) is not None
+    rec = json.loads(st.run_path(running).read_text())
+    st.write_run(running, dict(rec, pid=2**22 + 7))  # its process died without finishing the record
+    r = fishflow("gc", "--keep", "1", store=store, check=0)
+    assert "gc: 1 entries removed" in r.stdout, r.stdout
+    assert st.committed("segment", first["segment"]) is None
+    bad = fishflow("gc", "--keep", "-1", store=store, check=2)
+    assert "--keep -1" in bad.stderr
 
 
 def test_dag_text_and_png(tmp_path):
