@@ -189,19 +189,17 @@ def cmd_sweep(args):
           f"{n_unique} unique", flush=True)
     run_id = store.new_run_id()
     planned = {i.key: i for g in groups for i in g.values()}
-    store.write_run(run_id, {"run": run_id, "command": "sweep", "flow": flow.path, "overrides": args.set,
-                             "started": time.time(), "host": socket.gethostname(), "pid": os.getpid(),
-                             "status": "running",  # gc keeps what a run in progress uses
-                             "tasks": [{"id": i.id, "key": k, "status": "planned"} for k, i in planned.items()]})
+    base = {"run": run_id, "command": "sweep", "flow": flow.path, "overrides": args.set, "started": time.time(),
+            "host": socket.gethostname(), "pid": os.getpid()}
+    store.write_run(run_id, dict(base, status="running",  # gc keeps what a run in progress uses
+                                 tasks=[{"id": i.id, "key": k, "status": "planned"} for k, i in planned.items()]))
     t0 = time.perf_counter()
     runner_ctx, _ = _runner_for(args, store, [i for g in groups for i in g.values()], progress=False)
     with runner_ctx as runner:
         done = engine.execute(store, groups, runner, log=lambda m: print(m, flush=True), parallel=True)
-    store.write_run(run_id, {"run": run_id, "command": "sweep", "flow": flow.path, "overrides": args.set,
-                             "started": time.time(), "host": socket.gethostname(), "pid": os.getpid(),
-                             "seconds": time.perf_counter() - t0, "status": "ok",
-                             "tasks": [{"id": o.id, "key": k, "status": o.status, "seconds": o.seconds,
-                                        "reason": o.reason, "metrics": o.metrics} for k, o in done.items()]})
+    store.write_run(run_id, dict(base, seconds=time.perf_counter() - t0, status="ok",
+                                 tasks=[{"id": o.id, "key": k, "status": o.status, "seconds": o.seconds,
+                                         "reason": o.reason, "metrics": o.metrics} for k, o in done.items()]))
     rows = []
     for pt, g in zip(points, groups):
         row = {k: v for k, v in pt}

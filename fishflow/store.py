@@ -214,6 +214,11 @@ def _running_keys(records, host=None, now=None):
     return keys
 
 
+def _removed_while_written(task_id):
+    return FishflowError(f"the output of task '{task_id}' was removed while it was being written (another run "
+                         f"took this attempt for dead: no heartbeat for {STALE_AFTER:.0f} s); run again")
+
+
 class _Heartbeat:
     """Calls ``beat`` every ``HEARTBEAT`` seconds in a daemon thread until stopped."""
 
@@ -258,9 +263,7 @@ class Staging:
     def _check_owned(self):
         """Refuse to commit an attempt that another run removed as stale while this one was away."""
         if not (self.path / OWNER).exists():
-            raise FishflowError(f"the output of task '{self.task_id}' was removed while it was being written "
-                                f"(another run took this attempt for dead: no heartbeat for {STALE_AFTER:.0f} s); "
-                                "run again")
+            raise _removed_while_written(self.task_id)
 
     def location(self, name: str) -> str:
         return str(self.path / _safe(name, "output name"))
@@ -630,9 +633,7 @@ class _RemoteStaging(Staging):
 
     def _check_owned(self):
         if self.store._read_json(f"{self.path}/{OWNER}") is None:
-            raise FishflowError(f"the output of task '{self.task_id}' was removed while it was being written "
-                                f"(another run took this attempt for dead: no heartbeat for {STALE_AFTER:.0f} s); "
-                                "run again")
+            raise _removed_while_written(self.task_id)
 
     def location(self, name: str) -> str:
         return self.store.url(f"{self.path}/{_safe(name, 'output name')}")

@@ -51,10 +51,11 @@ def _mean_task(sums, n):
     return (np.sum(np.stack(sums), axis=0) / n).astype(np.float32)
 
 
-def _read_centred(X, i0, i1, centre):
-    """Feature rows ``i0:i1`` as float32, centred on ``centre``, and their squared norms."""
+def _read_centred(X, i0, i1, centre=None):
+    """Feature rows ``i0:i1`` as float32, centred on ``centre`` (None: on their own mean), and their
+    squared norms."""
     block = _rows(X, i0, i1)
-    block -= centre
+    block -= column_mean(block) if centre is None else centre
     return block, sq_norms(block)
 
 
@@ -70,11 +71,7 @@ def _tile_task(features, out, centre, tiles, *_after):
     blocks = {}
     if centre is None:  # the whole map is one diagonal tile: its own rows give the mean
         span = tiles[0][0][0]
-        A = _rows(X, *span)
-        centre = column_mean(A)
-        A -= centre
-        blocks[span] = (A, sq_norms(A))
-        A = None
+        blocks[span] = _read_centred(X, *span)
 
     def rows(span):
         if span not in blocks:
