@@ -183,18 +183,18 @@ def cmd_sweep(args):
     # Flow, files and store are the same for every point: only the parameters differ.
     for pt in points:
         groups.append(engine.plan(flow, load_params(files, fixed + pt), args.tasks or None))
-    store.clean_staging([(i.id, i.key) for g in groups for i in g.values()])
-    n_unique = len({i.key for g in groups for i in g.values()})
+    planned = {i.key: i for g in groups for i in g.values()}
+    store.clean_staging([(i.id, k) for k, i in planned.items()])
+    n_unique = len(planned)
     print(f"fishflow sweep: {len(points)} points, {sum(len(g) for g in groups)} task instances, "
           f"{n_unique} unique", flush=True)
     run_id = store.new_run_id()
-    planned = {i.key: i for g in groups for i in g.values()}
     base = {"run": run_id, "command": "sweep", "flow": flow.path, "overrides": args.set, "started": time.time(),
             "host": socket.gethostname(), "pid": os.getpid()}
     store.write_run(run_id, dict(base, status="running",  # gc keeps what a run in progress uses
                                  tasks=[{"id": i.id, "key": k, "status": "planned"} for k, i in planned.items()]))
     t0 = time.perf_counter()
-    runner_ctx, _ = _runner_for(args, store, [i for g in groups for i in g.values()], progress=False)
+    runner_ctx, _ = _runner_for(args, store, planned.values(), progress=False)
     with runner_ctx as runner:
         done = engine.execute(store, groups, runner, log=lambda m: print(m, flush=True), parallel=True)
     store.write_run(run_id, dict(base, seconds=time.perf_counter() - t0, status="ok",

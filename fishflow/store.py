@@ -186,23 +186,23 @@ def _owner_record(started):
                        "alive": time.time()})
 
 
-def _is_dead(owner, host, now=None) -> bool:
+def _is_dead(owner, host) -> bool:
     """Whether the run that owns an uncommitted attempt is gone (``owner`` None: debris)."""
     if owner is None:
         return True
     if owner.get("host") == host:
         return not _pid_alive(int(owner["pid"]))
     alive = owner.get("alive")  # owners written before heartbeats existed have none: kept
-    return alive is not None and (now or time.time()) - float(alive) > STALE_AFTER
+    return alive is not None and time.time() - float(alive) > STALE_AFTER
 
 
 RUN_MAX_AGE = 86400.0  # a "running" record of another host older than this is a run that died
 
 
-def _running_keys(records, host=None, now=None):
+def _running_keys(records):
     """``(task, key)`` pairs planned by runs still in progress: records with status ``running`` whose
     process is alive (this host) or that started less than ``RUN_MAX_AGE`` s ago (another host)."""
-    host, now = host or socket.gethostname(), now or time.time()
+    host, now = socket.gethostname(), time.time()
     keys = set()
     for rec in records:
         if rec.get("status") != "running" or "pid" not in rec:
@@ -339,14 +339,14 @@ class Staging:
         self.kinds[name] = kind
 
     def write_json(self, name, obj):
-        self.write_bytes(name, json.dumps(obj, indent=1, default=_jsonable).encode(), kind="json")
+        self.write_bytes(name, _dumps(obj).encode(), kind="json")
 
     def commit(self, meta: dict) -> "Committed":
         """Write the marker last, then move the folder into place atomically."""
         self._heartbeat.stop()
         self._check_owned()
         meta = dict(meta, task=self.task_id, key=self.key, outputs=self.kinds, committed=time.time())
-        (self.path / MARKER).write_text(json.dumps(meta, indent=1, default=_jsonable))
+        (self.path / MARKER).write_text(_dumps(meta))
         final = self.store.object_path(self.task_id, self.key)
         final.parent.mkdir(parents=True, exist_ok=True)
         try:
@@ -360,6 +360,11 @@ class Staging:
     def abort(self):
         self._heartbeat.stop()
         shutil.rmtree(self.path, ignore_errors=True)
+
+
+def _dumps(obj) -> str:
+    """A store's JSON files (markers, refs, run records): indented, numpy values made plain."""
+    return json.dumps(obj, indent=1, default=_jsonable)
 
 
 def _jsonable(o):
@@ -504,7 +509,7 @@ class Store:
     def write_ref(self, task_id, info: dict):
         p = self.root / "refs" / f"{_safe(task_id, 'task id')}.json"
         tmp = p.with_suffix(f".tmp{os.getpid()}-{uuid.uuid4().hex[:6]}")
-        tmp.write_text(json.dumps(info, indent=1, default=_jsonable))
+        tmp.write_text(_dumps(info))
         os.replace(tmp, p)
 
     def read_ref(self, task_id) -> dict | None:
@@ -559,10 +564,7 @@ class Store:
         return self.root / "runs" / f"{run_id}{suffix}"
 
     def write_run(self, run_id, record: dict):
-        p = self.run_path(run_id)
-        tmp = p.with_suffix(f".tmp{uuid.uuid4().hex[:6]}")
-        tmp.write_text(json.dumps(record, indent=1, default=_jsonable))
-        os.replace(tmp, p)
+        self.put_text(f"runs/{run_id}.json", _dumps(record))
 
     def runs(self) -> list[dict]:
         out = []
@@ -576,14 +578,7 @@ class Store:
     def gc(self, keep_runs: int = 5) -> list[str]:
         """Remove objects that neither the last ``keep_runs`` runs, nor a run still in progress (its
         record is written first with every key it plans), nor the refs refer to."""
-        live = set()
-        for rec in self.runs()[-keep_runs:] if keep_runs > 0 else []:
-            for t in rec.get("tasks", []):
-                live.add((t["id"], t["key"]))
-        for p in (self.root / "refs").glob("*.json"):
-            ref = json.loads(p.read_text())
-            live.add((p.stem, ref.get("key")))
-        live |= _running_keys(self.runs())
+        live = self._live_keys(keep_runs)
         doomed = [(tdir.name, p) for tdir in sorted((self.root / "objects").iterdir())
                   for p in sorted(tdir.iterdir()) if (tdir.name, p.name) not in live]
         live |= _running_keys(self.runs())  # a run that started meanwhile
@@ -593,6 +588,19 @@ class Store:
                 self._delete(p)
                 removed.append(f"{tid}/{p.name}")
         return removed + self.clean_staging()
+
+    def _live_keys(self, keep_runs) -> set:
+        """What gc keeps: the keys of the last ``keep_runs`` runs, of runs still in progress, and of
+        each task's ref (its latest result)."""
+        runs = self.runs()
+        live = {(t["id"], t["key"]) for rec in (runs[-keep_runs:] if keep_runs > 0 else []) for t in rec.get("tasks", [])}
+        live |= _running_keys(runs)
+        live |= {(tid, ref.get("key")) for tid, ref in self._refs()}
+        return live
+
+    def _refs(self):
+        for p in (self.root / "refs").glob("*.json"):
+            yield p.stem, json.loads(p.read_text())
 
     def _delete(self, p: Path):
         """Take an object out of objects/ atomically (its marker goes with it), then delete it."""
@@ -651,7 +659,7 @@ class _RemoteStaging(Staging):
         self._heartbeat.stop()
         self._check_owned()
         meta = dict(meta, task=self.task_id, key=self.key, outputs=self.kinds, committed=time.time())
-        self.store.fs.pipe_file(f"{self.path}/{MARKER}", json.dumps(meta, indent=1, default=_jsonable).encode())
+        self.store.fs.pipe_file(f"{self.path}/{MARKER}", _dumps(meta).encode())
         self._committed = True
         return self.store.committed(self.task_id, self.key)
 
@@ -794,16 +802,19 @@ class RemoteStore(Store):
 
     def write_ref(self, task_id, info: dict):
         self.fs.pipe_file(f"{self.root}/refs/{_safe(task_id, 'task id')}.json",
-                          json.dumps(info, indent=1, default=_jsonable).encode())
+                          _dumps(info).encode())
 
     def read_ref(self, task_id) -> dict | None:
         return self._read_json(f"{self.root}/refs/{_safe(task_id, 'task id')}.json")
 
+    def _refs(self):
+        for name in self._ls(f"{self.root}/refs"):
+            ref = self._read_json(f"{self.root}/refs/{name}") if name.endswith(".json") else None
+            if ref:
+                yield name[:-len(".json")], ref
+
     def run_path(self, run_id, suffix=".json") -> str:
         return self.url(f"{self.root}/runs/{run_id}{suffix}")
-
-    def write_run(self, run_id, record: dict):
-        self.put_text(f"runs/{run_id}.json", json.dumps(record, indent=1, default=_jsonable))
 
     def runs(self) -> list[dict]:
         out = []
@@ -854,13 +865,7 @@ class RemoteStore(Store):
         """Remove objects that neither the last ``keep_runs`` runs, nor a run still in progress (its
         record is written first with every key it plans), nor the refs refer to; and the later copies
         of a key that two racing runs both committed (readers use the first)."""
-        runs = self.runs()
-        live = {(t["id"], t["key"]) for rec in (runs[-keep_runs:] if keep_runs > 0 else []) for t in rec.get("tasks", [])}
-        live |= _running_keys(runs)
-        for name in self._ls(f"{self.root}/refs"):
-            ref = self._read_json(f"{self.root}/refs/{name}") if name.endswith(".json") else None
-            if ref:
-                live.add((name[:-len(".json")], ref.get("key")))
+        live = self._live_keys(keep_runs)
         self._seen.clear()
         doomed = []
         for tid, key in self._each_key():

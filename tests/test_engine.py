@@ -331,12 +331,6 @@ def test_io_cause_tells_io_failures_from_bugs():
     assert io_cause(CommClosedError("scheduler went away")) is None
 
 
-def _free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_gc_keeps_what_recent_runs_use(tmp_path):
     store = tmp_path / "store"
     fishflow("run", "segment", *SMALL, "--scheduler", "sync", store=store, check=0)
@@ -364,7 +358,7 @@ def test_gc_keeps_what_a_run_in_progress_uses(tmp_path):
     time.sleep(1.1)  # run ids are dated in seconds
     fishflow("run", "segment", *SMALL, "-S", "segment.threshold=40", "--scheduler", "sync", store=store, check=0)
     rec = st.runs()[-1]
-    assert rec["status"] == "ok" and rec["pid"] != os.getpid() and rec["tasks"][0]["status"] in ("ran", "cached")
+    assert rec["status"] == "ok" and rec["tasks"][0]["status"] in ("ran", "cached")
     r = fishflow("gc", "--keep", "1", store=store, check=0)
     assert "gc: 0 entries removed" in r.stdout, r.stdout
     assert st.committed("segment", first["segment"]) is not None

@@ -11,8 +11,8 @@ import time
 import numpy as np
 import pytest
 
-from conftest import assert_reads_back, assert_same_outputs, dask_processes, fishflow
-from test_engine import SMALL, _free_port, _keys
+from conftest import assert_reads_back, assert_same_outputs, dask_processes, fishflow, free_port
+from test_engine import SMALL, _keys
 
 pytest.importorskip("s3fs")
 pytest.importorskip("moto.server")
@@ -21,7 +21,7 @@ pytest.importorskip("moto.server")
 @contextlib.contextmanager
 def moto_server(bucket):
     """A moto S3 server on 127.0.0.1 holding an empty ``bucket``; yields (environment for boto, server)."""
-    port = _free_port()
+    port = free_port()
     server = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     env = {"AWS_ENDPOINT_URL": f"http://127.0.0.1:{port}", "AWS_ACCESS_KEY_ID": "fishflow",
@@ -120,7 +120,7 @@ def test_remote_commit_is_the_marker(s3):
     b = st.staging("demo", key)  # a second run racing on the same key commits too
     b.write_array("x", np.arange(10))
     b.commit({"material": {}})
-    assert st.committed("demo", key).path == a.path
+    assert RemoteStore("s3://fish/unit").committed("demo", key).path == a.path  # fresh: no memo of a
     live = st.staging("demo", "cd" * 16)  # an attempt of this live process stays
     assert st.clean_staging([("demo", "cd" * 16)]) == []  # a run start checks only the keys it plans
     removed = st.clean_staging([("demo", key), ("demo", "cd" * 16)])
