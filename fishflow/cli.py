@@ -116,6 +116,7 @@ def cmd_run(args):
               "host": socket.gethostname(), "pid": os.getpid(), "status": "running",
               "tasks": [{"id": i.id, "key": i.key, "status": "planned"} for i in instances.values()]}
     store.write_run(run_id, record)  # first as "running": gc keeps what a run in progress uses
+    store.wait_for_gc()  # ...or, if a gc was already deleting, it has finished before anything is looked up
     t0 = time.perf_counter()
     done: dict = {}
     report: list[str] = []
@@ -193,6 +194,7 @@ def cmd_sweep(args):
             "host": socket.gethostname(), "pid": os.getpid()}
     store.write_run(run_id, dict(base, status="running",  # gc keeps what a run in progress uses
                                  tasks=[{"id": i.id, "key": k, "status": "planned"} for k, i in planned.items()]))
+    store.wait_for_gc()
     t0 = time.perf_counter()
     runner_ctx, _ = _runner_for(args, store, planned.values(), progress=False)
     with runner_ctx as runner:

@@ -75,11 +75,12 @@ _FILE_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
 
 def _valid_rel(rel: str) -> bool:
     sub, _, name = str(rel).partition("/")
-    return sub in ("runs", "sweeps") and bool(_FILE_NAME.fullmatch(name))
+    return sub in ("runs", "sweeps", "gc") and bool(_FILE_NAME.fullmatch(name))
 
 
 def _check_rel(rel: str) -> str:
-    """A file beside the objects: ``runs/<name>`` or ``sweeps/<name>``, never a path out of the store."""
+    """A file beside the objects: ``runs/<name>``, ``sweeps/<name>`` or ``gc/<name>``, never a path out of
+    the store."""
     if not _valid_rel(rel):
         raise FishflowError(f"invalid store file {rel!r}: use runs/<name> or sweeps/<name>")
     return rel
@@ -196,6 +197,7 @@ def _is_dead(owner, host) -> bool:
     return alive is not None and time.time() - float(alive) > STALE_AFTER
 
 
+GC_WAIT = 600.0  # a run waits at most this long for a gc that is deleting from its store
 RUN_MAX_AGE = 86400.0  # a "running" record of another host older than this is a run that died
 
 
@@ -452,7 +454,7 @@ class Store:
         self.root = Path(root).resolve()
         self.url_root = str(self.root)
         try:
-            for sub in ("objects", "staging", "refs", "runs", "sweeps"):
+            for sub in ("objects", "staging", "refs", "runs", "sweeps", "gc"):
                 (self.root / sub).mkdir(parents=True, exist_ok=True)
             probe = self.root / "staging" / f".probe-{os.getpid()}-{uuid.uuid4().hex[:6]}"
             probe.write_text("ok")
@@ -567,13 +569,59 @@ class Store:
         self.put_text(f"runs/{run_id}.json", _dumps(record))
 
     def runs(self) -> list[dict]:
+        return self._list_json("runs")
+
+    def _list_json(self, sub) -> list[dict]:
+        """The JSON records in ``<root>/<sub>/``, in name order; a torn or vanished one is skipped."""
         out = []
-        for p in sorted((self.root / "runs").glob("*.json")):
+        for p in sorted((self.root / sub).glob("*.json")):
             try:
                 out.append(json.loads(p.read_text()))
             except (OSError, ValueError):
                 continue
         return out
+
+    def remove_file(self, rel: str):
+        self._rel(rel).unlink(missing_ok=True)
+
+    # -- gc, and runs that start while it deletes
+    @contextlib.contextmanager
+    def _gc_intent(self):
+        """While gc deletes, its record ``gc/<id>.json`` (host, pid, heartbeat) says so.
+
+        gc writes it before its last read of the run records; a run writes its own record before it
+        looks for gc records (:meth:`wait_for_gc`). So either gc sees the run and keeps its keys, or
+        the run sees gc and waits until it has finished, before it looks anything up."""
+        rel, started = f"gc/{self.new_run_id()}.json", time.time()
+        beat = lambda: self.put_text(rel, _owner_record(started))  # noqa: E731
+        beat()
+        heartbeat = _Heartbeat(beat)
+        try:
+            yield
+        finally:
+            heartbeat.stop()
+            self.remove_file(rel)
+
+    def gc_in_progress(self) -> list[dict]:
+        """Records of the gc runs deleting from this store now (a dead one's record is ignored)."""
+        host = socket.gethostname()
+        return [r for r in self._list_json("gc") if isinstance(r, dict) and "pid" in r and not _is_dead(r, host)]
+
+    def wait_for_gc(self, log=print, timeout=GC_WAIT, poll=0.2):
+        """Return once no gc is deleting from this store; a run calls this after writing its record
+        as running, and before it looks up any cached output."""
+        t0, told = time.monotonic(), False
+        while busy := self.gc_in_progress():
+            if not told:
+                log(f"waiting for gc (pid {busy[0].get('pid')} on {busy[0].get('host')}) to finish deleting "
+                    f"old entries from {self.url_root}")
+                told = True
+            if time.monotonic() - t0 > timeout:
+                raise FishflowError(
+                    f"a gc (pid {busy[0].get('pid')} on {busy[0].get('host')}) has been deleting from store "
+                    f"{self.url_root} for more than {timeout:.0f} s: run again when it has finished (if no "
+                    f"gc is running, remove the records in {self.url_root}/gc/)")
+            time.sleep(poll)
 
     def gc(self, keep_runs: int = 5) -> list[str]:
         """Remove objects that neither the last ``keep_runs`` runs, nor a run still in progress (its
@@ -581,12 +629,12 @@ class Store:
         live = self._live_keys(keep_runs)
         doomed = [(tdir.name, p) for tdir in sorted((self.root / "objects").iterdir())
                   for p in sorted(tdir.iterdir()) if (tdir.name, p.name) not in live]
-        live |= _running_keys(self.runs())  # a run that started meanwhile
         removed = []
-        for tid, p in doomed:
-            if (tid, p.name) not in live:
-                self._delete(p)
-                removed.append(f"{tid}/{p.name}")
+        with self._gc_intent():
+            live |= _running_keys(self.runs())  # a run that started meanwhile
+            for tid, p in doomed:
+                if (tid, p.name) not in live and self._delete(p):
+                    removed.append(f"{tid}/{p.name}")
         return removed + self.clean_staging()
 
     def _live_keys(self, keep_runs) -> set:
@@ -602,11 +650,16 @@ class Store:
         for p in (self.root / "refs").glob("*.json"):
             yield p.stem, json.loads(p.read_text())
 
-    def _delete(self, p: Path):
-        """Take an object out of objects/ atomically (its marker goes with it), then delete it."""
+    def _delete(self, p: Path) -> bool:
+        """Take an object out of objects/ atomically (its marker goes with it), then delete it; False if
+        it was gone already (another gc)."""
         gone = self.root / "staging" / f"gc-{uuid.uuid4().hex[:8]}"
-        os.rename(p, gone)
+        try:
+            os.rename(p, gone)
+        except FileNotFoundError:
+            return False
         shutil.rmtree(gone, ignore_errors=True)
+        return True
 
 
 # ------------------------------------------------------------------ stores at fsspec URLs
@@ -816,14 +869,16 @@ class RemoteStore(Store):
     def run_path(self, run_id, suffix=".json") -> str:
         return self.url(f"{self.root}/runs/{run_id}{suffix}")
 
-    def runs(self) -> list[dict]:
-        out = []
-        for name in self._ls(f"{self.root}/runs"):
-            if name.endswith(".json"):
-                rec = self._read_json(f"{self.root}/runs/{name}")
-                if rec is not None:
-                    out.append(rec)
-        return out
+    def _list_json(self, sub) -> list[dict]:
+        recs = (self._read_json(f"{self.root}/{sub}/{name}") for name in self._ls(f"{self.root}/{sub}")
+                if name.endswith(".json"))
+        return [r for r in recs if r is not None]
+
+    def remove_file(self, rel: str):
+        try:
+            self.fs.rm_file(self._remote_rel(rel))
+        except FileNotFoundError:
+            pass
 
     def put_text(self, rel: str, text: str) -> str:
         p = self._remote_rel(rel)
@@ -872,11 +927,15 @@ class RemoteStore(Store):
             committed = [p for p, _ in self._committed_attempts(tid, key)]
             doomed += [(tid, key, path, (tid, key) in live) for path in
                        (committed if (tid, key) not in live else committed[1:])]
-        live |= _running_keys(self.runs())  # a run that started meanwhile
         removed = []
-        for tid, key, path, extra_copy in doomed:
-            if extra_copy or (tid, key) not in live:
-                self.fs.rm_file(f"{path}/{MARKER}")  # no longer committed before any data goes
-                self._rm(path)
-                removed.append(f"{tid}/{key}/{path.rsplit('/', 1)[1]}")
+        with self._gc_intent():
+            live |= _running_keys(self.runs())  # a run that started meanwhile
+            for tid, key, path, extra_copy in doomed:
+                if extra_copy or (tid, key) not in live:
+                    try:
+                        self.fs.rm_file(f"{path}/{MARKER}")  # no longer committed before any data goes
+                    except FileNotFoundError:
+                        continue  # another gc took it
+                    self._rm(path)
+                    removed.append(f"{tid}/{key}/{path.rsplit('/', 1)[1]}")
         return removed + self.clean_staging()

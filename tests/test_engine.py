@@ -371,6 +371,77 @@ def test_gc_keeps_what_a_run_in_progress_uses(tmp_path):
     assert "--keep -1" in bad.stderr
 
 
+def _gc_record(st, pid):
+    rel = f"gc/{st.new_run_id()}.json"
+    st.put_text(rel, json.dumps({"host": socket.gethostname(), "pid": pid, "started": time.time(),
+                                 "alive": time.time()}))
+    return rel
+
+
+def test_a_run_waits_for_a_gc_that_is_deleting(tmp_path):
+    """A gc that is deleting has a record in gc/: a run that starts meanwhile writes its own record,
+    then waits, and looks nothing up until gc has finished; a dead gc's record holds nobody."""
+    store = tmp_path / "store"
+    fishflow("run", "segment", *SMALL, "--scheduler", "sync", store=store, check=0)
+    st = Store(store)
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True).stdout.strip()
+    stale = _gc_record(st, int(dead))
+    r = fishflow("run", "segment", *SMALL, "--scheduler", "sync", store=store, check=0)
+    assert "waiting for gc" not in r.stdout and "ran" not in " ".join(_task_lines(r.stdout).values())
+    st.remove_file(stale)
+    busy = _gc_record(st, os.getpid())  # a gc in progress: this test's own (live) process
+    proc = subprocess.Popen([sys.executable, "-m", "fishflow", "run", "segment", *SMALL, "--scheduler", "sync",
+                             "--store", str(store)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    try:
+        first = proc.stdout.readline()
+        assert first.startswith("waiting for gc (pid %d" % os.getpid()), first
+        time.sleep(1.0)
+        assert proc.poll() is None  # still waiting
+        assert st.runs()[-1]["status"] == "running"  # its record came first
+    finally:
+        st.remove_file(busy)  # gc finished
+    out, _ = proc.communicate(timeout=300)
+    assert proc.returncode == 0, out
+    assert set(_task_lines(out).values()) == {"cached"}, out
+
+
+def test_gc_keeps_the_keys_of_a_run_that_starts_while_it_plans(tmp_path, monkeypatch):
+    """gc writes its own record, then reads the run records again before it deletes: a run whose
+    record appeared after gc's first look keeps its keys; gc's record is gone when it finishes."""
+    store = tmp_path / "store"
+    fishflow("run", "segment", *SMALL, "--scheduler", "sync", store=store, check=0)
+    fishflow("run", "segment", *SMALL, "-S", "segment.threshold=40", "--scheduler", "sync", store=store, check=0)
+    st = Store(store)
+    old = {t["id"]: t["key"] for t in st.runs()[0]["tasks"]}["segment"]
+    first_look = Store._live_keys
+    seen = []
+
+    def live_keys_then_a_run_starts(self, keep):
+        live = first_look(self, keep)
+        rid = self.new_run_id()
+        self.write_run(rid, {"run": rid, "status": "running", "host": socket.gethostname(), "pid": os.getpid(),
+                             "started": time.time(), "tasks": [{"id": "segment", "key": old}]})
+        return live
+
+    real_delete = Store._delete
+
+    def delete(self, p):
+        seen.append(len(self.gc_in_progress()))
+        return real_delete(self, p)
+
+    monkeypatch.setattr(Store, "_live_keys", live_keys_then_a_run_starts)
+    monkeypatch.setattr(Store, "_delete", delete)
+    assert st.gc(keep_runs=1) == []
+    assert st.committed("segment", old) is not None
+    monkeypatch.setattr(Store, "_live_keys", first_look)
+    for rid in [r["run"] for r in st.runs() if r.get("status") == "running"]:
+        st.remove_file(f"runs/{rid}.json")
+    assert [x.split("/")[0] for x in st.gc(keep_runs=1)] == ["segment"]
+    assert seen == [1] and st.gc_in_progress() == [] and not list((store / "gc").iterdir())
+
+
 def test_dag_text_and_png(tmp_path):
     r = fishflow("dag", store=tmp_path / "s", check=0)
     assert "segment" in r.stdout and "inputs: frames<-source.frames" in r.stdout

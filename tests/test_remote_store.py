@@ -129,6 +129,13 @@ def test_remote_commit_is_the_marker(s3):
     assert st.read_ref("demo")["key"] == key
     assert [r.rsplit("/", 1)[1] for r in st.gc()] == [b.path.rsplit("/", 1)[1]]
     assert st.committed("demo", key).path == a.path and st.fs.exists(live.path)
+    assert st.gc_in_progress() == [] and st._ls(f"{st.root}/gc") == []  # gc's own record went with it
+    busy = f"gc/{st.new_run_id()}.json"  # a gc deleting right now (this live process)
+    st.put_text(busy, json.dumps({"host": socket.gethostname(), "pid": os.getpid(), "started": time.time()}))
+    with pytest.raises(FishflowError, match="has been deleting from store s3://fish/unit"):
+        st.wait_for_gc(log=lambda m: None, timeout=0.3)
+    st.remove_file(busy)
+    st.wait_for_gc(log=lambda m: None, timeout=0.3)
     # an attempt that started earlier but commits later never displaces the output others already use
     first, second = st.staging("demo", "12" * 16), st.staging("demo", "12" * 16)
     second.write_array("x", np.arange(3))
