@@ -92,19 +92,20 @@ def _probe():
     return ns["fishflow_source"]
 
 
-def check_environment(client, address):
+def check_environment(client, address, workers=None) -> set:
     """The scheduler and every connected worker import the fishflow this process runs, the same
     source files (the task graphs name its functions, and outputs are keyed by this process's code);
     otherwise one clear error instead of a graph the scheduler cannot read or outputs from other code.
 
-    A worker that cannot answer (closing or restarting) is skipped; workers that join later are not
-    probed.
+    ``workers`` (addresses): probe only these, not the scheduler (workers that joined since the last
+    check; :class:`Runner` checks them before each computation). Returns the workers that answered
+    alike; one that cannot answer (closing or restarting) is skipped and asked again next time.
     """
     probe = _probe()
     mine = probe()
-    found = [("the scheduler", client.run_on_scheduler(probe))]
-    found += sorted((f"worker {w}", v) for w, v in client.run(probe, on_error="return").items()
-                    if isinstance(v, str))
+    found = [] if workers is not None else [("the scheduler", client.run_on_scheduler(probe))]
+    answers = client.run(probe, on_error="return", **({} if workers is None else {"workers": sorted(workers)}))
+    found += sorted((f"worker {w}", v) for w, v in answers.items() if isinstance(v, str))
     wrong = [(where, v) for where, v in found if v != mine]
     if wrong:
         where, got = wrong[0]
@@ -112,13 +113,22 @@ def check_environment(client, address):
         more = f" (and {len(wrong) - 1} more)" if len(wrong) > 1 else ""
         raise FishflowError(f"dask scheduler {address!r}: {where}{more} {has}, this process {mine}; "
                             "install the same fishflow where the scheduler and its workers run")
+    return {w for w, v in answers.items() if v == mine}
 
 
 class Runner:
     """Runs lists of dask delayed objects on the chosen scheduler, with a progress bar."""
 
-    def __init__(self, client=None, scheduler="sync", progress=True):
+    def __init__(self, client=None, scheduler="sync", progress=True, checked=None, address=None):
         self.client, self.scheduler, self.progress = client, scheduler, progress
+        # an external cluster: the workers whose fishflow is known to be this one (None: not checked,
+        # a cluster this process started itself)
+        self._checked, self._address = checked, address
+
+    def _check_new_workers(self):
+        new = set(self.client.nthreads()) - self._checked
+        if new:
+            self._checked |= check_environment(self.client, self._address, new)
 
     def compute(self, delayeds, progress=None):
         delayeds = list(delayeds)
@@ -126,6 +136,8 @@ class Runner:
             return []
         if self.client is None:
             return list(dask.compute(*delayeds, scheduler=self.scheduler))
+        if self._checked is not None:
+            self._check_new_workers()  # a worker that joined since the last computation
         futures = self.client.compute(delayeds)
         if self.progress if progress is None else progress:
             text_progress(futures)
@@ -176,13 +188,14 @@ def connect(scheduler: str = "local", *, dashboard: bool = False, progress: bool
                                 "running 'dask scheduler', or 'local')") from None
         cluster = None
         try:
-            check_environment(client, scheduler)
+            checked = check_environment(client, scheduler)
         except BaseException:
             client.close()
             raise
     try:
         client.register_plugin(_one_thread_plugin(), name="fishflow-one-thread")
-        yield Runner(client, "distributed", progress)
+        yield Runner(client, "distributed", progress, **({} if cluster is not None else
+                                                          {"checked": checked, "address": scheduler}))
     finally:
         client.close()
         if cluster is not None:

@@ -275,6 +275,38 @@ def test_scheduler_without_this_fishflow_is_one_clear_error(tmp_path, cluster):
     assert not any((tmp_path / "s").rglob("_fishflow.json"))
 
 
+def test_a_worker_that_joins_later_with_other_code_is_refused(tmp_path):
+    """Workers that join an external cluster after the run started are probed before the next
+    computation: one running other fishflow code stops the run with one clear error."""
+    import shutil
+
+    import dask
+
+    from fishflow.daskutil import connect
+    from fishflow.errors import FishflowError
+
+    shadow = tmp_path / "shadow" / "fishflow"
+    shutil.copytree(ROOT / "fishflow", shadow, ignore=shutil.ignore_patterns("__pycache__"))
+    with open(shadow / "segment.py", "a") as f:
+        f.write("\n# an older checkout\n")
+    with dask_processes(workers=1) as address, connect(address, progress=False) as runner:
+        assert runner.compute([dask.delayed(sum)([1, 2])]) == [3]
+        late = subprocess.Popen(["dask", "worker", address, "--nthreads", "1", "--no-dashboard", "--host",
+                                 "127.0.0.1"], env={**os.environ, "PYTHONPATH": str(shadow.parent)},
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            for _ in range(200):
+                if len(runner.client.nthreads()) == 2:
+                    break
+                time.sleep(0.1)
+            assert len(runner.client.nthreads()) == 2
+            with pytest.raises(FishflowError, match=r"worker tcp://127\.0\.0\.1:\d+ runs fishflow 0\.1\.0 source"):
+                runner.compute([dask.delayed(sum)([1, 2])])
+        finally:
+            late.terminate()
+            late.wait(timeout=30)
+
+
 def test_progress_bar_ends_at_the_first_failed_task():
     """A failed (or rejected) future ends the bar at once, so gather raises without waiting for the
     rest of the work."""
