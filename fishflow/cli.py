@@ -109,7 +109,6 @@ def _dask_report(runner, store, run_id):
 def cmd_run(args):
     flow, files, params, store = _setup(args)
     instances = engine.plan(flow, params, args.tasks or None)
-    store.clean_staging([(i.id, i.key) for i in instances.values()])
     run_id = store.new_run_id()
     record = {"run": run_id, "command": "run", "flow": flow.path, "params_files": files,
               "overrides": args.set, "params": params.as_dict(), "started": time.time(),
@@ -117,6 +116,7 @@ def cmd_run(args):
               "tasks": [{"id": i.id, "key": i.key, "status": "planned"} for i in instances.values()]}
     store.write_run(run_id, record)  # first as "running": gc keeps what a run in progress uses
     store.wait_for_gc()  # ...or, if a gc was already deleting, it has finished before anything is looked up
+    store.clean_staging([(i.id, i.key) for i in instances.values()])  # dead runs' debris of these keys
     t0 = time.perf_counter()
     done: dict = {}
     report: list[str] = []
@@ -185,7 +185,6 @@ def cmd_sweep(args):
     for pt in points:
         groups.append(engine.plan(flow, load_params(files, fixed + pt), args.tasks or None))
     planned = {i.key: i for g in groups for i in g.values()}
-    store.clean_staging([(i.id, k) for k, i in planned.items()])
     n_unique = len(planned)
     print(f"fishflow sweep: {len(points)} points, {sum(len(g) for g in groups)} task instances, "
           f"{n_unique} unique", flush=True)
@@ -195,6 +194,7 @@ def cmd_sweep(args):
     store.write_run(run_id, dict(base, status="running",  # gc keeps what a run in progress uses
                                  tasks=[{"id": i.id, "key": k, "status": "planned"} for k, i in planned.items()]))
     store.wait_for_gc()
+    store.clean_staging([(i.id, k) for k, i in planned.items()])
     t0 = time.perf_counter()
     runner_ctx, _ = _runner_for(args, store, planned.values(), progress=False)
     with runner_ctx as runner:

@@ -805,9 +805,11 @@ class RemoteStore(Store):
                 continue
         return float(meta.get("committed", 0.0))
 
-    def _committed_attempts(self, task_id, key):
-        """``[(path, marker)]`` of the committed attempts of a key, the first to commit first."""
-        done = [(p, m) for p, m in self._attempts(task_id, key) if m is not None]
+    def _committed_attempts(self, task_id, key, attempts=None):
+        """``[(path, marker)]`` of the committed attempts of a key (of ``attempts``, its listing, if
+        given), the first to commit first."""
+        done = [(p, m) for p, m in (self._attempts(task_id, key) if attempts is None else attempts)
+                if m is not None]
         if len(done) > 1:
             # the server's clock may count whole seconds (S3): the committing hosts' clocks break ties
             done.sort(key=lambda pm: (self._commit_time(*pm), float(pm[1].get("committed", 0.0)), pm[0]))
@@ -840,11 +842,16 @@ class RemoteStore(Store):
 
         ``keys`` (``(task_id, key)`` pairs, the ones a run is about to compute) limits the check to
         those keys: one listing each, instead of listing the whole store at every run start (debris
-        of other keys is never read, and ``gc`` checks every key).
+        of other keys is never read, and ``gc`` checks every key). The same listing answers the run's
+        cache lookups of those keys: a run calls this after its record is written and any gc has
+        finished (:meth:`wait_for_gc`), so what it finds committed stays.
         """
         removed, host = [], socket.gethostname()
         for tid, key in (self._each_key() if keys is None else sorted(set(keys))):
-            for path, meta in self._attempts(tid, key):
+            attempts = self._attempts(tid, key)
+            if keys is not None and (done := self._committed_attempts(tid, key, attempts)):
+                self._seen.setdefault((tid, key), _RemoteCommitted(self, *done[0]))
+            for path, meta in attempts:
                 if meta is not None:
                     continue
                 owner = self._read_json(f"{path}/{OWNER}")

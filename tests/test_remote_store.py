@@ -125,6 +125,10 @@ def test_remote_commit_is_the_marker(s3):
     assert st.clean_staging([("demo", "cd" * 16)]) == []  # a run start checks only the keys it plans
     removed = st.clean_staging([("demo", key), ("demo", "cd" * 16)])
     assert [r.rsplit("/", 1)[1] for r in removed] == [dead.path.rsplit("/", 1)[1]]
+    fresh, listed = RemoteStore("s3://fish/unit"), []
+    fresh._ls = lambda path, ls=fresh._ls: listed.append(path) or ls(path)
+    fresh.clean_staging([("demo", key)])  # a run start: one listing of the key serves the lookup too
+    assert fresh.committed("demo", key).path == a.path and listed == [st.key_dir("demo", key)]
     st.write_ref("demo", {"key": key, "material": {}})
     assert st.read_ref("demo")["key"] == key
     assert [r.rsplit("/", 1)[1] for r in st.gc()] == [b.path.rsplit("/", 1)[1]]
