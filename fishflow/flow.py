@@ -62,7 +62,8 @@ class Flow:
         owners = [(t.id, name) for t in self.tasks.values() if name in t.outputs]
         if len(owners) == 1:
             return owners[0]
-        everything = list(self.tasks) + [f"{t.id}.{o}" for t in self.tasks.values() for o in t.outputs]
+        outputs = {o for t in self.tasks.values() for o in t.outputs}
+        everything = [*self.tasks, *outputs, *(f"{t.id}.{o}" for t in self.tasks.values() for o in t.outputs)]
         if owners:
             raise FishflowError(f"'{name}' is an output of several tasks: "
                                 + ", ".join(f"{a}.{b}" for a, b in owners))

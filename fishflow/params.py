@@ -35,14 +35,52 @@ def section(name: str):
     return deco
 
 
-def _p(default, lo=None, hi=None, help=""):
-    return field(default=default, metadata={"min": lo, "max": hi, "help": help})
+def _p(default, lo=None, hi=None, help="", check=None):
+    """A parameter: default, allowed range, meaning; ``check(value)`` returns what is wrong or None."""
+    return field(default=default, metadata={"min": lo, "max": hi, "help": help, "check": check})
+
+
+def _number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _box(value):
+    """None, or [x0, y0, x1, y1] in px with x0 < x1 and y0 < y1."""
+    if value is None:
+        return None
+    if len(value) != 4 or not all(_number(v) for v in value):
+        return "expected [x0, y0, x1, y1] (4 numbers, px) or null"
+    if not (value[0] < value[2] and value[1] < value[3]):
+        return "expected x0 < x1 and y0 < y1"
+    return None
+
+
+def _points(value):
+    """None, or a non-empty list of [x, y] positions in px."""
+    if value is None:
+        return None
+    if not len(value):
+        return "give at least one goal, e.g. [[100, 80]], or null for the A-B-C scenario"
+    for g in value:
+        if not isinstance(g, (list, tuple)) or len(g) != 2 or not all(_number(v) for v in g):
+            return f"each goal is [x, y] in px, e.g. [[100, 80], [500, 300]]; {g!r} is not"
+    return None
+
+
+def _which_fish(value):
+    if isinstance(value, str) and value not in ("largest", "longest"):
+        return "use 'largest', 'longest' or a track id (an integer >= 0)"
+    if isinstance(value, int) and value < 0:
+        return "a track id is an integer >= 0"
+    return None
 
 
 # ---------------------------------------------------------------- ingest
 @section("source")
 class SourceParams:
-    path: Optional[str] = _p(None, help="video file or folder of numbered images; null = synthetic clip")
+    path: Optional[str] = field(default=None, metadata={
+        "help": "video file or folder of numbered images; null = synthetic clip (relative: to the params "
+                "file that names it, or on the command line to the current directory)", "path": True})
     chunk: int = _p(32, 1, 4096, "frames per zarr chunk and per dask task")
     compress: bool = _p(False, help="compress the stored frames (smaller store, about 2x slower ingest)")
     start: int = _p(0, 0, None, "first frame to read")
@@ -74,13 +112,15 @@ class SegmentParams:
     open_radius: int = _p(1, 0, 20, "morphological opening radius, px (removes noise specks)")
     close_radius: int = _p(1, 0, 20, "morphological closing radius, px (fills small holes)")
     min_area: int = _p(60, 1, None, "smallest blob kept, px")
-    roi: Optional[list] = _p(None, help="region of interest [x0, y0, x1, y1] in px; null = whole frame")
+    roi: Optional[list] = _p(None, help="region of interest [x0, y0, x1, y1] in px; null = whole frame",
+                             check=_box)
     wall_margin: int = _p(2, 0, None, "a blob within this many px of the ROI/frame border touches the wall")
 
 
 @section("track")
 class TrackParams:
-    fish: Union[str, int] = _p("largest", help="which fish: 'largest', 'longest' track, or a track id")
+    fish: Union[str, int] = _p("largest", help="which fish: 'largest', 'longest' track, or a track id",
+                               check=_which_fish)
     gate_px: float = _p(30.0, 1, None, "largest centroid jump between frames for one track, px")
     max_gap: int = _p(2, 0, 100, "frames a track may go unseen and still continue")
     merge_area_factor: float = _p(1.6, 1.0, None, "a blob this many times the typical area is merged fish")
@@ -169,10 +209,12 @@ class GraphParams:
 
 @section("plan")
 class PlanParams:
-    goals: Optional[list] = _p(None, help="goal positions [[x, y], ...], px; null = scenario A-B-C")
+    goals: Optional[list] = _p(None, help="goal positions [[x, y], ...], px; null = scenario A-B-C",
+                               check=_points)
     random_goals: int = _p(0, 0, 10_000, "instead of goals: this many random goals in the legal area")
     seed: int = _p(0, 0, None, "seed of random goals and of the NN mode's speed draws")
-    legal: Optional[list] = _p(None, help="legal area [x0, y0, x1, y1], px; null = frame (or ROI) minus margin")
+    legal: Optional[list] = _p(None, help="legal area [x0, y0, x1, y1], px; null = frame (or ROI) minus margin",
+                               check=_box)
     legal_margin: float = _p(0.6, 0, 10, "margin of the default legal area, in body lengths")
     cost_bound: float = _p(2.0, 0, None, "largest graph cost of the way to a loop or gateway")
     horizon: int = _p(150, 1, 100_000, "most frames of one committed plan")
@@ -241,6 +283,10 @@ def _check_value(sec: str, f: dataclasses.Field, value, hints, problems: list[st
         if lo is not None and value < lo or hi is not None and value > hi:
             rng = f"[{lo if lo is not None else '-inf'}, {hi if hi is not None else 'inf'}]"
             problems.append(f"{where}: '{sec}.{f.name}' = {value!r} is out of range {rng}")
+    check = f.metadata.get("check")
+    wrong = check(value) if check is not None else None
+    if wrong:
+        problems.append(f"{where}: '{sec}.{f.name}' = {value!r}: {wrong}")
     return value
 
 
@@ -306,7 +352,10 @@ def load_params(files, overrides=()) -> Params:
             if not isinstance(body, dict):
                 problems.append(f"{path}: section '{sec}' must be a mapping")
                 continue
+            paths = {f.name for f in dataclasses.fields(SECTIONS[sec]) if f.metadata.get("path")}
             for k, v in body.items():
+                if k in paths and isinstance(v, str) and v and not Path(v).is_absolute() and "://" not in v:
+                    v = str(Path(path).resolve().parent / v)  # a file's relative path: relative to that file
                 merged[sec][k] = v
                 origin[f"{sec}.{k}"] = str(path)
     for key, v in overrides:
@@ -329,7 +378,7 @@ def load_params(files, overrides=()) -> Params:
             where = origin.get(f"{sec}.{k}", "params")
             if k not in fields:
                 problems.append(f"{where}: unknown parameter '{sec}.{k}'"
-                                f"{did_you_mean(f'{sec}.{k}', [f'{sec}.{n}' for n in fields])}")
+                                f"{did_you_mean(k, fields, prefix=sec + '.')}")
                 continue
             kwargs[k] = _check_value(sec, fields[k], v, hints, problems, where)
         if not problems:
