@@ -47,7 +47,9 @@ def _common(p: argparse.ArgumentParser, scheduler=True):
         p.add_argument("--dashboard", action="store_true", help="serve and print the dask dashboard link")
 
 
-def _setup(args, overrides=None):
+def _setup(args, overrides=None, store="w"):
+    """Flow, parameter files, parameters and the store (opened with ``store`` as its mode; None: not
+    yet, see :func:`_store`): bad input is reported before the store is touched."""
     import fishflow.tasks  # noqa: F401  (registers the tasks)
 
     flow = load_flow(args.flow or _default("flows/fish.yaml"))
@@ -56,8 +58,11 @@ def _setup(args, overrides=None):
         files = [_default("params.yaml")] + files
     ov = overrides if overrides is not None else [parse_override(s) for s in args.set]
     params = load_params(files, ov)
-    store = open_store(args.store or os.environ.get("FISHFLOW_STORE") or "store")
-    return flow, files, params, store
+    return flow, files, params, None if store is None else _store(args, store)
+
+
+def _store(args, mode="w"):
+    return open_store(args.store or os.environ.get("FISHFLOW_STORE") or "store", mode)
 
 
 def _connect(args, progress=True):
@@ -107,21 +112,22 @@ def _dask_report(runner, store, run_id):
 
 
 def cmd_run(args):
-    flow, files, params, store = _setup(args)
-    instances = engine.plan(flow, params, args.tasks or None)
+    flow, files, params, _ = _setup(args, store=None)
+    instances = engine.plan(flow, params, args.tasks or None)  # a bad video is reported here, store untouched
+    store = _store(args)
     run_id = store.new_run_id()
     record = {"run": run_id, "command": "run", "flow": flow.path, "params_files": files,
               "overrides": args.set, "params": params.as_dict(), "started": time.time(),
               "host": socket.gethostname(), "pid": os.getpid(), "status": "running",
               "tasks": [{"id": i.id, "key": i.key, "status": "planned"} for i in instances.values()]}
     store.write_run(run_id, record)  # first as "running": gc keeps what a run in progress uses
-    store.wait_for_gc()  # ...or, if a gc was already deleting, it has finished before anything is looked up
-    store.clean_staging([(i.id, i.key) for i in instances.values()])  # dead runs' debris of these keys
     t0 = time.perf_counter()
     done: dict = {}
     report: list[str] = []
-    runner_ctx, idle = _runner_for(args, store, instances.values())
     try:
+        store.wait_for_gc()  # ...or, if a gc was already deleting, it has finished before anything is looked up
+        store.clean_staging([(i.id, i.key) for i in instances.values()])  # dead runs' debris of these keys
+        runner_ctx, idle = _runner_for(args, store, instances.values())
         with runner_ctx as runner:
             print(f"fishflow run {run_id}: {len(instances)} tasks, store {store.url_root}, scheduler "
                   f"{'none needed (every task is cached)' if idle else args.scheduler}", flush=True)
@@ -159,7 +165,7 @@ def cmd_run(args):
 
 
 def cmd_status(args):
-    flow, files, params, store = _setup(args)
+    flow, files, params, store = _setup(args, store="r")
     instances = engine.plan(flow, params, args.tasks or None)
     for tid, why in engine.status(store, instances):
         print(f"{tid:<16} {'up to date' if why is None else 'stale':<11} {instances[tid].key[:10]}"
@@ -180,11 +186,12 @@ def cmd_sweep(args):
         raise FishflowError("sweep needs at least one -S key=v1,v2,... with several values")
     points = [list(p) for p in itertools.product(*axes)]
     groups = []
-    flow, files, _, store = _setup(args, fixed + points[0])
+    flow, files, _, _ = _setup(args, fixed + points[0], store=None)
     # Flow, files and store are the same for every point: only the parameters differ.
     for pt in points:
         groups.append(engine.plan(flow, load_params(files, fixed + pt), args.tasks or None))
     planned = {i.key: i for g in groups for i in g.values()}
+    store = _store(args)
     n_unique = len(planned)
     print(f"fishflow sweep: {len(points)} points, {sum(len(g) for g in groups)} task instances, "
           f"{n_unique} unique", flush=True)
@@ -193,15 +200,20 @@ def cmd_sweep(args):
             "host": socket.gethostname(), "pid": os.getpid()}
     store.write_run(run_id, dict(base, status="running",  # gc keeps what a run in progress uses
                                  tasks=[{"id": i.id, "key": k, "status": "planned"} for k, i in planned.items()]))
-    store.wait_for_gc()
-    store.clean_staging([(i.id, k) for k, i in planned.items()])
-    t0 = time.perf_counter()
-    runner_ctx, _ = _runner_for(args, store, planned.values(), progress=False)
-    with runner_ctx as runner:
-        done = engine.execute(store, groups, runner, log=lambda m: print(m, flush=True), parallel=True)
+    t0, done = time.perf_counter(), {}
+    try:
+        store.wait_for_gc()
+        store.clean_staging([(i.id, k) for k, i in planned.items()])
+        runner_ctx, _ = _runner_for(args, store, planned.values(), progress=False)
+        with runner_ctx as runner:
+            engine.execute(store, groups, runner, log=lambda m: print(m, flush=True), parallel=True, done=done)
+    except BaseException as e:
+        with contextlib.suppress(Exception):  # the sweep's own error is the one to report
+            store.write_run(run_id, dict(base, seconds=time.perf_counter() - t0, status="failed",
+                                         error=engine.format_exception(e), tasks=_sweep_tasks(planned, done)))
+        raise
     store.write_run(run_id, dict(base, seconds=time.perf_counter() - t0, status="ok",
-                                 tasks=[{"id": o.id, "key": k, "status": o.status, "seconds": o.seconds,
-                                         "reason": o.reason, "metrics": o.metrics} for k, o in done.items()]))
+                                 tasks=_sweep_tasks(planned, done)))
     rows = []
     for pt, g in zip(points, groups):
         row = {k: v for k, v in pt}
@@ -219,11 +231,28 @@ def cmd_sweep(args):
     path = store.put_text(f"sweeps/{sweep_id}.csv", table.getvalue())
     store.put_text(f"sweeps/{sweep_id}.json", json.dumps(
         {"sweep": sweep_id, "axes": [[k for k, _ in a][0] for a in axes], "rows": rows}, default=str))
-    print("  ".join(cols))
-    for r in rows:
-        print("  ".join(_fmt(r.get(c, "")) for c in cols))
+    print(_sweep_text(cols, rows))
     print(f"sweep table: {path}")
     return 0
+
+
+def _sweep_text(cols, rows) -> str:
+    """The sweep table for the terminal, aligned: one column per point (one line per parameter and
+    metric) when there are few points, else one line per point."""
+    cells = [[_fmt(r.get(c, "")) for c in cols] for r in rows]
+    if len(rows) <= 10:
+        grid = [["", *(f"point {i + 1}" for i in range(len(rows)))]]
+        grid += [[c, *(cells[i][j] for i in range(len(rows)))] for j, c in enumerate(cols)]
+    else:
+        grid = [list(cols), *cells]
+    widths = [max(len(row[k]) for row in grid) for k in range(len(grid[0]))]
+    return "\n".join("  ".join(v.ljust(w) for v, w in zip(row, widths)).rstrip() for row in grid)
+
+
+def _sweep_tasks(planned, done):
+    return [{"id": i.id, "key": k, "status": done[k].status if k in done else "not run",
+             "seconds": done[k].seconds if k in done else 0.0, "reason": done[k].reason if k in done else None,
+             "metrics": done[k].metrics if k in done else {}} for k, i in planned.items()]
 
 
 def _fmt(v):
@@ -233,7 +262,7 @@ def _fmt(v):
 
 
 def cmd_dag(args):
-    flow, _, params, store = _setup(args)
+    flow, _, params, store = _setup(args, store="r")
     instances = engine.plan(flow, params)
     st = dict(engine.status(store, instances))
     if args.png:
@@ -248,6 +277,9 @@ def cmd_dag(args):
 
 
 def _dag_png(flow, st, path):
+    if Path(path).suffix.lower() not in (".png", ".svg", ".pdf"):
+        raise FishflowError(f"--png {path}: name the picture .png (or .svg, .pdf)")
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     import matplotlib
 
     matplotlib.use("Agg")
@@ -272,15 +304,29 @@ def _dag_png(flow, st, path):
     plt.close(fig)
 
 
+# what each output kind exports to (by the file name's suffix); other kinds are files of their own type
+_EXPORT_SUFFIXES = {"table": (".csv",), "array": (".npy",), "frames": (".npy", ".mp4", ".avi"),
+                    "symmetric": (".npy",), "arrays": (".npz",)}
+
+
 def cmd_export(args):
-    flow, _, params, store = _setup(args)
+    flow, _, params, store = _setup(args, store="a")
     tid, out = flow.find_output(args.name)
     inst = engine.plan(flow, params, [tid])[tid]
+    with store.reading([(tid, inst.key)], "export"):  # gc keeps what is being exported
+        return _export(store, tid, inst, out, args)
+
+
+def _export(store, tid, inst, out, args):
     c = store.committed(tid, inst.key)
     if c is None:
         raise FishflowError(f"'{tid}' is not up to date for these parameters: run 'fishflow run {tid}' first")
     kind = c.kind(out)
     dest = Path(args.out)
+    allowed = _EXPORT_SUFFIXES.get(kind, (f".{kind}",))
+    if dest.suffix.lower() not in allowed:
+        raise FishflowError(f"--out {args.out}: {tid}.{out} is {'an' if kind[0] in 'aeiou' else 'a'} {kind} "
+                            f"output; name the file with {' or '.join(allowed)}")
     dest.parent.mkdir(parents=True, exist_ok=True)
     if kind == "table":
         write_csv(c.table(out), dest)
@@ -321,7 +367,7 @@ def write_csv(table: dict, dest):
 def cmd_gc(args):
     if args.keep < 0:
         raise FishflowError(f"--keep {args.keep}: give the number of recent runs to keep, 0 or more")
-    _, _, _, store = _setup(args)
+    _, _, _, store = _setup(args, store="a")
     removed = store.gc(keep_runs=args.keep)
     for r in removed:
         print(f"removed {r}")
@@ -333,8 +379,10 @@ def cmd_play(args):
     from .player import serve
     from .tasks.play import load_world
 
-    flow, _, params, store = _setup(args)
-    world = load_world(store, flow, params)
+    flow, _, params, store = _setup(args, store="a")
+    plan = engine.plan(flow, params, ["plan"])
+    with store.reading([(i.id, i.key) for i in plan.values()], "play"):  # gc keeps them while they load
+        world = load_world(store, flow, params)
     serve(world, host=args.host, port=args.port)
     return 0
 
@@ -342,7 +390,7 @@ def cmd_play(args):
 def cmd_report(args):
     from .report import build_report, build_sweep_report
 
-    flow, _, _, store = _setup(args)
+    flow, _, _, store = _setup(args, store="a")
     if args.sweep:
         path = build_sweep_report(store, args.sweep, flow)
     else:
@@ -354,7 +402,8 @@ def cmd_report(args):
         runs = [r for r in runs if r.get("command") == "run"]
         if not runs:
             raise FishflowError(f"no run recorded in {store.url_root}/runs: run 'fishflow run' first")
-        path = build_report(store, runs[-1], flow)
+        with store.reading([(t["id"], t["key"]) for t in runs[-1].get("tasks", []) if t.get("key")], "report"):
+            path = build_report(store, runs[-1], flow)
     print(f"report: {path}")
     return 0
 
@@ -363,8 +412,11 @@ def cmd_synth(args):
     from . import synthetic
     from .video import VideoWriter
 
-    traj = synthetic.simulate(args.frames, width=args.width, height=args.height, seed=args.seed,
-                              fish_length=args.fish_length)
+    try:
+        traj = synthetic.simulate(args.frames, width=args.width, height=args.height, seed=args.seed,
+                                  fish_length=args.fish_length)
+    except ValueError as e:  # a tank too small for the fish
+        raise FishflowError(f"synth: {e}") from None
     with VideoWriter(args.out, 25.0, (args.width, args.height)) as w:
         for s in range(0, args.frames, 64):
             frames, _ = synthetic.render(traj, s, min(args.frames, s + 64), color=args.color, seed=args.seed)
@@ -376,8 +428,52 @@ def cmd_synth(args):
     return 0
 
 
+def _int_at_least(lo):
+    def parse(text):
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"{v} is less than {lo}")
+        return v
+    return parse
+
+
+def _float_above(lo):
+    def parse(text):
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not v > lo:
+            raise argparse.ArgumentTypeError(f"{v} is not above {lo}")
+        return v
+    return parse
+
+
+def _port(text):
+    v = _int_at_least(0)(text)
+    if v > 65535:
+        raise argparse.ArgumentTypeError(f"{v} is not a port (0-65535; 0 = any free port)")
+    return v
+
+
+def _synthetic_colors():
+    from .synthetic import COLORS
+
+    return list(COLORS)
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors: ``fishflow gc: error: argument --keep: ... (see fishflow gc --help)``."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="fishflow", description="Video-based fish animation (Lee & Chen 2003) "
+    ap = _Parser(prog="fishflow", description="Video-based fish animation (Lee & Chen 2003) "
                                  "as a YAML DAG of tasks on dask over a zarr store.")
     sub = ap.add_subparsers(dest="cmd", required=True)
     p = sub.add_parser("run", help="run the flow (or up to the named tasks)")
@@ -406,7 +502,7 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p, scheduler=False)
     p.set_defaults(fn=cmd_gc)
     p = sub.add_parser("play", help="serve the interactive player for a finished run (127.0.0.1)")
-    p.add_argument("--port", type=int, default=8765, help="port (default 8765; 0 = any free port)")
+    p.add_argument("--port", type=_port, default=8765, help="port (default 8765; 0 = any free port)")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1, this machine only)")
     _common(p, scheduler=False)
     p.set_defaults(fn=cmd_play)
@@ -416,13 +512,15 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p, scheduler=False)
     p.set_defaults(fn=cmd_report)
     p = sub.add_parser("synth", help="write the built-in synthetic clip to a video file (+ truth CSV)")
-    p.add_argument("--out", required=True)
-    p.add_argument("--frames", type=int, default=600)
-    p.add_argument("--width", type=int, default=640)
-    p.add_argument("--height", type=int, default=480)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--color", default="dark")
-    p.add_argument("--fish-length", type=float, default=None)
+    p.add_argument("--out", required=True, metavar="FILE", help="the clip: .avi (MJPG) or .mp4 (mp4v); the "
+                   "ground truth goes beside it as FILE.truth.csv")
+    p.add_argument("--frames", type=_int_at_least(1), default=600, help="frames (default 600, at 25 fps)")
+    p.add_argument("--width", type=_int_at_least(16), default=640, help="tank width, px (default 640)")
+    p.add_argument("--height", type=_int_at_least(16), default=480, help="tank height, px (default 480)")
+    p.add_argument("--seed", type=_int_at_least(0), default=0, help="random seed of the swim and the tank")
+    p.add_argument("--color", default="dark", choices=_synthetic_colors(), help="the fish (default dark)")
+    p.add_argument("--fish-length", type=_float_above(0), default=None,
+                   help="body length, px (default: in proportion to the tank)")
     p.set_defaults(fn=cmd_synth)
     return ap
 
@@ -435,6 +533,10 @@ def main(argv=None) -> int:
     except FishflowError as e:
         print(f"fishflow: error: {e}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # the reader of our output went away (``fishflow status | head``): not an error
+        with contextlib.suppress(OSError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except Exception as e:
         cause = io_cause(e)
         if cause is None:
@@ -442,7 +544,10 @@ def main(argv=None) -> int:
         print(f"fishflow: error: I/O error: {engine.format_exception(cause)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("fishflow: interrupted", file=sys.stderr)
+        print("fishflow: interrupted", file=sys.stderr, flush=True)
+        # what finished is committed and the rest is cleaned up; a cluster interrupted while it started
+        # would still complain from distributed's exit hooks: that noise is not for the user
+        sys.stderr = open(os.devnull, "w")
         return 130
 
 

@@ -43,20 +43,18 @@ def text_progress(futures, width=40, interval=0.1, out=None):
     its error without waiting for the rest of the work.
     """
     out = out or sys.stdout
-    live = getattr(out, "isatty", lambda: False)()  # a log file gets a redraw only when the count moves
-    n, t0, shown = len(futures), time.perf_counter(), -1
+    live = getattr(out, "isatty", lambda: False)()  # a pipe or log file gets the final line only
+    n, t0 = len(futures), time.perf_counter()
     while True:
         done = sum(f.done() for f in futures)
         failed = any(f.status in ("error", "cancelled") for f in futures)
-        if live or done != shown or failed:
+        end = done == n or failed
+        if live or end:
             filled = width * done // max(n, 1)
-            out.write(f"\r[{'#' * filled}{' ' * (width - filled)}] | {100 * done // max(n, 1):3d}% Completed | "
-                      f"{time.perf_counter() - t0:5.1f}s")
+            out.write(f"{chr(13) if live else ''}[{'#' * filled}{' ' * (width - filled)}] | "
+                      f"{100 * done // max(n, 1):3d}% Completed | {time.perf_counter() - t0:5.1f}s{chr(10) if end else ''}")
             out.flush()
-            shown = done
-        if done == n or failed:
-            out.write("\n")
-            out.flush()
+        if end:
             return
         time.sleep(interval)
 
@@ -126,9 +124,17 @@ class Runner:
         self._checked, self._address = checked, address
 
     def _check_new_workers(self):
-        new = set(self.client.nthreads()) - self._checked
-        if new:
-            self._checked |= check_environment(self.client, self._address, new)
+        told = False
+        while True:
+            new = set(self.client.nthreads()) - self._checked
+            if new:
+                self._checked |= check_environment(self.client, self._address, new)
+            if self._checked & set(self.client.nthreads()):
+                return
+            if not told:
+                print(f"waiting for a dask worker to join {self._address}", flush=True)
+                told = True
+            time.sleep(1.0)
 
     def compute(self, delayeds, progress=None):
         delayeds = list(delayeds)
@@ -136,12 +142,20 @@ class Runner:
             return []
         if self.client is None:
             return list(dask.compute(*delayeds, scheduler=self.scheduler))
+        restrict = {}
         if self._checked is not None:
             self._check_new_workers()  # a worker that joined since the last computation
-        futures = self.client.compute(delayeds)
-        if self.progress if progress is None else progress:
-            text_progress(futures)
-        return self.client.gather(futures)
+            # one that joins during this computation gets none of its tasks: it is checked before the next
+            restrict = {"workers": sorted(self._checked & set(self.client.nthreads()))}
+        futures = self.client.compute(delayeds, **restrict)
+        try:
+            if self.progress if progress is None else progress:
+                text_progress(futures)
+            return self.client.gather(futures)
+        except BaseException:  # interrupted, or one task failed: the others need not go on
+            with contextlib.suppress(Exception):
+                self.client.cancel(futures)
+            raise
 
     @property
     def parallelism(self) -> int:
@@ -178,7 +192,7 @@ def connect(scheduler: str = "local", *, dashboard: bool = False, progress: bool
         n = n_workers or os.cpu_count() or 1
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
                                dashboard_address="127.0.0.1:8787" if dashboard else "127.0.0.1:0",
-                               silence_logs=logging.ERROR)
+                               silence_logs=logging.CRITICAL)  # task errors: the driver reports them
         client = Client(cluster)
     else:
         try:

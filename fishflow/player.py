@@ -40,6 +40,7 @@ from __future__ import annotations
 import asyncio
 import base64
 import difflib
+import errno
 import json
 import logging
 import math
@@ -55,6 +56,8 @@ import tornado.websocket
 from tornado.httpserver import HTTPServer
 from tornado.ioloop import IOLoop
 from tornado.netutil import bind_sockets
+
+from .errors import FishflowError
 
 __all__ = ["World", "make_app", "serve"]
 
@@ -333,7 +336,13 @@ def serve(world, *, host="127.0.0.1", port=8765, **options):
         Passed to :func:`make_app`.
     """
     async def main():
-        sockets = bind_sockets(port, address=host)
+        try:
+            sockets = bind_sockets(port, address=host)
+        except OSError as e:
+            if e.errno != errno.EADDRINUSE:
+                raise
+            raise FishflowError(f"port {port} on {host} is in use: choose another with --port N, or --port 0 "
+                                "for any free port") from None
         HTTPServer(make_app(world, **options)).add_sockets(sockets)
         bound = sockets[0].getsockname()[1]
         shown = f"[{host}]" if ":" in host else host

@@ -75,7 +75,7 @@ _FILE_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
 
 def _valid_rel(rel: str) -> bool:
     sub, _, name = str(rel).partition("/")
-    return sub in ("runs", "sweeps", "gc") and bool(_FILE_NAME.fullmatch(name))
+    return sub in ("runs", "sweeps", "gc", "readers") and bool(_FILE_NAME.fullmatch(name))
 
 
 def _check_rel(rel: str) -> str:
@@ -197,7 +197,7 @@ def _is_dead(owner, host) -> bool:
     return alive is not None and time.time() - float(alive) > STALE_AFTER
 
 
-GC_WAIT = 600.0  # a run waits at most this long for a gc that is deleting from its store
+GC_HEARTBEAT = 10.0  # a gc rewrites its record this often while it deletes
 RUN_MAX_AGE = 86400.0  # a "running" record of another host older than this is a run that died
 
 
@@ -222,15 +222,16 @@ def _removed_while_written(task_id):
 
 
 class _Heartbeat:
-    """Calls ``beat`` every ``HEARTBEAT`` seconds in a daemon thread until stopped."""
+    """Calls ``beat`` every ``every`` seconds (``HEARTBEAT``) in a daemon thread until stopped."""
 
-    def __init__(self, beat):
+    def __init__(self, beat, every=None):
         self._stop = threading.Event()
+        self._every = HEARTBEAT if every is None else every
         self._thread = threading.Thread(target=self._run, args=(beat,), daemon=True, name="fishflow-heartbeat")
         self._thread.start()
 
     def _run(self, beat):
-        while not self._stop.wait(HEARTBEAT):
+        while not self._stop.wait(self._every):
             try:
                 beat()
             except Exception:  # noqa: BLE001 - a store that failed: the run itself reports it
@@ -444,7 +445,9 @@ class Committed:
 class Store:
     """A fishflow store at a local path (or ``file://`` URL) that every dask worker can reach."""
 
-    def __init__(self, root):
+    def __init__(self, root, mode="w"):
+        """``mode``: ``w`` creates the store if need be (and checks it can be written); ``r`` only reads
+        (a store that is not there reads as empty and is not created); ``a`` needs an existing store."""
         root = str(root)
         if root.startswith("file://"):
             root = root[len("file://"):]
@@ -453,14 +456,19 @@ class Store:
                                 "are supported")
         self.root = Path(root).resolve()
         self.url_root = str(self.root)
+        if mode == "a" and not (self.root / "objects").is_dir():
+            raise FishflowError(f"no fishflow store at {self.root}: run 'fishflow run' first (or give --store)")
+        if mode == "r":
+            return
         try:
-            for sub in ("objects", "staging", "refs", "runs", "sweeps", "gc"):
+            for sub in ("objects", "staging", "refs", "runs", "sweeps", "gc", "readers"):
                 (self.root / sub).mkdir(parents=True, exist_ok=True)
-            probe = self.root / "staging" / f".probe-{os.getpid()}-{uuid.uuid4().hex[:6]}"
-            probe.write_text("ok")
-            probe.unlink()
+                probe = self.root / sub / f".probe-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+                probe.write_text("ok")
+                probe.unlink()
         except OSError as e:
-            raise FishflowError(f"store {self.root} is not writable: {e.strerror}") from None
+            where = f" ({e.filename})" if e.filename else ""
+            raise FishflowError(f"store {self.root} is not writable: {e.strerror}{where}") from None
 
     # -- objects
     def object_path(self, task_id, key) -> Path:
@@ -584,44 +592,72 @@ class Store:
     def remove_file(self, rel: str):
         self._rel(rel).unlink(missing_ok=True)
 
-    # -- gc, and runs that start while it deletes
+    # -- gc, and runs or readers that start while it deletes
     @contextlib.contextmanager
     def _gc_intent(self):
         """While gc deletes, its record ``gc/<id>.json`` (host, pid, heartbeat) says so.
 
-        gc writes it before its last read of the run records; a run writes its own record before it
-        looks for gc records (:meth:`wait_for_gc`). So either gc sees the run and keeps its keys, or
-        the run sees gc and waits until it has finished, before it looks anything up."""
-        rel, started = f"gc/{self.new_run_id()}.json", time.time()
-        beat = lambda: self.put_text(rel, _owner_record(started))  # noqa: E731
+        gc writes it before its last read of the run and reader records; a run or reader writes its
+        own record before it looks for gc records (:meth:`wait_for_gc`). So either gc sees the run
+        and keeps its keys, or the run sees gc and waits until it has finished, before it looks
+        anything up."""
+        rel, started, stopped = f"gc/{self.new_run_id()}.json", time.time(), threading.Event()
+
+        def beat():
+            if not stopped.is_set():
+                self.put_text(rel, _owner_record(started))
+
         beat()
-        heartbeat = _Heartbeat(beat)
+        heartbeat = _Heartbeat(beat, GC_HEARTBEAT)
         try:
             yield
         finally:
+            stopped.set()
             heartbeat.stop()
             self.remove_file(rel)
 
     def gc_in_progress(self) -> list[dict]:
-        """Records of the gc runs deleting from this store now (a dead one's record is ignored)."""
+        """Records of the gc runs deleting from this store now. One of this host is alive while its
+        process is; one of another host until its heartbeat is ``STALE_AFTER`` s old (clocks differ)."""
         host = socket.gethostname()
         return [r for r in self._list_json("gc") if isinstance(r, dict) and "pid" in r and not _is_dead(r, host)]
 
-    def wait_for_gc(self, log=print, timeout=GC_WAIT, poll=0.2):
-        """Return once no gc is deleting from this store; a run calls this after writing its record
-        as running, and before it looks up any cached output."""
+    def wait_for_gc(self, log=print, timeout=None, poll=0.2):
+        """Return once no gc is deleting from this store; a run or reader calls this after writing its
+        record, and before it looks up any cached output. It waits as long as the gc lives (``timeout``
+        None), and raises after ``timeout`` seconds otherwise."""
         t0, told = time.monotonic(), False
         while busy := self.gc_in_progress():
+            who = f"gc (pid {busy[0].get('pid')} on {busy[0].get('host')})"
             if not told:
-                log(f"waiting for gc (pid {busy[0].get('pid')} on {busy[0].get('host')}) to finish deleting "
-                    f"old entries from {self.url_root}")
+                log(f"waiting for {who} to finish deleting old entries from {self.url_root}; a gc of "
+                    f"another host that stopped is taken for dead {STALE_AFTER:.0f} s after its last "
+                    f"heartbeat")
                 told = True
-            if time.monotonic() - t0 > timeout:
-                raise FishflowError(
-                    f"a gc (pid {busy[0].get('pid')} on {busy[0].get('host')}) has been deleting from store "
-                    f"{self.url_root} for more than {timeout:.0f} s: run again when it has finished (if no "
-                    f"gc is running, remove the records in {self.url_root}/gc/)")
+            if timeout is not None and time.monotonic() - t0 > timeout:
+                raise FishflowError(f"a {who} has been deleting from store {self.url_root} for more than "
+                                    f"{timeout:.0f} s: run again when it has finished")
             time.sleep(poll)
+
+    def _readers(self) -> list[dict]:
+        return self._list_json("readers")
+
+    @contextlib.contextmanager
+    def reading(self, keys, command="read"):
+        """For a command that reads committed outputs without running (export, play, report): while
+        it reads, its record ``readers/<id>.json`` (like a running run's) makes gc keep ``keys``
+        (``(task_id, key)`` pairs); it waits for a gc already deleting before it yields."""
+        rid = self.new_run_id()
+        rel = f"readers/{rid}.json"
+        self.put_text(rel, _dumps({"run": rid, "command": command, "status": "running",
+                                   "host": socket.gethostname(), "pid": os.getpid(), "started": time.time(),
+                                   "tasks": [{"id": t, "key": k} for t, k in keys]}))
+        try:
+            self.wait_for_gc()
+            yield
+        finally:
+            with contextlib.suppress(OSError):
+                self.remove_file(rel)
 
     def gc(self, keep_runs: int = 5) -> list[str]:
         """Remove objects that neither the last ``keep_runs`` runs, nor a run still in progress (its
@@ -631,7 +667,7 @@ class Store:
                   for p in sorted(tdir.iterdir()) if (tdir.name, p.name) not in live]
         removed = []
         with self._gc_intent():
-            live |= _running_keys(self.runs())  # a run that started meanwhile
+            live |= self._live_keys(keep_runs)  # a run or reader that started (or even finished) meanwhile
             for tid, p in doomed:
                 if (tid, p.name) not in live and self._delete(p):
                     removed.append(f"{tid}/{p.name}")
@@ -642,7 +678,7 @@ class Store:
         each task's ref (its latest result)."""
         runs = self.runs()
         live = {(t["id"], t["key"]) for rec in (runs[-keep_runs:] if keep_runs > 0 else []) for t in rec.get("tasks", [])}
-        live |= _running_keys(runs)
+        live |= _running_keys(runs + self._readers())
         live |= {(tid, ref.get("key")) for tid, ref in self._refs()}
         return live
 
@@ -663,10 +699,11 @@ class Store:
 
 
 # ------------------------------------------------------------------ stores at fsspec URLs
-def open_store(root) -> "Store":
+def open_store(root, mode="w") -> "Store":
     """The store at ``root``: a local path or ``file://`` URL (:class:`Store`), or an fsspec URL such as
-    ``s3://bucket/store`` that every worker can reach (:class:`RemoteStore`)."""
-    return RemoteStore(root) if is_url(str(root)) else Store(root)
+    ``s3://bucket/store`` that every worker can reach (:class:`RemoteStore`). ``mode`` as for
+    :class:`Store` (a URL store has no folders to create)."""
+    return RemoteStore(root) if is_url(str(root)) else Store(root, mode)
 
 
 def _attempt_name() -> str:
@@ -936,7 +973,7 @@ class RemoteStore(Store):
                        (committed if (tid, key) not in live else committed[1:])]
         removed = []
         with self._gc_intent():
-            live |= _running_keys(self.runs())  # a run that started meanwhile
+            live |= self._live_keys(keep_runs)  # a run or reader that started (or even finished) meanwhile
             for tid, key, path, extra_copy in doomed:
                 if extra_copy or (tid, key) not in live:
                     try:

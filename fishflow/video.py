@@ -187,6 +187,8 @@ class VideoWriter:
 
     def __init__(self, path, fps, size):
         path = str(path)
+        if os.path.splitext(path)[1].lower() not in (".avi", ".mp4", ".mov"):
+            raise FishflowError(f"cannot write video {path}: name it .avi (MJPG), .mp4 or .mov (mp4v)")
         fourcc = cv2.VideoWriter_fourcc(*("MJPG" if path.lower().endswith(".avi") else "mp4v"))
         os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
         self._w = cv2.VideoWriter(path, fourcc, float(fps), (int(size[0]), int(size[1])))

@@ -122,3 +122,33 @@ def test_unwritable_store(tmp_path):
     blocker.write_text("x")
     r = fishflow("run", "--store", str(blocker / "store"))
     _check_bad(r, "is not writable")
+
+
+def test_a_bad_video_leaves_no_store_behind(tmp_path, store):
+    """Bad input is reported before the store is touched; read-only commands never create one."""
+    _check_bad(fishflow("run", "-S", f"source.path={tmp_path / 'nope.avi'}", store=store), "does not exist")
+    assert fishflow("status", store=store, check=0).stdout.count("(never run)") > 5
+    fishflow("dag", store=store, check=0)
+    assert not store.exists()
+    _check_bad(fishflow("export", "motion", "--out", str(tmp_path / "m.csv"), store=store),
+               f"no fishflow store at {store}")
+    _check_bad(fishflow("gc", store=store), "no fishflow store")
+    assert not store.exists()
+
+
+@pytest.mark.parametrize("args, says", [
+    (["synth", "--out", "c.avi", "--color", "purple"], "argument --color: invalid choice: 'purple'"),
+    (["synth", "--out", "c.avi", "--frames", "0"], "argument --frames: 0 is less than 1"),
+    (["synth", "--out", "c.txt", "--frames", "3"], "name it .avi (MJPG), .mp4 or .mov"),
+    (["synth", "--out", "c.avi", "--frames", "3", "--width", "40", "--height", "40", "--fish-length", "60"],
+     "tank is too small"),
+    (["gc", "--keep", "abc"], "argument --keep: invalid int value: 'abc'"),
+    (["play", "--port", "99999"], "99999 is not a port (0-65535"),
+    (["dag", "--png", "dag.txt"], "name the picture .png"),
+])
+def test_bad_command_arguments_are_one_line(tmp_path, args, says):
+    r = fishflow(*[str(tmp_path / a) if a.startswith(("c.", "dag.")) else a for a in args],
+                 store=tmp_path / "s")
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and says in r.stderr, r.stderr
+    assert not list(tmp_path.glob("c.*"))

@@ -91,6 +91,37 @@ def test_unknown_and_mistyped_parameters(tmp_path):
     assert "unknown section 'segmnt'; did you mean 'segment'?" in msg
 
 
+@pytest.mark.parametrize("override, says", [
+    ("plan.goals=[[100,80,5]]", "each goal is [x, y] in px"),
+    ("plan.goals=[[a,b]]", "each goal is [x, y] in px"),
+    ("plan.goals=[]", "give at least one goal"),
+    ("plan.legal=[10,10,5,50]", "expected x0 < x1 and y0 < y1"),
+    ("segment.roi=[0,0,10]", "expected [x0, y0, x1, y1]"),
+    ("track.fish=biggest", "use 'largest', 'longest' or a track id"),
+    ("track.fish=-1", "a track id is an integer >= 0"),
+    ("segment.nosuchkey=3", "(allowed: segment.close_radius, segment.edge_fraction,"),
+])
+def test_parameter_values_are_checked_before_anything_runs(override, says):
+    from fishflow.params import parse_override
+
+    with pytest.raises(ProblemList) as e:
+        load_params([ROOT / "params.yaml"], [parse_override(override)])
+    assert says in str(e.value), str(e.value)
+    load_params([ROOT / "params.yaml"], [parse_override("plan.goals=[[100, 80], [500.5, 300]]"),
+                                         parse_override("track.fish=3"), parse_override("segment.roi=[0,0,10,10]")])
+
+
+def test_a_relative_video_path_in_a_params_file_is_relative_to_that_file(tmp_path):
+    from fishflow.params import parse_override
+
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "p.yaml").write_text("source:\n  path: clips/a.avi\n")
+    got = load_params([ROOT / "params.yaml", tmp_path / "sub" / "p.yaml"])
+    assert got["source"].path == str(tmp_path / "sub" / "clips" / "a.avi")
+    got = load_params([ROOT / "params.yaml", tmp_path / "sub" / "p.yaml"], [parse_override("source.path=b.avi")])
+    assert got["source"].path == "b.avi"  # the command line's: relative to where the command runs
+
+
 def test_sweep_value_split_respects_brackets():
     assert split_sweep_values("1,2,[3,4]") == ["1", "2", "[3,4]"]
 
@@ -230,8 +261,15 @@ def test_sweep_shares_upstream(tmp_path):
     # the same sweep again is all cached: its table comes from the store, no cluster needed
     again = fishflow("sweep", "track", *SMALL, "-S", "segment.threshold=20,25,30,35", "--scheduler",
                      "tcp://127.0.0.1:9", store=store, check=0)
-    table = lambda out: [l for l in out.splitlines() if l.startswith(("20 ", "25 ", "30 ", "35 "))]
-    assert table(again.stdout) == table(r.stdout) and len(table(r.stdout)) == 4, again.stdout
+    def table(out):  # one column per point, one line per parameter and metric
+        lines = out.splitlines()
+        start = next(i for i, l in enumerate(lines) if l.split()[:2] == ["point", "1"])
+        return lines[start:next(i for i, l in enumerate(lines) if l.startswith("sweep table:"))]
+
+    assert table(r.stdout)[0].split() == ["point", "1", "point", "2", "point", "3", "point", "4"], r.stdout
+    assert [l.split() for l in table(r.stdout) if l.startswith("segment.threshold ")] == [
+        ["segment.threshold", "20", "25", "30", "35"]], r.stdout
+    assert table(again.stdout) == table(r.stdout), again.stdout
 
 
 def test_external_scheduler_gives_same_outputs(tmp_path):
@@ -275,10 +313,12 @@ def test_scheduler_without_this_fishflow_is_one_clear_error(tmp_path, cluster):
     assert not any((tmp_path / "s").rglob("_fishflow.json"))
 
 
-def test_a_worker_that_joins_later_with_other_code_is_refused(tmp_path):
-    """Workers that join an external cluster after the run started are probed before the next
-    computation: one running other fishflow code stops the run with one clear error."""
+def test_workers_that_join_later_are_checked_before_they_get_work(tmp_path):
+    """Workers that join an external cluster after the run connected get no task of the computation
+    under way; they are probed before the next one, and one running other fishflow code stops the run
+    with one clear error."""
     import shutil
+    import threading
 
     import dask
 
@@ -289,22 +329,46 @@ def test_a_worker_that_joins_later_with_other_code_is_refused(tmp_path):
     shutil.copytree(ROOT / "fishflow", shadow, ignore=shutil.ignore_patterns("__pycache__"))
     with open(shadow / "segment.py", "a") as f:
         f.write("\n# an older checkout\n")
+    worker = ["dask", "worker", None, "--nthreads", "1", "--no-dashboard", "--host", "127.0.0.1"]
+    quiet = dict(stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    late = []
+
+    def where(i):  # defined here, so it is sent by value (the workers cannot import this test module)
+        import time
+
+        from distributed import get_worker
+
+        time.sleep(0.2)
+        return get_worker().address
+
+    def join(env=None):
+        late.append(subprocess.Popen([address if a is None else a for a in worker], env={**os.environ, **(env or {})},
+                                     **quiet))
+
+    def wait_for(n):
+        for _ in range(300):
+            if len(runner.client.nthreads()) == n:
+                return
+            time.sleep(0.1)
+        raise AssertionError(f"{n} workers never joined")
+
     with dask_processes(workers=1) as address, connect(address, progress=False) as runner:
-        assert runner.compute([dask.delayed(sum)([1, 2])]) == [3]
-        late = subprocess.Popen(["dask", "worker", address, "--nthreads", "1", "--no-dashboard", "--host",
-                                 "127.0.0.1"], env={**os.environ, "PYTHONPATH": str(shadow.parent)},
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
-            for _ in range(200):
-                if len(runner.client.nthreads()) == 2:
-                    break
-                time.sleep(0.1)
-            assert len(runner.client.nthreads()) == 2
+            first, = runner.client.nthreads()
+            timer = threading.Timer(0.5, join)  # a good worker joins while 30 tasks of 0.2 s run
+            timer.start()
+            assert set(runner.compute([dask.delayed(where)(i) for i in range(30)])) == {first}
+            timer.join()
+            wait_for(2)
+            assert len(set(runner.compute([dask.delayed(where)(i) for i in range(20)]))) == 2  # now it works
+            join({"PYTHONPATH": str(shadow.parent)})  # one with other fishflow source
+            wait_for(3)
             with pytest.raises(FishflowError, match=r"worker tcp://127\.0\.0\.1:\d+ runs fishflow 0\.1\.0 source"):
                 runner.compute([dask.delayed(sum)([1, 2])])
         finally:
-            late.terminate()
-            late.wait(timeout=30)
+            for p in late:
+                p.terminate()
+                p.wait(timeout=30)
 
 
 def test_progress_bar_ends_at_the_first_failed_task():
@@ -472,6 +536,33 @@ def test_gc_keeps_the_keys_of_a_run_that_starts_while_it_plans(tmp_path, monkeyp
         st.remove_file(f"runs/{rid}.json")
     assert [x.split("/")[0] for x in st.gc(keep_runs=1)] == ["segment"]
     assert seen == [1] and st.gc_in_progress() == [] and not list((store / "gc").iterdir())
+
+
+def test_gc_keeps_what_a_reader_reads_and_a_run_that_finished_meanwhile(tmp_path, monkeypatch):
+    """export, play and report read without running: their record in readers/ makes gc keep what they
+    read while they read. And a run that started and finished between gc's two looks is the newest
+    run: gc keeps its keys too."""
+    store = tmp_path / "store"
+    fishflow("run", "segment", *SMALL, "--scheduler", "sync", store=store, check=0)
+    fishflow("run", "segment", *SMALL, "-S", "segment.threshold=40", "--scheduler", "sync", store=store, check=0)
+    st = Store(store)
+    old = {t["id"]: t["key"] for t in st.runs()[0]["tasks"]}["segment"]
+    with st.reading([("segment", old)], "export"):
+        assert st.gc(keep_runs=0) == [] and st.committed("segment", old) is not None
+    assert not list((store / "readers").iterdir())
+    first_look, calls = Store._live_keys, []
+
+    def a_run_comes_and_goes(self, keep):
+        live = first_look(self, keep)
+        calls.append(1)
+        if len(calls) == 1:  # between gc's two looks, a run uses the old key and finishes
+            time.sleep(1.1)  # run ids are dated in seconds: this one sorts last
+            rid = self.new_run_id()
+            self.write_run(rid, {"run": rid, "status": "ok", "tasks": [{"id": "segment", "key": old}]})
+        return live
+
+    monkeypatch.setattr(Store, "_live_keys", a_run_comes_and_goes)
+    assert st.gc(keep_runs=1) == [] and st.committed("segment", old) is not None
 
 
 def test_dag_text_and_png(tmp_path):

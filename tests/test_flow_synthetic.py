@@ -65,6 +65,12 @@ def test_exports_have_the_documented_columns(synthetic_store, tmp_path):
     D = np.load(dm)
     n = len(committed(synthetic_store, "features").load("frames")[...])
     assert D.shape == (n, n) and np.array_equal(D, D.T) and np.all(np.diag(D) == 0) and np.isfinite(D).all()
+    for name, wrong, says in (("distance_map.full", "d.csv", "is a symmetric output; name the file with .npy"),
+                              ("train_model.weights", "w.npy", "is an arrays output; name the file with .npz"),
+                              ("motion", "m.mp4", "is a table output; name the file with .csv")):
+        bad = fishflow("export", name, "--out", str(tmp_path / "bad" / wrong), store=synthetic_store, check=2)
+        assert says in bad.stderr and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
+    assert not (tmp_path / "bad").exists()
 
 
 def test_second_run_is_all_cached(synthetic_store):
