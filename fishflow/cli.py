@@ -533,10 +533,10 @@ def main(argv=None) -> int:
     except FishflowError as e:
         print(f"fishflow: error: {e}", file=sys.stderr)
         return 2
-    except BrokenPipeError:  # the reader of our output went away (``fishflow status | head``): not an error
-        with contextlib.suppress(OSError):
+    except BrokenPipeError:  # the reader of our output went away (``fishflow status | head``): the usual
+        with contextlib.suppress(OSError):  # exit status of a command whose pipe closed, and no message
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 0
+        return 141
     except Exception as e:
         cause = io_cause(e)
         if cause is None:
@@ -545,11 +545,18 @@ def main(argv=None) -> int:
         return 2
     except KeyboardInterrupt:
         print("fishflow: interrupted", file=sys.stderr, flush=True)
-        # what finished is committed and the rest is cleaned up; a cluster interrupted while it started
-        # would still complain from distributed's exit hooks: that noise is not for the user
-        sys.stderr = open(os.devnull, "w")
         return 130
 
 
+def console():
+    """The ``fishflow`` command (and ``python -m fishflow``)."""
+    code = main()
+    if code == 130:
+        # what finished is committed and the rest is cleaned up; a cluster interrupted while it started
+        # would still complain from distributed's exit hooks: that noise is not for the user
+        sys.stderr = open(os.devnull, "w")
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    console()

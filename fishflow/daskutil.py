@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import os
 import sys
@@ -90,6 +91,34 @@ def _probe():
     return ns["fishflow_source"]
 
 
+@functools.lru_cache(maxsize=1)
+def source_resource() -> str:
+    """The dask worker resource that says a worker runs this process's fishflow source."""
+    return "fishflow_source_" + _probe()().rsplit(" ", 1)[1]
+
+
+def same_source_plugin():
+    """A worker plugin, sent by value, that gives every worker of an external cluster running this
+    process's fishflow source (those now and those that join or restart later) the resource
+    :func:`source_resource`, which each task of a run requires. A worker without it (another
+    fishflow, or none) never gets a task: no result is stored under this code's keys that other code
+    computed. An adaptive cluster still sees the tasks waiting and scales up."""
+    from distributed.diagnostics.plugin import WorkerPlugin
+
+    source, resource = _probe()(), source_resource()
+
+    class SameSource(WorkerPlugin):
+        name = f"fishflow-same-source-{resource}"
+
+        async def setup(self, worker=None):
+            ns = {"__name__": "fishflow_probe"}
+            exec(_PROBE, ns)
+            if ns["fishflow_source"]() == source:
+                await worker.set_resources(**{resource: 1e9})
+
+    return SameSource()
+
+
 def check_environment(client, address, workers=None) -> set:
     """The scheduler and every connected worker import the fishflow this process runs, the same
     source files (the task graphs name its functions, and outputs are keyed by this process's code);
@@ -124,17 +153,9 @@ class Runner:
         self._checked, self._address = checked, address
 
     def _check_new_workers(self):
-        told = False
-        while True:
-            new = set(self.client.nthreads()) - self._checked
-            if new:
-                self._checked |= check_environment(self.client, self._address, new)
-            if self._checked & set(self.client.nthreads()):
-                return
-            if not told:
-                print(f"waiting for a dask worker to join {self._address}", flush=True)
-                told = True
-            time.sleep(1.0)
+        new = set(self.client.nthreads()) - self._checked
+        if new:
+            self._checked |= check_environment(self.client, self._address, new)
 
     def compute(self, delayeds, progress=None):
         delayeds = list(delayeds)
@@ -144,9 +165,10 @@ class Runner:
             return list(dask.compute(*delayeds, scheduler=self.scheduler))
         restrict = {}
         if self._checked is not None:
-            self._check_new_workers()  # a worker that joined since the last computation
-            # one that joins during this computation gets none of its tasks: it is checked before the next
-            restrict = {"workers": sorted(self._checked & set(self.client.nthreads()))}
+            self._check_new_workers()  # a worker that joined since the last computation: one clear error
+            # ...and one that joins during this computation runs its tasks only once its own check (the
+            # plugin of same_source_plugin) has found this fishflow there and given it the resource
+            restrict = {"resources": {source_resource(): 1}}
         futures = self.client.compute(delayeds, **restrict)
         try:
             if self.progress if progress is None else progress:
@@ -195,11 +217,13 @@ def connect(scheduler: str = "local", *, dashboard: bool = False, progress: bool
                                silence_logs=logging.CRITICAL)  # task errors: the driver reports them
         client = Client(cluster)
     else:
+        timeout = dask.config.get("distributed.comm.timeouts.connect")  # dask's own setting (30 s)
         try:
-            client = Client(scheduler, timeout="10s")
+            client = Client(scheduler, timeout=timeout)
         except (OSError, TimeoutError, ValueError) as e:
             raise FishflowError(f"cannot reach dask scheduler {scheduler!r}: {e} (give host:port of a "
-                                "running 'dask scheduler', or 'local')") from None
+                                f"running 'dask scheduler', or 'local'; waited {timeout}, dask config "
+                                "distributed.comm.timeouts.connect)") from None
         cluster = None
         try:
             checked = check_environment(client, scheduler)
@@ -208,6 +232,9 @@ def connect(scheduler: str = "local", *, dashboard: bool = False, progress: bool
             raise
     try:
         client.register_plugin(_one_thread_plugin(), name="fishflow-one-thread")
+        if cluster is None:
+            plugin = same_source_plugin()
+            client.register_plugin(plugin, name=plugin.name)
         yield Runner(client, "distributed", progress, **({} if cluster is not None else
                                                           {"checked": checked, "address": scheduler}))
     finally:

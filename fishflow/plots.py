@@ -82,25 +82,30 @@ def arrows_png(dx, dy, *, title) -> bytes:
     return to_png(fig)
 
 
-def trajectory_png(x, y, *, goals, legal, mode=None, title, size=None) -> bytes:
-    """A fish path with goals A, B, C ... and the legal area (Figs. 11-12); colour by mode if given."""
+def trajectory_png(x, y, *, goals, legal, mode=None, title, size=None, reach=None) -> bytes:
+    """A fish path with goals A, B, C ... and the legal area (Figs. 11-12); colour by mode if given;
+    ``reach`` (px, one body length): the circle around each goal within which it counts as reached."""
     fig, ax = plt.subplots(figsize=(7, 5.5))
     x, y = np.asarray(x, float), np.asarray(y, float)
     if mode is None:
-        ax.plot(x, y, lw=1.2, color="#1f5fa8")
+        ax.plot(x, y, lw=1.2, color="#1f5fa8", label="fish path")
     else:
         mode = np.asarray(mode)
         for name, colour in (("video", "#1f5fa8"), ("nn", "#e0301e")):
             sel = np.where(mode == name, 1.0, np.nan)
             ax.plot(x * sel, y * sel, lw=1.6, color=colour, label=f"{name} mode")
-        ax.legend(loc="upper right", fontsize=8)
     x0, y0, x1, y1 = legal
-    ax.add_patch(plt.Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, ls="--", color="#666"))
+    ax.add_patch(plt.Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, ls="--", color="#666",
+                               label="legal area"))
     for k, (gx, gy) in enumerate(goals):
-        ax.plot(gx, gy, "o", color="#f0a000", ms=9)
+        ax.plot(gx, gy, "o", color="#f0a000", ms=9, label="goal" if k == 0 else None)
+        if reach:
+            ax.add_patch(plt.Circle((gx, gy), reach, fill=False, color="#f0a000", lw=1,
+                                    label="reached within (1 body length)" if k == 0 else None))
         ax.text(gx + 6, gy - 6, chr(ord("A") + k % 26), fontsize=12, weight="bold")
     if len(x):
-        ax.plot(x[0], y[0], "s", color="k", ms=6)
+        ax.plot(x[0], y[0], "s", color="k", ms=6, label="start")
+    ax.legend(loc="upper right", fontsize=7, framealpha=0.8)
     if size is not None:
         ax.set_xlim(0, size[0])
         ax.set_ylim(size[1], 0)

@@ -39,8 +39,8 @@ CAPTIONS = {
     "distance_map.png_full": "Fig. 5 distance maps (full)",
     "distance_map.png_gated": "Fig. 5 distance maps (gated)",
     "loops.plot_map": "Fig. 5 with loops",
-    "loops.plot_arrows": "Fig. 7 loop displacements",
-    "position_table.plot": "Fig. 7 loop displacements",
+    "loops.plot_arrows": "Fig. 7a loop displacements",
+    "position_table.plot": "Fig. 7 position table displacements",
     "train_model.plot_loss": "Fig. 10 training error",
     "nn_play.plot": "Fig. 11 NN play",
     "plan.plot": "Fig. 12 hybrid play",
@@ -160,6 +160,49 @@ def _draw_dag(g: nx.DiGraph, tasks: dict, path: Path) -> None:
         fig.savefig(path, format="svg")
 
 
+# What the metrics the tasks publish mean (fractions are 0-1, lengths px unless said).
+METRIC_HELP = {
+    "frames_with_fish": "fraction of frames with at least one fish blob",
+    "blobs_per_frame": "blobs per frame, on average",
+    "valid_fraction": "fraction of frames measurable (the fish found whole, not merged, off the wall)",
+    "mask_iou_median": "median mask IoU against the synthetic ground truth",
+    "centroid_err_median": "median centroid error against the ground truth, px",
+    "tracks": "fish tracks found", "sprite_size": "sprite side, px", "body_length": "fish body length, px",
+    "heading_jump_frames": "tracked frames that posture found unmeasurable",
+    "n_rows": "feature vectors (measurable frames)", "feature_size": "values per feature vector",
+    "tile": "tile side of the distance map, rows",
+    "work_saved": "fraction of pair-distance work the Eq. 6 gate skipped",
+    "pairs_passing_gate": "fraction of frame pairs that pass the Eq. 6 gate",
+    "typical_consecutive": "median distance between consecutive frames",
+    "loops_full": "loops found on the full (ungated) map", "n_loops": "video loops kept",
+    "gated_recall_of_full_passing": "fraction of the full map's loops that pass the gate also found on the "
+                                    "gated map",
+    "gated_extra": "loops found on the gated map only",
+    "cost_in_consecutive_range": "fraction of loops whose jump cost lies within the consecutive-frame range",
+    "quadrants_covered": "quadrants (of 4) the position table reaches",
+    "train_seconds": "training time, s", "samples": "training samples",
+    "loss_epoch20_over_final": "training loss at epoch 20 over the final loss",
+    "images": "images in the database", "modes": "swimming modes present",
+    "orientation_coverage": "fraction of the 24 orientation bins x 3 modes with an image",
+    "goals": "goals set", "goals_reached": "fraction of goals reached (within a body length)",
+    "trials": "random chases run", "trials_reached": "fraction of random chases that reached their goal",
+    "trials_frames_outside_legal": "frames outside the legal area, over all chases",
+    "trials_frames_per_straight_max": "worst chase: frames played over the frames a straight swim at mean "
+                                      "speed would take",
+    "frames": "frames played", "frames_outside_legal": "frames outside the legal area",
+    "video_share": "fraction of frames played from video loops (the rest: neural-network mode)",
+    "mode_switches": "switches between video-loop and neural-network mode", "seams": "seams (jumps) played",
+    "gateways": "gateways found", "images_with_gateway": "fraction of synthetic images with a gateway",
+    "threshold": "gateway distance threshold", "video_nodes_kept": "video frames in the transition graph",
+    "video_nodes_cut": "video frames cut off (dead ends)", "loops_cut": "loops cut off (dead ends)",
+    "edges": "edges of the transition graph",
+    "consecutive_p95": "95th percentile of the change between consecutive played video frames",
+    "seam_worst": "largest change at a seam", "seams_within_p95": "fraction of seams no more visible than "
+                                                                 "consecutive_p95",
+    **{f"quadrant_{q}": f"position-table entries in quadrant {q}" for q in range(1, 5)},
+}
+
+
 # ------------------------------------------------------------------ the run report
 def _copy_output(committed, tid, name, kind, out: Path) -> str:
     fname = f"{tid}.{name}.{kind}"
@@ -245,14 +288,22 @@ def _run_page(store, record, flow, out: Path) -> None:
         for name, kind in obj.meta.get("outputs", {}).items():
             if kind == "png":
                 src = _copy_output(obj, tid, name, kind, out)
-                figures.append(f"<figure><img src=\"{_e(src)}\" alt=\"{_e(tid)}.{_e(name)}\">"
+                figures.append(f"<figure><a href=\"{_e(src)}\" title=\"full size\"><img src=\"{_e(src)}\" "
+                               f"alt=\"{_e(tid)}.{_e(name)}\"></a>"
                                f"<figcaption>{_e(_caption(flow, tid, name))} "
                                f"<span class=\"src\">{_e(tid)}.{_e(name)}</span></figcaption></figure>")
             elif kind in ("gif", "mp4"):
                 src = _copy_output(obj, tid, name, kind, out)
-                tag = (f"<img src=\"{_e(src)}\" alt=\"{_e(tid)}.{_e(name)}\">" if kind == "gif" else
-                       f"<video controls loop muted src=\"{_e(src)}\"><a href=\"{_e(src)}\">"
-                       f"{_e(src)}</a></video>")
+                if kind == "gif":
+                    tag = f"<img src=\"{_e(src)}\" alt=\"{_e(tid)}.{_e(name)}\">"
+                else:  # browsers do not decode mp4v: the page plays a WebM copy, the mp4 is a download
+                    from .video import to_webm
+
+                    webm = f"{src}.webm"
+                    link = f"<a href=\"{_e(src)}\">{_e(src)}</a> (MPEG-4, for video players)"
+                    tag = (f"<video controls loop muted src=\"{_e(webm)}\"></video><br>{link}"
+                           if to_webm(out / src, out / webm) else
+                           f"<p class=\"src\">Too long to show here: {link}; the GIF preview plays above.</p>")
                 media.append(f"<figure>{tag}<figcaption>{_e(_caption(flow, tid, name))} "
                              f"<span class=\"src\">{_e(tid)}.{_e(name)}</span></figcaption></figure>")
     body += figures or [_missing("No task of this run produced a figure.")]
@@ -288,8 +339,9 @@ def _run_page(store, record, flow, out: Path) -> None:
     body += media or [_missing("No task of this run rendered an animation (gif or mp4 output).")]
 
     body.append("<h2 id=\"metrics\">Metrics</h2>")
-    rows = [(tid, m, v) for tid, t in tasks.items() for m, v in (t.get("metrics") or {}).items()]
-    body.append(_table(("task", "metric", "value"), rows, numeric=(2,)) if rows
+    rows = [(tid, m, v, METRIC_HELP.get(m, "")) for tid, t in tasks.items()
+            for m, v in (t.get("metrics") or {}).items()]
+    body.append(_table(("task", "metric", "value", "meaning"), rows, numeric=(2,)) if rows
                 else _missing("No task of this run reported metrics."))
 
     body += _params_section(record)

@@ -201,19 +201,19 @@ GC_HEARTBEAT = 10.0  # a gc rewrites its record this often while it deletes
 RUN_MAX_AGE = 86400.0  # a "running" record of another host older than this is a run that died
 
 
+def _in_progress(rec) -> bool:
+    """A run (or reader) record with status ``running`` whose process is alive (this host) or that
+    started less than ``RUN_MAX_AGE`` s ago (another host)."""
+    if rec.get("status") != "running" or "pid" not in rec:
+        return False
+    if rec.get("host") == socket.gethostname():
+        return _pid_alive(int(rec["pid"]))
+    return time.time() - float(rec.get("started", 0)) < RUN_MAX_AGE
+
+
 def _running_keys(records):
-    """``(task, key)`` pairs planned by runs still in progress: records with status ``running`` whose
-    process is alive (this host) or that started less than ``RUN_MAX_AGE`` s ago (another host)."""
-    host, now = socket.gethostname(), time.time()
-    keys = set()
-    for rec in records:
-        if rec.get("status") != "running" or "pid" not in rec:
-            continue
-        alive = (_pid_alive(int(rec["pid"])) if rec.get("host") == host
-                 else now - float(rec.get("started", 0)) < RUN_MAX_AGE)
-        if alive:
-            keys.update((t["id"], t["key"]) for t in rec.get("tasks", []))
-    return keys
+    """``(task, key)`` pairs planned by runs still in progress (:func:`_in_progress`)."""
+    return {(t["id"], t["key"]) for rec in records if _in_progress(rec) for t in rec.get("tasks", [])}
 
 
 def _removed_while_written(task_id):
@@ -618,9 +618,11 @@ class Store:
 
     def gc_in_progress(self) -> list[dict]:
         """Records of the gc runs deleting from this store now. One of this host is alive while its
-        process is; one of another host until its heartbeat is ``STALE_AFTER`` s old (clocks differ)."""
-        host = socket.gethostname()
-        return [r for r in self._list_json("gc") if isinstance(r, dict) and "pid" in r and not _is_dead(r, host)]
+        process is and its heartbeat is fresh (a reused pid does not keep a dead gc alive); one of
+        another host until its heartbeat is ``STALE_AFTER`` s old (clocks differ)."""
+        host, now = socket.gethostname(), time.time()
+        return [r for r in self._list_json("gc") if isinstance(r, dict) and "pid" in r and not _is_dead(r, host)
+                and not (r.get("host") == host and now - float(r.get("alive", 0)) > 6 * GC_HEARTBEAT)]
 
     def wait_for_gc(self, log=print, timeout=None, poll=0.2):
         """Return once no gc is deleting from this store; a run or reader calls this after writing its
@@ -632,7 +634,7 @@ class Store:
             if not told:
                 log(f"waiting for {who} to finish deleting old entries from {self.url_root}; a gc of "
                     f"another host that stopped is taken for dead {STALE_AFTER:.0f} s after its last "
-                    f"heartbeat")
+                    f"heartbeat (if you know it is gone, remove its record in {self.url_root}/gc/)")
                 told = True
             if timeout is not None and time.monotonic() - t0 > timeout:
                 raise FishflowError(f"a {who} has been deleting from store {self.url_root} for more than "
@@ -641,6 +643,13 @@ class Store:
 
     def _readers(self) -> list[dict]:
         return self._list_json("readers")
+
+    def _clean_readers(self) -> list[str]:
+        """Remove the records of readers whose process is gone (killed before it could remove its own)."""
+        gone = [r["run"] for r in self._readers() if r.get("run") and not _in_progress(r)]
+        for rid in gone:
+            self.remove_file(f"readers/{rid}.json")
+        return [f"readers/{rid}.json" for rid in gone]
 
     @contextlib.contextmanager
     def reading(self, keys, command="read"):
@@ -671,7 +680,7 @@ class Store:
             for tid, p in doomed:
                 if (tid, p.name) not in live and self._delete(p):
                     removed.append(f"{tid}/{p.name}")
-        return removed + self.clean_staging()
+        return removed + self.clean_staging() + self._clean_readers()
 
     def _live_keys(self, keep_runs) -> set:
         """What gc keeps: the keys of the last ``keep_runs`` runs, of runs still in progress, and of
@@ -982,4 +991,4 @@ class RemoteStore(Store):
                         continue  # another gc took it
                     self._rm(path)
                     removed.append(f"{tid}/{key}/{path.rsplit('/', 1)[1]}")
-        return removed + self.clean_staging()
+        return removed + self.clean_staging() + self._clean_readers()

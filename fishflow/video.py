@@ -206,3 +206,30 @@ class VideoWriter:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def to_webm(src, dest, *, max_frames=1500) -> bool:
+    """Re-encode the video ``src`` as VP8 WebM at ``dest``, which browsers play (the mp4v of
+    :class:`VideoWriter` they do not). False, writing nothing, when ``src`` is longer than
+    ``max_frames`` (VP8 encodes at roughly 50 frames/s of 640x480 here) or cannot be read."""
+    cap = cv2.VideoCapture(str(src))
+    try:
+        n, fps = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), cap.get(cv2.CAP_PROP_FPS) or 25.0
+        w, h = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        if not cap.isOpened() or not 0 < n <= max_frames:
+            return False
+        out = cv2.VideoWriter(str(dest), cv2.VideoWriter_fourcc(*"VP80"), float(fps), (w, h))
+        if not out.isOpened():
+            return False
+        try:
+            while True:
+                ok, frame = cap.read()
+                if not ok:
+                    break
+                out.write(frame)
+        finally:
+            out.release()
+        return True
+    finally:
+        cap.release()
+

@@ -1,5 +1,6 @@
 import contextlib
 import os
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -108,6 +109,22 @@ def free_port():
         return s.getsockname()[1]
 
 
+def _n_workers(port) -> int:
+    """Workers the scheduler on ``port`` knows, asked without a client (its HTTP-free comm API)."""
+    import asyncio
+
+    from distributed.core import rpc
+
+    async def ask():
+        async with rpc(f"tcp://127.0.0.1:{port}") as r:
+            return len((await r.identity())["workers"])
+
+    try:
+        return asyncio.run(ask())
+    except Exception:  # noqa: BLE001 - not up yet
+        return 0
+
+
 @contextlib.contextmanager
 def dask_processes(env=None, cwd=None, workers=2):
     """A ``dask scheduler`` and ``workers`` single-threaded ``dask worker`` processes on loopback,
@@ -120,10 +137,18 @@ def dask_processes(env=None, cwd=None, workers=2):
     procs = [subprocess.Popen(["dask", "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
                               **quiet)]
     try:
-        time.sleep(2)
+        for _ in range(300):  # the scheduler listens
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+                break
+            except OSError:
+                time.sleep(0.1)
         procs += [subprocess.Popen(["dask", "worker", f"tcp://127.0.0.1:{port}", "--nthreads", "1", "--no-dashboard",
                                     "--host", "127.0.0.1"], cwd=cwd, **quiet) for _ in range(workers)]
-        time.sleep(3)
+        for _ in range(600):  # every worker has registered
+            if _n_workers(port) >= workers:
+                break
+            time.sleep(0.1)
         yield f"tcp://127.0.0.1:{port}"
     finally:
         for p in procs[::-1]:

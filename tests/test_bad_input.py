@@ -152,3 +152,16 @@ def test_bad_command_arguments_are_one_line(tmp_path, args, says):
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and says in r.stderr, r.stderr
     assert not list(tmp_path.glob("c.*"))
+
+
+def test_a_closed_pipe_is_the_usual_exit_status_and_no_message(tmp_path):
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    p = subprocess.Popen([sys.executable, "-m", "fishflow", "dag", "--store", str(tmp_path / "s")], cwd=ROOT,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    p.stdout.close()  # like `fishflow dag | head -0`
+    err = p.stderr.read().decode()
+    assert p.wait(timeout=120) == 141 and err == "", err

@@ -171,8 +171,9 @@ def test_cached_run_needs_no_cluster(tmp_path):
     # every task cached: the answer comes from the store, so even an unreachable scheduler is fine
     r = fishflow("run", "background", *SMALL, "--scheduler", "tcp://127.0.0.1:9", store=store, check=0)
     assert "none needed" in r.stdout and set(_task_lines(r.stdout).values()) == {"cached"}, r.stdout
-    r = fishflow("run", "segment", *SMALL, "--scheduler", "tcp://127.0.0.1:9", store=store)
-    assert r.returncode == 2 and "cannot reach dask scheduler" in r.stderr, r.stderr
+    r = fishflow("run", "segment", *SMALL, "--scheduler", "tcp://127.0.0.1:9", store=store,
+                 env={"DASK_DISTRIBUTED__COMM__TIMEOUTS__CONNECT": "2s"})
+    assert r.returncode == 2 and "cannot reach dask scheduler" in r.stderr and "waited 2s" in r.stderr, r.stderr
 
 
 def test_synthetic_settings_do_not_key_a_real_video(tmp_path):
@@ -314,23 +315,21 @@ def test_scheduler_without_this_fishflow_is_one_clear_error(tmp_path, cluster):
 
 
 def test_workers_that_join_later_are_checked_before_they_get_work(tmp_path):
-    """Workers that join an external cluster after the run connected get no task of the computation
-    under way; they are probed before the next one, and one running other fishflow code stops the run
-    with one clear error."""
+    """A worker that joins an external cluster later gets the run's tasks only once a plugin has found
+    this fishflow there (so even one that joins in the middle of a computation never computes with
+    other code); the next computation also probes it, and one with other fishflow code stops the run
+    with one clear error naming it. A good worker that joins gets work."""
     import shutil
-    import threading
 
     import dask
 
-    from fishflow.daskutil import connect
+    from fishflow.daskutil import connect, source_resource
     from fishflow.errors import FishflowError
 
     shadow = tmp_path / "shadow" / "fishflow"
     shutil.copytree(ROOT / "fishflow", shadow, ignore=shutil.ignore_patterns("__pycache__"))
     with open(shadow / "segment.py", "a") as f:
         f.write("\n# an older checkout\n")
-    worker = ["dask", "worker", None, "--nthreads", "1", "--no-dashboard", "--host", "127.0.0.1"]
-    quiet = dict(stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     late = []
 
     def where(i):  # defined here, so it is sent by value (the workers cannot import this test module)
@@ -338,33 +337,39 @@ def test_workers_that_join_later_are_checked_before_they_get_work(tmp_path):
 
         from distributed import get_worker
 
-        time.sleep(0.2)
+        time.sleep(0.05)
         return get_worker().address
 
-    def join(env=None):
-        late.append(subprocess.Popen([address if a is None else a for a in worker], env={**os.environ, **(env or {})},
-                                     **quiet))
-
-    def wait_for(n):
+    def join(n, env=None):
+        late.append(subprocess.Popen(["dask", "worker", address, "--nthreads", "1", "--no-dashboard", "--host",
+                                      "127.0.0.1"], env={**os.environ, **(env or {})},
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         for _ in range(300):
             if len(runner.client.nthreads()) == n:
-                return
+                return (set(runner.client.nthreads()) - known).pop()
             time.sleep(0.1)
         raise AssertionError(f"{n} workers never joined")
 
     with dask_processes(workers=1) as address, connect(address, progress=False) as runner:
         try:
-            first, = runner.client.nthreads()
-            timer = threading.Timer(0.5, join)  # a good worker joins while 30 tasks of 0.2 s run
-            timer.start()
-            assert set(runner.compute([dask.delayed(where)(i) for i in range(30)])) == {first}
-            timer.join()
-            wait_for(2)
-            assert len(set(runner.compute([dask.delayed(where)(i) for i in range(20)]))) == 2  # now it works
-            join({"PYTHONPATH": str(shadow.parent)})  # one with other fishflow source
-            wait_for(3)
+            known = set(runner.client.nthreads())
+            bad = join(2, {"PYTHONPATH": str(shadow.parent)})
+            # what a computation under way sees of a worker that just joined: the tasks need the
+            # resource that only the plugin's own check gives
+            time.sleep(1.0)  # time for the plugin to have run there
+            futures = runner.client.compute([dask.delayed(where)(i) for i in range(30)],
+                                            resources={source_resource(): 1})
+            assert bad not in set(runner.client.gather(futures))
             with pytest.raises(FishflowError, match=r"worker tcp://127\.0\.0\.1:\d+ runs fishflow 0\.1\.0 source"):
                 runner.compute([dask.delayed(sum)([1, 2])])
+            late.pop().terminate()
+            for _ in range(300):
+                if len(runner.client.nthreads()) == 1:
+                    break
+                time.sleep(0.1)
+            good = join(2)
+            time.sleep(1.0)
+            assert good in set(runner.compute([dask.delayed(where)(i) for i in range(30)]))
         finally:
             for p in late:
                 p.terminate()
@@ -467,10 +472,10 @@ def test_gc_keeps_what_a_run_in_progress_uses(tmp_path):
     assert "--keep -1" in bad.stderr
 
 
-def _gc_record(st, pid):
+def _gc_record(st, pid, age=0.0):
     rel = f"gc/{st.new_run_id()}.json"
-    st.put_text(rel, json.dumps({"host": socket.gethostname(), "pid": pid, "started": time.time(),
-                                 "alive": time.time()}))
+    st.put_text(rel, json.dumps({"host": socket.gethostname(), "pid": pid, "started": time.time() - age,
+                                 "alive": time.time() - age}))
     return rel
 
 
@@ -482,10 +487,11 @@ def test_a_run_waits_for_a_gc_that_is_deleting(tmp_path):
     st = Store(store)
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
                           text=True).stdout.strip()
-    stale = _gc_record(st, int(dead))
+    stale = [_gc_record(st, int(dead)), _gc_record(st, os.getpid(), age=3600)]  # dead; pid reused, no beat
     r = fishflow("run", "segment", *SMALL, "--scheduler", "sync", store=store, check=0)
     assert "waiting for gc" not in r.stdout and "ran" not in " ".join(_task_lines(r.stdout).values())
-    st.remove_file(stale)
+    for rel in stale:
+        st.remove_file(rel)
     busy = _gc_record(st, os.getpid())  # a gc in progress: this test's own (live) process
     proc = subprocess.Popen([sys.executable, "-m", "fishflow", "run", "segment", *SMALL, "--scheduler", "sync",
                              "--store", str(store)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
@@ -550,6 +556,9 @@ def test_gc_keeps_what_a_reader_reads_and_a_run_that_finished_meanwhile(tmp_path
     with st.reading([("segment", old)], "export"):
         assert st.gc(keep_runs=0) == [] and st.committed("segment", old) is not None
     assert not list((store / "readers").iterdir())
+    st.put_text("readers/killed.json", json.dumps({"run": "killed", "status": "running", "pid": 2**22 + 7,
+                                                   "host": socket.gethostname(), "tasks": []}))
+    assert fishflow("gc", "--keep", "5", store=store, check=0).stdout.count("removed readers/killed.json") == 1
     first_look, calls = Store._live_keys, []
 
     def a_run_comes_and_goes(self, keep):

@@ -135,7 +135,8 @@ def test_remote_commit_is_the_marker(s3):
     assert st.committed("demo", key).path == a.path and st.fs.exists(live.path)
     assert st.gc_in_progress() == [] and st._ls(f"{st.root}/gc") == []  # gc's own record went with it
     busy = f"gc/{st.new_run_id()}.json"  # a gc deleting right now (this live process)
-    st.put_text(busy, json.dumps({"host": socket.gethostname(), "pid": os.getpid(), "started": time.time()}))
+    st.put_text(busy, json.dumps({"host": socket.gethostname(), "pid": os.getpid(), "started": time.time(),
+                                  "alive": time.time()}))
     with pytest.raises(FishflowError, match="has been deleting from store s3://fish/unit"):
         st.wait_for_gc(log=lambda m: None, timeout=0.3)
     st.remove_file(busy)
@@ -257,8 +258,10 @@ def test_store_lost_mid_run_is_one_clear_error(tmp_path):
     with moto_server("lost") as (env, server):
         cmd = [sys.executable, "-m", "fishflow", "run", "sprites", *SMALL, "--scheduler", "sync",
                "--store", "s3://lost/run"]
-        proc = subprocess.Popen(cmd, env={**os.environ, **env}, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                text=True, cwd=tmp_path)
+        # a lost server is retried by botocore and s3fs with growing pauses: fewer tries keep the test short
+        quick = {"AWS_MAX_ATTEMPTS": "1"}
+        proc = subprocess.Popen(cmd, env={**os.environ, **env, **quick}, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True, cwd=tmp_path)
         seen = []
         for line in proc.stdout:
             seen.append(line)

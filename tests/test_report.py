@@ -158,7 +158,7 @@ def test_report_holds_every_figure_table_and_missing_piece(run):
         key = next(t["key"] for t in record["tasks"] if t["id"] == tid)
         assert (path.parent / src).read_bytes() == store.committed(tid, key).bytes(name)
     assert page.captions == ["Fig. 4a motion area posture.plot_area", "Fig. 4b swimming mode posture.plot_mode",
-                             "Fig. 7 loop displacements position_table.plot", "render.still render.still",
+                             "Fig. 7 position table displacements position_table.plot", "render.still render.still",
                              "render.anim render.anim"]
     text = path.read_text()
     assert "Task &#x27;plan&#x27; has not run (status: not run); its outputs, Fig. 12 hybrid play," in text
@@ -166,8 +166,9 @@ def test_report_holds_every_figure_table_and_missing_piece(run):
     pos = _table_with(page, ["from", "to", "quadrant", "dx", "dy"])
     assert len(pos) == 1 + 20 and "first 20 of 30 rows" in text
     assert pos[1] == ["10", "0", "1", "-5", "3"] and pos[20][:3] == ["29", "19", "4"]
-    metrics = _table_with(page, ["task", "metric", "value"])
-    assert metrics[1:] == [["posture", "valid_fraction", "0.9"], ["position_table", "loops", "30"]]
+    metrics = _table_with(page, ["task", "metric", "value", "meaning"])
+    assert [r[:3] for r in metrics[1:]] == [["posture", "valid_fraction", "0.9"], ["position_table", "loops", "30"]]
+    assert metrics[1][3].startswith("fraction of frames measurable") and metrics[2][3] == ""
     tasks = _table_with(page, ["task", "status", "seconds"])
     assert [r[:3] for r in tasks[1:]] == [["source", "ran", "1.25"], ["posture", "cached", "0"],
                                          ["position_table", "ran", "2.5"], ["render", "ran", "0.5"],
@@ -300,3 +301,31 @@ def test_reports_render_in_chromium(run, browser, tmp_path):
     imgs, figures = _open(browser, build_sweep_report(store, "s1"))
     assert [s for s, _ in imgs] == ["metric-0.png", "metric-1.png"] and len(figures) == 2
     browser.save_screenshot("/tmp/sweep_report_screenshot.png")
+
+
+def test_the_animation_plays_in_a_browser(tmp_path, browser):
+    """The render's mp4 (mp4v, which browsers do not decode) is shown as a WebM copy; the mp4 stays a
+    download link."""
+    from fishflow.video import VideoWriter
+
+    store = Store(tmp_path / "store")
+    clip = tmp_path / "a.mp4"
+    with VideoWriter(clip, 25.0, (64, 48)) as w:
+        for t in range(20):
+            f = np.full((48, 64, 3), 200, np.uint8)
+            f[20:28, 2 + 3 * t:12 + 3 * t] = 40
+            w.write(f)
+    _commit(store, "render", "d" * 24, lambda s: s.write_bytes("video", clip.read_bytes(), kind="mp4"), {})
+    flow = Flow("flows/test.yaml", {"render": FlowTask("render", "render", {}, (), ("video",))})
+    record = {"run": RUN, "command": "run", "status": "ok", "started": 1767225600.0, "seconds": 1.0,
+              "tasks": [{"id": "render", "key": "d" * 24, "status": "ran", "seconds": 1.0}]}
+    path = build_report(store, record, flow)
+    page = _parse(path)
+    assert page.videos == ["render.video.mp4.webm"] and "render.video.mp4" in page.links
+    assert (path.parent / "render.video.mp4.webm").read_bytes()[:4] == b"\x1a\x45\xdf\xa3"  # EBML: WebM
+    browser.get(path.as_uri())
+    state = browser.execute_async_script("""const done = arguments[arguments.length - 1];
+        const v = document.querySelector('video');
+        const report = () => done([v.readyState, v.error ? v.error.code : null, v.videoWidth]);
+        if (v.readyState >= 1 || v.error) report(); else { v.onloadedmetadata = report; v.onerror = report; }""")
+    assert state[0] >= 1 and state[1] is None and state[2] == 64, state

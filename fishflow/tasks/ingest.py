@@ -21,9 +21,11 @@ def _source_fingerprint(p):
 
 
 def _source_key_params(values):
-    """A real video's frames do not depend on the synthetic clip's settings: drop them from its key."""
+    """A real video's frames depend on its content, which the key holds (its fingerprint), not on where
+    it lies nor on the synthetic clip's settings: drop those from the key, so a moved or renamed
+    video (a params file's path resolved from another checkout) keeps its cached results."""
     if values.get("source.path"):
-        return {k: v for k, v in values.items() if not k.startswith("synthetic.")}
+        return {k: v for k, v in values.items() if not k.startswith("synthetic.") and k != "source.path"}
     return values
 
 

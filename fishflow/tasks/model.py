@@ -113,7 +113,7 @@ def nn_play(ctx):
     ctx.out.write_table("play", table)
     ctx.out.write_bytes("plot", plots.trajectory_png(table["x"], table["y"], goals=goals, legal=legal,
                                                      title="Neural-network play (Fig. 11)",
-                                                     size=(info["width"], info["height"])))
+                                                     size=(info["width"], info["height"]), reach=length))
     reached = 0
     for g, goal in enumerate(goals):
         sel = np.asarray(table["goal"]) == g

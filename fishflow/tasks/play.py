@@ -121,7 +121,7 @@ def plan(ctx):
     ctx.out.write_bytes("plot", plots.trajectory_png(play["x"], play["y"], goals=goals, legal=legal,
                                                      mode=np.asarray(play["mode"]),
                                                      title="Hybrid play (Fig. 12): video / NN mode",
-                                                     size=(info["width"], info["height"])))
+                                                     size=(info["width"], info["height"]), reach=length))
     reached, spent = goal_report(play, goals, length)
     x0, y0, x1, y1 = legal
     x, y = np.asarray(play["x"]), np.asarray(play["y"])
