@@ -85,7 +85,7 @@ def arrows_png(dx, dy, *, title) -> bytes:
 def trajectory_png(x, y, *, goals, legal, mode=None, title, size=None, reach=None) -> bytes:
     """A fish path with goals A, B, C ... and the legal area (Figs. 11-12); colour by mode if given;
     ``reach`` (px, one body length): the circle around each goal within which it counts as reached."""
-    fig, ax = plt.subplots(figsize=(7, 5.5))
+    fig, ax = plt.subplots(figsize=(8.6, 5.5))
     x, y = np.asarray(x, float), np.asarray(y, float)
     if mode is None:
         ax.plot(x, y, lw=1.2, color="#1f5fa8", label="fish path")
@@ -101,11 +101,11 @@ def trajectory_png(x, y, *, goals, legal, mode=None, title, size=None, reach=Non
         ax.plot(gx, gy, "o", color="#f0a000", ms=9, label="goal" if k == 0 else None)
         if reach:
             ax.add_patch(plt.Circle((gx, gy), reach, fill=False, color="#f0a000", lw=1,
-                                    label="reached within (1 body length)" if k == 0 else None))
+                                    label="reached within this (1 body length)" if k == 0 else None))
         ax.text(gx + 6, gy - 6, chr(ord("A") + k % 26), fontsize=12, weight="bold")
     if len(x):
         ax.plot(x[0], y[0], "s", color="k", ms=6, label="start")
-    ax.legend(loc="upper right", fontsize=7, framealpha=0.8)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8, frameon=False)  # off the tank
     if size is not None:
         ax.set_xlim(0, size[0])
         ax.set_ylim(size[1], 0)
