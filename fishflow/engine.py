@@ -279,10 +279,12 @@ def execute(store: Store, groups: list[dict[str, Instance]], runner, log=print, 
     """
     unique: dict[str, Instance] = {}
     deps: dict[str, set] = {}
-    for g in groups:
+    points: dict[str, list[int]] = {}  # the parameter points (1-based) each key serves
+    for n, g in enumerate(groups, start=1):
         for inst in g.values():
             unique.setdefault(inst.key, inst)
             deps.setdefault(inst.key, set()).update(k for (_, k, _) in inst.inputs.values())
+            points.setdefault(inst.key, []).append(n)
     order = list(unique)
     done = {} if done is None else done
     lock = threading.Lock()
@@ -292,6 +294,10 @@ def execute(store: Store, groups: list[dict[str, Instance]], runner, log=print, 
         out = run_instance(store, inst, runner, log)
         with lock:
             tail = f"  ({out.reason})" if out.reason else ""
+            if len(groups) > 1:  # a sweep: which points this result serves
+                pts = points[key]
+                tail += "  [all points]" if len(pts) == len(groups) else \
+                    f"  [point{'s' if len(pts) > 1 else ''} {', '.join(map(str, pts))}]"
             log(f"{inst.id:<16} {out.status:<7} {out.seconds:7.2f}s  {inst.key[:10]}{tail}")
         return out
 

@@ -256,6 +256,9 @@ def test_sweep_shares_upstream(tmp_path):
                  store=store, check=0)
     lines = [l for l in r.stdout.splitlines() if l.split() and l.split()[0] in ("source", "background")]
     assert len(lines) == 2, r.stdout  # each ran exactly once for the four points
+    assert all(l.endswith("[all points]") for l in lines), r.stdout
+    seg = sorted(l.rsplit("[", 1)[1] for l in r.stdout.splitlines() if l.startswith("segment "))
+    assert seg == ["point 1]", "point 2]", "point 3]", "point 4]"], r.stdout
     assert len(list((store / "objects" / "segment").iterdir())) == 4
     assert "track.mask_iou_median" in r.stdout
     assert len(list((store / "sweeps").glob("*.csv"))) == 1
