@@ -48,6 +48,9 @@ CAPTIONS = {
 }
 # Table outputs shown as a preview of their first rows.
 TABLES = {"position_table.table": "Position table (loops by quadrant of displacement)"}
+TABLE_HELP = {"position_table.table": "Every pair of loop endpoints (start or end frames) that playing on can "
+                                      "join, with the quadrant of the fish's displacement from the earlier to "
+                                      "the later (Fig. 7b: 1 right/up, 2 left/up, 3 left/down, 4 right/down)."}
 PREVIEW_ROWS = 20
 _COLORS = {"ran": "#8fd18f", "cached": "#9cc3e6", "failed": "#f08c8c", "not run": "#dddddd",
            None: "#ffffff"}
@@ -331,7 +334,7 @@ def _run_page(store, record, flow, out: Path) -> None:
             n = len(tab[cols[0]]) if cols else 0
             shown = min(n, PREVIEW_ROWS)
             body.append(f"<h3>{_e(title)} <span class=\"src\">{_e(tid)}.{_e(name)}</span></h3>"
-                        f"<p>first {shown} of {n} rows</p>")
+                        f"<p>{_e(TABLE_HELP.get(ref, ''))} First {shown} of {n} rows.</p>")
             numeric = {i for i, c in enumerate(cols) if np.asarray(tab[c]).dtype.kind in "iuf"}
             body.append(_table(cols, [[tab[c][r] for c in cols] for r in range(shown)], numeric))
 
