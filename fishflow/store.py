@@ -48,6 +48,8 @@ __all__ = ["Store", "RemoteStore", "open_store", "Staging", "Committed", "open_a
 
 MARKER = "_fishflow.json"
 OWNER = "_owner.json"
+FIRST = "_first.json"  # in a URL store's key folder: which attempt committed first
+_ATTEMPT = re.compile(r"^[0-9a-f]{16}-[0-9a-f]{8}$")
 _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 _KEY = re.compile(r"^[0-9a-f]{8,64}$")
 # lz4 at level 1. Measured on this project's arrays: byte shuffle encodes labels and masks 2-4x faster
@@ -760,6 +762,7 @@ class _RemoteStaging(Staging):
         meta = dict(meta, task=self.task_id, key=self.key, outputs=self.kinds, committed=time.time())
         self.store.fs.pipe_file(f"{self.path}/{MARKER}", _dumps(meta).encode())
         self._committed = True
+        self.store._claim_first(self.task_id, self.key, self.path)
         return self.store.committed(self.task_id, self.key)
 
     def abort(self):
@@ -831,7 +834,29 @@ class RemoteStore(Store):
     def _attempts(self, task_id, key):
         """``[(attempt path, marker or None)]`` of a key, in name (start) order."""
         d = self.key_dir(task_id, key)
-        return [(f"{d}/{a}", self._read_json(f"{d}/{a}/{MARKER}")) for a in self._ls(d)]
+        return [(f"{d}/{a}", self._read_json(f"{d}/{a}/{MARKER}")) for a in self._ls(d) if _ATTEMPT.fullmatch(a)]
+
+    # The first attempt of a key to commit is its output for every reader. Where the filesystem can
+    # create a file only if it is absent (S3's If-None-Match: fsspec mode="create"), the key's FIRST
+    # file records which attempt that is: its committer (or, if it died first, the first reader that
+    # finds the attempt) creates it, and whoever loses that race reads the winner's. Elsewhere the
+    # order comes from the commit times (the server's, then the hosts' clocks).
+    def _first(self, task_id, key):
+        rec = self._read_json(f"{self.key_dir(task_id, key)}/{FIRST}")
+        return rec.get("attempt") if isinstance(rec, dict) else None
+
+    def _claim_first(self, task_id, key, path) -> str | None:
+        """Record ``path`` as the key's first committed attempt unless one is recorded; returns the
+        attempt name recorded (None where the filesystem cannot create exclusively)."""
+        name = path.rsplit("/", 1)[1]
+        try:
+            self.fs.pipe_file(f"{self.key_dir(task_id, key)}/{FIRST}", _dumps({"attempt": name}).encode(),
+                              mode="create")
+        except FileExistsError:
+            pass
+        except Exception:  # noqa: BLE001 - no exclusive create here (or it failed): the times decide
+            return None
+        return self._first(task_id, key)
 
     def _commit_time(self, path, meta) -> float:
         """When the marker was stored, by the storage server's clock where it tells (S3 LastModified),
@@ -856,9 +881,17 @@ class RemoteStore(Store):
         given), the first to commit first."""
         done = [(p, m) for p, m in (self._attempts(task_id, key) if attempts is None else attempts)
                 if m is not None]
+        if not done:
+            return done
         if len(done) > 1:
             # the server's clock may count whole seconds (S3): the committing hosts' clocks break ties
             done.sort(key=lambda pm: (self._commit_time(*pm), float(pm[1].get("committed", 0.0)), pm[0]))
+        names = [p.rsplit("/", 1)[1] for p, _ in done]
+        first = self._first(task_id, key)
+        if first not in names:  # none recorded (its committer died first, or an older store): claim it
+            first = self._claim_first(task_id, key, done[0][0])
+        if first in names:
+            done.insert(0, done.pop(names.index(first)))
         return done
 
     def committed(self, task_id, key) -> Committed | None:
@@ -978,17 +1011,19 @@ class RemoteStore(Store):
         doomed = []
         for tid, key in self._each_key():
             committed = [p for p, _ in self._committed_attempts(tid, key)]
-            doomed += [(tid, key, path, (tid, key) in live) for path in
+            doomed += [(tid, key, path, (tid, key) in live, path == committed[0]) for path in
                        (committed if (tid, key) not in live else committed[1:])]
         removed = []
         with self._gc_intent():
             live |= self._live_keys(keep_runs)  # a run or reader that started (or even finished) meanwhile
-            for tid, key, path, extra_copy in doomed:
+            for tid, key, path, extra_copy, first in doomed:
                 if extra_copy or (tid, key) not in live:
                     try:
                         self.fs.rm_file(f"{path}/{MARKER}")  # no longer committed before any data goes
                     except FileNotFoundError:
                         continue  # another gc took it
                     self._rm(path)
+                    if first:  # the key's output is gone: the next commit is its first again
+                        self._rm(f"{self.key_dir(tid, key)}/{FIRST}")
                     removed.append(f"{tid}/{key}/{path.rsplit('/', 1)[1]}")
         return removed + self.clean_staging() + self._clean_readers()

@@ -159,6 +159,49 @@ def test_remote_commit_is_the_marker(s3):
         st.committed("demo", "../" + key)
 
 
+def test_the_first_commit_wins_whatever_the_clocks_say(s3, monkeypatch):
+    """Two attempts of a key commit within the same server second, the later one on a host whose clock
+    is behind: the first to commit stays the output (the key's _first.json, created exclusively),
+    not the one the clocks would pick. A committer that died before claiming is claimed by the first
+    reader, and a later commit never displaces it; gc takes the claim with the key's output."""
+    import fishflow.store as sm
+    from fishflow.store import RemoteStore
+
+    st = RemoteStore("s3://fish/first")
+    key = "ef" * 16
+    a, b = st.staging("demo", key), st.staging("demo", key)
+    for s in (a, b):
+        s.write_array("x", np.arange(4))
+    a.commit({"material": {}})
+    now = time.time()
+    monkeypatch.setattr(sm.time, "time", lambda: now - 100.0)  # b's host clock is 100 s behind
+    b.commit({"material": {}})
+    monkeypatch.undo()
+    fresh = RemoteStore("s3://fish/first")
+    assert fresh.committed("demo", key).path == a.path
+    assert fresh._first("demo", key) == a.path.rsplit("/", 1)[1]
+
+    # a committer that died between its marker and its claim
+    k2 = "ab" * 16
+    c = st.staging("demo", k2)
+    c.write_array("x", np.arange(2))
+    monkeypatch.setattr(RemoteStore, "_claim_first", lambda self, *a: None)
+    c.commit({"material": {}})
+    monkeypatch.undo()
+    assert not st.fs.exists(f"{st.key_dir('demo', k2)}/_first.json")
+    assert RemoteStore("s3://fish/first").committed("demo", k2).path == c.path  # claimed by this reader
+    d = st.staging("demo", k2)
+    d.write_array("x", np.arange(2))
+    d.commit({"material": {}})
+    assert RemoteStore("s3://fish/first").committed("demo", k2).path == c.path
+    st.gc(keep_runs=0)  # no run refers to either key: both go, with their claims
+    assert not st.fs.exists(f"{st.key_dir('demo', k2)}/_first.json") and st.committed("demo", k2) is None
+    e = st.staging("demo", k2)
+    e.write_array("x", np.arange(2))
+    e.commit({"material": {}})
+    assert RemoteStore("s3://fish/first")._first("demo", k2) == e.path.rsplit("/", 1)[1]
+
+
 def test_unreachable_bucket_is_one_clear_error(s3, tmp_path):
     r = fishflow("run", "source", *SMALL, "--scheduler", "sync", store="s3://no-such-bucket/store", env=s3)
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
