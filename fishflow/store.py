@@ -849,13 +849,15 @@ class RemoteStore(Store):
         """Record ``path`` as the key's first committed attempt unless one is recorded; returns the
         attempt name recorded (None where the filesystem cannot create exclusively)."""
         name = path.rsplit("/", 1)[1]
+        if (first := self._first(task_id, key)) is not None:  # claimed already (also where create is
+            return first                                       # not atomic: no overwrite of a claim)
         try:
             self.fs.pipe_file(f"{self.key_dir(task_id, key)}/{FIRST}", _dumps({"attempt": name}).encode(),
                               mode="create")
         except FileExistsError:
             pass
-        except Exception:  # noqa: BLE001 - no exclusive create here (or it failed): the times decide
-            return None
+        except Exception:  # noqa: BLE001 - no exclusive create here, or a conflict or throttling
+            pass           # answer: whatever claim there is now (None: the times decide)
         return self._first(task_id, key)
 
     def _commit_time(self, path, meta) -> float:
@@ -888,10 +890,16 @@ class RemoteStore(Store):
             done.sort(key=lambda pm: (self._commit_time(*pm), float(pm[1].get("committed", 0.0)), pm[0]))
         names = [p.rsplit("/", 1)[1] for p, _ in done]
         first = self._first(task_id, key)
-        if first not in names:  # none recorded (its committer died first, or an older store): claim it
+        if first is None:  # none recorded (its committer died first, or an older store): claim it
             first = self._claim_first(task_id, key, done[0][0])
         if first in names:
             done.insert(0, done.pop(names.index(first)))
+        elif first is not None:  # claimed after this listing read its marker: read the claimed one
+            path = f"{self.key_dir(task_id, key)}/{first}"
+            meta = self._read_json(f"{path}/{MARKER}")
+            if meta is not None:
+                done.insert(0, (path, meta))
+            # else: the claimed attempt is gone (a gc that died before removing the claim): times decide
         return done
 
     def committed(self, task_id, key) -> Committed | None:

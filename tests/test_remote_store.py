@@ -202,6 +202,56 @@ def test_the_first_commit_wins_whatever_the_clocks_say(s3, monkeypatch):
     assert RemoteStore("s3://fish/first")._first("demo", k2) == e.path.rsplit("/", 1)[1]
 
 
+def test_readers_agree_when_the_claim_lands_during_their_listing(s3, monkeypatch):
+    """A reader reads A's marker before A commits; A commits and claims, B commits: the reader, whose
+    listing holds only B, still uses A, as every other reader does. A claim answered by an error other
+    than 'exists' (a conflict, throttling) is read back, not ignored."""
+    import errno
+
+    from fishflow.store import FIRST, MARKER, RemoteStore
+
+    st = RemoteStore("s3://fish/agree")
+    key = "cd" * 16
+    a, b = st.staging("demo", key), st.staging("demo", key)
+    for s in (a, b):
+        s.write_array("x", np.arange(4))
+    r, fired = RemoteStore("s3://fish/agree"), []
+    read = r._read_json
+
+    def late(path):
+        out = read(path)
+        if path == f"{a.path}/{MARKER}" and not fired:
+            fired.append(1)
+            a.commit({"material": {}})
+            b.commit({"material": {}})
+        return out
+
+    monkeypatch.setattr(r, "_read_json", late)
+    assert r.committed("demo", key).path == a.path == RemoteStore("s3://fish/agree").committed("demo", key).path
+
+    k2 = "ce" * 16
+    c, d = st.staging("demo", k2), st.staging("demo", k2)
+    for s in (c, d):
+        s.write_array("x", np.arange(4))
+    with monkeypatch.context() as m:
+        m.setattr(RemoteStore, "_claim_first", lambda self, *x: None)  # both committers slow to claim
+        c.commit({"material": {}})
+        d.commit({"material": {}})
+    r2 = RemoteStore("s3://fish/agree")
+    put = r2.fs.pipe_file
+
+    def conflict(path, value, mode="overwrite", **kw):
+        if path.endswith(FIRST):  # d's claim lands first; ours is answered with a conflict
+            put(path, ('{"attempt": "%s"}' % d.path.rsplit("/", 1)[1]).encode(), mode="create")
+            raise OSError(errno.EBUSY, "ConditionalRequestConflict")
+        return put(path, value, mode=mode, **kw)
+
+    monkeypatch.setattr(r2.fs, "pipe_file", conflict)
+    assert r2.committed("demo", k2).path == d.path
+    monkeypatch.undo()
+    assert RemoteStore("s3://fish/agree").committed("demo", k2).path == d.path
+
+
 def test_unreachable_bucket_is_one_clear_error(s3, tmp_path):
     r = fishflow("run", "source", *SMALL, "--scheduler", "sync", store="s3://no-such-bucket/store", env=s3)
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
