@@ -142,14 +142,7 @@ def cmd_run(args):
         raise
     finally:
         record["seconds"] = time.perf_counter() - t0
-        record["tasks"] = []
-        for inst in instances.values():
-            out = done.get(inst.key)
-            record["tasks"].append({"id": inst.id, "key": inst.key,
-                                    "status": out.status if out else "not run",
-                                    "seconds": out.seconds if out else 0.0,
-                                    "reason": out.reason if out else None,
-                                    "metrics": out.metrics if out else {}})
+        record["tasks"] = _task_records({i.key: i for i in instances.values()}, done)
         if report:
             record["dask_report"] = report[0]
         try:
@@ -210,10 +203,10 @@ def cmd_sweep(args):
     except BaseException as e:
         with contextlib.suppress(Exception):  # the sweep's own error is the one to report
             store.write_run(run_id, dict(base, seconds=time.perf_counter() - t0, status="failed",
-                                         error=engine.format_exception(e), tasks=_sweep_tasks(planned, done)))
+                                         error=engine.format_exception(e), tasks=_task_records(planned, done)))
         raise
     store.write_run(run_id, dict(base, seconds=time.perf_counter() - t0, status="ok",
-                                 tasks=_sweep_tasks(planned, done)))
+                                 tasks=_task_records(planned, done)))
     rows = []
     for pt, g in zip(points, groups):
         row = {k: v for k, v in pt}
@@ -249,7 +242,8 @@ def _sweep_text(cols, rows) -> str:
     return "\n".join("  ".join(v.ljust(w) for v, w in zip(row, widths)).rstrip() for row in grid)
 
 
-def _sweep_tasks(planned, done):
+def _task_records(planned, done):
+    """A run record's tasks: each planned instance (``{key: instance}``) with its outcome, or "not run"."""
     return [{"id": i.id, "key": k, "status": done[k].status if k in done else "not run",
              "seconds": done[k].seconds if k in done else 0.0, "reason": done[k].reason if k in done else None,
              "metrics": done[k].metrics if k in done else {}} for k, i in planned.items()]
@@ -428,32 +422,22 @@ def cmd_synth(args):
     return 0
 
 
-def _int_at_least(lo):
+def _bounded(kind, lo, *, above=False):
+    """An argparse type: a ``kind`` (int or float) of at least ``lo`` (more than ``lo``, with ``above``)."""
     def parse(text):
         try:
-            v = int(text)
+            v = kind(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-        if v < lo:
-            raise argparse.ArgumentTypeError(f"{v} is less than {lo}")
-        return v
-    return parse
-
-
-def _float_above(lo):
-    def parse(text):
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-        if not v > lo:
-            raise argparse.ArgumentTypeError(f"{v} is not above {lo}")
+            raise argparse.ArgumentTypeError(f"{text!r} is not {'an integer' if kind is int else 'a number'}") \
+                from None
+        if v < lo or (above and v == lo):
+            raise argparse.ArgumentTypeError(f"{v} is {'not above' if above else 'less than'} {lo}")
         return v
     return parse
 
 
 def _port(text):
-    v = _int_at_least(0)(text)
+    v = _bounded(int, 0)(text)
     if v > 65535:
         raise argparse.ArgumentTypeError(f"{v} is not a port (0-65535; 0 = any free port)")
     return v
@@ -514,12 +498,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("synth", help="write the built-in synthetic clip to a video file (+ truth CSV)")
     p.add_argument("--out", required=True, metavar="FILE", help="the clip: .avi (MJPG) or .mp4 (mp4v); the "
                    "ground truth goes beside it as FILE.truth.csv")
-    p.add_argument("--frames", type=_int_at_least(1), default=600, help="frames (default 600, at 25 fps)")
-    p.add_argument("--width", type=_int_at_least(16), default=640, help="tank width, px (default 640)")
-    p.add_argument("--height", type=_int_at_least(16), default=480, help="tank height, px (default 480)")
-    p.add_argument("--seed", type=_int_at_least(0), default=0, help="random seed of the swim and the tank")
+    p.add_argument("--frames", type=_bounded(int, 1), default=600, help="frames (default 600, at 25 fps)")
+    p.add_argument("--width", type=_bounded(int, 16), default=640, help="tank width, px (default 640)")
+    p.add_argument("--height", type=_bounded(int, 16), default=480, help="tank height, px (default 480)")
+    p.add_argument("--seed", type=_bounded(int, 0), default=0, help="random seed of the swim and the tank")
     p.add_argument("--color", default="dark", choices=_synthetic_colors(), help="the fish (default dark)")
-    p.add_argument("--fish-length", type=_float_above(0), default=None,
+    p.add_argument("--fish-length", type=_bounded(float, 0, above=True), default=None,
                    help="body length, px (default: in proportion to the tank)")
     p.set_defaults(fn=cmd_synth)
     return ap
