@@ -374,10 +374,7 @@ def cmd_play(args):
     from .tasks.play import load_world
 
     flow, _, params, store = _setup(args, store="a")
-    plan = engine.plan(flow, params, ["plan"])
-    with store.reading([(i.id, i.key) for i in plan.values()], "play"):  # gc keeps them while they load
-        world = load_world(store, flow, params)
-    serve(world, host=args.host, port=args.port)
+    serve(load_world(store, flow, params), host=args.host, port=args.port)  # it keeps gc off what it loads
     return 0
 
 

@@ -92,9 +92,14 @@ def _probe():
 
 
 @functools.lru_cache(maxsize=1)
+def _my_source() -> str:
+    """This process's answer to the probe (its fishflow version and source hash), computed once."""
+    return _probe()()
+
+
 def source_resource() -> str:
     """The dask worker resource that says a worker runs this process's fishflow source."""
-    return "fishflow_source_" + _probe()().rsplit(" ", 1)[1]
+    return "fishflow_source_" + _my_source().rsplit(" ", 1)[1]
 
 
 def same_source_plugin():
@@ -105,7 +110,7 @@ def same_source_plugin():
     computed. An adaptive cluster still sees the tasks waiting and scales up."""
     from distributed.diagnostics.plugin import WorkerPlugin
 
-    source, resource = _probe()(), source_resource()
+    source, resource = _my_source(), source_resource()
 
     class SameSource(WorkerPlugin):
         name = f"fishflow-same-source-{resource}"
@@ -128,8 +133,7 @@ def check_environment(client, address, workers=None) -> set:
     check; :class:`Runner` checks them before each computation). Returns the workers that answered
     alike; one that cannot answer (closing or restarting) is skipped and asked again next time.
     """
-    probe = _probe()
-    mine = probe()
+    probe, mine = _probe(), _my_source()
     found = [] if workers is not None else [("the scheduler", client.run_on_scheduler(probe))]
     answers = client.run(probe, on_error="return", **({} if workers is None else {"workers": sorted(workers)}))
     found += sorted((f"worker {w}", v) for w, v in answers.items() if isinstance(v, str))

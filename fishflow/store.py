@@ -81,10 +81,10 @@ def _valid_rel(rel: str) -> bool:
 
 
 def _check_rel(rel: str) -> str:
-    """A file beside the objects: ``runs/<name>``, ``sweeps/<name>`` or ``gc/<name>``, never a path out of
-    the store."""
+    """A file beside the objects: ``runs/``, ``sweeps/``, ``gc/`` or ``readers/<name>``, never a path out
+    of the store."""
     if not _valid_rel(rel):
-        raise FishflowError(f"invalid store file {rel!r}: use runs/<name> or sweeps/<name>")
+        raise FishflowError(f"invalid store file {rel!r}: use runs/, sweeps/, gc/ or readers/<name>")
     return rel
 
 
@@ -762,7 +762,8 @@ class _RemoteStaging(Staging):
         meta = dict(meta, task=self.task_id, key=self.key, outputs=self.kinds, committed=time.time())
         self.store.fs.pipe_file(f"{self.path}/{MARKER}", _dumps(meta).encode())
         self._committed = True
-        self.store._claim_first(self.task_id, self.key, self.path)
+        if self.store._first(self.task_id, self.key) is None:  # never overwrite a claim (where create is
+            self.store._claim_first(self.task_id, self.key, self.path)  # not atomic, that would)
         return self.store.committed(self.task_id, self.key)
 
     def abort(self):
@@ -846,11 +847,9 @@ class RemoteStore(Store):
         return rec.get("attempt") if isinstance(rec, dict) else None
 
     def _claim_first(self, task_id, key, path) -> str | None:
-        """Record ``path`` as the key's first committed attempt unless one is recorded; returns the
-        attempt name recorded (None where the filesystem cannot create exclusively)."""
+        """Record ``path`` as the key's first committed attempt (callers have found none recorded);
+        returns the attempt name recorded (None where the filesystem cannot create exclusively)."""
         name = path.rsplit("/", 1)[1]
-        if (first := self._first(task_id, key)) is not None:  # claimed already (also where create is
-            return first                                       # not atomic: no overwrite of a claim)
         try:
             self.fs.pipe_file(f"{self.key_dir(task_id, key)}/{FIRST}", _dumps({"attempt": name}).encode(),
                               mode="create")

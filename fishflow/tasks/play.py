@@ -203,6 +203,11 @@ def load_world(store, flow, params):
     inst = engine_plan(flow, params, ["plan"])
     need = ("background", "source", "sprites", "posture", "loops", "position_table", "train_model", "synth_db",
             "graph")
+    with store.reading([(t, inst[t].key) for t in need], "play"):  # gc keeps them while they load
+        return _world(store, inst, need, params, World)
+
+
+def _world(store, inst, need, params, World):
     got = {}
     for tid in need:
         c = store.committed(tid, inst[tid].key)
