@@ -71,6 +71,7 @@ def main():
     ap.add_argument("--scheduler", default="local")
     ap.add_argument("--workdir", default=None)
     ap.add_argument("--store", default=None, help="store location (default: WORKDIR/store)")
+    ap.add_argument("-S", dest="overrides", action="append", default=[], help="extra parameter, key=value")
     args = ap.parse_args()
     work = Path(args.workdir or tempfile.mkdtemp(prefix="fishflow-bench-"))
     clip = work / "clip.avi"
@@ -96,7 +97,7 @@ def main():
 
         shutil.rmtree(store)
     cmd = [sys.executable, "-m", "fishflow", "run", "segment", "--store", str(store), "--scheduler", args.scheduler,
-           "-S", f"source.path={clip}"]
+           "-S", f"source.path={clip}"] + [x for kv in args.overrides for x in ("-S", kv)]
     t0 = time.perf_counter()
     proc = psutil.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     peak = [0]

@@ -31,6 +31,20 @@ def _one_thread_plugin():
             cv2.setNumThreads(1)
             if "torch" in sys.modules:
                 sys.modules["torch"].set_num_threads(1)
+            # What the LocalCluster's MALLOC_* settings do, for workers fishflow did not start (an
+            # external --scheduler cluster's nanny sets MALLOC_TRIM_THRESHOLD_=65536): glibc keeps
+            # blocks up to 256 MiB on the heap and trims it lazily, so a frame-sized array reuses
+            # warm memory instead of a fresh mmap that page-faults in (measured in a worker: 2.5 ms
+            # against 0.3 ms per frame for segment.difference). A no-op without glibc.
+            import ctypes
+            import ctypes.util
+
+            try:
+                libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+                libc.mallopt(-3, 1 << 28)  # M_MMAP_THRESHOLD
+                libc.mallopt(-1, 1 << 30)  # M_TRIM_THRESHOLD
+            except (OSError, AttributeError):
+                pass
 
     return OneThread()
 

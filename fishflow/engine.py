@@ -201,6 +201,12 @@ class Context:
         self._n += 1
         return dask.delayed(obj, name=f"{self.name}_{part}-{self._n:05d}-{self._tok}")
 
+    def span(self, n, chunk, most=4):
+        """Frames per task for a stage that walks chunks in order (decode, segment): up to ``most``
+        chunks, so a task's fixed costs (an open and seek, ~12 ms for an AVI) and its read-ahead
+        serve several chunks, while every worker still gets about 4 tasks."""
+        return chunk * max(1, min(most, -(-n // (chunk * 4 * self.runner.parallelism))))
+
     def map_chunks(self, fn, n, chunk, *args, **kwargs):
         """Run ``fn(start, stop, *args)`` for every chunk of ``n`` frames, one dask task each."""
         tasks = [self.delayed(fn, s, min(n, s + chunk), *args, **kwargs) for s in range(0, n, chunk)]

@@ -31,6 +31,7 @@ import os
 import re
 import shutil
 import socket
+import sys
 import tempfile
 import threading
 import time
@@ -43,7 +44,8 @@ from zarr.codecs import BloscCodec
 
 from .errors import FishflowError
 
-__all__ = ["Store", "RemoteStore", "open_store", "Staging", "Committed", "open_array", "read_block",
+__all__ = ["Store", "RemoteStore", "open_store", "Staging", "Committed", "open_array", "read_block", "read_rows",
+           "iter_row_blocks", "aligned_empty", "RawChunks",
            "read_symmetric", "write_block", "local_output", "MARKER"]
 
 MARKER = "_fishflow.json"
@@ -118,8 +120,232 @@ def open_array(location, mode: str = "r"):
 
 
 def read_block(location: str, start: int, stop: int) -> np.ndarray:
-    """Rows ``start:stop`` along the first axis of the array at ``location``."""
-    return open_array(location, "r")[start:stop]
+    """Rows ``start:stop`` along the first axis of the array at ``location``.
+
+    Rows of an uncompressed array on a local disk that lie in one chunk (the stored frames, read a
+    chunk per task) are read from the chunk file itself (:class:`RawChunks`): with direct I/O for
+    an array created with ``direct_io=True``, else mapped read-only from the page cache.
+    """
+    arr = open_array(location, "r")
+    raw = RawChunks.of(arr)
+    view = None if raw is None else raw.read_rows(start, stop)
+    return arr[start:stop] if view is None else view
+
+
+def iter_row_blocks(location: str, start: int, stop: int, block: int):
+    """Rows ``start:stop`` in blocks of ``block`` rows (:func:`read_block` each), the next block read
+    by a second thread while the caller works on this one: a direct-I/O read waits on the disk,
+    not the CPU, so a task that walks several chunks never stops for a read."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    spans = [(s, min(stop, s + block)) for s in range(start, stop, block)]
+    if not spans:
+        return
+    with ThreadPoolExecutor(1, thread_name_prefix="read-ahead") as pool:
+        ahead = pool.submit(read_block, location, *spans[0])
+        for k in range(len(spans)):
+            current = ahead.result()
+            if k + 1 < len(spans):
+                ahead = pool.submit(read_block, location, *spans[k + 1])
+            yield current
+
+
+def read_rows(location: str, rows) -> np.ndarray:
+    """The rows ``rows`` (sorted frame numbers) of the array at ``location``, one read per chunk
+    through zarr, or one read per row of a raw array (:class:`RawChunks`), so a few rows out of
+    many chunks never cost whole chunks."""
+    rows = [int(r) for r in rows]
+    arr = open_array(location, "r")
+    raw = RawChunks.of(arr)
+    if raw is not None:
+        got = [raw.read_rows(r, r + 1) for r in rows]
+        if all(g is not None for g in got):
+            return np.concatenate(got) if got else np.empty((0, *arr.shape[1:]), arr.dtype)
+    out, c = [], arr.chunks[0]
+    for c0 in sorted({r // c * c for r in rows}):
+        part = [r - c0 for r in rows if c0 <= r < c0 + c]
+        out.append(arr[c0:min(arr.shape[0], c0 + c)][part])
+    return np.concatenate(out) if out else np.empty((0, *arr.shape[1:]), arr.dtype)
+
+
+_ALIGN = 4096  # direct I/O: buffer address, file offset and length in multiples of this
+_O_DIRECT = getattr(os, "O_DIRECT", 0)
+DIRECT_IO_ATTR = "fishflow_direct_io"
+
+
+def aligned_empty(shape, dtype=np.uint8) -> np.ndarray:
+    """``np.empty`` whose data starts on a 4 KiB boundary (a direct-I/O buffer)."""
+    shape = (shape,) if np.isscalar(shape) else tuple(shape)
+    nbytes = int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
+    raw = np.empty(nbytes + _ALIGN, np.uint8)
+    off = (-raw.ctypes.data) % _ALIGN
+    return raw[off:off + nbytes].view(dtype).reshape(shape)
+
+
+class RawChunks:
+    """The chunk files of a zarr v3 array stored as plain bytes on a local disk, read and written
+    without zarr's codec pipeline.
+
+    Only where the layout makes a chunk file exactly its chunk's bytes in C order: a local store,
+    one ``bytes`` codec in native order (no compression, no sharding) and the default ``c/i/j/..``
+    chunk keys; zarr stores edge chunks whole, padded with the fill value, and so does this.
+    A chunk is written to a new file that is renamed into place (as zarr does), so a chunk being
+    read is never rewritten under its reader. Arrays created with ``direct_io=True``
+    (:meth:`Staging.create_array`) are written and read with ``O_DIRECT`` where the file
+    system allows it: frames streamed in and read once per task skip the page cache, whose
+    first touch of fresh memory costs more than the disk write itself on a virtual machine
+    (measured: 0.8 GB/s buffered against 2.0 GB/s direct writes, 4.7 GB/s direct reads).
+    """
+
+    def __init__(self, arr, root):
+        self.root, self.shape, self.chunks = root, tuple(arr.shape), tuple(arr.chunks)
+        self.dtype = np.dtype(arr.dtype)
+        self.fill = arr.metadata.fill_value
+        self.direct = bool(_O_DIRECT) and bool(arr.attrs.get(DIRECT_IO_ATTR, False))
+        self.chunk_bytes = self.dtype.itemsize * int(np.prod(self.chunks, dtype=np.int64))
+        self.row_bytes = self.chunk_bytes // max(1, self.chunks[0])
+
+    @classmethod
+    def of(cls, arr):
+        """The raw view of ``arr``, or None when its chunks are not plain files of plain bytes."""
+        from zarr.codecs import BytesCodec
+        from zarr.core.chunk_key_encodings import DefaultChunkKeyEncoding
+        from zarr.storage import LocalStore
+
+        md = arr.metadata
+        if (not isinstance(arr.store, LocalStore) or md.zarr_format != 3 or arr.ndim == 0
+                or not isinstance(md.chunk_key_encoding, DefaultChunkKeyEncoding)
+                or md.chunk_key_encoding.separator != "/" or len(md.codecs) != 1
+                or not isinstance(md.codecs[0], BytesCodec)):
+            return None
+        dtype = np.dtype(arr.dtype)
+        endian = md.codecs[0].endian
+        if dtype.kind not in "biuf" or (dtype.itemsize > 1 and endian is not None
+                                        and endian.value != sys.byteorder):
+            return None
+        return cls(arr, Path(arr.store.root, arr.path))
+
+    def path(self, coords) -> Path:
+        return self.root.joinpath("c", *(str(int(c)) for c in coords))
+
+    # -- reading ------------------------------------------------------------------------------
+    def read_rows(self, start, stop):
+        """Rows ``start:stop`` if they lie in one chunk that spans every other axis, else None."""
+        c0 = self.chunks[0]
+        start, stop = max(0, int(start)), min(int(stop), self.shape[0])
+        if stop <= start or self.chunks[1:] != self.shape[1:] or start // c0 != (stop - 1) // c0:
+            return None
+        c = start // c0
+        data = self._read(self.path((c,) + (0,) * (len(self.shape) - 1)),
+                          (start - c * c0) * self.row_bytes, (stop - start) * self.row_bytes)
+        return None if data is None else data.view(self.dtype).reshape(stop - start, *self.shape[1:])
+
+    def _read(self, path, offset, nbytes):
+        try:
+            fd = os.open(path, os.O_RDONLY)
+        except FileNotFoundError:
+            return None  # never written: zarr gives the fill value
+        try:
+            if os.fstat(fd).st_size != self.chunk_bytes:
+                return None
+            if self.direct:
+                got = self._read_direct(path, offset, nbytes)
+                if got is not None:
+                    return got
+            import mmap
+
+            mm = mmap.mmap(fd, 0, access=mmap.ACCESS_READ)
+            return np.frombuffer(mm, np.uint8, count=nbytes, offset=offset)
+        finally:
+            os.close(fd)
+
+    @staticmethod
+    def _read_direct(path, offset, nbytes):
+        a0 = offset // _ALIGN * _ALIGN
+        a1 = -(-(offset + nbytes) // _ALIGN) * _ALIGN
+        try:
+            fd = os.open(path, os.O_RDONLY | _O_DIRECT)
+        except OSError:
+            return None  # this file system has no direct I/O: read through the page cache
+        try:
+            buf = aligned_empty(a1 - a0)
+            done, need = 0, offset + nbytes - a0
+            while done < need:
+                n = os.preadv(fd, [memoryview(buf)[done:]], a0 + done)
+                if n <= 0:
+                    return None
+                done += n
+            return buf[offset - a0:offset - a0 + nbytes]
+        except OSError:
+            return None
+        finally:
+            os.close(fd)
+
+    # -- writing ------------------------------------------------------------------------------
+    def write_rows(self, start, data) -> bool:
+        """Write rows ``start:start+len(data)`` as whole chunks; False (nothing written) unless they
+        start a chunk, span every other axis and end on a chunk boundary or the array's end."""
+        c0 = self.chunks[0]
+        data = np.asarray(data)
+        stop = start + len(data)
+        if (start % c0 or self.chunks[1:] != self.shape[1:] or data.shape[1:] != self.shape[1:]
+                or (stop % c0 and stop != self.shape[0]) or stop > self.shape[0] or data.dtype != self.dtype):
+            return False
+        tail = (0,) * (len(self.shape) - 1)
+        for r in range(start, stop, c0):
+            self.write_chunk((r // c0,) + tail, data[r - start:r - start + c0])
+        return True
+
+    def write_chunk(self, coords, data):
+        """Write the chunk at ``coords``; an edge chunk's ``data`` may be smaller (padded here)."""
+        data = np.asarray(data, self.dtype)
+        if data.shape != self.chunks or not data.flags.c_contiguous or (self.direct and (
+                data.ctypes.data % _ALIGN or self.chunk_bytes % _ALIGN)):
+            full = aligned_empty(-(-self.chunk_bytes // _ALIGN) * _ALIGN)
+            chunk = full[:self.chunk_bytes].view(self.dtype).reshape(self.chunks)
+            if data.shape != self.chunks:
+                chunk[...] = self.fill
+            chunk[tuple(slice(0, s) for s in data.shape)] = data
+            buf = full
+        else:
+            buf = data.reshape(-1).view(np.uint8)
+        path = self.path(coords)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:12]}.part")
+        try:
+            if not (self.direct and self._write_direct(tmp, buf, self.chunk_bytes)):
+                with open(tmp, "wb") as f:
+                    f.write(memoryview(buf)[:self.chunk_bytes])
+            os.replace(tmp, path)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            raise
+
+    @staticmethod
+    def _write_direct(path, buf, nbytes) -> bool:
+        try:
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | _O_DIRECT, 0o644)
+        except OSError:
+            return False  # no direct I/O here: the caller writes through the page cache
+        try:
+            view, done = memoryview(buf), 0
+            while done < len(view):
+                n = os.write(fd, view[done:])
+                if n <= 0:
+                    raise OSError(f"short write to {path}")
+                done += n
+            if len(view) != nbytes:
+                os.ftruncate(fd, nbytes)
+            return True
+        except OSError as e:
+            import errno
+
+            if e.errno == errno.EINVAL and done == 0:
+                return False
+            raise
+        finally:
+            os.close(fd)
 
 
 def read_symmetric(arr) -> np.ndarray:
@@ -143,7 +369,9 @@ def read_symmetric(arr) -> np.ndarray:
 def write_block(location: str, start: int, data: np.ndarray) -> None:
     """Write ``data`` at rows ``start:start+len(data)``; callers keep blocks chunk-aligned."""
     arr = open_array(location, "r+")
-    arr[start:start + len(data)] = data
+    raw = RawChunks.of(arr)
+    if raw is None or not raw.write_rows(start, data):
+        arr[start:start + len(data)] = data
 
 
 def is_url(location) -> bool:
@@ -273,13 +501,20 @@ class Staging:
     def location(self, name: str) -> str:
         return str(self.path / _safe(name, "output name"))
 
-    def create_array(self, name, shape, dtype, chunks, *, fill_value=0, compress=True, kind="array"):
-        """Create an empty chunked array and return its location for chunk writes."""
+    def create_array(self, name, shape, dtype, chunks, *, fill_value=0, compress=True, kind="array",
+                     direct_io=False):
+        """Create an empty chunked array and return its location for chunk writes.
+
+        ``direct_io`` (uncompressed arrays only): chunk writes and reads of whole chunks or rows
+        use ``O_DIRECT`` where the file system has it (:class:`RawChunks`), for big arrays that
+        are streamed once and read a chunk per task, such as the stored frames.
+        """
         shape = tuple(int(s) for s in shape)
         chunks = tuple(max(1, min(int(c), s if s else 1)) for c, s in zip(chunks, shape))
         self.group.create_array(_safe(name, "output name"), shape=shape, dtype=dtype, chunks=chunks,
                                 fill_value=fill_value, compressors=_compressor(dtype) if compress else None,
-                                config=_ARRAY_CONFIG)
+                                config=_ARRAY_CONFIG,
+                                attributes={DIRECT_IO_ATTR: True} if direct_io and not compress else None)
         self.kinds[name] = kind
         return self.location(name)
 

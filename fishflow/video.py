@@ -6,6 +6,7 @@ uint8 BGR arrays (row, col, 3).
 from __future__ import annotations
 
 import hashlib
+import itertools
 import os
 import re
 from dataclasses import dataclass
@@ -19,6 +20,7 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 from .errors import FishflowError
+from .store import aligned_empty
 
 __all__ = ["VideoInfo", "probe", "fingerprint", "read_range", "iter_blocks", "VideoWriter", "IMAGE_EXTS"]
 
@@ -136,17 +138,21 @@ def read_range(info: VideoInfo, start: int, stop: int) -> np.ndarray:
         blocks.close()
 
 
-def iter_blocks(info: VideoInfo, start: int, stop: int, block: int):
+def iter_blocks(info: VideoInfo, start: int, stop: int, block: int, *, buffers: int = 1):
     """Frames ``start:stop`` in consecutive blocks of ``block`` frames (the last may be shorter).
 
-    The file is opened and seeked once; every block is decoded into the same buffer, which is
-    yielded and overwritten by the next block, so a consumer must use (or copy) a block before
-    asking for the next one. Seeking is verified; an inexact seek decodes forward instead.
+    The file is opened and seeked once; blocks are decoded into ``buffers`` buffers in turn, so a
+    yielded block stays intact until ``buffers`` more have been asked for (one: a consumer must use
+    or copy a block before asking for the next; two: it can write a block out while the next one
+    decodes). Seeking is verified; an inexact seek decodes forward instead.
     """
-    buf = np.empty((min(block, max(0, stop - start)), info.height, info.width, 3), np.uint8)
+    # aligned for direct I/O: a block written whole goes from its buffer to the disk without a copy
+    rows = min(block, max(0, stop - start))
+    bufs = [aligned_empty((rows, info.height, info.width, 3), np.uint8) for _ in range(max(1, buffers))]
+    turn = itertools.cycle(bufs)
     if info.kind == "images":
         for b0 in range(start, stop, block):
-            out = buf[:min(block, stop - b0)]
+            out = next(turn)[:min(block, stop - b0)]
             files = info.files[b0:b0 + len(out)]
             if len(files) < len(out):
                 raise FishflowError(f"source folder {info.path} has {len(info.files)} images; frame "
@@ -168,7 +174,7 @@ def iter_blocks(info: VideoInfo, start: int, stop: int, block: int):
                 for _ in range(start):
                     cap.grab()
         for b0 in range(start, stop, block):
-            out = buf[:min(block, stop - b0)]
+            out = next(turn)[:min(block, stop - b0)]
             for i in range(len(out)):
                 ok, frame = cap.read(out[i])  # decodes in place when the frame is BGR of this size
                 if not ok:

@@ -9,7 +9,7 @@ from .. import segment as seg
 from .. import synthetic, video
 from ..errors import FishflowError
 from ..registry import task
-from ..store import read_block, write_block
+from ..store import read_rows, write_block
 
 
 def _source_fingerprint(p):
@@ -24,6 +24,7 @@ def _source_key_params(values):
     """A real video's frames depend on its content, which the key holds (its fingerprint), not on where
     it lies nor on the synthetic clip's settings: drop those from the key, so a moved or renamed
     video (a params file's path resolved from another checkout) keeps its cached results."""
+    values = {k: v for k, v in values.items() if k != "source.direct_io"}  # how the frames are written, not what
     if values.get("source.path"):
         return {k: v for k, v in values.items() if not k.startswith("synthetic.") and k != "source.path"}
     return values
@@ -36,14 +37,22 @@ def _render_chunk(start, stop, traj, color, seed, frames_loc, mask_loc, offset):
 
 
 def _decode_span(start, stop, info, frames_loc, offset, chunk):
-    """Decode frames ``start:stop`` (several zarr chunks): one open and seek, one chunk buffer."""
-    with contextlib.closing(video.iter_blocks(info, start + offset, stop + offset, chunk)) as blocks:
+    """Decode frames ``start:stop`` (several zarr chunks): one open and seek, two chunk buffers.
+
+    Each chunk is written by a second thread while the next one decodes (a direct-I/O write waits
+    on the disk, not the CPU), so decoding never stops for a write; at most one write is pending.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(1, thread_name_prefix="source-write") as pool, \
+            contextlib.closing(video.iter_blocks(info, start + offset, stop + offset, chunk, buffers=2)) as blocks:
+        pending = None
         for i, block in enumerate(blocks):  # closing: a failed write releases the capture at once
-            write_block(frames_loc, start + i * chunk, block)
-
-
-# Chunks per decode task: one open and seek of the file (~12 ms for an AVI) serves several chunks.
-_CHUNKS_PER_DECODE = 4
+            if pending is not None:
+                pending.result()  # the buffer the next block decodes into is free again
+            pending = pool.submit(write_block, frames_loc, start + i * chunk, block)
+        if pending is not None:
+            pending.result()
 
 
 @task("source", outputs={"frames": "frames", "truth": "table", "truth_midline": "array",
@@ -62,9 +71,9 @@ def source(ctx):
             raise FishflowError(f"source.start={p.start} / source.stop={p.stop} select no frames of "
                                 f"{p.path} ({info.n_frames} frames)")
         loc = ctx.out.create_array("frames", (n, info.height, info.width, 3), "uint8",
-                                   (chunk, info.height, info.width, 3), kind="frames", compress=p.compress)
-        span = chunk * max(1, min(_CHUNKS_PER_DECODE, -(-n // (chunk * 4 * ctx.runner.parallelism))))
-        ctx.map_chunks(_decode_span, n, span, ctx.share(info, "info"), loc, start, chunk)
+                                   (chunk, info.height, info.width, 3), kind="frames", compress=p.compress,
+                                   direct_io=p.direct_io)
+        ctx.map_chunks(_decode_span, n, ctx.span(n, chunk), ctx.share(info, "info"), loc, start, chunk)
         ctx.out.write_table("truth", {"frame": np.zeros(0, np.int64)})
         ctx.out.write_array("truth_midline", np.zeros((0, 16, 2), np.float32))
         ctx.out.create_array("truth_mask", (0, info.height, info.width), "bool", (chunk, 1, 1), kind="frames")
@@ -80,7 +89,7 @@ def source(ctx):
         traj = synthetic.simulate(total, width=s.width, height=s.height, fish_length=s.fish_length,
                                   seed=s.seed, fps=s.fps)
         floc = ctx.out.create_array("frames", (n, s.height, s.width, 3), "uint8", (chunk, s.height, s.width, 3),
-                                    kind="frames", compress=p.compress)
+                                    kind="frames", compress=p.compress, direct_io=p.direct_io)
         mloc = ctx.out.create_array("truth_mask", (n, s.height, s.width), "bool", (chunk, s.height, s.width),
                                     kind="frames")
         ctx.map_chunks(_render_chunk, n, chunk, ctx.share(traj, "traj"), s.color, s.seed, floc, mloc, start)
@@ -96,8 +105,7 @@ def source(ctx):
 
 
 def _sample_chunk(start, stop, frames_loc, idx):
-    rows = [i - start for i in idx if start <= i < stop]
-    return read_block(frames_loc, start, stop)[rows]
+    return read_rows(frames_loc, [i for i in idx if start <= i < stop])
 
 
 def _median_band(parts, r0, r1):

@@ -7,13 +7,27 @@ from .. import segment as seg
 from .. import tracking
 from ..errors import FishflowError
 from ..registry import task
-from ..store import read_block, write_block
+from ..store import iter_row_blocks, read_block, write_block
 
 
-def _segment_chunk(start, stop, frames_loc, plate, labels_loc, kw):
-    labels, blobs = seg.segment_frames(read_block(frames_loc, start, stop), plate, first_frame=start, **kw)
-    write_block(labels_loc, start, labels)
-    return blobs
+def _segment_span(start, stop, frames_loc, plate, labels_loc, kw, chunk):
+    """Segment frames ``start:stop``, a chunk at a time: the next chunk is read and the last labels
+    written by other threads while this chunk is segmented."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    tables = []
+    with ThreadPoolExecutor(1, thread_name_prefix="segment-write") as pool:
+        pending = None
+        for i, frames in enumerate(iter_row_blocks(frames_loc, start, stop, chunk)):
+            s = start + i * chunk
+            labels, blobs = seg.segment_frames(frames, plate, first_frame=s, **kw)
+            tables.append(blobs)
+            if pending is not None:
+                pending.result()
+            pending = pool.submit(write_block, labels_loc, s, labels)
+        if pending is not None:
+            pending.result()
+    return _concat(tables)
 
 
 def _concat(tables):
@@ -37,7 +51,8 @@ def segment(ctx):
     chunk = frames.chunks[0]
     loc = ctx.out.create_array("labels", (n, h, w), "uint16", (chunk, h, w), kind="frames")
     plate = ctx.share(np.asarray(ctx.input("plate")), "plate")
-    blobs = _concat(ctx.map_chunks(_segment_chunk, n, chunk, ctx.input_location("frames"), plate, loc, kw))
+    blobs = _concat(ctx.map_chunks(_segment_span, n, ctx.span(n, chunk), ctx.input_location("frames"), plate,
+                                   loc, kw, chunk))
     found = len(np.unique(blobs["frame"]))
     if found == 0:
         raise FishflowError(f"no fish found in any of the {n} frames (segment.polarity={p.polarity}, "

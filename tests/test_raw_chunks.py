@@ -1,0 +1,86 @@
+"""The store's raw chunk files: reads and writes that bypass zarr's codec pipeline must give exactly what
+zarr gives, with direct I/O, without it, and where the file system refuses it."""
+import errno
+import os
+
+import numpy as np
+import pytest
+import zarr
+
+from fishflow import store as st
+from fishflow.store import DIRECT_IO_ATTR, RawChunks, open_array, read_block, read_rows, write_block
+
+CASES = [((70, 5, 7, 3), (32, 5, 7, 3), "uint8"),   # frames: the last chunk is an edge chunk
+         ((70, 9), (16, 9), "float32"),
+         ((64, 480, 640, 3), (32, 480, 640, 3), "uint8")]  # chunk bytes a multiple of 4 KiB: no copy
+
+
+def _array(path, shape, chunks, dtype, direct, compress=False):
+    return zarr.create_array(store=str(path), shape=shape, chunks=chunks, dtype=dtype, fill_value=7,
+                             compressors="auto" if compress else None,
+                             attributes={DIRECT_IO_ATTR: True} if direct else None)
+
+
+@pytest.mark.parametrize("direct", [False, True])
+@pytest.mark.parametrize("shape,chunks,dtype", CASES)
+def test_raw_chunks_read_and_write_what_zarr_does(tmp_path, shape, chunks, dtype, direct):
+    x = np.random.default_rng(0).integers(0, 250, shape).astype(dtype)
+    loc = tmp_path / "a"
+    _array(loc, shape, chunks, dtype, direct)
+    raw = RawChunks.of(open_array(str(loc)))
+    assert raw is not None and raw.direct == (direct and bool(st._O_DIRECT))
+    for s in range(0, shape[0], chunks[0]):
+        write_block(str(loc), s, x[s:s + chunks[0]])
+        assert raw.read_rows(s, s + 1) is not None  # the raw path was taken
+    assert np.array_equal(zarr.open_array(str(loc))[...], x)  # zarr reads what the raw writes wrote
+    n = shape[0]
+    for a, b in [(0, chunks[0]), (3, 9), (n - 6, n), (n - 6, n + 20), (30, 40), (n - 1, n), (5, 5)]:
+        got = read_block(str(loc), a, b)
+        assert got.dtype == x.dtype and np.array_equal(got, x[a:b]), (a, b)
+    assert np.array_equal(read_rows(str(loc), [1, 5, 40, n - 1]), x[[1, 5, 40, n - 1]])
+    write_block(str(loc), 3, x[3:5] + 1)  # not chunk-aligned: zarr writes it
+    y = x.copy()
+    y[3:5] += 1
+    assert np.array_equal(zarr.open_array(str(loc))[...], y)
+    assert not any(f.endswith(".part") for _, _, fs in os.walk(loc) for f in fs)
+
+
+def test_compressed_and_unwritten_chunks_go_through_zarr(tmp_path):
+    x = np.arange(70 * 6, dtype=np.uint8).reshape(70, 6)
+    _array(tmp_path / "c", x.shape, (32, 6), "uint8", True, compress=True)
+    assert RawChunks.of(open_array(str(tmp_path / "c"))) is None
+    write_block(str(tmp_path / "c"), 0, x)
+    assert np.array_equal(read_block(str(tmp_path / "c"), 40, 50), x[40:50])
+    _array(tmp_path / "u", x.shape, (32, 6), "uint8", True)
+    assert np.array_equal(read_block(str(tmp_path / "u"), 40, 50), np.full((10, 6), 7, np.uint8))
+
+
+def test_a_file_system_without_direct_io_is_written_through_the_page_cache(tmp_path, monkeypatch):
+    real_open = os.open
+
+    def no_direct(path, flags, *a, **k):
+        if st._O_DIRECT and flags & st._O_DIRECT:
+            raise OSError(errno.EINVAL, "Invalid argument")
+        return real_open(path, flags, *a, **k)
+
+    monkeypatch.setattr(os, "open", no_direct)
+    x = np.random.default_rng(1).integers(0, 255, (64, 480, 640, 3), dtype=np.uint8)
+    _array(tmp_path / "a", x.shape, (32, 480, 640, 3), "uint8", True)
+    write_block(str(tmp_path / "a"), 0, x[:32])
+    write_block(str(tmp_path / "a"), 32, x[32:])
+    assert np.array_equal(read_block(str(tmp_path / "a"), 32, 64), x[32:])
+    assert np.array_equal(zarr.open_array(str(tmp_path / "a"))[...], x)
+
+
+def test_direct_io_is_how_frames_are_stored_not_what_they_are(tmp_path):
+    from conftest import fishflow
+    from test_engine import SMALL, _keys
+
+    assert _keys([("source.direct_io", False)])["source"] == _keys([])["source"]
+    store = tmp_path / "store"
+    fishflow("run", "source", *SMALL, "--scheduler", "sync", store=store, check=0)
+    frames = next((store / "objects" / "source").glob("*/frames"))
+    arr = zarr.open_array(str(frames), mode="r")
+    assert arr.attrs[DIRECT_IO_ATTR] is True and RawChunks.of(arr) is not None
+    st_ = fishflow("status", "source", *SMALL, "-S", "source.direct_io=false", store=store, check=0)
+    assert "up to date" in next(ln for ln in st_.stdout.splitlines() if ln.startswith("source ")), st_.stdout
