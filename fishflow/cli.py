@@ -509,6 +509,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
+    from .daskutil import keep_big_arrays_on_the_heap
+
+    keep_big_arrays_on_the_heap()  # the sync and threads schedulers run tasks in this process
     try:
         return args.fn(args)
     except FishflowError as e:

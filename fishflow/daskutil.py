@@ -31,22 +31,34 @@ def _one_thread_plugin():
             cv2.setNumThreads(1)
             if "torch" in sys.modules:
                 sys.modules["torch"].set_num_threads(1)
-            # What the LocalCluster's MALLOC_* settings do, for workers fishflow did not start (an
-            # external --scheduler cluster's nanny sets MALLOC_TRIM_THRESHOLD_=65536): glibc keeps
-            # blocks up to 256 MiB on the heap and trims it lazily, so a frame-sized array reuses
-            # warm memory instead of a fresh mmap that page-faults in (measured in a worker: 2.5 ms
-            # against 0.3 ms per frame for segment.difference). A no-op without glibc.
-            import ctypes
-            import ctypes.util
-
-            try:
-                libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-                libc.mallopt(-3, 1 << 28)  # M_MMAP_THRESHOLD
-                libc.mallopt(-1, 1 << 30)  # M_TRIM_THRESHOLD
-            except (OSError, AttributeError):
-                pass
+            try:  # a worker without fishflow gets no work at all (same_source_plugin)
+                from fishflow.daskutil import keep_big_arrays_on_the_heap
+            except ImportError:
+                return
+            keep_big_arrays_on_the_heap()
 
     return OneThread()
+
+
+def keep_big_arrays_on_the_heap():
+    """glibc keeps blocks up to 256 MiB on the heap and trims it lazily, so a frame-sized array
+    reuses warm memory instead of being a fresh mmap that page-faults in.
+
+    What the LocalCluster's MALLOC_* environment does for its workers, for the driver (the
+    ``sync`` and ``threads`` schedulers run tasks there) and for workers that fishflow did not
+    start (an external ``--scheduler`` cluster's nanny sets MALLOC_TRIM_THRESHOLD_=65536, which
+    switches glibc's adaptive threshold off). Measured in such a worker: 2.7 ms against 0.34 ms
+    per frame for ``segment.difference``. A no-op without glibc.
+    """
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        libc.mallopt(-3, 1 << 28)  # M_MMAP_THRESHOLD
+        libc.mallopt(-1, 1 << 30)  # M_TRIM_THRESHOLD
+    except (OSError, AttributeError):
+        pass
 
 
 def text_progress(futures, width=40, interval=0.1, out=None):

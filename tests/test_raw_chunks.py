@@ -84,3 +84,28 @@ def test_direct_io_is_how_frames_are_stored_not_what_they_are(tmp_path):
     assert arr.attrs[DIRECT_IO_ATTR] is True and RawChunks.of(arr) is not None
     st_ = fishflow("status", "source", *SMALL, "-S", "source.direct_io=false", store=store, check=0)
     assert "up to date" in next(ln for ln in st_.stdout.splitlines() if ln.startswith("source ")), st_.stdout
+
+
+def test_workers_keep_frame_sized_arrays_on_the_heap():
+    """dask's nanny sets MALLOC_TRIM_THRESHOLD_=65536, after which every array over 128 KiB is a fresh
+    mmap that page-faults in; fishflow's worker plugin (and its driver) undo that."""
+    import subprocess
+    import sys
+
+    code = """
+import ctypes, resource, sys
+import numpy as np
+from fishflow.daskutil import keep_big_arrays_on_the_heap
+ctypes.CDLL("libc.so.6").mallopt(-1, 65536)  # what the nanny's environment does
+if sys.argv[1] == "fix":
+    keep_big_arrays_on_the_heap()
+np.ones((480, 640, 3), np.uint8)
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(50):
+    a = np.ones((480, 640, 3), np.uint8)  # a frame: 900 KiB
+    del a
+print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+    faults = {how: int(subprocess.check_output([sys.executable, "-c", code, how], text=True))
+              for how in ("nanny", "fix")}
+    assert faults["nanny"] > 50 * 100 and faults["fix"] < 50 * 10, faults
