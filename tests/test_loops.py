@@ -88,7 +88,7 @@ def test_gated_loops_are_the_full_loops_that_pass_the_gate(seed):
         win = (slice(max(r - h, 0), r + h + 1), slice(max(j - h, 0), j + h + 1))
         assert np.any((full[win] < full[r, j]) & ~window_passes[win])
     # the gated map holds the same distances where it is finite
-    np.testing.assert_allclose(lg["cost"], full[lg["end"] + 1, lg["start"]], rtol=1e-5)
+    np.testing.assert_allclose(lg["cost"], full[lg["end"] + 1, lg["start"]], rtol=1e-4)  # float32, as tiles
 
 
 def test_loop_motion_hand_worked():
