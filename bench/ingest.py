@@ -53,6 +53,31 @@ def raw_write(work, frame_bytes, chunk, n) -> float:
     return seconds
 
 
+def raw_write_direct(work, frame_bytes, chunk, n):
+    """As :func:`raw_write`, with O_DIRECT from a 4 KiB-aligned buffer (how fishflow stores frames where
+    the file system allows it, ``source.direct_io``); None where it does not."""
+    import numpy as np
+
+    sys.path.insert(0, str(ROOT))
+    from fishflow.store import RawChunks, aligned_empty
+
+    block = aligned_empty(chunk * frame_bytes)
+    block[:] = np.random.default_rng(0).integers(0, 256, len(block), dtype=np.uint8)
+    folder = Path(work) / "rawwrite"
+    folder.mkdir(exist_ok=True)
+    t0 = time.perf_counter()
+    try:
+        for i in range(0, n, chunk):
+            size = min(chunk, n - i) * frame_bytes
+            if not RawChunks._write_direct(folder / f"{i}", block if size == len(block) else block[:size], size):
+                return None
+        return time.perf_counter() - t0
+    finally:
+        import shutil
+
+        shutil.rmtree(folder)
+
+
 def tree_rss(proc: psutil.Process) -> int:
     total = 0
     for p in [proc] + proc.children(recursive=True):
@@ -87,6 +112,13 @@ def main():
     write_s = raw_write(work, args.width * args.height * 3, 32, n)
     print(f"bare write of the raw frames to new files beside the store: {write_s:.2f} s = "
           f"{raw / write_s / 1e9:.2f} GB/s (what storing the frames costs this filesystem, one writer)")
+    direct_s = raw_write_direct(work, args.width * args.height * 3, 32, n)
+    if direct_s is None:
+        print("bare direct (O_DIRECT) write: not supported by this file system")
+    else:
+        print(f"bare direct (O_DIRECT) write of the same frames: {direct_s:.2f} s = {raw / direct_s / 1e9:.2f} GB/s "
+              f"(how the store writes frames with source.direct_io)")
+        write_s = min(write_s, direct_s)
     # The files just deleted leave their page-cache memory freshly touched, and the run below would
     # write into it several times faster than into memory the VM has not touched yet. Freed pages
     # go back to the host after about 2 s (free page reporting), so wait before timing the run.
