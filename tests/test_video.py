@@ -54,3 +54,29 @@ def test_blocks_reuse_one_buffer(clip):
     blocks = list(video.iter_blocks(video.probe(folder), 0, 20, 8))
     assert [len(b) for b in blocks] == [8, 8, 4]
     assert np.shares_memory(blocks[0], blocks[1])  # documented: use a block before the next one
+
+
+def test_two_buffers_take_turns(clip):
+    _, folder, _ = clip
+    blocks = list(video.iter_blocks(video.probe(folder), 0, 24, 8, buffers=2))
+    assert not np.shares_memory(blocks[0], blocks[1]) and np.shares_memory(blocks[0], blocks[2])
+
+
+@pytest.mark.parametrize("direct", ["true", "false"])
+def test_source_stores_exactly_the_decoded_frames(clip, tmp_path, direct):
+    """The source task decodes spans of chunks and writes each chunk on a second thread while the next
+    one decodes: every stored frame is the frame a plain sequential decode gives."""
+    from conftest import committed, fishflow
+
+    frames, _, avi = clip
+    store = tmp_path / "store"
+    fishflow("run", "source", "-S", f"source.path={avi}", "-S", "source.chunk=4", "-S", f"source.direct_io={direct}",
+             "--scheduler", "threads", store=store, check=0)
+    cap, decoded = cv2.VideoCapture(str(avi)), []
+    while True:
+        ok, f = cap.read()
+        if not ok:
+            break
+        decoded.append(f)
+    stored = committed(store, "source").load("frames")[...]
+    assert np.array_equal(stored, np.stack(decoded))
