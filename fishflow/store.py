@@ -124,7 +124,7 @@ def read_block(location: str, start: int, stop: int) -> np.ndarray:
 
     Rows of an uncompressed array on a local disk that lie in one chunk (the stored frames, read a
     chunk per task) are read from the chunk file itself (:class:`RawChunks`): with direct I/O for
-    an array created with ``direct_io=True``, else mapped read-only from the page cache.
+    an array created with ``direct_io=True``, else mapped copy-on-write from the page cache.
     """
     arr = open_array(location, "r")
     raw = RawChunks.of(arr)
@@ -232,7 +232,9 @@ class RawChunks:
     def read_rows(self, start, stop):
         """Rows ``start:stop`` if they lie in one chunk that spans every other axis, else None."""
         c0 = self.chunks[0]
-        start, stop = max(0, int(start)), min(int(stop), self.shape[0])
+        if start < 0 or stop < 0 or self.chunk_bytes == 0:
+            return None  # numpy's negative indices, and empty chunks: zarr's own reading
+        start, stop = int(start), min(int(stop), self.shape[0])
         if stop <= start or self.chunks[1:] != self.shape[1:] or start // c0 != (stop - 1) // c0:
             return None
         c = start // c0
@@ -254,7 +256,8 @@ class RawChunks:
                     return got
             import mmap
 
-            mm = mmap.mmap(fd, 0, access=mmap.ACCESS_READ)
+            # copy-on-write: the array is writable like any other read; a write never reaches the file
+            mm = mmap.mmap(fd, 0, access=mmap.ACCESS_COPY)
             return np.frombuffer(mm, np.uint8, count=nbytes, offset=offset)
         finally:
             os.close(fd)
@@ -288,7 +291,8 @@ class RawChunks:
         c0 = self.chunks[0]
         data = np.asarray(data)
         stop = start + len(data)
-        if (start % c0 or self.chunks[1:] != self.shape[1:] or data.shape[1:] != self.shape[1:]
+        if (start < 0 or self.chunk_bytes == 0 or start % c0 or self.chunks[1:] != self.shape[1:]
+                or data.shape[1:] != self.shape[1:]
                 or (stop % c0 and stop != self.shape[0]) or stop > self.shape[0] or data.dtype != self.dtype):
             return False
         tail = (0,) * (len(self.shape) - 1)
@@ -586,6 +590,7 @@ class Staging:
         self._heartbeat.stop()
         self._check_owned()
         meta = dict(meta, task=self.task_id, key=self.key, outputs=self.kinds, committed=time.time())
+        _remove_partial_writes(self.path)
         (self.path / MARKER).write_text(_dumps(meta))
         final = self.store.object_path(self.task_id, self.key)
         final.parent.mkdir(parents=True, exist_ok=True)
@@ -600,6 +605,16 @@ class Staging:
     def abort(self):
         self._heartbeat.stop()
         shutil.rmtree(self.path, ignore_errors=True)
+
+
+def _remove_partial_writes(folder):
+    """Remove the temporary files of chunk writes that never finished (a worker killed mid-write, its
+    task then rerun elsewhere): ``RawChunks``' ``.<chunk>.<rand>.part`` and zarr's ``*.partial``."""
+    for root, _, files in os.walk(folder):
+        for f in files:
+            if (f.startswith(".") and f.endswith(".part")) or f.endswith(".partial"):
+                with contextlib.suppress(OSError):
+                    os.unlink(os.path.join(root, f))
 
 
 def _dumps(obj) -> str:

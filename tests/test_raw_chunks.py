@@ -2,6 +2,7 @@
 zarr gives, with direct I/O, without it, and where the file system refuses it."""
 import errno
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -34,9 +35,12 @@ def test_raw_chunks_read_and_write_what_zarr_does(tmp_path, shape, chunks, dtype
         assert raw.read_rows(s, s + 1) is not None  # the raw path was taken
     assert np.array_equal(zarr.open_array(str(loc))[...], x)  # zarr reads what the raw writes wrote
     n = shape[0]
-    for a, b in [(0, chunks[0]), (3, 9), (n - 6, n), (n - 6, n + 20), (30, 40), (n - 1, n), (5, 5)]:
+    for a, b in [(0, chunks[0]), (3, 9), (n - 6, n), (n - 6, n + 20), (30, 40), (n - 1, n), (5, 5), (-3, n)]:
         got = read_block(str(loc), a, b)
         assert got.dtype == x.dtype and np.array_equal(got, x[a:b]), (a, b)
+        assert got.flags.writeable  # like any array zarr returns...
+        got[...] = 0  # ...and writing to it never reaches the store
+    assert np.array_equal(read_block(str(loc), 0, chunks[0]), x[:chunks[0]])
     assert np.array_equal(read_rows(str(loc), [1, 5, 40, n - 1]), x[[1, 5, 40, n - 1]])
     write_block(str(loc), 3, x[3:5] + 1)  # not chunk-aligned: zarr writes it
     y = x.copy()
@@ -109,3 +113,19 @@ print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
     faults = {how: int(subprocess.check_output([sys.executable, "-c", code, how], text=True))
               for how in ("nanny", "fix")}
     assert faults["nanny"] > 50 * 100 and faults["fix"] < 50 * 10, faults
+
+
+def test_a_commit_leaves_no_partial_chunk_files(tmp_path):
+    """A worker killed mid-write leaves its temporary chunk file; the rerun task writes the chunk again,
+    and the commit does not keep the leftover."""
+    from fishflow.store import Store
+
+    store = Store(tmp_path / "store")
+    staging = store.staging("source", "ab" * 8)
+    loc = staging.create_array("frames", (8, 4, 4, 3), "uint8", (4, 4, 4, 3), compress=False, direct_io=True)
+    write_block(loc, 0, np.ones((8, 4, 4, 3), np.uint8))
+    (Path(loc) / "c" / "0" / "0" / "0" / ".0.deadbeef.part").write_bytes(b"half")
+    (Path(loc) / "c" / "1" / "0" / "0" / "0.1234.partial").write_bytes(b"half")
+    committed = staging.commit({})
+    left = [f for _, _, fs in os.walk(committed.location("frames")) for f in fs if "part" in f]
+    assert left == [] and np.array_equal(committed.load("frames")[...], np.ones((8, 4, 4, 3), np.uint8))
