@@ -26,7 +26,9 @@ An attempt without the marker is never read; the earliest committed attempt of a
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
+import mmap
 import os
 import re
 import shutil
@@ -45,7 +47,7 @@ from zarr.codecs import BloscCodec
 from .errors import FishflowError
 
 __all__ = ["Store", "RemoteStore", "open_store", "Staging", "Committed", "open_array", "read_block", "read_rows",
-           "iter_row_blocks", "aligned_empty", "RawChunks",
+           "iter_row_blocks", "write_behind", "aligned_empty", "RawChunks",
            "read_symmetric", "write_block", "local_output", "MARKER"]
 
 MARKER = "_fishflow.json"
@@ -150,6 +152,27 @@ def iter_row_blocks(location: str, start: int, stop: int, block: int):
             yield current
 
 
+@contextlib.contextmanager
+def write_behind():
+    """Yield ``write(location, start, data)``, which runs :func:`write_block` on a second thread with
+    at most one write pending, so the caller goes on (decoding, segmenting) while its last block is
+    written; ``data`` must stay unchanged until the next ``write`` returns. The last write is waited
+    for on leaving; a failed write raises at the next ``write`` or there."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    pending = None
+    with ThreadPoolExecutor(1, thread_name_prefix="write-behind") as pool:
+        def write(location, start, data):
+            nonlocal pending
+            if pending is not None:
+                pending.result()
+            pending = pool.submit(write_block, location, start, data)
+
+        yield write
+        if pending is not None:
+            pending.result()
+
+
 def read_rows(location: str, rows) -> np.ndarray:
     """The rows ``rows`` (sorted frame numbers) of the array at ``location``, one read per chunk
     through zarr, or one read per row of a raw array (:class:`RawChunks`), so a few rows out of
@@ -244,23 +267,18 @@ class RawChunks:
 
     def _read(self, path, offset, nbytes):
         try:
-            fd = os.open(path, os.O_RDONLY)
+            if os.stat(path).st_size != self.chunk_bytes:
+                return None
         except FileNotFoundError:
             return None  # never written: zarr gives the fill value
-        try:
-            if os.fstat(fd).st_size != self.chunk_bytes:
-                return None
-            if self.direct:
-                got = self._read_direct(path, offset, nbytes)
-                if got is not None:
-                    return got
-            import mmap
-
+        if self.direct:
+            got = self._read_direct(path, offset, nbytes)
+            if got is not None:
+                return got
+        with open(path, "rb") as f:
             # copy-on-write: the array is writable like any other read; a write never reaches the file
-            mm = mmap.mmap(fd, 0, access=mmap.ACCESS_COPY)
-            return np.frombuffer(mm, np.uint8, count=nbytes, offset=offset)
-        finally:
-            os.close(fd)
+            mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_COPY)
+        return np.frombuffer(mm, np.uint8, count=nbytes, offset=offset)
 
     @staticmethod
     def _read_direct(path, offset, nbytes):
@@ -343,8 +361,6 @@ class RawChunks:
                 os.ftruncate(fd, nbytes)
             return True
         except OSError as e:
-            import errno
-
             if e.errno == errno.EINVAL and done == 0:
                 return False
             raise

@@ -9,7 +9,7 @@ from .. import segment as seg
 from .. import synthetic, video
 from ..errors import FishflowError
 from ..registry import task
-from ..store import read_rows, write_block
+from ..store import read_rows, write_behind, write_block
 
 
 def _source_fingerprint(p):
@@ -37,22 +37,12 @@ def _render_chunk(start, stop, traj, color, seed, frames_loc, mask_loc, offset):
 
 
 def _decode_span(start, stop, info, frames_loc, offset, chunk):
-    """Decode frames ``start:stop`` (several zarr chunks): one open and seek, two chunk buffers.
-
-    Each chunk is written by a second thread while the next one decodes (a direct-I/O write waits
-    on the disk, not the CPU), so decoding never stops for a write; at most one write is pending.
-    """
-    from concurrent.futures import ThreadPoolExecutor
-
-    with ThreadPoolExecutor(1, thread_name_prefix="source-write") as pool, \
+    """Decode frames ``start:stop`` (several zarr chunks): one open and seek, two chunk buffers, each
+    chunk written (:func:`store.write_behind`) while the next one decodes into the other buffer."""
+    with write_behind() as write, \
             contextlib.closing(video.iter_blocks(info, start + offset, stop + offset, chunk, buffers=2)) as blocks:
-        pending = None
         for i, block in enumerate(blocks):  # closing: a failed write releases the capture at once
-            if pending is not None:
-                pending.result()  # the buffer the next block decodes into is free again
-            pending = pool.submit(write_block, frames_loc, start + i * chunk, block)
-        if pending is not None:
-            pending.result()
+            write(frames_loc, start + i * chunk, block)
 
 
 @task("source", outputs={"frames": "frames", "truth": "table", "truth_midline": "array",

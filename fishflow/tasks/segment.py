@@ -7,26 +7,20 @@ from .. import segment as seg
 from .. import tracking
 from ..errors import FishflowError
 from ..registry import task
-from ..store import iter_row_blocks, read_block, write_block
+from ..store import iter_row_blocks, read_block, write_behind, write_block
 
 
 def _segment_span(start, stop, frames_loc, plate, labels_loc, kw, chunk):
-    """Segment frames ``start:stop``, a chunk at a time: the next chunk is read and the last labels
-    written by other threads while this chunk is segmented."""
-    from concurrent.futures import ThreadPoolExecutor
-
+    """Segment frames ``start:stop``, a chunk at a time: the next chunk is read
+    (:func:`store.iter_row_blocks`) and the last labels written (:func:`store.write_behind`) by
+    other threads while this chunk is segmented."""
     tables = []
-    with ThreadPoolExecutor(1, thread_name_prefix="segment-write") as pool:
-        pending = None
+    with write_behind() as write:
         for i, frames in enumerate(iter_row_blocks(frames_loc, start, stop, chunk)):
             s = start + i * chunk
             labels, blobs = seg.segment_frames(frames, plate, first_frame=s, **kw)
             tables.append(blobs)
-            if pending is not None:
-                pending.result()
-            pending = pool.submit(write_block, labels_loc, s, labels)
-        if pending is not None:
-            pending.result()
+            write(labels_loc, s, labels)
     return _concat(tables)
 
 
