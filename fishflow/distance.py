@@ -131,7 +131,7 @@ def distance_tile(A, B, a_sq, b_sq, *, diagonal=False):
     a_sq, b_sq = np.asarray(a_sq, np.float32), np.asarray(b_sq, np.float32)
     # g + (|a|^2 + |b|^2): the norms' sum is formed first, so the additions round alike in whichever
     # tile a pair falls (full or gated map, any tile side) and a diagonal tile stays exactly symmetric;
-    # the GEMM's own rounding can still differ with the BLAS kernel a row meets (up to 2e-5 relative
+    # the GEMM's own rounding can still differ with the BLAS kernel a row meets (1.8e-5 relative
     # measured with numpy 2.4's OpenBLAS 0.3.30); in bands of 128 rows, so the temporary is small
     for r0 in range(0, len(G), 128):
         G[r0:r0 + 128] += np.add.outer(a_sq[r0:r0 + 128], b_sq)
