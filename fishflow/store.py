@@ -173,6 +173,33 @@ def write_behind():
             pending.result()
 
 
+def row_pieces(arr, start: int, stop: int) -> list:
+    """Rows ``start:stop`` of the open array ``arr`` as consecutive pieces, one per chunk, for a
+    caller that copies them on (a distance tile centres its rows as it copies): an uncompressed
+    array's pieces are its chunk files mapped or read directly (:class:`RawChunks`), without
+    zarr's copies; any other array gives one zarr read."""
+    raw = RawChunks.of(arr)
+    if raw is not None and start >= 0:
+        c0, stop = arr.chunks[0], min(int(stop), arr.shape[0])
+        pieces = [raw.read_rows(r, min(stop, (r // c0 + 1) * c0)) for r in
+                  [int(start)] + list(range((int(start) // c0 + 1) * c0, stop, c0))] if stop > start else []
+        if pieces and all(p is not None for p in pieces):
+            return pieces
+    return [arr[start:stop]]
+
+
+def write_chunk(arr, coords, data) -> None:
+    """Write ``data`` as the chunk at block coordinates ``coords`` of the open array ``arr`` (an
+    edge chunk's data may be smaller): the chunk file itself for an uncompressed local array
+    (:meth:`RawChunks.write_chunk`), else through zarr."""
+    raw = RawChunks.of(arr)
+    if raw is not None:
+        raw.write_chunk(tuple(coords), data)
+        return
+    sel = tuple(slice(c * k, c * k + s) for c, k, s in zip(coords, arr.chunks, np.shape(data)))
+    arr[sel] = data
+
+
 def read_rows(location: str, rows) -> np.ndarray:
     """The rows ``rows`` (sorted frame numbers) of the array at ``location``, one read per chunk
     through zarr, or one read per row of a raw array (:class:`RawChunks`), so a few rows out of
@@ -543,12 +570,12 @@ class Staging:
         self.kinds[_safe(name, "output name")] = kind
         return self.location(name)
 
-    def write_array(self, name, data, *, chunks=None, kind="array"):
+    def write_array(self, name, data, *, chunks=None, kind="array", compress=True):
         data = np.asarray(data)
         if chunks is None:
             chunks = data.shape if data.nbytes < 64 << 20 else (max(1, (64 << 20) // max(1, data[0].nbytes)),
                                                                *data.shape[1:])
-        loc = self.create_array(name, data.shape, data.dtype, chunks or data.shape, kind=kind)
+        loc = self.create_array(name, data.shape, data.dtype, chunks or data.shape, kind=kind, compress=compress)
         if data.size:
             open_array(loc, "r+")[...] = data
         return loc

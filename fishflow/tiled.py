@@ -22,7 +22,7 @@ from dask.base import tokenize
 
 from .distance import (MAX, column_mean, distance_tile, gate_pass, gated_tasks, sq_norms, tile_plan, tile_spans,
                        tile_tasks)
-from .store import open_array as _open
+from .store import open_array as _open, row_pieces, write_chunk
 
 __all__ = ["create_distance_array", "tiled_distance"]
 
@@ -38,8 +38,20 @@ def create_distance_array(location, n, *, tile):
                              dtype="float32", compressors=None, fill_value=MAX, overwrite=True)
 
 
-def _rows(X, i0, i1):
-    return np.ascontiguousarray(X[i0:i1], np.float32)
+def _rows(X, i0, i1, centre=None):
+    """Feature rows ``i0:i1`` as a new float32 block, ``centre`` subtracted as they are copied out of
+    the store (one pass over the rows, none through zarr's buffers for an uncompressed array)."""
+    pieces = row_pieces(X, i0, i1)
+    if len(pieces) == 1 and centre is None:
+        return np.array(pieces[0], np.float32, order="C")
+    block, r = np.empty((sum(len(p) for p in pieces), X.shape[1]), np.float32), 0
+    for p in pieces:
+        if centre is None:
+            block[r:r + len(p)] = p
+        else:
+            np.subtract(p, centre, out=block[r:r + len(p)])
+        r += len(p)
+    return block
 
 
 def _block_sum(features, r0, r1):
@@ -54,8 +66,9 @@ def _mean_task(sums, n):
 def _read_centred(X, i0, i1, centre=None):
     """Feature rows ``i0:i1`` as float32, centred on ``centre`` (None: on their own mean), and their
     squared norms."""
-    block = _rows(X, i0, i1)
-    block -= column_mean(block) if centre is None else centre
+    block = _rows(X, i0, i1, centre)
+    if centre is None:
+        block -= column_mean(block)
     return block, sq_norms(block)
 
 
@@ -85,8 +98,7 @@ def _tile_task(features, out, centre, tiles, *_after):
         A = B = None
         if passing_args is not None:
             D[~gate_pass(*passing_args[0], *passing_args[1], area_threshold=passing_args[2])] = MAX
-        (i0, i1), (j0, j1) = spans
-        Z[i0:i1, j0:j1] = D
+        write_chunk(Z, (spans[0][0] // Z.chunks[0], spans[1][0] // Z.chunks[1]), D)
         D = None  # free before the next tile
     return [spans for spans, _ in tiles]
 

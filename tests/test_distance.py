@@ -149,16 +149,20 @@ def test_filter_keeps_gated_cells_infinite():
     assert np.isinf(Dp[6, 3]) and np.isinf(Dp[7, 4]) and np.isfinite(Dp[8, 3])
 
 
-def write_features(path, X, rows_per_chunk=7):
-    z = zarr.create_array(store=str(path), shape=X.shape, chunks=(rows_per_chunk, X.shape[1]), dtype="float32")
+def write_features(path, X, rows_per_chunk=7, compress=True):
+    """Compressed features go through zarr; uncompressed ones (as the features task stores them) are read
+    from the chunk files (store.row_pieces)."""
+    z = zarr.create_array(store=str(path), shape=X.shape, chunks=(rows_per_chunk, X.shape[1]), dtype="float32",
+                          compressors="auto" if compress else None)
     z[:] = X
     return str(path)
 
 
+@pytest.mark.parametrize("compress", [True, False])
 @pytest.mark.parametrize("n, tile", [(50, 16), (33, 33), (40, 7)])
-def test_tiled_through_zarr_equals_reference(tmp_path, n, tile):
+def test_tiled_through_zarr_equals_reference(tmp_path, n, tile, compress):
     X = features(n, 25, n)
-    feats = write_features(tmp_path / "x.zarr", X)
+    feats = write_features(tmp_path / "x.zarr", X, compress=compress)
     out = str(tmp_path / "d.zarr")
     create_distance_array(out, n, tile=tile)
     tasks = tiled_distance(feats, out, tile=tile)
@@ -271,8 +275,8 @@ def test_tile_writers_skip_zarrs_emptiness_check(tmp_path):
 
 @settings(max_examples=25, deadline=None)
 @given(n=st.integers(2, 45), f=st.integers(1, 20), tile=st.integers(1, 50), seed=st.integers(0, 2**16),
-       gated=st.booleans())
-def test_tiled_zarr_map_does_not_depend_on_tile_size(n, f, tile, seed, gated):
+       gated=st.booleans(), compress=st.booleans())
+def test_tiled_zarr_map_does_not_depend_on_tile_size(n, f, tile, seed, gated, compress):
     """The dask/zarr path (block sums, per-tile norms, upper tiles only, mirrored on read) at any tile
     side equals the float64 reference where Eq. 6 passes, and is +inf exactly where it fails."""
     import tempfile
@@ -280,7 +284,7 @@ def test_tiled_zarr_map_does_not_depend_on_tile_size(n, f, tile, seed, gated):
     X = features(n, f, seed)
     gate = random_gate(n, seed) if gated else None
     with tempfile.TemporaryDirectory() as tmp:
-        feats, out = write_features(f"{tmp}/x.zarr", X), f"{tmp}/d.zarr"
+        feats, out = write_features(f"{tmp}/x.zarr", X, rows_per_chunk=5, compress=compress), f"{tmp}/d.zarr"
         create_distance_array(out, n, tile=tile)
         dask.compute(*tiled_distance(feats, out, tile=tile, gate=gate, gate_features=f"{tmp}/g.zarr"),
                      scheduler="synchronous")

@@ -129,3 +129,38 @@ def test_a_commit_leaves_no_partial_chunk_files(tmp_path):
     committed = staging.commit({})
     left = [f for _, _, fs in os.walk(committed.location("frames")) for f in fs if "part" in f]
     assert left == [] and np.array_equal(committed.load("frames")[...], np.ones((8, 4, 4, 3), np.uint8))
+
+
+@pytest.mark.parametrize("compress", [False, True])
+def test_row_pieces_cover_any_rows_and_write_chunk_writes_what_zarr_does(tmp_path, compress, monkeypatch):
+    """A distance tile reads rows across several chunks as per-chunk pieces and writes 2-D tiles, edge
+    tiles included: the pieces joined are exactly the rows, and each tile reads back through zarr."""
+    x = np.random.default_rng(3).standard_normal((70, 9)).astype(np.float32)
+    loc = tmp_path / "x"
+    _array(loc, x.shape, (16, 9), "float32", False, compress=compress)
+    zarr.open_array(str(loc), mode="r+")[...] = x
+    arr = open_array(str(loc))
+    if not compress:  # the raw path: each piece is one chunk's rows, read without zarr
+        def no_zarr(*a, **k):
+            raise AssertionError("read through zarr")
+        monkeypatch.setattr(type(arr), "__getitem__", no_zarr)
+    for a, b in [(0, 70), (3, 9), (10, 40), (16, 32), (60, 80), (69, 70)]:
+        pieces = st.row_pieces(arr, a, b)
+        assert np.array_equal(np.concatenate(pieces), x[a:b]), (a, b)
+        if not compress:
+            assert [len(p) for p in pieces] == [min(b, 70, (r // 16 + 1) * 16) - r
+                                               for r in [a] + list(range((a // 16 + 1) * 16, min(b, 70), 16))]
+    monkeypatch.undo()
+    m = tmp_path / "m"
+    zarr.create_array(store=str(m), shape=(20, 20), chunks=(8, 8), dtype="float32", fill_value=np.inf,
+                      compressors="auto" if compress else None)
+    D = np.arange(400, dtype=np.float32).reshape(20, 20)
+    out = open_array(str(m), "r+")
+    for I, J in [(0, 0), (0, 2), (2, 2), (1, 2)]:  # (0, 2), (1, 2), (2, 2): edge tiles, smaller than a chunk
+        st.write_chunk(out, (I, J), D[I * 8:I * 8 + 8, J * 8:J * 8 + 8])
+    got = zarr.open_array(str(m))[...]
+    want = np.full((20, 20), np.inf, np.float32)
+    for I, J in [(0, 0), (0, 2), (2, 2), (1, 2)]:
+        want[I * 8:I * 8 + 8, J * 8:J * 8 + 8] = D[I * 8:I * 8 + 8, J * 8:J * 8 + 8]
+    assert np.array_equal(got, want)
+    assert (RawChunks.of(out) is None) == compress

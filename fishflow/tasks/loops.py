@@ -31,7 +31,9 @@ def features_task(ctx):
                            ctx.share(valid, "valid"), p.size, p.channels)
     frames = np.concatenate([r[0] for r in parts])
     X = np.concatenate([r[1] for r in parts if r[1] is not None])
-    ctx.out.write_array("x", X, chunks=(min(len(X), 512), X.shape[1]))
+    # uncompressed: every distance tile reads its rows straight from the chunk files (store.row_pieces),
+    # with no decompression of noisy floats, which would cost more than reading them
+    ctx.out.write_array("x", X, chunks=(min(len(X), 512), X.shape[1]), compress=False)
     ctx.out.write_array("frames", frames.astype(np.int64))
     # the vector every distance-map tile subtracts (precision of the GEMM form), taken here where X is
     # in memory, so that no distance task has to read all the features before its tiles start
