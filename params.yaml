@@ -57,7 +57,7 @@ features:
   channels: grey      # grey (alpha-weighted shading) or grey_alpha (shading plus silhouette)
 
 distance:
-  tile: 0             # tile side of the parallel full distance map, rows; 0 = auto (the fewest tiles that keep the workers evenly busy, at most 1536 rows; one tile up to 1024 rows; maps agree across cluster sizes to float rounding)
+  tile: 0             # tile side of the parallel full distance map, rows; 0 = auto (the fewest tiles that keep the workers evenly busy, at most 2240 rows; one tile up to 1024 rows; maps agree across cluster sizes to float rounding)
   gated_tile: 64      # tile side of the gated map, rows (smaller tiles skip more failing pairs)
   area_threshold: 0.02  # Eq. 6-c: largest motion-area difference of a compared pair (area / length^2)
   filter_m: 2         # dynamics filter half-window m: binomial weights over 2m frames (0 = off)

@@ -274,7 +274,7 @@ def _balance(k, workers):
     return max(loads) / (sum(costs) / workers)
 
 
-def auto_tile(n, workers=2, *, smallest=1024, largest=1536, slack=1.05):
+def auto_tile(n, workers=2, *, smallest=1024, largest=2240, slack=1.05):
     """Tile side for an n x n map on ``workers`` parallel workers.
 
     The fewest row blocks k (at least 2 on several workers) such that the side is at most
@@ -282,10 +282,12 @@ def auto_tile(n, workers=2, *, smallest=1024, largest=1536, slack=1.05):
     of a perfect split, or, when that takes a side under ``smallest``, the blocks just before
     the side would drop under it. Fewer blocks
     mean bigger GEMMs and fewer reads (each feature row is read about k times); ``largest``
-    bounds the memory of a task, about ``2 * side * F + side**2`` floats whatever n. Measured
-    on 2 workers at n = 9000, F = 2304: sides 2250 and 1500 took the same time, with peak
-    resident memory of 350-390 MB and 280-300 MB. A map of ``n <= smallest`` rows is one
-    tile of side n (splitting it would only add fixed costs).
+    bounds the memory of a task, about ``2 * side * F + side**2`` floats whatever n (61 MB at
+    side 2240, F = 2304). Measured on 2 workers, F = 2304, best of 7: at n = 4480, side 2240
+    (two equal tasks) took 0.345 s against 0.394 s for side 1120; at n = 9000 the sides 1500,
+    1800 (this rule's) and 2250 took 1.29-1.31, 1.37 and 1.35 s (median 1.45, 1.47, 1.56), and
+    bigger tiles need more memory. A map of ``n <= smallest`` rows is one tile of side n
+    (splitting it would only add fixed costs).
 
     The side depends on ``workers``, so the same features give the same map on another
     cluster only to float32 rounding (which pairs sit on diagonal tiles differs).

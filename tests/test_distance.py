@@ -243,7 +243,7 @@ def test_auto_tile_takes_the_fewest_blocks_that_balance_the_workers(n, workers):
     side = d.auto_tile(n, workers)
     nb = -(-n // side)
     assert (nb - 1) * side < n <= nb * side
-    if n <= 1024 or (workers == 1 and n <= 1536):
+    if n <= 1024 or (workers == 1 and n <= 2240):
         assert side == n  # one tile: splitting a small map (or one for one worker) only adds fixed costs
         return
     tasks = d.tile_tasks(d.tile_plan(n, tile=side)[1])
@@ -253,13 +253,13 @@ def test_auto_tile_takes_the_fewest_blocks_that_balance_the_workers(n, workers):
     for w in work:
         loads[loads.index(min(loads))] += w
     balanced = max(loads) <= 1.05 * sum(work) / workers
-    assert side <= 1536 and (balanced or -(-n // (nb + 1)) < 1024)
-    fewer = nb - 1  # one block fewer: the side would exceed 1536, or the workers would not balance
-    assert fewer < 2 or -(-n // fewer) > 1536 or d._balance(fewer, workers) > 1.05
+    assert side <= 2240 and (balanced or -(-n // (nb + 1)) < 1024)
+    fewer = nb - 1  # one block fewer: the side would exceed 2240, or the workers would not balance
+    assert fewer < 2 or -(-n // fewer) > 2240 or d._balance(fewer, workers) > 1.05
 
 
 def test_auto_tile_for_the_benchmark_sizes_on_two_workers():
-    assert [d.auto_tile(n, 2) for n in (1000, 2000, 4480, 9000)] == [1000, 1000, 1120, 1500]
+    assert [d.auto_tile(n, 2) for n in (1000, 2000, 4480, 9000)] == [1000, 1000, 2240, 1800]
 
 
 def test_tile_writers_skip_zarrs_emptiness_check(tmp_path):
