@@ -140,13 +140,17 @@ def main():
     p.add_argument("--gated-tile", type=int, default=256)
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--cdist-rows", type=int, default=1000)
-    p.add_argument("--cluster", action="store_true", help="also time a LocalCluster(2 workers x 1 thread)")
+    p.add_argument("--cluster", action=argparse.BooleanOptionalAction, default=True,
+                   help="also time a LocalCluster(2 workers x 1 thread), the flow's default scheduler")
     a = p.parse_args()
     print(blas_report())
     client = None
-    if a.cluster:
-        from distributed import Client, LocalCluster
-        client = Client(LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None))
+    if a.cluster:  # the flow's own LocalCluster: 2 workers x 1 thread, BLAS on 1 thread, glibc heap settings
+        import contextlib
+
+        from fishflow.daskutil import connect
+        stack = contextlib.ExitStack()
+        client = stack.enter_context(connect("local", n_workers=2, progress=False)).client
         for worker, report in client.run(blas_report).items():
             print(f"worker {worker}: " + report.replace("\n", "; "))
     rng = np.random.default_rng(0)
@@ -223,7 +227,7 @@ def main():
             shutil.rmtree(path)
         os.remove(f"{tmp}/mean{n}.npy")
     if client is not None:
-        client.close()
+        stack.close()
     os.rmdir(tmp)
     print(f"\nmax RSS of this process: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
 

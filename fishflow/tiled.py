@@ -15,6 +15,9 @@ array, or a ``(store_path, array_path)`` pair for an array inside a group, opene
 """
 from __future__ import annotations
 
+import functools
+import os
+
 import dask
 import numpy as np
 import zarr
@@ -77,8 +80,27 @@ def _permute_task(features, permuted, rows, r0):
     _open(permuted, "r+")[r0:r0 + len(rows)] = X.get_orthogonal_selection((rows, slice(None)))
 
 
-def _tile_task(features, out, centre, tiles, *_after):
-    """Compute and write ``tiles``, a list of ``(spans, passing_args)``; each row block is read once."""
+@functools.cache
+def _blas_controller():
+    """threadpoolctl's view of this process's BLAS, found once (a search of the loaded libraries costs
+    1.5-6 ms; a limit set through it afterwards, 0.03 ms); None without threadpoolctl."""
+    try:
+        from threadpoolctl import ThreadpoolController
+    except ImportError:
+        return None
+    return ThreadpoolController()
+
+
+def _tile_task(features, out, centre, tiles, blas_threads, *_after):
+    """Compute and write ``tiles``, a list of ``(spans, passing_args)``; each row block is read once.
+
+    ``blas_threads`` > 1: the map has fewer tasks than workers (one tile up to 1024 rows), so this
+    task's GEMMs may use the cores the idle workers leave, up to this machine's count; a dask worker
+    otherwise runs BLAS on one thread."""
+    controller = _blas_controller() if blas_threads > 1 else None
+    if controller is not None:
+        with controller.limit(limits=min(blas_threads, os.cpu_count() or 1), user_api="blas"):
+            return _tile_task(features, out, centre, tiles, 1)
     X = _open(features, "r")
     Z = _open(out, "r+")
     blocks = {}
@@ -135,7 +157,8 @@ def tiled_distance(features_zarr, out_zarr, *, tile, name="distance_map", gate=N
         of the features first.
     workers : int
         Parallel workers the tasks will run on: a gated map's small tiles are grouped into
-        about 4 tasks per worker (``distance.gated_tasks``).
+        about 4 tasks per worker (``distance.gated_tasks``), and a map of fewer tasks than
+        workers runs each task's BLAS on ``workers // tasks`` threads (at most the cores).
 
     Returns
     -------
@@ -188,6 +211,7 @@ def tiled_distance(features_zarr, out_zarr, *, tile, name="distance_map", gate=N
         source = gate_features
     tasks = []
     groups = tile_tasks(tiles) if gate is None else gated_tasks(tiles, blocks, workers=workers)
+    blas_threads = max(1, int(workers) // max(1, len(groups)))
     for group in groups:
         work, deps = [], {}
         for I, J in group:
@@ -198,6 +222,6 @@ def tiled_distance(features_zarr, out_zarr, *, tile, name="distance_map", gate=N
                                 gate.area_threshold)
             work.append((spans, passing_args))
             deps.update((t.key, t) for t in (written.get(I), written.get(J)) if t is not None)
-        tasks.append(dask.delayed(_tile_task)(source, out_zarr, centre, work, *deps.values(),
+        tasks.append(dask.delayed(_tile_task)(source, out_zarr, centre, work, blas_threads, *deps.values(),
                                               dask_key_name=key(*(int(b) for t in group for b in t))))
     return tasks

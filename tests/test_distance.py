@@ -1,3 +1,5 @@
+import os
+
 import dask
 import numpy as np
 import pytest
@@ -316,3 +318,32 @@ def test_gated_tasks_group_tiles_that_share_rows_within_bounds(n, tile, workers)
     assert len(groups) >= min(len(flat), 2 * workers)  # enough tasks to keep the workers busy
     assert len(groups) < len(flat) or len(flat) <= 2 * workers  # and fewer tasks than tiles
     assert max(work) <= max(sum(work) / (4 * workers), max(map(cost, flat))) + 1e-9
+
+
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="needs two cores")
+def test_a_map_of_fewer_tasks_than_workers_uses_their_cores_for_blas(tmp_path, monkeypatch):
+    """A dask worker runs BLAS on one thread; a one-tile map (one task) on two workers gets two BLAS
+    threads for its GEMM, and a map with a task for every worker keeps one each."""
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    import fishflow.tiled as tiled
+
+    seen = []
+    real = tiled.distance_tile
+
+    def spy(*a, **k):
+        seen.append(max(i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"))
+        return real(*a, **k)
+
+    monkeypatch.setattr(tiled, "distance_tile", spy)
+    X = features(40, 6, 0)
+    feats = write_features(tmp_path / "x.zarr", X, compress=False)
+    with threadpool_limits(1, user_api="blas"):
+        for tile, want in ((40, 2), (20, 1)):  # one task; then 2 tasks (an off-diagonal tile, two diagonal ones)
+            out = str(tmp_path / f"d{tile}.zarr")
+            create_distance_array(out, 40, tile=tile)
+            seen.clear()
+            dask.compute(*tiled_distance(feats, out, tile=tile, workers=2), scheduler="synchronous")
+            assert seen and set(seen) == {want}, (tile, seen)
+            assert_close(read_symmetric(zarr.open_array(out, mode="r")), reference(X))
+        assert max(i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas") == 1  # restored

@@ -64,7 +64,8 @@ def distance_map(ctx):
     full = ctx.out.create_array("full", (n, n), "float32", (tile, tile), fill_value=np.inf, compress=False,
                                 kind="symmetric")
     centre = np.asarray(ctx.input("mean")[...])
-    ctx.compute(tiled.tiled_distance(ctx.input_location("x"), full, tile=tile, name=ctx.name, centre=centre))
+    ctx.compute(tiled.tiled_distance(ctx.input_location("x"), full, tile=tile, name=ctx.name, centre=centre,
+                                     workers=ctx.runner.parallelism))
     gate = _gate(ctx.input("motion"), frames, p.area_threshold)
     gtile = min(p.gated_tile, n)
     order, tiles, saved = distance.tile_plan(n, tile=gtile, gate=gate)
