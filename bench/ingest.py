@@ -71,7 +71,18 @@ def raw_write_direct(work, frame_bytes, chunk, n):
             size = min(chunk, n - i) * frame_bytes
             if not RawChunks._write_direct(folder / f"{i}", block if size == len(block) else block[:size], size):
                 return None
-        return time.perf_counter() - t0
+        written = time.perf_counter() - t0
+        # O_DIRECT data has left this machine's page cache but may sit in the disk's (on a VM, the
+        # host's) write cache: the file system's next journal commit flushes it, and whatever file
+        # operation waits for that commit pays for it. fdatasync flushes the same cache now.
+        fd = os.open(folder / "0", os.O_RDONLY)
+        try:
+            t1 = time.perf_counter()
+            os.fdatasync(fd)
+            flushed = time.perf_counter() - t1
+        finally:
+            os.close(fd)
+        return written, flushed
     finally:
         import shutil
 
@@ -112,12 +123,15 @@ def main():
     write_s = raw_write(work, args.width * args.height * 3, 32, n)
     print(f"bare write of the raw frames to new files beside the store: {write_s:.2f} s = "
           f"{raw / write_s / 1e9:.2f} GB/s (what storing the frames costs this filesystem, one writer)")
-    direct_s = raw_write_direct(work, args.width * args.height * 3, 32, n)
-    if direct_s is None:
+    direct = raw_write_direct(work, args.width * args.height * 3, 32, n)
+    flush_s = 0.0
+    if direct is None:
         print("bare direct (O_DIRECT) write: not supported by this file system")
     else:
+        direct_s, flush_s = direct
         print(f"bare direct (O_DIRECT) write of the same frames: {direct_s:.2f} s = {raw / direct_s / 1e9:.2f} GB/s "
-              f"(how the store writes frames with source.direct_io)")
+              f"(how the store writes frames with source.direct_io), then {flush_s:.2f} s for the disk's write "
+              f"cache to take them (fdatasync; the file system's next journal commit waits for the same flush)")
         write_s = min(write_s, direct_s)
     # The files just deleted leave their page-cache memory freshly touched, and the run below would
     # write into it several times faster than into memory the VM has not touched yet. Freed pages
@@ -157,6 +171,10 @@ def main():
     floor = (decode_s + write_s) / (os.cpu_count() or 1)
     print(f"floor for decoding and storing the frames alone, split over {os.cpu_count()} cores: {floor:.2f} s; "
           f"source+background+segment take {work_s / floor:.2f} x that")
+    if direct is not None:
+        disk = direct_s + flush_s
+        print(f"source alone cannot beat the decode split over the cores ({decode_s / (os.cpu_count() or 1):.2f} s) "
+              f"nor the disk taking the frames (direct write + flush, {disk:.2f} s); it took {tasks['source']:.2f} s")
     print(f"ratio to bare decode (whole command): {decode_s / wall:.2f}")
     print(f"peak resident memory, driver + workers: {peak[0] / 2**30:.2f} GiB (target <= 1.5 GB; raw clip "
           f"{raw / 2**30:.2f} GiB)")
