@@ -108,3 +108,29 @@ def test_partial_sort_percentile_is_numpys_bit_for_bit():
     for n in list(range(1, 60)) + rng.integers(60, 3000, 300).tolist():
         v = rng.integers(0, 256, n).astype(np.uint8)
         assert _percentile(v, 90) == np.percentile(v, 90), n
+
+
+@pytest.mark.parametrize("polarity", ["dark", "light"])
+def test_difference_of_a_block_is_each_frames_own_channel_maximum(polarity):
+    """The difference reuses one set of buffers for a whole block: each frame must still get its own."""
+    rng = np.random.default_rng(7)
+    frames = rng.integers(0, 256, (5, 23, 37, 3), dtype=np.uint8)
+    plate = rng.integers(0, 256, (23, 37, 3), dtype=np.uint8)
+    a, b = (plate, frames) if polarity == "dark" else (frames, plate)
+    want = np.clip(a.astype(int) - b.astype(int), 0, 255).max(axis=-1).astype(np.uint8)
+    assert np.array_equal(seg.difference(frames, plate, polarity), want)
+
+
+def test_blobs_in_the_last_partial_cell_of_a_frame_that_is_not_whole_cells():
+    """Frames whose sides are not multiples of the 8-px coarse cell (the real clip is 1160 x 938): fish in
+    the partial cells at the right and bottom are found, frame after frame, with their exact boxes."""
+    plate = _tank(h=61, w=83)
+    frames = np.repeat(plate[None], 3, axis=0)
+    frames[0, 50:61, 70:83] = 40  # the bottom-right corner, into the partial cells
+    frames[1, 5:15, 10:25] = 40  # elsewhere: the buffers of frame 0 must not leak into frame 1
+    frames[2, 52:60, 76:82] = 40
+    labels, b = seg.segment_frames(frames, plate, min_area=20, edge_fraction=0.5)
+    boxes = {int(f): (x0, y0, x1, y1) for f, x0, y0, x1, y1 in zip(b["frame"], b["x0"], b["y0"], b["x1"], b["y1"])}
+    assert len(b["frame"]) == 3
+    assert boxes == {0: (70, 50, 83, 61), 1: (10, 5, 25, 15), 2: (76, 52, 82, 60)}
+    assert [(labels[i] > 0).sum() for i in range(3)] == [11 * 13, 10 * 15, 8 * 6]
