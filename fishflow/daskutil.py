@@ -61,6 +61,22 @@ def keep_big_arrays_on_the_heap():
         pass
 
 
+def _wait_some(futures, timeout):
+    """Until one more future has finished (or failed), or ``timeout`` seconds: the bar's last line comes
+    when the work ends, not up to a polling interval later."""
+    from distributed import wait
+
+    pending = [f for f in futures if not f.done()]
+    if not pending:
+        return
+    try:
+        wait(pending, timeout=timeout, return_when="FIRST_COMPLETED")
+    except TimeoutError:
+        pass
+    except Exception:  # noqa: BLE001 - a cancelled future or a lost scheduler: the loop above sees it
+        time.sleep(timeout)
+
+
 def text_progress(futures, width=40, interval=0.1, out=None):
     """A text progress bar over distributed futures, until every one has finished or one has failed.
 
@@ -83,7 +99,7 @@ def text_progress(futures, width=40, interval=0.1, out=None):
             out.flush()
         if end:
             return
-        time.sleep(interval)
+        _wait_some(futures, interval)
 
 
 # Sent as code (its module exists nowhere, so cloudpickle pickles it by value): the remote process runs

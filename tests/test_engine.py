@@ -405,6 +405,12 @@ def test_progress_bar_ends_at_the_first_failed_task():
         buf = io.StringIO()
         text_progress(ok, out=buf, interval=0.02)
         assert "100% Completed" in buf.getvalue() and c.gather(ok) == [1, 2]
+        # the bar waits on the futures, not a polling interval: with a 5 s interval it still ends when
+        # the work does (every flow task's computation would otherwise end up to one interval late)
+        quick = [c.submit(time.sleep, 0.05, pure=False)]
+        t0 = time.perf_counter()
+        text_progress(quick, out=io.StringIO(), interval=5.0)
+        assert time.perf_counter() - t0 < 2.5 and quick[0].done()
 
 
 def test_io_cause_tells_io_failures_from_bugs():
