@@ -28,7 +28,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from fishflow import distance as d  # noqa: E402
 from fishflow.geometry import angle_diff, orientation_bin  # noqa: E402
 from fishflow.store import read_symmetric  # noqa: E402
-from fishflow.tiled import create_distance_array, tiled_distance  # noqa: E402
+from fishflow.tiled import create_distance_array, gathers_in_gate_order, tiled_distance  # noqa: E402
 
 
 def blas_report():
@@ -86,7 +86,8 @@ def run_tiled(feats, out, n, tile, gate, scheduler, centre=None, **kw):
     """The flow's distance map: ``centre`` is the features' column mean, which the features task
     stores beside them (``features.mean``); None sums the features first, in parallel tasks."""
     create_distance_array(out, n, tile=tile)
-    sorted_feats = None if gate is None else out + ".gate_features"
+    # as the flow does: uncompressed local features need no sorted copy (the tiles gather their rows)
+    sorted_feats = None if gate is None or gathers_in_gate_order(feats) else out + ".gate_features"
     dask.compute(*tiled_distance(feats, out, tile=tile, gate=gate, gate_features=sorted_feats, centre=centre),
                  scheduler=scheduler, **kw)
 
@@ -224,7 +225,7 @@ def main():
                   f"map + features = {(n * n * 4 + X.nbytes) / 2**20:.0f} MiB")
         X = M = None  # free before the next size
         for path in (feats, out, out + ".nomean", gout, gout + ".gate_features", wout):
-            shutil.rmtree(path)
+            shutil.rmtree(path, ignore_errors=True)
         os.remove(f"{tmp}/mean{n}.npy")
     if client is not None:
         stack.close()

@@ -188,6 +188,19 @@ def row_pieces(arr, start: int, stop: int) -> list:
     return [arr[start:stop]]
 
 
+def chunk_views(arr) -> list | None:
+    """Every chunk of the open array ``arr`` as a view of its rows (a mapped chunk file, paged in only
+    where read), or None unless its chunks are raw files that span every axis but the first
+    (:class:`RawChunks`): rows in any order are then gathered without zarr and without reading
+    whole chunks."""
+    raw = RawChunks.of(arr)
+    if raw is None or arr.ndim < 1 or tuple(arr.chunks[1:]) != tuple(arr.shape[1:]):
+        return None
+    c0, n = arr.chunks[0], arr.shape[0]
+    views = [raw.read_rows(s, min(n, s + c0)) for s in range(0, n, c0)]
+    return None if any(v is None for v in views) else views
+
+
 def write_chunk(arr, coords, data) -> None:
     """Write ``data`` as the chunk at block coordinates ``coords`` of the open array ``arr`` (an
     edge chunk's data may be smaller): the chunk file itself for an uncompressed local array

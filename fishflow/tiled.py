@@ -7,8 +7,10 @@ written and :func:`fishflow.store.read_symmetric` mirrors them on read (the stor
 floats whatever n. Every tile subtracts one vector, the features' column mean (stored by
 the ``features`` task, or summed here by a few parallel tasks), and takes the squared
 norms of its own rows, so with a stored mean no task reads the whole feature array
-before the tiles start. A gated map first writes the features in gate order (a few tasks
-of ``permute_rows`` rows each), so its tiles read contiguous blocks as well.
+before the tiles start. A gated map's tiles take their rows in gate order straight from
+the features' chunk files, mapped (``store.chunk_views``), where the features are uncompressed
+on a local disk, as the ``features`` task stores them; other features are first copied in
+gate order (a few tasks of ``permute_rows`` rows each), so that tiles read contiguous blocks.
 Tasks receive store *locations*, never open handles: a location is a path to a zarr
 array, or a ``(store_path, array_path)`` pair for an array inside a group, opened with
 ``store.open_array``.
@@ -25,7 +27,7 @@ from dask.base import tokenize
 
 from .distance import (MAX, column_mean, distance_tile, gate_pass, gated_tasks, sq_norms, tile_plan, tile_spans,
                        tile_tasks)
-from .store import open_array as _open, row_pieces, write_chunk
+from .store import RawChunks, chunk_views, open_array as _open, row_pieces, write_chunk
 
 __all__ = ["create_distance_array", "tiled_distance"]
 
@@ -66,6 +68,32 @@ def _mean_task(sums, n):
     return (np.sum(np.stack(sums), axis=0) / n).astype(np.float32)
 
 
+def _gather_centred(X, views, index, centre=None):
+    """Feature rows ``index`` (any order) as a new float32 block centred on ``centre`` (None: on their own
+    mean), and their squared norms: taken from the mapped chunks ``views`` (``store.chunk_views``), or
+    through zarr where those are None."""
+    index = np.asarray(index, np.int64)
+    if views is None:
+        block = np.ascontiguousarray(X.get_orthogonal_selection((index, slice(None))), np.float32)
+        block -= column_mean(block) if centre is None else centre
+        return block, sq_norms(block)
+    c0 = len(views[0])
+    block = np.empty((len(index), X.shape[1]), np.float32)
+    chunk = index // c0
+    for k in np.unique(chunk):
+        sel = np.flatnonzero(chunk == k)
+        block[sel] = views[k][index[sel] - k * c0]
+    block -= column_mean(block) if centre is None else centre
+    return block, sq_norms(block)
+
+
+def gathers_in_gate_order(features) -> bool:
+    """True when a gated map's tiles can take their rows in gate order straight from the features'
+    chunk files (uncompressed, on a local disk): no sorted copy of the features is written first."""
+    X = _open(features, "r")
+    return RawChunks.of(X) is not None and tuple(X.chunks[1:]) == tuple(X.shape[1:])
+
+
 def _read_centred(X, i0, i1, centre=None):
     """Feature rows ``i0:i1`` as float32, centred on ``centre`` (None: on their own mean), and their
     squared norms."""
@@ -104,25 +132,33 @@ def _tile_task(features, out, centre, tiles, blas_threads, *_after):
     X = _open(features, "r")
     Z = _open(out, "r+")
     blocks = {}
-    if centre is None:  # the whole map is one diagonal tile: its own rows give the mean
-        span = tiles[0][0][0]
-        blocks[span] = _read_centred(X, *span)
+    views = []  # the features' mapped chunks, once a tile gathers rows in gate order
 
-    def rows(span):
+    def rows(span, index, own_mean=False):
         if span not in blocks:
-            blocks[span] = _read_centred(X, *span, centre)
+            c = None if own_mean else centre
+            if index is None:
+                blocks[span] = _read_centred(X, *span, c)
+            else:
+                if not views:
+                    views.append(chunk_views(X))
+                blocks[span] = _gather_centred(X, views[0], index, c)
         return blocks[span]
 
-    for spans, passing_args in tiles:
+    if centre is None:  # the whole map is one diagonal tile: its own rows give the mean
+        spans, _, index = tiles[0]
+        rows(spans[0], None if index is None else index[0], own_mean=True)
+
+    for spans, passing_args, index in tiles:
         diagonal = spans[0] == spans[1]
-        (A, a_sq), (B, b_sq) = rows(spans[0]), rows(spans[1])
+        (A, a_sq), (B, b_sq) = (rows(spans[k], None if index is None else index[k]) for k in (0, 1))
         D = distance_tile(A, B, a_sq, b_sq, diagonal=diagonal)
         A = B = None
         if passing_args is not None:
             D[~gate_pass(*passing_args[0], *passing_args[1], area_threshold=passing_args[2])] = MAX
         write_chunk(Z, (spans[0][0] // Z.chunks[0], spans[1][0] // Z.chunks[1]), D)
         D = None  # free before the next tile
-    return [spans for spans, _ in tiles]
+    return [spans for spans, _, _ in tiles]
 
 
 def tiled_distance(features_zarr, out_zarr, *, tile, name="distance_map", gate=None, gate_features=None,
@@ -144,10 +180,12 @@ def tiled_distance(features_zarr, out_zarr, *, tile, name="distance_map", gate=N
         Eq. 6 gate over the feature rows. Rows and columns of the output are then in
         ``gate.order()`` order (``distance.from_gate_order`` restores row order), failing
         pairs hold ``MAX`` (+inf), and tiles with no passing pair get no task at all.
-    gate_features : str or (str, str)
-        Required with a gate: where to write the features in gate order (an (n, F)
-        float32 array, created here with chunks ``(tile, F)``). Rows of one (bin, mode)
-        group are spread over the whole clip, so tiles read this sorted copy instead.
+    gate_features : str or (str, str), optional
+        With a gate: where to write a copy of the features in gate order (an (n, F)
+        float32 array, created here with chunks ``(tile, F)``), which the tiles then read;
+        rows of one (bin, mode) group are spread over the whole clip. Required unless the
+        features are uncompressed on a local disk (``gathers_in_gate_order``); None there
+        lets every tile gather its rows from the features' chunk files instead.
     permute_rows : int
         Rows per task that writes the sorted copy (rounded to whole tiles).
     centre : ndarray of shape (F,), optional
@@ -167,14 +205,14 @@ def tiled_distance(features_zarr, out_zarr, *, tile, name="distance_map", gate=N
         diagonal tiles, half the work each) or, with a gate, of ``distance.gated_tasks``
         (tiles sharing row blocks), all on or above the diagonal; each writes only its
         tiles and returns their ``((i0, i1), (j0, j1))`` row spans. Their
-        dependencies (also keyed ``<name>-<token>``): with a gate, the tasks writing the
-        sorted features; without ``centre``, the tasks summing the features.
+        dependencies (also keyed ``<name>-<token>``): with a gate and ``gate_features``,
+        the tasks writing the sorted copy; without ``centre``, the tasks summing the features.
 
     Raises
     ------
     ValueError
-        If the output's shape or chunks do not match, or a gate comes without
-        ``gate_features``.
+        If the output's shape or chunks do not match, or a gate over compressed or remote
+        features comes without ``gate_features``.
     """
     X = _open(features_zarr, "r")
     n, n_features = X.shape
@@ -182,8 +220,10 @@ def tiled_distance(features_zarr, out_zarr, *, tile, name="distance_map", gate=N
     if out.shape != (n, n) or out.chunks != (tile, tile):
         raise ValueError(f"output {out_zarr!r} must have shape {(n, n)} and chunks {(tile, tile)}; "
                          f"got shape {out.shape} and chunks {out.chunks}")
-    if gate is not None and gate_features is None:
-        raise ValueError("a gate needs gate_features=<location> for the features in gate order")
+    gather = gate is not None and gate_features is None
+    if gather and not gathers_in_gate_order(features_zarr):
+        raise ValueError("a gate over compressed or remote features needs gate_features=<location> for a "
+                         "copy of the features in gate order")
     order, tiles, _ = tile_plan(n, tile=tile, gate=gate)
     blocks = tile_spans(n, tile)
     token = tokenize(features_zarr, out_zarr, tile, centre, None if gate is None else
@@ -199,7 +239,7 @@ def tiled_distance(features_zarr, out_zarr, *, tile, name="distance_map", gate=N
                 for r0 in range(0, n, step)]
         centre = dask.delayed(_mean_task)(sums, n, dask_key_name=key("mean"))
     source, written = features_zarr, {}
-    if gate is not None:
+    if gate is not None and not gather:
         store, path = gate_features if isinstance(gate_features, tuple) else (gate_features, "")
         zarr.create_array(store=str(store), name=path or None, shape=(n, n_features), chunks=(tile, n_features),
                           dtype="float32", compressors=None, overwrite=True)
@@ -220,7 +260,8 @@ def tiled_distance(features_zarr, out_zarr, *, tile, name="distance_map", gate=N
             if gate is not None:
                 passing_args = (gate.take(order[slice(*spans[0])]), gate.take(order[slice(*spans[1])]),
                                 gate.area_threshold)
-            work.append((spans, passing_args))
+            index = None if not gather else (order[slice(*spans[0])], order[slice(*spans[1])])
+            work.append((spans, passing_args, index))
             deps.update((t.key, t) for t in (written.get(I), written.get(J)) if t is not None)
         tasks.append(dask.delayed(_tile_task)(source, out_zarr, centre, work, blas_threads, *deps.values(),
                                               dask_key_name=key(*(int(b) for t in group for b in t))))

@@ -40,7 +40,7 @@ tasks:
     run: distance_map
     inputs: {x: features.x, mean: features.mean, frames: features.frames, motion: posture.motion}
     params: [distance]
-    outputs: [full, gated, gate_order, gate_features, png_full, png_gated]
+    outputs: [full, gated, gate_order, png_full, png_gated]
   - id: loops
     run: loops
     inputs: {full: distance_map.full, gated: distance_map.gated, gate_order: distance_map.gate_order,

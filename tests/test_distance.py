@@ -288,7 +288,9 @@ def test_tiled_zarr_map_does_not_depend_on_tile_size(n, f, tile, seed, gated, co
     with tempfile.TemporaryDirectory() as tmp:
         feats, out = write_features(f"{tmp}/x.zarr", X, rows_per_chunk=5, compress=compress), f"{tmp}/d.zarr"
         create_distance_array(out, n, tile=tile)
-        dask.compute(*tiled_distance(feats, out, tile=tile, gate=gate, gate_features=f"{tmp}/g.zarr"),
+        # compressed features: the tiles read a sorted copy; uncompressed: they gather rows from the chunk files
+        sorted_copy = f"{tmp}/g.zarr" if compress else None
+        dask.compute(*tiled_distance(feats, out, tile=tile, gate=gate, gate_features=sorted_copy),
                      scheduler="synchronous")
         D = read_symmetric(zarr.open_array(out, mode="r"))
     if gate is not None:

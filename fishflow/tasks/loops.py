@@ -48,8 +48,8 @@ def _gate(motion, frames, area_threshold):
 
 
 @task("distance_map", inputs=("x", "mean", "frames", "motion"),
-      outputs={"full": "symmetric", "gated": "symmetric", "gate_order": "array", "gate_features": "array",
-               "png_full": "png", "png_gated": "png"},
+      outputs={"full": "symmetric", "gated": "symmetric", "gate_order": "array", "png_full": "png",
+               "png_gated": "png"},
       sections=("distance",), stages=("fishflow.distance", "fishflow.tiled", "fishflow.plots"))
 def distance_map(ctx):
     """D_ij (Eq. 5) and the gated map (Eq. 6) as parallel GEMM tiles written straight into zarr."""
@@ -71,7 +71,9 @@ def distance_map(ctx):
     order, tiles, saved = distance.tile_plan(n, tile=gtile, gate=gate)
     gated = ctx.out.create_array("gated", (n, n), "float32", (gtile, gtile), fill_value=np.inf, compress=False,
                                  kind="symmetric")
-    gf = ctx.out.adopt("gate_features")
+    # the tiles gather their rows in gate order from the features' chunk files; only compressed or remote
+    # features get a sorted copy first (an extra output of this attempt, read by nothing downstream)
+    gf = None if tiled.gathers_in_gate_order(ctx.input_location("x")) else ctx.out.adopt("gate_features")
     ctx.compute(tiled.tiled_distance(ctx.input_location("x"), gated, tile=gtile, name=f"{ctx.name}_gated",
                                      gate=gate, gate_features=gf, centre=centre, workers=ctx.runner.parallelism))
     ctx.out.write_array("gate_order", order.astype(np.int64))
