@@ -69,7 +69,7 @@ class _Frame:
         ch, cw = -(-h // _CELL), -(-w // _CELL)
         self.fg = np.empty((h, w), np.uint8)
         self.padded = None if (ch * _CELL, cw * _CELL) == (h, w) else np.zeros((ch * _CELL, cw * _CELL), np.uint8)
-        self.coarse = np.empty((ch, cw), np.uint8)
+        self.coarse = np.empty((ch, cw), bool)
 
 
 def _blobs_in_frame(d, *, threshold, edge_fraction, k_open, k_close, min_area, pad, work=None):
@@ -83,8 +83,10 @@ def _blobs_in_frame(d, *, threshold, edge_fraction, k_open, k_close, min_area, p
     if work.padded is not None:  # whole cells: the frame, then zeros to the next multiple of a cell
         padded = work.padded
         padded[:h, :w] = fg
-    cv2.resize(padded, (cw, ch), dst=work.coarse, interpolation=cv2.INTER_AREA)  # any fg pixel -> >= 4
-    n, clab, stats, _ = cv2.connectedComponentsWithStats((work.coarse > 0).view(np.uint8), connectivity=8)
+    # a cell is foreground if any of its 8 x 8 pixels is: each cell row of 8 bytes read as one uint64,
+    # then any over the cell's 8 rows (exactly what an area-average above 0 says, at a fraction of its cost)
+    np.any(padded.view(np.uint64).reshape(ch, _CELL, cw), axis=1, out=work.coarse)
+    n, clab, stats, _ = cv2.connectedComponentsWithStats(work.coarse.view(np.uint8), connectivity=8)
     found = []
     for k in range(1, n):
         cx, cy, cwk, chk, cells = stats[k]
