@@ -1,6 +1,7 @@
 """The thin dask adapter: which scheduler runs the work, and how flow tasks become named dask keys."""
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import functools
 import logging
@@ -71,7 +72,7 @@ def _wait_some(futures, timeout):
         return
     try:
         wait(pending, timeout=timeout, return_when="FIRST_COMPLETED")
-    except TimeoutError:
+    except (TimeoutError, asyncio.TimeoutError):  # the same class from Python 3.11 on
         pass
     except Exception:  # noqa: BLE001 - a cancelled future or a lost scheduler: the loop above sees it
         time.sleep(timeout)

@@ -190,9 +190,9 @@ def row_pieces(arr, start: int, stop: int) -> list:
 
 def chunk_views(arr) -> list | None:
     """Every chunk of the open array ``arr`` as a view of its rows (a mapped chunk file, paged in only
-    where read), or None unless its chunks are raw files that span every axis but the first
-    (:class:`RawChunks`): rows in any order are then gathered without zarr and without reading
-    whole chunks."""
+    where read; a direct-I/O array's chunks are read whole instead), or None unless its chunks are raw
+    files that span every axis but the first (:class:`RawChunks`): rows in any order are then gathered
+    without zarr."""
     raw = RawChunks.of(arr)
     if raw is None or arr.ndim < 1 or tuple(arr.chunks[1:]) != tuple(arr.shape[1:]):
         return None

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import functools
 import os
+import threading
 
 import dask
 import numpy as np
@@ -119,16 +120,33 @@ def _blas_controller():
     return ThreadpoolController()
 
 
-def _tile_task(features, out, centre, tiles, blas_threads, *_after):
-    """Compute and write ``tiles``, a list of ``(spans, passing_args)``; each row block is read once.
+_running = [0]  # tile tasks running in this process (the threaded scheduler, a worker of several threads)
+_running_lock = threading.Lock()
 
-    ``blas_threads`` > 1: the map has fewer tasks than workers (one tile up to 1024 rows), so this
-    task's GEMMs may use the cores the idle workers leave, up to this machine's count; a dask worker
-    otherwise runs BLAS on one thread."""
-    controller = _blas_controller() if blas_threads > 1 else None
-    if controller is not None:
+
+def _tile_task(features, out, centre, tiles, blas_threads, *_after):
+    """Compute and write ``tiles``, a list of ``(spans, passing_args, index)``; each row block is read once.
+
+    ``blas_threads`` > 1: the map has fewer tasks than workers (a map of one tile, for instance), so
+    this task's GEMMs may use the cores the idle workers leave, up to this machine's count (a worker
+    of fishflow's LocalCluster runs BLAS on one thread). BLAS limits hold for the whole process, so
+    only a task that starts alone in its process raises them, and it restores them on leaving;
+    tasks that start meanwhile leave them alone."""
+    with _running_lock:
+        alone = _running[0] == 0
+        _running[0] += 1
+    try:
+        controller = _blas_controller() if blas_threads > 1 and alone else None
+        if controller is None:
+            return _tile_work(features, out, centre, tiles)
         with controller.limit(limits=min(blas_threads, os.cpu_count() or 1), user_api="blas"):
-            return _tile_task(features, out, centre, tiles, 1)
+            return _tile_work(features, out, centre, tiles)
+    finally:
+        with _running_lock:
+            _running[0] -= 1
+
+
+def _tile_work(features, out, centre, tiles):
     X = _open(features, "r")
     Z = _open(out, "r+")
     blocks = {}

@@ -266,7 +266,8 @@ def test_auto_tile_for_the_benchmark_sizes_on_two_workers():
 
 def test_tile_writers_skip_zarrs_emptiness_check(tmp_path):
     # zarr keeps runtime config out of the metadata, so each task's open must re-apply
-    # write_empty_chunks; without it zarr compares every tile with the fill value first
+    # write_empty_chunks; without it zarr compares every tile with the fill value first (tiles that
+    # go through zarr: a remote or compressed map; a local map's tiles are written as chunk files)
     from fishflow.tiled import _open
 
     out = str(tmp_path / "d.zarr")

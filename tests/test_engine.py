@@ -63,6 +63,15 @@ def test_cycle_is_printed(tmp_path):
         load_flow(p)
 
 
+def test_an_output_the_task_does_not_write_names_the_ones_it_does(tmp_path):
+    # e.g. a flow copied before distance_map stopped writing gate_features (a copy it no longer needs)
+    p = _write_flow(tmp_path, [{**BASE[0], "outputs": ["frames", "sprites"]}, BASE[1]])
+    with pytest.raises(ProblemList) as e:
+        load_flow(p)
+    assert "task 'source': unknown output 'sprites' (allowed: frames, info, truth, truth_mask, truth_midline)" \
+        in str(e.value)
+
+
 def test_all_flow_problems_reported_together(tmp_path):
     p = _write_flow(tmp_path, BASE + [
         {"id": "seg", "run": "segmnt", "inputs": {"frames": "source.frames"}},
