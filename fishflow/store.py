@@ -180,9 +180,9 @@ def row_pieces(arr, start: int, stop: int) -> list:
     zarr's copies; any other array gives one zarr read."""
     raw = RawChunks.of(arr)
     if raw is not None and start >= 0:
-        c0, stop = arr.chunks[0], min(int(stop), arr.shape[0])
-        pieces = [raw.read_rows(r, min(stop, (r // c0 + 1) * c0)) for r in
-                  [int(start)] + list(range((int(start) // c0 + 1) * c0, stop, c0))] if stop > start else []
+        c0, start, stop = arr.chunks[0], int(start), min(int(stop), arr.shape[0])
+        starts = [start, *range((start // c0 + 1) * c0, stop, c0)] if stop > start else []  # one per chunk
+        pieces = [raw.read_rows(a, min(stop, (a // c0 + 1) * c0)) for a in starts]
         if pieces and all(p is not None for p in pieces):
             return pieces
     return [arr[start:stop]]

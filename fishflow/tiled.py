@@ -76,14 +76,13 @@ def _gather_centred(X, views, index, centre=None):
     index = np.asarray(index, np.int64)
     if views is None:
         block = np.ascontiguousarray(X.get_orthogonal_selection((index, slice(None))), np.float32)
-        block -= column_mean(block) if centre is None else centre
-        return block, sq_norms(block)
-    c0 = len(views[0])
-    block = np.empty((len(index), X.shape[1]), np.float32)
-    chunk = index // c0
-    for k in np.unique(chunk):
-        sel = np.flatnonzero(chunk == k)
-        block[sel] = views[k][index[sel] - k * c0]
+    else:
+        c0 = len(views[0])
+        block = np.empty((len(index), X.shape[1]), np.float32)
+        chunk = index // c0
+        for k in np.unique(chunk):
+            sel = np.flatnonzero(chunk == k)
+            block[sel] = views[k][index[sel] - k * c0]
     block -= column_mean(block) if centre is None else centre
     return block, sq_norms(block)
 
