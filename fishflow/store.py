@@ -47,7 +47,8 @@ from zarr.codecs import BloscCodec
 from .errors import FishflowError
 
 __all__ = ["Store", "RemoteStore", "open_store", "Staging", "Committed", "open_array", "read_block", "read_rows",
-           "iter_row_blocks", "write_behind", "aligned_empty", "RawChunks",
+           "iter_row_blocks", "write_behind", "aligned_empty", "RawChunks", "raw_rows", "row_pieces", "chunk_views",
+           "write_chunk",
            "read_symmetric", "write_block", "local_output", "MARKER"]
 
 MARKER = "_fishflow.json"
@@ -173,32 +174,40 @@ def write_behind():
             pending.result()
 
 
+def raw_rows(arr):
+    """The :class:`RawChunks` of the open array ``arr`` when its chunks are raw files that span every
+    axis but the first (a chunk is a run of whole rows), else None."""
+    raw = RawChunks.of(arr)
+    return raw if raw is not None and tuple(arr.chunks[1:]) == tuple(arr.shape[1:]) else None
+
+
+def _raw_pieces(raw, start, stop):
+    """Rows ``start:stop`` (0 <= start) of a :func:`raw_rows` array, one piece per chunk, or None where
+    a chunk is missing (zarr's fill value) or the range is empty."""
+    c0, start, stop = raw.chunks[0], int(start), min(int(stop), raw.shape[0])
+    if stop <= start:
+        return None
+    starts = [start, *range((start // c0 + 1) * c0, stop, c0)]  # one per chunk
+    pieces = [raw.read_rows(a, min(stop, (a // c0 + 1) * c0)) for a in starts]
+    return None if any(p is None for p in pieces) else pieces
+
+
 def row_pieces(arr, start: int, stop: int) -> list:
     """Rows ``start:stop`` of the open array ``arr`` as consecutive pieces, one per chunk, for a
     caller that copies them on (a distance tile centres its rows as it copies): an uncompressed
     array's pieces are its chunk files mapped or read directly (:class:`RawChunks`), without
     zarr's copies; any other array gives one zarr read."""
-    raw = RawChunks.of(arr)
-    if raw is not None and start >= 0:
-        c0, start, stop = arr.chunks[0], int(start), min(int(stop), arr.shape[0])
-        starts = [start, *range((start // c0 + 1) * c0, stop, c0)] if stop > start else []  # one per chunk
-        pieces = [raw.read_rows(a, min(stop, (a // c0 + 1) * c0)) for a in starts]
-        if pieces and all(p is not None for p in pieces):
-            return pieces
-    return [arr[start:stop]]
+    raw = raw_rows(arr) if start >= 0 else None
+    pieces = None if raw is None else _raw_pieces(raw, start, stop)
+    return [arr[start:stop]] if pieces is None else pieces
 
 
 def chunk_views(arr) -> list | None:
     """Every chunk of the open array ``arr`` as a view of its rows (a mapped chunk file, paged in only
-    where read; a direct-I/O array's chunks are read whole instead), or None unless its chunks are raw
-    files that span every axis but the first (:class:`RawChunks`): rows in any order are then gathered
-    without zarr."""
-    raw = RawChunks.of(arr)
-    if raw is None or arr.ndim < 1 or tuple(arr.chunks[1:]) != tuple(arr.shape[1:]):
-        return None
-    c0, n = arr.chunks[0], arr.shape[0]
-    views = [raw.read_rows(s, min(n, s + c0)) for s in range(0, n, c0)]
-    return None if any(v is None for v in views) else views
+    where read; a direct-I/O array's chunks are read whole instead), or None unless it is a
+    :func:`raw_rows` array with every chunk written: rows in any order are then gathered without zarr."""
+    raw = raw_rows(arr)
+    return None if raw is None else _raw_pieces(raw, 0, arr.shape[0])
 
 
 def write_chunk(arr, coords, data) -> None:
@@ -257,7 +266,8 @@ class RawChunks:
     (:meth:`Staging.create_array`) are written and read with ``O_DIRECT`` where the file
     system allows it: frames streamed in and read once per task skip the page cache, whose
     first touch of fresh memory costs more than the disk write itself on a virtual machine
-    (measured: 0.8 GB/s buffered against 2.0 GB/s direct writes, 4.7 GB/s direct reads).
+    (measured on the 2-core development VM: 0.48-0.69 GB/s buffered against 1.40-2.16 GB/s direct
+    writes of the 3.85 GiB of a 4480-frame clip, 3.4-4.0 GB/s direct reads of its chunks).
     """
 
     def __init__(self, arr, root):

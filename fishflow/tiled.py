@@ -28,7 +28,7 @@ from dask.base import tokenize
 
 from .distance import (MAX, column_mean, distance_tile, gate_pass, gated_tasks, sq_norms, tile_plan, tile_spans,
                        tile_tasks)
-from .store import RawChunks, chunk_views, open_array as _open, row_pieces, write_chunk
+from .store import chunk_views, open_array as _open, raw_rows, row_pieces, write_chunk
 
 __all__ = ["create_distance_array", "tiled_distance"]
 
@@ -90,8 +90,7 @@ def _gather_centred(X, views, index, centre=None):
 def gathers_in_gate_order(features) -> bool:
     """True when a gated map's tiles can take their rows in gate order straight from the features'
     chunk files (uncompressed, on a local disk): no sorted copy of the features is written first."""
-    X = _open(features, "r")
-    return RawChunks.of(X) is not None and tuple(X.chunks[1:]) == tuple(X.shape[1:])
+    return raw_rows(_open(features, "r")) is not None
 
 
 def _read_centred(X, i0, i1, centre=None):
