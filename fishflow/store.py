@@ -116,9 +116,9 @@ def open_array(location, mode: str = "r"):
     """
     if isinstance(location, tuple):
         store, path = location
-        arr = zarr.open_array(store=str(store), path=path, mode=mode)
+        arr = zarr.open_array(store=str(store), path=path, mode=mode, zarr_format=3)
     else:
-        arr = zarr.open_array(str(location), mode=mode)
+        arr = zarr.open_array(str(location), mode=mode, zarr_format=3)
     return arr if mode == "r" else arr.with_config(_ARRAY_CONFIG)
 
 
@@ -550,7 +550,7 @@ class Staging:
         self.token = uuid.uuid4().hex[:8]  # unique to this attempt (engine: dask key suffix)
         self.path = store.root / "staging" / f"{task_id}-{key}-{self.token}"
         self.path.mkdir(parents=True)
-        self.group = zarr.open_group(str(self.path), mode="w")
+        self.group = zarr.open_group(str(self.path), mode="w", zarr_format=3)
         self._started = time.time()
         self._beat()
         self._heartbeat = _Heartbeat(self._beat)
@@ -718,7 +718,7 @@ class Committed:
         return open_array(self.location(name), "r")
 
     def table(self, name) -> dict:
-        g = zarr.open_group(self.location(name), mode="r")
+        g = zarr.open_group(self.location(name), mode="r", zarr_format=3, use_consolidated=False)
         strings = set(g.attrs.get("strings", []))
         out = {}
         for col in g.attrs["columns"]:
@@ -729,7 +729,7 @@ class Committed:
         return out
 
     def arrays(self, name) -> dict:
-        g = zarr.open_group(self.location(name), mode="r")
+        g = zarr.open_group(self.location(name), mode="r", zarr_format=3, use_consolidated=False)
         out = {}
         for k in g.attrs.get("names", []):
             try:
@@ -1048,7 +1048,7 @@ class _RemoteStaging(Staging):
         # the owner first: an attempt that has any object has an owner, so one without is debris
         self._started = time.time()
         self._beat()
-        self.group = zarr.open_group(store.url(self.path), mode="a")  # "w" would delete the owner again
+        self.group = zarr.open_group(store.url(self.path), mode="a", zarr_format=3)  # "w" would delete the owner again
         self.kinds = {}
         self._committed = False
         self._heartbeat = _Heartbeat(self._beat)
