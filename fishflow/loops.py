@@ -9,7 +9,6 @@ the tables here speak in source frame numbers.
 from __future__ import annotations
 
 import numpy as np
-from scipy.ndimage import minimum_filter
 
 from .geometry import angle_diff, quadrant
 
@@ -129,6 +128,8 @@ def find_loops(Dp, frames, *, min_length, threshold_factor, neighbourhood=5, typ
             raise ValueError("no finite consecutive-frame distance in Dp; pass typical=")
         typical = float(np.median(consecutive))
     threshold = threshold_factor * typical
+    from scipy.ndimage import minimum_filter  # here: scipy is slow to import, and every command imports this
+
     local_min = minimum_filter(Dp, size=neighbourhood, mode="constant", cval=np.inf)
     r, j = np.nonzero((Dp <= local_min) & (Dp < threshold))  # r = i + 1
     i = r - 1

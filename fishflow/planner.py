@@ -27,8 +27,6 @@ from __future__ import annotations
 from collections import OrderedDict, deque
 
 import numpy as np
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import dijkstra
 
 from .geometry import angle_diff, orientation_bin, screen_angle
 from .graph import video_node
@@ -184,6 +182,8 @@ class HybridPlanner:
             cost.append(max(float(a["cost"]), 1e-12))  # csgraph reads an explicit 0 as "no edge"
         for lst in self._gw_in.values():
             lst.sort()
+        from scipy.sparse import csr_matrix  # here: scipy is slow to import
+
         self._csr = csr_matrix((np.array(cost, float), (np.array(src, np.int64), np.array(dst, np.int64))),
                                shape=(n, n))
         self._nxt = nxt
@@ -236,6 +236,8 @@ class HybridPlanner:
             self._cache.move_to_end(s)
             return self._cache[s]
         n = len(self._names)
+        from scipy.sparse.csgraph import dijkstra
+
         dist, pred = dijkstra(self._csr, directed=True, indices=s, limit=self.cost_bound,
                               return_predecessors=True)
         me = np.arange(n)

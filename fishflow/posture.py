@@ -15,11 +15,11 @@ from collections import deque
 
 import cv2
 import numpy as np
-from scipy import ndimage as ndi
-from scipy.interpolate import make_interp_spline
-from skimage.morphology import skeletonize
 
 from fishflow.geometry import angle_diff, orientation_bin, screen_angle
+
+# scipy and scikit-image are imported where they are used: they take most of a second to import,
+# which every fishflow command would pay (the registry imports every task's stages).
 
 __all__ = [
     "skeleton_backbone",
@@ -128,6 +128,8 @@ def prune_branches(skeleton, start):
 
 def _thin(mask, method):
     if method == "skimage":
+        from skimage.morphology import skeletonize
+
         return skeletonize(mask)
     if method == "opencv":
         return cv2.ximgproc.thinning(mask.astype(np.uint8) * 255) > 0
@@ -176,6 +178,8 @@ def _cut_forks(skeleton, path, dist, ratio, zone):
     the body where it is widest and are kept off the path by the pruning alone."""
     if ratio is None or len(path) < 4:
         return path, (False, False)
+    from scipy import ndimage as ndi
+
     on_path = np.zeros(skeleton.shape, np.int64)
     on_path[path[:, 0], path[:, 1]] = np.arange(1, len(path) + 1)
     side, n = ndi.label(skeleton & (on_path == 0), structure=np.ones((3, 3)))
@@ -254,6 +258,8 @@ def skeleton_backbone(mask, *, method="skimage", n_points=16, gray=None, min_are
     so each end is trimmed by the median half-width and extended along its direction to the mask
     boundary. Which end is the head is decided over time by :func:`orient_sequence`.
     """
+    from scipy import ndimage as ndi
+
     mask = np.asarray(mask, bool)
     if not mask.any():
         return _failed(n_points, "empty")
@@ -481,6 +487,8 @@ def bspline(ctrl, n=64):
     """
     ctrl = np.asarray(ctrl, float)
     u = _arclength(ctrl)
+    from scipy.interpolate import make_interp_spline
+
     spline = make_interp_spline(u / u[-1], ctrl, k=3)
     return spline(np.linspace(0.0, 1.0, n))
 

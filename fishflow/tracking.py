@@ -8,7 +8,6 @@ tracks afterwards, so a track id always follows one fish.
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 __all__ = ["track_blobs", "choose_fish", "REASON_OK", "REASON_NO_FISH", "REASON_EDGE",
            "REASON_MERGED"]
@@ -57,6 +56,8 @@ def track_blobs(blobs, *, gate_px, max_gap=0, merge_area_factor=1.6, single_area
     if single_area is None:
         single_area = float(np.median(area))
     merged = area > merge_area_factor * single_area
+    from scipy.optimize import linear_sum_assignment  # here: scipy is slow to import
+
     active = {}  # track id -> (last frame, last position, velocity)
     next_id = 0
     for f in np.unique(frame):
