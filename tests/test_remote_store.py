@@ -293,8 +293,10 @@ def test_sigkill_then_resume_on_s3(s3):
     from fishflow.store import RemoteStore
 
     url = "s3://fish/killed"
-    args = ["run", "sprites", "-S", "synthetic.frames=400", "-S", "source.chunk=16", "--scheduler", "sync",
-            "--store", url]
+    # each chunk task makes a few dozen requests (about 10 ms each on moto), so the frames' size hardly
+    # matters: 12 chunks leave segment, track and sprites a few seconds to be killed in
+    args = ["run", "sprites", "-S", "synthetic.frames=192", "-S", "synthetic.width=320", "-S", "synthetic.height=240",
+            "-S", "source.chunk=16", "--scheduler", "sync", "--store", url]
     p = subprocess.Popen([sys.executable, "-m", "fishflow", *args], cwd=ROOT, stdout=subprocess.DEVNULL,
                          stderr=subprocess.DEVNULL, env={**os.environ, **s3})
     st = RemoteStore(url)
