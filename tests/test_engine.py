@@ -592,6 +592,18 @@ def test_gc_keeps_what_a_reader_reads_and_a_run_that_finished_meanwhile(tmp_path
     assert st.gc(keep_runs=1) == [] and st.committed("segment", old) is not None
 
 
+def test_commands_do_not_import_the_heavy_libraries_of_the_stages():
+    """Every command imports every registered task and its stages; scipy's and scikit-image's
+    submodules, torch and distributed are imported only by the code that uses them (together they
+    took most of a second of each command's start)."""
+    heavy = ["scipy.interpolate", "scipy.ndimage", "scipy.optimize", "scipy.sparse", "skimage", "torch",
+             "distributed"]
+    code = ("import sys, fishflow.cli, fishflow.tasks; "
+            f"print(' '.join(m for m in {heavy!r} if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == [], out.stdout
+
+
 def test_dag_text_and_png(tmp_path):
     r = fishflow("dag", store=tmp_path / "s", check=0)
     assert "segment" in r.stdout and "inputs: frames<-source.frames" in r.stdout
