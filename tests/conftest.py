@@ -151,7 +151,10 @@ def dask_processes(env=None, cwd=None, workers=2):
             time.sleep(0.1)
         yield f"tcp://127.0.0.1:{port}"
     finally:
-        for p in procs[::-1]:
-            p.terminate()
-        for p in procs:
-            p.wait(timeout=30)
+        # the workers first, the scheduler once they are gone: a worker whose scheduler went away
+        # while it closed waits for it for about 8 s before it exits
+        for group in (procs[1:], procs[:1]):
+            for p in group:
+                p.terminate()
+            for p in group:
+                p.wait(timeout=30)
