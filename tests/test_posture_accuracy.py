@@ -1,4 +1,5 @@
 """Motion parameters against the synthetic source's ground truth, through segmentation as the flow does."""
+import cv2
 import numpy as np
 import pytest
 
@@ -20,7 +21,7 @@ def _measure(size, seed, color):
     fish = choose_fish(track_blobs(blobs, gate_px=30, max_gap=2), blobs, n, choice="largest")
     lab = np.asarray(fish["label"])
     masks = (labels == lab[:, None, None]) & (lab[:, None, None] > 0)
-    gray = frames.mean(axis=-1).astype(np.uint8)
+    gray = np.stack([cv2.cvtColor(f, cv2.COLOR_BGR2GRAY) for f in frames])  # as the posture task does
     bb = posture.crop_backbones(masks, fish["x0"], fish["y0"], fish["x1"], fish["y1"], fish["valid"], gray=gray)
     res = posture.measure_sequence(bb["points"], bb["thickness"], np.stack([fish["x"], fish["y"]], 1),
                                    np.asarray(fish["valid"], bool) & bb["ok"], darkness=bb["darkness"])
