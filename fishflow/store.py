@@ -65,6 +65,15 @@ _COMPRESS_OTHER = BloscCodec(cname="lz4", clevel=1, shuffle="shuffle")
 # completeness never rests on chunk counts anyway (the marker says what finished).
 _ARRAY_CONFIG = {"write_empty_chunks": True}
 
+# s3fs asks for an object's size (a HEAD) before every whole-object read, to split reads bigger than its
+# block size (50 MiB) over max_concurrency ranged GETs: for a store's objects (metadata, table columns,
+# chunks of a few MB) that doubled the requests. One GET each: a 64-frame flow to S3 (moto) made 670
+# requests instead of 1046 and took 4.7-4.9 s instead of 6.8 s. An fsspec config of the user's (FSSPEC_S3
+# or fsspec's config files) that sets max_concurrency wins; this module runs in every worker too.
+import fsspec.config  # noqa: E402  (zarr imports fsspec anyway)
+
+fsspec.config.conf.setdefault("s3", {}).setdefault("max_concurrency", 1)
+
 
 def _compressor(dtype):
     return _COMPRESS_FLOAT if np.dtype(dtype).kind == "f" else _COMPRESS_OTHER

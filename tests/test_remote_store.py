@@ -252,6 +252,19 @@ def test_readers_agree_when_the_claim_lands_during_their_listing(s3, monkeypatch
     assert RemoteStore("s3://fish/agree").committed("demo", k2).path == d.path
 
 
+@pytest.mark.parametrize("user, want", [(None, 1), ('{"max_concurrency": 4}', 4)])
+def test_s3_reads_are_one_get_unless_the_user_configured_otherwise(user, want):
+    """fishflow sets s3fs's max_concurrency to 1 (no HEAD before each GET) in every process that imports
+    the store, unless the user's fsspec config sets it."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("FSSPEC_")}
+    if user:
+        env["FSSPEC_S3"] = user
+    code = ("import fishflow.store, s3fs; "
+            "print(s3fs.S3FileSystem(anon=True, skip_instance_cache=True).max_concurrency)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
+    assert out.stdout.split() == [str(want)], out.stdout + out.stderr
+
+
 def test_unreachable_bucket_is_one_clear_error(s3, tmp_path):
     r = fishflow("run", "source", *SMALL, "--scheduler", "sync", store="s3://no-such-bucket/store", env=s3)
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
