@@ -27,6 +27,7 @@ from scipy.spatial.distance import cdist
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from fishflow import distance as d  # noqa: E402
 from fishflow.geometry import angle_diff, orientation_bin  # noqa: E402
+from fishflow.params import DistanceParams  # noqa: E402
 from fishflow.store import read_symmetric  # noqa: E402
 from fishflow.tiled import create_distance_array, gathers_in_gate_order, tiled_distance  # noqa: E402
 
@@ -138,7 +139,8 @@ def main():
     p.add_argument("--sizes", type=int, nargs="+", default=[1000, 2000, 4480, 9000])
     p.add_argument("--features", type=int, default=2304, help="feature size (48 x 48 grey = 2304)")
     p.add_argument("--tile", type=int, default=0, help="tile side; 0 = distance.auto_tile(n, 2), as the flow does")
-    p.add_argument("--gated-tile", type=int, default=256)
+    p.add_argument("--gated-tile", type=int, default=DistanceParams().gated_tile,
+                   help="tile side of the gated map (default: the flow's, distance.gated_tile)")
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--cdist-rows", type=int, default=1000)
     p.add_argument("--cluster", action=argparse.BooleanOptionalAction, default=True,
