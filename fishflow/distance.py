@@ -233,15 +233,20 @@ def tile_tasks(tiles):
     return off + [diag[k:k + 2] for k in range(0, len(diag), 2)]
 
 
-def gated_tasks(tiles, spans, *, workers=2, per_worker=4, largest_pairs=1536 ** 2, largest_rows=3072):
+def gated_tasks(tiles, spans, *, workers=2, per_worker=4, smallest_pairs=512 ** 2, largest_pairs=1536 ** 2,
+                largest_rows=3072):
     """Group the (small) tiles of a gated map into tasks that share row blocks.
 
     A gated map's tiles are small (so whole tiles fail the gate) and cluster near the diagonal
     in gate order; one task per tile would pay a task's fixed costs and two block reads for a
     GEMM of a few milliseconds. Tiles are taken in (I, J) order and added to a task while its
-    work stays under a share of the whole (``per_worker`` tasks per worker, at most
-    ``largest_pairs`` pair distances) and the rows it reads under ``largest_rows``, which bounds
-    its memory. A task reads each of its row blocks once.
+    work stays under a share of the whole (``per_worker`` tasks per worker, at least
+    ``smallest_pairs`` and at most ``largest_pairs`` pair distances) and the rows it reads under
+    ``largest_rows``, which bounds its memory. A task reads each of its row blocks once.
+    ``smallest_pairs`` keeps a task's fixed costs (opening the arrays, scheduling: a few ms) small
+    beside its work: with 64-row tiles over 2304 features, on 2 workers (best of 3), the gated map
+    took 0.068 s instead of 0.146 s at N = 1000 (one task instead of ten) and 0.083 s instead of
+    0.109 s at N = 2000; at N = 4480 and 9000, 0.203 and 0.544 s against 0.210 and 0.609 s.
 
     Returns
     -------
@@ -251,7 +256,8 @@ def gated_tasks(tiles, spans, *, workers=2, per_worker=4, largest_pairs=1536 ** 
     size = lambda b: spans[b][1] - spans[b][0]
     cost = lambda t: size(t[0]) * size(t[1]) / (2 if t[0] == t[1] else 1)
     total = sum(map(cost, tiles))
-    budget = min(largest_pairs, max(total / max(1, per_worker * workers), max(map(cost, tiles), default=0)))
+    budget = min(largest_pairs, max(total / max(1, per_worker * workers), max(map(cost, tiles), default=0),
+                                    smallest_pairs))
     groups, group, work, blocks = [], [], 0.0, set()
     for t in sorted(tiles):
         rows = sum(size(b) for b in blocks | set(t))

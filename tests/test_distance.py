@@ -303,7 +303,8 @@ def test_tiled_zarr_map_does_not_depend_on_tile_size(n, f, tile, seed, gated, co
     assert np.array_equal(D, D.T) and np.all(np.diag(D) == 0)
 
 
-@pytest.mark.parametrize("n, tile, workers", [(4480, 64, 2), (1200, 64, 2), (9000, 256, 8), (300, 64, 2)])
+@pytest.mark.parametrize("n, tile, workers", [(4480, 64, 2), (1200, 64, 2), (9000, 256, 8), (300, 64, 2),
+                                            (12000, 256, 2)])
 def test_gated_tasks_group_tiles_that_share_rows_within_bounds(n, tile, workers):
     rng = np.random.default_rng(n)
     heading = np.cumsum(rng.normal(0, 4.0, n)) % 360
@@ -318,9 +319,13 @@ def test_gated_tasks_group_tiles_that_share_rows_within_bounds(n, tile, workers)
     assert max(rows) <= 3072
     cost = lambda t: (spans[t[0]][1] - spans[t[0]][0]) * (spans[t[1]][1] - spans[t[1]][0]) / (1 + (t[0] == t[1]))
     work = [sum(map(cost, g)) for g in groups]
-    assert len(groups) >= min(len(flat), 2 * workers)  # enough tasks to keep the workers busy
+    smallest = 512 ** 2  # gated_tasks' default: below this, a task's fixed costs outweigh its work
+    if sum(work) >= 4 * workers * smallest:
+        assert len(groups) >= min(len(flat), 2 * workers)  # enough tasks to keep the workers busy
+    else:
+        assert len(groups) <= max(1, -(-sum(work) // smallest) * 2)  # a small map: a few tasks of enough work
     assert len(groups) < len(flat) or len(flat) <= 2 * workers  # and fewer tasks than tiles
-    assert max(work) <= max(sum(work) / (4 * workers), max(map(cost, flat))) + 1e-9
+    assert max(work) <= max(sum(work) / (4 * workers), max(map(cost, flat)), smallest) + 1e-9
 
 
 @pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="needs two cores")
