@@ -40,6 +40,7 @@ import time
 import uuid
 from pathlib import Path
 
+import fsspec.config  # zarr imports fsspec anyway
 import numpy as np
 import zarr
 from zarr.codecs import BloscCodec
@@ -70,8 +71,6 @@ _ARRAY_CONFIG = {"write_empty_chunks": True}
 # chunks of a few MB) that doubled the requests. One GET each: a 64-frame flow to S3 (moto) made 670
 # requests instead of 1046 and took 4.7-4.9 s instead of 6.8 s. An fsspec config of the user's (FSSPEC_S3
 # or fsspec's config files) that sets max_concurrency wins; this module runs in every worker too.
-import fsspec.config  # noqa: E402  (zarr imports fsspec anyway)
-
 fsspec.config.conf.setdefault("s3", {}).setdefault("max_concurrency", 1)
 
 
@@ -1057,7 +1056,8 @@ class _RemoteStaging(Staging):
         # the owner first: an attempt that has any object has an owner, so one without is debris
         self._started = time.time()
         self._beat()
-        self.group = zarr.open_group(store.url(self.path), mode="a", zarr_format=3)  # "w" would delete the owner again
+        # mode "a": "w" would delete the owner again
+        self.group = zarr.open_group(store.url(self.path), mode="a", zarr_format=3)
         self.kinds = {}
         self._committed = False
         self._heartbeat = _Heartbeat(self._beat)
