@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from fishflow import synthetic, video
+from fishflow.errors import FishflowError
 
 
 @pytest.fixture(scope="module")
@@ -80,3 +81,34 @@ def test_source_stores_exactly_the_decoded_frames(clip, tmp_path, direct):
         decoded.append(f)
     stored = committed(store, "source").load("frames")[...]
     assert np.array_equal(stored, np.stack(decoded))
+
+
+def test_gif_has_one_palette_so_still_pixels_keep_their_colour(tmp_path):
+    """write_gif: every frame, its duration and the loop are stored; with one palette and no dithering,
+    the still tank decodes to the same colours in every frame and the fish is close to its RGB."""
+    from PIL import Image
+
+    from fishflow.video import write_gif
+
+    rng = np.random.default_rng(3)
+    tank = cv2.GaussianBlur(rng.integers(150, 220, (120, 160, 3), dtype=np.uint8), (0, 0), 3)
+    frames = []
+    for k in range(12):
+        f = tank.copy()
+        cv2.ellipse(f, (30 + 8 * k, 60), (14, 5), 10 * k, 0, 360, (60, 70, 80), -1)
+        frames.append(f)
+    write_gif(tmp_path / "a.gif", frames, 80)
+    im = Image.open(tmp_path / "a.gif")
+    assert im.n_frames == 12 and im.info["loop"] == 0 and im.info["duration"] == 80
+    decoded = []
+    for k in range(12):
+        im.seek(k)
+        decoded.append(np.asarray(im.convert("RGB"), np.int16))
+    still = np.all([np.all(f == tank, axis=2) for f in frames], axis=0)  # pixels no frame's fish covers
+    assert still.mean() > 0.5
+    for d in decoded[1:]:
+        assert np.array_equal(d[still], decoded[0][still])
+    err = np.mean([np.abs(d - f).mean() for d, f in zip(decoded, frames)])
+    assert err < 3, err
+    with pytest.raises(FishflowError, match="no frames"):
+        write_gif(tmp_path / "b.gif", [], 80)

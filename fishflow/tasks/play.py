@@ -13,7 +13,7 @@ from ..errors import FishflowError
 from ..planner import HybridPlanner
 from ..registry import task
 from ..store import local_output, open_array
-from ..video import VideoWriter
+from ..video import VideoWriter, write_gif
 from .model import world_of
 
 
@@ -146,8 +146,6 @@ def sprite_lookup(sprites, db):
 
 
 def _render(play, plate, rgba_loc, db_loc, fps, mp4_path, gif_path, crossfade, stride, scale, max_gif):
-    import imageio.v2 as imageio
-
     get_sprite = sprite_lookup(np.asarray(open_array(rgba_loc, "r")[...]),
                                np.asarray(open_array(db_loc, "r")[...]))
 
@@ -167,7 +165,7 @@ def _render(play, plate, rgba_loc, db_loc, fps, mp4_path, gif_path, crossfade, s
                 gif.append(cv2.cvtColor(small, cv2.COLOR_BGR2RGB))
             prev = frame
     with local_output(gif_path) as gif_file:
-        imageio.mimsave(gif_file, gif, duration=1.0 / fps * stride * 1000, loop=0)
+        write_gif(gif_file, gif, 1.0 / fps * stride * 1000)
     diffs = np.array(diffs)
     # Consecutive source frames played on: video rows whose node is the previous row's frame + 1.
     plain = np.array([mode[k] == "video" and mode[k - 1] == "video" and not seams[k]
