@@ -69,21 +69,29 @@ def _resample(points, n):
 # ----------------------------------------------------------------------------- skeleton
 
 
-def _number(skeleton, start):
-    """Pass 1 of the paper's pruning: breadth-first numbers from ``start`` (1) over 8-neighbours
-    (0 off the skeleton and on pixels not connected to ``start``)."""
-    num = np.zeros(skeleton.shape, np.int64)
-    rows, cols = skeleton.shape
-    num[start] = 1
+def _numbers(skeleton, start) -> dict:
+    """Pass 1 of the paper's pruning: breadth-first numbers from ``start`` (1) over 8-neighbours, as
+    ``{(row, col): number}`` for the skeleton pixels connected to ``start``. Python ints in a set and a
+    dict, not numpy scalars: indexing an array pixel by pixel took half of the posture stage's time."""
+    rows, cols = np.nonzero(skeleton)
+    on = set(zip(rows.tolist(), cols.tolist()))
+    num = {start: 1}
     queue = deque([start])
     while queue:
         r, c = queue.popleft()
+        n = num[r, c] + 1
         for dr, dc in _NEIGHBOURS:
-            rr, cc = r + dr, c + dc
-            if 0 <= rr < rows and 0 <= cc < cols and skeleton[rr, cc] and not num[rr, cc]:
-                num[rr, cc] = num[r, c] + 1
-                queue.append((rr, cc))
+            q = (r + dr, c + dc)
+            if q in on and q not in num:
+                num[q] = n
+                queue.append(q)
     return num
+
+
+def _farthest(num) -> tuple:
+    """The pixel with the highest number; among ties the first in raster order."""
+    top = max(num.values())
+    return min(p for p, v in num.items() if v == top)
 
 
 def prune_branches(skeleton, start):
@@ -113,14 +121,14 @@ def prune_branches(skeleton, start):
     start = (int(start[0]), int(start[1]))
     if not skeleton[start]:
         raise ValueError(f"start {start} is not a skeleton pixel")
-    num = _number(skeleton, start)
-    r, c = np.unravel_index(int(np.argmax(num)), num.shape)
+    num = _numbers(skeleton, start)
+    r, c = _farthest(num)
     path = [(r, c)]
     while num[r, c] > 1:
+        want = num[r, c] - 1
         for dr, dc in _NEIGHBOURS:
-            rr, cc = r + dr, c + dc
-            if 0 <= rr < num.shape[0] and 0 <= cc < num.shape[1] and num[rr, cc] == num[r, c] - 1:
-                r, c = rr, cc
+            if num.get((r + dr, c + dc)) == want:
+                r, c = r + dr, c + dc
                 break
         path.append((r, c))
     return np.array(path[::-1], dtype=np.int64)
@@ -280,7 +288,7 @@ def skeleton_backbone(mask, *, method="skimage", n_points=16, gray=None, min_are
         return _failed(n_points, "too short")
     dist = ndi.distance_transform_edt(padded)
     first = tuple(int(v) for v in np.argwhere(skel)[0])
-    start = np.unravel_index(int(np.argmax(_number(skel, first))), skel.shape)
+    start = _farthest(_numbers(skel, first))
     path, cut = _cut_forks(skel, prune_branches(skel, start), dist, fork_ratio, fork_zone)
     xy = _extend(path[:, ::-1].astype(float), padded, dist, cut)
     length = float(_arclength(xy)[-1])
