@@ -10,6 +10,7 @@ frame), mode from the turn rate, motion area as a slow random walk around 600 px
 from __future__ import annotations
 
 import argparse
+import contextlib
 import ctypes
 import os
 import resource
@@ -147,12 +148,9 @@ def main():
                    help="also time a LocalCluster(2 workers x 1 thread), the flow's default scheduler")
     a = p.parse_args()
     print(blas_report())
-    client = None
+    client, stack = None, contextlib.ExitStack()
     if a.cluster:  # the flow's own LocalCluster: 2 workers x 1 thread, BLAS on 1 thread, glibc heap settings
-        import contextlib
-
         from fishflow.daskutil import connect
-        stack = contextlib.ExitStack()
         client = stack.enter_context(connect("local", n_workers=2, progress=False)).client
         for worker, report in client.run(blas_report).items():
             print(f"worker {worker}: " + report.replace("\n", "; "))
@@ -229,8 +227,7 @@ def main():
         for path in (feats, out, out + ".nomean", gout, gout + ".gate_features", wout):
             shutil.rmtree(path, ignore_errors=True)
         os.remove(f"{tmp}/mean{n}.npy")
-    if client is not None:
-        stack.close()
+    stack.close()
     os.rmdir(tmp)
     print(f"\nmax RSS of this process: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
 

@@ -237,7 +237,7 @@ def tiled_distance(features_zarr, out_zarr, *, tile, name="distance_map", gate=N
         raise ValueError(f"output {out_zarr!r} must have shape {(n, n)} and chunks {(tile, tile)}; "
                          f"got shape {out.shape} and chunks {out.chunks}")
     gather = gate is not None and gate_features is None
-    if gather and not gathers_in_gate_order(features_zarr):
+    if gather and raw_rows(X) is None:  # gathers_in_gate_order, on the array already open
         raise ValueError("a gate over compressed or remote features needs gate_features=<location> for a "
                          "copy of the features in gate order")
     order, tiles, _ = tile_plan(n, tile=tile, gate=gate)
