@@ -163,9 +163,15 @@ def main():
         sys.exit(proc.returncode)
     rec = json.loads(sorted((store / "runs").glob("*.json"))[-1].read_text())
     tasks = {t["id"]: t["seconds"] for t in rec["tasks"]}
-    work_s = sum(tasks[k] for k in ("source", "background", "segment"))
-    print("task seconds: " + ", ".join(f"{k} {v:.2f}" for k, v in tasks.items()))
-    print(f"source+background+segment: {work_s:.2f} s = {n / work_s:.0f} frames/s "
+    ours = [t for t in rec["tasks"] if t["id"] in ("source", "background", "segment")]
+    # from the first one's start to the last one's commit: source and background run side by side
+    work_s = max(t["finished"] for t in ours) - min(t["started"] for t in ours)
+    t0 = min(t["started"] for t in ours)
+    at = {t["id"]: t["started"] - t0 for t in ours}
+    print("task seconds: " + ", ".join(f"{k} {v:.2f}" for k, v in tasks.items()) +
+          f" (started at: source {at['source']:.2f} s, background {at['background']:.2f} s, "
+          f"segment {at['segment']:.2f} s)")
+    print(f"source+background+segment (first start to last commit): {work_s:.2f} s = {n / work_s:.0f} frames/s "
           f"(whole command incl. start-up and cluster: {wall:.2f} s = {n / wall:.0f} frames/s)")
     print(f"ratio to bare decode (task time): {decode_s / work_s:.2f}  (target >= 0.5)")
     floor = (decode_s + write_s) / (os.cpu_count() or 1)

@@ -246,7 +246,9 @@ def _task_records(planned, done):
     """A run record's tasks: each planned instance (``{key: instance}``) with its outcome, or "not run"."""
     return [{"id": i.id, "key": k, "status": done[k].status if k in done else "not run",
              "seconds": done[k].seconds if k in done else 0.0, "reason": done[k].reason if k in done else None,
-             "metrics": done[k].metrics if k in done else {}} for k, i in planned.items()]
+             "metrics": done[k].metrics if k in done else {},
+             "started": done[k].started if k in done else None,
+             "finished": done[k].finished if k in done else None} for k, i in planned.items()]
 
 
 def _fmt(v):

@@ -232,6 +232,8 @@ class Outcome:
     reason: str | None = None
     metrics: dict = field(default_factory=dict)
     error: str | None = None
+    started: float | None = None  # time.time() when the task began and when it was committed (ran only):
+    finished: float | None = None  # with tasks run side by side, their seconds overlap
 
 
 def run_instance(store: Store, inst: Instance, runner, log) -> Outcome:
@@ -253,7 +255,7 @@ def _run_instance(store: Store, inst: Instance, runner, log) -> Outcome:
     if reason is None:
         meta = store.committed(inst.id, inst.key).meta
         return Outcome(inst.id, inst.key, "cached", 0.0, None, meta.get("metrics", {}))
-    t0 = time.perf_counter()
+    t0, started = time.perf_counter(), time.time()
     staging = store.staging(inst.id, inst.key)
     ctx = Context(inst, store, staging, runner, log)
     try:
@@ -273,7 +275,7 @@ def _run_instance(store: Store, inst: Instance, runner, log) -> Outcome:
             # a store that failed fails the clean-up too; clean_staging removes the attempt later
         raise
     store.write_ref(inst.id, {"key": inst.key, "material": inst.material})
-    return Outcome(inst.id, inst.key, "ran", secs, reason, ctx.metrics)
+    return Outcome(inst.id, inst.key, "ran", secs, reason, ctx.metrics, started=started, finished=time.time())
 
 
 def execute(store: Store, groups: list[dict[str, Instance]], runner, log=print, parallel=False, done=None):

@@ -172,6 +172,12 @@ def test_rerun_is_cached_and_param_change_reruns_only_downstream(tmp_path):
                      "sprites": "ran"}, r3.stdout
     rec = json.loads(sorted((store / "runs").glob("*.json"))[-1].read_text())
     assert rec["status"] == "ok" and {t["id"] for t in rec["tasks"]} >= {"source", "sprites"}
+    # each task that ran says when it began and when it was committed, in run order; cached ones do not
+    ran = [t for t in rec["tasks"] if t["status"] == "ran"]
+    assert [t["id"] for t in ran] == ["segment", "track", "sprites"]
+    assert all(t["started"] <= t["finished"] and t["finished"] - t["started"] >= t["seconds"] for t in ran)
+    assert all(a["finished"] <= b["started"] for a, b in zip(ran, ran[1:]))
+    assert all(t["started"] is None for t in rec["tasks"] if t["status"] == "cached")
 
 
 def test_cached_run_needs_no_cluster(tmp_path):
