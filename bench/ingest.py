@@ -164,7 +164,8 @@ def main():
     rec = json.loads(sorted((store / "runs").glob("*.json"))[-1].read_text())
     tasks = {t["id"]: t["seconds"] for t in rec["tasks"]}
     ours = [t for t in rec["tasks"] if t["id"] in ("source", "background", "segment")]
-    # from the first one's start to the last one's commit: source and background run side by side
+    # from the first one's start to the last one's commit, the gaps between tasks included (a sum of task
+    # seconds would leave those out, and count twice any time in which tasks ran side by side)
     work_s = max(t["finished"] for t in ours) - min(t["started"] for t in ours)
     t0 = min(t["started"] for t in ours)
     at = {t["id"]: t["started"] - t0 for t in ours}

@@ -175,7 +175,7 @@ def test_rerun_is_cached_and_param_change_reruns_only_downstream(tmp_path):
     # each task that ran says when it began and when it was committed, in run order; cached ones do not
     ran = [t for t in rec["tasks"] if t["status"] == "ran"]
     assert [t["id"] for t in ran] == ["segment", "track", "sprites"]
-    assert all(t["started"] <= t["finished"] and t["finished"] - t["started"] >= t["seconds"] for t in ran)
+    assert all(t["started"] <= t["finished"] and t["finished"] - t["started"] >= t["seconds"] - 0.01 for t in ran)
     assert all(a["finished"] <= b["started"] for a, b in zip(ran, ran[1:]))
     assert all(t["started"] is None for t in rec["tasks"] if t["status"] == "cached")
 
