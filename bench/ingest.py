@@ -166,9 +166,9 @@ def main():
     ours = [t for t in rec["tasks"] if t["id"] in ("source", "background", "segment")]
     # from the first one's start to the last one's commit, the gaps between tasks included (a sum of task
     # seconds would leave those out, and count twice any time in which tasks ran side by side)
-    work_s = max(t["finished"] for t in ours) - min(t["started"] for t in ours)
-    t0 = min(t["started"] for t in ours)
-    at = {t["id"]: t["started"] - t0 for t in ours}
+    first = min(t["started"] for t in ours)
+    work_s = max(t["finished"] for t in ours) - first
+    at = {t["id"]: t["started"] - first for t in ours}
     print("task seconds: " + ", ".join(f"{k} {v:.2f}" for k, v in tasks.items()) +
           f" (started at: source {at['source']:.2f} s, background {at['background']:.2f} s, "
           f"segment {at['segment']:.2f} s)")

@@ -70,7 +70,9 @@ _ARRAY_CONFIG = {"write_empty_chunks": True}
 # block size (50 MiB) over max_concurrency ranged GETs: for a store's objects (metadata, table columns,
 # chunks of a few MB) that doubled the requests. One GET each: a 64-frame flow to S3 (moto) made 670
 # requests instead of 1046 and took 4.7-4.9 s instead of 6.8 s. An fsspec config of the user's (FSSPEC_S3
-# or fsspec's config files) that sets max_concurrency wins; this module runs in every worker too.
+# or fsspec's config files) that sets max_concurrency wins; this module runs in every worker too. The
+# setting is s3fs's, for the whole process: a file over 50 MiB that s3fs uploads or downloads whole (an
+# mp4 that local_output uploads, say) also goes one part at a time.
 fsspec.config.conf.setdefault("s3", {}).setdefault("max_concurrency", 1)
 
 

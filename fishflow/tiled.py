@@ -89,8 +89,9 @@ def _gather_centred(X, views, index, centre=None):
 
 def gathers_in_gate_order(features) -> bool:
     """True when a gated map's tiles can take their rows in gate order straight from the features'
-    chunk files (uncompressed, on a local disk): no sorted copy of the features is written first."""
-    return raw_rows(_open(features, "r")) is not None
+    chunk files (uncompressed, on a local disk): no sorted copy of the features is written first.
+    ``features``: their location, or the array already open."""
+    return raw_rows(features if isinstance(features, zarr.Array) else _open(features, "r")) is not None
 
 
 def _read_centred(X, i0, i1, centre=None):
@@ -237,7 +238,7 @@ def tiled_distance(features_zarr, out_zarr, *, tile, name="distance_map", gate=N
         raise ValueError(f"output {out_zarr!r} must have shape {(n, n)} and chunks {(tile, tile)}; "
                          f"got shape {out.shape} and chunks {out.chunks}")
     gather = gate is not None and gate_features is None
-    if gather and raw_rows(X) is None:  # gathers_in_gate_order, on the array already open
+    if gather and not gathers_in_gate_order(X):
         raise ValueError("a gate over compressed or remote features needs gate_features=<location> for a "
                          "copy of the features in gate order")
     order, tiles, _ = tile_plan(n, tile=tile, gate=gate)

@@ -64,7 +64,8 @@ def test_cycle_is_printed(tmp_path):
 
 
 def test_an_output_the_task_does_not_write_names_the_ones_it_does(tmp_path):
-    # e.g. a flow copied before distance_map stopped writing gate_features (a copy it no longer needs)
+    # e.g. a flow copied before distance_map stopped declaring gate_features (now a file of the attempt,
+    # written only for compressed or remote features)
     p = _write_flow(tmp_path, [{**BASE[0], "outputs": ["frames", "sprites"]}, BASE[1]])
     with pytest.raises(ProblemList) as e:
         load_flow(p)
