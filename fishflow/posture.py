@@ -69,12 +69,17 @@ def _resample(points, n):
 # ----------------------------------------------------------------------------- skeleton
 
 
-def _numbers(skeleton, start) -> dict:
-    """Pass 1 of the paper's pruning: breadth-first numbers from ``start`` (1) over 8-neighbours, as
-    ``{(row, col): number}`` for the skeleton pixels connected to ``start``. Python ints in a set and a
-    dict, not numpy scalars: indexing an array pixel by pixel took half of the posture stage's time."""
+def _pixels(skeleton) -> set:
+    """The skeleton's pixels as a set of ``(row, col)`` Python ints, for :func:`_numbers`."""
     rows, cols = np.nonzero(skeleton)
-    on = set(zip(rows.tolist(), cols.tolist()))
+    return set(zip(rows.tolist(), cols.tolist()))
+
+
+def _numbers(on, start) -> dict:
+    """Pass 1 of the paper's pruning: breadth-first numbers from ``start`` (1) over 8-neighbours, as
+    ``{(row, col): number}`` for the pixels of ``on`` (:func:`_pixels`) connected to ``start``. Python
+    ints in a set and a dict, not numpy scalars: indexing an array pixel by pixel took half of the
+    posture stage's time."""
     num = {start: 1}
     queue = deque([start])
     while queue:
@@ -121,7 +126,11 @@ def prune_branches(skeleton, start):
     start = (int(start[0]), int(start[1]))
     if not skeleton[start]:
         raise ValueError(f"start {start} is not a skeleton pixel")
-    num = _numbers(skeleton, start)
+    return _trace(_numbers(_pixels(skeleton), start))
+
+
+def _trace(num):
+    """Pass 2 of :func:`prune_branches`, from pass 1's numbers: the path back from the highest number."""
     r, c = _farthest(num)
     path = [(r, c)]
     while num[r, c] > 1:
@@ -287,9 +296,9 @@ def skeleton_backbone(mask, *, method="skimage", n_points=16, gray=None, min_are
     if skel.sum() < 2:
         return _failed(n_points, "too short")
     dist = ndi.distance_transform_edt(padded)
-    first = tuple(int(v) for v in np.argwhere(skel)[0])
-    start = _farthest(_numbers(skel, first))
-    path, cut = _cut_forks(skel, prune_branches(skel, start), dist, fork_ratio, fork_zone)
+    on = _pixels(skel)  # numbered twice: from any pixel to find an end, then from that end
+    start = _farthest(_numbers(on, min(on)))
+    path, cut = _cut_forks(skel, _trace(_numbers(on, start)), dist, fork_ratio, fork_zone)
     xy = _extend(path[:, ::-1].astype(float), padded, dist, cut)
     length = float(_arclength(xy)[-1])
     if length < min_length:

@@ -223,8 +223,8 @@ def write_gif(path, frames, duration_ms, *, palette_samples=16):
     keeps its index from frame to frame, so the GIF stores only what changes (the fish over a
     still tank). A palette per frame, as Pillow makes by default, changes every index of every
     frame. Measured on the default run's 153-frame 320x240 preview: 0.29 s and 0.23 MB, against
-    3.37 s and 10.49 MB per frame (imageio, Pillow's default), at a mean absolute error of 1.60
-    against 0.65 grey levels.
+    3.37 s and 10.49 MB with a palette per frame (imageio over Pillow, as ``render`` wrote it
+    before), at a mean absolute error of 1.60 against 0.65 grey levels.
     """
     from PIL import Image
 
