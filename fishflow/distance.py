@@ -107,37 +107,75 @@ def sq_norms(X, *, chunk=256):
     return total.astype(np.float32)
 
 
+def _blas():
+    """scipy's BLAS wrappers (``ssyrk``, ``sgemm``), imported on first use: commands that build no map
+    do not load scipy.linalg."""
+    from scipy.linalg import blas
+    return blas
+
+
+_BAND = 128  # rows per band of the passes after the GEMM, so each band's cells stay in cache
+
+
 def distance_tile(A, B, a_sq, b_sq, *, diagonal=False):
     """Euclidean distances between the rows of ``A`` (p, F) and ``B`` (q, F).
 
     Parameters
     ----------
     A, B : ndarray, float32, C order
-        Feature rows. Pass the same object twice for a diagonal tile: numpy then runs
-        a symmetric rank-k update (half the work of a GEMM).
+        Feature rows; for a diagonal tile, ``B`` is ``A`` (only ``A`` is read).
     a_sq, b_sq : ndarray of shape (p,) and (q,)
         Squared row norms (``sq_norms``).
     diagonal : bool
-        The tile lies on the map's diagonal (``A`` is ``B``): its diagonal is set to
-        exactly 0, which float32 rounding would otherwise leave as noise.
+        The tile lies on the map's diagonal (``B`` is ``A``): BLAS then runs a symmetric rank-k
+        update, half the work of a GEMM, the other triangle is mirrored, so the tile is exactly
+        symmetric, and its diagonal is set to exactly 0, which float32 rounding would otherwise
+        leave as noise.
 
     Returns
     -------
     ndarray of shape (p, q), float32
-        ``sqrt(max(a_sq + b_sq - 2 A B^T, 0))``; exactly symmetric when ``diagonal``.
+        ``sqrt(max(a_sq + b_sq - 2 A B^T, 0))``.
+
+    Notes
+    -----
+    The norms' sum ``a_sq[i] + b_sq[j]`` is formed first and handed to BLAS as ``C`` with
+    ``beta = 1``, ``alpha = -2``, so the GEMM adds ``-2 a.b`` to it in the same pass that writes
+    it (``-2`` scales exactly, so a fused multiply-add rounds as a multiply and an add do): the
+    additions round alike in whichever tile a pair falls (full or gated map, any tile side);
+    the GEMM's own rounding can still differ with the BLAS kernel a row meets (1.8e-5 relative
+    measured with numpy 2.4's OpenBLAS 0.3.30). A C-order (p, q) tile is the Fortran-order
+    (q, p) array BLAS fills, so no copy is made on the way in or out.
     """
-    G = np.dot(A, B.T)
-    G *= -2.0
+    blas = _blas()
+    A = np.ascontiguousarray(A, np.float32)
+    B = A if diagonal else np.ascontiguousarray(B, np.float32)
     a_sq, b_sq = np.asarray(a_sq, np.float32), np.asarray(b_sq, np.float32)
-    # g + (|a|^2 + |b|^2): the norms' sum is formed first, so the additions round alike in whichever
-    # tile a pair falls (full or gated map, any tile side) and a diagonal tile stays exactly symmetric;
-    # the GEMM's own rounding can still differ with the BLAS kernel a row meets (1.8e-5 relative
-    # measured with numpy 2.4's OpenBLAS 0.3.30); in bands of 128 rows, so the temporary is small
-    for r0 in range(0, len(G), 128):
-        G[r0:r0 + 128] += np.add.outer(a_sq[r0:r0 + 128], b_sq)
-    np.maximum(G, 0.0, out=G)
-    np.sqrt(G, out=G)
+    p, q = len(A), len(B)
+    G = np.empty((p, q), np.float32)
+    for r0 in range(0, p, _BAND):  # the norms' sum, band by band (no (p, q) temporary)
+        np.add(a_sq[r0:r0 + _BAND, None], b_sq[None, :], out=G[r0:r0 + _BAND])
+    if p and q and A.shape[1]:
+        if diagonal:
+            # G.T (Fortran order) is G's transpose; ssyrk fills its upper triangle with A A^T, that
+            # is G's lower triangle, diagonal included
+            out = blas.ssyrk(-2.0, A.T, beta=1.0, c=G.T, trans=1, overwrite_c=1)
+        else:
+            # G.T = -2 B A^T + G.T: a = B.T read transposed gives B, b = A.T
+            out = blas.sgemm(-2.0, B.T, A.T, beta=1.0, c=G.T, trans_a=1, overwrite_c=1)
+        if not np.shares_memory(out, G):  # f2py copied C instead of filling it: take its result
+            G[...] = out.T
+    for r0 in range(0, p, _BAND):  # clamp and root; a diagonal tile only its lower triangle
+        g = G[r0:r0 + _BAND, :r0 + _BAND] if diagonal else G[r0:r0 + _BAND]
+        np.maximum(g, 0.0, out=g)
+        np.sqrt(g, out=g)
     if diagonal:
+        for r0 in range(0, p, _BAND):  # the upper triangle from the lower, band by band
+            r1 = min(p, r0 + _BAND)
+            G[r0:r1, r1:] = G[r1:, r0:r1].T
+            blk = G[r0:r1, r0:r1]
+            upper = np.triu_indices(r1 - r0, 1)
+            blk[upper] = blk.T[upper]
         np.fill_diagonal(G, 0.0)
     return G
 

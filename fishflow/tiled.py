@@ -26,7 +26,7 @@ import numpy as np
 import zarr
 from dask.base import tokenize
 
-from .distance import (MAX, column_mean, distance_tile, gate_pass, gated_tasks, sq_norms, tile_plan, tile_spans,
+from .distance import (MAX, _blas, column_mean, distance_tile, gate_pass, gated_tasks, sq_norms, tile_plan, tile_spans,
                        tile_tasks)
 from .store import chunk_views, open_array as _open, raw_rows, row_pieces, write_chunk
 
@@ -111,11 +111,13 @@ def _permute_task(features, permuted, rows, r0):
 @functools.cache
 def _blas_controller():
     """threadpoolctl's view of this process's BLAS, found once (a search of the loaded libraries costs
-    1.5-6 ms; a limit set through it afterwards, 0.03 ms); None without threadpoolctl."""
+    1.5-6 ms; a limit set through it afterwards, 0.03 ms); None without threadpoolctl. The tiles' GEMMs
+    run in scipy's BLAS, a library apart from numpy's, so it is loaded first to be among those found."""
     try:
         from threadpoolctl import ThreadpoolController
     except ImportError:
         return None
+    _blas()
     return ThreadpoolController()
 
 

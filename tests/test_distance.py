@@ -53,6 +53,55 @@ def test_distance_tile_off_diagonal():
     assert_close(D, cdist(A.astype(float), B.astype(float)))
 
 
+@pytest.mark.parametrize("p, q, f", [(300, 300, 64), (129, 129, 5), (1, 1, 3), (260, 7, 33), (7, 260, 33)])
+def test_distance_tile_bands_and_mirror(p, q, f):
+    """The BLAS tile over several 128-row bands: a diagonal tile is the lower triangle's rows mirrored
+    (exactly symmetric, zero diagonal), an off-diagonal one every cell; both match float64 cdist,
+    whatever the inputs' memory order."""
+    A = features(p, f, 7)
+    B = A if p == q else features(q, f, 8)
+    diagonal = B is A
+    Af = np.asfortranarray(A)  # a Fortran-order input is copied to C order first
+    D = d.distance_tile(Af, Af if diagonal else B, d.sq_norms(A), d.sq_norms(B), diagonal=diagonal)
+    assert D.dtype == np.float32 and D.shape == (p, q) and D.flags.c_contiguous
+    assert_close(D, cdist(A.astype(float), B.astype(float)))
+    if diagonal:
+        assert np.array_equal(D, D.T) and np.all(np.diag(D) == 0)
+
+
+def test_distance_tile_fills_its_own_output(monkeypatch):
+    """BLAS writes the tile in place (no copy of the (p, q) array on the way out), and a wrapper that
+    returns a copy instead still gives the same tile."""
+    A, B = features(40, 9, 9), features(30, 9, 10)
+    blas = d._blas()
+    seen = []
+
+    def spy(fn):
+        def call(*args, **kw):
+            out = fn(*args, **kw)
+            seen.append(np.shares_memory(out, kw["c"]))
+            return out
+        return call
+
+    class Spy:
+        ssyrk, sgemm = spy(blas.ssyrk), spy(blas.sgemm)
+
+    monkeypatch.setattr(d, "_blas", lambda: Spy)
+    want = [d.distance_tile(A, A, d.sq_norms(A), d.sq_norms(A), diagonal=True),
+            d.distance_tile(A, B, d.sq_norms(A), d.sq_norms(B))]
+    assert seen == [True, True]
+
+    class Copying:  # as f2py does when it cannot fill the array it is given
+        ssyrk = staticmethod(lambda *a, c, **kw: blas.ssyrk(*a, c=c.copy(order="F"), **kw))
+        sgemm = staticmethod(lambda *a, c, **kw: blas.sgemm(*a, c=c.copy(order="F"), **kw))
+
+    monkeypatch.setattr(d, "_blas", lambda: Copying)
+    got = [d.distance_tile(A, A, d.sq_norms(A), d.sq_norms(A), diagonal=True),
+           d.distance_tile(A, B, d.sq_norms(A), d.sq_norms(B))]
+    for g, w in zip(got, want):
+        assert np.array_equal(g, w)
+
+
 def test_center_keeps_distances():
     X = features(30, 5, 6, offset=100.0)
     Xc = d.center(X)
