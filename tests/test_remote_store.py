@@ -338,15 +338,16 @@ def test_two_concurrent_runs_on_s3_agree(s3):
     from fishflow.store import RemoteStore
 
     url = "s3://fish/race"
-    # up to segment: frames, tables and label chunks, each committed by both runs at about the same time
-    cmd = [sys.executable, "-m", "fishflow", "run", "segment", *SMALL, "--scheduler", "sync", "--store", url]
+    # up to sprites: frames, tables, label and mask chunks, RGBA crops, each committed by both runs at about
+    # the same time
+    cmd = [sys.executable, "-m", "fishflow", "run", "sprites", *SMALL, "--scheduler", "sync", "--store", url]
     procs = [subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                               env={**os.environ, **s3}) for _ in range(2)]
     outs = [p.communicate(timeout=300) for p in procs]
     assert [p.returncode for p in procs] == [0, 0], outs
     st = RemoteStore(url)
     keys = _keys([("synthetic.frames", 64), ("synthetic.width", 320), ("synthetic.height", 240),
-                  ("source.chunk", 16)], ["segment"])
+                  ("source.chunk", 16)], ["sprites"])
     attempts = _committed_attempts(st)
     for tid, key in keys.items():
         copies = attempts[tid, key]
@@ -358,7 +359,10 @@ def test_two_concurrent_runs_on_s3_agree(s3):
                                 _RemoteCommitted(st, extra, st._read_json(f"{extra}/_fishflow.json")))
     st.gc()
     assert all(len(v) == 1 for v in _committed_attempts(RemoteStore(url)).values())
-    assert RemoteStore(url).committed("segment", keys["segment"]).array("labels").shape[0] == 64
+    st = RemoteStore(url)
+    assert st.committed("segment", keys["segment"]).array("labels").shape[0] == 64
+    assert st.committed("track", keys["track"]).array("mask").shape[0] == 64
+    assert st.committed("sprites", keys["sprites"]).array("rgba").shape[0] == 64
 
 
 def test_store_lost_mid_run_is_one_clear_error(tmp_path):
