@@ -37,6 +37,8 @@ __all__ = [
     "tile_tasks",
     "gated_tasks",
     "filter_dynamics",
+    "filtered_cells",
+    "pair_distances",
 ]
 
 MAX = np.float32(np.inf)
@@ -51,9 +53,10 @@ class Gate:
     orientation_bin, mode : ndarray of shape (n,), int
         Head orientation bin (0..23) and swimming mode (-1, 0, +1) of each row.
     motion_area : ndarray of shape (n,), float
-        Motion area of each row (pixels).
+        Motion area of each row (``posture.motion_area``: signed, divided by the squared body
+        length, so dimensionless).
     area_threshold : float
-        Largest allowed ``|MA(i) - MA(j)|`` (Eq. 6-c).
+        Largest allowed ``|MA(i) - MA(j)|`` (Eq. 6-c), in the same units.
     """
 
     orientation_bin: np.ndarray
@@ -436,15 +439,10 @@ def filter_dynamics(D, *, m=2, contiguous=None, chunk=1024):
     D = np.asarray(D, np.float32)
     n = len(D)
     w = np.array([comb(2 * m - 1, k) for k in range(2 * m)], np.float32) / 2 ** (2 * m - 1)
-    ok = np.zeros(n, bool)
     lo, hi = m, n - m + 1  # rows i with i - m >= 0 and i + m - 1 <= n - 1
-    ok[lo:hi] = True
-    if contiguous is not None:
-        breaks = np.concatenate([[0], np.cumsum(~np.asarray(contiguous, bool))])
-        if len(breaks) != n:
-            raise ValueError(f"contiguous must have n - 1 = {n - 1} entries; got {len(breaks) - 1}")
-        i = np.arange(lo, hi)
-        ok[lo:hi] = breaks[i + m - 1] == breaks[i - m]
+    if contiguous is not None and len(contiguous) != n - 1:
+        raise ValueError(f"contiguous must have n - 1 = {n - 1} entries; got {len(contiguous)}")
+    ok = _window_ok(n, m, contiguous)
     out = np.full((n, n), np.inf, np.float32)
     with np.errstate(over="ignore", invalid="ignore"):
         for r0 in range(lo, hi, chunk):
@@ -455,4 +453,83 @@ def filter_dynamics(D, *, m=2, contiguous=None, chunk=1024):
                 view += wk * D[r0 + k:r1 + k, lo + k:hi + k]
     out[~ok, :] = np.inf
     out[:, ~ok] = np.inf
+    return out
+
+
+def _window_ok(n, m, contiguous):
+    """Rows whose filter window ``i - m .. i + m - 1`` lies inside the map and inside one run of
+    contiguous rows (``filter_dynamics``)."""
+    ok = np.zeros(n, bool)
+    lo, hi = m, n - m + 1
+    ok[lo:hi] = True
+    if contiguous is not None and hi > lo:
+        breaks = np.concatenate([[0], np.cumsum(~np.asarray(contiguous, bool))])
+        i = np.arange(lo, hi)
+        ok[lo:hi] = breaks[i + m - 1] == breaks[i - m]
+    return ok
+
+
+def pair_distances(X, a, b, *, centre=None, batch=4096):
+    """``D_ab`` for the row pairs ``(a[k], b[k])`` of the features ``X`` (n, F), without a map.
+
+    The rows are centred on ``centre`` (default: their column mean) and the distance takes the
+    tiles' form, ``sqrt(max(|a|^2 + |b|^2 - 2 a.b, 0))`` with the norms of ``sq_norms``, so it
+    agrees with the map's cell to float32 rounding; a row's distance to itself is 0.
+    """
+    X = np.asarray(X, np.float32)
+    a, b = np.asarray(a, np.int64), np.asarray(b, np.int64)
+    centre = column_mean(X) if centre is None else np.asarray(centre, np.float32)
+    out = np.empty(len(a), np.float32)
+    for k0 in range(0, len(a), batch):
+        A, B = X[a[k0:k0 + batch]] - centre, X[b[k0:k0 + batch]] - centre
+        dot = np.einsum("ij,ij->i", A, B, dtype=np.float64).astype(np.float32)
+        d2 = (sq_norms(A) + sq_norms(B)) - np.float32(2) * dot
+        out[k0:k0 + batch] = np.sqrt(np.maximum(d2, 0))
+    out[a == b] = 0
+    return out
+
+
+def filtered_cells(X, rows, cols, *, m=2, contiguous=None, centre=None):
+    """Cells of the full map's ``filter_dynamics`` (``m = 0``: of the map itself), from the features.
+
+    For a gated map's failing cells, whose ungated value the map never computed: each cell takes
+    its 2m pair distances (``pair_distances``) and sums them with the filter's weights in the
+    filter's order, in float32, so it equals ``filter_dynamics(D)`` at that cell to float32
+    rounding of the distances. Cells whose window leaves the map or a run of contiguous rows
+    are +inf, as there.
+
+    Parameters
+    ----------
+    X : ndarray of shape (n, F)
+        Feature rows, in map (time) order.
+    rows, cols : ndarray of shape (k,), int
+        The cells.
+    m, contiguous
+        As for ``filter_dynamics``.
+    centre : ndarray of shape (F,), optional
+        What the map's tiles subtracted (``features.mean``).
+
+    Returns
+    -------
+    ndarray of shape (k,), float32
+    """
+    X = np.asarray(X, np.float32)
+    rows, cols = np.asarray(rows, np.int64), np.asarray(cols, np.int64)
+    n = len(X)
+    if m == 0:
+        return pair_distances(X, rows, cols, centre=centre)
+    w = np.array([comb(2 * m - 1, k) for k in range(2 * m)], np.float32) / 2 ** (2 * m - 1)
+    ok = _window_ok(n, m, contiguous)
+    good = ok[rows] & ok[cols]
+    r, c = rows[good], cols[good]
+    ks = np.arange(-m, m)
+    pa, pb = (r[:, None] + ks).ravel(), (c[:, None] + ks).ravel()
+    lo, hi = np.minimum(pa, pb), np.maximum(pa, pb)
+    pairs, back = np.unique(lo * n + hi, return_inverse=True)
+    d = pair_distances(X, pairs // n, pairs % n, centre=centre)[back].reshape(len(r), 2 * m)
+    acc = np.zeros(len(r), np.float32)
+    for k in range(2 * m):
+        acc += w[k] * d[:, k]
+    out = np.full(len(rows), np.inf, np.float32)
+    out[good] = acc
     return out

@@ -80,8 +80,31 @@ def future_costs(src, dst, cost, contiguous, *, alpha=0.99, p=2.0, tol=1e-9, max
     return c + alpha * m[dst]
 
 
+def _minimum_once_filled(Dp, r, c, size, fill):
+    """Which candidates ``(r, c)`` stay the minimum of their window once its +inf cells are filled.
+
+    The window is ``minimum_filter``'s of side ``size`` (offsets ``-(size // 2)`` to
+    ``size - size // 2 - 1``); ``fill(rows, cols)`` gives the values of its +inf cells (each asked for
+    once, however many windows hold it); the comparison is the filter's (``<=``)."""
+    n = len(Dp)
+    lo, hi = -(size // 2), size - size // 2 - 1
+    a, b = np.mgrid[lo:hi + 1, lo:hi + 1]
+    rr, cc = r[:, None] + a.ravel(), c[:, None] + b.ravel()  # (candidates, window cells)
+    inside = (rr >= 0) & (rr < n) & (cc >= 0) & (cc < n)
+    rr, cc = np.where(inside, rr, 0), np.where(inside, cc, 0)
+    empty = inside & np.isinf(Dp[rr, cc])
+    if not empty.any():
+        return np.ones(len(r), bool)
+    cell = rr[empty].astype(np.int64) * n + cc[empty]
+    unique, back = np.unique(cell, return_inverse=True)
+    values = np.asarray(fill(unique // n, unique % n), float)
+    lowest = np.full(len(r), np.inf)
+    np.minimum.at(lowest, np.nonzero(empty)[0], values[back])
+    return Dp[r, c] <= lowest
+
+
 def find_loops(Dp, frames, *, min_length, threshold_factor, neighbourhood=5, typical=None,
-               alpha=0.99, p=2.0):
+               alpha=0.99, p=2.0, fill=None):
     """Primitive video loops: cheap backward jumps that are local minima of the jump cost.
 
     Parameters
@@ -103,6 +126,12 @@ def find_loops(Dp, frames, *, min_length, threshold_factor, neighbourhood=5, typ
         gated, whose consecutive cells are mostly +inf.
     alpha, p : float
         Discount and cost exponent of the future cost (``future_costs``).
+    fill : callable, optional
+        For a gated ``Dp``: ``fill(rows, cols)`` returns the ungated filtered cost of cells
+        (``distance.filtered_cells``). A kept cost must then also be the minimum of its
+        window once the window's +inf cells are filled with those values, so the loops of
+        the gated map are exactly the loops of the full map whose cost passes the gate,
+        while only the few cells around candidates are computed.
 
     Returns
     -------
@@ -136,6 +165,9 @@ def find_loops(Dp, frames, *, min_length, threshold_factor, neighbourhood=5, typ
     breaks = np.concatenate([[0], np.cumsum(~contiguous)])
     keep = (i - j + 1 >= min_length) & (breaks[r] == breaks[j])
     i, j = i[keep], j[keep]
+    if fill is not None and len(i):
+        keep = _minimum_once_filled(Dp, i + 1, j, neighbourhood, fill)
+        i, j = i[keep], j[keep]
     cost = Dp[i + 1, j].astype(float)
     future = future_costs(i, j, cost, contiguous, alpha=alpha, p=p)
     order = np.lexsort((i, j))

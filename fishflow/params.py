@@ -159,7 +159,8 @@ class FeatureParams:
 class DistanceParams:
     tile: int = _p(0, 0, 8192, "tile side of the parallel full distance map, rows; 0 = auto (distance.auto_tile)")
     gated_tile: int = _p(64, 8, 8192, "tile side of the gated map (smaller tiles skip more failing pairs)")
-    area_threshold: float = _p(0.02, 0, None, "Eq. 6-c: largest motion-area difference of a compared pair")
+    area_threshold: float = _p(0.02, 0, None, "Eq. 6-c: largest motion-area difference of a compared pair "
+                                              "(area / length^2)")
     filter_m: int = _p(2, 0, 8, "dynamics filter half-window m (binomial weights over 2m frames)")
 
 

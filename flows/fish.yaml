@@ -44,9 +44,9 @@ tasks:
   - id: loops
     run: loops
     inputs: {full: distance_map.full, gated: distance_map.gated, gate_order: distance_map.gate_order,
-             frames: features.frames, motion: posture.motion}
+             frames: features.frames, motion: posture.motion, x: features.x, mean: features.mean}
     params: [loops, distance.filter_m]
-    outputs: [loops, plot_map, plot_arrows]
+    outputs: [loops, plot_map, plot_full, plot_gated, plot_arrows]
   - id: position_table
     run: position_table
     inputs: {loops: loops.loops, motion: posture.motion}

@@ -19,7 +19,9 @@ def test_default_flow_accuracy_and_outputs(synthetic_store, tmp_path):
     print(f"loops on the 1200-frame default: {lo['n_loops']:.0f}; gated map saved "
           f"{m['distance_map']['metrics']['work_saved']:.0%} of the pair work")
     assert lo["n_loops"] >= 20 and lo["cost_in_consecutive_range"] == 1.0
-    assert lo["gated_recall_of_full_passing"] == 1.0
+    # the gated map's loops are exactly the full map's loops that pass the gate
+    assert lo["gated_recall_of_full_passing"] == 1.0 and lo["gated_extra"] == 0
+    assert lo["n_loops"] == lo["loops_full_passing_gate"]
     assert m["position_table"]["metrics"]["quadrants_covered"] == 4
     assert m["synth_db"]["metrics"]["orientation_coverage"] == 1.0
     assert m["plan"]["metrics"]["goals_reached"] == 1.0

@@ -67,28 +67,57 @@ def gate_for(n, period, seed):
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_gated_loops_are_the_full_loops_that_pass_the_gate(seed):
-    n, period, m, size = 150, 25, 2, 5
+@pytest.mark.parametrize("m, size", [(2, 5), (0, 3), (1, 4)])
+def test_gated_loops_are_the_full_loops_that_pass_the_gate(seed, m, size):
+    n, period = 150, 25
     X = periodic(n, period, seed=seed)
     gate = gate_for(n, period, seed)
     frames = np.arange(n)
-    full = d.filter_dynamics(d.distance_matrix(X, tile=32), m=m)
-    gated = d.filter_dynamics(d.distance_matrix(X, tile=32, gate=gate), m=m)
+    filt = (lambda D: d.filter_dynamics(D, m=m)) if m else (lambda D: D)
+    full = filt(d.distance_matrix(X, tile=32))
+    gated = filt(d.distance_matrix(X, tile=32, gate=gate))
     typical = float(np.median(np.diagonal(full, -1)[np.isfinite(np.diagonal(full, -1))]))
-    kw = dict(min_length=5, threshold_factor=0.3, neighbourhood=size, typical=typical)
-    lf, lg = find_loops(full, frames, **kw), find_loops(gated, frames, **kw)
+    kw = dict(min_length=5, threshold_factor=0.3 if m else 0.6, neighbourhood=size, typical=typical)
+    asked = []
+
+    def fill(rows, cols):  # the ungated filtered cost of cells, from the features alone
+        asked.extend(zip(rows.tolist(), cols.tolist()))
+        return d.filtered_cells(X, rows, cols, m=m)
+
+    lf, lg = find_loops(full, frames, **kw), find_loops(gated, frames, fill=fill, **kw)
     cell = lambda t: set(zip(t["end"] + 1, t["start"]))  # (row i + 1, column j) of D'
     window_passes = np.isfinite(gated)
     full_passing = {c for c in cell(lf) if window_passes[c]}
     assert len(full_passing) > 0
-    assert full_passing <= cell(lg)
-    # a gated loop missing from the full list lost only to a neighbour the gate removes
-    h = size // 2
-    for r, j in cell(lg) - cell(lf):
-        win = (slice(max(r - h, 0), r + h + 1), slice(max(j - h, 0), j + h + 1))
-        assert np.any((full[win] < full[r, j]) & ~window_passes[win])
+    assert cell(lg) == full_passing
+    # only gated-out cells were computed, each once, and far fewer than the map's
+    assert len(asked) == len(set(asked)) and all(np.isinf(gated[c]) for c in asked)
+    assert 0 < len(asked) < 0.2 * n * n
     # the gated map holds the same distances where it is finite
     np.testing.assert_allclose(lg["cost"], full[lg["end"] + 1, lg["start"]], rtol=1e-4)  # float32, as tiles
+    # without the fill, the gate's holes leave extra minima, each lost only to a gated-out neighbour
+    bare = find_loops(gated, frames, **kw)
+    assert full_passing <= cell(bare) and len(cell(bare) - full_passing) > 0
+    lo, hi = size // 2, size - size // 2 - 1
+    for r, j in cell(bare) - full_passing:
+        win = (slice(max(r - lo, 0), r + hi + 1), slice(max(j - lo, 0), j + hi + 1))
+        assert np.any((full[win] < full[r, j]) & ~window_passes[win])
+
+
+def test_filtered_cells_equal_the_filtered_map():
+    """Cells of filter_dynamics computed from the features alone: the same +inf cells (window off the
+    clip or across missing frames) and the same values to float32 rounding, for m = 0..3."""
+    X = periodic(90, 20, seed=3)
+    contiguous = np.ones(89, bool)
+    contiguous[40] = False
+    D = d.distance_matrix(X, tile=32)
+    r, c = (a.ravel() for a in np.mgrid[0:90, 0:90])
+    for m in range(4):
+        want = d.filter_dynamics(D, m=m, contiguous=contiguous) if m else D
+        got = d.filtered_cells(X, r, c, m=m, contiguous=contiguous).reshape(90, 90)
+        assert np.array_equal(np.isinf(got), np.isinf(want)), m
+        fin = np.isfinite(want)
+        np.testing.assert_allclose(got[fin], want[fin], rtol=1e-5, atol=1e-5 * want[fin].max())
 
 
 def test_loop_motion_hand_worked():

@@ -55,7 +55,10 @@ def test_tracks_and_the_chosen_fish(real_store):
 def test_loops_model_and_plan_on_real_footage(real_store):
     rec = run_record(real_store)["by_id"]
     loops = rec["loops"]["metrics"]
+    print(f"real clip loops: {loops['n_loops']:.0f} from the gated map, {loops['loops_full']:.0f} on the full map, "
+          f"{loops['loops_full_passing_gate']:.0f} of them passing the gate")
     assert loops["n_loops"] > 0 and loops["cost_in_consecutive_range"] == 1.0
+    assert loops["gated_recall_of_full_passing"] == 1.0 and loops["gated_extra"] == 0
     m = rec["train_model"]["metrics"]
     print(f"real clip model: val RMSE area {m['rmse_area_model']:.4f} vs persistence "
           f"{m['rmse_area_persistence']:.4f}, linear {m['rmse_area_linear']:.4f}")

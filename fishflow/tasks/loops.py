@@ -89,8 +89,8 @@ def distance_map(ctx):
     ctx.out.write_bytes("png_gated", plots.map_png(G, title=f"Gated map, Eq. 6 (Fig. 5b): {saved:.0%} work saved"))
 
 
-@task("loops", inputs=("full", "gated", "gate_order", "frames", "motion"),
-      outputs={"loops": "table", "plot_map": "png", "plot_arrows": "png"},
+@task("loops", inputs=("full", "gated", "gate_order", "frames", "motion", "x", "mean"),
+      outputs={"loops": "table", "plot_map": "png", "plot_full": "png", "plot_gated": "png", "plot_arrows": "png"},
       sections=("loops", "distance"), stages=("fishflow.loops", "fishflow.distance", "fishflow.plots"))
 def loops_task(ctx):
     """Video loops: local minima of the filtered jump cost under a threshold, with the future cost."""
@@ -109,14 +109,27 @@ def loops_task(ctx):
     G = distance.from_gate_order(ctx.input("gated"), np.asarray(ctx.input("gate_order")[...]))
     Dp_gated = distance.filter_dynamics(G, m=dp.filter_m, contiguous=contiguous) if dp.filter_m else G
     from_full = lp.find_loops(Dp_full, frames, **kw)
-    from_gated = lp.find_loops(Dp_gated, frames, **kw)
+    # a candidate of the gated map whose window holds gated-out cells is compared with their ungated
+    # costs, computed from the features for those cells alone: the gated map's loops are then exactly
+    # the full map's loops whose cost passes the gate, not also minima that the gate left alone
+    X, centre, filled = np.asarray(ctx.input("x")[...]), np.asarray(ctx.input("mean")[...]), [0]
+
+    def fill(rows, cols):
+        filled[0] += len(rows)
+        return distance.filtered_cells(X, rows, cols, m=dp.filter_m, contiguous=contiguous, centre=centre)
+
+    from_gated = lp.find_loops(Dp_gated, frames, fill=fill, **kw)
     row = {f: k for k, f in enumerate(frames)}
     passing = {(s, e) for s, e in zip(from_full["start"], from_full["end"])
                if np.isfinite(Dp_gated[row[e] + 1, row[s]])}
     found = set(zip(from_gated["start"], from_gated["end"]))
     ctx.metric("loops_full", len(from_full["id"]))
+    ctx.metric("loops_full_passing_gate", len(passing))
     ctx.metric("gated_recall_of_full_passing", len(passing & found) / len(passing) if passing else 1.0)
     ctx.metric("gated_extra", len(found - passing))
+    # work of that check: filtered cells computed from the features, each 2m pair distances (1 for m = 0)
+    ctx.metric("gated_cells_filled", filled[0])
+    ctx.metric("gated_fill_pairs_fraction", filled[0] * max(1, 2 * dp.filter_m) / len(frames) ** 2)
     table = from_gated if p.use_gate else from_full
     Dp = Dp_gated if p.use_gate else Dp_full
     motion = ctx.input("motion")
@@ -131,6 +144,10 @@ def loops_task(ctx):
                                                               & (table["cost"] <= cons.max()))))
     marks = np.array([[row[e] + 1, row[s]] for s, e in zip(table["start"], table["end"])]).reshape(-1, 2)
     ctx.out.write_bytes("plot_map", plots.map_png(Dp, title=f"Filtered map with {n} loops (Fig. 5)", marks=marks))
+    ctx.out.write_bytes("plot_full", plots.map_png(D, title=f"Distance map, Eq. 5, with {n} loops (Fig. 5a)",
+                                                   marks=marks))
+    ctx.out.write_bytes("plot_gated", plots.map_png(G, title=f"Gated map, Eq. 6, with {n} loops (Fig. 5b)",
+                                                    marks=marks))
     ctx.out.write_bytes("plot_arrows", plots.arrows_png(dx, dy, title="Loop displacements (Fig. 7a)"))
 
 
