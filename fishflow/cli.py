@@ -52,6 +52,11 @@ def _setup(args, overrides=None, store="w"):
     yet, see :func:`_store`): bad input is reported before the store is touched."""
     import fishflow.tasks  # noqa: F401  (registers the tasks)
 
+    if getattr(args, "scheduler", None) is not None:
+        from .daskutil import check_scheduler
+
+        check_scheduler(args.scheduler)  # a mistyped name is reported before the store is touched
+
     flow = load_flow(args.flow or _default("flows/fish.yaml"))
     files = args.params or [_default("params.yaml")]
     if args.params and Path(_default("params.yaml")).exists() and _default("params.yaml") not in files:
@@ -127,14 +132,21 @@ def cmd_run(args):
     try:
         store.wait_for_gc()  # ...or, if a gc was already deleting, it has finished before anything is looked up
         store.clean_staging([(i.id, i.key) for i in instances.values()])  # dead runs' debris of these keys
-        runner_ctx, idle = _runner_for(args, store, instances.values())
+        targets = set(args.tasks) if args.tasks else None
+        need = engine.to_run(store, instances, targets)
+        runner_ctx, idle = _runner_for(args, store, [i for i in instances.values() if i.key in need])
         with runner_ctx as runner:
             print(f"fishflow run {run_id}: {len(instances)} tasks, store {store.url_root}, scheduler "
-                  f"{'none needed (every task is cached)' if idle else args.scheduler}", flush=True)
+                  f"{'none needed (nothing to compute)' if idle else args.scheduler}", flush=True)
             if args.dashboard and runner.dashboard_link:
                 print(f"dask dashboard: {runner.dashboard_link}", flush=True)
+            elif args.dashboard:
+                why = ("every task is cached, so no cluster was started" if idle else
+                       f"--scheduler {args.scheduler} runs without a dask cluster; use local or a scheduler address")
+                print(f"dask dashboard: none ({why}); no dask performance report either", flush=True)
             with _dask_report(runner, store, run_id) as report:
-                engine.execute(store, [instances], runner, log=lambda m: print(m, flush=True), done=done)
+                engine.execute(store, [instances], runner, log=lambda m: print(m, flush=True), done=done,
+                               targets=targets)
         record["status"] = "ok"
     except BaseException as e:
         record["status"] = "failed"
@@ -152,8 +164,9 @@ def cmd_run(args):
                 raise
             # the run failed, most likely on this same store: its own error is the one to report
     ran = sum(o.status == "ran" for o in done.values())
-    print(f"done: {ran} ran, {len(done) - ran} cached in {record['seconds']:.1f}s; "
-          f"record {store.run_path(run_id)}")
+    skipped = sum(o.status == "skipped" for o in done.values())
+    print(f"done: {ran} ran, {len(done) - ran - skipped} cached{f', {skipped} skipped' if skipped else ''} in "
+          f"{record['seconds']:.1f}s; record {store.run_path(run_id)}")
     return 0
 
 
@@ -167,9 +180,14 @@ def cmd_status(args):
 
 
 def cmd_sweep(args):
-    fixed, axes = [], []
+    fixed, axes, given = [], [], {}
     for s in args.set:
         key, _, raw = s.partition("=")
+        key = key.strip()
+        if key in given:
+            raise FishflowError(f"-S {key} is given twice in a sweep (as {given[key]!r} and {raw!r}): give each key "
+                                f"once, with all its values, e.g. -S {key}={given[key]},{raw}")
+        given[key] = raw
         values = split_sweep_values(raw)
         if len(values) > 1:
             axes.append([parse_override(f"{key}={v}") for v in values])
@@ -310,34 +328,61 @@ def cmd_export(args):
     tid, out = flow.find_output(args.name)
     inst = engine.plan(flow, params, [tid])[tid]
     with store.reading([(tid, inst.key)], "export"):  # gc keeps what is being exported
-        return _export(store, tid, inst, out, args)
+        return _export(store, tid, inst, out, args, fps=lambda: _clip_fps(flow, params, store))
 
 
-def _export(store, tid, inst, out, args):
+def _clip_fps(flow, params, store):
+    """Frame rate of the clip these parameters read (the ``source`` task's ``info``), or None when no
+    such output is committed."""
+    tid = next((t.id for t in flow.tasks.values() if t.run == "source"), None)
+    if tid is None:
+        return None
+    c = store.committed(tid, engine.plan(flow, params, [tid])[tid].key)
+    try:
+        fps = float(c.json("info")["fps"]) if c is not None else None
+    except (KeyError, TypeError, ValueError, OSError):
+        return None
+    return fps if fps and fps > 0 else None
+
+
+def _export(store, tid, inst, out, args, fps=lambda: None):
     c = store.committed(tid, inst.key)
     if c is None:
         raise FishflowError(f"'{tid}' is not up to date for these parameters: run 'fishflow run {tid}' first")
     kind = c.kind(out)
     dest = Path(args.out)
     allowed = _EXPORT_SUFFIXES.get(kind, (f".{kind}",))
+    arr = c.array(out) if kind in ("array", "frames") else None
+    if kind == "frames" and not (arr.ndim == 4 and arr.dtype == np.uint8 and arr.shape[3] in (3, 4)):
+        allowed = (".npy",)  # masks and labels: (t, row, col) arrays, not pictures
     if dest.suffix.lower() not in allowed:
-        raise FishflowError(f"--out {args.out}: {tid}.{out} is {'an' if kind[0] in 'aeiou' else 'a'} {kind} "
-                            f"output; name the file with {' or '.join(allowed)}")
+        what = f"{'an' if kind[0] in 'aeiou' else 'a'} {kind} output"
+        if allowed == (".npy",) and kind == "frames":
+            what = f"a {arr.dtype} array of shape {arr.shape}, not colour frames"
+        raise FishflowError(f"--out {args.out}: {tid}.{out} is {what}; name the file with {' or '.join(allowed)}")
     dest.parent.mkdir(parents=True, exist_ok=True)
+    note = ""
     if kind == "table":
         write_csv(c.table(out), dest)
     elif kind in ("array", "frames"):
-        arr = c.array(out)
         if dest.suffix.lower() in (".mp4", ".avi"):
-            if arr.ndim != 4 or arr.dtype != np.uint8:
-                raise FishflowError(f"{tid}.{out} is not a frame array (t, row, col, channel); export .npy")
             from .video import VideoWriter
 
-            fps = 25.0
-            with VideoWriter(dest, fps, (arr.shape[2], arr.shape[1])) as w:
+            rate = fps()
+            if rate is None:
+                rate, note = 25.0, "; the clip's frame rate is not in the store, so 25 fps"
+            else:
+                note = f"; {rate:g} fps"
+            h, w_ = arr.shape[1], arr.shape[2]
+            if h % 2 or w_ % 2:  # the codecs take even sizes: pad the last row or column, never crop
+                note += f"; {w_}x{h} padded to {w_ + w_ % 2}x{h + h % 2} (the codec needs even sizes)"
+            with VideoWriter(dest, rate, (w_ + w_ % 2, h + h % 2)) as w:
                 for s in range(0, arr.shape[0], arr.chunks[0]):
                     for f in arr[s:s + arr.chunks[0]]:
-                        w.write(f[..., :3])
+                        f = f[..., :3]
+                        if h % 2 or w_ % 2:
+                            f = np.pad(f, ((0, h % 2), (0, w_ % 2), (0, 0)), mode="edge")
+                        w.write(f)
         else:
             np.save(dest, arr[...], allow_pickle=False)
     elif kind == "symmetric":
@@ -346,7 +391,7 @@ def _export(store, tid, inst, out, args):
         np.savez(dest, **c.arrays(out))
     else:
         dest.write_bytes(c.bytes(out))
-    print(f"wrote {dest} ({tid}.{out}, {kind})")
+    print(f"wrote {dest} ({tid}.{out}, {kind}{note})")
     return 0
 
 

@@ -241,6 +241,17 @@ class Runner:
         return getattr(self.client, "dashboard_link", None) if self.client else None
 
 
+def check_scheduler(scheduler: str):
+    """Raise FishflowError unless ``scheduler`` is one of ours or looks like an address (has a ':')."""
+    if scheduler in ("local", "sync", "threads", "synchronous") or ":" in scheduler:
+        return
+    from .errors import did_you_mean
+
+    hint = did_you_mean(scheduler, ("local", "threads", "sync"))
+    raise FishflowError(f"--scheduler {scheduler!r} is not 'local', 'threads', 'sync' or a scheduler address "
+                        f"(tcp://host:port){hint if hint.startswith(';') else ''}")
+
+
 @contextlib.contextmanager
 def connect(scheduler: str = "local", *, dashboard: bool = False, progress: bool = True, n_workers=None):
     """Yield a :class:`Runner` for ``scheduler``: ``local`` (a LocalCluster sized to the machine, the
@@ -248,6 +259,7 @@ def connect(scheduler: str = "local", *, dashboard: bool = False, progress: bool
     if scheduler in ("sync", "threads", "synchronous"):
         yield Runner(None, "sync" if scheduler != "threads" else "threads", progress)
         return
+    check_scheduler(scheduler)
     from distributed import Client, LocalCluster
 
     logging.getLogger("distributed").setLevel(logging.ERROR)
@@ -269,8 +281,8 @@ def connect(scheduler: str = "local", *, dashboard: bool = False, progress: bool
             client = Client(scheduler, timeout=timeout)
         except (OSError, TimeoutError, ValueError) as e:
             raise FishflowError(f"cannot reach dask scheduler {scheduler!r}: {e} (give host:port of a "
-                                f"running 'dask scheduler', or 'local'; waited {timeout}, dask config "
-                                "distributed.comm.timeouts.connect)") from None
+                                f"running 'dask scheduler', or 'local', 'threads' or 'sync'; a connection "
+                                f"waits up to {timeout}, dask config distributed.comm.timeouts.connect)") from None
         cluster = None
         try:
             checked = check_environment(client, scheduler)

@@ -128,10 +128,17 @@ def why_stale(store: Store, inst: Instance) -> str | None:
     ref = store.read_ref(inst.id)
     if ref is None:
         return "never run"
+    if ref.get("key") == inst.key:  # committed once with these very inputs: the output went since
+        return "output removed after it was committed (by gc, or by hand)"
     old = ref.get("material", {})
     reasons = []
+    # the task's last commit against these parameters; the declared values as set (``values``, kept
+    # beside the key's material) name what changed even where the key leaves a value out (a video's path)
+    old_values, new_values = (ref["values"], inst.values) if "values" in ref else (old.get("params", {}),
+                                                                                 inst.material["params"])
+    new_values = json.loads(_canon(new_values))  # as the old ones came back from JSON (lists, not tuples)
     for k in sorted(set(old.get("params", {})) | set(inst.material["params"])):
-        a, b = old.get("params", {}).get(k, "<unset>"), inst.material["params"].get(k, "<unset>")
+        a, b = old_values.get(k, "<unset>"), new_values.get(k, "<unset>")
         if a != b:
             reasons.append(f"parameter {k} changed: {a!r} -> {b!r}")
     for k in sorted(set(old.get("inputs", {})) | set(inst.material["inputs"])):
@@ -227,7 +234,7 @@ class Context:
 class Outcome:
     id: str
     key: str
-    status: str  # ran | cached | failed
+    status: str  # ran | cached | skipped | failed
     seconds: float = 0.0
     reason: str | None = None
     metrics: dict = field(default_factory=dict)
@@ -274,16 +281,38 @@ def _run_instance(store: Store, inst: Instance, runner, log) -> Outcome:
                 raise
             # a store that failed fails the clean-up too; clean_staging removes the attempt later
         raise
-    store.write_ref(inst.id, {"key": inst.key, "material": inst.material})
+    store.write_ref(inst.id, {"key": inst.key, "material": inst.material, "values": inst.values})
     return Outcome(inst.id, inst.key, "ran", secs, reason, ctx.metrics, started=started, finished=time.time())
 
 
-def execute(store: Store, groups: list[dict[str, Instance]], runner, log=print, parallel=False, done=None):
+def to_run(store: Store, instances: dict[str, Instance], targets=None) -> set[str]:
+    """Keys a run must compute: each target (a task id; None: every instance) whose output is not
+    committed and, for each of those, the inputs whose outputs are not committed, and so on upstream.
+    A missing output that only committed tasks read (a gc, or a hand, removed it) is not recomputed."""
+    by_key = {i.key: i for i in instances.values()}
+    stack = [i for tid, i in instances.items() if targets is None or tid in targets]
+    need, seen = set(), set()
+    while stack:
+        inst = stack.pop()
+        if inst.key in seen:
+            continue
+        seen.add(inst.key)
+        if store.committed(inst.id, inst.key):
+            continue
+        need.add(inst.key)
+        stack.extend(by_key[k] for (_, k, _) in inst.inputs.values())
+    return need
+
+
+def execute(store: Store, groups: list[dict[str, Instance]], runner, log=print, parallel=False, done=None,
+            targets=None):
     """Run every instance of every group (a group = one parameter point), each unique key once.
 
     Instances shared by several groups (same key) run once. With ``parallel``, independent instances run
     at the same time (their dask work shares the cluster). Returns ``{key: Outcome}``; ``done``, if given,
     is filled as tasks finish, so a caller still knows what finished when a later task fails.
+    ``targets`` (task ids; None: all): an instance whose output is missing but which no target needs
+    (``to_run``) is ``skipped``, not run.
     """
     unique: dict[str, Instance] = {}
     deps: dict[str, set] = {}
@@ -296,10 +325,15 @@ def execute(store: Store, groups: list[dict[str, Instance]], runner, log=print, 
     order = list(unique)
     done = {} if done is None else done
     lock = threading.Lock()
+    need = None if targets is None else set().union(*(to_run(store, g, targets) for g in groups))
 
     def one(key):
         inst = unique[key]
-        out = run_instance(store, inst, runner, log)
+        if need is not None and key not in need and not store.committed(inst.id, inst.key):
+            out = Outcome(inst.id, key, "skipped", 0.0, "output missing; not needed: the tasks that read it "
+                                                         "are up to date")
+        else:
+            out = run_instance(store, inst, runner, log)
         with lock:
             tail = f"  ({out.reason})" if out.reason else ""
             if len(groups) > 1:  # a sweep: which points this result serves

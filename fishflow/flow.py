@@ -133,6 +133,12 @@ def load_flow(path) -> Flow:
                 elif sec not in spec.sections:
                     problems.append(f"task '{tid}': task '{run}' does not read params '{p}' (it reads "
                                     f"{', '.join(spec.sections) or 'none'})")
+            declared = {p.partition(".")[0] for p in params}
+            typo = any(sec not in SECTIONS for sec in declared)  # reported above, with its did-you-mean
+            for sec in spec.sections:
+                if sec not in declared and not typo:
+                    problems.append(f"task '{tid}': task '{run}' reads params section '{sec}', which its params "
+                                    f"do not list: add '{sec}' (or the '{sec}.<key>' names it uses)")
         tasks[tid] = FlowTask(tid, run, {str(k): str(v) for k, v in inputs.items()}, params, outputs)
     for t in tasks.values():
         for name, ref in t.inputs.items():

@@ -96,7 +96,7 @@ class SyntheticParams:
     width: int = _p(640, 64, 8192, "frame width, px")
     height: int = _p(480, 64, 8192, "frame height, px")
     seed: int = _p(0, 0, None, "random seed of the fish's path and the noise")
-    color: str = _p("dark", help="fish colour scheme")
+    color: Literal["dark", "koi"] = _p("dark", help="fish colour scheme: dark (a dark carp) or koi (a pale koi)")
     fish_length: Optional[float] = _p(None, 8, None, "body length, px; null = 0.18 x min(width, height)")
     fps: float = _p(25.0, 1, 1000, "frames per second")
 
@@ -278,7 +278,9 @@ def _type_ok(value, tp) -> tuple[bool, str]:
 def _check_value(sec: str, f: dataclasses.Field, value, hints, problems: list[str], where: str):
     ok, allowed = _type_ok(value, hints[f.name])
     if not ok:
-        problems.append(f"{where}: '{sec}.{f.name}' = {value!r} is not {allowed}")
+        hint = did_you_mean(value, typing.get_args(hints[f.name])) if (
+            typing.get_origin(hints[f.name]) is Literal and isinstance(value, str)) else ""
+        problems.append(f"{where}: '{sec}.{f.name}' = {value!r} is not {allowed}{hint if hint.startswith(';') else ''}")
         return value
     if isinstance(value, int) and not isinstance(value, bool) and hints[f.name] in (float, Optional[float]):
         value = float(value)

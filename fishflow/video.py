@@ -107,7 +107,8 @@ def _count_sequential(p: Path) -> int:
 def fingerprint(path) -> dict:
     """Size plus a content hash: whole files up to 4 MiB, 16 sampled 64 KiB blocks of larger ones; for a
     folder, every file's name, size and modification time plus the content of a sample of files.
-    Replacing the input changes it; reading it stays cheap."""
+    Replacing the input changes it; reading it stays cheap. A single file's name is not part of it,
+    so a renamed or moved copy of a video keeps its cached results."""
     p = Path(path)
     files = _numbered_images(p) if p.is_dir() else [p]
     h = hashlib.sha256()
@@ -115,7 +116,7 @@ def fingerprint(path) -> dict:
     for f in files:
         st = f.stat()
         total += st.st_size
-        h.update(f"{f.name}\0{st.st_size}\0{st.st_mtime_ns if p.is_dir() else ''}\0".encode())
+        h.update(f"{f.name if p.is_dir() else ''}\0{st.st_size}\0{st.st_mtime_ns if p.is_dir() else ''}\0".encode())
     for f in files if len(files) <= 64 else files[:: max(1, len(files) // 64)] + [files[-1]]:
         size = f.stat().st_size
         with open(f, "rb") as fh:

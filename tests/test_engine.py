@@ -76,7 +76,7 @@ def test_an_output_the_task_does_not_write_names_the_ones_it_does(tmp_path):
 def test_all_flow_problems_reported_together(tmp_path):
     p = _write_flow(tmp_path, BASE + [
         {"id": "seg", "run": "segmnt", "inputs": {"frames": "source.frames"}},
-        {"id": "bg2", "run": "background", "inputs": {"frames": "sorce.frames"}},
+        {"id": "bg2", "run": "background", "inputs": {"frames": "sorce.frames"}, "params": ["background"]},
         {"id": "bg3", "run": "background", "inputs": {"frames": "source.frame"}, "params": ["backgrond"]}])
     with pytest.raises(ProblemList) as e:
         load_flow(p)
@@ -110,6 +110,7 @@ def test_unknown_and_mistyped_parameters(tmp_path):
     ("track.fish=biggest", "use 'largest', 'longest' or a track id"),
     ("track.fish=-1", "a track id is an integer >= 0"),
     ("segment.nosuchkey=3", "(allowed: segment.close_radius, segment.edge_fraction,"),
+    ("synthetic.color=kio", "is not one of 'dark', 'koi'; did you mean 'koi'?"),
 ])
 def test_parameter_values_are_checked_before_anything_runs(override, says):
     from fishflow.params import parse_override
@@ -130,6 +131,23 @@ def test_a_relative_video_path_in_a_params_file_is_relative_to_that_file(tmp_pat
     assert got["source"].path == str(tmp_path / "sub" / "clips" / "a.avi")
     got = load_params([ROOT / "params.yaml", tmp_path / "sub" / "p.yaml"], [parse_override("source.path=b.avi")])
     assert got["source"].path == "b.avi"  # the command line's: relative to where the command runs
+
+
+def test_synthetic_colours_are_the_ones_the_parameters_allow():
+    import typing
+
+    from fishflow import synthetic
+    from fishflow.params import SyntheticParams
+
+    assert typing.get_args(typing.get_type_hints(SyntheticParams)["color"]) == synthetic.COLORS
+
+
+def test_a_sweep_key_given_twice_is_refused(tmp_path):
+    r = fishflow("sweep", "segment", "-S", "segment.threshold=20,30", "-S", "segment.threshold=40,50",
+                 store=tmp_path / "store", check=2)
+    assert r.stderr.count("\n") == 1 and "-S segment.threshold is given twice" in r.stderr, r.stderr
+    assert "segment.threshold=20,30,40,50" in r.stderr
+    assert not (tmp_path / "store" / "runs").exists() or not any((tmp_path / "store" / "runs").iterdir())
 
 
 def test_sweep_value_split_respects_brackets():
@@ -154,7 +172,7 @@ def test_cache_key_depends_only_on_declared_params_and_inputs():
 def _task_lines(out):
     return {line.split()[0]: line.split()[1] for line in out.splitlines()
             if line.split() and line.split()[0] in ("source", "background", "segment", "track", "sprites")
-            and len(line.split()) > 1 and line.split()[1] in ("ran", "cached")}
+            and len(line.split()) > 1 and line.split()[1] in ("ran", "cached", "skipped")}
 
 
 def test_rerun_is_cached_and_param_change_reruns_only_downstream(tmp_path):
@@ -189,7 +207,7 @@ def test_cached_run_needs_no_cluster(tmp_path):
     assert "none needed" in r.stdout and set(_task_lines(r.stdout).values()) == {"cached"}, r.stdout
     r = fishflow("run", "segment", *SMALL, "--scheduler", "tcp://127.0.0.1:9", store=store,
                  env={"DASK_DISTRIBUTED__COMM__TIMEOUTS__CONNECT": "2s"})
-    assert r.returncode == 2 and "cannot reach dask scheduler" in r.stderr and "waited 2s" in r.stderr, r.stderr
+    assert r.returncode == 2 and "cannot reach dask scheduler" in r.stderr and "waits up to 2s" in r.stderr, r.stderr
 
 
 def test_synthetic_settings_do_not_key_a_real_video(tmp_path):
@@ -207,6 +225,17 @@ def test_synthetic_settings_do_not_key_a_real_video(tmp_path):
                   check=0)
     line = next(ln for ln in st.stdout.splitlines() if ln.startswith("source "))
     assert "up to date" in line and "synthetic" not in line, st.stdout
+    # the same bytes under another name and folder are the same video; other bytes are not
+    moved = tmp_path / "elsewhere" / "renamed.avi"
+    moved.parent.mkdir()
+    moved.write_bytes(clip.read_bytes())
+    st = fishflow("status", "source", "-S", f"source.path={moved}", store=store, check=0)
+    assert "up to date" in next(ln for ln in st.stdout.splitlines() if ln.startswith("source ")), st.stdout
+    data = bytearray(clip.read_bytes())
+    data[-1000] ^= 0xFF
+    moved.write_bytes(bytes(data))
+    st = fishflow("status", "source", "-S", f"source.path={moved}", store=store, check=0)
+    assert "stale" in next(ln for ln in st.stdout.splitlines() if ln.startswith("source ")), st.stdout
     # without a video the synthetic settings are the source: changing one re-runs it
     fishflow("run", "source", *SMALL, "--scheduler", "sync", store=store, check=0)
     st = fishflow("status", "source", *SMALL, "-S", "synthetic.seed=7", store=store, check=0)
@@ -640,6 +669,16 @@ def test_flow_params_keys_are_checked(tmp_path):
     assert "params must be a list" in str(e.value)
 
 
+def test_a_section_the_task_reads_must_be_declared(tmp_path):
+    p = _write_flow(tmp_path, [{"id": "source", "run": "source", "params": ["source"]}])
+    with pytest.raises(ProblemList) as e:
+        load_flow(p)
+    assert ("task 'source': task 'source' reads params section 'synthetic', which its params do not list"
+            in str(e.value)), str(e.value)
+    r = fishflow("dag", "--flow", str(p), check=2)
+    assert r.stderr.count("\n") == 1 and "reads params section 'synthetic'" in r.stderr, r.stderr
+
+
 def test_code_fingerprint_follows_shared_helpers():
     from fishflow.registry import TASKS, _fishflow_modules
 
@@ -656,3 +695,67 @@ def test_thinning_choice_is_validated():
     assert load_params([ROOT / "params.yaml"], [("posture.method", "opencv")])["posture"].method == "opencv"
     with pytest.raises(ProblemList, match="'posture.method' = 'cv2' is not one of 'skimage', 'opencv'"):
         load_params([ROOT / "params.yaml"], [("posture.method", "cv2")])
+
+
+def test_video_export_keeps_the_clip_rate_and_size(tmp_path):
+    """mp4/avi export plays at the clip's own frame rate, pads odd sizes (never crops), and a mask is
+    offered only the format it can take."""
+    import cv2
+
+    odd = ["-S", "synthetic.frames=20", "-S", "synthetic.width=321", "-S", "synthetic.height=241",
+           "-S", "synthetic.fps=10", "-S", "source.chunk=16"]
+    store = tmp_path / "store"
+    fishflow("run", "track", *odd, "--scheduler", "sync", store=store, check=0)
+    for suffix in (".mp4", ".avi"):
+        out = tmp_path / f"clip{suffix}"
+        r = fishflow("export", "source.frames", "--out", str(out), *odd, store=store, check=0)
+        assert "10 fps" in r.stdout and "padded to 322x242" in r.stdout, r.stdout
+        cap = cv2.VideoCapture(str(out))
+        assert cap.get(cv2.CAP_PROP_FPS) == 10.0
+        assert (cap.get(cv2.CAP_PROP_FRAME_WIDTH), cap.get(cv2.CAP_PROP_FRAME_HEIGHT)) == (322, 242)
+        assert cap.get(cv2.CAP_PROP_FRAME_COUNT) == 20
+    r = fishflow("export", "track.mask", "--out", str(tmp_path / "m.mp4"), *odd, store=store, check=2)
+    assert r.stderr.count("\n") == 1 and "name the file with .npy" in r.stderr and ".mp4" not in r.stderr.split(";")[1]
+    fishflow("export", "track.mask", "--out", str(tmp_path / "m.npy"), *odd, store=store, check=0)
+    import numpy as np
+
+    assert np.load(tmp_path / "m.npy").shape == (20, 241, 321)
+
+
+def test_dashboard_without_a_cluster_says_so(tmp_path):
+    store = tmp_path / "store"
+    r = fishflow("run", "source", *SMALL, "--scheduler", "sync", "--dashboard", store=store, check=0)
+    assert "dask dashboard: none (--scheduler sync runs without a dask cluster" in r.stdout, r.stdout
+    r = fishflow("run", "source", *SMALL, "--dashboard", store=store, check=0)
+    assert "dask dashboard: none (every task is cached, so no cluster was started)" in r.stdout, r.stdout
+
+
+@pytest.mark.parametrize("name, says", [("lcoal", "did you mean 'local'?"), ("foo", "(tcp://host:port)")])
+def test_a_mistyped_scheduler_is_refused_before_the_store_is_touched(tmp_path, name, says):
+    r = fishflow("run", "source", *SMALL, "--scheduler", name, store=tmp_path / "store", check=2)
+    assert r.stderr.count("\n") == 1 and f"--scheduler '{name}' is not 'local', 'threads', 'sync'" in r.stderr
+    assert says in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "store").exists()
+
+
+def test_a_removed_output_is_recomputed_only_where_a_target_needs_it(tmp_path):
+    """After source's and segment's outputs are removed (gc, or by hand), `run sprites`, which is up to
+    date, recomputes nothing and starts no cluster; status says why they are stale; a whole-flow run
+    (or one that names them) recomputes them, with the same keys."""
+    import shutil
+
+    store = tmp_path / "store"
+    first = _task_lines(fishflow("run", "sprites", *SMALL, "--scheduler", "sync", store=store, check=0).stdout)
+    assert set(first.values()) == {"ran"}
+    for tid in ("source", "segment"):
+        shutil.rmtree(store / "objects" / tid)
+    st = fishflow("status", "sprites", *SMALL, store=store, check=0).stdout
+    assert st.count("(output removed after it was committed (by gc, or by hand))") == 2, st
+    r = fishflow("run", "sprites", *SMALL, "--scheduler", "tcp://127.0.0.1:9", store=store, check=0)
+    assert _task_lines(r.stdout) == {"source": "skipped", "background": "cached", "segment": "skipped",
+                                     "track": "cached", "sprites": "cached"}, r.stdout
+    assert "none needed" in r.stdout and "0 ran, 3 cached, 2 skipped" in r.stdout, r.stdout
+    r = fishflow("run", "segment", *SMALL, "--scheduler", "sync", store=store, check=0)
+    assert _task_lines(r.stdout) == {"source": "ran", "background": "cached", "segment": "ran"}, r.stdout
+    st = fishflow("status", "sprites", *SMALL, store=store, check=0).stdout
+    assert st.count("up to date") == 5, st
