@@ -298,7 +298,6 @@ def _dag_png(flow, st, path):
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import networkx as nx
 
     g = flow.graph()
     order = flow.order()
@@ -307,11 +306,25 @@ def _dag_png(flow, st, path):
         layer[n] = 1 + max([layer[u] for u in g.predecessors(n)], default=-1)
     for n in g.nodes:
         g.nodes[n]["layer"] = layer[n]
-    pos = nx.multipartite_layout(g, subset_key="layer", align="horizontal")
-    pos = {k: (v[0], -v[1]) for k, v in pos.items()}
-    fig, ax = plt.subplots(figsize=(10, 7))
-    colors = ["#9bd29b" if st.get(n) is None else "#f3c77b" for n in g.nodes]
-    nx.draw_networkx(g, pos, ax=ax, node_color=colors, node_size=1800, font_size=8, arrows=True)
+    # one row per layer (a task sits one below its lowest input), tasks spread along it; boxes, not
+    # disks, so names stay readable and rows do not overlap however deep the flow is
+    rows: dict[int, list] = {}
+    for n in order:
+        rows.setdefault(layer[n], []).append(n)
+    widest = max(len(r) for r in rows.values())
+    pos = {n: ((k + 0.5) / len(r) * widest, -float(lay)) for lay, r in rows.items() for k, n in enumerate(r)}
+    fig, ax = plt.subplots(figsize=(max(6.0, 2.6 * widest), 0.75 * len(rows) + 1.0))
+    for k, (u, v) in enumerate(g.edges):
+        span = layer[v] - layer[u]  # an edge over several rows bows out, so it does not run through the boxes
+        rad = 0.08 if span <= 1 else (0.12 + 0.06 * min(span, 6)) * (1 if k % 2 else -1)
+        ax.annotate("", xy=pos[v], xytext=pos[u], zorder=1,
+                    arrowprops=dict(arrowstyle="-|>", color="#555555", lw=0.8, shrinkA=11, shrinkB=11,
+                                    connectionstyle=f"arc3,rad={rad:.2f}"))
+    for n, (x, y) in pos.items():
+        ax.text(x, y, n, ha="center", va="center", fontsize=9, zorder=2,
+                bbox=dict(boxstyle="round,pad=0.35", fc="#9bd29b" if st.get(n) is None else "#f3c77b", ec="#333333"))
+    ax.set_xlim(-0.2, widest + 0.2)
+    ax.set_ylim(-len(rows) + 0.4, 0.6)
     ax.set_title("fishflow DAG (green: up to date, orange: stale)")
     ax.axis("off")
     fig.savefig(path, dpi=90, bbox_inches="tight")
