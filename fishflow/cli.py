@@ -510,7 +510,15 @@ class _Parser(argparse.ArgumentParser):
     """argparse with one-line errors: ``fishflow gc: error: argument --keep: ... (see fishflow gc --help)``."""
 
     def error(self, message):
-        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+        prog = self.prog
+        # arguments a command does not take are reported by the top parser: point at that command's help
+        cmd = sys.argv[1] if len(sys.argv) > 1 else ""
+        if prog == "fishflow" and message.startswith("unrecognized arguments") and cmd in _COMMANDS:
+            prog = f"fishflow {cmd}"
+        self.exit(2, f"{prog}: error: {message} (see {prog} --help)\n")
+
+
+_COMMANDS = ("run", "status", "sweep", "dag", "export", "gc", "report", "play", "synth")
 
 
 def build_parser() -> argparse.ArgumentParser:

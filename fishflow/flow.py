@@ -82,6 +82,8 @@ def load_flow(path) -> Flow:
     where = str(path)
     if not isinstance(data, dict) or not isinstance(data.get("tasks"), list):
         raise FishflowError(f"{where}: expected a mapping with a 'tasks' list")
+    if not data["tasks"]:
+        raise FishflowError(f"{where}: the 'tasks' list is empty: list at least one task")
     problems: list[str] = []
     tasks: dict[str, FlowTask] = {}
     for i, raw in enumerate(data["tasks"]):

@@ -784,6 +784,9 @@ class Store:
                                 "are supported")
         self.root = Path(root).resolve()
         self.url_root = str(self.root)
+        if self.root.exists() and not self.root.is_dir():
+            raise FishflowError(f"store {self.root} is a file, not a store folder: give --store a folder (new or "
+                                "a fishflow store)")
         if mode == "a" and not (self.root / "objects").is_dir():
             raise FishflowError(f"no fishflow store at {self.root}: run 'fishflow run' first (or give --store)")
         if mode == "r":

@@ -759,3 +759,15 @@ def test_a_removed_output_is_recomputed_only_where_a_target_needs_it(tmp_path):
     assert _task_lines(r.stdout) == {"source": "ran", "background": "cached", "segment": "ran"}, r.stdout
     st = fishflow("status", "sprites", *SMALL, store=store, check=0).stdout
     assert st.count("up to date") == 5, st
+
+
+def test_small_mistakes_get_one_line_that_points_the_right_way(tmp_path):
+    r = fishflow("dag", "segment", check=2)  # dag takes no task names
+    assert r.stderr.strip().endswith("(see fishflow dag --help)") and r.stderr.count("\n") == 1, r.stderr
+    afile = tmp_path / "afile"
+    afile.write_text("not a store")
+    r = fishflow("status", store=afile, check=2)
+    assert "is a file, not a store folder" in r.stderr and r.stderr.count("\n") == 1, r.stderr
+    empty = _write_flow(tmp_path, [])
+    r = fishflow("dag", "--flow", str(empty), check=2)
+    assert "the 'tasks' list is empty" in r.stderr and r.stderr.count("\n") == 1, r.stderr
