@@ -207,8 +207,10 @@ def cmd_sweep(args):
     print(f"fishflow sweep: {len(points)} points, {sum(len(g) for g in groups)} task instances, "
           f"{n_unique} unique", flush=True)
     run_id = store.new_run_id()
-    base = {"run": run_id, "command": "sweep", "flow": flow.path, "overrides": args.set, "started": time.time(),
-            "host": socket.gethostname(), "pid": os.getpid()}
+    base = {"run": run_id, "command": "sweep", "flow": flow.path, "params_files": files, "overrides": args.set,
+            # the parameters without the swept keys, and each point's values of those
+            "params": load_params(files, fixed).as_dict(), "points": [{k: v for k, v in pt} for pt in points],
+            "started": time.time(), "host": socket.gethostname(), "pid": os.getpid()}
     store.write_run(run_id, dict(base, status="running",  # gc keeps what a run in progress uses
                                  tasks=[{"id": i.id, "key": k, "status": "planned"} for k, i in planned.items()]))
     t0, done = time.perf_counter(), {}

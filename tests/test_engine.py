@@ -307,6 +307,11 @@ def test_sweep_shares_upstream(tmp_path):
     assert len(list((store / "objects" / "segment").iterdir())) == 4
     assert "track.mask_iou_median" in r.stdout
     assert len(list((store / "sweeps").glob("*.csv"))) == 1
+    import json
+
+    rec = json.loads(next(p for p in (store / "runs").glob("*.json")).read_text())
+    assert rec["command"] == "sweep" and [pt["segment.threshold"] for pt in rec["points"]] == [20, 25, 30, 35]
+    assert rec["params"]["synthetic"]["frames"] == 64 and rec["params"]["segment"]["threshold"] == 25  # default
     # the same sweep again is all cached: its table comes from the store, no cluster needed
     again = fishflow("sweep", "track", *SMALL, "-S", "segment.threshold=20,25,30,35", "--scheduler",
                      "tcp://127.0.0.1:9", store=store, check=0)
