@@ -989,15 +989,23 @@ class Store:
         (``(task_id, key)`` pairs); it waits for a gc already deleting before it yields."""
         rid = self.new_run_id()
         rel = f"readers/{rid}.json"
-        self.put_text(rel, _dumps({"run": rid, "command": command, "status": "running",
-                                   "host": socket.gethostname(), "pid": os.getpid(), "started": time.time(),
-                                   "tasks": [{"id": t, "key": k} for t, k in keys]}))
+        try:
+            self.put_text(rel, _dumps({"run": rid, "command": command, "status": "running",
+                                       "host": socket.gethostname(), "pid": os.getpid(), "started": time.time(),
+                                       "tasks": [{"id": t, "key": k} for t, k in keys]}))
+        except OSError as e:
+            # a store this user may only read (permissions, a read-only mount) is still exported from; its
+            # gc is someone else's, whom no record of ours could reach anyway
+            if not isinstance(e, PermissionError) and e.errno != errno.EROFS:
+                raise
+            rel = None
         try:
             self.wait_for_gc()
             yield
         finally:
-            with contextlib.suppress(OSError):
-                self.remove_file(rel)
+            if rel is not None:
+                with contextlib.suppress(OSError):
+                    self.remove_file(rel)
 
     def gc(self, keep_runs: int = 5) -> list[str]:
         """Remove objects that neither the last ``keep_runs`` runs, nor a run still in progress (its

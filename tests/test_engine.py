@@ -776,3 +776,29 @@ def test_small_mistakes_get_one_line_that_points_the_right_way(tmp_path):
     empty = _write_flow(tmp_path, [])
     r = fishflow("dag", "--flow", str(empty), check=2)
     assert "the 'tasks' list is empty" in r.stderr and r.stderr.count("\n") == 1, r.stderr
+
+
+def test_a_store_this_user_may_only_read_is_still_read_from(tmp_path, monkeypatch):
+    """export/play/report leave a readers/ record for gc; where the store refuses it (permissions, a
+    read-only mount) they read anyway, and any other failure to write it is still an error."""
+    import errno
+
+    from fishflow.store import Store
+
+    st = Store(tmp_path / "s")
+    for exc in (PermissionError(errno.EACCES, "Permission denied"), OSError(errno.EROFS, "Read-only file system")):
+        def refuse(self, rel, text, exc=exc):
+            raise exc
+
+        monkeypatch.setattr(Store, "put_text", refuse)
+        with st.reading([("source", "0" * 24)], "export"):
+            pass
+    assert not any((tmp_path / "s" / "readers").iterdir())
+
+    def broken(self, rel, text):
+        raise OSError(errno.EIO, "Input/output error")
+
+    monkeypatch.setattr(Store, "put_text", broken)
+    with pytest.raises(OSError):
+        with st.reading([("source", "0" * 24)], "export"):
+            pass
