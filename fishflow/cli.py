@@ -141,7 +141,7 @@ def cmd_run(args):
             if args.dashboard and runner.dashboard_link:
                 print(f"dask dashboard: {runner.dashboard_link}", flush=True)
             elif args.dashboard:
-                why = ("every task is cached, so no cluster was started" if idle else
+                why = ("nothing to compute, so no cluster was started" if idle else
                        f"--scheduler {args.scheduler} runs without a dask cluster; use local or a scheduler address")
                 print(f"dask dashboard: none ({why}); no dask performance report either", flush=True)
             with _dask_report(runner, store, run_id) as report:
@@ -209,7 +209,8 @@ def cmd_sweep(args):
     run_id = store.new_run_id()
     base = {"run": run_id, "command": "sweep", "flow": flow.path, "params_files": files, "overrides": args.set,
             # the parameters without the swept keys, and each point's values of those
-            "params": load_params(files, fixed).as_dict(), "points": [{k: v for k, v in pt} for pt in points],
+            "params": _without(load_params(files, fixed).as_dict(), [k for k, _ in points[0]]),
+            "points": [{k: v for k, v in pt} for pt in points],
             "started": time.time(), "host": socket.gethostname(), "pid": os.getpid()}
     store.write_run(run_id, dict(base, status="running",  # gc keeps what a run in progress uses
                                  tasks=[{"id": i.id, "key": k, "status": "planned"} for k, i in planned.items()]))
@@ -219,6 +220,7 @@ def cmd_sweep(args):
         store.clean_staging([(i.id, k) for k, i in planned.items()])
         runner_ctx, _ = _runner_for(args, store, planned.values(), progress=False)
         with runner_ctx as runner:
+            # no targets: a sweep recomputes every missing output, so its table has every task's metrics
             engine.execute(store, groups, runner, log=lambda m: print(m, flush=True), parallel=True, done=done)
     except BaseException as e:
         with contextlib.suppress(Exception):  # the sweep's own error is the one to report
@@ -247,6 +249,15 @@ def cmd_sweep(args):
     print(_sweep_text(cols, rows))
     print(f"sweep table: {path}")
     return 0
+
+
+def _without(sections: dict, keys) -> dict:
+    """``sections`` (``{section: {key: value}}``) without the dotted ``keys``."""
+    out = {sec: dict(vals) for sec, vals in sections.items()}
+    for k in keys:
+        sec, _, name = k.partition(".")
+        out.get(sec, {}).pop(name, None)
+    return out
 
 
 def _sweep_text(cols, rows) -> str:
@@ -339,7 +350,7 @@ _EXPORT_SUFFIXES = {"table": (".csv",), "array": (".npy",), "frames": (".npy", "
 
 
 def cmd_export(args):
-    flow, _, params, store = _setup(args, store="a")
+    flow, _, params, store = _setup(args, store="e")
     tid, out = flow.find_output(args.name)
     inst = engine.plan(flow, params, [tid])[tid]
     with store.reading([(tid, inst.key)], "export"):  # gc keeps what is being exported
@@ -435,7 +446,7 @@ def cmd_play(args):
     from .player import serve
     from .tasks.play import load_world
 
-    flow, _, params, store = _setup(args, store="a")
+    flow, _, params, store = _setup(args, store="e")
     serve(load_world(store, flow, params), host=args.host, port=args.port)  # it keeps gc off what it loads
     return 0
 
@@ -514,7 +525,8 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message):
         prog = self.prog
         # arguments a command does not take are reported by the top parser: point at that command's help
-        cmd = sys.argv[1] if len(sys.argv) > 1 else ""
+        argv = self.argv if getattr(self, "argv", None) is not None else sys.argv[1:]
+        cmd = argv[0] if argv else ""
         if prog == "fishflow" and message.startswith("unrecognized arguments") and cmd in _COMMANDS:
             prog = f"fishflow {cmd}"
         self.exit(2, f"{prog}: error: {message} (see {prog} --help)\n")
@@ -543,7 +555,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--png", metavar="FILE")
     _common(p, scheduler=False)
     p.set_defaults(fn=cmd_dag)
-    p = sub.add_parser("export", help="a task output to a file: tables to CSV, arrays to .npy, frames to mp4")
+    p = sub.add_parser("export", help="a task output to a file: tables to CSV, arrays to .npy, "
+                                         "colour frames to .mp4 or .avi")
     p.add_argument("name", metavar="TASK[.OUTPUT]")
     p.add_argument("--out", required=True, metavar="FILE")
     _common(p, scheduler=False)
@@ -578,6 +591,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     ap = build_parser()
+    ap.argv = list(argv) if argv is not None else None  # what _Parser.error names the command from
     args = ap.parse_args(argv)
     from .daskutil import keep_big_arrays_on_the_heap
 

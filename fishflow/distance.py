@@ -423,7 +423,7 @@ def filter_dynamics(D, *, m=2, contiguous=None, chunk=1024):
         Distance map in feature-row (time) order.
     m : int
         Half window; the 2m binomial weights are ``C(2m-1, k) / 2^(2m-1)``
-        (m=2: [1, 3, 3, 1] / 8).
+        (m=2: [1, 3, 3, 1] / 8); 0 returns a copy of the map.
     contiguous : ndarray of shape (n - 1,), bool, optional
         ``contiguous[r]`` is True when row r + 1 is the source frame right after row r
         (``np.diff(frames) == 1``). Default: all rows contiguous.
@@ -438,10 +438,12 @@ def filter_dynamics(D, *, m=2, contiguous=None, chunk=1024):
     """
     D = np.asarray(D, np.float32)
     n = len(D)
-    w = np.array([comb(2 * m - 1, k) for k in range(2 * m)], np.float32) / 2 ** (2 * m - 1)
-    lo, hi = m, n - m + 1  # rows i with i - m >= 0 and i + m - 1 <= n - 1
     if contiguous is not None and len(contiguous) != n - 1:
         raise ValueError(f"contiguous must have n - 1 = {n - 1} entries; got {len(contiguous)}")
+    if m == 0:  # no window: the map itself
+        return D.copy()
+    w = np.array([comb(2 * m - 1, k) for k in range(2 * m)], np.float32) / 2 ** (2 * m - 1)
+    lo, hi = m, n - m + 1  # rows i with i - m >= 0 and i + m - 1 <= n - 1
     ok = _window_ok(n, m, contiguous)
     out = np.full((n, n), np.inf, np.float32)
     with np.errstate(over="ignore", invalid="ignore"):
@@ -489,7 +491,7 @@ def pair_distances(X, a, b, *, centre=None, batch=4096):
     return out
 
 
-def filtered_cells(X, rows, cols, *, m=2, contiguous=None, centre=None):
+def filtered_cells(X, rows, cols, *, m=2, contiguous=None, centre=None, stats=None):
     """Cells of the full map's ``filter_dynamics`` (``m = 0``: of the map itself), from the features.
 
     For a gated map's failing cells, whose ungated value the map never computed: each cell takes
@@ -508,6 +510,9 @@ def filtered_cells(X, rows, cols, *, m=2, contiguous=None, centre=None):
         As for ``filter_dynamics``.
     centre : ndarray of shape (F,), optional
         What the map's tiles subtracted (``features.mean``).
+    stats : dict, optional
+        Incremented with the work done: ``cells`` computed (not +inf by the window rules) and
+        ``pairs``, the distinct pair distances they took.
 
     Returns
     -------
@@ -516,8 +521,15 @@ def filtered_cells(X, rows, cols, *, m=2, contiguous=None, centre=None):
     X = np.asarray(X, np.float32)
     rows, cols = np.asarray(rows, np.int64), np.asarray(cols, np.int64)
     n = len(X)
+    if contiguous is not None and len(contiguous) != n - 1:
+        raise ValueError(f"contiguous must have n - 1 = {n - 1} entries; got {len(contiguous)}")
+    stats = {} if stats is None else stats
     if m == 0:
-        return pair_distances(X, rows, cols, centre=centre)
+        lo, hi = np.minimum(rows, cols), np.maximum(rows, cols)
+        pairs, back = np.unique(lo * n + hi, return_inverse=True)
+        stats["cells"] = stats.get("cells", 0) + len(rows)
+        stats["pairs"] = stats.get("pairs", 0) + len(pairs)
+        return pair_distances(X, pairs // n, pairs % n, centre=centre)[back]
     w = np.array([comb(2 * m - 1, k) for k in range(2 * m)], np.float32) / 2 ** (2 * m - 1)
     ok = _window_ok(n, m, contiguous)
     good = ok[rows] & ok[cols]
@@ -526,6 +538,8 @@ def filtered_cells(X, rows, cols, *, m=2, contiguous=None, centre=None):
     pa, pb = (r[:, None] + ks).ravel(), (c[:, None] + ks).ravel()
     lo, hi = np.minimum(pa, pb), np.maximum(pa, pb)
     pairs, back = np.unique(lo * n + hi, return_inverse=True)
+    stats["cells"] = stats.get("cells", 0) + len(r)
+    stats["pairs"] = stats.get("pairs", 0) + len(pairs)
     d = pair_distances(X, pairs // n, pairs % n, centre=centre)[back].reshape(len(r), 2 * m)
     acc = np.zeros(len(r), np.float32)
     for k in range(2 * m):

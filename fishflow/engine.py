@@ -137,10 +137,12 @@ def why_stale(store: Store, inst: Instance) -> str | None:
     old_values, new_values = (ref["values"], inst.values) if "values" in ref else (old.get("params", {}),
                                                                                  inst.material["params"])
     new_values = json.loads(_canon(new_values))  # as the old ones came back from JSON (lists, not tuples)
-    for k in sorted(set(old.get("params", {})) | set(inst.material["params"])):
+    keyed = set(old.get("params", {})) | set(inst.material["params"])
+    for k in sorted(keyed | set(old_values) | set(new_values)):
         a, b = old_values.get(k, "<unset>"), new_values.get(k, "<unset>")
         if a != b:
-            reasons.append(f"parameter {k} changed: {a!r} -> {b!r}")
+            # a value the key leaves out (a video's path, how frames are written) is named, and marked
+            reasons.append(f"parameter {k} changed: {a!r} -> {b!r}{'' if k in keyed else ' (not part of the key)'}")
     for k in sorted(set(old.get("inputs", {})) | set(inst.material["inputs"])):
         if old.get("inputs", {}).get(k) != inst.material["inputs"].get(k):
             reasons.append(f"input {k} ({inst.material['inputs'].get(k, '?').split('/')[0]}) changed")
@@ -330,8 +332,7 @@ def execute(store: Store, groups: list[dict[str, Instance]], runner, log=print, 
     def one(key):
         inst = unique[key]
         if need is not None and key not in need and not store.committed(inst.id, inst.key):
-            out = Outcome(inst.id, key, "skipped", 0.0, "output missing; not needed: the tasks that read it "
-                                                         "are up to date")
+            out = Outcome(inst.id, key, "skipped", 0.0, "output missing, but no named task needs it")
         else:
             out = run_instance(store, inst, runner, log)
         with lock:

@@ -130,7 +130,8 @@ def find_loops(Dp, frames, *, min_length, threshold_factor, neighbourhood=5, typ
         For a gated ``Dp``: ``fill(rows, cols)`` returns the ungated filtered cost of cells
         (``distance.filtered_cells``). A kept cost must then also be the minimum of its
         window once the window's +inf cells are filled with those values, so the loops of
-        the gated map are exactly the loops of the full map whose cost passes the gate,
+        the gated map are exactly the loops of the full map whose cost passes the gate (up to
+        float32 rounding of near-ties: the two maps' tiles and the filled cells round apart),
         while only the few cells around candidates are computed.
 
     Returns

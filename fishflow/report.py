@@ -54,8 +54,8 @@ TABLE_HELP = {"position_table.table": "Every pair of loop endpoints (start or en
                                       "join, with the quadrant of the fish's displacement from the earlier to "
                                       "the later (Fig. 7b: 1 right/up, 2 left/up, 3 left/down, 4 right/down)."}
 PREVIEW_ROWS = 20
-_COLORS = {"ran": "#8fd18f", "cached": "#9cc3e6", "failed": "#f08c8c", "not run": "#dddddd",
-           None: "#ffffff"}
+_COLORS = {"ran": "#8fd18f", "cached": "#9cc3e6", "skipped": "#e8e0b0", "failed": "#f08c8c",
+           "not run": "#dddddd", None: "#ffffff"}
 _CSS = """
 body{font-family:sans-serif;margin:1.5em;max-width:1200px;color:#222}
 h1{font-size:1.4em} h2{font-size:1.15em;border-bottom:1px solid #ccc;margin-top:1.6em}
@@ -159,7 +159,8 @@ def _draw_dag(g: nx.DiGraph, tasks: dict, path: Path) -> None:
                                     connectionstyle=f"arc3,rad={bend}"))
     ax.set_xlim(-wide / 2 - 0.1, wide / 2 + 0.1)
     ax.set_ylim(-len(layers) + 0.5, 0.5)
-    fig.legend(handles=[Patch(fc=_COLORS[s], ec="#333", label=s) for s in ("ran", "cached", "failed", "not run")],
+    fig.legend(handles=[Patch(fc=_COLORS[s], ec="#333", label=s)
+                        for s in ("ran", "cached", "skipped", "failed", "not run")],
                loc="lower center", fontsize=8, ncol=4, frameon=False)
     with rc_context({"svg.fonttype": "none"}):  # keep labels as text: searchable, selectable
         fig.savefig(path, format="svg")
@@ -185,7 +186,7 @@ METRIC_HELP = {
     "gated_extra": "loops found on the gated map only",
     "loops_full_passing_gate": "loops of the full map whose filtered cost passes the gate",
     "gated_cells_filled": "gated-out cells around gated candidates computed from the features",
-    "gated_fill_pairs_fraction": "pair distances those cells took, as a fraction of all pairs",
+    "gated_fill_pairs_fraction": "distinct pair distances those cells took, as a fraction of all pairs",
     "cost_in_consecutive_range": "fraction of loops whose jump cost lies within the consecutive-frame range",
     "quadrants_covered": "quadrants (of 4) the position table reaches",
     "train_seconds": "training time, s", "samples": "training samples",

@@ -775,7 +775,9 @@ class Store:
 
     def __init__(self, root, mode="w"):
         """``mode``: ``w`` creates the store if need be (and checks it can be written); ``r`` only reads
-        (a store that is not there reads as empty and is not created); ``a`` needs an existing store."""
+        (a store that is not there reads as empty and is not created); ``a`` needs an existing store and
+        checks it can be written; ``e`` needs an existing store and writes nothing here (commands that
+        only read outputs: a store this user may only read still serves them)."""
         root = str(root)
         if root.startswith("file://"):
             root = root[len("file://"):]
@@ -787,9 +789,9 @@ class Store:
         if self.root.exists() and not self.root.is_dir():
             raise FishflowError(f"store {self.root} is a file, not a store folder: give --store a folder (new or "
                                 "a fishflow store)")
-        if mode == "a" and not (self.root / "objects").is_dir():
+        if mode in ("a", "e") and not (self.root / "objects").is_dir():
             raise FishflowError(f"no fishflow store at {self.root}: run 'fishflow run' first (or give --store)")
-        if mode == "r":
+        if mode in ("r", "e"):
             return
         try:
             for sub in ("objects", "staging", "refs", "runs", "sweeps", "gc", "readers"):

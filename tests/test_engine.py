@@ -14,7 +14,7 @@ import yaml
 
 import fishflow.tasks  # noqa: F401
 from fishflow import engine
-from fishflow.errors import ProblemList
+from fishflow.errors import FishflowError, ProblemList
 from fishflow.flow import load_flow
 from fishflow.params import SECTIONS, load_params, split_sweep_values
 from fishflow.store import Store
@@ -235,7 +235,9 @@ def test_synthetic_settings_do_not_key_a_real_video(tmp_path):
     data[-1000] ^= 0xFF
     moved.write_bytes(bytes(data))
     st = fishflow("status", "source", "-S", f"source.path={moved}", store=store, check=0)
-    assert "stale" in next(ln for ln in st.stdout.splitlines() if ln.startswith("source ")), st.stdout
+    line = next(ln for ln in st.stdout.splitlines() if ln.startswith("source "))
+    assert "stale" in line and "input file changed" in line, st.stdout
+    assert f"parameter source.path changed: '{clip}' -> '{moved}' (not part of the key)" in line, st.stdout
     # without a video the synthetic settings are the source: changing one re-runs it
     fishflow("run", "source", *SMALL, "--scheduler", "sync", store=store, check=0)
     st = fishflow("status", "source", *SMALL, "-S", "synthetic.seed=7", store=store, check=0)
@@ -311,7 +313,8 @@ def test_sweep_shares_upstream(tmp_path):
 
     rec = json.loads(next(p for p in (store / "runs").glob("*.json")).read_text())
     assert rec["command"] == "sweep" and [pt["segment.threshold"] for pt in rec["points"]] == [20, 25, 30, 35]
-    assert rec["params"]["synthetic"]["frames"] == 64 and rec["params"]["segment"]["threshold"] == 25  # default
+    assert rec["params"]["synthetic"]["frames"] == 64 and "threshold" not in rec["params"]["segment"]
+    assert rec["params"]["segment"]["min_area"] == 60  # the rest of the section, as set
     # the same sweep again is all cached: its table comes from the store, no cluster needed
     again = fishflow("sweep", "track", *SMALL, "-S", "segment.threshold=20,25,30,35", "--scheduler",
                      "tcp://127.0.0.1:9", store=store, check=0)
@@ -732,7 +735,7 @@ def test_dashboard_without_a_cluster_says_so(tmp_path):
     r = fishflow("run", "source", *SMALL, "--scheduler", "sync", "--dashboard", store=store, check=0)
     assert "dask dashboard: none (--scheduler sync runs without a dask cluster" in r.stdout, r.stdout
     r = fishflow("run", "source", *SMALL, "--dashboard", store=store, check=0)
-    assert "dask dashboard: none (every task is cached, so no cluster was started)" in r.stdout, r.stdout
+    assert "dask dashboard: none (nothing to compute, so no cluster was started)" in r.stdout, r.stdout
 
 
 @pytest.mark.parametrize("name, says", [("lcoal", "did you mean 'local'?"), ("foo", "(tcp://host:port)")])
@@ -783,22 +786,31 @@ def test_a_store_this_user_may_only_read_is_still_read_from(tmp_path, monkeypatc
     read-only mount) they read anyway, and any other failure to write it is still an error."""
     import errno
 
+    import pathlib
+
     from fishflow.store import Store
 
-    st = Store(tmp_path / "s")
+    root = tmp_path / "s"
+    Store(root)  # a store, made while it could be written
+    real_write = pathlib.Path.write_text
     for exc in (PermissionError(errno.EACCES, "Permission denied"), OSError(errno.EROFS, "Read-only file system")):
-        def refuse(self, rel, text, exc=exc):
-            raise exc
+        def refuse(self, *a, exc=exc, **kw):  # every file write under the store fails, as on a read-only mount
+            if str(self).startswith(str(root)):
+                raise exc
+            return real_write(self, *a, **kw)
 
-        monkeypatch.setattr(Store, "put_text", refuse)
+        monkeypatch.setattr(pathlib.Path, "write_text", refuse)
+        with pytest.raises(FishflowError, match="is not writable"):
+            Store(root, "a")  # what gc and runs open: they need to write
+        st = Store(root, "e")  # what export and play open
         with st.reading([("source", "0" * 24)], "export"):
             pass
-    assert not any((tmp_path / "s" / "readers").iterdir())
+    assert not any((root / "readers").iterdir())
 
-    def broken(self, rel, text):
+    def broken(self, *a, **kw):
         raise OSError(errno.EIO, "Input/output error")
 
-    monkeypatch.setattr(Store, "put_text", broken)
+    monkeypatch.setattr(pathlib.Path, "write_text", broken)
     with pytest.raises(OSError):
-        with st.reading([("source", "0" * 24)], "export"):
+        with Store(root, "e").reading([("source", "0" * 24)], "export"):
             pass

@@ -113,7 +113,9 @@ def test_filtered_cells_equal_the_filtered_map():
     D = d.distance_matrix(X, tile=32)
     r, c = (a.ravel() for a in np.mgrid[0:90, 0:90])
     for m in range(4):
-        want = d.filter_dynamics(D, m=m, contiguous=contiguous) if m else D
+        want = d.filter_dynamics(D, m=m, contiguous=contiguous)
+        if m == 0:
+            assert np.array_equal(want, D)
         got = d.filtered_cells(X, r, c, m=m, contiguous=contiguous).reshape(90, 90)
         assert np.array_equal(np.isinf(got), np.isinf(want)), m
         fin = np.isfinite(want)

@@ -112,11 +112,11 @@ def loops_task(ctx):
     # a candidate of the gated map whose window holds gated-out cells is compared with their ungated
     # costs, computed from the features for those cells alone: the gated map's loops are then exactly
     # the full map's loops whose cost passes the gate, not also minima that the gate left alone
-    X, centre, filled = np.asarray(ctx.input("x")[...]), np.asarray(ctx.input("mean")[...]), [0]
+    X, centre, filled = np.asarray(ctx.input("x")[...]), np.asarray(ctx.input("mean")[...]), {}
 
     def fill(rows, cols):
-        filled[0] += len(rows)
-        return distance.filtered_cells(X, rows, cols, m=dp.filter_m, contiguous=contiguous, centre=centre)
+        return distance.filtered_cells(X, rows, cols, m=dp.filter_m, contiguous=contiguous, centre=centre,
+                                       stats=filled)
 
     from_gated = lp.find_loops(Dp_gated, frames, fill=fill, **kw)
     row = {f: k for k, f in enumerate(frames)}
@@ -127,9 +127,9 @@ def loops_task(ctx):
     ctx.metric("loops_full_passing_gate", len(passing))
     ctx.metric("gated_recall_of_full_passing", len(passing & found) / len(passing) if passing else 1.0)
     ctx.metric("gated_extra", len(found - passing))
-    # work of that check: filtered cells computed from the features, each 2m pair distances (1 for m = 0)
-    ctx.metric("gated_cells_filled", filled[0])
-    ctx.metric("gated_fill_pairs_fraction", filled[0] * max(1, 2 * dp.filter_m) / len(frames) ** 2)
+    # work of that check: filtered cells computed from the features, and the distinct pair distances they took
+    ctx.metric("gated_cells_filled", filled.get("cells", 0))
+    ctx.metric("gated_fill_pairs_fraction", filled.get("pairs", 0) / len(frames) ** 2)
     table = from_gated if p.use_gate else from_full
     Dp = Dp_gated if p.use_gate else Dp_full
     motion = ctx.input("motion")
