@@ -103,6 +103,23 @@ def text_progress(futures, width=40, interval=0.1, out=None):
         _wait_some(futures, interval)
 
 
+def _local_progress(delayeds, scheduler, out=None, width=40):
+    """``dask.compute`` on an in-process scheduler (sync, threads) with the same bar as
+    :func:`text_progress`: dask's ProgressBar where the output is a terminal, else the final line
+    only (a log gets no carriage-return updates)."""
+    out = out or sys.stdout
+    if getattr(out, "isatty", lambda: False)():
+        from dask.diagnostics import ProgressBar
+
+        with ProgressBar(out=out, width=width):
+            return list(dask.compute(*delayeds, scheduler=scheduler))
+    t0 = time.perf_counter()
+    result = list(dask.compute(*delayeds, scheduler=scheduler))
+    out.write(f"[{'#' * width}] | 100% Completed | {time.perf_counter() - t0:5.1f}s\n")
+    out.flush()
+    return result
+
+
 # Sent as code (its module exists nowhere, so cloudpickle pickles it by value): the remote process runs
 # it even when it cannot import fishflow, which is what it finds out. The hash covers every source file
 # of the package: task results are stored under the driver's code fingerprint, so a worker running
@@ -209,7 +226,9 @@ class Runner:
         if not delayeds:
             return []
         if self.client is None:
-            return list(dask.compute(*delayeds, scheduler=self.scheduler))
+            if not (self.progress if progress is None else progress):
+                return list(dask.compute(*delayeds, scheduler=self.scheduler))
+            return _local_progress(delayeds, self.scheduler)
         restrict = {}
         if self._checked is not None:
             self._check_new_workers()  # a worker that joined since the last computation: one clear error

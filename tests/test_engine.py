@@ -814,3 +814,10 @@ def test_a_store_this_user_may_only_read_is_still_read_from(tmp_path, monkeypatc
     with pytest.raises(OSError):
         with Store(root, "e").reading([("source", "0" * 24)], "export"):
             pass
+
+
+@pytest.mark.parametrize("scheduler", ["sync", "threads"])
+def test_in_process_schedulers_show_progress_too(tmp_path, scheduler):
+    r = fishflow("run", "background", *SMALL, "--scheduler", scheduler, store=tmp_path / "store", check=0)
+    bars = [ln for ln in r.stdout.splitlines() if ln.endswith("s") and "| 100% Completed |" in ln]
+    assert len(bars) >= 2 and "\r" not in r.stdout, r.stdout  # a pipe gets each bar's final line only
