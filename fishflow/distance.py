@@ -244,15 +244,57 @@ def gated_tiles(orientation_bin, mode, motion_area, *, tile, area_threshold):
     """
     b, m, a = (np.asarray(v) for v in (orientation_bin, mode, motion_area))
     blocks = tile_spans(len(b), tile)
+    passing = _passing_blocks(b, m, np.asarray(a, float), tile, len(blocks), area_threshold)
+    if passing is None:  # rows far from gate order: every (bin, mode) group spans most blocks
+        passing = np.zeros((len(blocks), len(blocks)), bool)
+        for I, (i0, i1) in enumerate(blocks):
+            for J in range(I, len(blocks)):
+                j0, j1 = blocks[J]
+                passing[I, J] = gate_pass(b[i0:i1], m[i0:i1], a[i0:i1], b[j0:j1], m[j0:j1], a[j0:j1],
+                                          area_threshold=area_threshold).any()
     keep, done = [], 0
-    for I, (i0, i1) in enumerate(blocks):
-        for J in range(I, len(blocks)):
-            j0, j1 = blocks[J]
-            if gate_pass(b[i0:i1], m[i0:i1], a[i0:i1], b[j0:j1], m[j0:j1], a[j0:j1],
-                         area_threshold=area_threshold).any():
-                keep.append((I, J))
-                done += (i1 - i0) * (j1 - j0) * (1 if I == J else 2)
+    for I, J in zip(*np.nonzero(np.triu(passing))):
+        (i0, i1), (j0, j1) = blocks[I], blocks[J]
+        keep.append((I, J))
+        done += (i1 - i0) * (j1 - j0) * (1 if I == J else 2)
     return np.array(keep, dtype=np.int64).reshape(-1, 2), 1.0 - done / max(len(b) ** 2, 1)
+
+
+def _passing_blocks(b, m, a, tile, nb, area_threshold):
+    """(nb, nb) bool, upper triangle: which block pairs hold a pair of rows passing Eq. 6, found group
+    by group. Rows of one (bin, mode) group pass when their motion areas are within the threshold,
+    so for two blocks holding rows of a group it is enough to compare each row's area with the
+    nearest of the other block's (sorted) areas. Exactly what ``gate_pass`` over the block pair
+    says (a NaN area passes with nothing), at a cost that follows the blocks each group spans: None
+    when the groups span so many blocks that trying every block pair is cheaper."""
+    ok = ~np.isnan(a)
+    rows = np.flatnonzero(ok)
+    if not len(rows):
+        return np.zeros((nb, nb), bool)
+    _, group = np.unique(np.stack([np.asarray(b)[rows], np.asarray(m)[rows]]), axis=1, return_inverse=True)
+    group = np.asarray(group).ravel()
+    order = np.lexsort((a[rows], group))  # by group, then area
+    rows, group = rows[order], group[order]
+    cuts = np.flatnonzero(np.diff(group)) + 1
+    spans = [np.unique(r // tile) for r in np.split(rows, cuts)]
+    if sum(len(s) * (len(s) + 1) // 2 for s in spans) > nb * (nb + 1) // 2:
+        return None
+    passing = np.zeros((nb, nb), bool)
+    for g_rows in np.split(rows, cuts):
+        blk = g_rows // tile
+        areas = {int(B): a[g_rows[blk == B]] for B in np.unique(blk)}  # sorted: rows are by area
+        keys = sorted(areas)
+        for x, I in enumerate(keys):
+            passing[I, I] = True  # a row with itself
+            for J in keys[x + 1:]:
+                if passing[I, J]:
+                    continue
+                A, Bv = areas[I], areas[J]
+                k = np.searchsorted(Bv, A)
+                near = np.minimum(np.abs(A - Bv[np.clip(k - 1, 0, len(Bv) - 1)]),
+                                  np.abs(A - Bv[np.clip(k, 0, len(Bv) - 1)]))
+                passing[I, J] = bool((near <= area_threshold).any())
+    return passing
 
 
 def tile_tasks(tiles):

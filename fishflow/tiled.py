@@ -132,7 +132,8 @@ def _tile_task(features, out, centre, tiles, blas_threads, *_after):
     this task's GEMMs may use the cores the idle workers leave, up to this machine's count (a worker
     of fishflow's LocalCluster runs BLAS on one thread). BLAS limits hold for the whole process, so
     only a task that starts alone in its process raises them, and it restores them on leaving;
-    tasks that start meanwhile leave them alone."""
+    tasks that start meanwhile leave them alone. ``tiles`` may come wrapped (``_Work``)."""
+    tiles = tiles.tiles if isinstance(tiles, _Work) else tiles
     with _running_lock:
         alone = _running[0] == 0
         _running[0] += 1
@@ -282,6 +283,19 @@ def tiled_distance(features_zarr, out_zarr, *, tile, name="distance_map", gate=N
             index = None if not gather else (order[slice(*spans[0])], order[slice(*spans[1])])
             work.append((spans, passing_args, index))
             deps.update((t.key, t) for t in (written.get(I), written.get(J)) if t is not None)
-        tasks.append(dask.delayed(_tile_task)(source, out_zarr, centre, work, blas_threads, *deps.values(),
+        tasks.append(dask.delayed(_tile_task)(source, out_zarr, centre, _Work(work), blas_threads, *deps.values(),
                                               dask_key_name=key(*(int(b) for t in group for b in t))))
     return tasks
+
+
+class _Work:
+    """A task's tiles, handed over whole: dask does not walk into it looking for collections (a gated
+    map's tiles carry their rows' gate arrays, and walking them cost more than planning the map)."""
+
+    __slots__ = ("tiles",)
+
+    def __init__(self, tiles):
+        self.tiles = tiles
+
+    def __reduce__(self):
+        return _Work, (self.tiles,)

@@ -404,3 +404,44 @@ def test_a_map_of_fewer_tasks_than_workers_uses_their_cores_for_blas(tmp_path, m
             assert seen and set(seen) == {want}, (tile, seen)
             assert_close(read_symmetric(zarr.open_array(out, mode="r")), reference(X))
         assert max(i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas") == 1  # restored
+
+
+def _gated_tiles_brute(b, m, a, tile, area_threshold):
+    spans = d.tile_spans(len(b), tile)
+    keep = [(I, J) for I, (i0, i1) in enumerate(spans) for J, (j0, j1) in enumerate(spans) if J >= I
+            and d.gate_pass(b[i0:i1], m[i0:i1], a[i0:i1], b[j0:j1], m[j0:j1], a[j0:j1],
+                            area_threshold=area_threshold).any()]
+    return np.array(keep, dtype=np.int64).reshape(-1, 2)
+
+
+@settings(max_examples=60, deadline=None)
+@given(n=st.integers(1, 300), tile=st.integers(1, 80), seed=st.integers(0, 2**16), sort=st.booleans(),
+       bins=st.integers(1, 24), threshold=st.floats(0, 5), nan=st.booleans())
+def test_gated_tiles_equal_a_check_of_every_tile(n, tile, seed, sort, bins, threshold, nan):
+    """The group-by-group plan keeps exactly the tiles that hold a passing pair, in gate order (its
+    fast path) and in any order (where it falls back to trying every tile)."""
+    rng = np.random.default_rng(seed)
+    b, m, a = rng.integers(0, bins, n), rng.integers(-1, 2, n), rng.uniform(0, 10, n)
+    if nan:
+        a[rng.random(n) < 0.1] = np.nan
+    if sort:
+        o = d.gate_order(b, m, a)
+        b, m, a = b[o], m[o], a[o]
+    tiles, saved = d.gated_tiles(b, m, a, tile=tile, area_threshold=threshold)
+    want = _gated_tiles_brute(b, m, a, tile, threshold)
+    assert np.array_equal(tiles, want)
+    spans = d.tile_spans(n, tile)
+    work = sum((spans[I][1] - spans[I][0]) * (spans[J][1] - spans[J][0]) * (1 if I == J else 2) for I, J in want)
+    assert saved == pytest.approx(1 - work / n ** 2)
+
+
+def test_gated_tiles_take_the_group_path_in_gate_order_and_fall_back_otherwise():
+    rng = np.random.default_rng(5)
+    n, tile = 2000, 64
+    b, m, a = rng.integers(0, 24, n), rng.integers(-1, 2, n), rng.uniform(0, 10, n)
+    nb = len(d.tile_spans(n, tile))
+    assert d._passing_blocks(b, m, a, tile, nb, 0.5) is None  # rows in clip order: groups span every block
+    o = d.gate_order(b, m, a)
+    fast = d._passing_blocks(b[o], m[o], a[o], tile, nb, 0.5)
+    assert fast is not None
+    assert np.array_equal(np.argwhere(np.triu(fast)), _gated_tiles_brute(b[o], m[o], a[o], tile, 0.5))
