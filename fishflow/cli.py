@@ -76,14 +76,12 @@ def _connect(args, progress=True):
     return connect(args.scheduler, dashboard=args.dashboard, progress=progress)
 
 
-def _runner_for(args, store, instances, progress=True):
-    """``(runner context, idle)``: the dask connection, or none when every instance is committed
-    (a run with nothing stale answers from the store without starting or reaching a cluster)."""
+def _runner_for(args, idle, progress=True):
+    """The dask connection, or none when ``idle`` (nothing to compute: a run with nothing stale answers
+    from the store without starting or reaching a cluster)."""
     from .daskutil import Runner
 
-    idle = all(store.committed(i.id, i.key) for i in instances)
-    return (contextlib.nullcontext(Runner(None, "sync", progress=False)) if idle
-            else _connect(args, progress=progress)), idle
+    return contextlib.nullcontext(Runner(None, "sync", progress=False)) if idle else _connect(args, progress=progress)
 
 
 @contextlib.contextmanager
@@ -132,10 +130,9 @@ def cmd_run(args):
     try:
         store.wait_for_gc()  # ...or, if a gc was already deleting, it has finished before anything is looked up
         store.clean_staging([(i.id, i.key) for i in instances.values()])  # dead runs' debris of these keys
-        targets = set(args.tasks) if args.tasks else None
-        need = engine.to_run(store, instances, targets)
-        runner_ctx, idle = _runner_for(args, store, [i for i in instances.values() if i.key in need])
-        with runner_ctx as runner:
+        need = engine.to_run(store, instances, set(args.tasks) if args.tasks else None)
+        idle = not need
+        with _runner_for(args, idle) as runner:
             print(f"fishflow run {run_id}: {len(instances)} tasks, store {store.url_root}, scheduler "
                   f"{'none needed (nothing to compute)' if idle else args.scheduler}", flush=True)
             if args.dashboard and runner.dashboard_link:
@@ -146,7 +143,7 @@ def cmd_run(args):
                 print(f"dask dashboard: none ({why}); no dask performance report either", flush=True)
             with _dask_report(runner, store, run_id) as report:
                 engine.execute(store, [instances], runner, log=lambda m: print(m, flush=True), done=done,
-                               targets=targets)
+                               need=need)
         record["status"] = "ok"
     except BaseException as e:
         record["status"] = "failed"
@@ -218,9 +215,9 @@ def cmd_sweep(args):
     try:
         store.wait_for_gc()
         store.clean_staging([(i.id, k) for k, i in planned.items()])
-        runner_ctx, _ = _runner_for(args, store, planned.values(), progress=False)
-        with runner_ctx as runner:
-            # no targets: a sweep recomputes every missing output, so its table has every task's metrics
+        idle = all(store.committed(i.id, k) for k, i in planned.items())
+        with _runner_for(args, idle, progress=False) as runner:
+            # no need given: a sweep recomputes every missing output, so its table has every task's metrics
             engine.execute(store, groups, runner, log=lambda m: print(m, flush=True), parallel=True, done=done)
     except BaseException as e:
         with contextlib.suppress(Exception):  # the sweep's own error is the one to report
@@ -317,8 +314,6 @@ def _dag_png(flow, st, path):
     layer = {}
     for n in order:
         layer[n] = 1 + max([layer[u] for u in g.predecessors(n)], default=-1)
-    for n in g.nodes:
-        g.nodes[n]["layer"] = layer[n]
     # one row per layer (a task sits one below its lowest input), tasks spread along it; boxes, not
     # disks, so names stay readable and rows do not overlap however deep the flow is
     rows: dict[int, list] = {}
@@ -352,18 +347,19 @@ _EXPORT_SUFFIXES = {"table": (".csv",), "array": (".npy",), "frames": (".npy", "
 def cmd_export(args):
     flow, _, params, store = _setup(args, store="e")
     tid, out = flow.find_output(args.name)
-    inst = engine.plan(flow, params, [tid])[tid]
+    planned = engine.plan(flow, params, [tid])  # tid and everything upstream of it
+    inst = planned[tid]
     with store.reading([(tid, inst.key)], "export"):  # gc keeps what is being exported
-        return _export(store, tid, inst, out, args, fps=lambda: _clip_fps(flow, params, store))
+        return _export(store, tid, inst, out, args, fps=lambda: _clip_fps(planned, store))
 
 
-def _clip_fps(flow, params, store):
-    """Frame rate of the clip these parameters read (the ``source`` task's ``info``), or None when no
-    such output is committed."""
-    tid = next((t.id for t in flow.tasks.values() if t.run == "source"), None)
-    if tid is None:
+def _clip_fps(planned, store):
+    """Frame rate of the clip the exported output came from (the upstream ``source`` task's ``info``), or
+    None when no such output is committed."""
+    src = next((i for i in planned.values() if i.run == "source"), None)
+    if src is None:
         return None
-    c = store.committed(tid, engine.plan(flow, params, [tid])[tid].key)
+    c = store.committed(src.id, src.key)
     try:
         fps = float(c.json("info")["fps"]) if c is not None else None
     except (KeyError, TypeError, ValueError, OSError):
@@ -400,15 +396,13 @@ def _export(store, tid, inst, out, args, fps=lambda: None):
             else:
                 note = f"; {rate:g} fps"
             h, w_ = arr.shape[1], arr.shape[2]
-            if h % 2 or w_ % 2:  # the codecs take even sizes: pad the last row or column, never crop
+            pad = ((0, h % 2), (0, w_ % 2), (0, 0))  # the codecs take even sizes: pad, never crop
+            if h % 2 or w_ % 2:
                 note += f"; {w_}x{h} padded to {w_ + w_ % 2}x{h + h % 2} (the codec needs even sizes)"
             with VideoWriter(dest, rate, (w_ + w_ % 2, h + h % 2)) as w:
                 for s in range(0, arr.shape[0], arr.chunks[0]):
                     for f in arr[s:s + arr.chunks[0]]:
-                        f = f[..., :3]
-                        if h % 2 or w_ % 2:
-                            f = np.pad(f, ((0, h % 2), (0, w_ % 2), (0, 0)), mode="edge")
-                        w.write(f)
+                        w.write(np.pad(f[..., :3], pad, mode="edge") if h % 2 or w_ % 2 else f[..., :3])
         else:
             np.save(dest, arr[...], allow_pickle=False)
     elif kind == "symmetric":
@@ -527,12 +521,10 @@ class _Parser(argparse.ArgumentParser):
         # arguments a command does not take are reported by the top parser: point at that command's help
         argv = self.argv if getattr(self, "argv", None) is not None else sys.argv[1:]
         cmd = argv[0] if argv else ""
-        if prog == "fishflow" and message.startswith("unrecognized arguments") and cmd in _COMMANDS:
+        if prog == "fishflow" and message.startswith("unrecognized arguments") and cmd in getattr(self, "commands", ()):
             prog = f"fishflow {cmd}"
         self.exit(2, f"{prog}: error: {message} (see {prog} --help)\n")
 
-
-_COMMANDS = ("run", "status", "sweep", "dag", "export", "gc", "report", "play", "synth")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -586,6 +578,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fish-length", type=_bounded(float, 0, above=True), default=None,
                    help="body length, px (default: in proportion to the tank)")
     p.set_defaults(fn=cmd_synth)
+    ap.commands = tuple(sub.choices)  # for _Parser.error: a command's own --help
     return ap
 
 

@@ -94,13 +94,17 @@ def text_progress(futures, width=40, interval=0.1, out=None):
         failed = any(f.status in ("error", "cancelled") for f in futures)
         end = done == n or failed
         if live or end:
-            filled = width * done // max(n, 1)
-            out.write(f"{chr(13) if live else ''}[{'#' * filled}{' ' * (width - filled)}] | "
-                      f"{100 * done // max(n, 1):3d}% Completed | {time.perf_counter() - t0:5.1f}s{chr(10) if end else ''}")
+            out.write(f"{chr(13) if live else ''}{_bar(done, n, time.perf_counter() - t0, width)}"
+                      f"{chr(10) if end else ''}")
             out.flush()
         if end:
             return
         _wait_some(futures, interval)
+
+
+def _bar(done, n, seconds, width):
+    filled = width * done // max(n, 1)
+    return f"[{'#' * filled}{' ' * (width - filled)}] | {100 * done // max(n, 1):3d}% Completed | {seconds:5.1f}s"
 
 
 def _local_progress(delayeds, scheduler, out=None, width=40):
@@ -115,7 +119,7 @@ def _local_progress(delayeds, scheduler, out=None, width=40):
             return list(dask.compute(*delayeds, scheduler=scheduler))
     t0 = time.perf_counter()
     result = list(dask.compute(*delayeds, scheduler=scheduler))
-    out.write(f"[{'#' * width}] | 100% Completed | {time.perf_counter() - t0:5.1f}s\n")
+    out.write(_bar(1, 1, time.perf_counter() - t0, width) + "\n")
     out.flush()
     return result
 
@@ -266,9 +270,8 @@ def check_scheduler(scheduler: str):
         return
     from .errors import did_you_mean
 
-    hint = did_you_mean(scheduler, ("local", "threads", "sync"))
     raise FishflowError(f"--scheduler {scheduler!r} is not 'local', 'threads', 'sync' or a scheduler address "
-                        f"(tcp://host:port){hint if hint.startswith(';') else ''}")
+                        f"(tcp://host:port){did_you_mean(scheduler, ('local', 'threads', 'sync'), list_allowed=False)}")
 
 
 @contextlib.contextmanager

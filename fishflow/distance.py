@@ -275,14 +275,14 @@ def _passing_blocks(b, m, a, tile, nb, area_threshold):
     group = np.asarray(group).ravel()
     order = np.lexsort((a[rows], group))  # by group, then area
     rows, group = rows[order], group[order]
-    cuts = np.flatnonzero(np.diff(group)) + 1
-    spans = [np.unique(r // tile) for r in np.split(rows, cuts)]
+    groups = np.split(rows, np.flatnonzero(np.diff(group)) + 1)
+    spans = [np.unique(g // tile) for g in groups]
     if sum(len(s) * (len(s) + 1) // 2 for s in spans) > nb * (nb + 1) // 2:
         return None
     passing = np.zeros((nb, nb), bool)
-    for g_rows in np.split(rows, cuts):
+    for g_rows, blocks in zip(groups, spans):
         blk = g_rows // tile
-        areas = {int(B): a[g_rows[blk == B]] for B in np.unique(blk)}  # sorted: rows are by area
+        areas = {int(B): a[g_rows[blk == B]] for B in blocks}  # sorted: rows are by area
         keys = sorted(areas)
         for x, I in enumerate(keys):
             passing[I, I] = True  # a row with itself
@@ -484,7 +484,7 @@ def filter_dynamics(D, *, m=2, contiguous=None, chunk=1024):
         raise ValueError(f"contiguous must have n - 1 = {n - 1} entries; got {len(contiguous)}")
     if m == 0:  # no window: the map itself
         return D.copy()
-    w = np.array([comb(2 * m - 1, k) for k in range(2 * m)], np.float32) / 2 ** (2 * m - 1)
+    w = _binomial(m)
     lo, hi = m, n - m + 1  # rows i with i - m >= 0 and i + m - 1 <= n - 1
     ok = _window_ok(n, m, contiguous)
     out = np.full((n, n), np.inf, np.float32)
@@ -498,6 +498,11 @@ def filter_dynamics(D, *, m=2, contiguous=None, chunk=1024):
     out[~ok, :] = np.inf
     out[:, ~ok] = np.inf
     return out
+
+
+def _binomial(m):
+    """The dynamics filter's 2m weights ``C(2m-1, k) / 2^(2m-1)``, float32."""
+    return np.array([comb(2 * m - 1, k) for k in range(2 * m)], np.float32) / 2 ** (2 * m - 1)
 
 
 def _window_ok(n, m, contiguous):
@@ -523,12 +528,15 @@ def pair_distances(X, a, b, *, centre=None, batch=4096):
     X = np.asarray(X, np.float32)
     a, b = np.asarray(a, np.int64), np.asarray(b, np.int64)
     centre = column_mean(X) if centre is None else np.asarray(centre, np.float32)
+    rows, back = np.unique(np.concatenate([a, b]), return_inverse=True)  # each row centred, normed once
+    Xc = X[rows] - centre
+    norm = sq_norms(Xc)
+    ia, ib = back[:len(a)], back[len(a):]
     out = np.empty(len(a), np.float32)
     for k0 in range(0, len(a), batch):
-        A, B = X[a[k0:k0 + batch]] - centre, X[b[k0:k0 + batch]] - centre
-        dot = np.einsum("ij,ij->i", A, B, dtype=np.float64).astype(np.float32)
-        d2 = (sq_norms(A) + sq_norms(B)) - np.float32(2) * dot
-        out[k0:k0 + batch] = np.sqrt(np.maximum(d2, 0))
+        pa, pb = ia[k0:k0 + batch], ib[k0:k0 + batch]
+        dot = np.einsum("ij,ij->i", Xc[pa], Xc[pb], dtype=np.float64).astype(np.float32)
+        out[k0:k0 + batch] = np.sqrt(np.maximum((norm[pa] + norm[pb]) - np.float32(2) * dot, 0))
     out[a == b] = 0
     return out
 
@@ -566,25 +574,19 @@ def filtered_cells(X, rows, cols, *, m=2, contiguous=None, centre=None, stats=No
     if contiguous is not None and len(contiguous) != n - 1:
         raise ValueError(f"contiguous must have n - 1 = {n - 1} entries; got {len(contiguous)}")
     stats = {} if stats is None else stats
-    if m == 0:
-        lo, hi = np.minimum(rows, cols), np.maximum(rows, cols)
-        pairs, back = np.unique(lo * n + hi, return_inverse=True)
-        stats["cells"] = stats.get("cells", 0) + len(rows)
-        stats["pairs"] = stats.get("pairs", 0) + len(pairs)
-        return pair_distances(X, pairs // n, pairs % n, centre=centre)[back]
-    w = np.array([comb(2 * m - 1, k) for k in range(2 * m)], np.float32) / 2 ** (2 * m - 1)
-    ok = _window_ok(n, m, contiguous)
+    # m = 0 is a window of one tap, weight 1, that never leaves the map
+    w, ks = (_binomial(m), np.arange(-m, m)) if m else (np.ones(1, np.float32), np.zeros(1, np.int64))
+    ok = _window_ok(n, m, contiguous) if m else np.ones(n, bool)
     good = ok[rows] & ok[cols]
     r, c = rows[good], cols[good]
-    ks = np.arange(-m, m)
     pa, pb = (r[:, None] + ks).ravel(), (c[:, None] + ks).ravel()
     lo, hi = np.minimum(pa, pb), np.maximum(pa, pb)
     pairs, back = np.unique(lo * n + hi, return_inverse=True)
     stats["cells"] = stats.get("cells", 0) + len(r)
     stats["pairs"] = stats.get("pairs", 0) + len(pairs)
-    d = pair_distances(X, pairs // n, pairs % n, centre=centre)[back].reshape(len(r), 2 * m)
+    d = pair_distances(X, pairs // n, pairs % n, centre=centre)[back].reshape(len(r), len(ks))
     acc = np.zeros(len(r), np.float32)
-    for k in range(2 * m):
+    for k in range(len(ks)):
         acc += w[k] * d[:, k]
     out = np.full(len(rows), np.inf, np.float32)
     out[good] = acc

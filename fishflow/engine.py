@@ -307,14 +307,14 @@ def to_run(store: Store, instances: dict[str, Instance], targets=None) -> set[st
 
 
 def execute(store: Store, groups: list[dict[str, Instance]], runner, log=print, parallel=False, done=None,
-            targets=None):
+            need=None):
     """Run every instance of every group (a group = one parameter point), each unique key once.
 
     Instances shared by several groups (same key) run once. With ``parallel``, independent instances run
     at the same time (their dask work shares the cluster). Returns ``{key: Outcome}``; ``done``, if given,
     is filled as tasks finish, so a caller still knows what finished when a later task fails.
-    ``targets`` (task ids; None: all): an instance whose output is missing but which no target needs
-    (``to_run``) is ``skipped``, not run.
+    ``need`` (keys, from ``to_run``; None: all): an instance outside it whose output is missing is
+    ``skipped``, not run.
     """
     unique: dict[str, Instance] = {}
     deps: dict[str, set] = {}
@@ -327,7 +327,6 @@ def execute(store: Store, groups: list[dict[str, Instance]], runner, log=print, 
     order = list(unique)
     done = {} if done is None else done
     lock = threading.Lock()
-    need = None if targets is None else set().union(*(to_run(store, g, targets) for g in groups))
 
     def one(key):
         inst = unique[key]

@@ -21,8 +21,9 @@ class ProblemList(FishflowError):
         super().__init__(head + "; ".join(self.problems))
 
 
-def did_you_mean(name: str, choices, prefix: str = "") -> str:
-    """``"; did you mean 'x'?"`` for the closest of ``choices``, or the allowed values when none is close.
+def did_you_mean(name: str, choices, prefix: str = "", *, list_allowed: bool = True) -> str:
+    """``"; did you mean 'x'?"`` for the closest of ``choices``, or the allowed values when none is close
+    (nothing with ``list_allowed=False``, for a message that lists them already).
 
     ``prefix`` (``"segment."``) is put before the names shown, not compared: a shared prefix would make
     every name look close.
@@ -31,7 +32,7 @@ def did_you_mean(name: str, choices, prefix: str = "") -> str:
     close = difflib.get_close_matches(str(name), choices, n=1, cutoff=0.6)
     if close:
         return f"; did you mean '{prefix}{close[0]}'?"
-    if len(choices) <= 30:
+    if list_allowed and len(choices) <= 30:
         return f" (allowed: {', '.join(prefix + c for c in choices)})"
     return ""
 

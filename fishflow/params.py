@@ -278,9 +278,9 @@ def _type_ok(value, tp) -> tuple[bool, str]:
 def _check_value(sec: str, f: dataclasses.Field, value, hints, problems: list[str], where: str):
     ok, allowed = _type_ok(value, hints[f.name])
     if not ok:
-        hint = did_you_mean(value, typing.get_args(hints[f.name])) if (
+        hint = did_you_mean(value, typing.get_args(hints[f.name]), list_allowed=False) if (
             typing.get_origin(hints[f.name]) is Literal and isinstance(value, str)) else ""
-        problems.append(f"{where}: '{sec}.{f.name}' = {value!r} is not {allowed}{hint if hint.startswith(';') else ''}")
+        problems.append(f"{where}: '{sec}.{f.name}' = {value!r} is not {allowed}{hint}")
         return value
     if isinstance(value, int) and not isinstance(value, bool) and hints[f.name] in (float, Optional[float]):
         value = float(value)

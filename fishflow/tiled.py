@@ -125,15 +125,16 @@ _running = [0]  # tile tasks running in this process (the threaded scheduler, a 
 _running_lock = threading.Lock()
 
 
-def _tile_task(features, out, centre, tiles, blas_threads, *_after):
-    """Compute and write ``tiles``, a list of ``(spans, passing_args, index)``; each row block is read once.
+def _tile_task(features, out, centre, work, blas_threads, *_after):
+    """Compute and write ``work.tiles`` (``_Work``), a list of ``(spans, passing_args, index)``; each row
+    block is read once.
 
     ``blas_threads`` > 1: the map has fewer tasks than workers (a map of one tile, for instance), so
     this task's GEMMs may use the cores the idle workers leave, up to this machine's count (a worker
     of fishflow's LocalCluster runs BLAS on one thread). BLAS limits hold for the whole process, so
     only a task that starts alone in its process raises them, and it restores them on leaving;
-    tasks that start meanwhile leave them alone. ``tiles`` may come wrapped (``_Work``)."""
-    tiles = tiles.tiles if isinstance(tiles, _Work) else tiles
+    tasks that start meanwhile leave them alone."""
+    tiles = work.tiles
     with _running_lock:
         alone = _running[0] == 0
         _running[0] += 1
@@ -296,6 +297,3 @@ class _Work:
 
     def __init__(self, tiles):
         self.tiles = tiles
-
-    def __reduce__(self):
-        return _Work, (self.tiles,)

@@ -110,13 +110,14 @@ def fingerprint(path) -> dict:
     Replacing the input changes it; reading it stays cheap. A single file's name is not part of it,
     so a renamed or moved copy of a video keeps its cached results."""
     p = Path(path)
-    files = _numbered_images(p) if p.is_dir() else [p]
+    folder = p.is_dir()
+    files = _numbered_images(p) if folder else [p]
     h = hashlib.sha256()
     total = 0
     for f in files:
         st = f.stat()
         total += st.st_size
-        h.update(f"{f.name if p.is_dir() else ''}\0{st.st_size}\0{st.st_mtime_ns if p.is_dir() else ''}\0".encode())
+        h.update(f"{f.name if folder else ''}\0{st.st_size}\0{st.st_mtime_ns if folder else ''}\0".encode())
     for f in files if len(files) <= 64 else files[:: max(1, len(files) // 64)] + [files[-1]]:
         size = f.stat().st_size
         with open(f, "rb") as fh:
