@@ -67,11 +67,25 @@ def fish_gate(n, seed=0):
     return d.Gate(orientation_bin(heading), mode, area, 0.1 * float(np.median(area)))
 
 
+SETTLE = 0.3  # s of idle before each timed call (--settle)
+BUDGET, MAX_REPEAT = 0.5, 15  # a size repeats each run about BUDGET / (one numpy GEMM) times, within these
+
+
 def best(runs, repeat):
-    """Best time of each run, the runs interleaved so that load from other processes hits all alike."""
+    """Best time of each run, the runs interleaved so that load from other processes hits all alike.
+
+    Each call starts after ``SETTLE`` seconds of idle. OpenBLAS's idle threads spin (``sched_yield``)
+    for 2**28 TSC cycles, about 0.1 s, after every threaded call before they sleep, and this process
+    holds two OpenBLAS pools, numpy's (the baseline's ``X @ X.T``) and scipy's (the tiles' ``ssyrk`` /
+    ``sgemm``): back to back, the pool of the call before spins on both cores through the next call,
+    whichever it is (measured here: a 1000-row diagonal tile 22 -> 37 ms, numpy's ``X @ X.T``
+    24 -> 34 ms, medians of 8). A flow worker holds one pool (BLAS on one thread: none), so it never
+    pays this; the bench measures each call without it.
+    """
     times = {k: [] for k in runs}
     for _ in range(repeat):
         for k, fn in runs.items():
+            time.sleep(SETTLE)
             t = time.perf_counter()
             fn()
             times[k].append(time.perf_counter() - t)
@@ -117,6 +131,32 @@ def write_upper(path, M, tile):
         Z[i0:i1, j0:j1] = M[i0:i1, j0:j1]
 
 
+def least_stored_map(raw, sq, n, n_features, out):
+    """The least a map kept in files can cost, as one tile: features already centred in a raw file
+    (mapped, no copy), their squared norms given, BLAS ``ssyrk`` adding ``-2 X X^T`` onto the norms'
+    sum, clamp and root of the lower triangle only, the (n, n) result written to one new file; no
+    dask, no zarr, no centring, no norms, no mirrored triangle: less than the flow's tile does."""
+    import mmap
+
+    from scipy.linalg import blas
+    with open(raw, "rb") as f:
+        mapped = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+    A = np.frombuffer(mapped, np.float32).reshape(n, n_features)
+    G = np.empty((n, n), np.float32)
+    for r0 in range(0, n, 128):
+        np.add(sq[r0:r0 + 128, None], sq[None, :], out=G[r0:r0 + 128])
+    blas.ssyrk(-2.0, A.T, beta=1.0, c=G.T, trans=1, overwrite_c=1)
+    for r0 in range(0, n, 128):
+        g = G[r0:r0 + 128, :r0 + 128]
+        np.maximum(g, 0.0, out=g)
+        np.sqrt(g, out=g)
+    with open(out, "wb") as f:
+        f.write(G.data)
+    del A
+    mapped.close()
+    os.remove(out)
+
+
 def _vm_hwm_mb():
     line = next(ln for ln in open("/proc/self/status") if ln.startswith("VmHWM"))
     return int(line.split()[1]) / 1024
@@ -146,7 +186,15 @@ def main():
     p.add_argument("--cdist-rows", type=int, default=1000)
     p.add_argument("--cluster", action=argparse.BooleanOptionalAction, default=True,
                    help="also time a LocalCluster(2 workers x 1 thread), the flow's default scheduler")
+    p.add_argument("--settle", type=float, default=SETTLE,
+                   help="seconds of idle before each timed call, so no BLAS pool still spins from the call "
+                        "before (0 = back to back)")
     a = p.parse_args()
+    globals()["SETTLE"] = a.settle
+    # as fishflow's CLI does for its driver, where the threads scheduler runs the tiles (and the
+    # LocalCluster for its workers): frame- and tile-sized arrays reuse warm heap memory
+    from fishflow.daskutil import keep_big_arrays_on_the_heap
+    keep_big_arrays_on_the_heap()
     print(blas_report())
     client, stack = None, contextlib.ExitStack()
     if a.cluster:  # the flow's own LocalCluster: 2 workers x 1 thread, BLAS on 1 thread, glibc heap settings
@@ -157,7 +205,8 @@ def main():
     rng = np.random.default_rng(0)
     tmp = tempfile.mkdtemp(prefix="fishflow-bench-")
     print(f"features: random normal float32, F={a.features}; tile={a.tile or 'auto'}, gated tile={a.gated_tile}; "
-          f"best of {a.repeat}; store {tmp}")
+          f"best of {a.repeat} or more (as many as fit in about {BUDGET:g} s of numpy GEMMs, up to {MAX_REPEAT}); "
+          f"{SETTLE:g} s idle before each timed call; store {tmp}")
     for n in a.sizes:
         X = rng.standard_normal((n, a.features), dtype=np.float32)
         feats, out = f"{tmp}/x{n}.zarr", f"{tmp}/d{n}.zarr"
@@ -179,15 +228,29 @@ def main():
         runs["gated"] = lambda: run_tiled(feats, gout, n, a.gated_tile, gate, "threads", centre, num_workers=2)
         runs["no stored mean"] = lambda: one_blas_thread(  # its own output: the error check reads `out`
             run_tiled, feats, out + ".nomean", n, tile, None, "threads", None, num_workers=2)
-        t_runs = best(runs, a.repeat)
+        X @ X.T  # warm, then a first timing sets the repeat count: short runs vary most on a shared VM
+        t0 = time.perf_counter()
+        X @ X.T
+        repeat = max(a.repeat, min(MAX_REPEAT, int(BUDGET / (time.perf_counter() - t0))))
+        t_runs = best(runs, repeat)
         # where the time goes, timed after the comparison above so that it cannot disturb it
         M, wout = np.ones((n, n), np.float32), f"{tmp}/w{n}.zarr"
         t_mem, t_read, t_write = best({
             "in memory": lambda: in_memory_tiles(X, tile, centre),
             "zarr read": lambda: zarr.open_array(feats, mode="r")[...],
             "zarr write": lambda: write_upper(wout, M, tile)},
-            a.repeat).values()
-        t_back = best({"read back": lambda: read_symmetric(zarr.open_array(out, mode="r"))}, a.repeat)["read back"]
+            repeat).values()
+        t_back = best({"read back": lambda: read_symmetric(zarr.open_array(out, mode="r"))}, repeat)["read back"]
+        t_least = None
+        if n <= 2000:  # where the target is missed: what even the least a stored map can do costs
+            raw, Xc = f"{tmp}/xc{n}.bin", X - centre
+            Xc.tofile(raw)
+            sq = d.sq_norms(Xc)
+            Xc = None
+            t_least = best({"numpy": lambda: X @ X.T,
+                            "least": lambda: least_stored_map(raw, sq, n, a.features, f"{tmp}/least{n}.bin")},
+                           repeat)
+            os.remove(raw)
         t_np, t_gated, t_nomean = t_runs.pop("numpy"), t_runs.pop("gated"), t_runs.pop("no stored mean")
         sched, t_full = min(t_runs.items(), key=lambda kv: kv[1])
         D = read_symmetric(zarr.open_array(out, mode="r"))
@@ -200,7 +263,7 @@ def main():
         _, _, saved = d.tile_plan(n, tile=a.gated_tile, gate=gate)
         P = gate.take(slice(None))
         pair_pass = float(d.gate_pass(*P, *P, area_threshold=gate.area_threshold).mean())
-        print(f"\nN={n}  map {n * n * 4 / 1e6:.0f} MB, features {X.nbytes / 1e6:.0f} MB, tile {tile}")
+        print(f"\nN={n}  map {n * n * 4 / 1e6:.0f} MB, features {X.nbytes / 1e6:.0f} MB, tile {tile}, best of {repeat}")
         print(f"  numpy X @ X.T               {t_np:7.3f} s")
         for k, t in t_runs.items():
             print(f"  tiled -> zarr, {k:18s} {t:7.3f} s  = {t / t_np:.2f} x numpy")
@@ -211,6 +274,11 @@ def main():
         print(f"  where it goes: the same tiles computed in memory, one after another, {t_mem / t_np:.2f} x numpy; "
               f"bare zarr read of the features {t_read / t_np:.2f} x; bare zarr write of the stored tiles "
               f"(on or above the diagonal) {t_write / t_np:.2f} x")
+        if t_least is not None:
+            print(f"  the least a stored map can cost (bench.least_stored_map: one tile, features centred and "
+                  f"mapped, norms given, ssyrk, root of one triangle, one new file; no dask, zarr, centring or "
+                  f"mirror): {t_least['least'] / t_least['numpy']:.2f} x numpy (timed again beside it: "
+                  f"{t_least['numpy']:.3f} s)")
         print(f"  reading the stored map back whole (store.read_symmetric mirrors the tiles below the diagonal): "
               f"{t_back:.3f} s = {t_back / t_np:.2f} x numpy (paid by each reader, not part of the map time)")
         print(f"  cdist (timed on {m} rows, scaled by pairs) {t_cd:8.2f} s  -> tiled is {t_cd / t_full:.1f} x faster "
