@@ -134,8 +134,10 @@ def write_upper(path, M, tile):
 def least_stored_map(raw, sq, n, n_features, out):
     """The least a map kept in files can cost, as one tile: features already centred in a raw file
     (mapped, no copy), their squared norms given, BLAS ``ssyrk`` adding ``-2 X X^T`` onto the norms'
-    sum, clamp and root of the lower triangle only, the (n, n) result written to one new file; no
-    dask, no zarr, no centring, no norms, no mirrored triangle: less than the flow's tile does."""
+    sum, clamp and root of the lower triangle only, the (n, n) result written over the file ``out``
+    that already exists at that size (its pages in the page cache: cheaper than the new file a map
+    needs); no dask, no zarr, no centring, no norms, no mirrored triangle: less than the flow's tile
+    does."""
     import mmap
 
     from scipy.linalg import blas
@@ -150,11 +152,10 @@ def least_stored_map(raw, sq, n, n_features, out):
         g = G[r0:r0 + 128, :r0 + 128]
         np.maximum(g, 0.0, out=g)
         np.sqrt(g, out=g)
-    with open(out, "wb") as f:
+    with open(out, "r+b") as f:
         f.write(G.data)
     del A
     mapped.close()
-    os.remove(out)
 
 
 def _vm_hwm_mb():
@@ -247,10 +248,12 @@ def main():
             Xc.tofile(raw)
             sq = d.sq_norms(Xc)
             Xc = None
+            least = f"{tmp}/least{n}.bin"
+            np.zeros((n, n), np.float32).tofile(least)
             t_least = best({"numpy": lambda: X @ X.T,
-                            "least": lambda: least_stored_map(raw, sq, n, a.features, f"{tmp}/least{n}.bin")},
-                           repeat)
+                            "least": lambda: least_stored_map(raw, sq, n, a.features, least)}, repeat)
             os.remove(raw)
+            os.remove(least)
         t_np, t_gated, t_nomean = t_runs.pop("numpy"), t_runs.pop("gated"), t_runs.pop("no stored mean")
         sched, t_full = min(t_runs.items(), key=lambda kv: kv[1])
         D = read_symmetric(zarr.open_array(out, mode="r"))
@@ -276,8 +279,8 @@ def main():
               f"(on or above the diagonal) {t_write / t_np:.2f} x")
         if t_least is not None:
             print(f"  the least a stored map can cost (bench.least_stored_map: one tile, features centred and "
-                  f"mapped, norms given, ssyrk, root of one triangle, one new file; no dask, zarr, centring or "
-                  f"mirror): {t_least['least'] / t_least['numpy']:.2f} x numpy (timed again beside it: "
+                  f"mapped, norms given, ssyrk, root of one triangle, written over an existing file; no dask, zarr, "
+                  f"centring or mirror): {t_least['least'] / t_least['numpy']:.2f} x numpy (timed again beside it: "
                   f"{t_least['numpy']:.3f} s)")
         print(f"  reading the stored map back whole (store.read_symmetric mirrors the tiles below the diagonal): "
               f"{t_back:.3f} s = {t_back / t_np:.2f} x numpy (paid by each reader, not part of the map time)")
