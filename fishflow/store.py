@@ -59,8 +59,12 @@ _ATTEMPT = re.compile(r"^[0-9a-f]{16}-[0-9a-f]{8}$")
 _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 _KEY = re.compile(r"^[0-9a-f]{8,64}$")
 # lz4 at level 1. Measured on this project's arrays: byte shuffle encodes labels and masks 2-4x faster
-# than bit shuffle at the same ratio, but float arrays 3x slower, so floats keep bit shuffle.
+# than bit shuffle at the same ratio, but float arrays 3x slower, so floats keep bit shuffle. Items of one
+# or two bytes (masks, frames, blob labels) skip the shuffle: a segment run's uint16 labels, mostly zeros,
+# wrote at 0.19-0.25 ms per 640x480 frame without it against 0.32-0.34 with it, read at 0.27-0.32 against
+# 0.34-0.35, at the same size (105 against 103 kB per 32 frames); wider integers (table columns) keep it.
 _COMPRESS_FLOAT = BloscCodec(cname="lz4", clevel=1, shuffle="bitshuffle")
+_COMPRESS_NARROW = BloscCodec(cname="lz4", clevel=1, shuffle="noshuffle")
 _COMPRESS_OTHER = BloscCodec(cname="lz4", clevel=1, shuffle="shuffle")
 # Every chunk is written, empty or not: zarr's emptiness check cost 5-12x the write itself (measured), and
 # completeness never rests on chunk counts anyway (the marker says what finished).
@@ -77,7 +81,10 @@ fsspec.config.conf.setdefault("s3", {}).setdefault("max_concurrency", 1)
 
 
 def _compressor(dtype):
-    return _COMPRESS_FLOAT if np.dtype(dtype).kind == "f" else _COMPRESS_OTHER
+    dtype = np.dtype(dtype)
+    if dtype.kind == "f":
+        return _COMPRESS_FLOAT
+    return _COMPRESS_NARROW if dtype.itemsize <= 2 else _COMPRESS_OTHER
 
 
 def _safe(name: str, what="name") -> str:
