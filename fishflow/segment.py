@@ -14,8 +14,23 @@ BLOB_COLUMNS = ("frame", "label", "x", "y", "area", "x0", "y0", "x1", "y1", "edg
 
 
 def background_plate(frames: np.ndarray) -> np.ndarray:
-    """Median of sampled frames (k, row, col, 3) -> the clean tank plate (row, col, 3) uint8."""
-    return np.median(np.asarray(frames), axis=0).round().astype(np.uint8)
+    """Median of sampled frames (k, row, col, 3) -> the clean tank plate (row, col, 3) uint8.
+
+    The value of ``np.median(frames, axis=0).round()``: for an even k the mean of the two middle
+    samples, a half rounded to even. It is taken by one partial sort along each pixel's own samples
+    (made contiguous first), which for 50 frames of 640x480 took 0.67-0.87 s against 1.0-1.04 s for np.median.
+    """
+    f = np.asarray(frames)
+    k = len(f)
+    if k == 0 or f.dtype != np.uint8:
+        return np.median(f, axis=0).round().astype(np.uint8)
+    samples = np.ascontiguousarray(f.reshape(k, -1).T)  # (pixels, k)
+    if k % 2:
+        return np.partition(samples, k // 2, axis=1)[:, k // 2].reshape(f.shape[1:])
+    part = np.partition(samples, (k // 2 - 1, k // 2), axis=1)
+    twice = part[:, k // 2 - 1].astype(np.uint16) + part[:, k // 2]
+    half = twice >> 1
+    return (half + (twice & half & 1)).astype(np.uint8).reshape(f.shape[1:])  # .5 rounds to even
 
 
 def difference(frames: np.ndarray, plate: np.ndarray, polarity: str = "dark") -> np.ndarray:

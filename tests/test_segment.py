@@ -77,6 +77,22 @@ def test_sprites_are_centred_and_alpha_is_the_mask():
     assert a.sum() == 100 and (rgba[0, ..., :3][a] == 255).all()
 
 
+@pytest.mark.parametrize("k", [1, 2, 3, 4, 7, 8, 49, 50])
+def test_background_plate_is_numpys_median_rounded(k):
+    rng = np.random.default_rng(k)
+    frames = rng.integers(0, 256, (k, 13, 17, 3), dtype=np.uint8)
+    frames[:, :4] = rng.integers(100, 104, (k, 4, 17, 3))  # few values: many middle pairs a half apart
+    want = np.median(frames, axis=0).round().astype(np.uint8)
+    got = seg.background_plate(frames)
+    assert got.dtype == np.uint8 and got.shape == (13, 17, 3)
+    assert np.array_equal(got, want)
+    if k % 2 == 0:  # the case that can fail: halves, both ways of rounding them
+        s = np.sort(frames, axis=0)
+        halves = (s[k // 2 - 1].astype(int) + s[k // 2]) % 2 == 1
+        assert halves.any()
+        assert np.array_equal(seg.background_plate(frames[:, :, ::-1]), want[:, ::-1])  # not contiguous
+
+
 def test_background_median_by_row_bands_equals_the_whole_median():
     from fishflow.tasks.ingest import _median_band
 
