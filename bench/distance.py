@@ -144,14 +144,9 @@ def least_stored_map(raw, sq, n, n_features, out):
     with open(raw, "rb") as f:
         mapped = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
     A = np.frombuffer(mapped, np.float32).reshape(n, n_features)
-    G = np.empty((n, n), np.float32)
-    for r0 in range(0, n, 128):
-        np.add(sq[r0:r0 + 128, None], sq[None, :], out=G[r0:r0 + 128])
+    G = d.norms_sum(sq, sq)  # the tile's own passes (distance_tile), less its mirror
     blas.ssyrk(-2.0, A.T, beta=1.0, c=G.T, trans=1, overwrite_c=1)
-    for r0 in range(0, n, 128):
-        g = G[r0:r0 + 128, :r0 + 128]
-        np.maximum(g, 0.0, out=g)
-        np.sqrt(g, out=g)
+    d.clamp_root(G, lower=True)
     with open(out, "r+b") as f:
         f.write(G.data)
     del A

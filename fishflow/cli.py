@@ -526,7 +526,6 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{prog}: error: {message} (see {prog} --help)\n")
 
 
-
 def build_parser() -> argparse.ArgumentParser:
     ap = _Parser(prog="fishflow", description="Video-based fish animation (Lee & Chen 2003) "
                                  "as a YAML DAG of tasks on dask over a zarr store.")

@@ -25,6 +25,8 @@ __all__ = [
     "center",
     "column_mean",
     "sq_norms",
+    "norms_sum",
+    "clamp_root",
     "distance_tile",
     "tile_distances",
     "distance_matrix",
@@ -120,6 +122,26 @@ def _blas():
 _BAND = 128  # rows per band of the passes after the GEMM, so each band's cells stay in cache
 
 
+def norms_sum(a_sq, b_sq):
+    """The (p, q) float32 array ``a_sq[i] + b_sq[j]``, band by band (no (p, q) temporary): the ``C`` a
+    tile's GEMM adds ``-2 A B^T`` to (:func:`distance_tile`)."""
+    a_sq, b_sq = np.asarray(a_sq, np.float32), np.asarray(b_sq, np.float32)
+    G = np.empty((len(a_sq), len(b_sq)), np.float32)
+    for r0 in range(0, len(G), _BAND):
+        np.add(a_sq[r0:r0 + _BAND, None], b_sq[None, :], out=G[r0:r0 + _BAND])
+    return G
+
+
+def clamp_root(G, *, lower=False):
+    """``G = sqrt(max(G, 0))`` in place, band by band; ``lower``: only the lower triangle, diagonal
+    included (a diagonal tile, whose other triangle is mirrored)."""
+    for r0 in range(0, len(G), _BAND):
+        g = G[r0:r0 + _BAND, :r0 + _BAND] if lower else G[r0:r0 + _BAND]
+        np.maximum(g, 0.0, out=g)
+        np.sqrt(g, out=g)
+    return G
+
+
 def distance_tile(A, B, a_sq, b_sq, *, diagonal=False):
     """Euclidean distances between the rows of ``A`` (p, F) and ``B`` (q, F).
 
@@ -153,11 +175,8 @@ def distance_tile(A, B, a_sq, b_sq, *, diagonal=False):
     blas = _blas()
     A = np.ascontiguousarray(A, np.float32)
     B = A if diagonal else np.ascontiguousarray(B, np.float32)
-    a_sq, b_sq = np.asarray(a_sq, np.float32), np.asarray(b_sq, np.float32)
     p, q = len(A), len(B)
-    G = np.empty((p, q), np.float32)
-    for r0 in range(0, p, _BAND):  # the norms' sum, band by band (no (p, q) temporary)
-        np.add(a_sq[r0:r0 + _BAND, None], b_sq[None, :], out=G[r0:r0 + _BAND])
+    G = norms_sum(a_sq, b_sq)
     if p and q and A.shape[1]:
         if diagonal:
             # G.T (Fortran order) is G's transpose; ssyrk fills its upper triangle with A A^T, that
@@ -168,10 +187,7 @@ def distance_tile(A, B, a_sq, b_sq, *, diagonal=False):
             out = blas.sgemm(-2.0, B.T, A.T, beta=1.0, c=G.T, trans_a=1, overwrite_c=1)
         if not np.shares_memory(out, G):  # f2py copied C instead of filling it: take its result
             G[...] = out.T
-    for r0 in range(0, p, _BAND):  # clamp and root; a diagonal tile only its lower triangle
-        g = G[r0:r0 + _BAND, :r0 + _BAND] if diagonal else G[r0:r0 + _BAND]
-        np.maximum(g, 0.0, out=g)
-        np.sqrt(g, out=g)
+    clamp_root(G, lower=diagonal)
     if diagonal:
         for r0 in range(0, p, _BAND):  # the upper triangle from the lower, band by band
             r1 = min(p, r0 + _BAND)
@@ -480,8 +496,7 @@ def filter_dynamics(D, *, m=2, contiguous=None, chunk=1024):
     """
     D = np.asarray(D, np.float32)
     n = len(D)
-    if contiguous is not None and len(contiguous) != n - 1:
-        raise ValueError(f"contiguous must have n - 1 = {n - 1} entries; got {len(contiguous)}")
+    _check_contiguous(n, contiguous)
     if m == 0:  # no window: the map itself
         return D.copy()
     w = _binomial(m)
@@ -503,6 +518,11 @@ def filter_dynamics(D, *, m=2, contiguous=None, chunk=1024):
 def _binomial(m):
     """The dynamics filter's 2m weights ``C(2m-1, k) / 2^(2m-1)``, float32."""
     return np.array([comb(2 * m - 1, k) for k in range(2 * m)], np.float32) / 2 ** (2 * m - 1)
+
+
+def _check_contiguous(n, contiguous):
+    if contiguous is not None and len(contiguous) != n - 1:
+        raise ValueError(f"contiguous must have n - 1 = {n - 1} entries; got {len(contiguous)}")
 
 
 def _window_ok(n, m, contiguous):
@@ -571,8 +591,7 @@ def filtered_cells(X, rows, cols, *, m=2, contiguous=None, centre=None, stats=No
     X = np.asarray(X, np.float32)
     rows, cols = np.asarray(rows, np.int64), np.asarray(cols, np.int64)
     n = len(X)
-    if contiguous is not None and len(contiguous) != n - 1:
-        raise ValueError(f"contiguous must have n - 1 = {n - 1} entries; got {len(contiguous)}")
+    _check_contiguous(n, contiguous)
     stats = {} if stats is None else stats
     # m = 0 is a window of one tap, weight 1, that never leaves the map
     w, ks = (_binomial(m), np.arange(-m, m)) if m else (np.ones(1, np.float32), np.zeros(1, np.int64))
