@@ -71,8 +71,12 @@ SETTLE = 0.3  # s of idle before each timed call (--settle)
 BUDGET, MAX_REPEAT = 0.5, 15  # a size repeats each run about BUDGET / (one numpy GEMM) times, within these
 
 
-def best(runs, repeat):
+def best(runs, repeat, clear=None):
     """Best time of each run, the runs interleaved so that load from other processes hits all alike.
+
+    ``clear`` maps a run to the path it writes, which is removed before each of its calls, outside the time:
+    a flow's map is created in a new staging folder and no task removes an old one (removing the last
+    call's 4 MB map inside the timing cost 1.5-2 ms at N = 1000, 0.1x of the GEMM).
 
     Each call starts after ``SETTLE`` seconds of idle. OpenBLAS's idle threads spin (``sched_yield``)
     for 2**28 TSC cycles, about 0.1 s, after every threaded call before they sleep, and this process
@@ -85,6 +89,8 @@ def best(runs, repeat):
     times = {k: [] for k in runs}
     for _ in range(repeat):
         for k, fn in runs.items():
+            if k in (clear or {}):
+                shutil.rmtree(clear[k], ignore_errors=True)
             time.sleep(SETTLE)
             t = time.perf_counter()
             fn()
@@ -98,19 +104,20 @@ def one_blas_thread(fn, *args, **kw):
         return fn(*args, **kw)
 
 
-def run_tiled(feats, out, n, tile, gate, scheduler, centre=None, **kw):
-    """The flow's distance map: ``centre`` is the features' column mean, which the features task
-    stores beside them (``features.mean``); None sums the features first, in parallel tasks."""
+def run_tiled(feats, out, n, tile, gate, scheduler, centre=None, norms=None, **kw):
+    """The flow's distance map: ``centre`` is the features' column mean and ``norms`` the squared norms of
+    the centred rows, which the features task stores beside them (``features.mean``, ``features.sq_norms``);
+    None sums the features first, in parallel tasks, and each tile takes its rows' norms."""
     create_distance_array(out, n, tile=tile)
     # as the flow does: uncompressed local features need no sorted copy (the tiles gather their rows)
     sorted_feats = None if gate is None or gathers_in_gate_order(feats) else out + ".gate_features"
-    dask.compute(*tiled_distance(feats, out, tile=tile, gate=gate, gate_features=sorted_feats, centre=centre),
-                 scheduler=scheduler, **kw)
+    dask.compute(*tiled_distance(feats, out, tile=tile, gate=gate, gate_features=sorted_feats, centre=centre,
+                                 norms=norms), scheduler=scheduler, **kw)
 
 
-def in_memory_tiles(X, tile, centre):
+def in_memory_tiles(X, tile, centre, norms):
     """The flow's tiles computed from arrays in memory, one after another, results dropped: the map's
-    compute (centring, norms, GEMM, clamp, sqrt) without zarr I/O and without assembling the map."""
+    compute (centring, GEMM, clamp, sqrt; the norms given) without zarr I/O and without assembling it."""
     n = len(X)
     _, tiles, _ = d.tile_plan(n, tile=tile)
     spans = d.tile_spans(n, tile)
@@ -118,8 +125,7 @@ def in_memory_tiles(X, tile, centre):
         (i0, i1), (j0, j1) = spans[I], spans[J]
         A = X[i0:i1] - centre
         B = A if I == J else X[j0:j1] - centre
-        a_sq = d.sq_norms(A)
-        d.distance_tile(A, B, a_sq, a_sq if I == J else d.sq_norms(B), diagonal=I == J)
+        d.distance_tile(A, B, norms[i0:i1], norms[j0:j1], diagonal=I == J)
 
 
 def write_upper(path, M, tile):
@@ -165,7 +171,8 @@ def peak_child(feats, out, n, tile):
             "import distance as b;"
             "import tracemalloc; tracemalloc.start(); base = b._vm_hwm_mb();"
             f"import numpy; c = numpy.load({os.path.join(os.path.dirname(feats), f'mean{n}.npy')!r});"
-            f"b.one_blas_thread(b.run_tiled, {feats!r}, {out!r}, {n}, {tile}, None, 'threads', c, num_workers=2);"
+            f"s = numpy.load({os.path.join(os.path.dirname(feats), f'norms{n}.npy')!r});"
+            f"b.one_blas_thread(b.run_tiled, {feats!r}, {out!r}, {n}, {tile}, None, 'threads', c, s, num_workers=2);"
             "print(base, b._vm_hwm_mb(), tracemalloc.get_traced_memory()[1] / 2**20)")
     base, peak, traced = map(float, subprocess.check_output([sys.executable, "-c", code]).split())
     return base, peak, traced
@@ -212,30 +219,35 @@ def main():
         tile = a.tile or d.auto_tile(n, 2)
         gate = fish_gate(n)
         gout = f"{tmp}/g{n}.zarr"
-        centre = d.column_mean(X)  # what the features task stores beside the features (features.mean)
+        # what the features task stores beside the features (features.mean, features.sq_norms)
+        centre = d.column_mean(X)
+        norms = d.centred_sq_norms(X, centre)
         np.save(f"{tmp}/mean{n}.npy", centre)
+        np.save(f"{tmp}/norms{n}.npy", norms)
         runs = {"numpy": lambda: X @ X.T,
-                "threads x2": lambda: run_tiled(feats, out, n, tile, None, "threads", centre, num_workers=2),
-                "threads x1": lambda: run_tiled(feats, out, n, tile, None, "threads", centre, num_workers=1)}
+                "threads x2": lambda: run_tiled(feats, out, n, tile, None, "threads", centre, norms, num_workers=2),
+                "threads x1": lambda: run_tiled(feats, out, n, tile, None, "threads", centre, norms, num_workers=1)}
         runs["threads x2, BLAS 1"] = lambda: one_blas_thread(
-            run_tiled, feats, out, n, tile, None, "threads", centre, num_workers=2)
+            run_tiled, feats, out, n, tile, None, "threads", centre, norms, num_workers=2)
         if client is not None:
-            runs["LocalCluster 2x1"] = lambda: run_tiled(feats, out, n, tile, None, None, centre)
-        runs["gated"] = lambda: run_tiled(feats, gout, n, a.gated_tile, gate, "threads", centre, num_workers=2)
+            runs["LocalCluster 2x1"] = lambda: run_tiled(feats, out, n, tile, None, None, centre, norms)
+        runs["gated"] = lambda: run_tiled(feats, gout, n, a.gated_tile, gate, "threads", centre, norms,
+                                           num_workers=2)
         runs["no stored mean"] = lambda: one_blas_thread(  # its own output: the error check reads `out`
             run_tiled, feats, out + ".nomean", n, tile, None, "threads", None, num_workers=2)
         X @ X.T  # warm, then a first timing sets the repeat count: short runs vary most on a shared VM
         t0 = time.perf_counter()
         X @ X.T
         repeat = max(a.repeat, min(MAX_REPEAT, int(BUDGET / (time.perf_counter() - t0))))
-        t_runs = best(runs, repeat)
+        t_runs = best(runs, repeat, clear={k: gout if k == "gated" else out + ".nomean" if k == "no stored mean"
+                                           else out for k in runs if k != "numpy"})
         # where the time goes, timed after the comparison above so that it cannot disturb it
         M, wout = np.ones((n, n), np.float32), f"{tmp}/w{n}.zarr"
         t_mem, t_read, t_write = best({
-            "in memory": lambda: in_memory_tiles(X, tile, centre),
+            "in memory": lambda: in_memory_tiles(X, tile, centre, norms),
             "zarr read": lambda: zarr.open_array(feats, mode="r")[...],
             "zarr write": lambda: write_upper(wout, M, tile)},
-            repeat).values()
+            repeat, clear={"zarr write": wout}).values()
         t_back = best({"read back": lambda: read_symmetric(zarr.open_array(out, mode="r"))}, repeat)["read back"]
         t_least = None
         if n <= 2000:  # where the target is missed: what even the least a stored map can do costs
@@ -266,7 +278,8 @@ def main():
         for k, t in t_runs.items():
             print(f"  tiled -> zarr, {k:18s} {t:7.3f} s  = {t / t_np:.2f} x numpy")
         print(f"  best tiled ({sched})   vs numpy {t_full / t_np:.2f} x (target <= 1.25); every tile "
-              f"subtracts the column mean stored with the features (features.mean)")
+              f"subtracts the column mean and takes the norms stored with the features (features.mean, "
+              f"features.sq_norms)")
         print(f"  without a stored mean (parallel tasks sum the features first; threads x2, BLAS 1): "
               f"{t_nomean:.3f} s = {t_nomean / t_np:.2f} x numpy")
         print(f"  where it goes: the same tiles computed in memory, one after another, {t_mem / t_np:.2f} x numpy; "
@@ -293,6 +306,7 @@ def main():
         for path in (feats, out, out + ".nomean", gout, gout + ".gate_features", wout):
             shutil.rmtree(path, ignore_errors=True)
         os.remove(f"{tmp}/mean{n}.npy")
+        os.remove(f"{tmp}/norms{n}.npy")
     stack.close()
     os.rmdir(tmp)
     print(f"\nmax RSS of this process: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")

@@ -14,6 +14,7 @@ infinite without overflow. Sorting the rows by ``gate_order`` groups equal
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from math import comb
 
@@ -25,6 +26,7 @@ __all__ = [
     "center",
     "column_mean",
     "sq_norms",
+    "centred_sq_norms",
     "norms_sum",
     "clamp_root",
     "distance_tile",
@@ -112,6 +114,17 @@ def sq_norms(X, *, chunk=256):
     return total.astype(np.float32)
 
 
+def centred_sq_norms(X, centre, *, rows=1024):
+    """``sq_norms(X - centre)``, ``rows`` rows at a time (no centred copy of all of ``X``): the values a
+    tile takes of its own rows, row by row (the ``features`` task stores them as ``features.sq_norms``)."""
+    X = np.asarray(X, np.float32)
+    centre = np.asarray(centre, np.float32)
+    out = np.empty(len(X), np.float32)
+    for r0 in range(0, len(X), rows):
+        out[r0:r0 + rows] = sq_norms(X[r0:r0 + rows] - centre)
+    return out
+
+
 def _blas():
     """scipy's BLAS wrappers (``ssyrk``, ``sgemm``), imported on first use: commands that build no map
     do not load scipy.linalg."""
@@ -189,13 +202,26 @@ def distance_tile(A, B, a_sq, b_sq, *, diagonal=False):
             G[...] = out.T
     clamp_root(G, lower=diagonal)
     if diagonal:
-        for r0 in range(0, p, _BAND):  # the upper triangle from the lower, band by band
-            r1 = min(p, r0 + _BAND)
-            G[r0:r1, r1:] = G[r1:, r0:r1].T
-            blk = G[r0:r1, r0:r1]
-            upper = np.triu_indices(r1 - r0, 1)
-            blk[upper] = blk.T[upper]
+        mirror_lower(G)
         np.fill_diagonal(G, 0.0)
+    return G
+
+
+@functools.cache
+def _strict_upper(k):
+    return np.triu(np.ones((k, k), bool), 1)
+
+
+def mirror_lower(G):
+    """Copy the lower triangle of the square ``G`` onto its upper one, in place, band by band: the
+    panel right of each band's diagonal block as one transposed copy, the block's own upper triangle
+    through a mask (2.8-3.5 ms for 1000 x 1000 by index arrays, 1.0-1.3 ms so, on the 2-core VM)."""
+    p = len(G)
+    for r0 in range(0, p, _BAND):
+        r1 = min(p, r0 + _BAND)
+        G[r0:r1, r1:] = G[r1:, r0:r1].T
+        blk = G[r0:r1, r0:r1]
+        np.copyto(blk, blk.T.copy(), where=_strict_upper(r1 - r0))
     return G
 
 

@@ -49,7 +49,7 @@ from .errors import FishflowError
 
 __all__ = ["Store", "RemoteStore", "open_store", "Staging", "Committed", "open_array", "read_block", "read_rows",
            "iter_row_blocks", "write_behind", "aligned_empty", "RawChunks", "raw_rows", "row_pieces", "chunk_views",
-           "write_chunk",
+           "write_chunk", "create_raw_array",
            "read_symmetric", "write_block", "local_output", "MARKER"]
 
 MARKER = "_fishflow.json"
@@ -129,14 +129,109 @@ def open_array(location, mode: str = "r"):
     ``location`` is a path to an array, or a ``(store_path, array_path)`` pair for an array
     inside a group. Runtime config is not stored in the array's metadata, so a writer
     re-applies ``write_empty_chunks=True`` here (without it, zarr compares every chunk with
-    the fill value before writing it).
+    the fill value before writing it). A local array opened ``r`` or ``r+`` is opened from its
+    ``zarr.json`` read here (:func:`_open_local`); any other goes through ``zarr.open_array``.
     """
-    if isinstance(location, tuple):
-        store, path = location
-        arr = zarr.open_array(store=str(store), path=path, mode=mode, zarr_format=3)
-    else:
-        arr = zarr.open_array(str(location), mode=mode, zarr_format=3)
+    store, path = location if isinstance(location, tuple) else (location, "")
+    arr = _open_local(str(store), path, mode)
+    if arr is None:
+        if isinstance(location, tuple):
+            arr = zarr.open_array(store=str(store), path=path, mode=mode, zarr_format=3)
+        else:
+            arr = zarr.open_array(str(location), mode=mode, zarr_format=3)
     return arr if mode == "r" else arr.with_config(_ARRAY_CONFIG)
+
+
+_PARSED: dict = {}  # the bytes of an array's zarr.json -> its parsed metadata, never handed out itself
+_PARSED_MAX = 256
+
+
+def _open_local(store: str, path: str, mode: str):
+    """The array at ``path`` in the local store ``store`` opened from its ``zarr.json``, or None where
+    zarr must open it (another mode, a URL, no such file, not a zarr v3 array: zarr's own error).
+
+    ``zarr.open_array`` reads the same file through zarr's event-loop thread, and a local store's
+    read through a second thread: 0.6-1.1 ms an open on the 2-core development VM, against about
+    0.05 ms here for metadata seen before (0.2 ms the first time). Metadata parsed once is kept by
+    the file's exact bytes, so a changed file is parsed again; each array gets its own copy (zarr
+    updates attributes in place)."""
+    if mode not in ("r", "r+") or "://" in store:
+        return None
+    import dataclasses
+
+    from zarr.core.metadata.v3 import ArrayV3Metadata
+    from zarr.storage import LocalStore, StorePath
+
+    try:
+        raw = Path(store, path, "zarr.json").read_bytes()
+    except OSError:
+        return None
+    md = _PARSED.get(raw)
+    if md is None:
+        try:
+            meta = json.loads(raw)
+        except ValueError:
+            return None
+        if not isinstance(meta, dict) or meta.get("zarr_format") != 3 or meta.get("node_type") != "array":
+            return None
+        md = ArrayV3Metadata.from_dict(meta)
+        if len(_PARSED) >= _PARSED_MAX:
+            _PARSED.clear()
+        _PARSED[raw] = md
+    md = dataclasses.replace(md, attributes=json.loads(json.dumps(md.attributes)))
+    local = LocalStore(store, read_only=mode == "r")
+    return zarr.Array(zarr.AsyncArray(metadata=md, store_path=StorePath(local, path)))
+
+
+_SPEC_DTYPES = {"b": "bool", "i": "int", "u": "uint", "f": "float"}
+
+
+def _spec_fill(dtype, fill):
+    """``fill`` as zarr v3 metadata writes it for ``dtype``: NaN and the infinities as strings."""
+    if dtype.kind == "b":
+        return bool(fill)
+    if dtype.kind in "iu":
+        return int(fill)
+    fill = float(fill)
+    if np.isnan(fill):
+        return "NaN"
+    return "Infinity" if fill == np.inf else "-Infinity" if fill == -np.inf else fill
+
+
+def create_raw_array(location, shape, dtype, chunks, *, fill_value=0, attributes=None, overwrite=False) -> str:
+    """Create an empty uncompressed zarr v3 array on a local disk by writing its ``zarr.json`` (the
+    layout :class:`RawChunks` reads and writes); returns ``location``.
+
+    The metadata is the zarr v3 specification's, the same zarr itself writes for these arguments with
+    ``compressors=None`` (tested), written to a temporary file that is renamed into place, so a
+    reader never sees part of it. ``zarr.create_array`` took 1.7-2.3 ms for this on the 2-core
+    development VM, most of it in zarr's event loop; writing the file takes about 0.1 ms. Booleans,
+    integers and floats only, in this machine's byte order (little-endian, as zarr writes them)."""
+    store, path = location if isinstance(location, tuple) else (location, "")
+    dtype = np.dtype(dtype)
+    if dtype.kind not in _SPEC_DTYPES or "://" in str(store) or sys.byteorder != "little":
+        raise ValueError(f"create_raw_array: a local array of booleans, integers or floats; got {dtype} at {store}")
+    shape = tuple(int(s) for s in shape)
+    chunks = tuple(int(c) for c in chunks)
+    if len(chunks) != len(shape) or any(c < 1 for c in chunks):
+        raise ValueError(f"create_raw_array: chunks {chunks} do not fit shape {shape}")
+    name = "bool" if dtype.kind == "b" else f"{_SPEC_DTYPES[dtype.kind]}{8 * dtype.itemsize}"
+    codec = {"name": "bytes"} if dtype.itemsize == 1 else {"name": "bytes", "configuration": {"endian": "little"}}
+    meta = {"shape": list(shape), "data_type": name,
+            "chunk_grid": {"name": "regular", "configuration": {"chunk_shape": list(chunks)}},
+            "chunk_key_encoding": {"name": "default", "configuration": {"separator": "/"}},
+            "fill_value": _spec_fill(dtype, fill_value), "codecs": [codec], "attributes": dict(attributes or {}),
+            "zarr_format": 3, "node_type": "array", "storage_transformers": []}
+    root = Path(store, path)
+    if root.joinpath("zarr.json").exists() or (root.exists() and any(root.iterdir())):
+        if not overwrite:
+            raise FileExistsError(f"create_raw_array: {root} already holds an array or files")
+        shutil.rmtree(root)
+    root.mkdir(parents=True, exist_ok=True)
+    tmp = root / f".zarr.json.{uuid.uuid4().hex[:12]}.part"
+    tmp.write_text(json.dumps(meta, indent=2))
+    os.replace(tmp, root / "zarr.json")
+    return location
 
 
 def read_block(location: str, start: int, stop: int) -> np.ndarray:
@@ -598,6 +693,13 @@ class Staging:
         """
         shape = tuple(int(s) for s in shape)
         chunks = tuple(max(1, min(int(c), s if s else 1)) for c, s in zip(chunks, shape))
+        loc = self.location(name)
+        if not compress and np.dtype(dtype).kind in _SPEC_DTYPES and "://" not in loc:
+            # on a local disk (the map's tiles, the frames): the metadata file written here, not by zarr
+            create_raw_array(loc, shape, dtype, chunks, fill_value=fill_value,
+                             attributes={DIRECT_IO_ATTR: True} if direct_io else None)
+            self.kinds[name] = kind
+            return loc
         self.group.create_array(_safe(name, "output name"), shape=shape, dtype=dtype, chunks=chunks,
                                 fill_value=fill_value, compressors=_compressor(dtype) if compress else None,
                                 config=_ARRAY_CONFIG,

@@ -28,7 +28,7 @@ from dask.base import tokenize
 
 from .distance import (MAX, _blas, column_mean, distance_tile, gate_pass, gated_tasks, sq_norms, tile_plan, tile_spans,
                        tile_tasks)
-from .store import chunk_views, open_array as _open, raw_rows, row_pieces, write_chunk
+from .store import chunk_views, create_raw_array, open_array as _open, raw_rows, row_pieces, write_chunk
 
 __all__ = ["create_distance_array", "tiled_distance"]
 
@@ -40,8 +40,11 @@ def create_distance_array(location, n, *, tile):
     :func:`fishflow.store.read_symmetric`.
     """
     store, path = location if isinstance(location, tuple) else (location, "")
-    return zarr.create_array(store=str(store), name=path or None, shape=(n, n), chunks=(tile, tile),
-                             dtype="float32", compressors=None, fill_value=MAX, overwrite=True)
+    if "://" in str(store):
+        return zarr.create_array(store=str(store), name=path or None, shape=(n, n), chunks=(tile, tile),
+                                 dtype="float32", compressors=None, fill_value=MAX, overwrite=True)
+    create_raw_array(location, (n, n), np.float32, (tile, tile), fill_value=MAX, overwrite=True)
+    return _open(location, "r+")
 
 
 def _rows(X, i0, i1, centre=None):
@@ -69,10 +72,10 @@ def _mean_task(sums, n):
     return (np.sum(np.stack(sums), axis=0) / n).astype(np.float32)
 
 
-def _gather_centred(X, views, index, centre=None):
+def _gather_centred(X, views, index, centre=None, norms=None):
     """Feature rows ``index`` (any order) as a new float32 block centred on ``centre`` (None: on their own
-    mean), and their squared norms: taken from the mapped chunks ``views`` (``store.chunk_views``), or
-    through zarr where those are None."""
+    mean), and their squared norms (``norms[index]`` where the norms of all rows are given): taken from
+    the mapped chunks ``views`` (``store.chunk_views``), or through zarr where those are None."""
     index = np.asarray(index, np.int64)
     if views is None:
         block = np.ascontiguousarray(X.get_orthogonal_selection((index, slice(None))), np.float32)
@@ -84,7 +87,7 @@ def _gather_centred(X, views, index, centre=None):
             sel = np.flatnonzero(chunk == k)
             block[sel] = views[k][index[sel] - k * c0]
     block -= column_mean(block) if centre is None else centre
-    return block, sq_norms(block)
+    return block, sq_norms(block) if norms is None else norms[index]
 
 
 def gathers_in_gate_order(features) -> bool:
@@ -94,13 +97,13 @@ def gathers_in_gate_order(features) -> bool:
     return raw_rows(features if isinstance(features, zarr.Array) else _open(features, "r")) is not None
 
 
-def _read_centred(X, i0, i1, centre=None):
+def _read_centred(X, i0, i1, centre=None, norms=None):
     """Feature rows ``i0:i1`` as float32, centred on ``centre`` (None: on their own mean), and their
-    squared norms."""
+    squared norms (``norms[i0:i1]`` where the norms of all rows are given)."""
     block = _rows(X, i0, i1, centre)
     if centre is None:
         block -= column_mean(block)
-    return block, sq_norms(block)
+    return block, sq_norms(block) if norms is None else norms[i0:i1]
 
 
 def _permute_task(features, permuted, rows, r0):
@@ -125,7 +128,7 @@ _running = [0]  # tile tasks running in this process (the threaded scheduler, a 
 _running_lock = threading.Lock()
 
 
-def _tile_task(features, out, centre, work, blas_threads, *_after):
+def _tile_task(features, out, centre, norms, work, blas_threads, *_after):
     """Compute and write ``work.tiles`` (``_Work``), a list of ``(spans, passing_args, index)``; each row
     block is read once.
 
@@ -141,15 +144,15 @@ def _tile_task(features, out, centre, work, blas_threads, *_after):
     try:
         controller = _blas_controller() if blas_threads > 1 and alone else None
         if controller is None:
-            return _tile_work(features, out, centre, tiles)
+            return _tile_work(features, out, centre, norms, tiles)
         with controller.limit(limits=min(blas_threads, os.cpu_count() or 1), user_api="blas"):
-            return _tile_work(features, out, centre, tiles)
+            return _tile_work(features, out, centre, norms, tiles)
     finally:
         with _running_lock:
             _running[0] -= 1
 
 
-def _tile_work(features, out, centre, tiles):
+def _tile_work(features, out, centre, norms, tiles):
     X = _open(features, "r")
     Z = _open(out, "r+")
     blocks = {}
@@ -157,13 +160,13 @@ def _tile_work(features, out, centre, tiles):
 
     def rows(span, index, own_mean=False):
         if span not in blocks:
-            c = None if own_mean else centre
+            c, sq = (None, None) if own_mean else (centre, norms)
             if index is None:
-                blocks[span] = _read_centred(X, *span, c)
+                blocks[span] = _read_centred(X, *span, c, sq)
             else:
                 if not views:
                     views.append(chunk_views(X))
-                blocks[span] = _gather_centred(X, views[0], index, c)
+                blocks[span] = _gather_centred(X, views[0], index, c, sq)
         return blocks[span]
 
     if centre is None:  # the whole map is one diagonal tile: its own rows give the mean
@@ -183,7 +186,7 @@ def _tile_work(features, out, centre, tiles):
 
 
 def tiled_distance(features_zarr, out_zarr, *, tile, name="distance_map", gate=None, gate_features=None,
-                   permute_rows=2048, centre=None, workers=2):
+                   permute_rows=2048, centre=None, norms=None, workers=2):
     """Delayed tasks that fill ``out_zarr`` with the distance map of ``features_zarr``.
 
     Parameters
@@ -214,6 +217,11 @@ def tiled_distance(features_zarr, out_zarr, *, tile, name="distance_map", gate=N
         distances do not depend on it): the features' column mean, which the ``features``
         task stores (``distance.column_mean``). Without it, a few parallel tasks sum blocks
         of the features first.
+    norms : ndarray of shape (n,), optional
+        With ``centre``: the squared norms of the centred rows, ``distance.sq_norms(X - centre)``,
+        which the ``features`` task stores (``features.sq_norms``), so that no tile takes them
+        again (1.6-3 ms a 1000-row block of 2304 features). Without them, each tile takes the
+        norms of its own rows: the same values, row by row.
     workers : int
         Parallel workers the tasks will run on: a gated map's small tiles are grouped into
         about 4 tasks per worker (``distance.gated_tasks``), and a map of fewer tasks than
@@ -247,13 +255,19 @@ def tiled_distance(features_zarr, out_zarr, *, tile, name="distance_map", gate=N
                          "copy of the features in gate order")
     order, tiles, _ = tile_plan(n, tile=tile, gate=gate)
     blocks = tile_spans(n, tile)
-    token = tokenize(features_zarr, out_zarr, tile, centre, None if gate is None else
+    token = tokenize(features_zarr, out_zarr, tile, centre, norms, None if gate is None else
                      (gate_features, order, *gate.take(order), gate.area_threshold))
     key = lambda *parts: f"{name}-{tokenize(token, *parts)}"
     if centre is not None:
         centre = np.asarray(centre, np.float32)
         if centre.shape != (n_features,):
             raise ValueError(f"centre must have shape ({n_features},); got {centre.shape}")
+        if norms is not None:
+            norms = np.asarray(norms, np.float32)
+            if norms.shape != (n,):
+                raise ValueError(f"norms must have shape ({n},); got {norms.shape}")
+    elif norms is not None:
+        raise ValueError("norms are the norms of rows centred on a given centre: give centre too")
     elif len(blocks) > 1:  # blocks of whole tiles, at least 1024 rows: a few parallel reads of the features
         step = tile * -(-1024 // tile)
         sums = [dask.delayed(_block_sum)(features_zarr, r0, min(n, r0 + step), dask_key_name=key("sum", r0))
@@ -270,6 +284,8 @@ def tiled_distance(features_zarr, out_zarr, *, tile, name="distance_map", gate=N
                                                dask_key_name=key("permute", r0))
             written.update((I, task) for I in range(r0 // tile, (r0 + step) // tile))
         source = gate_features
+        if norms is not None:  # the tiles read the sorted copy's rows
+            norms = norms[order]
     tasks = []
     groups = tile_tasks(tiles) if gate is None else gated_tasks(tiles, blocks, workers=workers)
     blas_threads = max(1, int(workers) // max(1, len(groups)))
@@ -284,7 +300,8 @@ def tiled_distance(features_zarr, out_zarr, *, tile, name="distance_map", gate=N
             index = None if not gather else (order[slice(*spans[0])], order[slice(*spans[1])])
             work.append((spans, passing_args, index))
             deps.update((t.key, t) for t in (written.get(I), written.get(J)) if t is not None)
-        tasks.append(dask.delayed(_tile_task)(source, out_zarr, centre, _Work(work), blas_threads, *deps.values(),
+        tasks.append(dask.delayed(_tile_task)(source, out_zarr, centre, norms, _Work(work), blas_threads,
+                                              *deps.values(),
                                               dask_key_name=key(*(int(b) for t in group for b in t))))
     return tasks
 

@@ -35,10 +35,11 @@ tasks:
     run: features
     inputs: {rgba: sprites.rgba, motion: posture.motion}
     params: [features]
-    outputs: [x, frames, mean]
+    outputs: [x, frames, mean, sq_norms]
   - id: distance_map
     run: distance_map
-    inputs: {x: features.x, mean: features.mean, frames: features.frames, motion: posture.motion}
+    inputs: {x: features.x, mean: features.mean, sq_norms: features.sq_norms, frames: features.frames,
+             motion: posture.motion}
     params: [distance]
     outputs: [full, gated, gate_order, png_full, png_gated]
   - id: loops

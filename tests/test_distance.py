@@ -352,6 +352,35 @@ def test_tiled_zarr_map_does_not_depend_on_tile_size(n, f, tile, seed, gated, co
     assert np.array_equal(D, D.T) and np.all(np.diag(D) == 0)
 
 
+@pytest.mark.parametrize("gated", [False, True])
+@pytest.mark.parametrize("compress", [False, True])
+def test_stored_norms_give_the_map_the_tiles_take_themselves(tmp_path, gated, compress):
+    """Tiles handed the features' stored squared norms (features.sq_norms) write bit for bit the map of
+    tiles that take the norms of their own rows: full maps at two tile sides, and gated maps whose tiles
+    gather rows (norms by row index) or read a sorted copy (norms in gate order)."""
+    n, f = 70, 40
+    X = features(n, f, 3)
+    gate = random_gate(n, 3) if gated else None
+    centre = d.column_mean(X)
+    norms = d.centred_sq_norms(X, centre, rows=16)
+    assert np.array_equal(norms, d.sq_norms(X - centre))
+    feats = write_features(tmp_path / "x.zarr", X, rows_per_chunk=9, compress=compress)
+    maps = []
+    for tile in (16, 35):
+        for k, given in enumerate((None, norms)):
+            out = str(tmp_path / f"d{tile}-{k}.zarr")
+            create_distance_array(out, n, tile=tile)
+            copy = str(tmp_path / f"g{tile}-{k}.zarr") if gated and compress else None
+            dask.compute(*tiled_distance(feats, out, tile=tile, gate=gate, gate_features=copy, centre=centre,
+                                         norms=given), scheduler="synchronous")
+            maps.append(read_symmetric(zarr.open_array(out, mode="r")))
+        assert np.array_equal(maps[-2], maps[-1]), tile
+    with pytest.raises(ValueError, match="norms must have shape"):
+        tiled_distance(feats, out, tile=35, centre=centre, norms=norms[:-1])
+    with pytest.raises(ValueError, match="give centre too"):
+        tiled_distance(feats, out, tile=35, norms=norms)
+
+
 @pytest.mark.parametrize("n, tile, workers", [(4480, 64, 2), (1200, 64, 2), (9000, 256, 8), (300, 64, 2),
                                             (12000, 256, 2)])
 def test_gated_tasks_group_tiles_that_share_rows_within_bounds(n, tile, workers):

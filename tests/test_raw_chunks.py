@@ -164,3 +164,52 @@ def test_row_pieces_cover_any_rows_and_write_chunk_writes_what_zarr_does(tmp_pat
         want[I * 8:I * 8 + 8, J * 8:J * 8 + 8] = D[I * 8:I * 8 + 8, J * 8:J * 8 + 8]
     assert np.array_equal(got, want)
     assert (RawChunks.of(out) is None) == compress
+
+
+@pytest.mark.parametrize("dtype,fill", [("float32", np.inf), ("float32", -np.inf), ("float64", np.nan),
+                                        ("float32", 0.5), ("uint8", 7), ("uint16", 0), ("int64", -3),
+                                        ("bool", False), ("bool", True)])
+def test_create_raw_array_writes_the_metadata_zarr_writes(tmp_path, dtype, fill):
+    """The store writes an uncompressed array's zarr.json itself: zarr must read the same array from it
+    as from the file zarr itself writes for the same arguments (shapes, chunk grid, codec, fill,
+    attributes), and reads and writes through both agree."""
+    shape, chunks, attrs = (10, 6, 3), (4, 6, 3), {DIRECT_IO_ATTR: True, "fps": 25.0}
+    ours = st.create_raw_array(str(tmp_path / "ours"), shape, dtype, chunks, fill_value=fill, attributes=attrs)
+    theirs = zarr.create_array(store=str(tmp_path / "theirs"), shape=shape, chunks=chunks, dtype=dtype,
+                               fill_value=fill, compressors=None, attributes=attrs)
+    a = zarr.open_array(ours, mode="r")
+    assert a.metadata.to_dict() == theirs.metadata.to_dict()
+    assert np.array_equal(a[...], theirs[...], equal_nan=dtype != "bool")  # the fill value, unwritten
+    x = np.random.default_rng(1).integers(0, 2, shape).astype(dtype)
+    open_array(ours, "r+")[:4] = x[:4]
+    assert np.array_equal(zarr.open_array(ours, mode="r")[:4], x[:4])
+    with pytest.raises(FileExistsError):
+        st.create_raw_array(ours, shape, dtype, chunks)
+    st.create_raw_array(ours, (2, 2), dtype, (2, 2), fill_value=fill, overwrite=True)
+    assert open_array(ours).shape == (2, 2) and not (Path(ours) / "c").exists()  # the old chunks are gone
+
+
+def test_local_open_is_zarrs_open_and_sees_every_change(tmp_path):
+    """open_array reads a local array's zarr.json itself and keeps the parsed metadata by the file's
+    bytes: the array it gives is the one zarr.open_array gives, a changed file (attributes, shape) is
+    seen at once, and attributes written through one open array never reach another's metadata."""
+    loc = str(tmp_path / "a")
+    zarr.create_array(store=loc, shape=(8, 3), chunks=(4, 3), dtype="float32", compressors="auto",
+                      attributes={"k": 1})
+    for mode in ("r", "r+"):
+        assert st._open_local(loc, "", mode) is not None  # the store's own open, not zarr's
+        mine, theirs = open_array(loc, mode), zarr.open_array(loc, mode=mode)
+        assert mine.metadata.to_dict() == theirs.metadata.to_dict() and mine.read_only == theirs.read_only
+    w = open_array(loc, "r+")
+    w[...] = np.arange(24, dtype=np.float32).reshape(8, 3)
+    r = open_array(loc)
+    w.attrs["k"] = 2  # rewrites zarr.json; r was opened before and keeps what it read
+    assert dict(r.attrs) == {"k": 1} and dict(open_array(loc).attrs) == {"k": 2}
+    assert np.array_equal(open_array(loc)[...], np.arange(24).reshape(8, 3))
+    zarr.create_array(store=loc, shape=(5,), chunks=(5,), dtype="int16", overwrite=True)
+    assert open_array(loc).shape == (5,) and open_array(loc).dtype == np.int16
+    with pytest.raises(FileNotFoundError):
+        open_array(str(tmp_path / "missing"))
+    g = zarr.open_group(str(tmp_path / "g"), mode="w")
+    g.create_array("x", shape=(3,), dtype="uint8")
+    assert open_array((str(tmp_path / "g"), "x")).shape == (3,)

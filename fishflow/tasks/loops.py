@@ -17,7 +17,8 @@ def _features_chunk(start, stop, rgba_loc, valid, size, channels):
     return rows + start, features.sprite_features(rgba, size=size, channels=channels)
 
 
-@task("features", inputs=("rgba", "motion"), outputs={"x": "array", "frames": "array", "mean": "array"},
+@task("features", inputs=("rgba", "motion"),
+      outputs={"x": "array", "frames": "array", "mean": "array", "sq_norms": "array"},
       sections=("features",), stages=("fishflow.features",))
 def features_task(ctx):
     """One float32 vector per valid frame: the alpha-masked sprite, downsampled (section 4.1)."""
@@ -37,7 +38,10 @@ def features_task(ctx):
     ctx.out.write_array("frames", frames.astype(np.int64))
     # the vector every distance-map tile subtracts (precision of the GEMM form), taken here where X is
     # in memory, so that no distance task has to read all the features before its tiles start
-    ctx.out.write_array("mean", distance.column_mean(X))
+    centre = distance.column_mean(X)
+    ctx.out.write_array("mean", centre)
+    # and the squared norms of the centred rows, which every tile of every map over these features uses
+    ctx.out.write_array("sq_norms", distance.centred_sq_norms(X, centre))
     ctx.metric("n_rows", len(frames))
     ctx.metric("feature_size", X.shape[1])
 
@@ -47,7 +51,7 @@ def _gate(motion, frames, area_threshold):
                          np.asarray(motion["motion_area"])[frames], float(area_threshold))
 
 
-@task("distance_map", inputs=("x", "mean", "frames", "motion"),
+@task("distance_map", inputs=("x", "mean", "sq_norms", "frames", "motion"),
       outputs={"full": "symmetric", "gated": "symmetric", "gate_order": "array", "png_full": "png",
                "png_gated": "png"},
       sections=("distance",), stages=("fishflow.distance", "fishflow.tiled", "fishflow.plots"))
@@ -63,9 +67,9 @@ def distance_map(ctx):
     frames = np.asarray(ctx.input("frames")[...])
     full = ctx.out.create_array("full", (n, n), "float32", (tile, tile), fill_value=np.inf, compress=False,
                                 kind="symmetric")
-    centre = np.asarray(ctx.input("mean")[...])
+    centre, norms = np.asarray(ctx.input("mean")[...]), np.asarray(ctx.input("sq_norms")[...])
     ctx.compute(tiled.tiled_distance(ctx.input_location("x"), full, tile=tile, name=ctx.name, centre=centre,
-                                     workers=ctx.runner.parallelism))
+                                     norms=norms, workers=ctx.runner.parallelism))
     gate = _gate(ctx.input("motion"), frames, p.area_threshold)
     gtile = min(p.gated_tile, n)
     order, tiles, saved = distance.tile_plan(n, tile=gtile, gate=gate)
@@ -75,7 +79,8 @@ def distance_map(ctx):
     # features get a sorted copy first (an extra output of this attempt, read by nothing downstream)
     gf = None if tiled.gathers_in_gate_order(ctx.input_location("x")) else ctx.out.adopt("gate_features")
     ctx.compute(tiled.tiled_distance(ctx.input_location("x"), gated, tile=gtile, name=f"{ctx.name}_gated",
-                                     gate=gate, gate_features=gf, centre=centre, workers=ctx.runner.parallelism))
+                                     gate=gate, gate_features=gf, centre=centre, norms=norms,
+                                     workers=ctx.runner.parallelism))
     ctx.out.write_array("gate_order", order.astype(np.int64))
     D = ctx.out_array("full")
     G = distance.from_gate_order(ctx.out_array("gated"), order)
