@@ -29,6 +29,7 @@ __all__ = [
     "centred_sq_norms",
     "norms_sum",
     "clamp_root",
+    "mirror_lower",
     "distance_tile",
     "tile_distances",
     "distance_matrix",

@@ -2,10 +2,10 @@
 from __future__ import annotations
 
 import dataclasses
+import heapq
 from dataclasses import dataclass
 from pathlib import Path
 
-import networkx as nx
 import yaml
 
 from .errors import FishflowError, ProblemList, did_you_mean, yaml_problem
@@ -32,7 +32,11 @@ class Flow:
     path: str
     tasks: dict  # id -> FlowTask, in file order
 
-    def graph(self) -> nx.DiGraph:
+    def graph(self):
+        """The flow as a networkx DiGraph (for ``fishflow dag`` and the report); imported only here, so
+        commands that only run or inspect the flow do not load networkx (0.2 s of every command's start)."""
+        import networkx as nx
+
         g = nx.DiGraph()
         for t in self.tasks.values():
             g.add_node(t.id)
@@ -40,15 +44,67 @@ class Flow:
                 g.add_edge(up, t.id)
         return g
 
+    def _upstream(self) -> dict:
+        """Each task's upstream tasks that the flow has (an unknown one is a validation problem)."""
+        return {t.id: [u for u in t.upstream() if u in self.tasks] for t in self.tasks.values()}
+
     def order(self, targets=None) -> list[str]:
-        """Task ids in a topological order; with ``targets``, only those and their ancestors."""
-        g = self.graph()
-        keep = set(g.nodes)
+        """Task ids in a topological order, ties broken by file order; with ``targets``, only those and
+        their ancestors. Raises ValueError on a cycle (:func:`load_flow` reports it first)."""
+        up = self._upstream()
+        keep = set(self.tasks)
         if targets:
-            keep = set()
-            for t in targets:
-                keep |= {t} | nx.ancestors(g, t)
-        return [n for n in nx.lexicographical_topological_sort(g, key=list(self.tasks).index) if n in keep]
+            keep, todo = set(), list(targets)
+            while todo:
+                t = todo.pop()
+                if t not in keep:
+                    keep.add(t)
+                    todo.extend(up.get(t, ()))
+        index = {t: k for k, t in enumerate(self.tasks)}
+        waiting = {t: len(up[t]) for t in self.tasks}
+        down = {t: [] for t in self.tasks}
+        for t, ups in up.items():
+            for u in ups:
+                down[u].append(t)
+        ready = [(index[t], t) for t, k in waiting.items() if k == 0]
+        heapq.heapify(ready)
+        order = []
+        while ready:
+            _, t = heapq.heappop(ready)
+            order.append(t)
+            for d in down[t]:
+                waiting[d] -= 1
+                if waiting[d] == 0:
+                    heapq.heappush(ready, (index[d], d))
+        if len(order) != len(self.tasks):
+            raise ValueError(f"the flow has a cycle: {' -> '.join(self.find_cycle())}")
+        return [t for t in order if t in keep]
+
+    def find_cycle(self) -> list[str] | None:
+        """Task ids around one cycle, the first repeated at the end (``a -> b -> a``), or None."""
+        up = self._upstream()
+        state, path = {}, []  # state: 1 on the current path, 2 done
+
+        def visit(t):
+            state[t] = 1
+            path.append(t)
+            for u in up[t]:
+                if state.get(u) == 1:
+                    return path[path.index(u):] + [u]
+                if u not in state:
+                    found = visit(u)
+                    if found:
+                        return found
+            state[t] = 2
+            path.pop()
+            return None
+
+        for t in self.tasks:
+            if t not in state:
+                found = visit(t)
+                if found:
+                    return found[::-1]  # walked upstream: read it downstream
+        return None
 
     def find_output(self, name: str) -> tuple[str, str]:
         """Resolve ``task``, ``task.output`` or a unique output name to ``(task_id, output)``."""
@@ -152,11 +208,9 @@ def load_flow(path) -> Flow:
                 problems.append(f"task '{t.id}': input '{name}' names unknown output '{ref}'"
                                 f"{did_you_mean(out, tasks[up].outputs)}")
     flow = Flow(where, tasks)
-    try:
-        cycle = nx.find_cycle(flow.graph())
-        problems.append("cycle: " + " -> ".join([a for a, _ in cycle] + [cycle[0][0]]))
-    except nx.NetworkXNoCycle:
-        pass
+    cycle = flow.find_cycle()
+    if cycle:
+        problems.append("cycle: " + " -> ".join(cycle))
     if problems:
         raise ProblemList(where, problems)
     return flow

@@ -367,12 +367,12 @@ def test_stored_norms_give_the_map_the_tiles_take_themselves(tmp_path, gated, co
     feats = write_features(tmp_path / "x.zarr", X, rows_per_chunk=9, compress=compress)
     maps = []
     for tile in (16, 35):
-        for k, given in enumerate((None, norms)):
+        for k, stored in enumerate((None, norms)):
             out = str(tmp_path / f"d{tile}-{k}.zarr")
             create_distance_array(out, n, tile=tile)
             copy = str(tmp_path / f"g{tile}-{k}.zarr") if gated and compress else None
             dask.compute(*tiled_distance(feats, out, tile=tile, gate=gate, gate_features=copy, centre=centre,
-                                         norms=given), scheduler="synchronous")
+                                         norms=stored), scheduler="synchronous")
             maps.append(read_symmetric(zarr.open_array(out, mode="r")))
         assert np.array_equal(maps[-2], maps[-1]), tile
     with pytest.raises(ValueError, match="norms must have shape"):

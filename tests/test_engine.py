@@ -821,3 +821,41 @@ def test_in_process_schedulers_show_progress_too(tmp_path, scheduler):
     r = fishflow("run", "background", *SMALL, "--scheduler", scheduler, store=tmp_path / "store", check=0)
     bars = [ln for ln in r.stdout.splitlines() if ln.endswith("s") and "| 100% Completed |" in ln]
     assert len(bars) >= 2 and "\r" not in r.stdout, r.stdout  # a pipe gets each bar's final line only
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_flow_order_and_cycles_without_networkx(seed):
+    """Flow.order (topological, ties in file order, a target's ancestors only) and Flow.find_cycle are
+    plain Python, so commands do not import networkx to start: they agree with networkx on random DAGs
+    and on the real flow, and a cycle they find is a real cycle."""
+    import random
+
+    import networkx as nx
+
+    from fishflow.flow import Flow, FlowTask
+
+    rng = random.Random(seed)
+    ids = [f"t{k}" for k in range(12)]
+    rng.shuffle(ids)  # file order is not the order of the edges
+    rank = {t: k for k, t in enumerate(sorted(ids))}
+    tasks = {t: FlowTask(t, "x", {f"i{u}": f"{u}.out" for u in ids if rank[u] < rank[t] and rng.random() < 0.3},
+                         (), ("out",)) for t in ids}
+    flows = [Flow("random", tasks), load_flow(ROOT / "flows" / "fish.yaml")]
+    for flow in flows:
+        g = flow.graph()
+        key = list(flow.tasks).index
+        assert flow.order() == list(nx.lexicographical_topological_sort(g, key=key))
+        for target in list(flow.tasks)[::3]:
+            keep = {target} | nx.ancestors(g, target)
+            assert flow.order([target]) == [t for t in nx.lexicographical_topological_sort(g, key=key) if t in keep]
+        assert flow.find_cycle() is None
+    a, b = ids[0], ids[1]
+    cyclic = dict(tasks)
+    cyclic[a] = dataclasses.replace(tasks[a], inputs={**tasks[a].inputs, "back": f"{b}.out"})
+    cyclic[b] = dataclasses.replace(tasks[b], inputs={**tasks[b].inputs, "fwd": f"{a}.out"})
+    cycle = Flow("cyclic", cyclic).find_cycle()
+    assert cycle[0] == cycle[-1] and len(set(cycle)) == len(cycle) - 1
+    for u, t in zip(cycle, cycle[1:]):  # each step goes downstream: t reads u
+        assert u in cyclic[t].upstream()
+    with pytest.raises(ValueError, match="cycle"):
+        Flow("cyclic", cyclic).order()
