@@ -72,6 +72,23 @@ def synthetic_store(tmp_path_factory):
     return store
 
 
+SHORT_FRAMES = 600
+
+
+@pytest.fixture(scope="session")
+def short_flow(tmp_path_factory):
+    """The flow through ``nn_play`` on a 600-frame synthetic clip, synchronous scheduler, and its run
+    record: test_model_flow checks that run, and test_hybrid_play runs ``plan`` on the same store, so
+    what the two share upstream (source to train_model and synth_db) runs once."""
+    import json
+
+    store = tmp_path_factory.mktemp("short") / "store"
+    fishflow("run", "nn_play", "--scheduler", "sync", "-S", f"synthetic.frames={SHORT_FRAMES}", store=store,
+             check=0, timeout=300)
+    record, = [json.loads(p.read_text()) for p in (store / "runs").glob("*.json")]
+    return store, record
+
+
 def assert_same_outputs(ca, cb):
     """Two committed outputs of one task hold equal tables, arrays and JSON (run times aside)."""
     import numpy as np

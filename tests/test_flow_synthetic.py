@@ -40,30 +40,35 @@ def test_exports_have_the_documented_columns(synthetic_store, tmp_path):
         "plan": ["frame", "node", "mode", "x", "y", "heading_deg", "goal"],
     }
     fishflow("run", "nn_play", store=synthetic_store, check=0)
+
+    def export(name, out):  # in this process: a command's start (about 1.3 s) would be most of each export
+        from fishflow import cli
+        assert cli.main(["export", name, "--out", str(out), "--store", str(synthetic_store)]) == 0, name
+
     for name, cols in want.items():
         out = tmp_path / f"{name}.csv"
-        fishflow("export", name, "--out", str(out), store=synthetic_store, check=0)
+        export(name, out)
         with open(out) as fh:
             rows = list(csv.reader(fh))
         assert set(cols) <= set(rows[0]), (name, rows[0])
         assert len(rows) > 1
     video = tmp_path / "render.mp4"
-    fishflow("export", "render.mp4", "--out", str(video), store=synthetic_store, check=0)
+    export("render.mp4", video)
     cap = cv2.VideoCapture(str(video))
     n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
     assert n == len(committed(synthetic_store, "plan").table("play")["frame"])
     ok, frame = cap.read()
     assert ok and frame.shape == (480, 640, 3)
     w = tmp_path / "weights.npz"
-    fishflow("export", "train_model.weights", "--out", str(w), store=synthetic_store, check=0)
+    export("train_model.weights", w)
     with np.load(w, allow_pickle=False) as z:
         assert z["W1"].shape == (20, 4)
     arr = tmp_path / "plate.npy"
-    fishflow("export", "background", "--out", str(arr), store=synthetic_store, check=0)
+    export("background", arr)
     assert np.load(arr).shape == (480, 640, 3)
     # the distance map is stored as its tiles on or above the diagonal; export gives the whole map
     dm = tmp_path / "full.npy"
-    fishflow("export", "distance_map.full", "--out", str(dm), store=synthetic_store, check=0)
+    export("distance_map.full", dm)
     D = np.load(dm)
     n = len(committed(synthetic_store, "features").load("frames")[...])
     assert D.shape == (n, n) and np.array_equal(D, D.T) and np.all(np.diag(D) == 0) and np.isfinite(D).all()

@@ -3,18 +3,18 @@ checked against goals, legal area and frame budget recomputed here from the stor
 the planner's own figures)."""
 import numpy as np
 import pytest
-from conftest import committed, fishflow, run_record
+from conftest import SHORT_FRAMES as FRAMES, committed, fishflow, run_record
 
 from fishflow import goals as gl
 
-FRAMES = 600
 BUDGET_K, BUDGET_C = 2.0, 25.0  # frames spent on a goal <= K * distance / median speed + C
 
 
 @pytest.fixture(scope="module")
-def store(tmp_path_factory):
-    """Flow up to ``plan`` on a 600-frame synthetic clip, chasing 50 random goals."""
-    store = tmp_path_factory.mktemp("hybrid") / "store"
+def store(short_flow):
+    """Flow up to ``plan`` on a 600-frame synthetic clip, chasing 50 random goals: in the store of
+    conftest.short_flow (the same clip through nn_play), whose upstream outputs it reuses."""
+    store, _ = short_flow
     fishflow("run", "plan", "--scheduler", "sync", "-S", f"synthetic.frames={FRAMES}",
              "-S", "plan.random_goals=50", store=store, check=0, timeout=300)
     return store

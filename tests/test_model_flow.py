@@ -1,24 +1,20 @@
 """The motion model, synthetic database and NN play as the flow produces them (short synthetic clip)."""
-import json
-
 import numpy as np
 import pytest
 
-from conftest import fishflow
+from conftest import SHORT_FRAMES as FRAMES
 from fishflow import goals as gl
 from fishflow import model, nnplay
 from fishflow.geometry import N_BINS
 from fishflow.store import Store
 
-FRAMES = 600
-
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
-    store = tmp_path_factory.mktemp("flow") / "store"
-    fishflow("run", "nn_play", "--scheduler", "sync", "-S", f"synthetic.frames={FRAMES}", store=store,
-             check=0, timeout=300)
-    record, = [json.loads(p.read_text()) for p in (store / "runs").glob("*.json")]
+def run(short_flow):
+    """The flow through nn_play on a 600-frame clip (conftest.short_flow): its run record, tasks by id, and
+    the outputs that run committed or reused."""
+    store, record = short_flow
+    assert record["params"]["synthetic"]["frames"] == FRAMES
     tasks = {t["id"]: t for t in record["tasks"]}
     s = Store(store)
     return record, tasks, {k: s.committed(k, t["key"]) for k, t in tasks.items()}
