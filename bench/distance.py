@@ -125,7 +125,7 @@ def in_memory_tiles(X, tile, centre, norms):
         (i0, i1), (j0, j1) = spans[I], spans[J]
         A = X[i0:i1] - centre
         B = A if I == J else X[j0:j1] - centre
-        d.distance_tile(A, B, norms[i0:i1], norms[j0:j1], diagonal=I == J)
+        d.distance_tile(A, B, norms[i0:i1], norms[j0:j1], diagonal=I == J, mirror=False)  # as the flow stores them
 
 
 def write_upper(path, M, tile):
@@ -150,7 +150,7 @@ def least_stored_map(raw, sq, n, n_features, out):
     with open(raw, "rb") as f:
         mapped = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
     A = np.frombuffer(mapped, np.float32).reshape(n, n_features)
-    G = d.norms_sum(sq, sq)  # the tile's own passes (distance_tile), less its mirror
+    G = d.norms_sum(sq, sq, lower=True)  # the flow's diagonal tile's own passes (distance_tile)
     blas.ssyrk(-2.0, A.T, beta=1.0, c=G.T, trans=1, overwrite_c=1)
     d.clamp_root(G, lower=True)
     with open(out, "r+b") as f:
@@ -290,7 +290,7 @@ def main():
                   f"mapped, norms given, ssyrk, root of one triangle, written over an existing file; no dask, zarr, "
                   f"centring or mirror): {t_least['least'] / t_least['numpy']:.2f} x numpy (timed again beside it: "
                   f"{t_least['numpy']:.3f} s)")
-        print(f"  reading the stored map back whole (store.read_symmetric mirrors the tiles below the diagonal): "
+        print(f"  reading the stored map back whole (store.read_symmetric mirrors the tiles below the diagonal and each diagonal tile's triangle): "
               f"{t_back:.3f} s = {t_back / t_np:.2f} x numpy (paid by each reader, not part of the map time)")
         print(f"  cdist (timed on {m} rows, scaled by pairs) {t_cd:8.2f} s  -> tiled is {t_cd / t_full:.1f} x faster "
               f"(target >= 10)")

@@ -136,13 +136,20 @@ def _blas():
 _BAND = 128  # rows per band of the passes after the GEMM, so each band's cells stay in cache
 
 
-def norms_sum(a_sq, b_sq):
+def norms_sum(a_sq, b_sq, *, lower=False):
     """The (p, q) float32 array ``a_sq[i] + b_sq[j]``, band by band (no (p, q) temporary): the ``C`` a
-    tile's GEMM adds ``-2 A B^T`` to (:func:`distance_tile`)."""
+    tile's GEMM adds ``-2 A B^T`` to (:func:`distance_tile`). ``lower`` (a square diagonal tile): only
+    the lower triangle, diagonal included, and ``MAX`` above it."""
     a_sq, b_sq = np.asarray(a_sq, np.float32), np.asarray(b_sq, np.float32)
     G = np.empty((len(a_sq), len(b_sq)), np.float32)
     for r0 in range(0, len(G), _BAND):
-        np.add(a_sq[r0:r0 + _BAND, None], b_sq[None, :], out=G[r0:r0 + _BAND])
+        r1 = min(len(G), r0 + _BAND)
+        if not lower:
+            np.add(a_sq[r0:r1, None], b_sq[None, :], out=G[r0:r1])
+            continue
+        np.add(a_sq[r0:r1, None], b_sq[None, :r1], out=G[r0:r1, :r1])
+        G[r0:r1, r1:] = MAX
+        G[r0:r1, r0:r1][_strict_upper(r1 - r0)] = MAX
     return G
 
 
@@ -156,7 +163,7 @@ def clamp_root(G, *, lower=False):
     return G
 
 
-def distance_tile(A, B, a_sq, b_sq, *, diagonal=False):
+def distance_tile(A, B, a_sq, b_sq, *, diagonal=False, mirror=True):
     """Euclidean distances between the rows of ``A`` (p, F) and ``B`` (q, F).
 
     Parameters
@@ -170,6 +177,11 @@ def distance_tile(A, B, a_sq, b_sq, *, diagonal=False):
         update, half the work of a GEMM, the other triangle is mirrored, so the tile is exactly
         symmetric, and its diagonal is set to exactly 0, which float32 rounding would otherwise
         leave as noise.
+    mirror : bool
+        For a diagonal tile: fill the upper triangle from the lower one. ``False`` leaves ``MAX``
+        above the diagonal, the form a ``symmetric`` store output keeps (a reader mirrors it,
+        :func:`fishflow.store.read_symmetric`), which saves the mirror's pass over the tile
+        (1.0-1.3 ms of a 1000-row tile) where the map is written.
 
     Returns
     -------
@@ -190,7 +202,7 @@ def distance_tile(A, B, a_sq, b_sq, *, diagonal=False):
     A = np.ascontiguousarray(A, np.float32)
     B = A if diagonal else np.ascontiguousarray(B, np.float32)
     p, q = len(A), len(B)
-    G = norms_sum(a_sq, b_sq)
+    G = norms_sum(a_sq, b_sq, lower=diagonal)
     if p and q and A.shape[1]:
         if diagonal:
             # G.T (Fortran order) is G's transpose; ssyrk fills its upper triangle with A A^T, that
@@ -203,7 +215,8 @@ def distance_tile(A, B, a_sq, b_sq, *, diagonal=False):
             G[...] = out.T
     clamp_root(G, lower=diagonal)
     if diagonal:
-        mirror_lower(G)
+        if mirror:
+            mirror_lower(G)
         np.fill_diagonal(G, 0.0)
     return G
 

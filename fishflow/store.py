@@ -533,16 +533,22 @@ class RawChunks:
 def read_symmetric(arr) -> np.ndarray:
     """The whole (n, n) matrix from an array of kind ``symmetric``, read into memory.
 
-    A symmetric output stores its square chunks on or above the diagonal only (half the
-    writes); each chunk below is the transpose of its mirror, which is copied here. Chunks
-    never written (a gated map's skipped tiles) read as the fill value on both sides.
+    A symmetric output stores its square chunks above the diagonal, and of each chunk on the
+    diagonal its lower triangle, diagonal included (half the writes, and no mirror pass where
+    the map is written; what lies above a diagonal chunk's diagonal is not read). Each chunk
+    below the diagonal is the transpose of its mirror, and each diagonal chunk's upper triangle
+    the transpose of its lower one, both copied here. Chunks never written (a gated map's
+    skipped tiles) read as the fill value on both sides.
     """
+    from .distance import mirror_lower
+
     D = np.asarray(arr[...])
     n, t = D.shape[0], arr.chunks[0]
     if D.shape != (n, n) or arr.chunks != (t, t):
         raise ValueError(f"a symmetric array must be square with square chunks; got shape {D.shape}, "
                          f"chunks {arr.chunks}")
     for i0 in range(0, n, t):
+        mirror_lower(D[i0:i0 + t, i0:i0 + t])
         for j0 in range(i0 + t, n, t):
             D[j0:j0 + t, i0:i0 + t] = D[i0:i0 + t, j0:j0 + t].T
     return D

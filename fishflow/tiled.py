@@ -1,9 +1,10 @@
 """Dask adapter for the distance map: one delayed task per tile, zarr in and zarr out.
 
 The map is symmetric, so it is stored once: each task reads only its two row blocks of
-the features and writes its tile on or above the diagonal; the tiles below are never
-written and :func:`fishflow.store.read_symmetric` mirrors them on read (the store's
-``symmetric`` output kind). Memory per task is about ``2 * tile * F + 2 * tile**2``
+the features and writes its tile on or above the diagonal (of a diagonal tile, only its
+lower triangle: MAX above it); the tiles below are never written, and
+:func:`fishflow.store.read_symmetric` mirrors both on read (the store's ``symmetric``
+output kind). Memory per task is about ``2 * tile * F + 2 * tile**2``
 floats whatever n. Every tile subtracts one vector, the features' column mean (stored by
 the ``features`` task, or summed here by a few parallel tasks), and takes the squared
 norms of its own rows, so with a stored mean no task reads the whole feature array
@@ -176,7 +177,7 @@ def _tile_work(features, out, centre, norms, tiles):
     for spans, passing_args, index in tiles:
         diagonal = spans[0] == spans[1]
         (A, a_sq), (B, b_sq) = (rows(spans[k], None if index is None else index[k]) for k in (0, 1))
-        D = distance_tile(A, B, a_sq, b_sq, diagonal=diagonal)
+        D = distance_tile(A, B, a_sq, b_sq, diagonal=diagonal, mirror=False)  # readers mirror a diagonal tile
         A = B = None
         if passing_args is not None:
             D[~gate_pass(*passing_args[0], *passing_args[1], area_threshold=passing_args[2])] = MAX

@@ -69,6 +69,18 @@ def test_distance_tile_bands_and_mirror(p, q, f):
         assert np.array_equal(D, D.T) and np.all(np.diag(D) == 0)
 
 
+@pytest.mark.parametrize("p", [1, 5, 127, 128, 129, 300])
+def test_diagonal_tile_unmirrored_is_the_lower_triangle_of_the_mirrored_one(p):
+    A = features(p, 9, p)
+    sq = d.sq_norms(A)
+    full = d.distance_tile(A, A, sq, sq, diagonal=True)
+    low = d.distance_tile(A, A, sq, sq, diagonal=True, mirror=False)
+    upper = np.triu(np.ones((p, p), bool), 1)
+    assert np.array_equal(low[~upper], full[~upper]) and np.all(low[upper] == d.MAX)
+    assert np.array_equal(full, full.T) and np.all(np.diag(full) == 0)
+    assert np.array_equal(d.mirror_lower(low.copy()), full)
+
+
 def test_distance_tile_fills_its_own_output(monkeypatch):
     """BLAS writes the tile in place (no copy of the (p, q) array on the way out), and a wrapper that
     returns a copy instead still gives the same tile."""
@@ -225,8 +237,14 @@ def test_tiled_through_zarr_equals_reference(tmp_path, n, tile, compress):
     assert Z.nchunks_initialized == nb * (nb + 1) // 2  # the tiles below the diagonal are never written
     if nb > 1:
         assert np.all(np.isinf(Z[tile:2 * tile, :tile]))
+    stored, R = Z[...], reference(X)
+    for i0 in range(0, n, tile):  # a diagonal tile holds its lower triangle; readers mirror it
+        blk, want = stored[i0:i0 + tile, i0:i0 + tile], R[i0:i0 + tile, i0:i0 + tile]
+        upper = np.triu(np.ones(blk.shape, bool), 1)
+        assert np.all(np.isinf(blk[upper]))
+        assert_close(np.where(upper, want, blk), want)
     D = read_symmetric(Z)
-    assert_close(D, reference(X))
+    assert_close(D, R)
     np.testing.assert_allclose(D, d.distance_matrix(X, tile=tile), rtol=1e-6, atol=1e-6)
     assert np.array_equal(D, D.T) and np.all(np.diag(D) == 0)
 
