@@ -130,7 +130,7 @@ def in_memory_tiles(X, tile, centre, norms):
 
 def write_upper(path, M, tile):
     """Bare zarr write of the tiles the flow stores (on or above the diagonal), from memory."""
-    Z = create_distance_array(path, len(M), tile=tile)
+    Z = zarr.open_array(create_distance_array(path, len(M), tile=tile), mode="r+")
     spans = d.tile_spans(len(M), tile)
     for I, J in d.tile_plan(len(M), tile=tile)[1]:
         (i0, i1), (j0, j1) = spans[I], spans[J]

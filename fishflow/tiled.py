@@ -35,17 +35,18 @@ __all__ = ["create_distance_array", "tiled_distance"]
 
 
 def create_distance_array(location, n, *, tile):
-    """Create the (n, n) float32 output array with chunks (tile, tile), uncompressed, filled with MAX.
+    """Create the (n, n) float32 output array with chunks (tile, tile), uncompressed, filled with MAX;
+    returns ``location`` (as the flow's ``Staging.create_array`` does: tasks open it themselves).
 
     Only the tiles on or above the diagonal get written; read the map back whole with
     :func:`fishflow.store.read_symmetric`.
     """
     store, path = location if isinstance(location, tuple) else (location, "")
     if "://" in str(store):
-        return zarr.create_array(store=str(store), name=path or None, shape=(n, n), chunks=(tile, tile),
-                                 dtype="float32", compressors=None, fill_value=MAX, overwrite=True)
-    create_raw_array(location, (n, n), np.float32, (tile, tile), fill_value=MAX, overwrite=True)
-    return _open(location, "r+")
+        zarr.create_array(store=str(store), name=path or None, shape=(n, n), chunks=(tile, tile),
+                          dtype="float32", compressors=None, fill_value=MAX, overwrite=True)
+        return location
+    return create_raw_array(location, (n, n), np.float32, (tile, tile), fill_value=MAX, overwrite=True)
 
 
 def _rows(X, i0, i1, centre=None):
