@@ -290,8 +290,9 @@ def main():
                   f"mapped, norms given, ssyrk, root of one triangle, written over an existing file; no dask, zarr, "
                   f"centring or mirror): {t_least['least'] / t_least['numpy']:.2f} x numpy (timed again beside it: "
                   f"{t_least['numpy']:.3f} s)")
-        print(f"  reading the stored map back whole (store.read_symmetric mirrors the tiles below the diagonal and each diagonal tile's triangle): "
-              f"{t_back:.3f} s = {t_back / t_np:.2f} x numpy (paid by each reader, not part of the map time)")
+        print(f"  reading the stored map back whole (store.read_symmetric mirrors the tiles below the diagonal "
+              f"and each diagonal tile's triangle): {t_back:.3f} s = {t_back / t_np:.2f} x numpy (paid by each "
+              f"reader, not part of the map time)")
         print(f"  cdist (timed on {m} rows, scaled by pairs) {t_cd:8.2f} s  -> tiled is {t_cd / t_full:.1f} x faster "
               f"(target >= 10)")
         print(f"  gated (threads x2, tile {a.gated_tile}) {t_gated:7.3f} s = {t_gated / t_full:.2f} x full tiled; "

@@ -17,7 +17,8 @@ class TaskSpec:
 
     ``outputs`` maps each output name to its kind: ``array`` (zarr array), ``frames`` (zarr array chunked
     along t), ``symmetric`` (a square zarr array stored as its chunks above the diagonal and the lower
-    triangle of each diagonal chunk, loaded whole by ``store.read_symmetric``), ``table`` (dict of columns), ``png`` (image bytes), ``json``.
+    triangle of each diagonal chunk, loaded whole by ``store.read_symmetric``), ``table`` (dict of
+    columns), ``png`` (image bytes), ``json``.
     ``stages`` are the pure modules it calls; their source is part of the code fingerprint.
     ``fingerprint`` optionally maps the task's params to extra key material (an input file's content).
     ``key_params`` optionally drops declared params that cannot affect this run's outputs (given all
