@@ -142,8 +142,8 @@ def least_stored_map(raw, sq, n, n_features, out):
     (mapped, no copy), their squared norms given, BLAS ``ssyrk`` adding ``-2 X X^T`` onto the norms'
     sum, clamp and root of the lower triangle only, the (n, n) result written over the file ``out``
     that already exists at that size (its pages in the page cache: cheaper than the new file a map
-    needs); no dask, no zarr, no centring, no norms, no mirrored triangle: less than the flow's tile
-    does."""
+    needs); no dask, no zarr, no centring, no norms: less than the flow's tile does (which, like this,
+    leaves the triangle above the diagonal to the map's readers)."""
     import mmap
 
     from scipy.linalg import blas
@@ -287,8 +287,8 @@ def main():
               f"(on or above the diagonal) {t_write / t_np:.2f} x")
         if t_least is not None:
             print(f"  the least a stored map can cost (bench.least_stored_map: one tile, features centred and "
-                  f"mapped, norms given, ssyrk, root of one triangle, written over an existing file; no dask, zarr, "
-                  f"centring or mirror): {t_least['least'] / t_least['numpy']:.2f} x numpy (timed again beside it: "
+                  f"mapped, norms given, ssyrk, root of one triangle, written over an existing file; no dask, zarr "
+                  f"or centring): {t_least['least'] / t_least['numpy']:.2f} x numpy (timed again beside it: "
                   f"{t_least['numpy']:.3f} s)")
         print(f"  reading the stored map back whole (store.read_symmetric mirrors the tiles below the diagonal "
               f"and each diagonal tile's triangle): {t_back:.3f} s = {t_back / t_np:.2f} x numpy (paid by each "

@@ -155,7 +155,7 @@ def norms_sum(a_sq, b_sq, *, lower=False):
 
 def clamp_root(G, *, lower=False):
     """``G = sqrt(max(G, 0))`` in place, band by band; ``lower``: only the lower triangle, diagonal
-    included (a diagonal tile, whose other triangle is mirrored)."""
+    included (a diagonal tile, whose other triangle is mirrored or left ``MAX``)."""
     for r0 in range(0, len(G), _BAND):
         g = G[r0:r0 + _BAND, :r0 + _BAND] if lower else G[r0:r0 + _BAND]
         np.maximum(g, 0.0, out=g)
@@ -174,8 +174,8 @@ def distance_tile(A, B, a_sq, b_sq, *, diagonal=False, mirror=True):
         Squared row norms (``sq_norms``).
     diagonal : bool
         The tile lies on the map's diagonal (``B`` is ``A``): BLAS then runs a symmetric rank-k
-        update, half the work of a GEMM, the other triangle is mirrored, so the tile is exactly
-        symmetric, and its diagonal is set to exactly 0, which float32 rounding would otherwise
+        update, half the work of a GEMM, the other triangle is mirrored (``mirror``), so the tile
+        is exactly symmetric, and its diagonal is set to exactly 0, which float32 rounding would otherwise
         leave as noise.
     mirror : bool
         For a diagonal tile: fill the upper triangle from the lower one. ``False`` leaves ``MAX``

@@ -6,9 +6,9 @@ lower triangle: MAX above it); the tiles below are never written, and
 :func:`fishflow.store.read_symmetric` mirrors both on read (the store's ``symmetric``
 output kind). Memory per task is about ``2 * tile * F + 2 * tile**2``
 floats whatever n. Every tile subtracts one vector, the features' column mean (stored by
-the ``features`` task, or summed here by a few parallel tasks), and takes the squared
-norms of its own rows, so with a stored mean no task reads the whole feature array
-before the tiles start. A gated map's tiles take their rows in gate order straight from
+the ``features`` task, or summed here by a few parallel tasks), and its rows' squared
+norms (stored by ``features`` too, or taken by the tile from its own rows), so with a
+stored mean no task reads the whole feature array before the tiles start. A gated map's tiles take their rows in gate order straight from
 the features' chunk files, mapped (``store.chunk_views``), where the features are uncompressed
 on a local disk, as the ``features`` task stores them; other features are first copied in
 gate order (a few tasks of ``permute_rows`` rows each), so that tiles read contiguous blocks.
