@@ -175,3 +175,39 @@ def dask_processes(env=None, cwd=None, workers=2):
                 p.terminate()
             for p in group:
                 p.wait(timeout=30)
+
+
+
+
+def _shared_fixtures(item):
+    """The module- and session-scoped fixtures of this suite that ``item`` uses (module ones named
+    with their module)."""
+    info = getattr(item, "_fixtureinfo", None)
+    out = set()
+    for name, defs in (info.name2fixturedefs.items() if info is not None else ()):
+        fd = defs[-1]
+        ours = getattr(fd.func, "__module__", "").rsplit(".", 1)[-1].startswith(("conftest", "test_"))
+        if ours and fd.scope in ("module", "session"):
+            out.add(name if fd.scope == "session" else f"{item.module.__name__}.{name}")
+    return out
+
+
+def pytest_collection_modifyitems(config, items):
+    """With pytest-xdist (README's test command runs the suite on two processes), tests that share a
+    module- or session-scoped fixture of this suite (a flow run, a server, a browser), directly or
+    through other tests, run on one process, so each such fixture is built once; every other test
+    goes to whichever process is free."""
+    parent = {}
+
+    def root(k):
+        while parent.setdefault(k, k) != k:
+            k = parent[k]
+        return k
+
+    uses = [(item, sorted(_shared_fixtures(item))) for item in items]
+    for _, keys in uses:
+        for k in keys[1:]:
+            parent[root(k)] = root(keys[0])
+    for item, keys in uses:
+        if keys:
+            item.add_marker(pytest.mark.xdist_group(root(keys[0])))
