@@ -1,7 +1,7 @@
 """Ingest benchmark: source + background + segment frames per second against a bare OpenCV decode loop
 of the same file, and peak resident memory of the whole run (driver + dask workers).
 
-    python bench/ingest.py [--frames 4480] [--width 640] [--height 480] [--scheduler local]
+    python bench/ingest.py [--frames 4480] [--width 640] [--height 480] [--scheduler local] [--repeat 3]
 
 The clip is the built-in synthetic fish written to an MJPG AVI first (not timed).
 """
@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import os
 import subprocess
 import sys
@@ -99,6 +100,39 @@ def tree_rss(proc: psutil.Process) -> int:
     return total
 
 
+def ingest_run(cmd, store):
+    """Run ``cmd`` (``fishflow run segment`` into a new ``store``): its run record, wall seconds and the
+    peak resident memory of its process tree."""
+    if store.exists():
+        import shutil
+
+        shutil.rmtree(store)
+    t0 = time.perf_counter()
+    proc = psutil.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    peak = [0]
+
+    def watch():
+        while proc.poll() is None:
+            peak[0] = max(peak[0], tree_rss(proc))
+            time.sleep(0.05)
+
+    th = threading.Thread(target=watch, daemon=True)
+    th.start()
+    out, _ = proc.communicate()
+    wall = time.perf_counter() - t0
+    th.join()
+    if proc.returncode:
+        print(out)
+        sys.exit(proc.returncode)
+    return json.loads(sorted((store / "runs").glob("*.json"))[-1].read_text()), wall, peak[0]
+
+
+def task_span(rec):
+    """From the first of source, background and segment starting to the last one's commit."""
+    ours = [t for t in rec["tasks"] if t["id"] in ("source", "background", "segment")]
+    return max(t["finished"] for t in ours) - min(t["started"] for t in ours)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=4480)
@@ -106,6 +140,9 @@ def main():
     ap.add_argument("--height", type=int, default=480)
     ap.add_argument("--scheduler", default="local")
     ap.add_argument("--workdir", default=None)
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="rounds of (bare decode, then the ingest run): on a shared VM whose speed drifts, each "
+                         "round's own ratio and their median say more than one pair")
     ap.add_argument("--store", default=None, help="store location (default: WORKDIR/store)")
     ap.add_argument("-S", dest="overrides", action="append", default=[], help="extra parameter, key=value")
     args = ap.parse_args()
@@ -138,36 +175,15 @@ def main():
     # go back to the host after about 2 s (free page reporting), so wait before timing the run.
     time.sleep(5)
     store = Path(args.store) if args.store else work / "store"
-    if store.exists():
-        import shutil
-
-        shutil.rmtree(store)
     cmd = [sys.executable, "-m", "fishflow", "run", "segment", "--store", str(store), "--scheduler", args.scheduler,
            "-S", f"source.path={clip}"] + [x for kv in args.overrides for x in ("-S", kv)]
-    t0 = time.perf_counter()
-    proc = psutil.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    peak = [0]
-
-    def watch():
-        while proc.poll() is None:
-            peak[0] = max(peak[0], tree_rss(proc))
-            time.sleep(0.05)
-
-    th = threading.Thread(target=watch, daemon=True)
-    th.start()
-    out, _ = proc.communicate()
-    wall = time.perf_counter() - t0
-    th.join()
-    if proc.returncode:
-        print(out)
-        sys.exit(proc.returncode)
-    rec = json.loads(sorted((store / "runs").glob("*.json"))[-1].read_text())
+    rec, wall, peak_rss = ingest_run(cmd, store)
     tasks = {t["id"]: t["seconds"] for t in rec["tasks"]}
     ours = [t for t in rec["tasks"] if t["id"] in ("source", "background", "segment")]
     # from the first one's start to the last one's commit, the gaps between tasks included (a sum of task
     # seconds would leave those out, and count twice any time in which tasks ran side by side)
     first = min(t["started"] for t in ours)
-    work_s = max(t["finished"] for t in ours) - first
+    work_s = task_span(rec)
     at = {t["id"]: t["started"] - first for t in ours}
     print("task seconds: " + ", ".join(f"{k} {v:.2f}" for k, v in tasks.items()) +
           f" (started at: source {at['source']:.2f} s, background {at['background']:.2f} s, "
@@ -183,9 +199,22 @@ def main():
         print(f"source alone cannot beat the decode split over the cores ({decode_s / (os.cpu_count() or 1):.2f} s) "
               f"nor the disk taking the frames (direct write + flush, {disk:.2f} s); it took {tasks['source']:.2f} s")
     print(f"ratio to bare decode (whole command): {decode_s / wall:.2f}")
-    print(f"peak resident memory, driver + workers: {peak[0] / 2**30:.2f} GiB (target <= 1.5 GB; raw clip "
+    print(f"peak resident memory, driver + workers: {peak_rss / 2**30:.2f} GiB (target <= 1.5 GB; raw clip "
           f"{raw / 2**30:.2f} GiB)")
     print(f"CPU cores: {os.cpu_count()}, scheduler: {args.scheduler}")
+    if args.repeat > 1:
+        ratios = [decode_s / work_s]
+        for k in range(2, args.repeat + 1):
+            d_s, _ = decode_loop(clip)
+            time.sleep(5)  # as before the first run: the last run's freed memory goes back to the host
+            rec_k, _, peak_k = ingest_run(cmd, store)
+            w_s = task_span(rec_k)
+            ratios.append(d_s / w_s)
+            secs = ", ".join(f"{t['id']} {t['seconds']:.2f}" for t in rec_k["tasks"])
+            print(f"round {k}: bare decode {d_s:.2f} s, source+background+segment {w_s:.2f} s ({secs}), "
+                  f"ratio {ratios[-1]:.2f}, peak {peak_k / 2**30:.2f} GiB")
+        print(f"ratio to bare decode in {len(ratios)} rounds: {', '.join(f'{r:.2f}' for r in ratios)}; "
+              f"median {statistics.median(ratios):.2f}, lowest {min(ratios):.2f}  (target >= 0.5)")
 
 
 if __name__ == "__main__":
