@@ -177,8 +177,6 @@ def dask_processes(env=None, cwd=None, workers=2):
                 p.wait(timeout=30)
 
 
-
-
 def _shared_fixtures(item):
     """The module- and session-scoped fixtures of this suite that ``item`` uses (module ones named
     with their module)."""
