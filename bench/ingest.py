@@ -127,9 +127,16 @@ def ingest_run(cmd, store):
     return json.loads(sorted((store / "runs").glob("*.json"))[-1].read_text()), wall, peak[0]
 
 
+def ingest_tasks(rec):
+    """The run record's entries of source, background and segment."""
+    return [t for t in rec["tasks"] if t["id"] in ("source", "background", "segment")]
+
+
 def task_span(rec):
-    """From the first of source, background and segment starting to the last one's commit."""
-    ours = [t for t in rec["tasks"] if t["id"] in ("source", "background", "segment")]
+    """From the first of source, background and segment starting to the last one's commit, the gaps
+    between tasks included (a sum of task seconds would leave those out, and count twice any time in
+    which tasks ran side by side)."""
+    ours = ingest_tasks(rec)
     return max(t["finished"] for t in ours) - min(t["started"] for t in ours)
 
 
@@ -179,9 +186,7 @@ def main():
            "-S", f"source.path={clip}"] + [x for kv in args.overrides for x in ("-S", kv)]
     rec, wall, peak_rss = ingest_run(cmd, store)
     tasks = {t["id"]: t["seconds"] for t in rec["tasks"]}
-    ours = [t for t in rec["tasks"] if t["id"] in ("source", "background", "segment")]
-    # from the first one's start to the last one's commit, the gaps between tasks included (a sum of task
-    # seconds would leave those out, and count twice any time in which tasks ran side by side)
+    ours = ingest_tasks(rec)
     first = min(t["started"] for t in ours)
     work_s = task_span(rec)
     at = {t["id"]: t["started"] - first for t in ours}
