@@ -74,67 +74,208 @@ def _percentile(values, q):
     return b - (b - a) * (1 - t) if t >= 0.5 else a + (b - a) * t
 
 
-_CELL = 8  # coarse cell side: full-frame work is one threshold; the rest runs on crops around fish
+_CELL = 8  # coarse cell side: full-frame work is the difference and a cell map; the rest runs on crops around fish
 
 
 class _Frame:
-    """Buffers for the full-frame steps of :func:`_blobs_in_frame`, reused frame after frame."""
+    """Buffers for the full-frame steps of one frame, reused frame after frame."""
 
     def __init__(self, h, w):
         ch, cw = -(-h // _CELL), -(-w // _CELL)
-        self.fg = np.empty((h, w), np.uint8)
-        self.padded = None if (ch * _CELL, cw * _CELL) == (h, w) else np.zeros((ch * _CELL, cw * _CELL), np.uint8)
+        self.d = np.empty((h, w, 3), np.uint8)  # the one-sided difference, every channel
+        # the largest difference over each cell's rows, every pixel and channel; zeros pad it to whole
+        # cells, and a row of 8 pixels x 3 channels is three uint64 words
+        self.rows = np.zeros((ch, cw * _CELL * 3), np.uint8)
+        whole = h // _CELL
+        self.halves = [np.empty((whole * _CELL >> k, w * 3), np.uint8) for k in (1, 2)]
+        self.hit = np.empty_like(self.rows)
         self.coarse = np.empty((ch, cw), bool)
 
 
-def _blobs_in_frame(d, *, threshold, edge_fraction, k_open, k_close, min_area, pad, work=None):
-    """Blob masks (mask crop, x, y) of one difference image ``d`` (row, col) uint8."""
-    h, w = d.shape
-    work = work or _Frame(h, w)
-    fg = work.fg
-    cv2.threshold(d, threshold - 1, 255, cv2.THRESH_BINARY, dst=fg)
-    ch, cw = work.coarse.shape
-    padded = fg
-    if work.padded is not None:  # whole cells: the frame, then zeros to the next multiple of a cell
-        padded = work.padded
-        padded[:h, :w] = fg
-    # a cell is foreground if any of its 8 x 8 pixels is: each cell row of 8 bytes read as one uint64,
-    # then any over the cell's 8 rows (exactly what an area-average above 0 says, at a fraction of its cost)
-    np.any(padded.view(np.uint64).reshape(ch, _CELL, cw), axis=1, out=work.coarse)
-    n, clab, stats, _ = cv2.connectedComponentsWithStats(work.coarse.view(np.uint8), connectivity=8)
-    found = []
-    for k in range(1, n):
-        cx, cy, cwk, chk, cells = stats[k]
-        if cells * _CELL * _CELL < min_area:
-            continue
-        # The crop: the coarse component's cells, grown by one cell and the clean-up radius.
-        xa, ya = max(0, (cx - 1) * _CELL - pad), max(0, (cy - 1) * _CELL - pad)
-        xb, yb = min(w, (cx + cwk + 1) * _CELL + pad), min(h, (cy + chk + 1) * _CELL + pad)
-        # this component's cells, upsampled over the crop only (cells ca.., ra.. cover it)
-        ca, ra = xa // _CELL, ya // _CELL
-        cells_k = clab[ra:-(-yb // _CELL), ca:-(-xb // _CELL)] == k
-        own = np.repeat(np.repeat(cells_k, _CELL, 0), _CELL, 1)[ya - ra * _CELL:yb - ra * _CELL,
-                                                                xa - ca * _CELL:xb - ca * _CELL]
-        m = fg[ya:yb, xa:xb] & (own.astype(np.uint8) * 255)
-        if k_open is not None:
-            m = cv2.morphologyEx(m, cv2.MORPH_OPEN, k_open)
-        if k_close is not None:
-            m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, k_close)
-        nb, lab, bstats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
-        dc = d[ya:yb, xa:xb]
-        for j in range(1, nb):
-            if bstats[j, cv2.CC_STAT_AREA] < min_area:
-                continue
-            blob = lab == j
-            if edge_fraction > 0:
-                # Refine the outline at a fraction of this blob's own contrast, within a 1-px ring.
-                contrast = _percentile(dc[blob], 90)
-                cut = max(threshold * 0.5, edge_fraction * contrast)
-                blob = cv2.dilate(blob.astype(np.uint8), _disk(1)).astype(bool) & (dc >= cut)
-                if blob.sum() < min_area:
-                    continue
-            found.append((blob, xa, ya))
-    return found
+def _cell_map(d, threshold, work):
+    """``work.coarse``: which 8 x 8 cells of the difference ``d`` (row, col, 3) hold a pixel whose
+    difference reaches ``threshold`` in some channel, i.e. a foreground pixel.
+
+    The largest value over each cell's rows first (one pass over the frame), then the threshold
+    and an any over each cell's 24 bytes (read as three uint64 words) on that eighth of the frame:
+    the cell map of the thresholded channel maximum, without a full-frame maximum, threshold
+    and split.
+    """
+    h, w = d.shape[:2]
+    ch = work.coarse.shape[0]
+    d2 = d.reshape(h, w * 3)
+    rows = work.rows[:, :w * 3]
+    whole = h // _CELL
+    if whole:  # the maximum of row pairs, of pairs of those, and of pairs of those: of 8 rows
+        a, b = work.halves
+        top = d2[:whole * _CELL]
+        cv2.max(top[0::2], top[1::2], dst=a)
+        cv2.max(a[0::2], a[1::2], dst=b)
+        cv2.max(b[0::2], b[1::2], dst=rows[:whole])
+    if whole < ch:  # the last, partial cell row
+        np.max(d2[whole * _CELL:], axis=0, out=rows[whole])
+    cv2.threshold(work.rows, threshold - 1, 255, cv2.THRESH_BINARY, dst=work.hit)
+    u = work.hit.view(np.uint64).reshape(ch, -1, 3)
+    np.not_equal(u[:, :, 0] | u[:, :, 1] | u[:, :, 2], 0, out=work.coarse)
+    return work.coarse
+
+
+class _Canvas:
+    """The crops around every coarse component of a block of frames, stacked one below the other
+    (cell-aligned, a gap of empty cell rows between two), so that clean-up, connected components and
+    outline refinement run once per block instead of once per blob.
+
+    Each crop keeps its own channel maximum ``dc`` and its component's cells ``own``; ``inside``
+    marks crop pixels. Outside them, erosion reads foreground and dilation background: what OpenCV's
+    default border gives a crop processed alone, so every crop's result is what it would be alone.
+    """
+
+    def __init__(self, crops, gap_cells):
+        # crops: (frame, y0, x0, dc (rows, cols) uint8, own cells (cell rows, cell cols) bool)
+        # one empty cell at the left and right, and gap rows above the first crop: every crop pixel's
+        # neighbours lie on the canvas
+        width = (max(own.shape[1] for *_, own in crops) + 2) * _CELL
+        starts, r = [], gap_cells * _CELL
+        for *_, own in crops:
+            starts.append(r)
+            r += (own.shape[0] + gap_cells) * _CELL
+        self.dc = np.zeros((r, width), np.uint8)
+        own_cells = np.zeros((r // _CELL, width // _CELL), np.uint8)
+        self.inside = np.zeros((r, width), np.uint8)  # 255 inside a crop
+        self.row_frame = np.full(r, -1, np.int64)  # the frame, frame row and frame column 0 of each canvas row
+        self.row_y = np.zeros(r, np.int64)
+        self.row_x0 = np.zeros(r, np.int64)
+        for (i, y0, x0, dc, own), r0 in zip(crops, starts):
+            hc, wc = dc.shape
+            self.dc[r0:r0 + hc, _CELL:_CELL + wc] = dc
+            own_cells[r0 // _CELL:r0 // _CELL + own.shape[0], 1:1 + own.shape[1]] = own
+            self.inside[r0:r0 + hc, _CELL:_CELL + wc] = 255
+            self.row_frame[r0:r0 + hc] = i
+            self.row_y[r0:r0 + hc] = np.arange(y0, y0 + hc)
+            self.row_x0[r0:r0 + hc] = x0 - _CELL
+        self.own = np.repeat(np.repeat(own_cells * np.uint8(255), _CELL, 0), _CELL, 1)
+        self.outside = cv2.bitwise_not(self.inside)
+
+    def erode(self, m, kernel):
+        return cv2.bitwise_and(cv2.erode(cv2.bitwise_or(m, self.outside), kernel), self.inside)
+
+    def dilate(self, m, kernel):
+        return cv2.bitwise_and(cv2.dilate(m, kernel), self.inside)
+
+
+def _nonzero(img):
+    """``np.nonzero`` of a uint8 image (the same order, row by row), by OpenCV: several times faster."""
+    pts = cv2.findNonZero(img)
+    if pts is None:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    pts = pts.reshape(-1, 2)
+    return pts[:, 1].astype(np.int64), pts[:, 0].astype(np.int64)
+
+
+def _blob_percentiles_90(blob, values, n_blobs):
+    """:func:`_percentile` (q = 90) of the uint8 ``values`` of each blob 1..n_blobs (each has some),
+    bit for bit: from each blob's histogram (few blobs), or from the values sorted blob by blob."""
+    n = np.bincount(blob, minlength=n_blobs + 1)[1:]
+    pos = (n - 1) * (90 / 100)
+    lo = np.floor(pos).astype(np.int64)
+    hi = np.minimum(lo + 1, n - 1)
+    key = blob * 256 + values
+    if n_blobs <= 4096:  # a histogram of at most 8 MiB
+        cum = np.bincount(key, minlength=(n_blobs + 1) * 256).reshape(n_blobs + 1, 256)[1:].cumsum(axis=1)
+        a = (cum > lo[:, None]).argmax(axis=1)  # the lo-th and hi-th smallest values
+        b = (cum > hi[:, None]).argmax(axis=1)
+    else:
+        key = np.sort(key)
+        start = np.concatenate([[0], np.cumsum(n)[:-1]])
+        a, b = key[start + lo] % 256, key[start + hi] % 256
+    a, b = a.astype(np.float64), b.astype(np.float64)
+    t = pos - lo
+    return np.where(t >= 0.5, b - (b - a) * (1 - t), a + (b - a) * t)
+
+
+def _refine(canvas, km, lab, remap, ys, xs, blob, threshold, edge_fraction):
+    """Each blob's outline at ``edge_fraction`` of its own contrast, within a 1-px ring, as each blob
+    refined alone (its own dilation, its own cut) would have it.
+
+    ``km``: the canvas's blob pixels (255); ``lab``, ``remap``: a canvas pixel's blob is
+    ``remap[lab]`` (0: none); ``ys, xs, blob``: the blob pixels. Returns the refined blobs' pixels
+    (ys, xs, blob): a background pixel between two blobs of one crop, in both rings, once for each.
+    """
+    dc = canvas.dc
+    n_blobs = int(remap.max())
+    dv = dc[ys, xs]
+    cut = np.zeros(n_blobs + 1)
+    cut[1:] = np.maximum(threshold * 0.5, edge_fraction * _blob_percentiles_90(blob, dv, n_blobs))
+    cut = np.ceil(cut).astype(np.int64)  # dc >= cut, for whole grey levels dc
+    ring = cv2.bitwise_and(cv2.dilate(km, _disk(1)), cv2.bitwise_and(cv2.bitwise_not(km), canvas.inside))
+    ry, rx = _nonzero(ring)
+    wid = lab.shape[1]
+    flat, at = lab.reshape(-1), ry * wid + rx
+    # the blob of each ring pixel's 4 neighbours (0: none), all on the canvas (:class:`_Canvas`)
+    near = np.stack([remap[flat[at + o]] for o in (-1, 1, -wid, wid)], axis=1)
+    top = near.max(axis=1)
+    least = np.where(near > 0, near, n_blobs + 1).min(axis=1)
+    one = least == top  # next to one blob only
+    rv = dc[ry, rx]
+    stay = dv >= cut[blob]
+    grow = one & (rv >= cut[top])
+    out = [(ys[stay], xs[stay], blob[stay]), (ry[grow], rx[grow], top[grow])]
+    two = ~one
+    if two.any():  # rare: a background pixel next to two blobs, in each one's ring
+        ty, tx, tn, tv = ry[two], rx[two], near[two], rv[two]
+        for c in range(4):
+            b = tn[:, c]
+            use = (b > 0) & ~(tn[:, :c] == b[:, None]).any(axis=1) & (tv >= cut[b])
+            out.append((ty[use], tx[use], b[use]))
+    return tuple(np.concatenate(a) for a in zip(*out)), bool(two.any())
+
+
+def _canvas_blobs(crops, *, threshold, edge_fraction, k_open, k_close, min_area, gap_cells):
+    """The blobs of consecutive crops, found on one canvas: per blob (in found order: crop after
+    crop, each crop in scan order) its frame, pixel count, coordinate sums and box, and its pixels
+    (frame, y, x, blob), a pixel in two blobs once for each."""
+    canvas = _Canvas(crops, gap_cells)
+    m = cv2.bitwise_and(cv2.threshold(canvas.dc, threshold - 1, 255, cv2.THRESH_BINARY)[1], canvas.own)
+    if k_open is not None:
+        m = canvas.dilate(canvas.erode(m, k_open), k_open)
+    if k_close is not None:
+        m = canvas.erode(canvas.dilate(m, k_close), k_close)
+    nb, lab, bstats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+    keep = bstats[:, cv2.CC_STAT_AREA] >= min_area
+    keep[0] = False
+    remap = np.zeros(nb, np.int64)
+    remap[keep] = np.arange(1, keep.sum() + 1)
+    ys, xs = _nonzero(m)
+    j = remap[lab[ys, xs]]
+    km = m
+    if not keep[1:].all():  # small components dropped
+        km = m.copy()
+        km[ys[j == 0], xs[j == 0]] = 0
+        ys, xs, j = ys[j > 0], xs[j > 0], j[j > 0]
+    shared = False
+    if edge_fraction > 0 and len(j):
+        (ys, xs, j), shared = _refine(canvas, km, lab, remap, ys, xs, j, threshold, edge_fraction)
+    n_kept = int(keep.sum())
+    area = np.bincount(j, minlength=n_kept + 1)
+    ok = area >= max(min_area, 1)
+    ok[0] = False
+    sel = ok[j]
+    j, ys, xs = j[sel], ys[sel], xs[sel]
+    f, fy, fx = canvas.row_frame[ys], canvas.row_y[ys], canvas.row_x0[ys] + xs
+    ids = np.flatnonzero(ok)
+    order = np.argsort(j, kind="stable")
+    bounds = np.searchsorted(j[order], ids)
+    blobs = dict(frame=f[order][bounds], area=area[ids],
+                 sx=np.bincount(j, weights=fx, minlength=n_kept + 1)[ids],
+                 sy=np.bincount(j, weights=fy, minlength=n_kept + 1)[ids],
+                 x0=np.minimum.reduceat(fx[order], bounds), x1=np.maximum.reduceat(fx[order], bounds) + 1,
+                 y0=np.minimum.reduceat(fy[order], bounds), y1=np.maximum.reduceat(fy[order], bounds) + 1)
+    index = np.zeros(n_kept + 1, np.int64)
+    index[ids] = np.arange(len(ids))
+    return blobs, (f, fy, fx, index[j], shared)
+
+
+_CANVAS_PIXELS = 1 << 22  # crops are stacked on canvases of up to about this many pixels
 
 
 def segment_frames(frames, plate, *, polarity="dark", threshold=25, edge_fraction=0.5, open_radius=1,
@@ -174,42 +315,83 @@ def segment_frames(frames, plate, *, polarity="dark", threshold=25, edge_fractio
 
     Notes
     -----
-    Only the threshold touches the whole frame; a coarse grid of 8-px cells finds where the
-    foreground is, and clean-up, connected components and refinement run on crops around it.
+    Per frame, only the difference and a coarse grid of 8-px cells (where the foreground is) touch
+    the whole frame. The channel maximum is taken on a crop around each coarse component (its
+    cells, grown), and the crops of the whole block are stacked on a canvas where clean-up,
+    connected components and refinement each run once. Each crop's result is what the same steps
+    give on the crop alone (``tests/_segment_reference.py``, bit for bit).
     """
     frames = np.asarray(frames)
     t, h, w = frames.shape[:3]
     x0r, y0r, x1r, y1r = (0, 0, w, h) if roi is None else [int(v) for v in roi]
     x0r, y0r, x1r, y1r = max(0, x0r), max(0, y0r), min(w, x1r), min(h, y1r)
-    diff = difference(frames, plate, polarity)
-    if roi is not None:
-        keep = np.zeros((h, w), np.uint8)
-        keep[y0r:y1r, x0r:x1r] = 255
-        diff = np.stack([cv2.bitwise_and(d, keep) for d in diff])
+    plate = np.ascontiguousarray(plate)
     labels = np.zeros((t, h, w), np.uint16)
-    rows = {c: [] for c in BLOB_COLUMNS}
-    k_open = _disk(open_radius) if open_radius else None
-    k_close = _disk(close_radius) if close_radius else None
     pad = 2 * max(open_radius, close_radius, 1)
+    grow = -(-pad // _CELL)  # cells around a component: the clean-up's reach (2 x its radius) and the 1-px ring
+    gap = max(1, -(-max(open_radius, close_radius) // _CELL))
     work = _Frame(h, w)
+    ch, cw = work.coarse.shape
+    d = work.d
+    groups, crops, rows, width = [], [], 0, 0
     for i in range(t):
-        blobs = _blobs_in_frame(diff[i], threshold=threshold, edge_fraction=edge_fraction, k_open=k_open,
-                                k_close=k_close, min_area=min_area, pad=pad, work=work)
-        blobs.sort(key=lambda b: -int(b[0].sum()))
-        for lbl, (m, bx, by) in enumerate(blobs, start=1):
-            ys, xs = np.nonzero(m)
-            view = labels[i, by:by + m.shape[0], bx:bx + m.shape[1]]
-            view[m & (view == 0)] = lbl
-            gx, gy = xs + bx, ys + by
-            bx0, by0, bx1, by1 = gx.min(), gy.min(), gx.max() + 1, gy.max() + 1
-            edge = (bx0 - x0r < wall_margin + 1 or by0 - y0r < wall_margin + 1
-                    or x1r - bx1 < wall_margin + 1 or y1r - by1 < wall_margin + 1)
-            for c, v in zip(BLOB_COLUMNS, (first_frame + i, lbl, gx.mean(), gy.mean(), len(gx),
-                                           bx0, by0, bx1, by1, edge)):
-                rows[c].append(v)
+        if polarity == "dark":
+            cv2.subtract(plate, frames[i], dst=d)
+        else:
+            cv2.subtract(frames[i], plate, dst=d)
+        if roi is not None:  # pixels outside the ROI are no fish
+            d[:y0r], d[y1r:], d[:, :x0r], d[:, x1r:] = 0, 0, 0, 0
+        n, clab, stats, _ = cv2.connectedComponentsWithStats(_cell_map(d, threshold, work).view(np.uint8),
+                                                             connectivity=8)
+        for k in range(1, n):
+            cx, cy, cwk, chk, cells = stats[k]
+            if cells * _CELL * _CELL < min_area:
+                continue
+            c0, r0 = max(0, cx - grow), max(0, cy - grow)
+            c1, r1 = min(cw, cx + cwk + grow), min(ch, cy + chk + grow)
+            y0, x0 = r0 * _CELL, c0 * _CELL
+            if crops and (rows + r1 - r0 + gap) * max(width, c1 - c0) * _CELL * _CELL > _CANVAS_PIXELS:
+                groups.append(crops)
+                crops, rows, width = [], 0, 0
+            c = d[y0:min(h, r1 * _CELL), x0:min(w, c1 * _CELL)]
+            crops.append((i, y0, x0, np.maximum(np.maximum(c[..., 0], c[..., 1]), c[..., 2]),
+                          clab[r0:r1, c0:c1] == k))
+            rows, width = rows + r1 - r0 + gap, max(width, c1 - c0)
+    if crops:
+        groups.append(crops)
+    kw = dict(threshold=threshold, edge_fraction=edge_fraction, min_area=min_area, gap_cells=gap,
+              k_open=_disk(open_radius) if open_radius else None,
+              k_close=_disk(close_radius) if close_radius else None)
+    found = [_canvas_blobs(g, **kw) for g in groups]
     dtypes = dict(frame=np.int64, label=np.int64, x=np.float64, y=np.float64, area=np.int64, x0=np.int64,
                   y0=np.int64, x1=np.int64, y1=np.int64, edge=bool)
-    return labels, {c: np.asarray(rows[c], dtypes[c]) for c in BLOB_COLUMNS}
+    if not found or not sum(len(b["frame"]) for b, _ in found):
+        return labels, {c: np.zeros(0, dtypes[c]) for c in BLOB_COLUMNS}
+    b = {k: np.concatenate([fb[k] for fb, _ in found]) for k in found[0][0]}
+    nblob = len(b["frame"])
+    # numbered by decreasing area within each frame, ties in found order
+    rank = np.lexsort((np.arange(nblob), -b["area"], b["frame"]))
+    frame_sorted = b["frame"][rank]
+    first = np.r_[True, frame_sorted[1:] != frame_sorted[:-1]]
+    lbl = np.empty(nblob, np.int64)
+    lbl[rank] = np.arange(nblob) - np.maximum.accumulate(np.where(first, np.arange(nblob), 0)) + 1
+    offset = 0
+    for fb, (f, fy, fx, j, shared) in found:
+        pl = lbl[offset + j]
+        offset += len(fb["frame"])
+        if shared:  # a pixel in two blobs goes to the larger one (the lower label): written last
+            back = np.lexsort((-pl, fx, fy, f))
+            f, fy, fx, pl = f[back], fy[back], fx[back], pl[back]
+            last = np.r_[(f[1:] != f[:-1]) | (fy[1:] != fy[:-1]) | (fx[1:] != fx[:-1]), True]
+            f, fy, fx, pl = f[last], fy[last], fx[last], pl[last]
+        labels.reshape(-1)[(f * h + fy) * w + fx] = pl
+    x0, y0, x1, y1 = b["x0"], b["y0"], b["x1"], b["y1"]
+    edge = ((x0 - x0r < wall_margin + 1) | (y0 - y0r < wall_margin + 1)
+            | (x1r - x1 < wall_margin + 1) | (y1r - y1 < wall_margin + 1))
+    rows = dict(frame=first_frame + b["frame"], label=lbl, x=b["sx"] / b["area"], y=b["sy"] / b["area"],
+                area=b["area"], x0=x0, y0=y0, x1=x1, y1=y1, edge=edge)
+    out = np.lexsort((lbl, b["frame"]))
+    return labels, {c: np.asarray(rows[c][out], dtypes[c]) for c in BLOB_COLUMNS}
 
 
 def sprite_size(extent_px: float) -> int:

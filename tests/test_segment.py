@@ -150,3 +150,88 @@ def test_blobs_in_the_last_partial_cell_of_a_frame_that_is_not_whole_cells():
     assert len(b["frame"]) == 3
     assert boxes == {0: (70, 50, 83, 61), 1: (10, 5, 25, 15), 2: (76, 52, 82, 60)}
     assert [(labels[i] > 0).sum() for i in range(3)] == [11 * 13, 10 * 15, 8 * 6]
+
+
+def _hard_scene(rng, h, w, t):
+    """Frames of blobs of every size, some cut by the frame border, on a noisy tank; in about half the
+    frames two squares 1 px apart, so that one background column lies in both outlines' rings."""
+    import cv2
+
+    plate = cv2.GaussianBlur(rng.integers(150, 220, (h, w, 3), dtype=np.uint8), (0, 0), 3)
+    frames = np.repeat(plate[None], t, axis=0)
+    for i in range(t):
+        for _ in range(rng.integers(0, 12)):
+            centre = (int(rng.integers(-10, w + 10)), int(rng.integers(-10, h + 10)))
+            axes = (int(rng.integers(1, 25)), int(rng.integers(1, 12)))
+            v = int(rng.integers(0, 170))
+            cv2.ellipse(frames[i], centre, axes, float(rng.uniform(0, 180)), 0, 360, (v, v + int(rng.integers(0, 40)), v), -1)
+        if rng.random() < 0.5:
+            x, y = int(rng.integers(5, w - 30)), int(rng.integers(5, h - 20))
+            frames[i, y:y + 10, x:x + 10] = 20
+            frames[i, y:y + 10, x + 11:x + 21] = 30
+        frames[i] = np.clip(frames[i] + rng.normal(0, 6, frames[i].shape), 0, 255).astype(np.uint8)
+    return frames, plate
+
+
+def _same_segmentation(frames, plate, **kw):
+    from _segment_reference import reference_segment_frames
+
+    want_labels, want = reference_segment_frames(frames, plate, **kw)
+    labels, got = seg.segment_frames(frames, plate, **kw)
+    assert list(got) == list(want)
+    for k in want:
+        assert got[k].dtype == want[k].dtype and np.array_equal(got[k], want[k]), k
+    assert labels.dtype == want_labels.dtype and np.array_equal(labels, want_labels)
+    return len(want["frame"])
+
+
+@pytest.mark.parametrize("seed", range(24))
+def test_batched_segmentation_is_the_per_crop_reference_bit_for_bit(seed):
+    """Crops of a whole block on one canvas give each crop's own result: frame borders (morphology's
+    border), ROI, clean-up radii 0-3, refinement on and off, pixels in two blobs' rings."""
+    rng = np.random.default_rng(seed)
+    h, w = int(rng.integers(30, 130)), int(rng.integers(40, 170))
+    frames, plate = _hard_scene(rng, h, w, 6)
+    roi = None if seed % 2 else [int(rng.integers(0, 10)), int(rng.integers(0, 10)), w - int(rng.integers(0, 10)),
+                                 h - int(rng.integers(0, 10))]
+    kw = dict(threshold=int(rng.integers(5, 60)), edge_fraction=[0, 0.3, 0.5, 0.8][seed % 4],
+              open_radius=int(rng.integers(0, 4)), close_radius=int(rng.integers(0, 4)),
+              min_area=int(rng.integers(1, 80)), polarity=["dark", "light"][seed % 3 == 0], roi=roi,
+              wall_margin=int(rng.integers(0, 4)), first_frame=int(rng.integers(0, 100)))
+    _same_segmentation(frames, plate, **kw)
+    _same_segmentation(frames, plate, threshold=20, min_area=5, open_radius=0, close_radius=0)  # shared rings
+
+
+@pytest.mark.parametrize("size,color", [((640, 480), "dark"), ((643, 477), "koi")])
+def test_batched_segmentation_of_synthetic_frames_is_the_reference(size, color):
+    w, h = size
+    traj = synthetic.simulate(60, width=w, height=h, seed=4)
+    frames, _ = synthetic.render(traj, 0, 60, color=color, seed=4)
+    plate = seg.background_plate(frames[::3])
+    polarity = "dark" if color == "dark" else "light"
+    assert _same_segmentation(frames[::4], plate, polarity=polarity) == 15
+    _same_segmentation(frames[::4], plate, polarity=polarity, roi=[50, 40, w - 70, h - 33], open_radius=2)
+
+
+def test_batched_segmentation_of_real_frames_is_the_reference(real_clip):
+    import cv2
+
+    cap = cv2.VideoCapture(str(real_clip))
+    frames = np.stack([cap.read()[1] for _ in range(24)])
+    cap.release()
+    plate = seg.background_plate(frames)
+    assert _same_segmentation(frames, plate, roi=[0, 0, 955, 938], min_area=100) > 24
+    _same_segmentation(frames, plate, threshold=12, min_area=10)
+
+
+@pytest.mark.parametrize("n_blobs", [1, 50, 5000])
+def test_percentiles_of_many_blobs_at_once_are_each_blobs_own(n_blobs):
+    """From histograms (few blobs) or by one sort (many, 5000 > 4096): numpy's value, bit for bit."""
+    from fishflow.segment import _blob_percentiles_90, _percentile
+
+    rng = np.random.default_rng(n_blobs)
+    blob = np.concatenate([np.full(int(rng.integers(1, 120)), j) for j in range(1, n_blobs + 1)])
+    rng.shuffle(blob)
+    values = rng.integers(0, 256, len(blob)).astype(np.uint8)
+    want = [_percentile(values[blob == j], 90) for j in range(1, n_blobs + 1)]
+    assert np.array_equal(_blob_percentiles_90(blob, values, n_blobs), want)
