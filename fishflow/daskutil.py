@@ -37,6 +37,11 @@ def _one_thread_plugin():
             except ImportError:
                 return
             keep_big_arrays_on_the_heap()
+            # The task modules (zarr, OpenCV, scikit-image: about 1 s on the 2-core development VM),
+            # imported while the cluster starts rather than inside a run's first task. Only a head
+            # start: a module that fails here fails again, with its own error, in the task that needs it.
+            with contextlib.suppress(Exception):
+                import fishflow.tasks  # noqa: F401
 
     return OneThread()
 
