@@ -71,44 +71,7 @@ def _blobs_in_frame(d, *, threshold, edge_fraction, k_open, k_close, min_area, p
 
 def reference_segment_frames(frames, plate, *, polarity="dark", threshold=25, edge_fraction=0.5, open_radius=1,
                    close_radius=1, min_area=60, roi=None, wall_margin=2, first_frame=0):
-    """Segment fish blobs by background subtraction.
-
-    Parameters
-    ----------
-    frames : ndarray of shape (t, row, col, 3), uint8
-    plate : ndarray of shape (row, col, 3), uint8
-        The clean tank (:func:`background_plate`).
-    polarity : {'dark', 'light'}
-    threshold : int
-        Grey-level difference that marks a fish pixel (detection).
-    edge_fraction : float
-        The outline is refined to pixels whose difference reaches this fraction of the blob's own
-        contrast (its 90th-percentile difference), so anti-aliased borders are split where the fish
-        really ends rather than where faint shading starts. 0 turns refinement off.
-    open_radius, close_radius : int
-        Morphological clean-up radii, px.
-    min_area : int
-        Smaller blobs are dropped.
-    roi : [x0, y0, x1, y1] or None
-        Pixels outside are ignored.
-    wall_margin : int
-        A blob whose box comes within this many px of the ROI or frame border is marked ``edge``.
-    first_frame : int
-        Frame number of ``frames[0]`` (for the table).
-
-    Returns
-    -------
-    labels : ndarray of shape (t, row, col), uint16
-        0 background, 1.. blobs, numbered by decreasing area within each frame.
-    blobs : dict of 1-D arrays
-        One row per blob: frame, label, x, y (centroid), area, x0, y0, x1, y1 (box, x1/y1 exclusive),
-        edge.
-
-    Notes
-    -----
-    Only the threshold touches the whole frame; a coarse grid of 8-px cells finds where the
-    foreground is, and clean-up, connected components and refinement run on crops around it.
-    """
+    """:func:`fishflow.segment.segment_frames` (the same parameters and results), one frame and one crop at a time."""
     frames = np.asarray(frames)
     t, h, w = frames.shape[:3]
     x0r, y0r, x1r, y1r = (0, 0, w, h) if roi is None else [int(v) for v in roi]
