@@ -346,8 +346,13 @@ def test_page_fish_chases_a_clicked_goal_at_the_source_frame_rate(port, browser)
     time.sleep(0.1)
     st = page_state(browser)
     assert len(st["goals"]) == 1  # steering replaces the goals
-    assert st["goal"][0] == pytest.approx(before["x"], abs=12)
-    assert st["goal"][1] == pytest.approx(max(LEGAL[1], before["y"] - 2 * BODY), abs=12)
+    # two body lengths up from where the fish was when the key went down (the fish moves on meanwhile:
+    # on a slow VM it went 17 px between the read before the key and the key itself)
+    fx, fy = st["steer"]["from"]
+    assert np.hypot(fx - before["x"], fy - before["y"]) <= 2 * BODY  # the key came soon after that read
+    want = (min(max(fx, LEGAL[0]), LEGAL[2]), min(max(fy - 2 * BODY, LEGAL[1]), LEGAL[3]))
+    assert st["goal"] == pytest.approx(want, abs=1.5)
+    assert st["goal"] == pytest.approx(st["steer"]["goal"], abs=1.5)  # the server took the page's goal
 
 
 async def realtime_viewer(port, goal, seconds):

@@ -12,6 +12,7 @@
   const state = window.fishflowState = {
     connected: false, world: null, x: null, y: null, heading: null, node: null, mode: null, frame: -1,
     goal: null, goals: [], gv: 0, fps: 0, played: 0, drawn: 0, stalls: 0, spriteStalls: 0, buffered: 0, sprites: 0, errors: [], pulls: [], low: 0,
+    steer: null, // the fish's position when an arrow key last set a goal, and that goal
   };
   const sprites = new Map(); // node -> decoded Image (null if it failed to decode)
   const buffer = [];         // rows received, not yet shown
@@ -177,6 +178,7 @@
     lastSteer = now;
     const reach = STEER_BODY_LENGTHS * state.world.body_length;
     const [x, y] = clampToLegal(state.x + dir[0] * reach, state.y + dir[1] * reach);
+    state.steer = { from: [state.x, state.y], goal: [x, y] };
     send({ type: "goal", x, y, queue: false });
   });
 
