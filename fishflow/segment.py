@@ -33,6 +33,14 @@ def background_plate(frames: np.ndarray) -> np.ndarray:
     return (half + (twice & half & 1)).astype(np.uint8).reshape(f.shape[1:])  # .5 rounds to even
 
 
+def _one_sided(frame, plate, polarity, dst):
+    """``dst`` = plate - frame (``dark``) or frame - plate (``light``), per channel, saturated at 0."""
+    if polarity == "dark":
+        cv2.subtract(plate, frame, dst=dst)
+    else:
+        cv2.subtract(frame, plate, dst=dst)
+
+
 def difference(frames: np.ndarray, plate: np.ndarray, polarity: str = "dark") -> np.ndarray:
     """One-sided difference from the plate, the largest over colour channels: uint8 (t, row, col).
 
@@ -47,10 +55,7 @@ def difference(frames: np.ndarray, plate: np.ndarray, polarity: str = "dark") ->
     d = np.empty(f.shape[1:], np.uint8)
     ch = [np.empty(f.shape[1:3], np.uint8) for _ in range(3)]
     for i in range(len(f)):
-        if polarity == "dark":
-            cv2.subtract(plate, f[i], dst=d)
-        else:
-            cv2.subtract(f[i], plate, dst=d)
+        _one_sided(f[i], plate, polarity, d)
         cv2.split(d, ch)
         cv2.max(ch[0], ch[1], dst=out[i])
         cv2.max(out[i], ch[2], dst=out[i])
@@ -193,16 +198,15 @@ def _blob_percentiles_90(blob, values, n_blobs):
     return np.where(t >= 0.5, b - (b - a) * (1 - t), a + (b - a) * t)
 
 
-def _refine(canvas, km, lab, remap, ys, xs, blob, threshold, edge_fraction):
+def _refine(canvas, km, lab, remap, n_blobs, ys, xs, blob, threshold, edge_fraction):
     """Each blob's outline at ``edge_fraction`` of its own contrast, within a 1-px ring, as each blob
     refined alone (its own dilation, its own cut) would have it.
 
     ``km``: the canvas's blob pixels (255); ``lab``, ``remap``: a canvas pixel's blob is
-    ``remap[lab]`` (0: none); ``ys, xs, blob``: the blob pixels. Returns the refined blobs' pixels
+    ``remap[lab]`` (0: none), 1..n_blobs; ``ys, xs, blob``: the blob pixels. Returns the refined blobs' pixels
     (ys, xs, blob): a background pixel between two blobs of one crop, in both rings, once for each.
     """
     dc = canvas.dc
-    n_blobs = int(remap.max())
     dv = dc[ys, xs]
     cut = np.zeros(n_blobs + 1)
     cut[1:] = np.maximum(threshold * 0.5, edge_fraction * _blob_percentiles_90(blob, dv, n_blobs))
@@ -221,13 +225,14 @@ def _refine(canvas, km, lab, remap, ys, xs, blob, threshold, edge_fraction):
     grow = one & (rv >= cut[top])
     out = [(ys[stay], xs[stay], blob[stay]), (ry[grow], rx[grow], top[grow])]
     two = ~one
-    if two.any():  # rare: a background pixel next to two blobs, in each one's ring
+    shared = bool(two.any())
+    if shared:  # rare: a background pixel next to two blobs, in each one's ring
         ty, tx, tn, tv = ry[two], rx[two], near[two], rv[two]
         for c in range(4):
             b = tn[:, c]
             use = (b > 0) & ~(tn[:, :c] == b[:, None]).any(axis=1) & (tv >= cut[b])
             out.append((ty[use], tx[use], b[use]))
-    return tuple(np.concatenate(a) for a in zip(*out)), bool(two.any())
+    return tuple(np.concatenate(a) for a in zip(*out)), shared
 
 
 def _canvas_blobs(crops, *, threshold, edge_fraction, k_open, k_close, min_area, gap_cells):
@@ -243,8 +248,9 @@ def _canvas_blobs(crops, *, threshold, edge_fraction, k_open, k_close, min_area,
     nb, lab, bstats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
     keep = bstats[:, cv2.CC_STAT_AREA] >= min_area
     keep[0] = False
+    n_kept = int(keep.sum())
     remap = np.zeros(nb, np.int64)
-    remap[keep] = np.arange(1, keep.sum() + 1)
+    remap[keep] = np.arange(1, n_kept + 1)
     ys, xs = _nonzero(m)
     j = remap[lab[ys, xs]]
     km = m
@@ -254,8 +260,7 @@ def _canvas_blobs(crops, *, threshold, edge_fraction, k_open, k_close, min_area,
         ys, xs, j = ys[j > 0], xs[j > 0], j[j > 0]
     shared = False
     if edge_fraction > 0 and len(j):
-        (ys, xs, j), shared = _refine(canvas, km, lab, remap, ys, xs, j, threshold, edge_fraction)
-    n_kept = int(keep.sum())
+        (ys, xs, j), shared = _refine(canvas, km, lab, remap, n_kept, ys, xs, j, threshold, edge_fraction)
     area = np.bincount(j, minlength=n_kept + 1)
     ok = area >= max(min_area, 1)
     ok[0] = False
@@ -333,12 +338,9 @@ def segment_frames(frames, plate, *, polarity="dark", threshold=25, edge_fractio
     work = _Frame(h, w)
     ch, cw = work.coarse.shape
     d = work.d
-    groups, crops, rows, width = [], [], 0, 0
+    groups, crops, stacked, width = [], [], 0, 0  # stacked, width: the canvas so far, in cells
     for i in range(t):
-        if polarity == "dark":
-            cv2.subtract(plate, frames[i], dst=d)
-        else:
-            cv2.subtract(frames[i], plate, dst=d)
+        _one_sided(frames[i], plate, polarity, d)
         if roi is not None:  # pixels outside the ROI are no fish
             d[:y0r], d[y1r:], d[:, :x0r], d[:, x1r:] = 0, 0, 0, 0
         n, clab, stats, _ = cv2.connectedComponentsWithStats(_cell_map(d, threshold, work).view(np.uint8),
@@ -350,13 +352,13 @@ def segment_frames(frames, plate, *, polarity="dark", threshold=25, edge_fractio
             c0, r0 = max(0, cx - grow), max(0, cy - grow)
             c1, r1 = min(cw, cx + cwk + grow), min(ch, cy + chk + grow)
             y0, x0 = r0 * _CELL, c0 * _CELL
-            if crops and (rows + r1 - r0 + gap) * max(width, c1 - c0) * _CELL * _CELL > _CANVAS_PIXELS:
+            if crops and (stacked + r1 - r0 + gap) * max(width, c1 - c0) * _CELL * _CELL > _CANVAS_PIXELS:
                 groups.append(crops)
-                crops, rows, width = [], 0, 0
+                crops, stacked, width = [], 0, 0
             c = d[y0:min(h, r1 * _CELL), x0:min(w, c1 * _CELL)]
             crops.append((i, y0, x0, np.maximum(np.maximum(c[..., 0], c[..., 1]), c[..., 2]),
                           clab[r0:r1, c0:c1] == k))
-            rows, width = rows + r1 - r0 + gap, max(width, c1 - c0)
+            stacked, width = stacked + r1 - r0 + gap, max(width, c1 - c0)
     if crops:
         groups.append(crops)
     kw = dict(threshold=threshold, edge_fraction=edge_fraction, min_area=min_area, gap_cells=gap,
