@@ -17,20 +17,58 @@ def background_plate(frames: np.ndarray) -> np.ndarray:
     """Median of sampled frames (k, row, col, 3) -> the clean tank plate (row, col, 3) uint8.
 
     The value of ``np.median(frames, axis=0).round()``: for an even k the mean of the two middle
-    samples, a half rounded to even. It is taken by one partial sort along each pixel's own samples
-    (made contiguous first), which for 50 frames of 640x480 took 0.67-0.87 s against 1.0-1.04 s for np.median.
+    samples, a half rounded to even. uint8 samples are selected bit by bit (:func:`_lower_median`)
+    on blocks of pixels that stay in cache, without sorting: for 50 frames of 640x480, 0.11 s against
+    0.76-0.91 s for the partial sort this replaced and about 1 s for ``np.median``.
     """
     f = np.asarray(frames)
     k = len(f)
     if k == 0 or f.dtype != np.uint8:
         return np.median(f, axis=0).round().astype(np.uint8)
-    samples = np.ascontiguousarray(f.reshape(k, -1).T)  # (pixels, k)
-    if k % 2:
-        return np.partition(samples, k // 2, axis=1)[:, k // 2].reshape(f.shape[1:])
-    part = np.partition(samples, (k // 2 - 1, k // 2), axis=1)
-    twice = part[:, k // 2 - 1].astype(np.uint16) + part[:, k // 2]
-    half = twice >> 1
-    return (half + (twice & half & 1)).astype(np.uint8).reshape(f.shape[1:])  # .5 rounds to even
+    return _lower_median(f.reshape(k, -1), upper_too=k % 2 == 0).reshape(f.shape[1:])
+
+
+_PIXEL_BLOCK = 1 << 14  # pixels per block of the median: its k samples (and two k-row temporaries) stay in cache
+
+
+def _lower_median(x, *, upper_too):
+    """Per column of the uint8 (k, pixels) ``x``: its lower middle value (sorted position (k - 1) // 2);
+    ``upper_too`` (an even k): the mean of the two middle values, a half rounded to even.
+
+    The r-th smallest of a column is the largest v with fewer than r + 1 samples below v, found bit by
+    bit from the top: eight compares and counts of the k samples. The upper middle is then the lower
+    one if more than k / 2 samples are at most it, else the least sample above it.
+    """
+    k, n = x.shape
+    r = (k - 1) // 2
+    count = np.uint8 if k < 256 else np.uint16
+    out = np.empty(n, np.uint8)
+    m = min(n, _PIXEL_BLOCK)
+    below = np.empty((k, m), bool)
+    wrapped = np.empty((k, m), np.uint8)
+    cnt, cand = np.empty(m, count), np.empty(m, np.uint8)
+    for p0 in range(0, n, _PIXEL_BLOCK):
+        xb = x[:, p0:p0 + _PIXEL_BLOCK]
+        b = xb.shape[1]
+        v, c, lt, nb = out[p0:p0 + b], cand[:b], below[:, :b], cnt[:b]
+        v[:] = 0
+        for bit in (128, 64, 32, 16, 8, 4, 2, 1):
+            np.bitwise_or(v, bit, out=c)
+            np.less(xb, c, out=lt)
+            np.add.reduce(lt.view(np.uint8), axis=0, dtype=count, out=nb)
+            np.copyto(v, c, where=nb <= r)
+        if not upper_too:
+            continue
+        np.less_equal(xb, v, out=lt)
+        np.add.reduce(lt.view(np.uint8), axis=0, dtype=count, out=nb)
+        np.add(v, 1, out=c)
+        y = wrapped[:, :b]
+        np.subtract(xb, c, out=y)  # uint8 wraps: samples above v become 0..254 - v, the others 255 - v..255
+        hi = np.where(nb > k // 2, v, np.minimum.reduce(y, axis=0) + c)
+        twice = v.astype(np.uint16) + hi
+        half = twice >> 1
+        v[:] = half + (twice & half & 1)  # .5 rounds to even
+    return out
 
 
 def _one_sided(frame, plate, polarity, dst):

@@ -334,22 +334,24 @@ def write_chunk(arr, coords, data) -> None:
     arr[sel] = data
 
 
-def read_rows(location: str, rows) -> np.ndarray:
+def read_rows(location: str, rows, band=None) -> np.ndarray:
     """The rows ``rows`` (sorted frame numbers) of the array at ``location``, one read per chunk
     through zarr, or one read per row of a raw array (:class:`RawChunks`), so a few rows out of
-    many chunks never cost whole chunks."""
+    many chunks never cost whole chunks. ``band`` = (b0, b1): only ``[b0:b1]`` of each row's first
+    axis (a band of a frame's image rows, one contiguous read of a raw array)."""
     rows = [int(r) for r in rows]
     arr = open_array(location, "r")
+    b0, b1 = (0, arr.shape[1]) if band is None else (int(band[0]), int(band[1]))
     raw = RawChunks.of(arr)
     if raw is not None:
-        got = [raw.read_rows(r, r + 1) for r in rows]
+        got = [raw.read_rows(r, r + 1, band=band) for r in rows]
         if all(g is not None for g in got):
-            return np.concatenate(got) if got else np.empty((0, *arr.shape[1:]), arr.dtype)
+            return np.concatenate(got) if got else np.empty((0, b1 - b0, *arr.shape[2:]), arr.dtype)
     out, c = [], arr.chunks[0]
     for c0 in sorted({r // c * c for r in rows}):
         part = [r - c0 for r in rows if c0 <= r < c0 + c]
-        out.append(arr[c0:min(arr.shape[0], c0 + c)][part])
-    return np.concatenate(out) if out else np.empty((0, *arr.shape[1:]), arr.dtype)
+        out.append(arr[c0:min(arr.shape[0], c0 + c), b0:b1][part])
+    return np.concatenate(out) if out else np.empty((0, b1 - b0, *arr.shape[2:]), arr.dtype)
 
 
 _ALIGN = 4096  # direct I/O: buffer address, file offset and length in multiples of this
@@ -414,8 +416,9 @@ class RawChunks:
         return self.root.joinpath("c", *(str(int(c)) for c in coords))
 
     # -- reading ------------------------------------------------------------------------------
-    def read_rows(self, start, stop):
-        """Rows ``start:stop`` if they lie in one chunk that spans every other axis, else None."""
+    def read_rows(self, start, stop, band=None):
+        """Rows ``start:stop`` if they lie in one chunk that spans every other axis, else None;
+        ``band`` = (b0, b1): of one row (``stop == start + 1``), only ``[b0:b1]`` of its first axis."""
         c0 = self.chunks[0]
         if start < 0 or stop < 0 or self.chunk_bytes == 0:
             return None  # numpy's negative indices, and empty chunks: zarr's own reading
@@ -423,9 +426,15 @@ class RawChunks:
         if stop <= start or self.chunks[1:] != self.shape[1:] or start // c0 != (stop - 1) // c0:
             return None
         c = start // c0
-        data = self._read(self.path((c,) + (0,) * (len(self.shape) - 1)),
-                          (start - c * c0) * self.row_bytes, (stop - start) * self.row_bytes)
-        return None if data is None else data.view(self.dtype).reshape(stop - start, *self.shape[1:])
+        offset, nbytes, shape = (start - c * c0) * self.row_bytes, (stop - start) * self.row_bytes, self.shape[1:]
+        if band is not None:
+            b0, b1 = max(0, int(band[0])), min(self.shape[1], int(band[1]))
+            if stop != start + 1 or len(self.shape) < 2 or b1 < b0:
+                return None
+            line = self.row_bytes // max(1, self.shape[1])
+            offset, nbytes, shape = offset + b0 * line, (b1 - b0) * line, (b1 - b0, *self.shape[2:])
+        data = self._read(self.path((c,) + (0,) * (len(self.shape) - 1)), offset, nbytes)
+        return None if data is None else data.view(self.dtype).reshape(stop - start, *shape)
 
     def _read(self, path, offset, nbytes):
         try:

@@ -42,6 +42,11 @@ def test_raw_chunks_read_and_write_what_zarr_does(tmp_path, shape, chunks, dtype
         got[...] = 0  # ...and writing to it never reaches the store
     assert np.array_equal(read_block(str(loc), 0, chunks[0]), x[:chunks[0]])
     assert np.array_equal(read_rows(str(loc), [1, 5, 40, n - 1]), x[[1, 5, 40, n - 1]])
+    for band in [(1, 3), (0, shape[1]), (shape[1] - 1, shape[1]), (2, 2)]:  # a band of each row's first axis
+        pick = [1, 5, 40, n - 1]
+        assert [raw.read_rows(r, r + 1, band=band) is not None for r in pick] == [True] * 4
+        got = read_rows(str(loc), pick, band=band)
+        assert got.dtype == x.dtype and np.array_equal(got, x[pick, band[0]:band[1]]), band
     write_block(str(loc), 3, x[3:5] + 1)  # not chunk-aligned: zarr writes it
     y = x.copy()
     y[3:5] += 1
@@ -55,6 +60,7 @@ def test_compressed_and_unwritten_chunks_go_through_zarr(tmp_path):
     assert RawChunks.of(open_array(str(tmp_path / "c"))) is None
     write_block(str(tmp_path / "c"), 0, x)
     assert np.array_equal(read_block(str(tmp_path / "c"), 40, 50), x[40:50])
+    assert np.array_equal(read_rows(str(tmp_path / "c"), [3, 40, 69], band=(2, 5)), x[[3, 40, 69], 2:5])
     _array(tmp_path / "u", x.shape, (32, 6), "uint8", True)
     assert np.array_equal(read_block(str(tmp_path / "u"), 40, 50), np.full((10, 6), 7, np.uint8))
 

@@ -93,14 +93,36 @@ def test_background_plate_is_numpys_median_rounded(k):
         assert np.array_equal(seg.background_plate(frames[:, :, ::-1]), want[:, ::-1])  # not contiguous
 
 
-def test_background_median_by_row_bands_equals_the_whole_median():
-    from fishflow.tasks.ingest import _median_band
+@pytest.mark.parametrize("k", [2, 5, 50, 255, 256, 301])
+def test_background_plate_over_many_pixel_blocks_and_samples(k, monkeypatch):
+    """Blocks that end mid-row, and more samples than a uint8 count holds."""
+    monkeypatch.setattr(seg, "_PIXEL_BLOCK", 97)
+    rng = np.random.default_rng(k)
+    frames = rng.integers(0, 256, (k, 21, 19, 3), dtype=np.uint8)
+    frames[:, :3] = rng.integers(0, 3, (k, 3, 19, 3))  # the extremes: ties at 0 and at 255
+    frames[:, 3:6] = 255 - frames[:, :3]
+    frames[:, 6, :, 0] = 7  # one value only
+    want = np.median(frames, axis=0).round().astype(np.uint8)
+    assert np.array_equal(seg.background_plate(frames), want)
+
+
+@pytest.mark.parametrize("direct", [False, True])
+def test_background_plate_by_row_bands_equals_the_whole_median(tmp_path, direct):
+    import zarr
+
+    from fishflow.store import DIRECT_IO_ATTR, write_block
+    from fishflow.tasks.ingest import _plate_band
 
     rng = np.random.default_rng(0)
-    parts = [rng.integers(0, 256, (k, 37, 11, 3), dtype=np.uint8) for k in (3, 1, 4)]
-    whole = seg.background_plate(np.concatenate(parts))
+    frames = rng.integers(0, 256, (70, 37, 11, 3), dtype=np.uint8)
+    loc = str(tmp_path / "frames")
+    zarr.create_array(store=loc, shape=frames.shape, chunks=(32, 37, 11, 3), dtype="uint8", compressors=None,
+                      attributes={DIRECT_IO_ATTR: direct})
+    write_block(loc, 0, frames)
+    idx = [0, 5, 31, 32, 33, 69]
+    whole = seg.background_plate(frames[idx])
     edges = [0, 5, 20, 37]
-    bands = np.concatenate([_median_band(parts, a, b) for a, b in zip(edges, edges[1:])])
+    bands = np.concatenate([_plate_band(loc, idx, a, b) for a, b in zip(edges, edges[1:])])
     assert np.array_equal(bands, whole)
 
 

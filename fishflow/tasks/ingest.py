@@ -94,12 +94,9 @@ def source(ctx):
     ctx.note(f"{n} frames {size[0]}x{size[1]} at {fps:g} fps from {name}")
 
 
-def _sample_chunk(start, stop, frames_loc, idx):
-    return read_rows(frames_loc, [i for i in idx if start <= i < stop])
-
-
-def _median_band(parts, r0, r1):
-    return seg.background_plate(np.concatenate([p[:, r0:r1] for p in parts]))
+def _plate_band(frames_loc, idx, r0, r1):
+    """The plate's image rows ``r0:r1``: those rows of each sampled frame (one read each), their median."""
+    return seg.background_plate(read_rows(frames_loc, idx, band=(r0, r1)))
 
 
 @task("background", inputs=("frames",), outputs={"plate": "array"}, sections=("background",),
@@ -107,16 +104,14 @@ def _median_band(parts, r0, r1):
 def background(ctx):
     """The clean tank plate: the median of evenly sampled frames.
 
-    Only the chunks holding a sample are read, each once, in parallel; the median itself runs
-    as one task per band of image rows, so it is split over the workers too.
+    One task per band of image rows, as many as the workers: each reads its band of every sample
+    and takes their median, so the samples are read once, in parallel, and never move between
+    workers.
     """
     frames = ctx.input("frames")
     n, h = frames.shape[:2]
-    chunk = frames.chunks[0]
-    idx = np.unique(np.linspace(0, n - 1, min(n, ctx.params["background"].samples)).round().astype(int))
+    idx = [int(i) for i in np.unique(np.linspace(0, n - 1, min(n, ctx.params["background"].samples)).round())]
     loc = ctx.input_location("frames")
-    parts = [ctx.delayed(_sample_chunk, s, min(n, s + chunk), loc, idx, part="sample")
-             for s in sorted({int(i) // chunk * chunk for i in idx})]
     edges = np.linspace(0, h, min(h, max(1, ctx.runner.parallelism)) + 1).round().astype(int)
-    bands = [ctx.delayed(_median_band, parts, int(a), int(b), part="median") for a, b in zip(edges, edges[1:])]
+    bands = [ctx.delayed(_plate_band, loc, idx, int(a), int(b), part="median") for a, b in zip(edges, edges[1:])]
     ctx.out.write_array("plate", np.concatenate(ctx.compute(bands), axis=0))
