@@ -283,14 +283,17 @@ def _canvas_blobs(crops, *, threshold, edge_fraction, k_open, k_close, min_area,
         m = canvas.dilate(canvas.erode(m, k_open), k_open)
     if k_close is not None:
         m = canvas.erode(canvas.dilate(m, k_close), k_close)
-    nb, lab, bstats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
-    keep = bstats[:, cv2.CC_STAT_AREA] >= min_area
+    # the labels alone, areas from the pixels gathered anyway: with its statistics OpenCV's labelling
+    # took 3.5 ms of a 2720 x 152 canvas of 32 frames, against 0.6 ms without (the same labels)
+    nb, lab = cv2.connectedComponents(m, connectivity=8)
+    ys, xs = _nonzero(m)
+    lab_fg = lab[ys, xs]
+    keep = np.bincount(lab_fg, minlength=nb) >= min_area
     keep[0] = False
     n_kept = int(keep.sum())
     remap = np.zeros(nb, np.int64)
     remap[keep] = np.arange(1, n_kept + 1)
-    ys, xs = _nonzero(m)
-    j = remap[lab[ys, xs]]
+    j = remap[lab_fg]
     km = m
     if not keep[1:].all():  # small components dropped
         km = m.copy()
@@ -322,7 +325,7 @@ _CANVAS_PIXELS = 1 << 22  # crops are stacked on canvases of up to about this ma
 
 
 def segment_frames(frames, plate, *, polarity="dark", threshold=25, edge_fraction=0.5, open_radius=1,
-                   close_radius=1, min_area=60, roi=None, wall_margin=2, first_frame=0):
+                   close_radius=1, min_area=60, roi=None, wall_margin=2, first_frame=0, out=None):
     """Segment fish blobs by background subtraction.
 
     Parameters
@@ -347,6 +350,9 @@ def segment_frames(frames, plate, *, polarity="dark", threshold=25, edge_fractio
         A blob whose box comes within this many px of the ROI or frame border is marked ``edge``.
     first_frame : int
         Frame number of ``frames[0]`` (for the table).
+    out : ndarray of shape (t, row, col), uint16, all zeros, optional
+        Where to write the labels. A buffer reused block after block needs only the boxes of the
+        blobs it got zeroed again (:func:`clear_labels`), not a whole new array.
 
     Returns
     -------
@@ -369,7 +375,9 @@ def segment_frames(frames, plate, *, polarity="dark", threshold=25, edge_fractio
     x0r, y0r, x1r, y1r = (0, 0, w, h) if roi is None else [int(v) for v in roi]
     x0r, y0r, x1r, y1r = max(0, x0r), max(0, y0r), min(w, x1r), min(h, y1r)
     plate = np.ascontiguousarray(plate)
-    labels = np.zeros((t, h, w), np.uint16)
+    labels = np.zeros((t, h, w), np.uint16) if out is None else out
+    if labels.shape != (t, h, w) or labels.dtype != np.uint16 or not labels.flags.c_contiguous:
+        raise ValueError(f"out must be a C-contiguous uint16 array of shape {(t, h, w)}")
     pad = 2 * max(open_radius, close_radius, 1)
     grow = -(-pad // _CELL)  # cells around a component: the clean-up's reach (2 x its radius) and the 1-px ring
     gap = max(1, -(-max(open_radius, close_radius) // _CELL))
@@ -430,8 +438,17 @@ def segment_frames(frames, plate, *, polarity="dark", threshold=25, edge_fractio
             | (x1r - x1 < wall_margin + 1) | (y1r - y1 < wall_margin + 1))
     rows = dict(frame=first_frame + b["frame"], label=lbl, x=b["sx"] / b["area"], y=b["sy"] / b["area"],
                 area=b["area"], x0=x0, y0=y0, x1=x1, y1=y1, edge=edge)
-    out = np.lexsort((lbl, b["frame"]))
-    return labels, {c: np.asarray(rows[c][out], dtypes[c]) for c in BLOB_COLUMNS}
+    order = np.lexsort((lbl, b["frame"]))
+    return labels, {c: np.asarray(rows[c][order], dtypes[c]) for c in BLOB_COLUMNS}
+
+
+def clear_labels(labels, blobs, first_frame=0):
+    """Zero the labels :func:`segment_frames` wrote into ``labels`` (its ``out``), given the blob table
+    it returned: every labelled pixel lies in its blob's box."""
+    for f, x0, y0, x1, y1 in zip((blobs["frame"] - first_frame).tolist(), blobs["x0"].tolist(),
+                                 blobs["y0"].tolist(), blobs["x1"].tolist(), blobs["y1"].tolist()):
+        labels[f, y0:y1, x0:x1] = 0
+    return labels
 
 
 def sprite_size(extent_px: float) -> int:

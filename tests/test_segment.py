@@ -257,3 +257,29 @@ def test_percentiles_of_many_blobs_at_once_are_each_blobs_own(n_blobs):
     values = rng.integers(0, 256, len(blob)).astype(np.uint8)
     want = [_percentile(values[blob == j], 90) for j in range(1, n_blobs + 1)]
     assert np.array_equal(_blob_percentiles_90(blob, values, n_blobs), want)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_segment_span_reusing_its_label_buffers_gives_each_blocks_fresh_labels(tmp_path, seed):
+    """segment's chunk task writes chunk after chunk from two reused buffers, each zeroed again only in
+    its last blobs' boxes (seg.clear_labels): what it stores must be each block's own segmentation."""
+    import zarr
+
+    from fishflow.store import read_block, write_block
+    from fishflow.tasks.segment import _segment_span
+
+    rng = np.random.default_rng(seed)
+    h, w, chunk, n = 70, 90, 4, 19  # the last chunk is short
+    frames, plate = _hard_scene(rng, h, w, n)
+    floc, lloc = str(tmp_path / "frames"), str(tmp_path / "labels")
+    zarr.create_array(store=floc, shape=frames.shape, chunks=(chunk, h, w, 3), dtype="uint8", compressors=None)
+    zarr.create_array(store=lloc, shape=(n, h, w), chunks=(chunk, h, w), dtype="uint16")
+    write_block(floc, 0, frames)
+    kw = dict(polarity="dark", threshold=20, edge_fraction=0.5, open_radius=1, close_radius=1, min_area=5,
+              roi=None, wall_margin=2)
+    blobs = _segment_span(0, n, floc, plate, lloc, kw, chunk)
+    want_labels, want = seg.segment_frames(frames, plate, **kw)
+    assert np.array_equal(read_block(lloc, 0, n), want_labels)
+    for k in want:
+        assert np.array_equal(blobs[k], want[k]), k
+    assert len(want["frame"]) > 2 * n  # blobs in most frames: stale labels would show

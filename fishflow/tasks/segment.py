@@ -15,10 +15,20 @@ def _segment_span(start, stop, frames_loc, plate, labels_loc, kw, chunk):
     (:func:`store.iter_row_blocks`) and the last labels written (:func:`store.write_behind`) by
     other threads while this chunk is segmented."""
     tables = []
+    # two label buffers in turn, each zeroed again only where its last blobs were (seg.clear_labels): a
+    # buffer's write has finished by the time the next write is asked for (store.write_behind)
+    bufs = []
     with write_behind() as write:
         for i, frames in enumerate(iter_row_blocks(frames_loc, start, stop, chunk)):
             s = start + i * chunk
-            labels, blobs = seg.segment_frames(frames, plate, first_frame=s, **kw)
+            if len(bufs) < 2:
+                bufs.append([np.zeros((chunk, *frames.shape[1:3]), np.uint16), None])
+            buf = bufs[i % 2]
+            if buf[1] is not None:
+                seg.clear_labels(*buf[1])
+            out = buf[0][:len(frames)]  # the last block may be shorter
+            labels, blobs = seg.segment_frames(frames, plate, first_frame=s, out=out, **kw)
+            buf[1] = (out, blobs, s)
             tables.append(blobs)
             write(labels_loc, s, labels)
     return _concat(tables)
