@@ -283,3 +283,19 @@ def test_segment_span_reusing_its_label_buffers_gives_each_blocks_fresh_labels(t
     for k in want:
         assert np.array_equal(blobs[k], want[k]), k
     assert len(want["frame"]) > 2 * n  # blobs in most frames: stale labels would show
+
+
+def test_bbdt_labels_are_opencvs_default_labels():
+    """segment_frames labels the coarse cells with BBDT, for its faster statistics; the crops, and so the
+    blobs' order, follow the label order of OpenCV's default algorithm (the per-crop code's): they must
+    agree, label for label (neither numbers components in pixel raster order)."""
+    import cv2
+
+    rng = np.random.default_rng(0)
+    for _ in range(400):
+        h, w = (int(v) for v in rng.integers(1, 60, 2))
+        img = (rng.random((h, w)) < rng.uniform(0.02, 0.7)).astype(np.uint8) * 255
+        n, want = cv2.connectedComponents(img, connectivity=8)
+        m, got, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(img, 8, cv2.CV_32S, cv2.CCL_BBDT)
+        assert m == n and np.array_equal(got, want)
+        assert np.array_equal(stats[:, cv2.CC_STAT_AREA], np.bincount(want.ravel(), minlength=n))
