@@ -492,3 +492,21 @@ def test_gated_tiles_take_the_group_path_in_gate_order_and_fall_back_otherwise()
     fast = d._passing_blocks(b[o], m[o], a[o], tile, nb, 0.5)
     assert fast is not None
     assert np.array_equal(np.argwhere(np.triu(fast)), _gated_tiles_brute(b[o], m[o], a[o], tile, 0.5))
+
+
+@pytest.mark.parametrize("shape", [(0, 5), (5, 0), (1, 1), (130, 7), (7, 300), (300, 300)])
+def test_clamp_root_is_numpys_root_of_the_clamped_values(shape):
+    """clamp_root goes through OpenCV for float32 rows; it must give numpy's values, whole or lower triangle,
+    and numpy's own path must serve the arrays OpenCV cannot take (strided rows, float64)."""
+    rng = np.random.default_rng(len(shape) + shape[0])
+    G = (rng.standard_normal(shape) * 1e3).astype(np.float32)
+    if G.size:
+        G.flat[::7], G.flat[::13] = 0, 3.4e38
+    want = np.sqrt(np.maximum(G, 0))
+    assert np.array_equal(d.clamp_root(G.copy()), want)
+    if shape[0] == shape[1]:
+        lo = np.tril(np.ones(shape, bool))
+        assert np.array_equal(d.clamp_root(G.copy(), lower=True)[lo], want[lo])
+    assert np.array_equal(d.clamp_root(np.repeat(G, 2, axis=1)[:, ::2]), want)
+    wide = G.astype(np.float64)
+    assert np.array_equal(d.clamp_root(wide.copy()), np.sqrt(np.maximum(wide, 0)))
