@@ -341,17 +341,18 @@ def read_rows(location: str, rows, band=None) -> np.ndarray:
     axis (a band of a frame's image rows, one contiguous read of a raw array)."""
     rows = [int(r) for r in rows]
     arr = open_array(location, "r")
-    b0, b1 = (0, arr.shape[1]) if band is None else (int(band[0]), int(band[1]))
+    sel = () if band is None else (slice(int(band[0]), int(band[1])),)
+    empty = np.empty((0, *arr.shape[1:]), arr.dtype)[(slice(None), *sel)]
     raw = RawChunks.of(arr)
     if raw is not None:
         got = [raw.read_rows(r, r + 1, band=band) for r in rows]
         if all(g is not None for g in got):
-            return np.concatenate(got) if got else np.empty((0, b1 - b0, *arr.shape[2:]), arr.dtype)
+            return np.concatenate(got) if got else empty
     out, c = [], arr.chunks[0]
     for c0 in sorted({r // c * c for r in rows}):
         part = [r - c0 for r in rows if c0 <= r < c0 + c]
-        out.append(arr[c0:min(arr.shape[0], c0 + c), b0:b1][part])
-    return np.concatenate(out) if out else np.empty((0, b1 - b0, *arr.shape[2:]), arr.dtype)
+        out.append(arr[(slice(c0, min(arr.shape[0], c0 + c)), *sel)][part])
+    return np.concatenate(out) if out else empty
 
 
 _ALIGN = 4096  # direct I/O: buffer address, file offset and length in multiples of this
@@ -428,8 +429,11 @@ class RawChunks:
         c = start // c0
         offset, nbytes, shape = (start - c * c0) * self.row_bytes, (stop - start) * self.row_bytes, self.shape[1:]
         if band is not None:
-            b0, b1 = max(0, int(band[0])), min(self.shape[1], int(band[1]))
-            if stop != start + 1 or len(self.shape) < 2 or b1 < b0:
+            b0, b1 = int(band[0]), int(band[1])
+            if stop != start + 1 or len(self.shape) < 2 or b0 < 0 or b1 < 0:
+                return None  # numpy's negative indices: zarr's own reading
+            b1 = min(self.shape[1], b1)
+            if b1 < b0:
                 return None
             line = self.row_bytes // max(1, self.shape[1])
             offset, nbytes, shape = offset + b0 * line, (b1 - b0) * line, (b1 - b0, *self.shape[2:])

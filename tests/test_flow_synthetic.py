@@ -86,3 +86,20 @@ def test_second_run_is_all_cached(synthetic_store):
     assert lines and all(l[1] == "cached" for l in lines), r.stdout
     r = fishflow("report", store=synthetic_store, check=0)
     assert "report:" in r.stdout
+
+
+def test_background_plate_is_the_median_of_the_samples_whether_frames_are_plain_or_compressed(tmp_path):
+    """`background` reads its bands straight from plain chunk files, and compressed frames a chunk at a time:
+    both give the median of the evenly sampled frames."""
+    plates = []
+    for compress in ("false", "true"):
+        store = tmp_path / f"store_{compress}"
+        fishflow("run", "background", "--scheduler", "local", "-S", "synthetic.frames=90", "-S",
+                 f"source.compress={compress}", "-S", "background.samples=12", store=store, check=0)
+        frames = committed(store, "source").load("frames")
+        idx = np.unique(np.linspace(0, frames.shape[0] - 1, 12).round().astype(int))
+        want = np.median(frames[...][idx], axis=0).round().astype(np.uint8)
+        plate = np.asarray(committed(store, "background").load("plate"))
+        assert np.array_equal(plate, want), compress
+        plates.append(plate)
+    assert np.array_equal(*plates)

@@ -47,6 +47,9 @@ def test_raw_chunks_read_and_write_what_zarr_does(tmp_path, shape, chunks, dtype
         assert [raw.read_rows(r, r + 1, band=band) is not None for r in pick] == [True] * 4
         got = read_rows(str(loc), pick, band=band)
         assert got.dtype == x.dtype and np.array_equal(got, x[pick, band[0]:band[1]]), band
+    for band in [(-3, shape[1]), (shape[1] + 2, shape[1] + 5), (3, 1)]:  # numpy's meanings, through zarr
+        assert np.array_equal(read_rows(str(loc), [1, n - 1], band=band), x[[1, n - 1], band[0]:band[1]]), band
+    assert read_rows(str(loc), [], band=(1, 3)).shape == (0, *x[:, 1:3].shape[1:])
     write_block(str(loc), 3, x[3:5] + 1)  # not chunk-aligned: zarr writes it
     y = x.copy()
     y[3:5] += 1
@@ -219,3 +222,11 @@ def test_local_open_is_zarrs_open_and_sees_every_change(tmp_path):
     g = zarr.open_group(str(tmp_path / "g"), mode="w")
     g.create_array("x", shape=(3,), dtype="uint8")
     assert open_array((str(tmp_path / "g"), "x")).shape == (3,)
+
+
+def test_read_rows_of_a_one_dimensional_array(tmp_path):
+    x = np.arange(70, dtype=np.int64)
+    _array(tmp_path / "v", x.shape, (32,), "int64", False)
+    write_block(str(tmp_path / "v"), 0, x)
+    assert np.array_equal(read_rows(str(tmp_path / "v"), [0, 33, 69]), x[[0, 33, 69]])
+    assert read_rows(str(tmp_path / "v"), []).shape == (0,)

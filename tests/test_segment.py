@@ -126,6 +126,18 @@ def test_background_plate_by_row_bands_equals_the_whole_median(tmp_path, direct)
     assert np.array_equal(bands, whole)
 
 
+def test_background_median_of_sample_chunks_by_row_bands_equals_the_whole_median():
+    """The path of compressed or remote frames: sample chunks read whole, the bands taken from them."""
+    from fishflow.tasks.ingest import _median_band
+
+    rng = np.random.default_rng(0)
+    parts = [rng.integers(0, 256, (k, 37, 11, 3), dtype=np.uint8) for k in (3, 1, 4)]
+    whole = seg.background_plate(np.concatenate(parts))
+    edges = [0, 5, 20, 37]
+    bands = np.concatenate([_median_band(parts, a, b) for a, b in zip(edges, edges[1:])])
+    assert np.array_equal(bands, whole)
+
+
 def test_worker_writes_keep_every_chunk(tmp_path):
     # zarr keeps runtime config out of the metadata: a worker's open must re-apply
     # write_empty_chunks, or chunks equal to the fill value are silently not written

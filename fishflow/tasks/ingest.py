@@ -9,7 +9,7 @@ from .. import segment as seg
 from .. import synthetic, video
 from ..errors import FishflowError
 from ..registry import task
-from ..store import read_rows, write_behind, write_block
+from ..store import raw_rows, read_rows, write_behind, write_block
 
 
 def _source_fingerprint(p):
@@ -99,19 +99,37 @@ def _plate_band(frames_loc, idx, r0, r1):
     return seg.background_plate(read_rows(frames_loc, idx, band=(r0, r1)))
 
 
+def _sample_chunk(start, stop, frames_loc, idx):
+    return read_rows(frames_loc, [i for i in idx if start <= i < stop])
+
+
+def _median_band(parts, r0, r1):
+    return seg.background_plate(np.concatenate([p[:, r0:r1] for p in parts]))
+
+
 @task("background", inputs=("frames",), outputs={"plate": "array"}, sections=("background",),
       stages=("fishflow.segment",))
 def background(ctx):
-    """The clean tank plate: the median of evenly sampled frames.
+    """The clean tank plate: the median of evenly sampled frames, one task per band of image rows (as
+    many as the workers).
 
-    One task per band of image rows, as many as the workers: each reads its band of every sample
-    and takes their median, so the samples are read once, in parallel, and never move between
-    workers.
+    Frames in plain chunk files on a local disk (uncompressed, as ``source`` stores them): each band
+    task reads its own band of every sample, one contiguous read each, so no frame moves between
+    workers. Other frames (compressed, or in a remote store) can only be read a chunk at a time: the
+    chunks holding a sample are read once each, by tasks of their own, and the band tasks take their
+    rows from those.
     """
     frames = ctx.input("frames")
     n, h = frames.shape[:2]
     idx = [int(i) for i in np.unique(np.linspace(0, n - 1, min(n, ctx.params["background"].samples)).round())]
     loc = ctx.input_location("frames")
     edges = np.linspace(0, h, min(h, max(1, ctx.runner.parallelism)) + 1).round().astype(int)
-    bands = [ctx.delayed(_plate_band, loc, idx, int(a), int(b), part="median") for a, b in zip(edges, edges[1:])]
-    ctx.out.write_array("plate", np.concatenate(ctx.compute(bands), axis=0))
+    bands = list(zip(edges[:-1].tolist(), edges[1:].tolist()))
+    if raw_rows(frames) is not None:
+        tasks = [ctx.delayed(_plate_band, loc, idx, a, b, part="median") for a, b in bands]
+    else:
+        chunk = frames.chunks[0]
+        parts = [ctx.delayed(_sample_chunk, s, min(n, s + chunk), loc, idx, part="sample")
+                 for s in sorted({i // chunk * chunk for i in idx})]
+        tasks = [ctx.delayed(_median_band, parts, a, b, part="median") for a, b in bands]
+    ctx.out.write_array("plate", np.concatenate(ctx.compute(tasks), axis=0))
