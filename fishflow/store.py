@@ -26,6 +26,7 @@ An attempt without the marker is never read; the earliest committed attempt of a
 from __future__ import annotations
 
 import contextlib
+import copy
 import errno
 import json
 import mmap
@@ -157,8 +158,6 @@ def _open_local(store: str, path: str, mode: str):
     updates attributes in place)."""
     if mode not in ("r", "r+") or "://" in store:
         return None
-    import dataclasses
-
     from zarr.core.metadata.v3 import ArrayV3Metadata
     from zarr.storage import LocalStore, StorePath
 
@@ -178,7 +177,9 @@ def _open_local(store: str, path: str, mode: str):
         if len(_PARSED) >= _PARSED_MAX:
             _PARSED.clear()
         _PARSED[raw] = md
-    md = dataclasses.replace(md, attributes=json.loads(json.dumps(md.attributes)))
+    # a copy without the validation that dataclasses.replace runs again (0.25 of a 0.48 ms open)
+    md = copy.copy(md)
+    object.__setattr__(md, "attributes", json.loads(json.dumps(md.attributes)))
     local = LocalStore(store, read_only=mode == "r")
     return zarr.Array(zarr.AsyncArray(metadata=md, store_path=StorePath(local, path)))
 
