@@ -159,15 +159,20 @@ def clamp_root(G, *, lower=False):
 
     A float32 array of contiguous rows goes through OpenCV's max and sqrt, in place on each band's
     view (the same values: IEEE square roots): 0.56-0.58 against 1.25 ms a 1000-row diagonal tile.
+    ``G`` must hold no NaN: OpenCV's max turns it into 0 (:func:`distance_tile` checks its rows' norms).
     """
-    fast = G.ndim == 2 and G.dtype == np.float32 and G.strides[1] == G.itemsize
+    fast = G.ndim == 2 and G.dtype == np.float32 and G.strides[1] == G.itemsize and G.strides[0] > 0
     if fast:
         import cv2
     for r0 in range(0, len(G), _BAND):
         g = G[r0:r0 + _BAND, :r0 + _BAND] if lower else G[r0:r0 + _BAND]
-        if fast and g.size:
-            cv2.max(g, 0.0, dst=g)
-            cv2.sqrt(g, dst=g)
+        if fast and g.shape[1] >= 8:  # OpenCV reads an array of up to 4 values as a scalar
+            got = cv2.max(g, 0.0, dst=g)
+            if got.ctypes.data != g.ctypes.data:  # the binding wrote a copy: take its values
+                g[...] = got
+            got = cv2.sqrt(g, dst=g)
+            if got.ctypes.data != g.ctypes.data:
+                g[...] = got
         else:
             np.maximum(g, 0.0, out=g)
             np.sqrt(g, out=g)
@@ -213,6 +218,9 @@ def distance_tile(A, B, a_sq, b_sq, *, diagonal=False, mirror=True):
     A = np.ascontiguousarray(A, np.float32)
     B = A if diagonal else np.ascontiguousarray(B, np.float32)
     p, q = len(A), len(B)
+    if not (np.isfinite(a_sq).all() and np.isfinite(b_sq).all()):
+        raise ValueError("feature rows with NaN or infinite values (their squared norms are not finite): "
+                         "their distances are undefined")
     G = norms_sum(a_sq, b_sq, lower=diagonal)
     if p and q and A.shape[1]:
         if diagonal:

@@ -41,7 +41,7 @@ def _lower_median(x, *, upper_too):
     """
     k, n = x.shape
     r = (k - 1) // 2
-    count = np.uint8 if k < 256 else np.uint16
+    count = np.uint8 if k < 1 << 8 else np.uint16 if k < 1 << 16 else np.uint32
     out = np.empty(n, np.uint8)
     m = min(n, _PIXEL_BLOCK)
     below = np.empty((k, m), bool)

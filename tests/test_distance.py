@@ -494,7 +494,8 @@ def test_gated_tiles_take_the_group_path_in_gate_order_and_fall_back_otherwise()
     assert np.array_equal(np.argwhere(np.triu(fast)), _gated_tiles_brute(b[o], m[o], a[o], tile, 0.5))
 
 
-@pytest.mark.parametrize("shape", [(0, 5), (5, 0), (1, 1), (130, 7), (7, 300), (300, 300)])
+@pytest.mark.parametrize("shape", [(0, 5), (5, 0), (1, 1), (1, 4), (4, 1), (2, 2), (130, 7), (130, 8), (7, 300),
+                                   (300, 300)])
 def test_clamp_root_is_numpys_root_of_the_clamped_values(shape):
     """clamp_root goes through OpenCV for float32 rows; it must give numpy's values, whole or lower triangle,
     and numpy's own path must serve the arrays OpenCV cannot take (strided rows, float64)."""
@@ -508,5 +509,16 @@ def test_clamp_root_is_numpys_root_of_the_clamped_values(shape):
         lo = np.tril(np.ones(shape, bool))
         assert np.array_equal(d.clamp_root(G.copy(), lower=True)[lo], want[lo])
     assert np.array_equal(d.clamp_root(np.repeat(G, 2, axis=1)[:, ::2]), want)
+    assert np.array_equal(d.clamp_root(G[::-1].copy()[::-1]), want)  # rows in reverse order in memory
     wide = G.astype(np.float64)
     assert np.array_equal(d.clamp_root(wide.copy()), np.sqrt(np.maximum(wide, 0)))
+
+
+def test_a_tile_of_rows_with_nan_or_infinite_values_is_refused():
+    rng = np.random.default_rng(0)
+    A = rng.standard_normal((5, 8)).astype(np.float32)
+    for bad in (np.nan, np.inf):
+        B = A.copy()
+        B[2, 3] = bad
+        with pytest.raises(ValueError, match="NaN or infinite"):
+            d.distance_tile(A, B, d.sq_norms(A), d.sq_norms(B))

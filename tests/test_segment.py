@@ -106,6 +106,13 @@ def test_background_plate_over_many_pixel_blocks_and_samples(k, monkeypatch):
     assert np.array_equal(seg.background_plate(frames), want)
 
 
+def test_background_plate_of_more_samples_than_a_uint16_count_holds():
+    frames = np.random.default_rng(1).integers(0, 256, (70001, 1, 2, 3), dtype=np.uint8)
+    frames[:35000, 0, 0] = 9  # one value holds nearly half the samples
+    frames[:, 0, 1] = np.random.default_rng(2).integers(0, 4, (70001, 3))  # all 70001 below 128: counts pass 65535
+    assert np.array_equal(seg.background_plate(frames), np.median(frames, axis=0).round().astype(np.uint8))
+
+
 @pytest.mark.parametrize("direct", [False, True])
 def test_background_plate_by_row_bands_equals_the_whole_median(tmp_path, direct):
     import zarr
