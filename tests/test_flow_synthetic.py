@@ -94,7 +94,7 @@ def test_background_plate_is_the_median_of_the_samples_whether_frames_are_plain_
     plates = []
     for compress in ("false", "true"):
         store = tmp_path / f"store_{compress}"
-        fishflow("run", "background", "--scheduler", "local", "-S", "synthetic.frames=90", "-S",
+        fishflow("run", "background", "--scheduler", "threads", "-S", "synthetic.frames=90", "-S",
                  f"source.compress={compress}", "-S", "background.samples=12", store=store, check=0)
         frames = committed(store, "source").load("frames")
         idx = np.unique(np.linspace(0, frames.shape[0] - 1, 12).round().astype(int))
