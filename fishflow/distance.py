@@ -167,12 +167,8 @@ def clamp_root(G, *, lower=False):
     for r0 in range(0, len(G), _BAND):
         g = G[r0:r0 + _BAND, :r0 + _BAND] if lower else G[r0:r0 + _BAND]
         if fast and g.shape[1] >= 8:  # OpenCV reads an array of up to 4 values as a scalar
-            got = cv2.max(g, 0.0, dst=g)
-            if got.ctypes.data != g.ctypes.data:  # the binding wrote a copy: take its values
-                g[...] = got
-            got = cv2.sqrt(g, dst=g)
-            if got.ctypes.data != g.ctypes.data:
-                g[...] = got
+            cv2.max(g, 0.0, dst=g)  # rows of float32 in forward order: OpenCV writes into g itself
+            cv2.sqrt(g, dst=g)
         else:
             np.maximum(g, 0.0, out=g)
             np.sqrt(g, out=g)
