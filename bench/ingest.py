@@ -150,6 +150,9 @@ def main():
     ap.add_argument("--repeat", type=int, default=1,
                     help="rounds of (bare decode, then the ingest run): on a shared VM whose speed drifts, each "
                          "round's own ratio and their median say more than one pair")
+    ap.add_argument("--apart", action=argparse.BooleanOptionalAction, default=True,
+                    help="also time the three tasks one by one (fishflow run --no-one-pass), after a bare decode of "
+                         "its own")
     ap.add_argument("--store", default=None, help="store location (default: WORKDIR/store)")
     ap.add_argument("-S", dest="overrides", action="append", default=[], help="extra parameter, key=value")
     args = ap.parse_args()
@@ -199,7 +202,13 @@ def main():
     floor = (decode_s + write_s) / (os.cpu_count() or 1)
     print(f"floor for decoding and storing the frames alone, split over {os.cpu_count()} cores: {floor:.2f} s; "
           f"source+background+segment take {work_s / floor:.2f} x that")
-    if direct is not None:
+    one_pass = all("one pass" in (t.get("reason") or "") for t in ours)
+    if direct is not None and one_pass:
+        disk = direct_s + flush_s
+        print(f"they ran as one pass (decode, store, segment each chunk): it cannot beat the decode split over the "
+              f"cores ({decode_s / (os.cpu_count() or 1):.2f} s) nor the disk taking the frames (direct write + "
+              f"flush, {disk:.2f} s); it took {work_s:.2f} s")
+    elif direct is not None:
         disk = direct_s + flush_s
         print(f"source alone cannot beat the decode split over the cores ({decode_s / (os.cpu_count() or 1):.2f} s) "
               f"nor the disk taking the frames (direct write + flush, {disk:.2f} s); it took {tasks['source']:.2f} s")
@@ -207,6 +216,14 @@ def main():
     print(f"peak resident memory, driver + workers: {peak_rss / 2**30:.2f} GiB (target <= 1.5 GB; raw clip "
           f"{raw / 2**30:.2f} GiB)")
     print(f"CPU cores: {os.cpu_count()}, scheduler: {args.scheduler}")
+    if args.apart:  # the same run with the three tasks one by one: what the one pass saves (or costs) here
+        d_s, _ = decode_loop(clip)
+        time.sleep(5)
+        rec_a, _, peak_a = ingest_run(cmd + ["--no-one-pass"], store)
+        w_a = task_span(rec_a)
+        secs = ", ".join(f"{t['id']} {t['seconds']:.2f}" for t in ingest_tasks(rec_a))
+        print(f"the three tasks one by one (fishflow run --no-one-pass), timed after a bare decode of {d_s:.2f} s: "
+              f"{w_a:.2f} s ({secs}), ratio {d_s / w_a:.2f}, peak {peak_a / 2**30:.2f} GiB")
     if args.repeat > 1:
         ratios = [decode_s / work_s]
         for k in range(2, args.repeat + 1):

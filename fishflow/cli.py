@@ -143,7 +143,7 @@ def cmd_run(args):
                 print(f"dask dashboard: none ({why}); no dask performance report either", flush=True)
             with _dask_report(runner, store, run_id) as report:
                 engine.execute(store, [instances], runner, log=lambda m: print(m, flush=True), done=done,
-                               need=need)
+                               need=need, fuse=args.one_pass)
         record["status"] = "ok"
     except BaseException as e:
         record["status"] = "failed"
@@ -533,6 +533,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="run the flow (or up to the named tasks)")
     p.add_argument("tasks", nargs="*", metavar="TASK")
     _common(p)
+    p.add_argument("--no-one-pass", dest="one_pass", action="store_false",
+                   help="run every task on its own: by default, where a run computes source, background and "
+                        "segment, they take one pass over the frames (segmented as they are decoded; the same "
+                        "outputs)")
     p.set_defaults(fn=cmd_run)
     p = sub.add_parser("status", help="each task up to date or stale, and why")
     p.add_argument("tasks", nargs="*", metavar="TASK")

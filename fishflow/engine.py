@@ -21,7 +21,7 @@ import numpy as np
 from .errors import FishflowError, io_cause
 from .flow import Flow
 from .params import Params
-from .registry import TASKS, code_fingerprint
+from .registry import FUSIONS, TASKS, code_fingerprint
 from .store import Committed, Store
 
 __all__ = ["SCHEMA_VERSION", "Instance", "plan", "status", "execute", "Context"]
@@ -248,13 +248,17 @@ class Outcome:
 def run_instance(store: Store, inst: Instance, runner, log) -> Outcome:
     """Run ``inst`` unless its output is committed. An I/O failure (the store or a file went away)
     becomes one clear error naming the task; what finished before it stays committed."""
+    return _io_errors_named(inst.id, store, _run_instance, store, inst, runner, log)
+
+
+def _io_errors_named(what, store, fn, *args):
     try:
-        return _run_instance(store, inst, runner, log)
+        return fn(*args)
     except Exception as e:
         cause = io_cause(e)
         if cause is None:
             raise
-        raise FishflowError(f"task '{inst.id}' stopped on an I/O error ({format_exception(cause)}); store "
+        raise FishflowError(f"task '{what}' stopped on an I/O error ({format_exception(cause)}); store "
                             f"{store.url_root}: the tasks committed before it are kept; fix the cause and run "
                             f"again to resume") from e
 
@@ -306,15 +310,77 @@ def to_run(store: Store, instances: dict[str, Instance], targets=None) -> set[st
     return need
 
 
+def fusable(store: Store, head: Instance, instances, need=None):
+    """The registered fusion (``registry.fusion``) and chain of instances that can run as one pass
+    starting at ``head``, or None: every task of the chain must be computed by this run (not committed,
+    in ``need``), each found once among ``instances`` (a sweep over a later task's parameters has several
+    and runs them the usual way), each reading only outputs of the tasks before it in the chain."""
+    for fu in FUSIONS:
+        if fu.runs[0] != head.run:
+            continue
+        chain = [head]
+        for run in fu.runs[1:]:
+            keys = {i.key for i in chain}
+            found = {i.key: i for i in instances if i.run == run and i.key not in keys and i.inputs
+                     and all(k in keys for (_, k, _) in i.inputs.values())}
+            if len(found) != 1:
+                break
+            chain.append(next(iter(found.values())))
+        else:
+            if all((need is None or i.key in need) and not store.committed(i.id, i.key) for i in chain):
+                return fu, chain
+    return None
+
+
+def run_fused(store: Store, fu, chain: list[Instance], runner, log) -> list[Outcome]:
+    """Run ``chain`` (from :func:`fusable`) as one pass: each task gets its own context and staging; the
+    tasks the fusion finishes are committed in chain order, each with its own key and metadata, as its
+    own run would commit it. Returns their outcomes (the rest are left to run the usual way)."""
+    return _io_errors_named(f"{chain[0].id}' (one pass with '{', '.join(i.id for i in chain[1:])}", store,
+                            _run_fused, store, fu, chain, runner, log)
+
+
+def _run_fused(store, fu, chain, runner, log):
+    reasons = [why_stale(store, i) for i in chain]
+    t0, started = time.perf_counter(), time.time()
+    stagings, outcomes = [], []
+    try:
+        for inst in chain:
+            stagings.append(store.staging(inst.id, inst.key))
+        ctxs = [Context(inst, store, st, runner, log) for inst, st in zip(chain, stagings)]
+        finished = int(fu.fn(ctxs))
+        names = ", ".join(i.id for i in chain[:finished])
+        for inst, st, ctx, reason in list(zip(chain, stagings, ctxs, reasons))[:finished]:
+            missing = [o for o in inst.spec.outputs if o not in st.kinds]
+            if missing:
+                raise RuntimeError(f"task {inst.id} did not write outputs {missing}")
+            secs = time.perf_counter() - t0
+            st.commit({"material": inst.material, "metrics": ctx.metrics, "seconds": secs, "notes": ctx.notes,
+                       "one_pass": [i.id for i in chain[:finished]]})
+            store.write_ref(inst.id, {"key": inst.key, "material": inst.material, "values": inst.values})
+            outcomes.append(Outcome(inst.id, inst.key, "ran", secs, f"{reason}; one pass: {names}", ctx.metrics,
+                                    started=started, finished=time.time()))
+    finally:
+        for st in stagings[len(outcomes):]:  # what was not committed (all of it, after a failure)
+            try:
+                st.abort()
+            except Exception as e:
+                if io_cause(e) is None:
+                    raise
+    return outcomes
+
+
 def execute(store: Store, groups: list[dict[str, Instance]], runner, log=print, parallel=False, done=None,
-            need=None):
+            need=None, fuse=True):
     """Run every instance of every group (a group = one parameter point), each unique key once.
 
     Instances shared by several groups (same key) run once. With ``parallel``, independent instances run
     at the same time (their dask work shares the cluster). Returns ``{key: Outcome}``; ``done``, if given,
     is filled as tasks finish, so a caller still knows what finished when a later task fails.
     ``need`` (keys, from ``to_run``; None: all): an instance outside it whose output is missing is
-    ``skipped``, not run.
+    ``skipped``, not run. ``fuse``: tasks that a registered fusion can run in one pass (``source``,
+    ``background`` and ``segment`` decode, take the plate and segment each chunk of frames once) run so;
+    False runs every task on its own.
     """
     unique: dict[str, Instance] = {}
     deps: dict[str, set] = {}
@@ -328,36 +394,55 @@ def execute(store: Store, groups: list[dict[str, Instance]], runner, log=print, 
     done = {} if done is None else done
     lock = threading.Lock()
 
+    def log_outcome(key, out):
+        inst = unique[key]
+        tail = f"  ({out.reason})" if out.reason else ""
+        if len(groups) > 1:  # a sweep: which points this result serves
+            pts = points[key]
+            tail += "  [all points]" if len(pts) == len(groups) else \
+                f"  [point{'s' if len(pts) > 1 else ''} {', '.join(map(str, pts))}]"
+        log(f"{inst.id:<16} {out.status:<7} {out.seconds:7.2f}s  {inst.key[:10]}{tail}")
+
     def one(key):
+        """Run ``key``, with the tasks after it where a registered fusion runs them in one pass: their
+        outcomes by key."""
         inst = unique[key]
         if need is not None and key not in need and not store.committed(inst.id, inst.key):
-            out = Outcome(inst.id, key, "skipped", 0.0, "output missing, but no named task needs it")
+            outs = {key: Outcome(inst.id, key, "skipped", 0.0, "output missing, but no named task needs it")}
         else:
-            out = run_instance(store, inst, runner, log)
+            outs = {}
+            found = fusable(store, inst, [unique[k] for k in order if k not in done], need) if fuse else None
+            if found is not None:
+                outs = {o.key: o for o in run_fused(store, *found, runner, log)}
+            if key not in outs:  # no fusion, or it declined
+                outs[key] = run_instance(store, inst, runner, log)
         with lock:
-            tail = f"  ({out.reason})" if out.reason else ""
-            if len(groups) > 1:  # a sweep: which points this result serves
-                pts = points[key]
-                tail += "  [all points]" if len(pts) == len(groups) else \
-                    f"  [point{'s' if len(pts) > 1 else ''} {', '.join(map(str, pts))}]"
-            log(f"{inst.id:<16} {out.status:<7} {out.seconds:7.2f}s  {inst.key[:10]}{tail}")
-        return out
+            for k, out in outs.items():
+                log_outcome(k, out)
+        return outs
 
     if not parallel:
         for key in order:
-            done[key] = one(key)
+            if key not in done:
+                done.update(one(key))
         return done
     pending = set(order)
     running = {}
     with ThreadPoolExecutor(max_workers=4) as pool:
         while pending or running:
+            with lock:
+                pending -= set(done)
             for key in [k for k in order if k in pending and deps[k] <= set(done)]:
                 pending.discard(key)
                 running[pool.submit(one, key)] = key
+            if not running:
+                if pending:  # cannot happen: every input of a planned task is planned before it
+                    raise RuntimeError(f"tasks whose inputs never run: {sorted(unique[k].id for k in pending)}")
+                continue
             finished, _ = wait(list(running), return_when=FIRST_COMPLETED)
             for f in finished:
-                key = running.pop(f)
-                done[key] = f.result()
+                running.pop(f)
+                done.update(f.result())
     return done
 
 

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 from types import ModuleType
 from typing import Callable
 
-__all__ = ["TaskSpec", "TASKS", "task", "code_fingerprint"]
+__all__ = ["TaskSpec", "TASKS", "task", "Fusion", "FUSIONS", "fusion", "code_fingerprint"]
 
 
 @dataclass(frozen=True)
@@ -45,6 +45,35 @@ def task(name, *, inputs=(), outputs, sections=(), stages=(), fingerprint=None, 
     def deco(fn):
         TASKS[name] = TaskSpec(name, fn, tuple(inputs), dict(outputs), tuple(sections), tuple(stages),
                                fingerprint, (fn.__doc__ or "").strip().split("\n")[0], key_params)
+        return fn
+
+    return deco
+
+
+@dataclass(frozen=True)
+class Fusion:
+    """Registered tasks that can run as one pass when a run computes all of them.
+
+    ``runs`` is a chain of registered task names: each one after the first reads only the outputs of
+    those before it. ``fn(contexts)`` gets one engine ``Context`` per task (in chain order), each with
+    its own staging output, and returns how many of the leading tasks it finished: their outputs are
+    committed in order, as each task's own run would commit them (same keys, same outputs), and the
+    engine runs the rest the usual way. A fusion may finish none (it declines: the run goes on as if it
+    did not exist), so it never has to handle a case the tasks themselves handle.
+    """
+
+    runs: tuple
+    fn: Callable
+
+
+FUSIONS: list[Fusion] = []
+
+
+def fusion(*runs):
+    """Register ``fn(contexts) -> int`` as a one-pass way to run the chain of tasks ``runs``."""
+
+    def deco(fn):
+        FUSIONS.append(Fusion(tuple(runs), fn))
         return fn
 
     return deco

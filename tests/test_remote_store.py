@@ -314,7 +314,8 @@ def test_sigkill_then_resume_on_s3(s3):
                          stderr=subprocess.DEVNULL, env={**os.environ, **s3})
     st = RemoteStore(url)
     deadline = time.time() + 240
-    while time.time() < deadline and not any(tid == "background" for tid, _ in _committed_attempts(st)):
+    while time.time() < deadline and not any(tid == "background" and done
+                                             for (tid, _), done in _committed_attempts(st).items()):
         time.sleep(0.1)
     time.sleep(0.3)
     p.send_signal(signal.SIGKILL)

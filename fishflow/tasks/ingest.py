@@ -8,8 +8,8 @@ import numpy as np
 from .. import segment as seg
 from .. import synthetic, video
 from ..errors import FishflowError
-from ..registry import task
-from ..store import raw_rows, read_rows, write_behind, write_block
+from ..registry import fusion, task
+from ..store import raw_rows, read_rows, write_behind
 
 
 def _source_fingerprint(p):
@@ -30,19 +30,158 @@ def _source_key_params(values):
     return values
 
 
-def _render_chunk(start, stop, traj, color, seed, frames_loc, mask_loc, offset):
+class _OnePass:
+    """What a chunk task of the one pass (:func:`ingest_one_pass`) does with each block of frames it
+    stores: segments it (``tasks.segment.BlockSegmenter``), and compares the frames sampled for the
+    plate that lie in it with those samples, as decoded before."""
+
+    def __init__(self, pass_args, chunk, write):
+        make, plate, labels_loc, kw, self.idx, self.samples = pass_args
+        self.segmenter = make(plate, labels_loc, kw, chunk, write)
+        self.same = True
+
+    def __call__(self, start, block):
+        for k, f in enumerate(self.idx):
+            if start <= f < start + len(block):
+                self.same = self.same and np.array_equal(block[f - start], self.samples[k])
+        self.segmenter(start, block)
+
+    def result(self):
+        return self.segmenter.table(), self.same
+
+
+def _render_chunk(start, stop, traj, color, seed, frames_loc, mask_loc, offset, pass_args=None):
     frames, masks = synthetic.render(traj, start + offset, stop + offset, color=color, seed=seed)
-    write_block(frames_loc, start, frames)
-    write_block(mask_loc, start, masks)
+    with write_behind() as write:
+        write(frames_loc, start, frames)
+        one_pass = None if pass_args is None else _OnePass(pass_args, stop - start, write)
+        if one_pass is not None:  # the chunk segmented as it is stored
+            one_pass(start, frames)
+        write(mask_loc, start, masks)
+    return None if one_pass is None else one_pass.result()
 
 
-def _decode_span(start, stop, info, frames_loc, offset, chunk):
+def _decode_span(start, stop, info, frames_loc, offset, chunk, pass_args=None):
     """Decode frames ``start:stop`` (several zarr chunks): one open and seek, two chunk buffers, each
-    chunk written (:func:`store.write_behind`) while the next one decodes into the other buffer."""
-    with write_behind() as write, \
+    chunk written (:func:`store.write_behind`) while the next one decodes into the other buffer. With
+    ``pass_args`` (:func:`ingest_one_pass`), each chunk is also segmented as it is written, its labels
+    written by a second writer thread: returns the blobs, and whether the sampled frames matched."""
+    with write_behind() as write, write_behind() as write_labels, \
             contextlib.closing(video.iter_blocks(info, start + offset, stop + offset, chunk, buffers=2)) as blocks:
+        one_pass = None if pass_args is None else _OnePass(pass_args, chunk, write_labels)
         for i, block in enumerate(blocks):  # closing: a failed write releases the capture at once
             write(frames_loc, start + i * chunk, block)
+            if one_pass is not None:  # reads the block while it is written: neither changes it
+                one_pass(start + i * chunk, block)
+    return None if one_pass is None else one_pass.result()
+
+
+def _sample_video(info, frames):
+    return video.read_frames(info, frames)
+
+
+def _sample_synthetic(traj, color, seed, frames):
+    return np.concatenate([synthetic.render(traj, f, f + 1, color=color, seed=seed)[0] for f in frames])
+
+
+class _Source:
+    """``source``'s work, set up in its staging (the checks made, the arrays created): the chunk tasks
+    (:meth:`tasks`), the frames of a few frame numbers (:meth:`samples`) and what is written once the
+    frames are in (:meth:`finish`)."""
+
+    def __init__(self, ctx):
+        p, s = ctx.params["source"], ctx.params["synthetic"]
+        self.ctx, chunk = ctx, p.chunk
+        self.chunk = chunk
+        if p.path:
+            info = video.probe(p.path)
+            start, stop = p.start, min(info.n_frames, p.stop if p.stop is not None else info.n_frames)
+            n = stop - start
+            if n <= 0:
+                raise FishflowError(f"source.start={p.start} / source.stop={p.stop} select no frames of "
+                                    f"{p.path} ({info.n_frames} frames)")
+            self.info, self.traj = info, None
+            self.loc = ctx.out.create_array("frames", (n, info.height, info.width, 3), "uint8",
+                                            (chunk, info.height, info.width, 3), kind="frames",
+                                            compress=p.compress, direct_io=p.direct_io)
+            self.fps, self.size, self.name = info.fps, (info.width, info.height), p.path
+        else:
+            if s.color not in synthetic.COLORS:
+                raise FishflowError(f"synthetic.color = {s.color!r} is not one of {', '.join(synthetic.COLORS)}")
+            total = s.frames
+            start, stop = p.start, min(total, p.stop if p.stop is not None else total)
+            n = stop - start
+            if n <= 0:
+                raise FishflowError(f"source.start/stop select no frames of the {total}-frame synthetic clip")
+            self.info = None
+            self.traj = synthetic.simulate(total, width=s.width, height=s.height, fish_length=s.fish_length,
+                                           seed=s.seed, fps=s.fps)
+            self.loc = ctx.out.create_array("frames", (n, s.height, s.width, 3), "uint8",
+                                            (chunk, s.height, s.width, 3), kind="frames", compress=p.compress,
+                                            direct_io=p.direct_io)
+            self.mloc = ctx.out.create_array("truth_mask", (n, s.height, s.width), "bool", (chunk, s.height, s.width),
+                                             kind="frames")
+            self.color, self.seed = s.color, s.seed
+            self.fps, self.size, self.name = s.fps, (s.width, s.height), f"synthetic(seed={s.seed}, color={s.color})"
+        self.n, self.start, self.stop = n, start, stop
+        self._shared = None
+
+    @property
+    def shape(self):
+        return (self.n, self.size[1], self.size[0])
+
+    def _share(self):
+        if self._shared is None:
+            self._shared = self.ctx.share(self.info if self.traj is None else self.traj,
+                                          "info" if self.traj is None else "traj")
+        return self._shared
+
+    def tasks(self, one_pass=None):
+        """The chunk tasks (delayed) that store the frames. With ``one_pass`` (``BlockSegmenter``, the
+        plate, the labels' location, ``segment_frames``' options, the sampled frame numbers and frames),
+        each also segments its frames and returns their blobs (:class:`_OnePass`); it gets only the
+        samples that lie in its frames."""
+        ctx, n, chunk = self.ctx, self.n, self.chunk
+        span = ctx.span(n, chunk) if self.traj is None else chunk
+        tasks = []
+        for s in range(0, n, span):
+            e = min(n, s + span)
+            pass_args = None
+            if one_pass is not None:
+                *head, idx, samples = one_pass
+                own = [k for k, f in enumerate(idx) if s <= f < e]
+                pass_args = (*head, [idx[k] for k in own], samples[own])
+            if self.traj is None:
+                tasks.append(ctx.delayed(_decode_span, s, e, self._share(), self.loc, self.start, chunk, pass_args))
+            else:
+                tasks.append(ctx.delayed(_render_chunk, s, e, self._share(), self.color, self.seed, self.loc,
+                                         self.mloc, self.start, pass_args))
+        return tasks
+
+    def samples(self, idx):
+        """Delayed tasks, one per worker, that give the frames ``idx`` (sorted) as decoding them gives them."""
+        parts = np.array_split(np.asarray(idx, int) + self.start, min(len(idx), max(1, self.ctx.runner.parallelism)))
+        if self.traj is None:
+            return [self.ctx.delayed(_sample_video, self._share(), part.tolist(), part="sample") for part in parts]
+        return [self.ctx.delayed(_sample_synthetic, self._share(), self.color, self.seed, part.tolist(),
+                                 part="sample") for part in parts]
+
+    def finish(self):
+        ctx, n, start, stop = self.ctx, self.n, self.start, self.stop
+        if self.traj is None:
+            ctx.out.write_table("truth", {"frame": np.zeros(0, np.int64)})
+            ctx.out.write_array("truth_midline", np.zeros((0, 16, 2), np.float32))
+            ctx.out.create_array("truth_mask", (0, self.size[1], self.size[0]), "bool", (self.chunk, 1, 1),
+                                 kind="frames")
+        else:
+            truth = synthetic.truth_table(self.traj)
+            truth = {k: np.asarray(v)[start:stop] for k, v in truth.items()}
+            truth["frame"] = np.arange(n)
+            ctx.out.write_table("truth", truth)
+            ctx.out.write_array("truth_midline", np.asarray(self.traj.midline, np.float32)[start:stop])
+        ctx.out.write_json("info", {"fps": self.fps, "width": self.size[0], "height": self.size[1], "n_frames": n,
+                                    "source": self.name, "first_frame": start})
+        ctx.note(f"{n} frames {self.size[0]}x{self.size[1]} at {self.fps:g} fps from {self.name}")
 
 
 @task("source", outputs={"frames": "frames", "truth": "table", "truth_midline": "array",
@@ -51,47 +190,14 @@ def _decode_span(start, stop, info, frames_loc, offset, chunk):
       fingerprint=_source_fingerprint, key_params=_source_key_params)
 def source(ctx):
     """Read a video, an image folder or the built-in synthetic clip into the store (streaming)."""
-    p, s = ctx.params["source"], ctx.params["synthetic"]
-    chunk = p.chunk
-    if p.path:
-        info = video.probe(p.path)
-        start, stop = p.start, min(info.n_frames, p.stop if p.stop is not None else info.n_frames)
-        n = stop - start
-        if n <= 0:
-            raise FishflowError(f"source.start={p.start} / source.stop={p.stop} select no frames of "
-                                f"{p.path} ({info.n_frames} frames)")
-        loc = ctx.out.create_array("frames", (n, info.height, info.width, 3), "uint8",
-                                   (chunk, info.height, info.width, 3), kind="frames", compress=p.compress,
-                                   direct_io=p.direct_io)
-        ctx.map_chunks(_decode_span, n, ctx.span(n, chunk), ctx.share(info, "info"), loc, start, chunk)
-        ctx.out.write_table("truth", {"frame": np.zeros(0, np.int64)})
-        ctx.out.write_array("truth_midline", np.zeros((0, 16, 2), np.float32))
-        ctx.out.create_array("truth_mask", (0, info.height, info.width), "bool", (chunk, 1, 1), kind="frames")
-        fps, size, name = info.fps, (info.width, info.height), p.path
-    else:
-        if s.color not in synthetic.COLORS:
-            raise FishflowError(f"synthetic.color = {s.color!r} is not one of {', '.join(synthetic.COLORS)}")
-        total = s.frames
-        start, stop = p.start, min(total, p.stop if p.stop is not None else total)
-        n = stop - start
-        if n <= 0:
-            raise FishflowError(f"source.start/stop select no frames of the {total}-frame synthetic clip")
-        traj = synthetic.simulate(total, width=s.width, height=s.height, fish_length=s.fish_length,
-                                  seed=s.seed, fps=s.fps)
-        floc = ctx.out.create_array("frames", (n, s.height, s.width, 3), "uint8", (chunk, s.height, s.width, 3),
-                                    kind="frames", compress=p.compress, direct_io=p.direct_io)
-        mloc = ctx.out.create_array("truth_mask", (n, s.height, s.width), "bool", (chunk, s.height, s.width),
-                                    kind="frames")
-        ctx.map_chunks(_render_chunk, n, chunk, ctx.share(traj, "traj"), s.color, s.seed, floc, mloc, start)
-        truth = synthetic.truth_table(traj)
-        truth = {k: np.asarray(v)[start:stop] for k, v in truth.items()}
-        truth["frame"] = np.arange(n)
-        ctx.out.write_table("truth", truth)
-        ctx.out.write_array("truth_midline", np.asarray(traj.midline, np.float32)[start:stop])
-        fps, size, name = s.fps, (s.width, s.height), f"synthetic(seed={s.seed}, color={s.color})"
-    ctx.out.write_json("info", {"fps": fps, "width": size[0], "height": size[1], "n_frames": n,
-                                "source": name, "first_frame": start})
-    ctx.note(f"{n} frames {size[0]}x{size[1]} at {fps:g} fps from {name}")
+    src = _Source(ctx)
+    ctx.compute(src.tasks())
+    src.finish()
+
+
+def sample_index(n, samples):
+    """The frame numbers whose median is the plate: ``samples`` evenly spaced over ``n`` frames."""
+    return [int(i) for i in np.unique(np.linspace(0, n - 1, min(n, samples)).round())]
 
 
 def _plate_band(frames_loc, idx, r0, r1):
@@ -121,7 +227,7 @@ def background(ctx):
     """
     frames = ctx.input("frames")
     n, h = frames.shape[:2]
-    idx = [int(i) for i in np.unique(np.linspace(0, n - 1, min(n, ctx.params["background"].samples)).round())]
+    idx = sample_index(n, ctx.params["background"].samples)
     loc = ctx.input_location("frames")
     edges = np.linspace(0, h, min(h, max(1, ctx.runner.parallelism)) + 1).round().astype(int)
     bands = list(zip(edges[:-1].tolist(), edges[1:].tolist()))
@@ -133,3 +239,49 @@ def background(ctx):
                  for s in sorted({i // chunk * chunk for i in idx})]
         tasks = [ctx.delayed(_median_band, parts, a, b, part="median") for a, b in bands]
     ctx.out.write_array("plate", np.concatenate(ctx.compute(tasks), axis=0))
+
+
+@fusion("source", "background", "segment")
+def ingest_one_pass(contexts):
+    """``source``, ``background`` and ``segment`` in one pass over the frames, where a run computes all
+    three: the sampled frames are decoded first (video.read_frames) and their median is the plate; then each
+    chunk task decodes its frames, writes them and segments them while they are in memory, so
+    ``segment`` never reads the stored frames back (3.85 GiB for 4480 frames of 640x480, the most
+    expensive part of an ingest on a slow disk). Same outputs as the three tasks run one by one: each
+    chunk task compares the sampled frames it decodes with those the plate was made of; were they to
+    differ (a decoder that gives other pixels after a seek), the plate and the labels are dropped, and
+    ``background`` and ``segment`` run the usual way on the stored frames.
+
+    Returns how many of the three it finished (``registry.Fusion``): 0 where the segment params are
+    wrong (``segment`` reports them, after ``source`` and ``background`` ran, as it always does), 2
+    where no fish is found (``segment``, run on its own, says so), else 3.
+    """
+    # imported here, not with the module: the source's own outputs do not depend on the segmenting code, so
+    # its cache key leaves that code out (registry.code_fingerprint follows module globals); the labels
+    # and blobs do, and segment's key holds it
+    from .segment import BlockSegmenter, create_labels, finish_segment, segment_options
+
+    src_ctx, bg_ctx, seg_ctx = contexts
+    src = _Source(src_ctx)
+    n, h, w = src.shape
+    try:
+        kw = segment_options(seg_ctx.params["segment"], w, h)
+    except FishflowError:
+        return 0
+    idx = sample_index(n, bg_ctx.params["background"].samples)
+    samples = np.concatenate(src_ctx.compute(src.samples(idx)))
+    plate = seg.background_plate(samples)
+    labels = create_labels(seg_ctx, n, h, w, src.chunk)
+    results = src_ctx.compute(src.tasks((BlockSegmenter, seg_ctx.share(plate, "plate"), labels, kw, idx, samples)))
+    src.finish()
+    if not all(same for _, same in results):
+        src_ctx.note("the frames sampled for the plate differ from those the chunk tasks decoded: the plate and "
+                     "the labels are made again from the stored frames")
+        return 1
+    bg_ctx.out.write_array("plate", plate)
+    blobs = {k: np.concatenate([t[k] for t, _ in results]) for k in results[0][0]}
+    try:
+        finish_segment(seg_ctx, blobs, n)
+    except FishflowError:
+        return 2
+    return 3

@@ -10,53 +10,72 @@ from ..registry import task
 from ..store import iter_row_blocks, read_block, write_behind, write_block
 
 
+class BlockSegmenter:
+    """Segments consecutive blocks of frames (chunks of the frames array, in order) into the labels array
+    at ``labels_loc``: each block's labels are written (:func:`store.write_behind`) while the next block
+    is segmented, and its blobs kept for :meth:`table`. Used inside one chunk task, by ``segment`` on
+    frames read back from the store and by ``source`` on frames as they are decoded (one pass, see
+    ``tasks.ingest``); both give the same labels and blobs.
+
+    Two label buffers are used in turn, each zeroed again only where its last blobs were
+    (``seg.clear_labels``): a buffer's write has finished by the time the next write is asked for."""
+
+    def __init__(self, plate, labels_loc, kw, chunk, write):
+        self.plate, self.labels_loc, self.kw, self.chunk, self.write = plate, labels_loc, kw, chunk, write
+        self.bufs, self.tables, self.i = [], [], 0
+
+    def __call__(self, start, frames):
+        """Segment ``frames``, the frames ``start:start + len(frames)``."""
+        if len(self.bufs) < 2:
+            self.bufs.append([np.zeros((self.chunk, *frames.shape[1:3]), np.uint16), None])
+        buf = self.bufs[self.i % 2]
+        self.i += 1
+        if buf[1] is not None:
+            seg.clear_labels(*buf[1])
+        out = buf[0][:len(frames)]  # the last block may be shorter
+        labels, blobs = seg.segment_frames(frames, self.plate, first_frame=start, out=out, **self.kw)
+        buf[1] = (out, blobs, start)
+        self.tables.append(blobs)
+        self.write(self.labels_loc, start, labels)
+
+    def table(self):
+        return _concat(self.tables)
+
+
 def _segment_span(start, stop, frames_loc, plate, labels_loc, kw, chunk):
     """Segment frames ``start:stop``, a chunk at a time: the next chunk is read
-    (:func:`store.iter_row_blocks`) and the last labels written (:func:`store.write_behind`) by
-    other threads while this chunk is segmented."""
-    tables = []
-    # two label buffers in turn, each zeroed again only where its last blobs were (seg.clear_labels): a
-    # buffer's write has finished by the time the next write is asked for (store.write_behind)
-    bufs = []
+    (:func:`store.iter_row_blocks`) and the last labels written by other threads while this chunk is
+    segmented (:class:`BlockSegmenter`)."""
     with write_behind() as write:
+        segmenter = BlockSegmenter(plate, labels_loc, kw, chunk, write)
         for i, frames in enumerate(iter_row_blocks(frames_loc, start, stop, chunk)):
-            s = start + i * chunk
-            if len(bufs) < 2:
-                bufs.append([np.zeros((chunk, *frames.shape[1:3]), np.uint16), None])
-            buf = bufs[i % 2]
-            if buf[1] is not None:
-                seg.clear_labels(*buf[1])
-            out = buf[0][:len(frames)]  # the last block may be shorter
-            labels, blobs = seg.segment_frames(frames, plate, first_frame=s, out=out, **kw)
-            buf[1] = (out, blobs, s)
-            tables.append(blobs)
-            write(labels_loc, s, labels)
-    return _concat(tables)
+            segmenter(start + i * chunk, frames)
+    return segmenter.table()
 
 
 def _concat(tables):
     return {k: np.concatenate([t[k] for t in tables]) for k in tables[0]}
 
 
-@task("segment", inputs=("frames", "plate"), outputs={"labels": "frames", "blobs": "table"},
-      sections=("segment",), stages=("fishflow.segment",))
-def segment(ctx):
-    """Background subtraction, clean-up and connected components: every fish blob of every frame."""
-    p = ctx.params["segment"]
-    frames = ctx.input("frames")
-    n, h, w = frames.shape[:3]
+def segment_options(p, w, h):
+    """The keyword arguments of ``seg.segment_frames`` from the ``segment`` params, checked against the
+    ``w`` x ``h`` frame."""
     if p.roi is not None:
         if len(p.roi) != 4 or not (0 <= p.roi[0] < p.roi[2] and 0 <= p.roi[1] < p.roi[3]):
             raise FishflowError(f"segment.roi = {p.roi!r}: expected [x0, y0, x1, y1] with x0 < x1, y0 < y1 "
                                 f"inside the {w}x{h} frame")
-    kw = dict(polarity=p.polarity, threshold=p.threshold, edge_fraction=p.edge_fraction,
-              open_radius=p.open_radius, close_radius=p.close_radius, min_area=p.min_area, roi=p.roi,
-              wall_margin=p.wall_margin)
-    chunk = frames.chunks[0]
-    loc = ctx.out.create_array("labels", (n, h, w), "uint16", (chunk, h, w), kind="frames")
-    plate = ctx.share(np.asarray(ctx.input("plate")), "plate")
-    blobs = _concat(ctx.map_chunks(_segment_span, n, ctx.span(n, chunk), ctx.input_location("frames"), plate,
-                                   loc, kw, chunk))
+    return dict(polarity=p.polarity, threshold=p.threshold, edge_fraction=p.edge_fraction,
+                open_radius=p.open_radius, close_radius=p.close_radius, min_area=p.min_area, roi=p.roi,
+                wall_margin=p.wall_margin)
+
+
+def create_labels(ctx, n, h, w, chunk):
+    return ctx.out.create_array("labels", (n, h, w), "uint16", (chunk, h, w), kind="frames")
+
+
+def finish_segment(ctx, blobs, n):
+    """Write the blobs table and the metrics, or refuse a clip in which no fish was ever found."""
+    p = ctx.params["segment"]
     found = len(np.unique(blobs["frame"]))
     if found == 0:
         raise FishflowError(f"no fish found in any of the {n} frames (segment.polarity={p.polarity}, "
@@ -65,6 +84,21 @@ def segment(ctx):
     ctx.out.write_table("blobs", blobs)
     ctx.metric("frames_with_fish", found / n)
     ctx.metric("blobs_per_frame", len(blobs["frame"]) / n)
+
+
+@task("segment", inputs=("frames", "plate"), outputs={"labels": "frames", "blobs": "table"},
+      sections=("segment",), stages=("fishflow.segment",))
+def segment(ctx):
+    """Background subtraction, clean-up and connected components: every fish blob of every frame."""
+    frames = ctx.input("frames")
+    n, h, w = frames.shape[:3]
+    kw = segment_options(ctx.params["segment"], w, h)
+    chunk = frames.chunks[0]
+    loc = create_labels(ctx, n, h, w, chunk)
+    plate = ctx.share(np.asarray(ctx.input("plate")), "plate")
+    blobs = _concat(ctx.map_chunks(_segment_span, n, ctx.span(n, chunk), ctx.input_location("frames"), plate,
+                                   loc, kw, chunk))
+    finish_segment(ctx, blobs, n)
 
 
 def _mask_chunk(start, stop, labels_loc, label, mask_loc, truth_loc, truth_xy):

@@ -1,0 +1,138 @@
+"""The one-pass ingest (``tasks.ingest.ingest_one_pass``): where a run computes ``source``, ``background``
+and ``segment``, they run as one pass over the frames, and give what the three tasks give run one by one."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import fishflow.tasks  # noqa: F401  (registers the tasks and the fusion)
+from conftest import ROOT, fishflow
+from fishflow import engine
+from fishflow.daskutil import connect
+from fishflow.errors import FishflowError
+from fishflow.flow import load_flow
+from fishflow.params import load_params
+from fishflow.store import Store, read_symmetric  # noqa: F401
+
+SMALL = [("synthetic.frames", 72), ("synthetic.width", 320), ("synthetic.height", 240), ("source.chunk", 16),
+         ("background.samples", 20)]
+INGEST = ("source", "background", "segment")
+
+
+def _run(store, overrides, *, fuse, targets=("segment",), scheduler="sync", groups=None):
+    flow = load_flow(ROOT / "flows" / "fish.yaml")
+    instances = engine.plan(flow, load_params([ROOT / "params.yaml"], overrides), list(targets))
+    log = []
+    st = Store(store)
+    with connect(scheduler, progress=False) as runner:
+        done = engine.execute(st, groups or [instances], runner, log=log.append, fuse=fuse)
+    return st, instances, {o.id: o for o in done.values()}, "\n".join(log)
+
+
+def _outputs(st, instances):
+    """Every output of source, background and segment, loaded."""
+    out = {}
+    for tid in INGEST:
+        c = st.committed(tid, instances[tid].key)
+        assert c is not None, tid
+        for name in c.meta["outputs"]:
+            value = c.load(name)
+            if isinstance(value, dict):
+                for col, v in value.items():
+                    out[f"{tid}.{name}.{col}"] = np.asarray(v)
+            elif isinstance(value, (bytes, str)):
+                out[f"{tid}.{name}"] = value
+            else:
+                out[f"{tid}.{name}"] = np.asarray(value[...])
+    return out
+
+
+def _assert_same(a, b):
+    assert a.keys() == b.keys()
+    for k in a:
+        if isinstance(a[k], np.ndarray):
+            assert a[k].dtype == b[k].dtype and np.array_equal(a[k], b[k]), k
+        elif k != "source.info":
+            assert a[k] == b[k], k
+
+
+@pytest.mark.parametrize("video", [None, "clip.avi", "clip.mp4"])
+def test_one_pass_gives_the_outputs_of_the_tasks_run_one_by_one(tmp_path, video):
+    """Synthetic clip, an MJPG AVI and an mp4 (frames that depend on the frames before them, so a seek
+    must land exactly): the same keys, and every output equal, bit for bit."""
+    overrides = list(SMALL)
+    if video:
+        fishflow("synth", "--out", str(tmp_path / video), "--frames", "72", "--width", "320", "--height", "240",
+                 check=0)
+        overrides.append(("source.path", str(tmp_path / video)))
+    st1, inst1, one_pass, log = _run(tmp_path / "one", overrides, fuse=True)
+    st2, inst2, apart, log2 = _run(tmp_path / "apart", overrides, fuse=False)
+    assert {t: inst1[t].key for t in INGEST} == {t: inst2[t].key for t in INGEST}
+    for tid in INGEST:
+        assert one_pass[tid].status == apart[tid].status == "ran"
+        assert "one pass: source, background, segment" in one_pass[tid].reason, log
+        assert "one pass" not in apart[tid].reason, log2
+        assert st1.committed(tid, inst1[tid].key).meta["one_pass"] == list(INGEST)
+    _assert_same(_outputs(st1, inst1), _outputs(st2, inst2))
+    # nothing left in staging
+    assert not any((tmp_path / "one" / "staging").iterdir())
+
+
+def test_frames_sampled_otherwise_than_decoded_fall_back_to_the_tasks(tmp_path, monkeypatch):
+    """Sampled frames that differ from those the chunk tasks decode: the plate and the labels are not
+    kept; background and segment run on the stored frames, and give what they give on their own."""
+    from fishflow.tasks import ingest
+
+    real = ingest._sample_synthetic
+
+    def off_by_one(*args):
+        frames = real(*args).copy()
+        frames[0, 0, 0, 0] ^= 1
+        return frames
+
+    monkeypatch.setattr(ingest, "_sample_synthetic", off_by_one)
+    st1, inst1, out, log = _run(tmp_path / "one", SMALL, fuse=True)
+    assert "differ from those the chunk tasks decoded" in log
+    assert "one pass: source" in out["source"].reason
+    assert "one pass" not in out["background"].reason and "one pass" not in out["segment"].reason
+    monkeypatch.setattr(ingest, "_sample_synthetic", real)
+    st2, inst2, _, _ = _run(tmp_path / "apart", SMALL, fuse=False)
+    _assert_same(_outputs(st1, inst1), _outputs(st2, inst2))
+
+
+@pytest.mark.parametrize("bad, message", [(("segment.roi", [-5, 0, 100, 100]), "segment.roi = [-5, 0, 100, 100]"),
+                                          (("segment.threshold", 255), "no fish found in any of the 72 frames")])
+def test_what_segment_refuses_it_refuses_after_source_and_background_are_kept(tmp_path, bad, message):
+    """Wrong segment params and a clip without a fish: the error segment gives on its own, with source
+    and background committed, as when the tasks run one by one."""
+    store = tmp_path / "store"
+    with pytest.raises(FishflowError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        _run(store, [*SMALL, bad], fuse=True)
+    flow = load_flow(ROOT / "flows" / "fish.yaml")
+    instances = engine.plan(flow, load_params([ROOT / "params.yaml"], [*SMALL, bad]), ["segment"])
+    st = Store(store)
+    assert st.committed("source", instances["source"].key) is not None
+    assert st.committed("background", instances["background"].key) is not None
+    assert st.committed("segment", instances["segment"].key) is None
+    assert not any((store / "staging").iterdir())
+
+
+def test_one_pass_only_where_the_run_computes_all_three_once(tmp_path):
+    """A sweep over a segment parameter (two segments read one plate), a source already committed, and a
+    run that stops at background: no one pass."""
+    flow = load_flow(ROOT / "flows" / "fish.yaml")
+    plans = [engine.plan(flow, load_params([ROOT / "params.yaml"], [*SMALL, ("segment.threshold", t)]),
+                         ["segment"]) for t in (20, 30)]
+    st = Store(tmp_path / "store")
+    every = [i for p in plans for i in p.values()]
+    assert engine.fusable(st, plans[0]["source"], every) is None
+    assert engine.fusable(st, plans[0]["source"], list(plans[0].values()))[1] == [plans[0][t] for t in INGEST]
+    assert engine.fusable(st, plans[0]["source"], list(plans[0].values()),
+                          need={plans[0]["source"].key, plans[0]["background"].key}) is None
+    _run(tmp_path / "store", SMALL, fuse=True, targets=("background",))
+    st = Store(tmp_path / "store")
+    assert st.committed("segment", plans[0]["segment"].key) is None
+    # source committed: segment (and nothing before it) runs on its own
+    _, _, out, _ = _run(tmp_path / "store", [*SMALL, ("segment.threshold", 20)], fuse=True)
+    assert out["source"].status == out["background"].status == "cached"
+    assert out["segment"].status == "ran" and "one pass" not in out["segment"].reason
