@@ -112,3 +112,28 @@ def test_gif_has_one_palette_so_still_pixels_keep_their_colour(tmp_path):
     assert err < 3, err
     with pytest.raises(FishflowError, match="no frames"):
         write_gif(tmp_path / "b.gif", [], 80)
+
+
+@pytest.mark.parametrize("frames", [[0, 1, 2], [3, 20, 21, 39], [0, 17, 18, 35, 39], [5], []])
+def test_read_frames_gives_the_sequentially_decoded_frames(clip, tmp_path, frames):
+    """Frames near the last one (decoded forward) and far from it (a seek), from an MJPG AVI, an mp4
+    whose frames depend on those before them, and a folder: each equal to a plain sequential decode."""
+    images, folder, avi = clip
+    mp4 = tmp_path / "clip.mp4"
+    w = video.VideoWriter(mp4, 25, (320, 240))
+    for f in images:
+        w.write(f)
+    w.close()
+    for path in (avi, mp4, folder):
+        cap, decoded = cv2.VideoCapture(str(path)), []
+        if path == folder:
+            decoded = list(images)
+        while path != folder:
+            ok, f = cap.read()
+            if not ok:
+                break
+            decoded.append(f)
+        cap.release()
+        got = video.read_frames(video.probe(path), frames)
+        assert got.shape == (len(frames), 240, 320, 3)
+        assert np.array_equal(got, np.stack(decoded)[frames] if frames else got), path
