@@ -3,7 +3,10 @@ of the same file, and peak resident memory of the whole run (driver + dask worke
 
     python bench/ingest.py [--frames 4480] [--width 640] [--height 480] [--scheduler local] [--repeat 3]
 
-The clip is the built-in synthetic fish written to an MJPG AVI first (not timed).
+The clip is the built-in synthetic fish written to an MJPG AVI first (not timed). The run is
+``fishflow run segment``: source, background and segment as one pass (README, "One pass over the
+frames"); after the first round it also times them one by one (``--no-one-pass``), after a bare decode
+of its own (``--no-apart`` skips that).
 """
 from __future__ import annotations
 
