@@ -248,7 +248,7 @@ class Outcome:
 def run_instance(store: Store, inst: Instance, runner, log) -> Outcome:
     """Run ``inst`` unless its output is committed. An I/O failure (the store or a file went away)
     becomes one clear error naming the task; what finished before it stays committed."""
-    return _io_errors_named(inst.id, store, _run_instance, store, inst, runner, log)
+    return _io_errors_named(f"task '{inst.id}'", store, _run_instance, store, inst, runner, log)
 
 
 def _io_errors_named(what, store, fn, *args):
@@ -258,7 +258,7 @@ def _io_errors_named(what, store, fn, *args):
         cause = io_cause(e)
         if cause is None:
             raise
-        raise FishflowError(f"task '{what}' stopped on an I/O error ({format_exception(cause)}); store "
+        raise FishflowError(f"{what} stopped on an I/O error ({format_exception(cause)}); store "
                             f"{store.url_root}: the tasks committed before it are kept; fix the cause and run "
                             f"again to resume") from e
 
@@ -336,12 +336,12 @@ def run_fused(store: Store, fu, chain: list[Instance], runner, log) -> list[Outc
     """Run ``chain`` (from :func:`fusable`) as one pass: each task gets its own context and staging; the
     tasks the fusion finishes are committed in chain order, each with its own key and metadata, as its
     own run would commit it. Returns their outcomes (the rest are left to run the usual way)."""
-    return _io_errors_named(f"{chain[0].id}' (one pass with '{', '.join(i.id for i in chain[1:])}", store,
+    return _io_errors_named(f"task '{chain[0].id}' (one pass with {', '.join(i.id for i in chain[1:])})", store,
                             _run_fused, store, fu, chain, runner, log)
 
 
 def _run_fused(store, fu, chain, runner, log):
-    reasons = [why_stale(store, i) for i in chain]
+    reasons = [why_stale(store, i) or "output missing" for i in chain]
     t0, started = time.perf_counter(), time.time()
     stagings, outcomes = [], []
     try:

@@ -136,3 +136,20 @@ def test_one_pass_only_where_the_run_computes_all_three_once(tmp_path):
     _, _, out, _ = _run(tmp_path / "store", [*SMALL, ("segment.threshold", 20)], fuse=True)
     assert out["source"].status == out["background"].status == "cached"
     assert out["segment"].status == "ran" and "one pass" not in out["segment"].reason
+
+
+def test_an_io_error_in_the_pass_names_the_pass_and_commits_nothing(tmp_path, monkeypatch):
+    import errno
+
+    from fishflow.tasks import ingest
+
+    def lost(self):
+        raise OSError(errno.EIO, "Input/output error")
+
+    monkeypatch.setattr(ingest._Source, "finish", lost)
+    store = tmp_path / "store"
+    with pytest.raises(FishflowError, match=r"^task 'source' \(one pass with background, segment\) stopped on an "
+                                            r"I/O error \(OSError: \[Errno 5\] Input/output error\)"):
+        _run(store, SMALL, fuse=True)
+    assert not list((store / "objects").glob("*/*")) if (store / "objects").exists() else True
+    assert not any((store / "staging").iterdir())
