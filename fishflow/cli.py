@@ -218,7 +218,8 @@ def cmd_sweep(args):
         idle = all(store.committed(i.id, k) for k, i in planned.items())
         with _runner_for(args, idle, progress=False) as runner:
             # no need given: a sweep recomputes every missing output, so its table has every task's metrics
-            engine.execute(store, groups, runner, log=lambda m: print(m, flush=True), parallel=True, done=done)
+            engine.execute(store, groups, runner, log=lambda m: print(m, flush=True), parallel=True, done=done,
+                           fuse=args.one_pass)
     except BaseException as e:
         with contextlib.suppress(Exception):  # the sweep's own error is the one to report
             store.write_run(run_id, dict(base, seconds=time.perf_counter() - t0, status="failed",
@@ -545,6 +546,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("sweep", help="run the cartesian product of -S key=v1,v2,... as one plan")
     p.add_argument("tasks", nargs="*", metavar="TASK")
     _common(p)
+    p.add_argument("--no-one-pass", dest="one_pass", action="store_false",
+                   help="run every task on its own (see fishflow run --help)")
     p.set_defaults(fn=cmd_sweep)
     p = sub.add_parser("dag", help="the task graph as text, or a PNG with --png")
     p.add_argument("--png", metavar="FILE")

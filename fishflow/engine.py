@@ -314,7 +314,8 @@ def fusable(store: Store, head: Instance, instances, need=None):
     """The registered fusion (``registry.fusion``) and chain of instances that can run as one pass
     starting at ``head``, or None: every task of the chain must be computed by this run (not committed,
     in ``need``), each found once among ``instances`` (a sweep over a later task's parameters has several
-    and runs them the usual way), each reading only outputs of the tasks before it in the chain."""
+    and runs them the usual way), each reading only outputs of the tasks before it in the chain, each
+    input the output of its own name (``frames`` from ``frames``: the wiring the fusion was written for)."""
     for fu in FUSIONS:
         if fu.runs[0] != head.run:
             continue
@@ -322,7 +323,7 @@ def fusable(store: Store, head: Instance, instances, need=None):
         for run in fu.runs[1:]:
             keys = {i.key for i in chain}
             found = {i.key: i for i in instances if i.run == run and i.key not in keys and i.inputs
-                     and all(k in keys for (_, k, _) in i.inputs.values())}
+                     and all(k in keys and o == name for name, (_, k, o) in i.inputs.items())}
             if len(found) != 1:
                 break
             chain.append(next(iter(found.values())))
@@ -332,15 +333,17 @@ def fusable(store: Store, head: Instance, instances, need=None):
     return None
 
 
-def run_fused(store: Store, fu, chain: list[Instance], runner, log) -> list[Outcome]:
+def run_fused(store: Store, fu, chain: list[Instance], runner, log, on_commit=None) -> list[Outcome]:
     """Run ``chain`` (from :func:`fusable`) as one pass: each task gets its own context and staging; the
     tasks the fusion finishes are committed in chain order, each with its own key and metadata, as its
-    own run would commit it. Returns their outcomes (the rest are left to run the usual way)."""
+    own run would commit it. Returns their outcomes (the rest are left to run the usual way);
+    ``on_commit(outcome)`` is called as each one commits, so a caller knows of it even if a later commit
+    fails. The first task's seconds are the pass's; each later one's, its own commit's."""
     return _io_errors_named(f"task '{chain[0].id}' (one pass with {', '.join(i.id for i in chain[1:])})", store,
-                            _run_fused, store, fu, chain, runner, log)
+                            _run_fused, store, fu, chain, runner, log, on_commit)
 
 
-def _run_fused(store, fu, chain, runner, log):
+def _run_fused(store, fu, chain, runner, log, on_commit):
     reasons = [why_stale(store, i) or "output missing" for i in chain]
     t0, started = time.perf_counter(), time.time()
     stagings, outcomes = [], []
@@ -350,16 +353,20 @@ def _run_fused(store, fu, chain, runner, log):
         ctxs = [Context(inst, store, st, runner, log) for inst, st in zip(chain, stagings)]
         finished = int(fu.fn(ctxs))
         names = ", ".join(i.id for i in chain[:finished])
+        t_pass = time.perf_counter() - t0
         for inst, st, ctx, reason in list(zip(chain, stagings, ctxs, reasons))[:finished]:
             missing = [o for o in inst.spec.outputs if o not in st.kinds]
             if missing:
                 raise RuntimeError(f"task {inst.id} did not write outputs {missing}")
-            secs = time.perf_counter() - t0
-            st.commit({"material": inst.material, "metrics": ctx.metrics, "seconds": secs, "notes": ctx.notes,
-                       "one_pass": [i.id for i in chain[:finished]]})
+            t1 = time.perf_counter()
+            st.commit({"material": inst.material, "metrics": ctx.metrics, "seconds": time.perf_counter() - t0,
+                       "notes": ctx.notes, "one_pass": [i.id for i in chain[:finished]], "one_pass_seconds": t_pass})
             store.write_ref(inst.id, {"key": inst.key, "material": inst.material, "values": inst.values})
+            secs = time.perf_counter() - (t0 if not outcomes else t1)  # the pass is counted once, in the first
             outcomes.append(Outcome(inst.id, inst.key, "ran", secs, f"{reason}; one pass: {names}", ctx.metrics,
                                     started=started, finished=time.time()))
+            if on_commit is not None:
+                on_commit(outcomes[-1])
     finally:
         for st in stagings[len(outcomes):]:  # what was not committed (all of it, after a failure)
             try:
@@ -413,7 +420,16 @@ def execute(store: Store, groups: list[dict[str, Instance]], runner, log=print, 
             outs = {}
             found = fusable(store, inst, [unique[k] for k in order if k not in done], need) if fuse else None
             if found is not None:
-                outs = {o.key: o for o in run_fused(store, *found, runner, log)}
+                committed = {}
+                try:
+                    run_fused(store, *found, runner, log, on_commit=lambda o: committed.__setitem__(o.key, o))
+                except BaseException:  # what the pass committed before it failed is done, and said so
+                    with lock:
+                        done.update(committed)
+                        for k, out in committed.items():
+                            log_outcome(k, out)
+                    raise
+                outs = committed
             if key not in outs:  # no fusion, or it declined
                 outs[key] = run_instance(store, inst, runner, log)
         with lock:

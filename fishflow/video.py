@@ -146,9 +146,9 @@ _SEEK_BACK = 16  # OpenCV's FFmpeg seek lands this many frames early and decodes
 
 def read_frames(info: VideoInfo, frames) -> np.ndarray:
     """The frames numbered ``frames`` (increasing) as uint8 (k, row, col, 3), one capture for all: a
-    frame near the last one read is reached by decoding forward (``grab``), a far one by a verified seek
-    (:func:`read_range`'s frames, pixel for pixel); where a seek lands elsewhere, that frame is read as
-    :func:`read_range` reads it."""
+    frame near the last one read is reached by decoding forward (``grab``), a far one by a seek whose
+    position is verified, as :func:`iter_blocks` verifies it. Once a seek lands elsewhere, the rest are
+    reached by decoding forward from the start, as :func:`iter_blocks` then does."""
     frames = [int(f) for f in frames]
     out = np.empty((len(frames), info.height, info.width, 3), np.uint8)
     if info.kind == "images" or not frames:
@@ -156,25 +156,27 @@ def read_frames(info: VideoInfo, frames) -> np.ndarray:
             out[k] = read_range(info, f, f + 1)[0]
         return out
     cap = cv2.VideoCapture(info.path)
-    pos = 0  # the frame the next read gives
+    pos, seek = 0, True  # the frame the next read gives; whether seeks land where they are asked
     try:
         for k, f in enumerate(frames):
+            if f < pos or (seek and f - pos > _SEEK_BACK):  # a seek costs about as many decodes as it lands early
+                if seek:
+                    cap.set(cv2.CAP_PROP_POS_FRAMES, f)
+                    seek = int(cap.get(cv2.CAP_PROP_POS_FRAMES)) == f
+                if seek:
+                    pos = f
+                else:  # inexact seek: from the start, decoding forward from now on
+                    cap.release()
+                    cap, pos = cv2.VideoCapture(info.path), 0
             ok = True
-            if not 0 <= f - pos <= _SEEK_BACK:  # a seek costs about as many decodes as it lands early
-                cap.set(cv2.CAP_PROP_POS_FRAMES, f)
-                ok = int(cap.get(cv2.CAP_PROP_POS_FRAMES)) == f
-                pos = f
             while ok and pos < f:
                 ok, pos = cap.grab(), pos + 1
             frame = None
             if ok:
                 ok, frame = cap.read(out[k])
                 pos = f + 1
-            if not ok or frame is None:  # inexact seek, or a failed read (which read_range reports)
-                out[k] = read_range(info, f, f + 1)[0]
-                cap.release()
-                cap, pos = cv2.VideoCapture(info.path), 0
-                continue
+            if not ok or frame is None:
+                raise FishflowError(f"source {info.path}: frame {f} cannot be read (truncated?)")
             if frame.ndim == 2:
                 frame = cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
             if not np.shares_memory(frame, out[k]):

@@ -153,3 +153,62 @@ def test_an_io_error_in_the_pass_names_the_pass_and_commits_nothing(tmp_path, mo
         _run(store, SMALL, fuse=True)
     assert not list((store / "objects").glob("*/*")) if (store / "objects").exists() else True
     assert not any((store / "staging").iterdir())
+
+
+def test_a_failed_commit_in_the_pass_keeps_what_committed_before_it(tmp_path, monkeypatch):
+    """segment's commit fails after source's and background's: those two are committed, logged and in
+    ``done`` (the run record's outcomes), as when the tasks run one by one; the pass's time is source's."""
+    import errno
+
+    from fishflow import store as store_mod
+
+    real = store_mod.Staging.commit
+
+    def commit(self, meta):
+        if self.task_id == "segment":
+            raise OSError(errno.EIO, "Input/output error")
+        return real(self, meta)
+
+    monkeypatch.setattr(store_mod.Staging, "commit", commit)
+    flow = load_flow(ROOT / "flows" / "fish.yaml")
+    instances = engine.plan(flow, load_params([ROOT / "params.yaml"], SMALL), ["segment"])
+    st, done, log = Store(tmp_path / "store"), {}, []
+    with connect("sync", progress=False) as runner, pytest.raises(FishflowError, match="one pass with"):
+        engine.execute(st, [instances], runner, log=log.append, done=done)
+    by_id = {o.id: o for o in done.values()}
+    assert set(by_id) == {"source", "background"} and all(o.status == "ran" for o in by_id.values())
+    assert any(line.startswith("background       ran") for line in log), log
+    assert st.committed("source", instances["source"].key) is not None
+    assert st.committed("segment", instances["segment"].key) is None
+    assert not any((tmp_path / "store" / "staging").iterdir())
+    assert by_id["background"].seconds < by_id["source"].seconds
+
+
+def test_read_frames_after_an_inexact_seek_decodes_forward(tmp_path, monkeypatch):
+    """A capture whose seeks land elsewhere: read_frames gives the same frames, decoding forward."""
+    import cv2
+
+    from fishflow import synthetic, video
+
+    traj = synthetic.simulate(40, width=160, height=120, seed=1, fps=25)
+    frames, _ = synthetic.render(traj, 0, 40, color="dark", seed=1)
+    w = video.VideoWriter(tmp_path / "c.avi", 25, (160, 120))
+    for f in frames:
+        w.write(f)
+    w.close()
+    info = video.probe(tmp_path / "c.avi")
+    want = video.read_frames(info, [2, 30, 31, 39])
+    real = cv2.VideoCapture
+
+    class Inexact:
+        def __init__(self, path):
+            self.cap = real(path)
+
+        def set(self, prop, value):
+            return self.cap.set(prop, max(0, value - 3))  # lands 3 frames early
+
+        def __getattr__(self, name):
+            return getattr(self.cap, name)
+
+    monkeypatch.setattr(video.cv2, "VideoCapture", Inexact)
+    assert np.array_equal(video.read_frames(info, [2, 30, 31, 39]), want)

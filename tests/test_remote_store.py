@@ -307,7 +307,8 @@ def test_sigkill_then_resume_on_s3(s3):
 
     url = "s3://fish/killed"
     # each chunk task makes a few dozen requests (about 10 ms each on moto), so the frames' size hardly
-    # matters: 12 chunks leave segment, track and sprites a few seconds to be killed in
+    # matters: 12 chunks leave track and sprites a few seconds to be killed in (source, background and
+    # segment commit together, as one pass)
     args = ["run", "sprites", "-S", "synthetic.frames=192", "-S", "synthetic.width=320", "-S", "synthetic.height=240",
             "-S", "source.chunk=16", "--scheduler", "sync", "--store", url]
     p = subprocess.Popen([sys.executable, "-m", "fishflow", *args], cwd=ROOT, stdout=subprocess.DEVNULL,

@@ -258,9 +258,10 @@ def ingest_one_pass(contexts):
     wrong (``segment`` reports them, after ``source`` and ``background`` ran, as it always does), 2
     where no fish is found (``segment``, run on its own, says so), else 3.
     """
-    # imported here, not with the module: the source's own outputs do not depend on the segmenting code, so
-    # its cache key leaves that code out (registry.code_fingerprint follows module globals); the labels
-    # and blobs do, and segment's key holds it
+    # imported here, not with the module: the source's own outputs do not depend on the segment task's
+    # code (tasks/segment.py), so source's cache key leaves it out (registry.code_fingerprint follows
+    # module globals); the labels and blobs do, and segment's key holds it. (fishflow/segment.py, the
+    # stage, is in source's key already: background_plate lives there.)
     from .segment import BlockSegmenter, create_labels, finish_segment, segment_options
 
     src_ctx, bg_ctx, seg_ctx = contexts
