@@ -206,13 +206,12 @@ def main():
     print(f"floor for decoding and storing the frames alone, split over {os.cpu_count()} cores: {floor:.2f} s; "
           f"source+background+segment take {work_s / floor:.2f} x that")
     one_pass = all("one pass" in (t.get("reason") or "") for t in ours)
+    disk = None if direct is None else direct_s + flush_s
     if direct is not None and one_pass:
-        disk = direct_s + flush_s
         print(f"they ran as one pass (decode, store, segment each chunk): it cannot beat the decode split over the "
               f"cores ({decode_s / (os.cpu_count() or 1):.2f} s) nor the disk taking the frames (direct write + "
               f"flush, {disk:.2f} s); it took {work_s:.2f} s")
     elif direct is not None:
-        disk = direct_s + flush_s
         print(f"source alone cannot beat the decode split over the cores ({decode_s / (os.cpu_count() or 1):.2f} s) "
               f"nor the disk taking the frames (direct write + flush, {disk:.2f} s); it took {tasks['source']:.2f} s")
     print(f"ratio to bare decode (whole command): {decode_s / wall:.2f}")

@@ -12,7 +12,7 @@ from fishflow.daskutil import connect
 from fishflow.errors import FishflowError
 from fishflow.flow import load_flow
 from fishflow.params import load_params
-from fishflow.store import Store, read_symmetric  # noqa: F401
+from fishflow.store import Store
 
 SMALL = [("synthetic.frames", 72), ("synthetic.width", 320), ("synthetic.height", 240), ("source.chunk", 16),
          ("background.samples", 20)]
@@ -52,7 +52,7 @@ def _assert_same(a, b):
     for k in a:
         if isinstance(a[k], np.ndarray):
             assert a[k].dtype == b[k].dtype and np.array_equal(a[k], b[k]), k
-        elif k != "source.info":
+        else:
             assert a[k] == b[k], k
 
 

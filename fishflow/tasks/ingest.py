@@ -76,10 +76,6 @@ def _decode_span(start, stop, info, frames_loc, offset, chunk, pass_args=None):
     return None if one_pass is None else one_pass.result()
 
 
-def _sample_video(info, frames):
-    return video.read_frames(info, frames)
-
-
 def _sample_synthetic(traj, color, seed, frames):
     return np.concatenate([synthetic.render(traj, f, f + 1, color=color, seed=seed)[0] for f in frames])
 
@@ -164,7 +160,7 @@ class _Source:
         """Delayed tasks, one per worker, that give the frames ``idx`` (sorted) as decoding them gives them."""
         parts = np.array_split(np.asarray(idx, int) + self.start, min(len(idx), max(1, self.ctx.runner.parallelism)))
         if self.traj is None:
-            return [self.ctx.delayed(_sample_video, self._share(), part.tolist(), part="sample") for part in parts]
+            return [self.ctx.delayed(video.read_frames, self._share(), part.tolist(), part="sample") for part in parts]
         return [self.ctx.delayed(_sample_synthetic, self._share(), self.color, self.seed, part.tolist(),
                                  part="sample") for part in parts]
 
@@ -262,7 +258,7 @@ def ingest_one_pass(contexts):
     # code (tasks/segment.py), so source's cache key leaves it out (registry.code_fingerprint follows
     # module globals); the labels and blobs do, and segment's key holds it. (fishflow/segment.py, the
     # stage, is in source's key already: background_plate lives there.)
-    from .segment import BlockSegmenter, create_labels, finish_segment, segment_options
+    from .segment import BlockSegmenter, concat_tables, create_labels, finish_segment, segment_options
 
     src_ctx, bg_ctx, seg_ctx = contexts
     src = _Source(src_ctx)
@@ -282,7 +278,7 @@ def ingest_one_pass(contexts):
                      "the labels are made again from the stored frames")
         return 1
     bg_ctx.out.write_array("plate", plate)
-    blobs = {k: np.concatenate([t[k] for t, _ in results]) for k in results[0][0]}
+    blobs = concat_tables([table for table, _ in results])
     try:
         finish_segment(seg_ctx, blobs, n)
     except FishflowError:

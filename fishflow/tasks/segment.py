@@ -39,7 +39,7 @@ class BlockSegmenter:
         self.write(self.labels_loc, start, labels)
 
     def table(self):
-        return _concat(self.tables)
+        return concat_tables(self.tables)
 
 
 def _segment_span(start, stop, frames_loc, plate, labels_loc, kw, chunk):
@@ -53,7 +53,8 @@ def _segment_span(start, stop, frames_loc, plate, labels_loc, kw, chunk):
     return segmenter.table()
 
 
-def _concat(tables):
+def concat_tables(tables):
+    """Blob tables (dicts of columns) one after another, as one table."""
     return {k: np.concatenate([t[k] for t in tables]) for k in tables[0]}
 
 
@@ -96,7 +97,7 @@ def segment(ctx):
     chunk = frames.chunks[0]
     loc = create_labels(ctx, n, h, w, chunk)
     plate = ctx.share(np.asarray(ctx.input("plate")), "plate")
-    blobs = _concat(ctx.map_chunks(_segment_span, n, ctx.span(n, chunk), ctx.input_location("frames"), plate,
+    blobs = concat_tables(ctx.map_chunks(_segment_span, n, ctx.span(n, chunk), ctx.input_location("frames"), plate,
                                    loc, kw, chunk))
     finish_segment(ctx, blobs, n)
 
