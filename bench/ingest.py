@@ -5,8 +5,9 @@ of the same file, and peak resident memory of the whole run (driver + dask worke
 
 The clip is the built-in synthetic fish written to an MJPG AVI first (not timed). The run is
 ``fishflow run segment``: source, background and segment as one pass (README, "One pass over the
-frames"); after the first round it also times them one by one (``--no-one-pass``), after a bare decode
-of its own (``--no-apart`` skips that).
+frames"); after the first round it also times them one by one (``--no-one-pass``; ``--no-apart`` skips
+that). Each run is timed between two bare decodes of the clip, one right before it and one right after
+(the VM's speed drifts within minutes): the ratio is to their mean, and to each of them.
 """
 from __future__ import annotations
 
@@ -143,6 +144,28 @@ def task_span(rec):
     return max(t["finished"] for t in ours) - min(t["started"] for t in ours)
 
 
+def bracketed_run(clip, cmd, store):
+    """One round: a bare decode of ``clip``, the ingest run, and a bare decode again, back to back, so
+    that the baseline is timed on both sides of the run it is set against (this VM's speed drifts by
+    tens of percent within minutes). Returns both decode times, the frames decoded and ``ingest_run``'s
+    record, wall seconds and peak memory."""
+    # Files just deleted (a bench write, an earlier run's frames and workers) leave their memory freshly
+    # touched, and a run would write into it several times faster than into memory the VM has not
+    # touched yet. Freed pages go back to the host after about 2 s (free page reporting): wait first.
+    time.sleep(5)
+    before, n = decode_loop(clip)
+    rec, wall, peak = ingest_run(cmd, store)
+    after, _ = decode_loop(clip)
+    return before, after, n, rec, wall, peak
+
+
+def ratio_text(before, after, seconds):
+    """The ratio of the bare decode to ``seconds``: against the mean of the decodes timed before and after
+    the run, then against each."""
+    return (f"{(before + after) / 2 / seconds:.2f} (to the decode before the run: {before / seconds:.2f}, "
+            f"after it: {after / seconds:.2f})")
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=4480)
@@ -151,8 +174,8 @@ def main():
     ap.add_argument("--scheduler", default="local")
     ap.add_argument("--workdir", default=None)
     ap.add_argument("--repeat", type=int, default=1,
-                    help="rounds of (bare decode, then the ingest run): on a shared VM whose speed drifts, each "
-                         "round's own ratio and their median say more than one pair")
+                    help="rounds of (bare decode, the ingest run, bare decode): on a shared VM whose speed drifts, "
+                         "each round's own ratio and their median say more than one")
     ap.add_argument("--apart", action=argparse.BooleanOptionalAction, default=True,
                     help="also time the three tasks one by one (fishflow run --no-one-pass), after a bare decode of "
                          "its own")
@@ -168,8 +191,8 @@ def main():
     raw = args.frames * args.width * args.height * 3
     print(f"clip: {clip} ({clip.stat().st_size / 1e6:.0f} MB on disk, {raw / 2**30:.2f} GiB raw), "
           f"{args.frames} frames {args.width}x{args.height}")
-    decode_s, n = decode_loop(clip)
-    print(f"bare OpenCV decode loop: {decode_s:.2f} s = {n / decode_s:.0f} frames/s")
+    # the disk's figures first, so that the bare decode is timed right before the run (and again right after)
+    n = args.frames
     write_s = raw_write(work, args.width * args.height * 3, 32, n)
     print(f"bare write of the raw frames to new files beside the store: {write_s:.2f} s = "
           f"{raw / write_s / 1e9:.2f} GB/s (what storing the frames costs this filesystem, one writer)")
@@ -183,63 +206,57 @@ def main():
               f"(how the store writes frames with source.direct_io), then {flush_s:.2f} s for the disk's write "
               f"cache to take them (fdatasync; the file system's next journal commit waits for the same flush)")
         write_s = min(write_s, direct_s)
-    # The files just deleted leave their page-cache memory freshly touched, and the run below would
-    # write into it several times faster than into memory the VM has not touched yet. Freed pages
-    # go back to the host after about 2 s (free page reporting), so wait before timing the run.
-    time.sleep(5)
     store = Path(args.store) if args.store else work / "store"
     cmd = [sys.executable, "-m", "fishflow", "run", "segment", "--store", str(store), "--scheduler", args.scheduler,
            "-S", f"source.path={clip}"] + [x for kv in args.overrides for x in ("-S", kv)]
-    rec, wall, peak_rss = ingest_run(cmd, store)
+    decode_s, decode_after, n, rec, wall, peak_rss = bracketed_run(clip, cmd, store)
     tasks = {t["id"]: t["seconds"] for t in rec["tasks"]}
     ours = ingest_tasks(rec)
     first = min(t["started"] for t in ours)
     work_s = task_span(rec)
     at = {t["id"]: t["started"] - first for t in ours}
+    print(f"bare OpenCV decode loop, timed right before the run and right after it: {decode_s:.2f} s and "
+          f"{decode_after:.2f} s = {n / decode_s:.0f} and {n / decode_after:.0f} frames/s")
     print("task seconds: " + ", ".join(f"{k} {v:.2f}" for k, v in tasks.items()) +
           f" (started at: source {at['source']:.2f} s, background {at['background']:.2f} s, "
           f"segment {at['segment']:.2f} s)")
     print(f"source+background+segment (first start to last commit): {work_s:.2f} s = {n / work_s:.0f} frames/s "
           f"(whole command incl. start-up and cluster: {wall:.2f} s = {n / wall:.0f} frames/s)")
-    print(f"ratio to bare decode (task time): {decode_s / work_s:.2f}  (target >= 0.5)")
-    floor = (decode_s + write_s) / (os.cpu_count() or 1)
+    print(f"ratio to bare decode (task time): {ratio_text(decode_s, decode_after, work_s)}  (target >= 0.5)")
+    decode_m = (decode_s + decode_after) / 2
+    floor = (decode_m + write_s) / (os.cpu_count() or 1)
     print(f"floor for decoding and storing the frames alone, split over {os.cpu_count()} cores: {floor:.2f} s; "
           f"source+background+segment take {work_s / floor:.2f} x that")
     one_pass = all("one pass" in (t.get("reason") or "") for t in ours)
     disk = None if direct is None else direct_s + flush_s
     if direct is not None and one_pass:
         print(f"they ran as one pass (decode, store, segment each chunk): it cannot beat the decode split over the "
-              f"cores ({decode_s / (os.cpu_count() or 1):.2f} s) nor the disk taking the frames (direct write + "
+              f"cores ({decode_m / (os.cpu_count() or 1):.2f} s) nor the disk taking the frames (direct write + "
               f"flush, {disk:.2f} s); it took {work_s:.2f} s")
     elif direct is not None:
-        print(f"source alone cannot beat the decode split over the cores ({decode_s / (os.cpu_count() or 1):.2f} s) "
+        print(f"source alone cannot beat the decode split over the cores ({decode_m / (os.cpu_count() or 1):.2f} s) "
               f"nor the disk taking the frames (direct write + flush, {disk:.2f} s); it took {tasks['source']:.2f} s")
-    print(f"ratio to bare decode (whole command): {decode_s / wall:.2f}")
+    print(f"ratio to bare decode (whole command): {decode_m / wall:.2f}")
     print(f"peak resident memory, driver + workers: {peak_rss / 2**30:.2f} GiB (target <= 1.5 GB; raw clip "
           f"{raw / 2**30:.2f} GiB)")
     print(f"CPU cores: {os.cpu_count()}, scheduler: {args.scheduler}")
     if args.apart:  # the same run with the three tasks one by one: what the one pass saves (or costs) here
-        d_s, _ = decode_loop(clip)
-        time.sleep(5)
-        rec_a, _, peak_a = ingest_run(cmd + ["--no-one-pass"], store)
+        d0, d1, _, rec_a, _, peak_a = bracketed_run(clip, cmd + ["--no-one-pass"], store)
         w_a = task_span(rec_a)
         secs = ", ".join(f"{t['id']} {t['seconds']:.2f}" for t in ingest_tasks(rec_a))
-        print(f"the three tasks one by one (fishflow run --no-one-pass), timed after a bare decode of {d_s:.2f} s: "
-              f"{w_a:.2f} s ({secs}), ratio {d_s / w_a:.2f}, peak {peak_a / 2**30:.2f} GiB")
+        print(f"the three tasks one by one (fishflow run --no-one-pass), between bare decodes of {d0:.2f} and "
+              f"{d1:.2f} s: {w_a:.2f} s ({secs}), ratio {ratio_text(d0, d1, w_a)}, peak {peak_a / 2**30:.2f} GiB")
     if args.repeat > 1:
-        ratios = [decode_s / work_s]
+        ratios = [decode_m / work_s]
         for k in range(2, args.repeat + 1):
-            d_s, _ = decode_loop(clip)
-            time.sleep(5)  # as before the first run: the last run's freed memory goes back to the host
-            rec_k, _, peak_k = ingest_run(cmd, store)
+            d0, d1, _, rec_k, _, peak_k = bracketed_run(clip, cmd, store)
             w_s = task_span(rec_k)
-            ratios.append(d_s / w_s)
+            ratios.append((d0 + d1) / 2 / w_s)
             secs = ", ".join(f"{t['id']} {t['seconds']:.2f}" for t in rec_k["tasks"])
-            print(f"round {k}: bare decode {d_s:.2f} s, source+background+segment {w_s:.2f} s ({secs}), "
-                  f"ratio {ratios[-1]:.2f}, peak {peak_k / 2**30:.2f} GiB")
+            print(f"round {k}: bare decode {d0:.2f} s before, {d1:.2f} s after, source+background+segment "
+                  f"{w_s:.2f} s ({secs}), ratio {ratio_text(d0, d1, w_s)}, peak {peak_k / 2**30:.2f} GiB")
         print(f"ratio to bare decode in {len(ratios)} rounds: {', '.join(f'{r:.2f}' for r in ratios)}; "
               f"median {statistics.median(ratios):.2f}, lowest {min(ratios):.2f}  (target >= 0.5)")
-
 
 if __name__ == "__main__":
     main()
