@@ -212,3 +212,22 @@ def test_read_frames_after_an_inexact_seek_decodes_forward(tmp_path, monkeypatch
 
     monkeypatch.setattr(video.cv2, "VideoCapture", Inexact)
     assert np.array_equal(video.read_frames(info, [2, 30, 31, 39]), want)
+
+
+def test_the_sampled_frames_are_decoded_on_every_worker(tmp_path):
+    """On a cluster of two workers the two tasks that decode the plate's samples run on both, side by side:
+    tasks that depend on one shared graph node all went to the worker holding it, one after the other."""
+    from distributed import get_task_stream
+
+    fishflow("synth", "--out", str(tmp_path / "clip.avi"), "--frames", "72", "--width", "320", "--height", "240",
+             check=0)
+    overrides = [*SMALL, ("source.path", str(tmp_path / "clip.avi"))]
+    flow = load_flow(ROOT / "flows" / "fish.yaml")
+    instances = engine.plan(flow, load_params([ROOT / "params.yaml"], overrides), ["segment"])
+    with connect("local", n_workers=2, progress=False) as runner:
+        with get_task_stream(runner.client) as ts:
+            done = engine.execute(Store(tmp_path / "store"), [instances], runner, log=lambda _: None, fuse=True)
+    assert all("one pass" in o.reason for o in done.values() if o.id in INGEST)
+    samples = [t for t in ts.data if t["key"].startswith("source_sample-")]
+    assert len(samples) == 2
+    assert len({t["worker"] for t in samples}) == 2, samples
