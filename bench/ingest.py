@@ -177,8 +177,8 @@ def main():
                     help="rounds of (bare decode, the ingest run, bare decode): on a shared VM whose speed drifts, "
                          "each round's own ratio and their median say more than one")
     ap.add_argument("--apart", action=argparse.BooleanOptionalAction, default=True,
-                    help="also time the three tasks one by one (fishflow run --no-one-pass), after a bare decode of "
-                         "its own")
+                    help="also time the three tasks one by one (fishflow run --no-one-pass), between bare decodes "
+                         "of their own")
     ap.add_argument("--store", default=None, help="store location (default: WORKDIR/store)")
     ap.add_argument("-S", dest="overrides", action="append", default=[], help="extra parameter, key=value")
     args = ap.parse_args()
@@ -257,6 +257,7 @@ def main():
                   f"{w_s:.2f} s ({secs}), ratio {ratio_text(d0, d1, w_s)}, peak {peak_k / 2**30:.2f} GiB")
         print(f"ratio to bare decode in {len(ratios)} rounds: {', '.join(f'{r:.2f}' for r in ratios)}; "
               f"median {statistics.median(ratios):.2f}, lowest {min(ratios):.2f}  (target >= 0.5)")
+
 
 if __name__ == "__main__":
     main()
