@@ -159,10 +159,14 @@ def bracketed_run(clip, cmd, store):
     return before, after, n, rec, wall, peak
 
 
+def ratio(before, after, seconds):
+    """The bare decode against ``seconds``: the mean of the decodes timed before and after the run."""
+    return (before + after) / 2 / seconds
+
+
 def ratio_text(before, after, seconds):
-    """The ratio of the bare decode to ``seconds``: against the mean of the decodes timed before and after
-    the run, then against each."""
-    return (f"{(before + after) / 2 / seconds:.2f} (to the decode before the run: {before / seconds:.2f}, "
+    """:func:`ratio`, then the ratio to each of the two decodes."""
+    return (f"{ratio(before, after, seconds):.2f} (to the decode before the run: {before / seconds:.2f}, "
             f"after it: {after / seconds:.2f})")
 
 
@@ -247,11 +251,11 @@ def main():
         print(f"the three tasks one by one (fishflow run --no-one-pass), between bare decodes of {d0:.2f} and "
               f"{d1:.2f} s: {w_a:.2f} s ({secs}), ratio {ratio_text(d0, d1, w_a)}, peak {peak_a / 2**30:.2f} GiB")
     if args.repeat > 1:
-        ratios = [decode_m / work_s]
+        ratios = [ratio(decode_s, decode_after, work_s)]
         for k in range(2, args.repeat + 1):
             d0, d1, _, rec_k, _, peak_k = bracketed_run(clip, cmd, store)
             w_s = task_span(rec_k)
-            ratios.append((d0 + d1) / 2 / w_s)
+            ratios.append(ratio(d0, d1, w_s))
             secs = ", ".join(f"{t['id']} {t['seconds']:.2f}" for t in rec_k["tasks"])
             print(f"round {k}: bare decode {d0:.2f} s before, {d1:.2f} s after, source+background+segment "
                   f"{w_s:.2f} s ({secs}), ratio {ratio_text(d0, d1, w_s)}, peak {peak_k / 2**30:.2f} GiB")

@@ -206,9 +206,18 @@ class Context:
                                             **kwargs)
 
     def share(self, obj, part="data"):
-        """Put ``obj`` in the graph once, so many chunk tasks can use it without copies."""
+        """Put ``obj`` in the graph once, so many chunk tasks can use it without copies.
+
+        On a distributed cluster it is sent to every worker first (``scatter(broadcast=True)``, for the
+        small objects tasks share: a clip's description, a plate, per-frame columns). As one graph node,
+        the scheduler sent all the tasks that depend on it to the worker holding it: a few such tasks
+        (the one pass's two sample tasks) ran there one after the other while the other worker idled."""
         self._n += 1
-        return dask.delayed(obj, name=f"{self.name}_{part}-{self._n:05d}-{self._tok}")
+        name = f"{self.name}_{part}-{self._n:05d}-{self._tok}"
+        client = getattr(self.runner, "client", None)
+        if client is not None:
+            return client.scatter({name: obj}, broadcast=True, hash=False)[name]
+        return dask.delayed(obj, name=name)
 
     def span(self, n, chunk, most=4):
         """Frames per task for a stage that walks chunks in order (decode, segment): up to ``most``

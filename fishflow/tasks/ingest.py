@@ -159,13 +159,9 @@ class _Source:
     def samples(self, idx):
         """Delayed tasks, one per worker, that give the frames ``idx`` (sorted) as decoding them gives them."""
         parts = np.array_split(np.asarray(idx, int) + self.start, min(len(idx), max(1, self.ctx.runner.parallelism)))
-        # the clip's description goes in each task by value, not as the shared graph node (self._share()):
-        # dask's scheduler sends the tasks that depend on one node to the worker that holds it, and on a
-        # LocalCluster of two workers both sample tasks ran there one after the other (0.57 + 0.56 s) while
-        # the other worker idled
         if self.traj is None:
-            return [self.ctx.delayed(video.read_frames, self.info, part.tolist(), part="sample") for part in parts]
-        return [self.ctx.delayed(_sample_synthetic, self.traj, self.color, self.seed, part.tolist(),
+            return [self.ctx.delayed(video.read_frames, self._share(), part.tolist(), part="sample") for part in parts]
+        return [self.ctx.delayed(_sample_synthetic, self._share(), self.color, self.seed, part.tolist(),
                                  part="sample") for part in parts]
 
     def finish(self):
