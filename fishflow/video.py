@@ -9,6 +9,7 @@ import hashlib
 import itertools
 import os
 import re
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -142,6 +143,77 @@ def read_range(info: VideoInfo, start: int, stop: int) -> np.ndarray:
 
 
 _SEEK_BACK = 16  # OpenCV's FFmpeg seek lands this many frames early and decodes forward to the frame
+# codec tags of Motion JPEG, whose every frame is coded on its own (no frame depends on another)
+_INTRA_ONLY = frozenset({"MJPG", "mjpg", "jpeg", "mjpa", "AVDJ", "dmb1"})
+
+
+def _fourcc(cap) -> str:
+    v = int(cap.get(cv2.CAP_PROP_FOURCC))
+    return bytes((v >> s) & 255 for s in (0, 8, 16, 24)).decode("latin-1")
+
+
+def _remuxed_frames(info: VideoInfo, frames, out) -> bool:
+    """Decode the frames numbered ``frames`` of a Motion JPEG video into ``out`` by stream copy; False,
+    with ``out`` to be filled another way, for any other codec or when a seek lands elsewhere.
+
+    Reaching a far frame, OpenCV's seek decodes the ``_SEEK_BACK`` frames before it and drops them, so a
+    sample of 50 frames decodes about 850. Here a capture in raw mode (``CAP_PROP_FORMAT = -1``) reads each
+    asked frame's packet as it is stored, its seeks reading the packets before it without decoding them;
+    the packets go unchanged into a temporary AVI (``VIDEOWRITER_PROP_RAW_VIDEO``, a stream copy), which
+    is decoded in one pass: the same decoder on the same packets, so the same pixels as a seek and read.
+    """
+    raw = cv2.VideoCapture(info.path, cv2.CAP_FFMPEG)
+    try:
+        if not raw.isOpened() or _fourcc(raw) not in _INTRA_ONLY or not raw.set(cv2.CAP_PROP_FORMAT, -1):
+            return False
+        try:
+            fd, tmp = tempfile.mkstemp(prefix="fishflow-remux-", suffix=".avi")
+        except OSError:  # no writable temporary folder: the plain decode
+            return False
+        os.close(fd)
+        try:
+            w = cv2.VideoWriter(tmp, cv2.CAP_FFMPEG, cv2.VideoWriter_fourcc(*"MJPG"), float(info.fps),
+                                (info.width, info.height), [cv2.VIDEOWRITER_PROP_RAW_VIDEO, 1])
+            try:
+                if not w.isOpened():
+                    return False
+                pos = 0  # the frame whose packet the next read gives
+                for f in frames:
+                    if f < pos or f - pos > _SEEK_BACK:
+                        raw.set(cv2.CAP_PROP_POS_FRAMES, f)
+                        if int(raw.get(cv2.CAP_PROP_POS_FRAMES)) != f:
+                            return False
+                        pos = f
+                    while pos < f:  # near frames: their packets read, not decoded
+                        if not raw.grab():
+                            return False
+                        pos += 1
+                    ok, packet = raw.read()
+                    if not ok or packet is None or not packet.size:
+                        return False
+                    w.write(packet)
+                    pos = f + 1
+            finally:
+                w.release()
+            cap = cv2.VideoCapture(tmp, cv2.CAP_FFMPEG)
+            try:
+                for k in range(len(frames)):
+                    ok, frame = cap.read(out[k])
+                    if not ok or frame is None:
+                        return False
+                    if frame.ndim == 2:
+                        frame = cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
+                    if frame.shape != out[k].shape:
+                        return False
+                    if not np.shares_memory(frame, out[k]):
+                        out[k] = frame
+                return not cap.grab()  # as many frames as packets, no more
+            finally:
+                cap.release()
+        finally:
+            os.unlink(tmp)
+    finally:
+        raw.release()
 
 
 def read_frames(info: VideoInfo, frames) -> np.ndarray:
@@ -154,6 +226,8 @@ def read_frames(info: VideoInfo, frames) -> np.ndarray:
     if info.kind == "images" or not frames:
         for k, f in enumerate(frames):
             out[k] = read_range(info, f, f + 1)[0]
+        return out
+    if _remuxed_frames(info, frames, out):
         return out
     cap = cv2.VideoCapture(info.path)
     pos, seek = 0, True  # the frame the next read gives; whether seeks land where they are asked

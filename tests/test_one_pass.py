@@ -185,7 +185,8 @@ def test_a_failed_commit_in_the_pass_keeps_what_committed_before_it(tmp_path, mo
 
 
 def test_read_frames_after_an_inexact_seek_decodes_forward(tmp_path, monkeypatch):
-    """A capture whose seeks land elsewhere: read_frames gives the same frames, decoding forward."""
+    """A capture whose seeks land elsewhere: read_frames gives the same frames, decoding forward (the
+    stream copy of an MJPG file's packets gives up on such a seek, and the plain decode takes over)."""
     import cv2
 
     from fishflow import synthetic, video
@@ -201,16 +202,17 @@ def test_read_frames_after_an_inexact_seek_decodes_forward(tmp_path, monkeypatch
     real = cv2.VideoCapture
 
     class Inexact:
-        def __init__(self, path):
-            self.cap = real(path)
+        def __init__(self, *args):
+            self.cap = real(*args)
 
-        def set(self, prop, value):
-            return self.cap.set(prop, max(0, value - 3))  # lands 3 frames early
+        def set(self, prop, value):  # a seek lands 3 frames early
+            return self.cap.set(prop, max(0, value - 3) if prop == cv2.CAP_PROP_POS_FRAMES else value)
 
         def __getattr__(self, name):
             return getattr(self.cap, name)
 
     monkeypatch.setattr(video.cv2, "VideoCapture", Inexact)
+    assert not video._remuxed_frames(info, [2, 30, 31, 39], np.empty_like(want))
     assert np.array_equal(video.read_frames(info, [2, 30, 31, 39]), want)
 
 

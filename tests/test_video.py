@@ -137,3 +137,7 @@ def test_read_frames_gives_the_sequentially_decoded_frames(clip, tmp_path, frame
         got = video.read_frames(video.probe(path), frames)
         assert got.shape == (len(frames), 240, 320, 3)
         assert np.array_equal(got, np.stack(decoded)[frames] if frames else got), path
+        if path != folder and frames:  # the MJPG file's frames by stream copy; the mp4's cannot be
+            out = np.zeros_like(got)
+            assert video._remuxed_frames(video.probe(path), frames, out) == (path == avi), path
+            assert path != avi or np.array_equal(out, got)
