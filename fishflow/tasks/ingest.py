@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import contextlib
+import hashlib
 
 import numpy as np
 
@@ -30,20 +31,33 @@ def _source_key_params(values):
     return values
 
 
+def _digest(frame) -> bytes:
+    return hashlib.sha1(np.ascontiguousarray(frame)).digest()
+
+
+def _digests(frames):
+    """One digest per frame: what a chunk task checks its own decode of a sampled frame against."""
+    return [_digest(f) for f in frames]
+
+
 class _OnePass:
     """What a chunk task of the one pass (:func:`ingest_one_pass`) does with each block of frames it
-    stores: segments it (``tasks.segment.BlockSegmenter``), and compares the frames sampled for the
-    plate that lie in it with those samples, as decoded before."""
+    stores: segments it (``tasks.segment.BlockSegmenter``) against the plate (its bands of rows, joined),
+    and compares the frames sampled for the plate that lie in it with those samples as decoded before
+    (by digest: the samples themselves never travel to the chunk tasks)."""
 
     def __init__(self, pass_args, chunk, write):
-        make, plate, labels_loc, kw, self.idx, self.samples = pass_args
+        make, plate_bands, labels_loc, kw, self.idx, digests, own = pass_args
+        plate = np.concatenate(plate_bands, axis=0) if len(plate_bands) > 1 else plate_bands[0]
         self.segmenter = make(plate, labels_loc, kw, chunk, write)
+        flat = [d for part in digests for d in part]
+        self.digests = [flat[k] for k in own]
         self.same = True
 
     def __call__(self, start, block):
-        for k, f in enumerate(self.idx):
+        for f, d in zip(self.idx, self.digests):
             if start <= f < start + len(block):
-                self.same = self.same and np.array_equal(block[f - start], self.samples[k])
+                self.same = self.same and _digest(block[f - start]) == d
         self.segmenter(start, block)
 
     def result(self):
@@ -134,9 +148,9 @@ class _Source:
 
     def tasks(self, one_pass=None):
         """The chunk tasks (delayed) that store the frames. With ``one_pass`` (``BlockSegmenter``, the
-        plate, the labels' location, ``segment_frames``' options, the sampled frame numbers and frames),
-        each also segments its frames and returns their blobs (:class:`_OnePass`); it gets only the
-        samples that lie in its frames."""
+        plate's bands, the labels' location, ``segment_frames``' options, the sampled frame numbers and
+        the sample tasks' digests), each also segments its frames and returns their blobs
+        (:class:`_OnePass`); it checks only the samples that lie in its frames."""
         ctx, n, chunk = self.ctx, self.n, self.chunk
         # a decoding task seeks once, which costs about 16 decodes (OpenCV lands early and decodes forward):
         # up to 8 chunks a task halve those against 4 (4480 frames: 18 tasks; 0.5-1.8 s less in 3 of 3 rounds)
@@ -146,9 +160,9 @@ class _Source:
             e = min(n, s + span)
             pass_args = None
             if one_pass is not None:
-                *head, idx, samples = one_pass
+                *head, idx, digests = one_pass
                 own = [k for k, f in enumerate(idx) if s <= f < e]
-                pass_args = (*head, [idx[k] for k in own], samples[own])
+                pass_args = (*head, [idx[k] for k in own], digests, own)
             if self.traj is None:
                 tasks.append(ctx.delayed(_decode_span, s, e, self._share(), self.loc, self.start, chunk, pass_args))
             else:
@@ -211,6 +225,10 @@ def _median_band(parts, r0, r1):
     return seg.background_plate(np.concatenate([p[:, r0:r1] for p in parts]))
 
 
+def _join_bands(bands):
+    return np.concatenate(bands, axis=0)
+
+
 @task("background", inputs=("frames",), outputs={"plate": "array"}, sections=("background",),
       stages=("fishflow.segment",))
 def background(ctx):
@@ -242,13 +260,14 @@ def background(ctx):
 @fusion("source", "background", "segment")
 def ingest_one_pass(contexts):
     """``source``, ``background`` and ``segment`` in one pass over the frames, where a run computes all
-    three: the sampled frames are decoded first (video.read_frames) and their median is the plate; then each
-    chunk task decodes its frames, writes them and segments them while they are in memory, so
-    ``segment`` never reads the stored frames back (3.85 GiB for 4480 frames of 640x480, the most
-    expensive part of an ingest on a slow disk). Same outputs as the three tasks run one by one: each
-    chunk task compares the sampled frames it decodes with those the plate was made of; were they to
-    differ (a decoder that gives other pixels after a seek), the plate and the labels are dropped, and
-    ``background`` and ``segment`` run the usual way on the stored frames.
+    three: the sampled frames are decoded first (video.read_frames, by stream copy for Motion JPEG) and
+    their median, a band of rows on each worker, is the plate; then each chunk task decodes its frames,
+    writes them and segments them while they are in memory, so ``segment`` never reads the stored frames
+    back (3.85 GiB for 4480 frames of 640x480, the most expensive part of an ingest on a slow disk).
+    Same outputs as the three tasks run one by one: each chunk task compares the sampled frames it
+    decodes with those the plate was made of (by digest); were they to differ (a decoder that gives
+    other pixels after a seek), the plate and the labels are dropped, and ``background`` and
+    ``segment`` run the usual way on the stored frames.
 
     Returns how many of the three it finished (``registry.Fusion``): 0 where the segment params are
     wrong (``segment`` reports them, after ``source`` and ``background`` ran, as it always does), 2
@@ -267,11 +286,17 @@ def ingest_one_pass(contexts):
         kw = segment_options(seg_ctx.params["segment"], w, h)
     except FishflowError:
         return 0
+    # one graph: the sample tasks, the plate's bands (their median, on the workers, one band each) and
+    # the chunk tasks, which take the bands and the samples' digests; the driver waits for none of it
+    # and the samples never pass through it (44 MB for 50 frames of 640x480)
     idx = sample_index(n, bg_ctx.params["background"].samples)
-    samples = np.concatenate(src_ctx.compute(src.samples(idx)))
-    plate = seg.background_plate(samples)
+    parts = src.samples(idx)
+    edges = np.linspace(0, h, min(h, max(1, src_ctx.runner.parallelism)) + 1).round().astype(int)
+    bands = [src_ctx.delayed(_median_band, parts, a, b, part="median") for a, b in zip(edges[:-1], edges[1:])]
+    digests = [src_ctx.delayed(_digests, p, part="digest") for p in parts]
     labels = create_labels(seg_ctx, n, h, w, src.chunk)
-    results = src_ctx.compute(src.tasks((BlockSegmenter, seg_ctx.share(plate, "plate"), labels, kw, idx, samples)))
+    chunks = src.tasks((BlockSegmenter, bands, labels, kw, idx, digests))
+    *results, plate = src_ctx.compute([*chunks, src_ctx.delayed(_join_bands, bands, part="plate")])
     src.finish()
     if not all(same for _, same in results):
         src_ctx.note("the frames sampled for the plate differ from those the chunk tasks decoded: the plate and "
