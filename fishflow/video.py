@@ -5,6 +5,7 @@ uint8 BGR arrays (row, col, 3).
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import itertools
 import os
@@ -196,6 +197,8 @@ def _remuxed_frames(info: VideoInfo, frames, out) -> bool:
             finally:
                 w.release()
             cap = cv2.VideoCapture(tmp, cv2.CAP_FFMPEG)
+            with contextlib.suppress(OSError):  # POSIX: the open capture keeps reading it; a kill leaves nothing
+                os.unlink(tmp)
             try:
                 for k in range(len(frames)):
                     ok, frame = cap.read(out[k])
@@ -211,7 +214,8 @@ def _remuxed_frames(info: VideoInfo, frames, out) -> bool:
             finally:
                 cap.release()
         finally:
-            os.unlink(tmp)
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
     finally:
         raw.release()
 
