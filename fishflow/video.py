@@ -197,7 +197,8 @@ def _remuxed_frames(info: VideoInfo, frames, out) -> bool:
             finally:
                 w.release()
             cap = cv2.VideoCapture(tmp, cv2.CAP_FFMPEG)
-            with contextlib.suppress(OSError):  # POSIX: the open capture keeps reading it; a kill leaves nothing
+            # POSIX: the open capture keeps reading it, and a kill from here on leaves no file behind
+            with contextlib.suppress(OSError):
                 os.unlink(tmp)
             try:
                 for k in range(len(frames)):
