@@ -218,7 +218,8 @@ def test_read_frames_after_an_inexact_seek_decodes_forward(tmp_path, monkeypatch
 
 def test_the_sampled_frames_are_decoded_on_every_worker(tmp_path):
     """On a cluster of two workers the two tasks that decode the plate's samples run on both, side by side:
-    tasks that depend on one shared graph node all went to the worker holding it, one after the other."""
+    tasks that depend on one shared graph node all went to the worker holding it, one after the other.
+    The plate's median runs there too, as two band tasks."""
     from distributed import get_task_stream
 
     fishflow("synth", "--out", str(tmp_path / "clip.avi"), "--frames", "72", "--width", "320", "--height", "240",
@@ -233,3 +234,5 @@ def test_the_sampled_frames_are_decoded_on_every_worker(tmp_path):
     samples = [t for t in ts.data if t["key"].startswith("source_sample-")]
     assert len(samples) == 2
     assert len({t["worker"] for t in samples}) == 2, samples
+    # the plate's median is taken on the workers, a band of rows each, not on the driver
+    assert len([t for t in ts.data if t["key"].startswith("source_median-")]) == 2
