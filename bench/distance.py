@@ -68,9 +68,10 @@ def fish_gate(n, seed=0):
 
 
 SETTLE = 0.3  # s of idle before each timed call (--settle)
-# a size repeats each run about BUDGET / (one numpy GEMM) times, within these: a GEMM on two threads took
-# 36-50 ms (best of 15) and 54-67 ms (median) in one process at N = 1000, on one thread a steady 81 ms, so
-# short sizes need many calls before both the baseline and the map meet the second core free
+# a size repeats each run about BUDGET / (one numpy GEMM) times, within these: at N = 1000 a GEMM on two
+# threads took 36-50 ms (best of 15; medians 54-67 ms) from one process to the next, while the map on one
+# BLAS thread took 80-82 ms in five runs of the same hour, so short sizes need many calls before both the
+# baseline and the map meet the second core free
 BUDGET, MAX_REPEAT = 1.5, 40
 
 
