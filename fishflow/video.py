@@ -39,6 +39,7 @@ class VideoInfo:
     height: int
     fps: float
     files: tuple = ()
+    fourcc: str = ""  # the video stream's codec tag, as OpenCV reports it
 
 
 def _numbered_images(folder: Path) -> list[Path]:
@@ -92,7 +93,7 @@ def probe(path, fps_default: float = 25.0) -> VideoInfo:
                 readable = _count_sequential(p)
                 raise FishflowError(f"source {p} is truncated or corrupt: its header says {n} frames, "
                                     f"only {readable} can be read")
-        return VideoInfo(str(p), "video", n, w or frame.shape[1], h or frame.shape[0], fps)
+        return VideoInfo(str(p), "video", n, w or frame.shape[1], h or frame.shape[0], fps, fourcc=_fourcc(cap))
     finally:
         cap.release()
 
@@ -144,8 +145,9 @@ def read_range(info: VideoInfo, start: int, stop: int) -> np.ndarray:
 
 
 _SEEK_BACK = 16  # OpenCV's FFmpeg seek lands this many frames early and decodes forward to the frame
-# codec tags of Motion JPEG, whose every frame is coded on its own (no frame depends on another)
-_INTRA_ONLY = frozenset({"MJPG", "mjpg", "jpeg", "mjpa", "AVDJ", "dmb1"})
+# codec tags of plain Motion JPEG, whose every frame is coded on its own (no frame depends on another);
+# not the Avid and other variants, whose decoding may depend on what the container holds besides the packets
+_INTRA_ONLY = frozenset({"MJPG", "mjpg", "jpeg"})
 
 
 def _fourcc(cap) -> str:
@@ -155,68 +157,83 @@ def _fourcc(cap) -> str:
 
 def _remuxed_frames(info: VideoInfo, frames, out) -> bool:
     """Decode the frames numbered ``frames`` of a Motion JPEG video into ``out`` by stream copy; False,
-    with ``out`` to be filled another way, for any other codec or when a seek lands elsewhere.
+    with ``out`` to be filled another way, for any other codec, when a seek lands elsewhere, or when this
+    OpenCV cannot copy a stream (``VIDEOWRITER_PROP_RAW_VIDEO`` came with OpenCV 4.9).
 
     Reaching a far frame, OpenCV's seek decodes the ``_SEEK_BACK`` frames before it and drops them, so a
     sample of 50 frames decodes about 850. Here a capture in raw mode (``CAP_PROP_FORMAT = -1``) reads each
     asked frame's packet as it is stored, its seeks reading the packets before it without decoding them;
-    the packets go unchanged into a temporary AVI (``VIDEOWRITER_PROP_RAW_VIDEO``, a stream copy), which
-    is decoded in one pass: the same decoder on the same packets, so the same pixels as a seek and read.
+    the packets go unchanged into a temporary AVI (a stream copy), which is decoded in one pass: the same
+    decoder on the same packets, so the same pixels as a seek and read (``tests/test_video.py``; the one
+    pass also checks every sampled frame against the chunk task that decodes it, ``tasks/ingest.py``).
     """
+    copy = getattr(cv2, "VIDEOWRITER_PROP_RAW_VIDEO", None)
+    if info.fourcc not in _INTRA_ONLY or copy is None:
+        return False
+    try:
+        fd, tmp = tempfile.mkstemp(prefix="fishflow-remux-", suffix=".avi")
+    except OSError:  # no writable temporary folder: the plain decode
+        return False
+    os.close(fd)
+    try:
+        if not _copy_packets(info, frames, tmp, copy):
+            return False
+        cap = cv2.VideoCapture(tmp, cv2.CAP_FFMPEG)
+        # POSIX: the open capture keeps reading it, and a kill from here on leaves no file behind
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        try:
+            for k in range(len(frames)):
+                ok, frame = cap.read(out[k])
+                if not ok or frame is None:
+                    return False
+                if frame.ndim == 2:
+                    frame = cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
+                if frame.shape != out[k].shape:
+                    return False
+                if not np.shares_memory(frame, out[k]):
+                    out[k] = frame
+            return not cap.grab()  # as many frames as packets, no more
+        finally:
+            cap.release()
+    except cv2.error:
+        return False
+    finally:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+
+
+def _copy_packets(info: VideoInfo, frames, dest, copy) -> bool:
+    """Write the packets of the frames numbered ``frames``, unchanged, into the AVI ``dest``; False where
+    raw mode is refused or a seek lands elsewhere."""
     raw = cv2.VideoCapture(info.path, cv2.CAP_FFMPEG)
     try:
-        if not raw.isOpened() or _fourcc(raw) not in _INTRA_ONLY or not raw.set(cv2.CAP_PROP_FORMAT, -1):
+        if not raw.isOpened() or not raw.set(cv2.CAP_PROP_FORMAT, -1):
             return False
+        w = cv2.VideoWriter(dest, cv2.CAP_FFMPEG, cv2.VideoWriter_fourcc(*"MJPG"), float(info.fps),
+                            (info.width, info.height), [copy, 1])
         try:
-            fd, tmp = tempfile.mkstemp(prefix="fishflow-remux-", suffix=".avi")
-        except OSError:  # no writable temporary folder: the plain decode
-            return False
-        os.close(fd)
-        try:
-            w = cv2.VideoWriter(tmp, cv2.CAP_FFMPEG, cv2.VideoWriter_fourcc(*"MJPG"), float(info.fps),
-                                (info.width, info.height), [cv2.VIDEOWRITER_PROP_RAW_VIDEO, 1])
-            try:
-                if not w.isOpened():
+            if not w.isOpened():
+                return False
+            pos = 0  # the frame whose packet the next read gives
+            for f in frames:
+                if f < pos or f - pos > _SEEK_BACK:
+                    raw.set(cv2.CAP_PROP_POS_FRAMES, f)
+                    if int(raw.get(cv2.CAP_PROP_POS_FRAMES)) != f:
+                        return False
+                    pos = f
+                while pos < f:  # near frames: their packets read, not decoded
+                    if not raw.grab():
+                        return False
+                    pos += 1
+                ok, packet = raw.read()
+                if not ok or packet is None or not packet.size:
                     return False
-                pos = 0  # the frame whose packet the next read gives
-                for f in frames:
-                    if f < pos or f - pos > _SEEK_BACK:
-                        raw.set(cv2.CAP_PROP_POS_FRAMES, f)
-                        if int(raw.get(cv2.CAP_PROP_POS_FRAMES)) != f:
-                            return False
-                        pos = f
-                    while pos < f:  # near frames: their packets read, not decoded
-                        if not raw.grab():
-                            return False
-                        pos += 1
-                    ok, packet = raw.read()
-                    if not ok or packet is None or not packet.size:
-                        return False
-                    w.write(packet)
-                    pos = f + 1
-            finally:
-                w.release()
-            cap = cv2.VideoCapture(tmp, cv2.CAP_FFMPEG)
-            # POSIX: the open capture keeps reading it, and a kill from here on leaves no file behind
-            with contextlib.suppress(OSError):
-                os.unlink(tmp)
-            try:
-                for k in range(len(frames)):
-                    ok, frame = cap.read(out[k])
-                    if not ok or frame is None:
-                        return False
-                    if frame.ndim == 2:
-                        frame = cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
-                    if frame.shape != out[k].shape:
-                        return False
-                    if not np.shares_memory(frame, out[k]):
-                        out[k] = frame
-                return not cap.grab()  # as many frames as packets, no more
-            finally:
-                cap.release()
+                w.write(packet)
+                pos = f + 1
+            return True
         finally:
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(tmp)
+            w.release()
     finally:
         raw.release()
 

@@ -114,7 +114,7 @@ def test_gif_has_one_palette_so_still_pixels_keep_their_colour(tmp_path):
         write_gif(tmp_path / "b.gif", [], 80)
 
 
-@pytest.mark.parametrize("frames", [[0, 1, 2], [3, 20, 21, 39], [0, 17, 18, 35, 39], [5], []])
+@pytest.mark.parametrize("frames", [[0, 1, 2], [3, 20, 21, 39], [0, 17, 18, 35, 39], [5], [], [30, 5, 5]])
 def test_read_frames_gives_the_sequentially_decoded_frames(clip, tmp_path, frames):
     """Frames near the last one (decoded forward) and far from it (a seek), from an MJPG AVI, an mp4
     whose frames depend on those before them, and a folder: each equal to a plain sequential decode."""
