@@ -56,16 +56,18 @@ def _assert_same(a, b):
             assert a[k] == b[k], k
 
 
-@pytest.mark.parametrize("video", [None, "clip.avi", "clip.mp4"])
-def test_one_pass_gives_the_outputs_of_the_tasks_run_one_by_one(tmp_path, video):
+@pytest.mark.parametrize("video, scheduler", [(None, "sync"), ("clip.avi", "sync"), ("clip.mp4", "sync"),
+                                              (None, "threads"), ("clip.avi", "threads")])
+def test_one_pass_gives_the_outputs_of_the_tasks_run_one_by_one(tmp_path, video, scheduler):
     """Synthetic clip, an MJPG AVI and an mp4 (frames that depend on the frames before them, so a seek
-    must land exactly): the same keys, and every output equal, bit for bit."""
+    must land exactly): the same keys, and every output equal, bit for bit. On two threads the samples
+    come from two tasks and the plate is the median of two bands of rows, joined."""
     overrides = list(SMALL)
     if video:
         fishflow("synth", "--out", str(tmp_path / video), "--frames", "72", "--width", "320", "--height", "240",
                  check=0)
         overrides.append(("source.path", str(tmp_path / video)))
-    st1, inst1, one_pass, log = _run(tmp_path / "one", overrides, fuse=True)
+    st1, inst1, one_pass, log = _run(tmp_path / "one", overrides, fuse=True, scheduler=scheduler)
     st2, inst2, apart, log2 = _run(tmp_path / "apart", overrides, fuse=False)
     assert {t: inst1[t].key for t in INGEST} == {t: inst2[t].key for t in INGEST}
     for tid in INGEST:

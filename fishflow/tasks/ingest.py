@@ -225,6 +225,19 @@ def _median_band(parts, r0, r1):
     return seg.background_plate(np.concatenate([p[:, r0:r1] for p in parts]))
 
 
+_BANDS = 4  # most bands the one pass's median is cut into (50 frames of 640x480: 0.11 s on one core in all)
+
+
+def _band_rows(frames, r0, r1):
+    """Image rows ``r0:r1`` of sampled frames (k, row, col, 3), as an array of their own."""
+    return np.ascontiguousarray(frames[:, r0:r1])
+
+
+def _median_of(pieces):
+    """The plate's rows from the same rows of every sample task's frames."""
+    return seg.background_plate(np.concatenate(pieces))
+
+
 def _join_bands(bands):
     return np.concatenate(bands, axis=0)
 
@@ -286,13 +299,16 @@ def ingest_one_pass(contexts):
         kw = segment_options(seg_ctx.params["segment"], w, h)
     except FishflowError:
         return 0
-    # one graph: the sample tasks, the plate's bands (their median, on the workers, one band each) and
-    # the chunk tasks, which take the bands and the samples' digests; the driver waits for none of it
-    # and the samples never pass through it (44 MB for 50 frames of 640x480)
+    # one graph: the sample tasks, the plate's bands (their median, on the workers) and the chunk tasks,
+    # which take the bands and the samples' digests; the driver waits for none of it and the samples never
+    # pass through it (44 MB for 50 frames of 640x480). Each sample task's frames are cut into the bands'
+    # rows where they lie, so a band's median fetches its own rows only, however many workers there are.
     idx = sample_index(n, bg_ctx.params["background"].samples)
     parts = src.samples(idx)
-    edges = np.linspace(0, h, min(h, max(1, src_ctx.runner.parallelism)) + 1).round().astype(int)
-    bands = [src_ctx.delayed(_median_band, parts, a, b, part="median") for a, b in zip(edges[:-1], edges[1:])]
+    edges = np.linspace(0, h, min(h, _BANDS, max(1, src_ctx.runner.parallelism)) + 1).round().astype(int)
+    spans = list(zip(edges[:-1].tolist(), edges[1:].tolist()))
+    bands = [src_ctx.delayed(_median_of, [src_ctx.delayed(_band_rows, p, a, b, part="rows") for p in parts],
+                             part="median") for a, b in spans]
     digests = [src_ctx.delayed(_digests, p, part="digest") for p in parts]
     labels = create_labels(seg_ctx, n, h, w, src.chunk)
     chunks = src.tasks((BlockSegmenter, bands, labels, kw, idx, digests))
