@@ -242,7 +242,8 @@ def read_frames(info: VideoInfo, frames) -> np.ndarray:
     """The frames numbered ``frames`` (increasing) as uint8 (k, row, col, 3), one capture for all: a
     frame near the last one read is reached by decoding forward (``grab``), a far one by a seek whose
     position is verified, as :func:`iter_blocks` verifies it. Once a seek lands elsewhere, the rest are
-    reached by decoding forward from the start, as :func:`iter_blocks` then does."""
+    reached by decoding forward from the start, as :func:`iter_blocks` then does. A plain Motion JPEG
+    video's frames come by stream copy instead (:func:`_remuxed_frames`), with the same pixels."""
     frames = [int(f) for f in frames]
     out = np.empty((len(frames), info.height, info.width, 3), np.uint8)
     if info.kind == "images" or not frames:

@@ -48,8 +48,7 @@ class _OnePass:
 
     def __init__(self, pass_args, chunk, write):
         make, plate_bands, labels_loc, kw, self.idx, digests, own = pass_args
-        plate = np.concatenate(plate_bands, axis=0) if len(plate_bands) > 1 else plate_bands[0]
-        self.segmenter = make(plate, labels_loc, kw, chunk, write)
+        self.segmenter = make(_join_bands(plate_bands), labels_loc, kw, chunk, write)
         flat = [d for part in digests for d in part]
         self.digests = [flat[k] for k in own]
         self.same = True
@@ -222,10 +221,17 @@ def _sample_chunk(start, stop, frames_loc, idx):
 
 
 def _median_band(parts, r0, r1):
-    return seg.background_plate(np.concatenate([p[:, r0:r1] for p in parts]))
+    return _median_of([p[:, r0:r1] for p in parts])
 
 
 _BANDS = 4  # most bands the one pass's median is cut into (50 frames of 640x480: 0.11 s on one core in all)
+
+
+def _row_bands(h, parallelism, most=None):
+    """Image rows ``0:h`` in ``(r0, r1)`` bands, one per task that runs at once (at most ``most``)."""
+    k = min(h, max(1, parallelism), most or h)
+    edges = np.linspace(0, h, k + 1).round().astype(int)
+    return list(zip(edges[:-1].tolist(), edges[1:].tolist()))
 
 
 def _band_rows(frames, r0, r1):
@@ -258,8 +264,7 @@ def background(ctx):
     n, h = frames.shape[:2]
     idx = sample_index(n, ctx.params["background"].samples)
     loc = ctx.input_location("frames")
-    edges = np.linspace(0, h, min(h, max(1, ctx.runner.parallelism)) + 1).round().astype(int)
-    bands = list(zip(edges[:-1].tolist(), edges[1:].tolist()))
+    bands = _row_bands(h, ctx.runner.parallelism)
     if raw_rows(frames) is not None:
         tasks = [ctx.delayed(_plate_band, loc, idx, a, b, part="median") for a, b in bands]
     else:
@@ -267,7 +272,7 @@ def background(ctx):
         parts = [ctx.delayed(_sample_chunk, s, min(n, s + chunk), loc, idx, part="sample")
                  for s in sorted({i // chunk * chunk for i in idx})]
         tasks = [ctx.delayed(_median_band, parts, a, b, part="median") for a, b in bands]
-    ctx.out.write_array("plate", np.concatenate(ctx.compute(tasks), axis=0))
+    ctx.out.write_array("plate", _join_bands(ctx.compute(tasks)))
 
 
 @fusion("source", "background", "segment")
@@ -305,10 +310,8 @@ def ingest_one_pass(contexts):
     # rows where they lie, so a band's median fetches its own rows only, however many workers there are.
     idx = sample_index(n, bg_ctx.params["background"].samples)
     parts = src.samples(idx)
-    edges = np.linspace(0, h, min(h, _BANDS, max(1, src_ctx.runner.parallelism)) + 1).round().astype(int)
-    spans = list(zip(edges[:-1].tolist(), edges[1:].tolist()))
     bands = [src_ctx.delayed(_median_of, [src_ctx.delayed(_band_rows, p, a, b, part="rows") for p in parts],
-                             part="median") for a, b in spans]
+                             part="median") for a, b in _row_bands(h, src_ctx.runner.parallelism, _BANDS)]
     digests = [src_ctx.delayed(_digests, p, part="digest") for p in parts]
     labels = create_labels(seg_ctx, n, h, w, src.chunk)
     chunks = src.tasks((BlockSegmenter, bands, labels, kw, idx, digests))
