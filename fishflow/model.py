@@ -58,8 +58,8 @@ def make_samples(motion, *, delta):
 
     Notes
     -----
-    A sample is kept only where frames t and t + delta are both valid and every value
-    used is finite. The control is computed from the centroid and heading columns rather
+    A sample is kept only where frames t and t + delta are both valid (and of one run of a
+    library, where the table has a ``run`` column) and every value used is finite. The control is computed from the centroid and heading columns rather
     than from the per-frame ``displacement``/``turn_deg`` columns so that it spans exactly
     the model's interval delta (Eq. 3) whatever delta is.
     """
@@ -83,6 +83,9 @@ def make_samples(motion, *, delta):
     Y = np.stack([area[b], mode[b]], axis=1)
     keep = (valid[a] & valid[b] & (frame[b] - frame[a] == delta)
             & np.isfinite(X).all(axis=1) & np.isfinite(Y).all(axis=1))
+    if "run" in motion:  # a library: t and t + delta must show the same fish in one run
+        run = np.asarray(motion["run"], np.int64)
+        keep &= run[a] == run[b]
     return X[keep].astype(np.float32), Y[keep].astype(np.float32), frame[a][keep]
 
 

@@ -25,6 +25,7 @@ __all__ = [
     "skeleton_backbone",
     "prune_branches",
     "crop_backbones",
+    "measure_library",
     "orient_sequence",
     "control_points",
     "bspline",
@@ -319,43 +320,54 @@ def skeleton_backbone(mask, *, method="skimage", n_points=16, gray=None, min_are
                 length=length, ok=True, reason="")
 
 
-def crop_backbones(mask, x0, y0, x1, y1, valid, *, gray=None, pad=2, **kwargs):
-    """:func:`skeleton_backbone` on the fish box of every frame of a chunk, in world coordinates.
+def crop_backbones(mask, x0, y0, x1, y1, valid, *, gray=None, pad=2, label=None, index=None, **kwargs):
+    """:func:`skeleton_backbone` on the fish box of every fish of a block of frames, in world coordinates.
 
     Parameters
     ----------
-    mask : ndarray of shape (t, row, col), bool
-        Mask of the chosen fish (``track.mask``).
-    x0, y0, x1, y1 : ndarray of shape (t,)
+    mask : ndarray of shape (t, row, col), bool, or a label image with ``label``
+        Mask of the fish in each frame, or the blob labels of which fish ``k`` is ``label[k]``.
+    x0, y0, x1, y1 : ndarray of shape (k,)
         Fish bounding boxes (x1, y1 exclusive) from ``track.fish``.
-    valid : ndarray of shape (t,), bool
-        Frames to measure; others are returned as failed (reason index 1, "empty").
+    valid : ndarray of shape (k,), bool
+        Fish to measure; others are returned as failed (reason index 1, "empty").
     gray : ndarray of shape (t, row, col), optional
         Grey frames, for the darkness of each end.
     pad : int
         Margin in pixels added around each box.
+    label : ndarray of shape (k,), int, optional
+        Blob label of each fish in ``mask`` (a label image).
+    index : ndarray of shape (k,), int, optional
+        Frame each fish is in; default fish ``k`` is in frame ``k``.
     **kwargs
         Passed on to :func:`skeleton_backbone` (``method``, ``n_points`` ...).
 
     Returns
     -------
     result : dict
-        ``points`` (t, n_points, 2), ``thickness`` (t, 2), ``darkness`` (t, 2), ``length`` (t,),
-        ``ok`` (t,) bool, ``reason`` (t,) int index into :data:`REASONS`.
+        ``points`` (k, n_points, 2), ``thickness`` (k, 2), ``darkness`` (k, 2), ``length`` (k,),
+        ``ok`` (k,) bool, ``reason`` (k,) int index into :data:`REASONS`.
     """
-    mask = np.asarray(mask, bool)
-    t, rows, cols = mask.shape
+    mask = np.asarray(mask)
+    rows, cols = mask.shape[1:3]
     out = []
-    for i in range(t):
+    for i in range(len(valid)):
         if not valid[i]:
             out.append(_failed(kwargs.get("n_points", 16), "empty"))
             continue
+        f = i if index is None else int(index[i])
         r0, c0 = max(int(y0[i]) - pad, 0), max(int(x0[i]) - pad, 0)
         r1, c1 = min(int(y1[i]) + pad, rows), min(int(x1[i]) + pad, cols)
-        g = None if gray is None else gray[i, r0:r1, c0:c1]
-        res = skeleton_backbone(mask[i, r0:r1, c0:c1], gray=g, **kwargs)
+        g = None if gray is None else gray[f, r0:r1, c0:c1]
+        m = mask[f, r0:r1, c0:c1]
+        m = m == label[i] if label is not None else m.astype(bool)
+        res = skeleton_backbone(m, gray=g, **kwargs)
         res["points"] = res["points"] + np.array([c0, r0], float)
         out.append(res)
+    if not out:
+        n_points = kwargs.get("n_points", 16)
+        return dict(points=np.zeros((0, n_points, 2)), thickness=np.zeros((0, 2)), darkness=np.zeros((0, 2)),
+                    length=np.zeros(0), ok=np.zeros(0, bool), reason=np.zeros(0, np.int64))
     return dict(points=np.stack([o["points"] for o in out]),
                 thickness=np.stack([o["thickness"] for o in out]),
                 darkness=np.stack([o["darkness"] for o in out]),
@@ -723,3 +735,45 @@ def measure_sequence(points, thickness, centroid, valid, *, darkness=None, frame
         motion_area=area, mode=mode, displacement=disp, turn_deg=turn, length=length,
     )
     return dict(motion=motion, backbone=backbone.astype(np.float32), ctrl=ctrl.astype(np.float32))
+
+
+def run_spans(run):
+    """(start, stop) of each block of equal values of ``run`` (a library's runs and separator rows)."""
+    run = np.asarray(run)
+    cuts = np.flatnonzero(run[1:] != run[:-1]) + 1
+    edges = np.concatenate([[0], cuts, [len(run)]])
+    return list(zip(edges[:-1].tolist(), edges[1:].tolist()))
+
+
+def measure_library(points, thickness, centroid, valid, run, *, darkness=None, frame=None, **kwargs):
+    """:func:`measure_sequence` on each run of a library (``track.fish``), one fish's frames at a time.
+
+    Head/tail decisions, the swimming mode's window and the controls over ``delta`` frames never reach
+    across two runs, which are different fish (or one fish before and after a gap).
+
+    Parameters
+    ----------
+    points, thickness, centroid, valid, darkness, frame
+        As for :func:`measure_sequence`, one row per library row.
+    run : ndarray of shape (T,), int
+        Run of each row (``track.fish`` column ``run``).
+    **kwargs
+        Passed on to :func:`measure_sequence`.
+
+    Returns
+    -------
+    dict
+        As :func:`measure_sequence`, over all rows.
+    """
+    t = len(points)
+    frame = np.arange(t) if frame is None else np.asarray(frame)
+    parts = []
+    for a, b in run_spans(run):
+        parts.append(measure_sequence(points[a:b], thickness[a:b], centroid[a:b], valid[a:b],
+                                      darkness=None if darkness is None else darkness[a:b],
+                                      frame=frame[a:b], **kwargs))
+    if not parts:
+        return measure_sequence(points, thickness, centroid, valid, darkness=darkness, frame=frame, **kwargs)
+    motion = {k: np.concatenate([p["motion"][k] for p in parts]) for k in parts[0]["motion"]}
+    return dict(motion=motion, backbone=np.concatenate([p["backbone"] for p in parts]),
+                ctrl=np.concatenate([p["ctrl"] for p in parts]))

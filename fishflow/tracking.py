@@ -4,12 +4,19 @@ Input is the blobs table of ``segment.blobs`` (docs/design.md): frame, label, x,
 x1, y1 (bounding box, x1/y1 exclusive), edge. Positions are pixel coordinates (x right, y down).
 A track never passes through a merged blob (two fish touching): it ends there and the fish get new
 tracks afterwards, so a track id always follows one fish.
+
+The *library* (:func:`library`) is what every later stage works on: one row per fish image that can be
+source material, in runs. Each run is one fish's consecutive frames (one track, or the chosen fish of
+each frame); runs follow one another, each after an invalid separator row, so "row r + 1 is the frame
+after row r" holds exactly inside a run and a run's last row never links to the next run's first. The
+library's ``frame`` column is the row number (what downstream tables index by); ``source_frame`` is the
+video frame the row shows and ``track`` the fish.
 """
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["track_blobs", "choose_fish", "REASON_OK", "REASON_NO_FISH", "REASON_EDGE",
+__all__ = ["track_blobs", "choose_fish", "library", "REASON_OK", "REASON_NO_FISH", "REASON_EDGE",
            "REASON_MERGED"]
 
 REASON_OK, REASON_NO_FISH, REASON_EDGE, REASON_MERGED = 0, 1, 2, 3
@@ -168,3 +175,87 @@ def choose_fish(tracks, blobs, n_frames, *, choice="largest"):
                 x1=col("x1", 0, np.int64), y1=col("y1", 0, np.int64),
                 track=np.where(has, tid[r] if len(frame) else -1, -1).astype(np.int64),
                 reason=reason)
+
+
+LIBRARY_CHOICES = ("all", "largest", "longest")
+
+
+def library(tracks, blobs, n_frames, *, choice="all", min_frames=10):
+    """The source library: every fish image that can be played, in runs of consecutive frames.
+
+    Parameters
+    ----------
+    tracks : dict of ndarray
+        Output of :func:`track_blobs` (rows aligned with ``blobs``).
+    blobs : dict of ndarray
+        ``segment.blobs`` table.
+    n_frames : int
+        Frames of the clip.
+    choice : {'all', 'largest', 'longest'} or int
+        'all': every track of at least ``min_frames`` frames is a run; otherwise one run of
+        ``n_frames`` rows holding the fish of :func:`choose_fish` (row = video frame).
+    min_frames : int
+        With 'all', shorter tracks (fragments, false blobs) are left out.
+
+    Returns
+    -------
+    dict of ndarray
+        :func:`choose_fish`'s columns, one row per library row (``frame`` = row number), plus
+        ``source_frame`` (video frame, -1 on separator rows) and ``run`` (run index, -1 on separator
+        rows). Frames a track missed or where its blob touches the wall are invalid rows of its run.
+
+    Examples
+    --------
+    Two fish seen in frames 0-2 and 1-2 make two runs, the second after a separator row:
+
+    >>> blobs = {"frame": np.array([0, 1, 1, 2, 2]), "label": np.array([1, 1, 2, 1, 2]),
+    ...          "x": np.array([10., 11, 50, 12, 51]), "y": np.full(5, 20.), "area": np.full(5, 100.),
+    ...          "x0": np.zeros(5, int), "y0": np.zeros(5, int), "x1": np.ones(5, int),
+    ...          "y1": np.ones(5, int), "edge": np.zeros(5, bool)}
+    >>> lib = library(track_blobs(blobs, gate_px=5), blobs, 3, choice="all", min_frames=2)
+    >>> lib["source_frame"].tolist(), lib["run"].tolist(), lib["valid"].tolist()
+    ([0, 1, 2, -1, 1, 2], [0, 0, 0, -1, 1, 1], [True, True, True, False, True, True])
+    """
+    if choice != "all":
+        fish = choose_fish(tracks, blobs, n_frames, choice=choice)
+        fish["source_frame"] = np.arange(n_frames, dtype=np.int64)
+        fish["run"] = np.zeros(n_frames, np.int64)
+        return fish
+    frame = np.asarray(blobs["frame"], np.int64)
+    edge = np.asarray(blobs["edge"], bool)
+    tid = np.asarray(tracks["track"], np.int64)
+    ids, first, counts = [], [], []
+    for k in np.unique(tid[tid >= 0]):
+        f = frame[tid == k]
+        if len(f) >= min_frames:
+            ids.append(int(k))
+            first.append(int(f.min()))
+            counts.append(int(f.max() - f.min() + 1))
+    order = np.lexsort((ids, first))
+    n = int(sum(counts[i] for i in order) + max(len(order) - 1, 0))
+    pick = np.full(n, -1, np.int64)
+    source_frame = np.full(n, -1, np.int64)
+    run = np.full(n, -1, np.int64)
+    at = 0
+    for r, i in enumerate(order):
+        rows = np.flatnonzero(tid == ids[i])
+        span = np.arange(first[i], first[i] + counts[i])
+        source_frame[at:at + len(span)] = span
+        run[at:at + len(span)] = r
+        pick[at + frame[rows] - first[i]] = rows
+        at += len(span) + 1
+    has = pick >= 0
+    reason = np.full(n, REASON_NO_FISH, np.int64)
+    reason[has] = np.where(edge[pick[has]], REASON_EDGE, REASON_OK)
+    r = np.where(has, pick, 0)
+
+    def col(name, fill, dtype):
+        values = np.asarray(blobs[name])[r] if len(frame) else np.zeros(n)
+        return np.where(has, values, fill).astype(dtype)
+
+    return dict(frame=np.arange(n, dtype=np.int64), valid=reason == REASON_OK,
+                label=col("label", 0, np.int64), x=col("x", np.nan, float), y=col("y", np.nan, float),
+                area=col("area", 0, float), x0=col("x0", 0, np.int64), y0=col("y0", 0, np.int64),
+                x1=col("x1", 0, np.int64), y1=col("y1", 0, np.int64),
+                track=np.where(has, tid[r] if len(frame) else -1, -1).astype(np.int64), reason=reason,
+                source_frame=source_frame, run=run)

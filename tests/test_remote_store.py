@@ -340,7 +340,7 @@ def test_two_concurrent_runs_on_s3_agree(s3):
     from fishflow.store import RemoteStore
 
     url = "s3://fish/race"
-    # up to sprites: frames, tables, label and mask chunks, RGBA crops, each committed by both runs at about
+    # up to sprites: frames, tables, label chunks, RGBA crops, each committed by both runs at about
     # the same time
     cmd = [sys.executable, "-m", "fishflow", "run", "sprites", *SMALL, "--scheduler", "sync", "--store", url]
     procs = [subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -363,7 +363,7 @@ def test_two_concurrent_runs_on_s3_agree(s3):
     assert all(len(v) == 1 for v in _committed_attempts(RemoteStore(url)).values())
     st = RemoteStore(url)
     assert st.committed("segment", keys["segment"]).array("labels").shape[0] == 64
-    assert st.committed("track", keys["track"]).array("mask").shape[0] == 64
+    assert len(st.committed("track", keys["track"]).table("fish")["frame"]) == 64
     assert st.committed("sprites", keys["sprites"]).array("rgba").shape[0] == 64
 
 

@@ -10,18 +10,35 @@ from ..registry import task
 from ..store import read_block
 
 
-def _backbone_chunk(start, stop, mask_loc, frames_loc, fish, method):
-    sl = slice(start, stop)
+_BOX_COLUMNS = ("source_frame", "label", "x0", "y0", "x1", "y1")
+
+
+def _backbone_chunk(start, stop, labels_loc, frames_loc, rows, cols, method):
+    """Backbones of the library rows in video frames ``start:stop``."""
     gray = np.stack([cv2.cvtColor(f, cv2.COLOR_BGR2GRAY) for f in read_block(frames_loc, start, stop)])
-    return posture.crop_backbones(read_block(mask_loc, start, stop), fish["x0"][sl], fish["y0"][sl],
-                                  fish["x1"][sl], fish["y1"][sl], fish["valid"][sl], gray=gray, method=method)
+    res = posture.crop_backbones(read_block(labels_loc, start, stop), cols["x0"], cols["y0"], cols["x1"],
+                                 cols["y1"], np.ones(len(rows), bool), gray=gray, method=method,
+                                 label=cols["label"], index=cols["source_frame"] - start)
+    return rows, res
 
 
-def _contact_sheet(frames_loc, mask_loc, motion, backbone, ctrl, picks, cell=160):
+def _library_backbones(parts, n, n_points=16):
+    """The chunk tasks' backbones as arrays over all ``n`` library rows (rows not measured: "empty")."""
+    out = dict(points=np.full((n, n_points, 2), np.nan), thickness=np.full((n, 2), np.nan),
+               darkness=np.full((n, 2), np.nan), length=np.full(n, np.nan), ok=np.zeros(n, bool),
+               reason=np.full(n, posture.REASONS.index("empty"), np.int64))
+    for rows, res in parts:
+        for k, v in out.items():
+            v[rows] = res[k]
+    return out
+
+
+def _contact_sheet(frames_loc, labels_loc, motion, fish, backbone, ctrl, picks, cell=160):
     tiles = []
     for f in picks:
-        img = read_block(frames_loc, f, f + 1)[0].copy()
-        m = read_block(mask_loc, f, f + 1)[0]
+        sf = int(fish["source_frame"][f])
+        img = read_block(frames_loc, sf, sf + 1)[0].copy()
+        m = read_block(labels_loc, sf, sf + 1)[0] == fish["label"][f]
         cx, cy = motion["x"][f], motion["y"][f]
         L = max(20.0, float(np.nan_to_num(motion["length"][f], nan=40.0)))
         half = int(0.75 * L) + 4
@@ -74,28 +91,31 @@ def truth_metrics(motion, truth, *, stable=3) -> dict:
             "area_bend_spearman": float(rho), "centroid_err_median": float(np.median(cerr))}
 
 
-@task("posture", inputs=("mask", "fish", "frames", "truth"),
+@task("posture", inputs=("labels", "fish", "frames", "truth"),
       outputs={"motion": "table", "backbone": "array", "ctrl": "array", "plot_area": "png",
                "plot_mode": "png", "contact": "png"},
       sections=("posture",), stages=("fishflow.posture", "fishflow.plots"))
 def posture_task(ctx):
-    """Per-frame backbone (two-pass pruning), motion area, heading, orientation bin, mode and controls."""
+    """Per-row backbone (two-pass pruning), motion area, heading, orientation bin, mode and controls."""
+    from .segment import row_columns, source_chunks
+
     p = ctx.params["posture"]
     fish = ctx.input("fish")
     n = len(fish["frame"])
-    cols = ctx.share({k: np.asarray(fish[k]) for k in ("x0", "y0", "x1", "y1", "valid")}, "fish")
-    chunk = ctx.input("mask").chunks[0]
-    parts = ctx.map_chunks(_backbone_chunk, n, chunk, ctx.input_location("mask"), ctx.input_location("frames"),
-                           cols, p.method)
-    bb = {k: np.concatenate([r[k] for r in parts]) for k in parts[0]}
+    frames = ctx.input("frames")
+    parts = ctx.compute([ctx.delayed(_backbone_chunk, s, e, ctx.input_location("labels"),
+                                     ctx.input_location("frames"), rows, row_columns(fish, rows, _BOX_COLUMNS),
+                                     p.method)
+                         for s, e, rows in source_chunks(fish, frames.shape[0], frames.chunks[0])])
+    bb = _library_backbones(parts, n)
     valid = np.asarray(fish["valid"], bool) & bb["ok"]
-    res = posture.measure_sequence(bb["points"], bb["thickness"], np.stack([fish["x"], fish["y"]], 1), valid,
-                                   darkness=bb["darkness"], frame=np.asarray(fish["frame"]), delta=p.delta,
-                                   threshold_deg=p.threshold_deg, centred=p.centred,
-                                   fps_motion_px=p.fps_motion_px, max_jump_deg=p.max_jump_deg)
+    res = posture.measure_library(bb["points"], bb["thickness"], np.stack([fish["x"], fish["y"]], 1), valid,
+                                  fish["run"], darkness=bb["darkness"], frame=np.asarray(fish["frame"]),
+                                  delta=p.delta, threshold_deg=p.threshold_deg, centred=p.centred,
+                                  fps_motion_px=p.fps_motion_px, max_jump_deg=p.max_jump_deg)
     motion = res["motion"]
-    if "track" in fish:
-        motion["track"] = np.asarray(fish["track"])
+    for k in ("track", "source_frame", "run"):
+        motion[k] = np.asarray(fish[k])
     ctx.out.write_table("motion", motion)
     ctx.out.write_array("backbone", res["backbone"])
     ctx.out.write_array("ctrl", res["ctrl"])
@@ -108,8 +128,9 @@ def posture_task(ctx):
     picks = good[np.linspace(0, len(good) - 1, min(p.contact_frames, len(good))).astype(int)] if len(good) else []
     sheet = cv2.imencode(".png", np.full((16, 16, 3), 40, np.uint8))[1].tobytes()
     if len(picks):
-        sheet, = ctx.compute([ctx.delayed(_contact_sheet, ctx.input_location("frames"), ctx.input_location("mask"),
-                                          motion, res["backbone"], res["ctrl"], list(picks), part="contact")],
+        sheet, = ctx.compute([ctx.delayed(_contact_sheet, ctx.input_location("frames"), ctx.input_location("labels"),
+                                          motion, row_columns(fish, slice(None), ("source_frame", "label")),
+                                          res["backbone"], res["ctrl"], list(picks), part="contact")],
                              progress=False)
     ctx.out.write_bytes("contact", sheet)
     ctx.metric("valid_fraction", float(np.mean(motion["valid"])))
@@ -118,6 +139,7 @@ def posture_task(ctx):
     unmeasured = ", ".join(f"{posture.REASONS[i]} {c}" for i, c in enumerate(reasons) if c and i)
     ctx.note(f"unmeasured frames: {unmeasured or 'none'}")
     truth = ctx.input("truth")
-    if len(truth.get("heading_deg", ())) == n:
-        for k, v in truth_metrics(motion, truth).items():
+    if len(truth.get("heading_deg", ())) == frames.shape[0] and len(np.unique(fish["track"][valid])) >= 1:
+        sf = np.clip(np.asarray(fish["source_frame"]), 0, None)
+        for k, v in truth_metrics(motion, {k: np.asarray(v)[sf] for k, v in truth.items()}).items():
             ctx.metric(k, v)

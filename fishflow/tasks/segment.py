@@ -102,79 +102,114 @@ def segment(ctx):
     finish_segment(ctx, blobs, n)
 
 
-def _mask_chunk(start, stop, labels_loc, label, mask_loc, truth_loc, truth_xy):
+def source_chunks(fish, n_frames, chunk):
+    """``(start, stop, rows)`` for each chunk of video frames that holds valid library rows: the rows
+    (sorted by video frame) whose ``source_frame`` lies in ``start:stop``. Tasks that read frames work
+    a chunk of the video at a time, so each frame is read once however many fish it shows."""
+    sf = np.asarray(fish["source_frame"], np.int64)
+    rows = np.flatnonzero(np.asarray(fish["valid"], bool))
+    rows = rows[np.argsort(sf[rows], kind="stable")]
+    edges = np.searchsorted(sf[rows], np.arange(0, n_frames + chunk, chunk))
+    return [(s, min(n_frames, s + chunk), rows[edges[k]:edges[k + 1]])
+            for k, s in enumerate(range(0, n_frames, chunk)) if edges[k + 1] > edges[k]]
+
+
+def row_columns(fish, rows, names):
+    """The columns ``names`` of library ``rows`` (what one chunk task needs of the library)."""
+    return {k: np.asarray(fish[k])[rows] for k in names}
+
+
+def _truth_chunk(start, stop, labels_loc, truth_loc, rows, cols, truth_xy):
     labels = read_block(labels_loc, start, stop)
-    lab = label[start:stop]
-    masks = (labels == lab[:, None, None].astype(labels.dtype)) & (lab[:, None, None] > 0)
-    write_block(mask_loc, start, masks)
-    if truth_loc is None:
-        return None
     truth = read_block(truth_loc, start, stop)
-    inter = np.count_nonzero(masks & truth, axis=(1, 2))
-    union = np.count_nonzero(masks | truth, axis=(1, 2))
-    iou = np.where(union > 0, inter / np.maximum(union, 1), np.nan)
-    # centroids from the row and column sums (exact integers, as a sum over x/y grids would give, without
-    # the int64 frame-sized temporaries that took 60-160 ms per 32-frame 640x480 chunk: now about 18 ms)
-    rows, cols = masks.sum(axis=2), masks.sum(axis=1)
-    area = rows.sum(axis=1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        cx = cols @ np.arange(masks.shape[2]) / area
-        cy = rows @ np.arange(masks.shape[1]) / area
-    err = np.hypot(cx - truth_xy[0][start:stop], cy - truth_xy[1][start:stop])
-    return iou, err
+    idx = cols["source_frame"] - start
+    iou, err = np.full(len(rows), np.nan), np.full(len(rows), np.nan)
+    for k, (f, lab) in enumerate(zip(idx, cols["label"])):
+        m = labels[f] == lab
+        union = np.count_nonzero(m | truth[f])
+        iou[k] = np.count_nonzero(m & truth[f]) / union if union else np.nan
+        rr, cc = np.nonzero(m)
+        if len(rr):
+            sf = start + f
+            err[k] = np.hypot(cc.mean() - truth_xy[0][sf], rr.mean() - truth_xy[1][sf])
+    return rows, iou, err
 
 
 @task("track", inputs=("labels", "blobs", "truth", "truth_mask"),
-      outputs={"fish": "table", "tracks": "table", "mask": "frames"},
+      outputs={"fish": "table", "tracks": "table"},
       sections=("track",), stages=("fishflow.tracking",))
 def track(ctx):
-    """Track blobs over time and choose the fish: per-frame fish table and its mask."""
+    """Track blobs over time and make the source library: every fish's runs of frames, or one fish."""
     p = ctx.params["track"]
     labels = ctx.input("labels")
-    n, h, w = labels.shape
+    n = labels.shape[0]
     blobs = ctx.input("blobs")
     tracks = tracking.track_blobs(blobs, gate_px=p.gate_px, max_gap=p.max_gap,
                                    merge_area_factor=p.merge_area_factor)
     choice = p.fish
-    if isinstance(choice, str) and choice not in ("largest", "longest"):
-        raise FishflowError(f"track.fish = {choice!r}: use 'largest', 'longest' or a track id")
     if not isinstance(choice, str) and choice not in set(tracks["track"].tolist()):
         raise FishflowError(f"track.fish = {choice}: no such track (there are "
-                            f"{len(np.unique(tracks['track']))} tracks)")
-    fish = tracking.choose_fish(tracks, blobs, n, choice=choice)
-    chunk = labels.chunks[0]
-    mloc = ctx.out.create_array("mask", (n, h, w), "bool", (chunk, h, w), kind="frames")
+                            f"{len(np.unique(tracks['track'][tracks['track'] >= 0]))} tracks, ids 0 to "
+                            f"{int(tracks['track'].max(initial=-1))})")
+    fish = tracking.library(tracks, blobs, n, choice=choice, min_frames=p.min_frames)
+    valid = np.asarray(fish["valid"], bool)
+    if not valid.any():
+        raise FishflowError(f"no fish frame to animate: of {len(np.unique(tracks['track'][tracks['track'] >= 0]))} "
+                            f"tracks none is usable with track.fish={choice!r}, track.min_frames={p.min_frames} "
+                            "(every blob merged, touching the wall, or in too short a track)")
     truth = ctx.input("truth")
     has_truth = len(truth.get("x", ())) == n and n > 0
-    tloc = ctx.input_location("truth_mask") if has_truth else None
-    txy = ctx.share((truth["x"], truth["y"]) if has_truth else None, "truth_xy")
-    res = ctx.map_chunks(_mask_chunk, n, chunk, ctx.input_location("labels"),
-                         ctx.share(np.asarray(fish["label"]), "label"), mloc, tloc, txy)
+    res = []
+    if has_truth:
+        txy = ctx.share((truth["x"], truth["y"]), "truth_xy")
+        res = ctx.compute([ctx.delayed(_truth_chunk, s, e, ctx.input_location("labels"),
+                                       ctx.input_location("truth_mask"), rows,
+                                       row_columns(fish, rows, ("source_frame", "label")), txy)
+                           for s, e, rows in source_chunks(fish, n, labels.chunks[0])])
     ctx.out.write_table("fish", fish)
     ctx.out.write_table("tracks", tracks)
-    valid = np.asarray(fish["valid"], bool)
     ctx.metric("valid_fraction", valid.mean())
+    ctx.metric("library_rows", int(valid.sum()))
+    ctx.metric("runs", int(fish["run"].max(initial=-1)) + 1)
     ctx.metric("tracks", len(np.unique(tracks["track"])))
-    if has_truth:
-        iou = np.concatenate([r[0] for r in res])
-        err = np.concatenate([r[1] for r in res])
-        ctx.metric("mask_iou_median", np.nanmedian(iou[valid]) if valid.any() else np.nan)
-        ctx.metric("centroid_err_median", np.nanmedian(err[valid]) if valid.any() else np.nan)
+    ctx.metric("fish_in_library", len(np.unique(fish["track"][valid])))
+    if choice == "all":
+        ctx.note(f"library of {int(valid.sum())} fish images in {int(fish['run'].max(initial=-1)) + 1} runs "
+                 f"from {len(np.unique(fish['track'][valid]))} tracks")
+    if res:
+        iou = np.concatenate([r[1] for r in res])
+        err = np.concatenate([r[2] for r in res])
+        ctx.metric("mask_iou_median", np.nanmedian(iou) if np.isfinite(iou).any() else np.nan)
+        ctx.metric("centroid_err_median", np.nanmedian(err) if np.isfinite(err).any() else np.nan)
 
 
-def _sprite_chunk(start, stop, frames_loc, mask_loc, fish, size, feather, rgba_loc):
-    sl = slice(start, stop)
-    rgba, x0, y0 = seg.crop_sprites(read_block(frames_loc, start, stop), read_block(mask_loc, start, stop),
-                                    fish["x"][sl], fish["y"][sl], fish["valid"][sl], size=size,
-                                    feather=feather)
-    write_block(rgba_loc, start, rgba)
+_SPRITE_COLUMNS = ("source_frame", "label", "x", "y")
+
+
+def _crop_chunk(start, stop, frames_loc, labels_loc, rows, cols, size, feather):
+    """Sprites of the library rows in video frames ``start:stop``."""
+    ones = np.ones(len(rows), bool)
+    rgba, x0, y0 = seg.crop_sprites(read_block(frames_loc, start, stop), read_block(labels_loc, start, stop),
+                                    cols["x"], cols["y"], ones, size=size, feather=feather, label=cols["label"],
+                                    index=cols["source_frame"] - start)
+    return rows, rgba, x0, y0
+
+
+def _write_sprites(a, b, loc, size, *parts):
+    """Library rows ``a:b`` of the sprite array, from the crop tasks that hold them."""
+    block = np.zeros((b - a, size, size, 4), np.uint8)
+    x0, y0 = np.zeros(b - a, np.int64), np.zeros(b - a, np.int64)
+    for rows, rgba, px, py in parts:
+        sel = (rows >= a) & (rows < b)
+        block[rows[sel] - a], x0[rows[sel] - a], y0[rows[sel] - a] = rgba[sel], px[sel], py[sel]
+    write_block(loc, a, block)
     return x0, y0
 
 
-@task("sprites", inputs=("frames", "mask", "fish"), outputs={"rgba": "frames", "offset": "table"},
+@task("sprites", inputs=("frames", "labels", "fish"), outputs={"rgba": "frames", "offset": "table"},
       sections=("sprites",), stages=("fishflow.segment",))
 def sprites(ctx):
-    """Fixed-size RGBA crops centred on the fish, the feathered mask as alpha, with their offsets."""
+    """Fixed-size RGBA crops centred on each library fish, its feathered mask as alpha, with their offsets."""
     p = ctx.params["sprites"]
     fish = ctx.input("fish")
     valid = np.asarray(fish["valid"], bool)
@@ -183,11 +218,18 @@ def sprites(ctx):
     n = len(valid)
     extent = np.maximum(fish["x1"] - fish["x0"], fish["y1"] - fish["y0"])[valid]
     size = p.size or seg.sprite_size(float(np.percentile(extent, 90)))
-    chunk = ctx.input("mask").chunks[0]
+    frames = ctx.input("frames")
+    chunk = frames.chunks[0]
     loc = ctx.out.create_array("rgba", (n, size, size, 4), "uint8", (chunk, size, size, 4), kind="frames")
-    cols = ctx.share({k: np.asarray(fish[k]) for k in ("x", "y", "valid")}, "fish")
-    res = ctx.map_chunks(_sprite_chunk, n, chunk, ctx.input_location("frames"), ctx.input_location("mask"),
-                         cols, size, p.feather, loc)
+    crops = [(rows, ctx.delayed(_crop_chunk, s, e, ctx.input_location("frames"), ctx.input_location("labels"),
+                                rows, row_columns(fish, rows, _SPRITE_COLUMNS), size, p.feather, part="crop"))
+             for s, e, rows in source_chunks(fish, frames.shape[0], chunk)]
+    writes = []
+    for a in range(0, n, chunk):
+        b = min(n, a + chunk)
+        deps = [task for rows, task in crops if ((rows >= a) & (rows < b)).any()]
+        writes.append(ctx.delayed(_write_sprites, a, b, loc, size, *deps, part="write"))
+    res = ctx.compute(writes)
     ctx.out.write_table("offset", {"frame": np.arange(n), "x0": np.concatenate([r[0] for r in res]),
                                    "y0": np.concatenate([r[1] for r in res])})
     ctx.metric("sprite_size", size)
