@@ -13,7 +13,7 @@ __all__ = ["sprite_features"]
 _CHANNELS = ("grey", "grey_alpha")
 
 
-def sprite_features(rgba, *, size=48, channels="grey", bgr=True):
+def sprite_features(rgba, *, size=48, channels="grey", bgr=True, heading_deg=None):
     """Flattened, alpha-masked, downsampled sprites: one feature row per sprite.
 
     Parameters
@@ -30,6 +30,10 @@ def sprite_features(rgba, *, size=48, channels="grey", bgr=True):
     bgr : bool
         Colour channels are in OpenCV's B, G, R order (as ``source.frames``); if False
         they are R, G, B.
+    heading_deg : ndarray of shape (n,), optional
+        The fish's heading in each sprite. Each sprite is first turned about its centre pixel
+        so that the fish faces +x (the canonical heading): two images of one posture at
+        different headings then give the same features (rotation-invariant transitions).
 
     Returns
     -------
@@ -41,6 +45,20 @@ def sprite_features(rgba, *, size=48, channels="grey", bgr=True):
     -----
     Background pixels become 0 after the alpha mask, so the distance between two
     sprites depends only on the fish (Eq. 5 compares fish images, not the tank).
+    The turn is done at full resolution (bilinear) before the area-averaging resize, so
+    canonical and plain features have the same resolution.
+
+    Examples
+    --------
+    A sprite and the same sprite turned by 90 degrees give the same canonical features:
+
+    >>> rgba = np.zeros((1, 33, 33, 4), np.uint8)
+    >>> rgba[0, 15:18, 6:29] = 200                     # a bar along x, longer toward +x
+    >>> turned = np.ascontiguousarray(np.rot90(rgba, 1, axes=(1, 2)))  # turned to point up (90 deg)
+    >>> a = sprite_features(rgba, size=11, heading_deg=np.array([0.0]))
+    >>> b = sprite_features(turned, size=11, heading_deg=np.array([90.0]))
+    >>> float(np.abs(a - b).max())
+    0.0
     """
     rgba = np.asarray(rgba)
     if rgba.ndim != 4 or rgba.shape[-1] != 4 or rgba.dtype != np.uint8:
@@ -50,10 +68,19 @@ def sprite_features(rgba, *, size=48, channels="grey", bgr=True):
     code = cv2.COLOR_BGR2GRAY if bgr else cv2.COLOR_RGB2GRAY
     n_ch = 1 if channels == "grey" else 2
     out = np.empty((len(rgba), size, size, n_ch), np.float32)
+    if heading_deg is not None and len(heading_deg) != len(rgba):
+        raise ValueError(f"heading_deg has {len(heading_deg)} values for {len(rgba)} sprites")
+    side = rgba.shape[2], rgba.shape[1]
+    centre = (float(rgba.shape[2] // 2), float(rgba.shape[1] // 2))
     for k, sprite in enumerate(rgba):
         alpha = sprite[..., 3].astype(np.float32) / 255.0
         grey = cv2.cvtColor(np.ascontiguousarray(sprite[..., :3]), code).astype(np.float32) / 255.0
-        out[k, ..., 0] = cv2.resize(grey * alpha, (size, size), interpolation=cv2.INTER_AREA)
-        if n_ch == 2:
-            out[k, ..., 1] = cv2.resize(alpha, (size, size), interpolation=cv2.INTER_AREA)
+        planes = [grey * alpha, alpha][:n_ch]
+        if heading_deg is not None:
+            # cv2's positive angle turns counter-clockwise on screen: -heading brings the fish to 0 deg
+            M = cv2.getRotationMatrix2D(centre, -float(heading_deg[k]), 1.0)
+            planes = [cv2.warpAffine(p, M, side, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+                      for p in planes]
+        for c, plane in enumerate(planes):
+            out[k, ..., c] = cv2.resize(plane, (size, size), interpolation=cv2.INTER_AREA)
     return out.reshape(len(rgba), -1)

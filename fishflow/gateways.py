@@ -11,7 +11,7 @@ import numpy as np
 __all__ = ["find_gateways"]
 
 
-def find_gateways(db_features, db_table, frame_features, frame_rows_motion, frames, *, threshold):
+def find_gateways(db_features, db_table, frame_features, frame_rows_motion, frames, *, threshold, max_per_image=0):
     """Source frames that look like each database image, within the same orientation bin and mode.
 
     Parameters
@@ -31,6 +31,9 @@ def find_gateways(db_features, db_table, frame_features, frame_rows_motion, fram
         ``features.frames``: the source frame of each feature row.
     threshold : float
         Largest L2 feature distance of a gateway.
+    max_per_image : int
+        Keep only this many closest frames per image (0 = all within the threshold): with
+        rotation-invariant features most frames of a posture match every turned copy of it.
 
     Returns
     -------
@@ -84,6 +87,9 @@ def find_gateways(db_features, db_table, frame_features, frame_rows_motion, fram
             continue
         d2 = a2[ia, None] + b2[None, ib] - 2.0 * (a[ia] @ b[ib].T)
         d = np.sqrt(np.maximum(d2, 0.0))
+        if max_per_image and d.shape[1] > max_per_image:
+            kth = np.partition(d, max_per_image - 1, axis=1)[:, max_per_image - 1:max_per_image]
+            d = np.where(d <= kth, d, np.inf)
         r, c = np.nonzero(d <= threshold)
         out_image.append(images[ia[r]])
         out_frame.append(frames[ib[c]])

@@ -12,7 +12,7 @@ import numpy as np
 
 from .geometry import angle_diff, quadrant
 
-__all__ = ["find_loops", "future_costs", "loop_motion", "position_table"]
+__all__ = ["find_loops", "future_costs", "loop_motion", "position_table", "threshold_scale"]
 
 
 def _segment_spans(contiguous):
@@ -103,9 +103,57 @@ def _minimum_once_filled(Dp, r, c, size, fill):
     return Dp[r, c] <= lowest
 
 
+def threshold_scale(consecutive, moving, spread, *, min_moving=20, floor_fraction=0.05):
+    """The typical distance between consecutive frames, of which the loop, gateway and seam thresholds
+    are multiples, taken where the fish moves.
+
+    A fish at rest gives near-identical consecutive frames, so a median over every step can be almost
+    zero and every threshold with it. The scale is the median over the steps where the fish moves, and
+    never below ``floor_fraction`` of ``spread`` (how far apart frames typically are).
+
+    Parameters
+    ----------
+    consecutive : ndarray of shape (k,)
+        Distance of each step between consecutive frames.
+    moving : ndarray of shape (k,), bool
+        Steps in which the fish moves.
+    spread : float
+        Typical distance between two frames picked at random.
+    min_moving : int
+        Fewer moving steps than this: the median over all steps.
+
+    Returns
+    -------
+    scale : float
+    how : str
+        Which scale was used, for the run log.
+
+    Examples
+    --------
+    >>> scale, how = threshold_scale(np.array([0.001] * 50 + [1.0] * 30), np.array([False] * 50 + [True] * 30), 10.0)
+    >>> scale, how
+    (1.0, 'median over the 30 steps of 80 where the fish moves')
+    """
+    consecutive = np.asarray(consecutive, float)
+    finite = np.isfinite(consecutive)
+    moving = np.asarray(moving, bool) & finite
+    floor = floor_fraction * float(spread) if np.isfinite(spread) else 0.0
+    if moving.sum() >= min_moving:
+        scale, how = float(np.median(consecutive[moving])), (
+            f"median over the {int(moving.sum())} steps of {int(finite.sum())} where the fish moves")
+    elif finite.any():
+        scale, how = float(np.median(consecutive[finite])), (
+            f"median over all {int(finite.sum())} steps (only {int(moving.sum())} with the fish moving)")
+    else:
+        scale, how = float("nan"), "no consecutive frames"
+    if not scale >= floor and floor > 0:
+        scale, how = floor, f"the floor, {floor_fraction:g} x the typical distance between any two frames"
+    return scale, how
+
+
 def find_loops(Dp, frames, *, min_length, threshold_factor, neighbourhood=5, typical=None,
-               alpha=0.99, p=2.0, fill=None):
-    """Primitive video loops: cheap backward jumps that are local minima of the jump cost.
+               alpha=0.99, p=2.0, fill=None, heading=None, max_rotation_deg=0.0, between_runs=True):
+    """Transitions: cheap jumps that are local minima of the jump cost (video loops and jumps between runs).
 
     Parameters
     ----------
@@ -133,13 +181,25 @@ def find_loops(Dp, frames, *, min_length, threshold_factor, neighbourhood=5, typ
         the gated map are exactly the loops of the full map whose cost passes the gate (up to
         float32 rounding of near-ties: the two maps' tiles and the filled cells round apart),
         while only the few cells around candidates are computed.
+    heading : ndarray of shape (n,), optional
+        Heading of each row (deg); needed when ``max_rotation_deg > 0``.
+    max_rotation_deg : float
+        0: a jump shows frame j as it is (the paper). Otherwise ``Dp`` compares canonical features
+        (every fish turned to face +x) and a jump turns what follows by ``rotation_deg =
+        heading[i + 1] - heading[j]`` (wrapped), so j is shown as i + 1 would be; jumps that turn by
+        more than this are left out.
+    between_runs : bool
+        Also jumps from a row to a row of another run (another fish, or the same fish across a gap):
+        the pooled library's transitions. Inside a run only backward jumps of at least
+        ``min_length`` frames count (loops).
 
     Returns
     -------
     dict of str to ndarray
         Table, one row per loop sorted by (start, end): ``id``; ``start`` (j) and
         ``end`` (i), source frames, the jump being end -> start; ``cost``
-        (``D'_{i+1,j}``); ``future_cost``; ``length`` (frames per repetition).
+        (``D'_{i+1,j}``); ``future_cost``; ``length`` (frames per repetition of a loop, 0 for a
+        jump between runs); ``rotation_deg`` (turn applied to what follows the jump).
         Loops span only contiguous rows (no missing frames inside j..i+1).
 
     Raises
@@ -164,7 +224,12 @@ def find_loops(Dp, frames, *, min_length, threshold_factor, neighbourhood=5, typ
     r, j = np.nonzero((Dp <= local_min) & (Dp < threshold))  # r = i + 1
     i = r - 1
     breaks = np.concatenate([[0], np.cumsum(~contiguous)])
-    keep = (i - j + 1 >= min_length) & (breaks[r] == breaks[j])
+    same = breaks[r] == breaks[j]
+    keep = (same & (i - j + 1 >= min_length)) | (~same if between_runs else False)
+    if max_rotation_deg > 0:
+        if heading is None:
+            raise ValueError("find_loops: max_rotation_deg > 0 needs the heading of each row")
+        keep &= np.abs(angle_diff(np.asarray(heading)[r], np.asarray(heading)[j])) <= max_rotation_deg
     i, j = i[keep], j[keep]
     if fill is not None and len(i):
         keep = _minimum_once_filled(Dp, i + 1, j, neighbourhood, fill)
@@ -173,8 +238,11 @@ def find_loops(Dp, frames, *, min_length, threshold_factor, neighbourhood=5, typ
     future = future_costs(i, j, cost, contiguous, alpha=alpha, p=p)
     order = np.lexsort((i, j))
     i, j, cost, future = i[order], j[order], cost[order], future[order]
+    rot = (angle_diff(np.asarray(heading, float)[i + 1], np.asarray(heading, float)[j]) if max_rotation_deg > 0
+           else np.zeros(len(i)))
+    length = np.where(breaks[i + 1] == breaks[j], i - j + 1, 0)
     return {"id": np.arange(len(i)), "start": frames[j], "end": frames[i], "cost": cost,
-            "future_cost": future, "length": i - j + 1}
+            "future_cost": future, "length": length, "rotation_deg": np.asarray(rot, float)}
 
 
 def loop_motion(loops, x, y, heading_deg):
@@ -199,43 +267,54 @@ def loop_motion(loops, x, y, heading_deg):
     return x[i] - x[j], y[i] - y[j], angle_diff(np.asarray(heading_deg)[i], np.asarray(heading_deg)[j])
 
 
-def position_table(loops, x, y, *, valid=None, max_frames=None):
+def position_table(loops, x, y, *, valid=None, max_frames=None, heading=None):
     """Video loop position table (section 4.2, Fig. 7): where the fish goes between loop endpoints.
 
-    The nodes are the loop endpoints (every start and end frame). Playing on from a node
-    reaches every later node of the same uninterrupted run of valid frames, so each such
-    ordered pair is a row; its quadrant is that of the later fish position relative to
-    the earlier one (Fig. 7(b): 1 right/up, 2 left/up, 3 left/down, 4 right/down). Jumps
-    keep the fish where it is, so these displacements chain.
+    The nodes are the transition endpoints (every start and end row). Playing on from a node reaches
+    the later nodes of the same uninterrupted run of valid rows; each listed pair is a row, with the
+    quadrant of the later fish position relative to the earlier one (Fig. 7(b): 1 right/up, 2 left/up,
+    3 left/down, 4 right/down). A jump stands in for the next frame, so these displacements chain.
 
     Parameters
     ----------
     loops : dict of str to ndarray
-        Table with ``start`` and ``end`` source frames.
+        Table with ``start`` and ``end`` rows.
     x, y : ndarray of shape (T,)
-        Fish centroid per source frame.
+        Fish centroid per row.
     valid : ndarray of shape (T,), bool, optional
-        Frames that can be played; a pair is listed only if every frame between its
-        nodes is valid. Default: all frames.
+        Rows that can be played; a pair is listed only if every row between its nodes is valid.
+        Default: all rows.
     max_frames : int, optional
-        List only pairs at most this many frames apart.
+        List every pair at most this many frames apart. Default: each node and the next node of its
+        run only (the segments between endpoints, of which every longer pair is a chain), so the table
+        grows with the number of endpoints, not its square.
+    heading : ndarray of shape (T,), optional
+        Heading per row (deg): adds the displacement in the fish's own frame at the pair's start.
 
     Returns
     -------
     dict of str to ndarray
-        Table: ``from``, ``to`` (source frames, from < to), ``quadrant`` (1..4),
-        ``dx``, ``dy`` (``position[to] - position[from]``).
+        Table: ``from``, ``to`` (rows, from < to), ``quadrant`` (1..4), ``dx``, ``dy``
+        (``position[to] - position[from]``); with ``heading`` also ``dx_fish``, ``dy_fish`` (the
+        displacement turned so the fish faces +x at ``from``) and ``quadrant_fish``.
     """
     x, y = np.asarray(x, float), np.asarray(y, float)
-    nodes = np.unique(np.concatenate([np.asarray(loops["start"]), np.asarray(loops["end"])]))
-    a, b = np.triu_indices(len(nodes), 1)
-    a, b = nodes[a], nodes[b]
-    keep = np.ones(len(a), bool)
+    nodes = np.unique(np.concatenate([np.asarray(loops["start"]), np.asarray(loops["end"])])).astype(np.int64)
+    if max_frames is None:
+        a, b = nodes[:-1], nodes[1:]
+    else:
+        a, b = np.triu_indices(len(nodes), 1)
+        a, b = nodes[a], nodes[b]
+        keep = b - a <= max_frames
+        a, b = a[keep], b[keep]
     if valid is not None:
         bad = np.concatenate([[0], np.cumsum(~np.asarray(valid, bool))])
-        keep &= bad[b + 1] == bad[a]
-    if max_frames is not None:
-        keep &= b - a <= max_frames
-    a, b = a[keep], b[keep]
+        keep = bad[b + 1] == bad[a]
+        a, b = a[keep], b[keep]
     dx, dy = x[b] - x[a], y[b] - y[a]
-    return {"from": a, "to": b, "quadrant": quadrant(dx, dy), "dx": dx, "dy": dy}
+    out = {"from": a, "to": b, "quadrant": quadrant(dx, dy), "dx": dx, "dy": dy}
+    if heading is not None:
+        r = np.radians(-np.asarray(heading, float)[a])
+        fx, fy = dx * np.cos(r) + dy * np.sin(r), -dx * np.sin(r) + dy * np.cos(r)
+        out.update(dx_fish=fx, dy_fish=fy, quadrant_fish=quadrant(fx, fy))
+    return out

@@ -39,11 +39,17 @@ def test_min_length_and_frame_numbers():
     frames[50:] += 3  # three missing frames between rows 49 and 50
     contiguous = np.diff(frames) == 1
     Dp = d.filter_dynamics(d.distance_matrix(periodic(n, period)), m=2, contiguous=contiguous)
-    loops = find_loops(Dp, frames, min_length=30, threshold_factor=0.3)
+    loops = find_loops(Dp, frames, min_length=30, threshold_factor=0.3, between_runs=False)
     assert len(loops["id"]) > 0 and np.all(loops["length"] >= 30)
     # no loop plays across the missing frames: start and end (and end + 1) in one run
     assert np.all((loops["end"] < 1049) | (loops["start"] >= 1053))
     assert set(np.unique(loops["length"])) <= {40}
+    # with jumps between runs: the same loops, and jumps from one run into the other (length 0)
+    every = find_loops(Dp, frames, min_length=30, threshold_factor=0.3)
+    inside = every["length"] > 0
+    assert np.array_equal(every["start"][inside], loops["start"]) and np.array_equal(every["end"][inside], loops["end"])
+    assert (~inside).any()
+    assert np.all((every["end"][~inside] < 1049) != (every["start"][~inside] < 1049))
 
 
 def test_future_cost_hand_worked_and_dead_end():
@@ -139,13 +145,25 @@ def test_position_table_hand_worked():
     x[[1, 3, 6, 8]] = [0, 5, 2, 10]
     y[[1, 3, 6, 8]] = [0, -5, 4, 1]
     loops = {"start": np.array([1, 3]), "end": np.array([6, 8])}
-    t = position_table(loops, x, y)
+    t = position_table(loops, x, y, max_frames=10)
     rows = {(a, b): (q, dx, dy) for a, b, q, dx, dy in zip(t["from"], t["to"], t["quadrant"], t["dx"], t["dy"])}
     assert rows == {(1, 3): (1, 5, -5), (1, 6): (4, 2, 4), (1, 8): (4, 10, 1),
                     (3, 6): (3, -3, 9), (3, 8): (4, 5, 6), (6, 8): (1, 8, -3)}
     valid = np.ones(10, bool)
     valid[7] = False  # frame 7 cannot be played: nothing reaches 8 from before it
-    t = position_table(loops, x, y, valid=valid)
+    t = position_table(loops, x, y, valid=valid, max_frames=10)
     assert set(zip(t["from"], t["to"])) == {(1, 3), (1, 6), (3, 6)}
     t = position_table(loops, x, y, max_frames=3)
     assert set(zip(t["from"], t["to"])) == {(1, 3), (3, 6), (6, 8)}
+    # by default each endpoint and the next one: the table grows with the endpoints, not their square
+    t = position_table(loops, x, y, valid=valid)
+    assert set(zip(t["from"], t["to"])) == {(1, 3), (3, 6)}
+
+
+def test_position_table_in_the_fish_frame():
+    # the fish faces up (90 deg) at frame 0 and swims 5 px up by frame 4: straight ahead in its own frame
+    x, y = np.zeros(5), np.array([0.0, -1, -2, -3, -5])
+    heading = np.full(5, 90.0)
+    t = position_table({"start": np.array([0]), "end": np.array([4])}, x, y, heading=heading)
+    np.testing.assert_allclose([t["dx_fish"][0], t["dy_fish"][0]], [5.0, 0.0], atol=1e-9)
+    assert t["quadrant"][0] == 2 and t["quadrant_fish"][0] == 1  # up on screen; ahead of the fish

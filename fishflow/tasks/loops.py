@@ -9,27 +9,36 @@ from ..registry import task
 from ..store import read_block
 
 
-def _features_chunk(start, stop, rgba_loc, valid, size, channels):
+def _features_chunk(start, stop, rgba_loc, valid, heading, size, channels):
     rows = np.flatnonzero(valid[start:stop])
     if not len(rows):
         return rows, None
     rgba = read_block(rgba_loc, start, stop)[rows]
-    return rows + start, features.sprite_features(rgba, size=size, channels=channels)
+    turn = None if heading is None else heading[start:stop][rows]
+    return rows + start, features.sprite_features(rgba, size=size, channels=channels, heading_deg=turn)
+
+
+def rotation_invariant(ctx):
+    """Whether this run's transitions may turn the fish (``loops.max_rotation_deg`` > 0): features are
+    then taken with every fish turned to a canonical heading, and Eq. 6's orientation condition is off."""
+    return ctx.params["loops"].max_rotation_deg > 0
 
 
 @task("features", inputs=("rgba", "motion"),
       outputs={"x": "array", "frames": "array", "mean": "array", "sq_norms": "array"},
-      sections=("features",), stages=("fishflow.features",))
+      sections=("features", "loops"), stages=("fishflow.features",))
 def features_task(ctx):
-    """One float32 vector per valid frame: the alpha-masked sprite, downsampled (section 4.1)."""
+    """One float32 vector per valid library row: the alpha-masked sprite, downsampled (section 4.1), with
+    the fish turned to face +x where transitions are rotation-invariant."""
     p = ctx.params["features"]
     motion = ctx.input("motion")
     valid = np.asarray(motion["valid"], bool)
     if valid.sum() < 2:
         raise FishflowError(f"only {int(valid.sum())} measurable fish frames: too few for video loops")
     rgba = ctx.input("rgba")
+    heading = np.asarray(motion["heading_deg"], float) if rotation_invariant(ctx) else None
     parts = ctx.map_chunks(_features_chunk, len(valid), rgba.chunks[0], ctx.input_location("rgba"),
-                           ctx.share(valid, "valid"), p.size, p.channels)
+                           ctx.share(valid, "valid"), ctx.share(heading, "heading"), p.size, p.channels)
     frames = np.concatenate([r[0] for r in parts])
     X = np.concatenate([r[1] for r in parts if r[1] is not None])
     # uncompressed: every distance tile reads its rows straight from the chunk files (store.row_pieces),
@@ -46,15 +55,54 @@ def features_task(ctx):
     ctx.metric("feature_size", X.shape[1])
 
 
-def _gate(motion, frames, area_threshold):
-    return distance.Gate(np.asarray(motion["orientation_bin"])[frames], np.asarray(motion["mode"])[frames],
+def _gate(motion, frames, area_threshold, rotation):
+    """Eq. 6 per feature row; with rotation-invariant features the orientation condition is dropped (one bin
+    for all) and the rotation limit applies to each transition instead (``loops``)."""
+    bins = np.asarray(motion["orientation_bin"])[frames]
+    return distance.Gate(np.zeros_like(bins) if rotation else bins, np.asarray(motion["mode"])[frames],
                          np.asarray(motion["motion_area"])[frames], float(area_threshold))
+
+
+def consecutive_scale(D, frames, motion, *, log=None, what="thresholds"):
+    """The typical consecutive-frame distance of map ``D`` (rows ``frames``) where the fish moves
+    (:func:`loops.threshold_scale`), logged with ``log`` when given."""
+    frames = np.asarray(frames)
+    r = np.flatnonzero(np.diff(frames) == 1) + 1
+    cons = np.asarray(D[r, r - 1], float)
+    scale, how = lp.threshold_scale(cons, moving_steps(motion, frames[r - 1]), _spread(D))
+    if log is not None:
+        log(f"{what} scale {scale:.4g}: {how}")
+    return scale, cons
+
+
+def moving_steps(motion, rows, *, body_fraction=0.02):
+    """Whether the fish moves in the step from library row ``rows`` to the next one: at least
+    ``body_fraction`` of its (median) body length per frame."""
+    rows = np.asarray(rows, np.int64)
+    x, y = np.asarray(motion["x"], float), np.asarray(motion["y"], float)
+    length = np.asarray(motion["length"], float)
+    body = float(np.nanmedian(length)) if np.isfinite(length).any() else 1.0
+    nxt = np.minimum(rows + 1, len(x) - 1)
+    speed = np.hypot(x[nxt] - x[rows], y[nxt] - y[rows])
+    return np.nan_to_num(speed, nan=0.0) >= body_fraction * body
+
+
+def _spread(D, samples=4000, seed=0):
+    """Median distance between random pairs of rows of ``D`` (finite ones)."""
+    n = len(D)
+    if n < 2:
+        return float("nan")
+    rng = np.random.default_rng(seed)
+    a, b = rng.integers(0, n, samples), rng.integers(0, n, samples)
+    d = np.asarray(D[a, b], float)[a != b]
+    d = d[np.isfinite(d)]
+    return float(np.median(d)) if d.size else float("nan")
 
 
 @task("distance_map", inputs=("x", "mean", "sq_norms", "frames", "motion"),
       outputs={"full": "symmetric", "gated": "symmetric", "gate_order": "array", "png_full": "png",
                "png_gated": "png"},
-      sections=("distance",), stages=("fishflow.distance", "fishflow.tiled", "fishflow.plots"))
+      sections=("distance", "loops"), stages=("fishflow.distance", "fishflow.tiled", "fishflow.plots", "fishflow.loops"))
 def distance_map(ctx):
     """D_ij (Eq. 5) and the gated map (Eq. 6) as parallel GEMM tiles written straight into zarr."""
     p = ctx.params["distance"]
@@ -70,7 +118,7 @@ def distance_map(ctx):
     centre, norms = np.asarray(ctx.input("mean")[...]), np.asarray(ctx.input("sq_norms")[...])
     ctx.compute(tiled.tiled_distance(ctx.input_location("x"), full, tile=tile, name=ctx.name, centre=centre,
                                      norms=norms, workers=ctx.runner.parallelism))
-    gate = _gate(ctx.input("motion"), frames, p.area_threshold)
+    gate = _gate(ctx.input("motion"), frames, p.area_threshold, rotation_invariant(ctx))
     gtile = min(p.gated_tile, n)
     order, tiles, saved = distance.tile_plan(n, tile=gtile, gate=gate)
     gated = ctx.out.create_array("gated", (n, n), "float32", (gtile, gtile), fill_value=np.inf, compress=False,
@@ -87,9 +135,8 @@ def distance_map(ctx):
     pair_pass = np.isfinite(G).mean()
     ctx.metric("work_saved", saved)
     ctx.metric("pairs_passing_gate", pair_pass)
-    r = np.arange(1, n)
-    cons = D[r, r - 1][np.diff(frames) == 1]
-    ctx.metric("typical_consecutive", float(np.median(cons)) if cons.size else float("nan"))
+    scale, _ = consecutive_scale(D, frames, ctx.input("motion"))
+    ctx.metric("typical_consecutive", scale)
     ctx.out.write_bytes("png_full", plots.map_png(D, title="Distance map, Eq. 5 (Fig. 5a)"))
     ctx.out.write_bytes("png_gated", plots.map_png(G, title=f"Gated map, Eq. 6 (Fig. 5b): {saved:.0%} work saved"))
 
@@ -104,13 +151,14 @@ def loops_task(ctx):
     contiguous = np.diff(frames) == 1
     D = ctx.input("full")
     Dp_full = distance.filter_dynamics(D, m=dp.filter_m, contiguous=contiguous) if dp.filter_m else D
-    r = np.arange(1, len(frames))
-    cons = Dp_full[r, r - 1][contiguous & np.isfinite(Dp_full[r, r - 1])]
-    if not cons.size:
+    motion = ctx.input("motion")
+    typical, cons = consecutive_scale(Dp_full, frames, motion, log=ctx.note, what="loop threshold")
+    cons = cons[np.isfinite(cons)]
+    if not cons.size or not np.isfinite(typical):
         raise FishflowError("no two consecutive measurable frames: cannot find video loops")
-    typical = float(np.median(cons))
+    heading = np.asarray(motion["heading_deg"], float)[frames]
     kw = dict(min_length=p.min_length, threshold_factor=p.threshold_factor, neighbourhood=p.neighbourhood,
-              typical=typical, alpha=p.alpha, p=p.p)
+              typical=typical, alpha=p.alpha, p=p.p, heading=heading, max_rotation_deg=p.max_rotation_deg)
     G = distance.from_gate_order(ctx.input("gated"), np.asarray(ctx.input("gate_order")[...]))
     Dp_gated = distance.filter_dynamics(G, m=dp.filter_m, contiguous=contiguous) if dp.filter_m else G
     from_full = lp.find_loops(Dp_full, frames, **kw)
@@ -137,12 +185,17 @@ def loops_task(ctx):
     ctx.metric("gated_fill_pairs_fraction", filled.get("pairs", 0) / len(frames) ** 2)
     table = from_gated if p.use_gate else from_full
     Dp = Dp_gated if p.use_gate else Dp_full
-    motion = ctx.input("motion")
     dx, dy, turn = lp.loop_motion(table, motion["x"], motion["y"], motion["heading_deg"])
-    table = dict(table, dx=dx, dy=dy, turn_deg=turn)
+    loop = np.asarray(table["length"]) > 0
+    table = dict(table, dx=np.where(loop, dx, np.nan), dy=np.where(loop, dy, np.nan),
+                 turn_deg=np.where(loop, turn, np.nan))
     ctx.out.write_table("loops", table)
     n = len(table["id"])
-    ctx.metric("n_loops", n)
+    ctx.metric("n_loops", int(loop.sum()))
+    ctx.metric("n_transitions", n)
+    ctx.metric("transitions_between_runs", int((~loop).sum()))
+    if n:
+        ctx.metric("rotation_abs_median", float(np.median(np.abs(table["rotation_deg"]))))
     ctx.metric("typical_consecutive", typical)
     if n:
         ctx.metric("cost_in_consecutive_range", float(np.mean((table["cost"] >= cons.min())
@@ -153,7 +206,7 @@ def loops_task(ctx):
                                                    marks=marks))
     ctx.out.write_bytes("plot_gated", plots.map_png(G, title=f"Gated map, Eq. 6, with {n} loops (Fig. 5b)",
                                                     marks=marks))
-    ctx.out.write_bytes("plot_arrows", plots.arrows_png(dx, dy, title="Loop displacements (Fig. 7a)"))
+    ctx.out.write_bytes("plot_arrows", plots.arrows_png(dx[loop], dy[loop], title="Loop displacements (Fig. 7a)"))
 
 
 @task("position_table", inputs=("loops", "motion"), outputs={"table": "table", "plot": "png"},
@@ -163,7 +216,7 @@ def position_table(ctx):
     p = ctx.params["loops"]
     motion = ctx.input("motion")
     table = lp.position_table(ctx.input("loops"), motion["x"], motion["y"], valid=np.asarray(motion["valid"]),
-                              max_frames=p.table_max_frames)
+                              max_frames=p.table_max_frames, heading=np.asarray(motion["heading_deg"], float))
     ctx.out.write_table("table", table)
     counts = np.bincount(np.asarray(table["quadrant"], np.int64), minlength=5)[1:]
     for q in range(4):
