@@ -34,7 +34,9 @@ segment:
   wall_margin: 2      # a blob within this many px of the ROI/frame border touches the wall (invalid)
 
 track:
-  fish: largest       # which fish: largest (per frame), longest (track), or a track id (integer)
+  fish: all           # source material: all (every track's frames), largest (per frame), longest (the
+                      # paper's one fish), or a track id (integer)
+  min_frames: 10      # with fish all: tracks of fewer frames are left out (fragments, false blobs)
   gate_px: 30.0       # largest centroid jump between consecutive frames within one track, px
   max_gap: 2          # frames a track may go unseen (missed detection) and still continue
   merge_area_factor: 1.6  # a blob this many times the typical single-fish area is merged fish
@@ -69,7 +71,12 @@ loops:
   alpha: 0.99         # future-cost discount (Video Textures)
   p: 2.0              # future-cost exponent
   use_gate: true      # find loops on the Eq. 6 gated map (false: on the full map)
-  table_max_frames: null  # position table: only pairs at most this many frames apart; null = all
+  table_max_frames: null  # position table: every pair of endpoints at most this many frames apart; null = each
+                          # endpoint and the next one of its run (longer segments are chains of these)
+  max_rotation_deg: 180.0 # rotation-invariant transitions: each sprite's features are taken with the fish
+                          # turned to face +x, and a transition (loop jump, jump to another run) turns what
+                          # follows (sprite and displacements) by the heading difference, up to this much, deg;
+                          # 0 = the paper's setting (no rotation, Eq. 6's orientation condition)
 
 model:                # the motion model: a 3-layer back-propagation network (section 3, Fig. 10)
   hidden: 20          # hidden units
@@ -91,6 +98,7 @@ nn_play:
 
 gateways:
   threshold_factor: 3.0  # gateway distance limit, in typical consecutive-frame distances
+  max_per_image: 8       # closest source frames kept per database image (0 = all within the limit)
 
 graph:
   play_cost: 0.01     # cost of playing on one frame

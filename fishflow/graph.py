@@ -4,7 +4,9 @@ Nodes are ``"v:<frame>"`` (a valid source frame, played in video mode) and
 ``"d:<image>"`` (a synthetic database image, played in neural-network mode). Edges:
 
 - ``play``: frame n -> n + 1; the fish moves by its source displacement ``dx, dy``;
-- ``jump``: loop end i -> loop start j (Video Textures); the fish stays where it is;
+- ``jump``: transition end i -> start j (a loop, Video Textures, or a jump to another run of the
+  library): j stands in for frame i + 1, so the fish moves as it would to i + 1 (``dx, dy`` of i),
+  and what follows is turned by ``rot`` degrees (0 unless transitions are rotation-invariant);
 - ``gateway``: database image <-> source frame, both directions (paper section 4.3).
 
 Every node and edge carries a fixed set of attributes (``NODE_ATTRS``, ``EDGE_ATTRS``) so
@@ -20,7 +22,7 @@ __all__ = ["build_graph", "largest_scc", "to_arrays", "from_arrays", "video_node
 
 NODE_ATTRS = {"index": int, "orientation_bin": int, "mode": int, "motion_area": float,
               "heading_deg": float, "dx": float, "dy": float}
-EDGE_ATTRS = {"cost": float, "dx": float, "dy": float, "loop": int}
+EDGE_ATTRS = {"cost": float, "dx": float, "dy": float, "loop": int, "rot": float}
 NODE_KINDS = ("video", "db")
 EDGE_KINDS = ("play", "jump", "gateway")
 _PREFIX = {"video": "v", "db": "d"}
@@ -91,12 +93,15 @@ def build_graph(motion, loops, gateways, db_table, *, play_cost=0.01, jump_cost=
         nxt = video_node(G.nodes[n]["index"] + 1)
         if nxt in G:
             a = G.nodes[n]
-            G.add_edge(n, nxt, kind="play", cost=float(play_cost), dx=a["dx"], dy=a["dy"], loop=-1)
+            G.add_edge(n, nxt, kind="play", cost=float(play_cost), dx=a["dx"], dy=a["dy"], loop=-1, rot=0.0)
+    rot = np.asarray(loops.get("rotation_deg", np.zeros(len(loops["id"]))), float)
     for k in range(len(loops["id"])):
         i, j = video_node(loops["end"][k]), video_node(loops["start"][k])
         c = float(jump_weight) * float(loops[jump_cost][k])
         if i in G and j in G and i != j and np.isfinite(c):
-            _add_cheapest(G, i, j, kind="jump", cost=c, dx=0.0, dy=0.0, loop=int(loops["id"][k]))
+            a = G.nodes[i]
+            _add_cheapest(G, i, j, kind="jump", cost=c, dx=a["dx"], dy=a["dy"], loop=int(loops["id"][k]),
+                          rot=float(rot[k]))
     for k in range(len(db_table["image"])):
         G.add_node(db_node(db_table["image"][k]), kind="db", index=int(db_table["image"][k]),
                    orientation_bin=int(db_table["orientation_bin"][k]), mode=int(db_table["mode"][k]),
@@ -108,8 +113,8 @@ def build_graph(motion, loops, gateways, db_table, *, play_cost=0.01, jump_cost=
             raise ValueError(f"gateways row {k}: image {int(gateways['image'][k])} is not in db_table")
         if v in G:
             c = float(gateway_weight) * float(gateways["distance"][k])
-            _add_cheapest(G, d, v, kind="gateway", cost=c, dx=0.0, dy=0.0, loop=-1)
-            _add_cheapest(G, v, d, kind="gateway", cost=c, dx=0.0, dy=0.0, loop=-1)
+            _add_cheapest(G, d, v, kind="gateway", cost=c, dx=0.0, dy=0.0, loop=-1, rot=0.0)
+            _add_cheapest(G, v, d, kind="gateway", cost=c, dx=0.0, dy=0.0, loop=-1, rot=0.0)
     return G
 
 

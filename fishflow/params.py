@@ -68,8 +68,8 @@ def _points(value):
 
 
 def _which_fish(value):
-    if isinstance(value, str) and value not in ("largest", "longest"):
-        return "use 'largest', 'longest' or a track id (an integer >= 0)"
+    if isinstance(value, str) and value not in ("all", "largest", "longest"):
+        return "use 'all', 'largest', 'longest' or a track id (an integer >= 0)"
     if isinstance(value, int) and value < 0:
         return "a track id is an integer >= 0"
     return None
@@ -122,8 +122,10 @@ class SegmentParams:
 
 @section("track")
 class TrackParams:
-    fish: Union[str, int] = _p("largest", help="which fish: 'largest', 'longest' track, or a track id",
+    fish: Union[str, int] = _p("all", help="which fish are source material: 'all' (every track), 'largest' "
+                               "(per frame), 'longest' track (the paper's one fish), or a track id",
                                check=_which_fish)
+    min_frames: int = _p(10, 1, None, "with fish 'all': tracks of fewer frames are left out (fragments)")
     gate_px: float = _p(30.0, 1, None, "largest centroid jump between frames for one track, px")
     max_gap: int = _p(2, 0, 100, "frames a track may go unseen and still continue")
     merge_area_factor: float = _p(1.6, 1.0, None, "a blob this many times the typical area is merged fish")
@@ -172,7 +174,11 @@ class LoopParams:
     alpha: float = _p(0.99, 0, 1, "future-cost discount")
     p: float = _p(2.0, 0.5, 4, "future-cost exponent")
     use_gate: bool = _p(True, help="find loops on the Eq. 6 gated map (else on the full map)")
-    table_max_frames: Optional[int] = _p(None, 1, None, "position table: pairs at most this many frames apart")
+    table_max_frames: Optional[int] = _p(None, 1, None, "position table: every pair of endpoints at most this "
+                                         "many frames apart; null = each endpoint and the next one of its run")
+    max_rotation_deg: float = _p(180.0, 0, 180, "rotation-invariant transitions: features of each sprite turned "
+                                 "to a canonical heading, and a transition may turn what follows by up to this "
+                                 "much, deg; 0 = the paper's (no rotation, Eq. 6's orientation condition)")
 
 
 # ---------------------------------------------------------------- motion model and NN play
@@ -203,6 +209,7 @@ class NNPlayParams:
 @section("gateways")
 class GatewayParams:
     threshold_factor: float = _p(3.0, 0, None, "gateway distance limit, in typical consecutive-frame distances")
+    max_per_image: int = _p(8, 0, None, "closest source frames kept per database image (0 = all within the limit)")
 
 
 @section("graph")

@@ -22,7 +22,8 @@ page -> server:
     when ``queue`` is true; ``{"type": "clear"}``: drop every goal.
 server -> page, answers:
     ``{"type": "frames", "frames": [row, ...], "sprites": {node: base64 PNG}}``; a row is
-    frame, node, mode ("video"/"nn"), x, y, heading_deg, seam, and, on the frame where
+    frame, node, mode ("video"/"nn"), x, y, heading_deg, seam, rotation_deg (the turn the sprite is
+    drawn with, counter-clockwise on screen), and, on the frame where
     the remaining goals change (one is reached), ``goals`` (list of [x, y]) and ``gv``;
     ``{"type": "goals", "goals", "gv"}`` after a goal/clear message; ``gv`` numbers the
     goal lists of a viewer so the page never shows an older list over a newer one;
@@ -246,7 +247,8 @@ class _Viewer(tornado.websocket.WebSocketHandler):
             r = self.planner.next_frame()
             row = {"frame": int(r["frame"]), "node": str(r["node"]), "mode": str(r["mode"]),
                    "x": round(float(r["x"]), 2), "y": round(float(r["y"]), 2),
-                   "heading_deg": round(float(r["heading_deg"]), 1), "seam": bool(r["seam"])}
+                   "heading_deg": round(float(r["heading_deg"]), 1), "seam": bool(r["seam"]),
+                   "rotation_deg": round(float(r.get("rotation_deg", 0.0)), 2)}
             # Same rule as the planner: the goal is reached within one body length.
             if self.goals and math.hypot(self.goals[0][0] - row["x"], self.goals[0][1] - row["y"]) <= body:
                 self.goals = self.goals[1:]

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["composite", "render_play", "seam_differences"]
+__all__ = ["composite", "render_play", "seam_differences", "turn_sprite", "consecutive_differences"]
 
 
 def _windows(shape, sprite_shape, x, y):
@@ -30,6 +30,26 @@ def _blend_into(frame, sprite, x, y):
     dst, src = frame[win[0]], sprite[win[1]]
     a = src[..., 3:4].astype(np.uint16)
     dst[...] = (src[..., :3] * a + dst * (255 - a) + 127) // 255
+
+
+def turn_sprite(sprite, deg):
+    """``sprite`` turned by ``deg`` degrees counter-clockwise on screen about its centre pixel, on a canvas
+    large enough for its corners (the centre pixel stays the canvas's centre pixel).
+
+    Colour is turned premultiplied by alpha (so the transparent surround does not darken the edge),
+    in 8 bits with OpenCV: a frame's turn costs well under a millisecond."""
+    if abs(deg) < 1e-3:
+        return sprite
+    import cv2
+
+    s = sprite.shape[0]
+    pad = int(np.ceil(s * (np.sqrt(2.0) - 1.0) / 2.0))
+    big = cv2.copyMakeBorder(cv2.cvtColor(np.ascontiguousarray(sprite), cv2.COLOR_RGBA2mRGBA), pad, pad, pad, pad,
+                             cv2.BORDER_CONSTANT, value=0)
+    c = float(s // 2 + pad)
+    M = cv2.getRotationMatrix2D((c, c), float(deg), 1.0)  # cv2: positive angles turn counter-clockwise on screen
+    out = cv2.warpAffine(big, M, big.shape[1::-1], flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return cv2.cvtColor(out, cv2.COLOR_mRGBA2RGBA)
 
 
 def composite(plate, sprite, x, y):
@@ -62,7 +82,7 @@ def render_play(plate, play, get_sprite, *, crossfade=3):
     ----------
     plate : ndarray of shape (H, W, 3), uint8
     play : table
-        ``plan.play`` (node, x, y, seam).
+        ``plan.play`` (node, x, y, seam, and ``rotation_deg``: the turn each sprite is drawn with).
     get_sprite : callable
         ``get_sprite(node) -> (S, S, 4) uint8`` for a node name ("v:<frame>" or "d:<image>").
     crossfade : int
@@ -83,6 +103,8 @@ def render_play(plate, play, get_sprite, *, crossfade=3):
     shown, fading, t = None, None, 0
     for k in range(len(play["node"])):
         sprite = np.asarray(get_sprite(str(play["node"][k])), np.uint8)
+        if "rotation_deg" in play:
+            sprite = turn_sprite(sprite, float(play["rotation_deg"][k]))
         x, y = float(play["x"][k]), float(play["y"][k])
         if play["seam"][k] and shown is not None and crossfade > 0:
             fading, t = shown, 0
@@ -123,3 +145,30 @@ def seam_differences(frames, seams):
     idx = np.flatnonzero(seams[1:]) + 1
     return np.array([np.mean(np.abs(np.asarray(frames[k], np.int16) - np.asarray(frames[k - 1], np.int16)))
                      for k in idx], float)
+
+
+def consecutive_differences(plate, get_sprite, x, y, rows):
+    """Mean absolute difference between the composites of source rows ``r`` and ``r + 1``, each at its
+    own source position: what playing on the video looks like, the scale seams are judged against.
+
+    Parameters
+    ----------
+    plate : ndarray of shape (H, W, 3), uint8
+    get_sprite : callable
+        ``get_sprite(row) -> (S, S, 4) uint8``.
+    x, y : ndarray
+        Source positions, indexed by row.
+    rows : ndarray of int
+        Rows ``r`` (each with a consecutive ``r + 1``).
+
+    Returns
+    -------
+    ndarray of shape (len(rows),), float64
+        In grey levels, over the whole frame (as the render's own frame differences).
+    """
+    out = []
+    for r in np.asarray(rows, np.int64):
+        a = composite(plate, get_sprite(r), float(x[r]), float(y[r]))
+        b = composite(plate, get_sprite(r + 1), float(x[r + 1]), float(y[r + 1]))
+        out.append(float(np.mean(np.abs(a.astype(np.int16) - b))))
+    return np.array(out, float)

@@ -50,9 +50,11 @@ CAPTIONS = {
 }
 # Table outputs shown as a preview of their first rows.
 TABLES = {"position_table.table": "Position table (loops by quadrant of displacement)"}
-TABLE_HELP = {"position_table.table": "Every pair of loop endpoints (start or end frames) that playing on can "
-                                      "join, with the quadrant of the fish's displacement from the earlier to "
-                                      "the later (Fig. 7b: 1 right/up, 2 left/up, 3 left/down, 4 right/down)."}
+TABLE_HELP = {"position_table.table": "Each transition endpoint and the next one that playing on reaches (every "
+                                      "pair up to loops.table_max_frames apart, where set), with the quadrant of "
+                                      "the fish's displacement from the earlier to the later (Fig. 7b: 1 right/up, "
+                                      "2 left/up, 3 left/down, 4 right/down), and in the fish's own frame "
+                                      "(dx_fish, dy_fish: ahead, and to its right)."}
 PREVIEW_ROWS = 20
 _COLORS = {"ran": "#8fd18f", "cached": "#9cc3e6", "skipped": "#e8e0b0", "failed": "#f08c8c",
            "not run": "#dddddd", None: "#ffffff"}
@@ -170,7 +172,7 @@ def _draw_dag(g: nx.DiGraph, tasks: dict, path: Path) -> None:
 METRIC_HELP = {
     "frames_with_fish": "fraction of frames with at least one fish blob",
     "blobs_per_frame": "blobs per frame, on average",
-    "valid_fraction": "fraction of frames measurable (the fish found whole, not merged, off the wall)",
+    "valid_fraction": "fraction of library rows measurable (the fish found whole, not merged, off the wall)",
     "mask_iou_median": "median mask IoU against the synthetic ground truth",
     "centroid_err_median": "median centroid error against the ground truth, px",
     "tracks": "fish tracks found", "sprite_size": "sprite side, px", "body_length": "fish body length, px",
@@ -205,7 +207,21 @@ METRIC_HELP = {
     "threshold": "gateway distance threshold", "video_nodes_kept": "video frames in the transition graph",
     "video_nodes_cut": "video frames cut off (dead ends)", "loops_cut": "loops cut off (dead ends)",
     "edges": "edges of the transition graph",
-    "consecutive_p95": "95th percentile of the change between consecutive played video frames",
+    "consecutive_p95": "95th percentile of the change between consecutive source frames (the source video "
+                       "playing on), grey levels",
+    "ks_speed": "two-sample KS statistic of per-frame speed, play list against the source's consecutive "
+                "frames (0 = same distribution)",
+    "ks_turn": "two-sample KS statistic of per-frame |turn rate|, play list against the source's",
+    "speed_median": "median speed of the play list, px/frame",
+    "turn_median": "median |turn rate| of the play list, deg/frame",
+    "source_speed_median": "median speed of the source fish, px/frame",
+    "source_turn_median": "median |turn rate| of the source fish, deg/frame",
+    "library_rows": "fish images in the source library (every valid frame of every track used)",
+    "runs": "runs of consecutive frames in the library (one fish each)",
+    "fish_in_library": "tracks that contribute frames to the library",
+    "n_transitions": "transitions kept: loops and jumps between runs",
+    "transitions_between_runs": "transitions from one run (fish) of the library to another",
+    "rotation_abs_median": "median turn a transition applies to what follows, deg",
     "seam_worst": "largest change at a seam", "seams_within_p95": "fraction of seams no more visible than "
                                                                  "consecutive_p95",
     **{f"quadrant_{q}": f"position-table entries in quadrant {q}" for q in range(1, 5)},

@@ -20,27 +20,27 @@ tasks:
     run: track
     inputs: {labels: segment.labels, blobs: segment.blobs, truth: source.truth, truth_mask: source.truth_mask}
     params: [track]
-    outputs: [fish, tracks, mask]
+    outputs: [fish, tracks]
   - id: sprites
     run: sprites
-    inputs: {frames: source.frames, mask: track.mask, fish: track.fish}
+    inputs: {frames: source.frames, labels: segment.labels, fish: track.fish}
     params: [sprites]
     outputs: [rgba, offset]
   - id: posture
     run: posture
-    inputs: {mask: track.mask, fish: track.fish, frames: source.frames, truth: source.truth}
+    inputs: {labels: segment.labels, fish: track.fish, frames: source.frames, truth: source.truth}
     params: [posture]
     outputs: [motion, backbone, ctrl, plot_area, plot_mode, contact]
   - id: features
     run: features
     inputs: {rgba: sprites.rgba, motion: posture.motion}
-    params: [features]
+    params: [features, loops.max_rotation_deg]
     outputs: [x, frames, mean, sq_norms]
   - id: distance_map
     run: distance_map
     inputs: {x: features.x, mean: features.mean, sq_norms: features.sq_norms, frames: features.frames,
              motion: posture.motion}
-    params: [distance]
+    params: [distance, loops.max_rotation_deg]
     outputs: [full, gated, gate_order, png_full, png_gated]
   - id: loops
     run: loops
@@ -73,7 +73,7 @@ tasks:
     run: gateways
     inputs: {db: synth_db.rgba, db_table: synth_db.table, x: features.x, frames: features.frames,
              motion: posture.motion}
-    params: [gateways, features]
+    params: [gateways, features, loops.max_rotation_deg]
     outputs: [table]
   - id: graph
     run: graph
@@ -84,10 +84,11 @@ tasks:
     run: plan
     inputs: {graph: graph.graph, motion: posture.motion, loops: loops.loops, table: position_table.table,
              weights: train_model.weights, db_table: synth_db.table, info: source.info}
-    params: [plan, posture.delta, segment.roi]
+    params: [plan, posture.delta, segment.roi, loops.max_rotation_deg]
     outputs: [play, plot, switches]
   - id: render
     run: render
-    inputs: {play: plan.play, plate: background.plate, rgba: sprites.rgba, db: synth_db.rgba, info: source.info}
+    inputs: {play: plan.play, plate: background.plate, rgba: sprites.rgba, db: synth_db.rgba, info: source.info,
+             motion: posture.motion}
     params: [render]
     outputs: [mp4, gif]

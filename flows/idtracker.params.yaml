@@ -6,5 +6,4 @@ segment:
   roi: [0, 0, 955, 938]   # a transparent box stands at x > ~955: its walls make false blobs
   min_area: 100           # single fish ~500 px
 track:
-  fish: longest           # eight fish: follow the longest track
   gate_px: 20.0

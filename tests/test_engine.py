@@ -107,7 +107,7 @@ def test_unknown_and_mistyped_parameters(tmp_path):
     ("plan.goals=[]", "give at least one goal"),
     ("plan.legal=[10,10,5,50]", "expected x0 < x1 and y0 < y1"),
     ("segment.roi=[0,0,10]", "expected [x0, y0, x1, y1]"),
-    ("track.fish=biggest", "use 'largest', 'longest' or a track id"),
+    ("track.fish=biggest", "use 'all', 'largest', 'longest' or a track id"),
     ("track.fish=-1", "a track id is an integer >= 0"),
     ("segment.nosuchkey=3", "(allowed: segment.close_radius, segment.edge_fraction,"),
     ("synthetic.color=kio", "is not one of 'dark', 'koi'; did you mean 'koi'?"),
@@ -722,9 +722,9 @@ def test_video_export_keeps_the_clip_rate_and_size(tmp_path):
         assert cap.get(cv2.CAP_PROP_FPS) == 10.0
         assert (cap.get(cv2.CAP_PROP_FRAME_WIDTH), cap.get(cv2.CAP_PROP_FRAME_HEIGHT)) == (322, 242)
         assert cap.get(cv2.CAP_PROP_FRAME_COUNT) == 20
-    r = fishflow("export", "track.mask", "--out", str(tmp_path / "m.mp4"), *odd, store=store, check=2)
+    r = fishflow("export", "source.truth_mask", "--out", str(tmp_path / "m.mp4"), *odd, store=store, check=2)
     assert r.stderr.count("\n") == 1 and "name the file with .npy" in r.stderr and ".mp4" not in r.stderr.split(";")[1]
-    fishflow("export", "track.mask", "--out", str(tmp_path / "m.npy"), *odd, store=store, check=0)
+    fishflow("export", "source.truth_mask", "--out", str(tmp_path / "m.npy"), *odd, store=store, check=0)
     import numpy as np
 
     assert np.load(tmp_path / "m.npy").shape == (20, 241, 321)

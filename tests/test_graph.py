@@ -41,15 +41,24 @@ def test_build_graph_nodes_and_edges():
     assert G.nodes["v:3"]["dx"] == 2.0 and G.nodes["v:3"]["dy"] == 0.5
     assert G.nodes["v:4"]["dx"] == 0.0  # frame 5 is invalid: nothing to play on to
     assert G.nodes["v:3"]["motion_area"] == pytest.approx(1.3)
-    assert G.edges["v:2", "v:3"] == {"kind": "play", "cost": 0.05, "dx": 2.0, "dy": 0.5, "loop": -1}
+    assert G.edges["v:2", "v:3"] == {"kind": "play", "cost": 0.05, "dx": 2.0, "dy": 0.5, "loop": -1, "rot": 0.0}
     assert not G.has_edge("v:4", "v:6")
-    # duplicate loop: the cheapest (0.2, id 101) is kept, scaled by jump_weight; loops into frame 5 dropped
-    assert G.edges["v:4", "v:0"] == {"kind": "jump", "cost": 0.4, "dx": 0.0, "dy": 0.0, "loop": 101}
-    assert G.edges["v:7", "v:6"] == {"kind": "jump", "cost": 0.8, "dx": 0.0, "dy": 0.0, "loop": 103}
+    # duplicate loop: the cheapest (0.2, id 101) is kept, scaled by jump_weight; loops into frame 5 dropped;
+    # a jump moves the fish as playing on would (frame 4 has no next frame: it stays)
+    assert G.edges["v:4", "v:0"] == {"kind": "jump", "cost": 0.4, "dx": 0.0, "dy": 0.0, "loop": 101, "rot": 0.0}
+    assert G.edges["v:7", "v:6"] == {"kind": "jump", "cost": 0.8, "dx": 0.0, "dy": 0.0, "loop": 103, "rot": 0.0}
     assert not G.has_edge("v:5", "v:1")
     # gateways both ways; the one to invalid frame 5 is skipped
     assert G.edges["d:0", "v:2"]["kind"] == "gateway" and G.edges["v:2", "d:0"]["cost"] == 0.5
     assert G.nodes["d:1"]["kind"] == "db" and G.degree("d:1") == 0
+
+
+def test_a_jump_moves_as_playing_on_and_carries_its_rotation():
+    motion = straight_motion(8)
+    loops = dict(loops_table([(0, 3)]), rotation_deg=np.array([30.0]))
+    G = build_graph(motion, loops, gateways([]), db(1))
+    assert G.edges["v:3", "v:0"]["dx"] == G.nodes["v:3"]["dx"] == 2.0 and G.edges["v:3", "v:0"]["dy"] == 0.5
+    assert G.edges["v:3", "v:0"]["rot"] == 30.0 and G.edges["v:0", "v:1"]["rot"] == 0.0
 
 
 def test_build_graph_rejects_unknown_image():

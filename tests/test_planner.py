@@ -82,14 +82,16 @@ def make_nn_step(dbt, max_turn=15.0):
     return step
 
 
-def build(motion, loops, *, scc=True, ptab=None, **kw):
+def build(motion, loops, *, scc=True, ptab=None, gateways=True, **kw):
     dbt = make_db()
-    G = build_graph(motion, loops, make_gateways(motion, dbt), dbt, play_cost=0.01)
+    gw = make_gateways(motion, dbt) if gateways else {"image": np.zeros(0, np.int64), "frame": np.zeros(0, np.int64),
+                                                      "distance": np.zeros(0, np.float32)}
+    G = build_graph(motion, loops, gw, dbt, play_cost=0.01)
     if scc:
         G = largest_scc(G)[0]
     ptab = position_table(motion, loops) if ptab is None else ptab
     kw = {"legal": (0, 0, 400, 300), "body_length": 15.0, "cost_bound": 2.0, **kw}
-    return G, HybridPlanner(G, motion, loops, ptab, make_nn_step(dbt), **kw)
+    return G, HybridPlanner(G, motion, loops, ptab, make_nn_step(dbt), db_table=dbt, **kw)
 
 
 def circle_world():
@@ -171,29 +173,69 @@ def test_planner_never_leaves_a_small_legal_area():
     check_budget(play, goals, (180, 140), SPEED)
 
 
+def walk(video, path, theta=0.0):
+    """Fish positions and rotations along ``path`` by walking it edge by edge (each step moves by the
+    edge's displacement turned by the rotation so far, then turns by the edge's rotation)."""
+    xy, rot = np.zeros((len(path), 2)), np.full(len(path), float(theta))
+    for k in range(1, len(path)):
+        e = video.edges[path[k - 1], path[k]]
+        r = np.radians(rot[k - 1])
+        step = np.array([e["dx"] * np.cos(r) + e["dy"] * np.sin(r), e["dy"] * np.cos(r) - e["dx"] * np.sin(r)])
+        xy[k], rot[k] = xy[k - 1] + step, rot[k - 1] + e["rot"]
+    return xy, rot
+
+
+def check_reach(G, planner, sources, cost_bound):
+    video = G.subgraph([n for n in G if n.startswith("v:")]).copy()
+    video.remove_edges_from(planner.refused_jumps)
+    ix, search = planner.ix, planner.search
+    for source in sources:
+        s = ix.vid[source]
+        R = search.reach(s)
+        lo, hi = search._way_boxes(R, np.zeros(2), 0.0)
+        ref = nx.single_source_dijkstra_path_length(video, source, cutoff=cost_bound, weight="cost")
+        got = {ix.names[i]: R["dist"][i] for i in np.flatnonzero(np.isfinite(R["dist"]))}
+        assert set(got) == set(ref) and 10 < len(got) < len(ix.names)
+        assert all(got[n] == pytest.approx(ref[n]) for n in ref)
+        for n in ref:  # offsets, rotations, frames and bounding box by walking the path edge by edge
+            path = [source] + [ix.names[i] for i in search.path(R, s, ix.vid[n])]
+            xy, rot = walk(video, path)
+            v = ix.vid[n]
+            assert R["steps"][v] == len(path) - 1
+            np.testing.assert_allclose(R["off"][v], xy[-1], atol=1e-9)
+            np.testing.assert_allclose(R["phi"][v], rot[-1], atol=1e-9)
+            np.testing.assert_allclose(lo[v], xy.min(0), atol=1e-9)
+            np.testing.assert_allclose(hi[v], xy.max(0), atol=1e-9)
+
+
 def test_reach_matches_networkx_and_a_walk_of_the_path():
     motion, loops = circle_world()
     G, planner = build(motion, loops, cost_bound=0.25)
-    video = G.subgraph([n for n in G if n.startswith("v:")]).copy()
-    video.remove_edges_from(planner.refused_jumps)
-    for source in ("v:0", "v:37", "v:100", "v:150"):
-        s = planner._vid[source]
-        R = planner._reach(s)
-        ref = nx.single_source_dijkstra_path_length(video, source, cutoff=0.25, weight="cost")
-        got = {planner._names[i]: R["dist"][i] for i in np.flatnonzero(np.isfinite(R["dist"]))}
-        assert set(got) == set(ref) and 10 < len(got) < len(planner._names)
-        assert all(got[n] == pytest.approx(ref[n]) for n in ref)
-        for n in ref:  # offsets, frames and bounding box by walking the path edge by edge
-            path = [source] + [planner._names[i] for i in planner._path(R, s, planner._vid[n])]
-            xy = np.zeros((len(path), 2))
-            for k in range(1, len(path)):
-                e = video.edges[path[k - 1], path[k]]
-                xy[k] = xy[k - 1] + (e["dx"], e["dy"])
-            v = planner._vid[n]
-            assert R["steps"][v] == len(path) - 1
-            np.testing.assert_allclose(R["off"][v], xy[-1], atol=1e-9)
-            np.testing.assert_allclose(R["lo"][v], xy.min(0), atol=1e-9)
-            np.testing.assert_allclose(R["hi"][v], xy.max(0), atol=1e-9)
+    check_reach(G, planner, ("v:0", "v:37", "v:100", "v:150"), 0.25)
+
+
+def test_rotated_jumps_turn_the_displacements_that_follow():
+    # the circle world with every jump turning what follows by a different angle
+    motion, loops = circle_world()
+    loops = dict(loops, rotation_deg=np.linspace(-170.0, 170.0, len(loops["id"])))
+    G, planner = build(motion, loops, cost_bound=0.25, rotation=True, max_turn_deg=360.0)
+    check_reach(G, planner, ("v:0", "v:37", "v:100", "v:150"), 0.25)
+    # and the play itself: after each jump the fish moves by its source steps turned by the rotation so far
+    play = planner.plan("v:0", (200, 150), [(330, 150), (90, 60)], max_frames=2000)
+    theta = 0.0
+    for k in range(1, len(play["node"])):
+        a, b = play["node"][k - 1], play["node"][k]
+        if play["mode"][k] == "video" and play["mode"][k - 1] == "video":
+            e = G.edges[a, b]
+            r = np.radians(play["rotation_deg"][k - 1])
+            want = (e["dx"] * np.cos(r) + e["dy"] * np.sin(r), e["dy"] * np.cos(r) - e["dx"] * np.sin(r))
+            assert (play["x"][k] - play["x"][k - 1], play["y"][k] - play["y"][k - 1]) == pytest.approx(want)
+            assert play["rotation_deg"][k] == pytest.approx(play["rotation_deg"][k - 1] + e["rot"])
+            # the sprite is drawn turned: its heading in the world is the source heading plus the rotation
+            assert play["heading_deg"][k] == pytest.approx(
+                np.mod(G.nodes[b]["heading_deg"] + play["rotation_deg"][k], 360.0))
+            theta += e["rot"]
+    assert abs(theta) > 0  # rotated jumps were played
 
 
 def straight_world():
@@ -281,3 +323,30 @@ def test_start_outside_legal_area_is_rejected():
     _, planner = build(motion, loops)
     with pytest.raises(ValueError, match="outside the legal area"):
         planner.reset("v:0", (500, 10))
+
+
+def test_without_gateways_the_fish_still_reaches_a_goal_no_loop_serves():
+    # a goal behind the right-swimming fish needs the network, and no database image looks like a frame
+    motion, loops = straight_world()
+    G, planner = build(motion, loops, gateways=False)
+    assert not any(k == "db" for _, k in G.nodes(data="kind"))
+    play = planner.plan("v:2", (200, 150), [(60, 150)], max_frames=800)
+    check_play(G, play, planner.legal)
+    assert goals_reached(play, [(60, 150)], 15.0)[0] is not None
+    assert planner.switches[0]["reason"].endswith("no gateway within the cost bound")
+    assert np.any(play["mode"] == "nn")
+
+
+def test_without_video_loops_the_network_plays_alone():
+    motion, loops = straight_world()
+    dbt = make_db()
+    G = build_graph(motion, loops_where(motion, pairs=[]), make_gateways(motion, dbt), dbt)
+    G = G.subgraph([n for n, k in G.nodes(data="kind") if k == "db"]).copy()  # what `graph` keeps then
+    planner = HybridPlanner(G, motion, loops_where(motion, pairs=[]), {"from": np.zeros(0, np.int64)},
+                            make_nn_step(dbt), db_table=dbt, legal=(0, 0, 400, 300), body_length=15.0, cost_bound=2.0)
+    goals = [(60, 150), (300, 60)]
+    play = planner.plan("d:0", (200, 150), goals, max_frames=800)
+    assert set(play["mode"]) == {"nn"} and None not in goals_reached(play, goals, 15.0)
+    # the heading is the network's own, the database image turned to it
+    turned = np.array([angle_diff(h, dbt["heading_deg"][int(n[2:])]) for h, n in zip(play["heading_deg"], play["node"])])
+    np.testing.assert_allclose(play["rotation_deg"], turned, atol=1e-9)

@@ -54,7 +54,7 @@ def toy_world():
 
     def make_planner():
         return HybridPlanner(G, motion, loops, ptab, make_nn_step(dbt), legal=LEGAL, body_length=BODY,
-                             cost_bound=2.0, horizon=60)
+                             cost_bound=2.0, horizon=60, db_table=dbt)
 
     return World(plate=plate, fps=FPS, legal=LEGAL, body_length=BODY, sprite=sprite,
                  make_planner=make_planner, start_node="v:0", start_xy=(200.0, 150.0))

@@ -164,11 +164,11 @@ def test_report_holds_every_figure_table_and_missing_piece(run):
     assert "Task &#x27;plan&#x27; has not run (status: not run); its outputs, Fig. 12 hybrid play," in text
 
     pos = _table_with(page, ["from", "to", "quadrant", "dx", "dy"])
-    assert len(pos) == 1 + 20 and "First 20 of 30 rows." in text and "Every pair of loop endpoints" in text
+    assert len(pos) == 1 + 20 and "First 20 of 30 rows." in text and "Each transition endpoint and the next one" in text
     assert pos[1] == ["10", "0", "1", "-5", "3"] and pos[20][:3] == ["29", "19", "4"]
     metrics = _table_with(page, ["task", "metric", "value", "meaning"])
     assert [r[:3] for r in metrics[1:]] == [["posture", "valid_fraction", "0.9"], ["position_table", "loops", "30"]]
-    assert metrics[1][3].startswith("fraction of frames measurable") and metrics[2][3] == ""
+    assert metrics[1][3].startswith("fraction of library rows measurable") and metrics[2][3] == ""
     tasks = _table_with(page, ["task", "status", "seconds"])
     assert [r[:3] for r in tasks[1:]] == [["source", "ran", "1.25"], ["posture", "cached", "0"],
                                          ["position_table", "ran", "2.5"], ["render", "ran", "0.5"],

@@ -127,7 +127,16 @@
       prev = [gx, gy];
     });
     const img = sprites.get(current.node);
-    if (img) ctx.drawImage(img, Math.floor(current.x + 0.5) - (img.width >> 1), Math.floor(current.y + 0.5) - (img.height >> 1));
+    if (img) {
+      const cx = Math.floor(current.x + 0.5), cy = Math.floor(current.y + 0.5);
+      const turn = current.rotation_deg || 0;
+      if (Math.abs(turn) < 1e-3) {
+        ctx.drawImage(img, cx - (img.width >> 1), cy - (img.height >> 1));
+      } else {  // counter-clockwise on screen is a negative canvas angle (y points down)
+        ctx.save(); ctx.translate(cx, cy); ctx.rotate(-turn * Math.PI / 180);
+        ctx.drawImage(img, -(img.width >> 1), -(img.height >> 1)); ctx.restore();
+      }
+    }
   }
 
   function updateHud(now) {

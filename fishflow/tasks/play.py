@@ -7,36 +7,51 @@ import numpy as np
 from .. import features as ft
 from .. import gateways as gw
 from .. import graph as gr
+from .. import loops as lp
 from .. import nnplay, plots, render as rd
 from ..engine import plan as engine_plan
 from ..errors import FishflowError
 from ..planner import HybridPlanner
+from ..realism import realism
 from ..registry import task
 from ..store import local_output, open_array
 from ..video import VideoWriter, write_gif
 from .model import world_of
 
 
-def _db_features(db_loc, size, channels):
-    return ft.sprite_features(np.asarray(open_array(db_loc, "r")[...]), size=size, channels=channels)
+def _db_features(db_loc, size, channels, heading):
+    return ft.sprite_features(np.asarray(open_array(db_loc, "r")[...]), size=size, channels=channels,
+                              heading_deg=heading)
 
 
 @task("gateways", inputs=("db", "db_table", "x", "frames", "motion"), outputs={"table": "table"},
-      sections=("gateways", "features"), stages=("fishflow.gateways", "fishflow.features"))
+      sections=("gateways", "features", "loops"), stages=("fishflow.gateways", "fishflow.features", "fishflow.loops"))
 def gateways(ctx):
     """Source frames that look like each synthetic image (same features and metric): gateways both ways."""
+    from .loops import moving_steps, rotation_invariant
+
     p, fp = ctx.params["gateways"], ctx.params["features"]
-    dbf, = ctx.compute([ctx.delayed(_db_features, ctx.input_location("db"), fp.size, fp.channels,
+    db_table = ctx.input("db_table")
+    rotation = rotation_invariant(ctx)
+    heading = np.asarray(db_table["heading_deg"], float) if rotation else None
+    dbf, = ctx.compute([ctx.delayed(_db_features, ctx.input_location("db"), fp.size, fp.channels, heading,
                                     part="features")], progress=False)
     X = np.asarray(ctx.input("x")[...])
     frames = np.asarray(ctx.input("frames")[...])
     motion = ctx.input("motion")
     r = np.flatnonzero(np.diff(frames) == 1)
-    typical = float(np.median(np.linalg.norm(X[r + 1] - X[r], axis=1))) if len(r) else float("nan")
-    rows = {"orientation_bin": np.asarray(motion["orientation_bin"])[frames],
-            "mode": np.asarray(motion["mode"])[frames]}
-    db_table = ctx.input("db_table")
-    table = gw.find_gateways(dbf, db_table, X, rows, frames, threshold=p.threshold_factor * typical)
+    rng = np.random.default_rng(0)
+    a, b = rng.integers(0, len(X), 2000), rng.integers(0, len(X), 2000)
+    spread = float(np.median(np.linalg.norm(X[a] - X[b], axis=1))) if len(X) else float("nan")
+    typical, how = lp.threshold_scale(np.linalg.norm(X[r + 1] - X[r], axis=1), moving_steps(motion, frames[r]),
+                                      spread)
+    ctx.note(f"gateway threshold scale {typical:.4g}: {how}")
+    bins = np.asarray(motion["orientation_bin"])[frames]
+    rows = {"orientation_bin": np.zeros_like(bins) if rotation else bins, "mode": np.asarray(motion["mode"])[frames]}
+    db_rows = dict(db_table, orientation_bin=np.zeros_like(db_table["orientation_bin"]) if rotation
+                   else db_table["orientation_bin"])
+    table = gw.find_gateways(dbf, db_rows, X, rows, frames, threshold=p.threshold_factor * typical,
+                             max_per_image=p.max_per_image)
     ctx.out.write_table("table", table)
     ctx.metric("gateways", len(table["image"]))
     ctx.metric("images_with_gateway", len(np.unique(table["image"])) / max(1, len(db_table["image"])))
@@ -52,8 +67,10 @@ def graph(ctx):
                        play_cost=p.play_cost, jump_cost=p.jump_cost)
     kept, report = gr.largest_scc(G)
     if report["n_video_kept"] < 2:
-        raise FishflowError("the largest strongly connected part of the video graph has fewer than 2 frames: "
-                            "no usable video loops (try a larger loops.threshold_factor)")
+        ctx.note("no two frames of the video are joined by loops (the strongly connected part has "
+                 f"{report['n_video_kept']}): the animation plays in the neural-network mode only; a larger "
+                 "loops.threshold_factor finds more loops")
+        kept = G.subgraph([n for n, k in G.nodes(data="kind") if k == "db"]).copy()
     ctx.out.write_arrays("graph", gr.to_arrays(kept))
     ctx.out.write_json("report", report)
     ctx.metric("video_nodes_kept", report["n_video_kept"])
@@ -62,23 +79,31 @@ def graph(ctx):
     ctx.metric("edges", kept.number_of_edges())
 
 
-def make_planner(G, motion, loops, table, weights, db_table, *, legal, length, speeds, turn, delta, pp, seed):
+def make_planner(G, motion, loops, table, weights, db_table, *, legal, length, speeds, turn, delta, pp, seed,
+                 rotation, index=None):
     """A hybrid planner over graph ``G`` with the neural-network mode stepped by the motion model."""
     player = nnplay.NNPlayer(weights, db_table, speeds=speeds, turn_limit_deg=turn, legal=legal,
                              body_length=length, delta=delta, rng=np.random.default_rng(seed))
     return HybridPlanner(G, motion, loops, table, player.step, legal=legal, body_length=length,
                          cost_bound=pp.cost_bound, horizon=pp.horizon, max_turn_deg=pp.max_turn_deg,
-                         min_nn_frames=pp.min_nn_frames)
+                         min_nn_frames=pp.min_nn_frames, rotation=rotation, db_table=db_table, index=index,
+                         seed=seed)
 
 
-def start_of(G, motion, legal):
-    """The earliest kept video frame, placed at its own position (or the legal area's centre)."""
+def start_of(G, motion, legal, db_table=None):
+    """The earliest kept video frame, placed at its own position (or the legal area's centre); with no
+    video frame, the first database image at the centre."""
     frames = sorted(int(n[2:]) for n, k in G.nodes(data="kind") if k == "video")
+    x0, y0, x1, y1 = legal
+    centre = ((x0 + x1) / 2, (y0 + y1) / 2)
+    if not frames:
+        images = db_table["image"] if db_table is not None else [int(n[2:]) for n, k in G.nodes(data="kind")
+                                                                   if k == "db"]
+        return gr.db_node(int(images[0])), centre
     f = frames[0]
     x, y = float(motion["x"][f]), float(motion["y"][f])
-    x0, y0, x1, y1 = legal
     if not (x0 <= x <= x1 and y0 <= y <= y1):
-        x, y = (x0 + x1) / 2, (y0 + y1) / 2
+        x, y = centre
     return gr.video_node(f), (x, y)
 
 
@@ -100,17 +125,19 @@ def goal_report(play, goals, length):
 
 @task("plan", inputs=("graph", "motion", "loops", "table", "weights", "db_table", "info"),
       outputs={"play": "table", "plot": "png", "switches": "table"},
-      sections=("plan", "posture", "segment"), stages=("fishflow.planner", "fishflow.goals", "fishflow.nnplay"))
+      sections=("plan", "posture", "segment", "loops"), stages=("fishflow.planner", "fishflow.goals", "fishflow.nnplay"))
 def plan(ctx):
     """Hybrid play toward the goals: video loops where they lead the right way, the NN mode where not."""
     pp = ctx.params["plan"]
     motion, info = ctx.input("motion"), ctx.input("info")
     length, speeds, turn, legal, goals = world_of(pp, motion, info, ctx.params["segment"].roi)
     G = gr.from_arrays(ctx.input("graph"))
+    db_table = ctx.input("db_table")
     planner = make_planner(G, motion, ctx.input("loops"), ctx.input("table"), ctx.input("weights"),
-                           ctx.input("db_table"), legal=legal, length=length, speeds=speeds, turn=turn,
-                           delta=ctx.params["posture"].delta, pp=pp, seed=pp.seed)
-    node, xy = start_of(G, motion, legal)
+                           db_table, legal=legal, length=length, speeds=speeds, turn=turn,
+                           delta=ctx.params["posture"].delta, pp=pp, seed=pp.seed,
+                           rotation=ctx.params["loops"].max_rotation_deg > 0)
+    node, xy = start_of(G, motion, legal, db_table)
     play = planner.plan(node, xy, goals, max_frames=pp.max_frames)
     play["goal_x"] = np.array([goals[g][0] if g >= 0 else np.nan for g in play["goal"]])
     play["goal_y"] = np.array([goals[g][1] if g >= 0 else np.nan for g in play["goal"]])
@@ -129,7 +156,8 @@ def plan(ctx):
     ctx.metric("goals_reached", reached.mean())
     ctx.metric("frames", len(x))
     ctx.metric("frames_outside_legal", int(np.sum((x < x0) | (x > x1) | (y < y0) | (y > y1))))
-    ctx.metric("video_share", float(np.mean(np.asarray(play["mode"]) == "video")))
+    for k, v in realism(play, motion).items():
+        ctx.metric(k, v)
     ctx.metric("mode_switches", len(sw))
     ctx.metric("seams", int(np.sum(play["seam"])))
     ctx.metric("body_length", length)
@@ -145,9 +173,9 @@ def sprite_lookup(sprites, db):
     return get_sprite
 
 
-def _render(play, plate, rgba_loc, db_loc, fps, mp4_path, gif_path, crossfade, stride, scale, max_gif):
-    get_sprite = sprite_lookup(np.asarray(open_array(rgba_loc, "r")[...]),
-                               np.asarray(open_array(db_loc, "r")[...]))
+def _render(play, plate, rgba_loc, db_loc, fps, mp4_path, gif_path, crossfade, stride, scale, max_gif, source):
+    rgba = np.asarray(open_array(rgba_loc, "r")[...])
+    get_sprite = sprite_lookup(rgba, np.asarray(open_array(db_loc, "r")[...]))
 
     seams = np.asarray(play["seam"], bool)
     mode = np.asarray(play["mode"])
@@ -167,13 +195,19 @@ def _render(play, plate, rgba_loc, db_loc, fps, mp4_path, gif_path, crossfade, s
     with local_output(gif_path) as gif_file:
         write_gif(gif_file, gif, 1.0 / fps * stride * 1000)
     diffs = np.array(diffs)
-    # Consecutive source frames played on: video rows whose node is the previous row's frame + 1.
-    plain = np.array([mode[k] == "video" and mode[k - 1] == "video" and not seams[k]
-                      and int(nodes[k][2:]) == int(nodes[k - 1][2:]) + 1 for k in range(1, len(nodes))], bool)
-    return diffs, plain, seams[1:]
+    x, y, rows = source
+    base = rd.consecutive_differences(plate, lambda r: rgba[r], x, y, rows)
+    return diffs, base, seams[1:]
 
 
-@task("render", inputs=("play", "plate", "rgba", "db", "info"), outputs={"mp4": "mp4", "gif": "gif"},
+def consecutive_rows(motion, most=300):
+    """Up to ``most`` rows ``r``, evenly spread, whose next row is the fish's next frame (both valid)."""
+    frame, valid = np.asarray(motion["frame"], np.int64), np.asarray(motion["valid"], bool)
+    rows = np.flatnonzero(valid[:-1] & valid[1:] & (np.diff(frame) == 1))
+    return rows[np.linspace(0, len(rows) - 1, min(most, len(rows))).astype(np.int64)] if len(rows) else rows
+
+
+@task("render", inputs=("play", "plate", "rgba", "db", "info", "motion"), outputs={"mp4": "mp4", "gif": "gif"},
       sections=("render",), stages=("fishflow.render",))
 def render(ctx):
     """Composite every frame's sprite on the clean tank, crossfading at seams; mp4 and a GIF preview."""
@@ -182,11 +216,14 @@ def render(ctx):
     if not len(play["frame"]):
         raise FishflowError("the play list is empty: nothing to render")
     mp4, gif = ctx.out.file("mp4", "mp4"), ctx.out.file("gif", "gif")
-    (diffs, plain, seams), = ctx.compute([ctx.delayed(
+    motion = ctx.input("motion")
+    source = (np.asarray(motion["x"], float), np.asarray(motion["y"], float), consecutive_rows(motion))
+    (diffs, cons, seams), = ctx.compute([ctx.delayed(
         _render, play, np.asarray(ctx.input("plate")), ctx.input_location("rgba"), ctx.input_location("db"),
-        float(info["fps"]), mp4, gif, p.crossfade, p.gif_stride, p.gif_scale, p.gif_max_frames,
+        float(info["fps"]), mp4, gif, p.crossfade, p.gif_stride, p.gif_scale, p.gif_max_frames, source,
         part="frames")], progress=False)
-    base = float(np.percentile(diffs[plain], 95)) if plain.any() else float("nan")
+    # the scale of a seam: how much the frame changes when the source video simply plays on
+    base = float(np.percentile(cons, 95)) if cons.size else float("nan")
     at_seams = diffs[seams]
     ctx.metric("frames", len(play["frame"]))
     ctx.metric("consecutive_p95", base)
@@ -223,12 +260,17 @@ def _world(store, inst, need, params, World):
                            np.asarray(got["synth_db"].array("rgba")[...]))
     delta = params["posture"].delta
     seeds = iter(range(pp.seed, pp.seed + 1_000_000))
+    rotation = params["loops"].max_rotation_deg > 0
+    shared = {}
 
-    def new_planner():
-        return make_planner(G, motion, loops, table, weights, db_table, legal=legal, length=length,
-                            speeds=speeds, turn=turn, delta=delta, pp=pp, seed=next(seeds))
+    def new_planner():  # every viewer's planner searches one frozen index of the graph
+        planner = make_planner(G, motion, loops, table, weights, db_table, legal=legal, length=length,
+                               speeds=speeds, turn=turn, delta=delta, pp=pp, seed=next(seeds), rotation=rotation,
+                               index=shared.get("index"))
+        shared.setdefault("index", planner.ix)
+        return planner
 
-    node, xy = start_of(G, motion, legal)
+    node, xy = start_of(G, motion, legal, db_table)
     return World(plate=np.asarray(got["background"].array("plate")[...]), fps=float(info["fps"]),
                  legal=legal, body_length=length, sprite=sprite, make_planner=new_planner,
                  start_node=node, start_xy=xy)
