@@ -152,7 +152,7 @@ def threshold_scale(consecutive, moving, spread, *, min_moving=20, floor_fractio
 
 
 def find_loops(Dp, frames, *, min_length, threshold_factor, neighbourhood=5, typical=None,
-               alpha=0.99, p=2.0, fill=None, heading=None, max_rotation_deg=0.0, between_runs=True):
+               alpha=0.99, p=2.0, fill=None, heading=None, max_rotation_deg=0.0, between_runs=True, future=True):
     """Transitions: cheap jumps that are local minima of the jump cost (video loops and jumps between runs).
 
     Parameters
@@ -188,6 +188,8 @@ def find_loops(Dp, frames, *, min_length, threshold_factor, neighbourhood=5, typ
         (every fish turned to face +x) and a jump turns what follows by ``rotation_deg =
         heading[i + 1] - heading[j]`` (wrapped), so j is shown as i + 1 would be; jumps that turn by
         more than this are left out.
+    future : bool
+        Compute the future costs (False: NaN, for a table only counted).
     between_runs : bool
         Also jumps from a row to a row of another run (another fish, or the same fish across a gap):
         the pooled library's transitions. Inside a run only backward jumps of at least
@@ -235,7 +237,7 @@ def find_loops(Dp, frames, *, min_length, threshold_factor, neighbourhood=5, typ
         keep = _minimum_once_filled(Dp, i + 1, j, neighbourhood, fill)
         i, j = i[keep], j[keep]
     cost = Dp[i + 1, j].astype(float)
-    future = future_costs(i, j, cost, contiguous, alpha=alpha, p=p)
+    future = future_costs(i, j, cost, contiguous, alpha=alpha, p=p) if future else np.full(len(i), np.nan)
     order = np.lexsort((i, j))
     i, j, cost, future = i[order], j[order], cost[order], future[order]
     rot = (angle_diff(np.asarray(heading, float)[i + 1], np.asarray(heading, float)[j]) if max_rotation_deg > 0

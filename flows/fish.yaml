@@ -45,7 +45,7 @@ tasks:
   - id: loops
     run: loops
     inputs: {full: distance_map.full, gated: distance_map.gated, gate_order: distance_map.gate_order,
-             frames: features.frames, motion: posture.motion, x: features.x, mean: features.mean}
+             frames: features.frames, motion: posture.motion}
     params: [loops, distance.filter_m]
     outputs: [loops, plot_map, plot_full, plot_gated, plot_arrows]
   - id: position_table

@@ -141,7 +141,7 @@ def distance_map(ctx):
     ctx.out.write_bytes("png_gated", plots.map_png(G, title=f"Gated map, Eq. 6 (Fig. 5b): {saved:.0%} work saved"))
 
 
-@task("loops", inputs=("full", "gated", "gate_order", "frames", "motion", "x", "mean"),
+@task("loops", inputs=("full", "gated", "gate_order", "frames", "motion"),
       outputs={"loops": "table", "plot_map": "png", "plot_full": "png", "plot_gated": "png", "plot_arrows": "png"},
       sections=("loops", "distance"), stages=("fishflow.loops", "fishflow.distance", "fishflow.plots"))
 def loops_task(ctx):
@@ -161,15 +161,15 @@ def loops_task(ctx):
               typical=typical, alpha=p.alpha, p=p.p, heading=heading, max_rotation_deg=p.max_rotation_deg)
     G = distance.from_gate_order(ctx.input("gated"), np.asarray(ctx.input("gate_order")[...]))
     Dp_gated = distance.filter_dynamics(G, m=dp.filter_m, contiguous=contiguous) if dp.filter_m else G
-    from_full = lp.find_loops(Dp_full, frames, **kw)
+    from_full = lp.find_loops(Dp_full, frames, future=not p.use_gate, **kw)
     # a candidate of the gated map whose window holds gated-out cells is compared with their ungated
-    # costs, computed from the features for those cells alone: the gated map's loops are then exactly
-    # the full map's loops whose cost passes the gate, not also minima that the gate left alone
-    X, centre, filled = np.asarray(ctx.input("x")[...]), np.asarray(ctx.input("mean")[...]), {}
+    # costs, read from the full map for those cells alone: the gated map's loops are then exactly the
+    # full map's loops whose cost passes the gate, not also minima that the gate left alone
+    filled = {}
 
     def fill(rows, cols):
-        return distance.filtered_cells(X, rows, cols, m=dp.filter_m, contiguous=contiguous, centre=centre,
-                                       stats=filled)
+        filled["cells"] = filled.get("cells", 0) + len(rows)
+        return Dp_full[rows, cols]
 
     from_gated = lp.find_loops(Dp_gated, frames, fill=fill, **kw)
     row = {f: k for k, f in enumerate(frames)}
@@ -180,9 +180,7 @@ def loops_task(ctx):
     ctx.metric("loops_full_passing_gate", len(passing))
     ctx.metric("gated_recall_of_full_passing", len(passing & found) / len(passing) if passing else 1.0)
     ctx.metric("gated_extra", len(found - passing))
-    # work of that check: filtered cells computed from the features, and the distinct pair distances they took
     ctx.metric("gated_cells_filled", filled.get("cells", 0))
-    ctx.metric("gated_fill_pairs_fraction", filled.get("pairs", 0) / len(frames) ** 2)
     table = from_gated if p.use_gate else from_full
     Dp = Dp_gated if p.use_gate else Dp_full
     dx, dy, turn = lp.loop_motion(table, motion["x"], motion["y"], motion["heading_deg"])
