@@ -1,11 +1,17 @@
 """Neural-network play mode: steer the "artificial fish" toward goals (paper sections 3, 5.2).
 
-Each step is one output frame. The player chooses a control (displacement and turn over
-the model's interval ``delta``) that turns the fish toward its goal within the turning
-rates seen in the video, asks the motion model (``fishflow.model``) for the resulting
-state, and shows the synthetic-database image (``fishflow.synthdb``) of that orientation
-and swimming mode with the closest motion area. Pixel coordinates are x right, y down;
-angles are degrees counter-clockwise as seen on screen (``fishflow.geometry``).
+Each step is one output frame. The fish's per-frame speed and turn are played back from
+"motion snippets": runs of the source fish's own consecutive valid frames, so its bouts,
+glides and turn rates are the source's. Every few frames the player samples candidate
+snippets (mirrored too: a left turn played as a right turn), simulates each a short
+horizon ahead, and keeps one that steers toward the goal and stays in the legal area,
+preferring to go on with the snippet it is playing. The heading is continuous; the
+motion model (``fishflow.model``) still decides the fish's appearance: the snippet's
+control over the model's interval ``delta`` gives the next state (motion area, swimming
+mode), and the shown image is the synthetic-database image (``fishflow.synthdb``) of that
+mode in the nearest orientation bin with the closest motion area, to be drawn rotated
+from its own heading to the fish's. Pixel coordinates are x right, y down; angles are
+degrees counter-clockwise as seen on screen (``fishflow.geometry``).
 """
 from __future__ import annotations
 
@@ -14,21 +20,87 @@ import math
 
 import numpy as np
 
-from fishflow.geometry import angle_diff, orientation_bin, screen_angle, unit_vector
+from fishflow.geometry import N_BINS, angle_diff, orientation_bin, screen_angle, unit_vector
 from fishflow.model import check_weights, predict
 
-__all__ = ["NNPlayer", "play", "goal_trials", "random_trials", "trajectory_png"]
+GAIN = 0.5
+_N_SHARES = 10  # bins of equal source share the player balances its frames over
+
+__all__ = ["motion_snippets", "NNPlayer", "play", "goal_trials", "random_trials", "trajectory_png"]
+
+
+def motion_snippets(motion, *, delta=1):
+    """The source fish's per-frame steps, in runs of consecutive valid frames.
+
+    Parameters
+    ----------
+    motion : dict of 1-D ndarray
+        ``posture.motion`` (``frame, valid, x, y, heading_deg``) in row order. Rows ``r`` and
+        ``r + 1`` make a step when both are valid with finite position and heading and their
+        ``frame`` values differ by one, the steps ``fishflow.realism.source_steps`` measures
+        (rows of different tracks in a library timeline never do); where the table has a
+        ``run`` column, both rows must also be of one run.
+    delta : int
+        The motion model's interval (frames): each step also carries the control over the
+        ``delta`` frames it begins.
+
+    Returns
+    -------
+    dict of 1-D ndarray
+        One entry per step; the steps of a run are contiguous and in frame order.
+        ``row`` (motion row the step starts from), ``speed`` (px/frame), ``turn_deg``
+        (signed heading change, deg/frame), ``left`` (steps from this one to the end of its
+        run, >= 1), ``disp_delta`` and ``turn_delta`` (the control of Eq. 3 from the step's
+        row over ``delta`` frames: chord length in px and signed heading change in deg;
+        where the run ends sooner, its last frames' rate is carried on to ``delta``).
+
+    Examples
+    --------
+    >>> m = dict(frame=np.array([0, 1, 2, 5, 6]), valid=np.ones(5, bool),
+    ...          x=np.array([0., 3., 3., 0., 1.]), y=np.array([0., 4., 4., 0., 0.]),
+    ...          heading_deg=np.array([0., 10., 30., 0., 350.]))
+    >>> s = motion_snippets(m, delta=2)
+    >>> s["row"].tolist(), s["speed"].tolist(), s["turn_deg"].tolist(), s["left"].tolist()
+    ([0, 1, 3], [5.0, 0.0, 1.0], [10.0, 20.0, -10.0], [2, 1, 1])
+    >>> s["disp_delta"].tolist(), s["turn_delta"].tolist()
+    ([5.0, 0.0, 2.0], [30.0, 40.0, -20.0])
+    """
+    delta = int(delta)
+    if delta < 1:
+        raise ValueError(f"delta must be >= 1, got {delta}")
+    frame = np.asarray(motion["frame"], np.int64)
+    x, y, h = (np.asarray(motion[k], float) for k in ("x", "y", "heading_deg"))
+    ok = np.asarray(motion["valid"], bool) & np.isfinite(x) & np.isfinite(y) & np.isfinite(h)
+    linked = ok[1:] & ok[:-1] & (np.diff(frame) == 1)
+    if "run" in motion:
+        linked &= np.diff(np.asarray(motion["run"], np.int64)) == 0
+    rows = np.flatnonzero(linked)
+    # step k goes on from step k - 1 when it starts on the row that one ended on
+    new_run = np.r_[True, np.diff(rows) != 1] if len(rows) else np.zeros(0, bool)
+    run = np.cumsum(new_run) - 1
+    last = np.flatnonzero(np.r_[new_run[1:], True]) if len(rows) else np.zeros(0, np.int64)
+    left = (last[run] - np.arange(len(rows)) + 1).astype(np.int64)
+    span = np.minimum(delta, left)
+    end, scale = rows + span, delta / np.maximum(span, 1)
+    return {"row": rows.astype(np.int64),
+            "speed": np.hypot(x[rows + 1] - x[rows], y[rows + 1] - y[rows]),
+            "turn_deg": np.asarray(angle_diff(h[rows + 1], h[rows]), float),
+            "left": left,
+            "disp_delta": np.hypot(x[end] - x[rows], y[end] - y[rows]) * scale,
+            "turn_delta": np.asarray(angle_diff(h[end], h[rows]), float) * scale}
 
 
 def _as_state(s):
-    """A state dict: position (pixels), heading (deg), model state and database image."""
+    """A state dict: position (pixels), heading (deg), model state, database image, and the
+    snippet cursor (next step to play or -1, its mirror sign, frames since it was chosen)."""
     return {"x": float(s["x"]), "y": float(s["y"]), "heading_deg": float(s["heading_deg"]),
             "motion_area": float(s["motion_area"]), "mode": int(s["mode"]),
-            "image": int(s.get("image", -1))}
+            "image": int(s.get("image", -1)), "snippet": int(s.get("snippet", -1)),
+            "mirror": 1 if s.get("mirror", 1) >= 0 else -1, "age": int(s.get("age", 0))}
 
 
 class NNPlayer:
-    """Step the trained motion model toward a goal, one output frame per step.
+    """Step the fish toward a goal on the source's own motion, one output frame per step.
 
     Parameters
     ----------
@@ -37,47 +109,98 @@ class NNPlayer:
         ``(motion_area, mode, displacement, turn_deg)``.
     db_table : dict of 1-D ndarray
         ``synth_db.table`` (``image, orientation_bin, mode, motion_area``).
-    speeds : ndarray of float
-        Displacements over ``delta`` frames seen in the video (pixels), e.g. the
-        displacement column of ``make_samples``; one is drawn per step.
-    turn_limit_deg : float
-        Largest turn over ``delta`` frames seen in the video (degrees).
+    motion : dict of 1-D ndarray
+        ``posture.motion`` of the source: the snippets (``motion_snippets``) are taken from
+        its consecutive valid frames.
     legal : (x0, y0, x1, y1) or ndarray of shape (row, col), bool
         Legal area: a rectangle (x0 <= x < x1, y0 <= y < y1) or a mask.
     body_length : float
-        Fish body length (pixels): the wall look-ahead distance.
+        Fish body length (pixels): the goal is reached within it, and the wall look-ahead
+        reaches that far.
     delta : int
-        The model's interval in frames; per-frame motion is the control divided by delta.
+        The model's interval in frames.
     rng : numpy.random.Generator
+        Draws the candidate snippets; the same seed plays the same frames.
+    n_candidates : int
+        Snippet starts drawn at each choice; each is tried as recorded and mirrored.
+    horizon : int, optional
+        Frames a candidate is simulated ahead (default ``2 * delta``).
+    replan : int, optional
+        Frames played before the snippet is weighed against new candidates (default
+        ``delta``).
+    tolerance_deg : float
+        A candidate whose heading error at the horizon is within this steers well enough
+        (see Notes).
+    slack : float
+        Fraction of the best candidate's gain on the heading error that one further off
+        the goal may forgo and still steer well enough (see Notes).
 
     Notes
     -----
-    Steering: candidate turns span ``[-turn_limit_deg, turn_limit_deg]``; the fish takes
-    the one closest to the goal direction whose look-ahead point (one body length ahead,
-    or the goal if nearer) is legal, and the slowest speed seen while it must turn harder
-    than the limit. If no look-ahead point is legal it turns at the limit toward the
-    centre of the legal area. A move that would leave the legal area is replaced by
-    turning on the spot, so a fish that starts inside never leaves.
+    Each frame plays the next step of the current snippet: the heading turns by the step's
+    turn (times the mirror sign, -1 for a mirrored snippet) and the fish moves the step's
+    speed along its new heading. So per-frame speed and turn are the source's own, in the
+    order the source had them (a glide stays a glide, a bout a bout), and the heading takes
+    any value, never a database bin. The snippet is chosen again when it ends, after
+    ``replan`` frames, or when its move would leave the legal area: ``n_candidates`` random
+    starts, each recorded and mirrored, plus the playing snippet, are simulated ``horizon``
+    frames ahead. Candidates whose path stays legal longest win, then those whose end point
+    has a legal look-ahead (``body_length`` ahead, or up to the goal if nearer). Of these,
+    those steer well enough whose heading error at the horizon (against the direction of
+    the goal now, as pure pursuit steers; none for a candidate passing within
+    ``body_length``, or half the goal's distance if less, of it) is at most
+    ``tolerance_deg``, or at most the smallest error plus ``slack`` times the gain of that
+    best candidate on the present error: while the goal lies ahead the fish wanders as the
+    source did, and while it lies aside the fish turns about as hard as the candidates
+    can. The playing snippet goes on if it steers well enough, so snippets last. Otherwise
+    the one taken is the one whose next ``replan`` steps the play has so far shown least:
+    the player counts its frames in ten speed bins and ten |turn| bins, each holding a
+    tenth of the source's steps, and takes the candidate whose steps fall in the most
+    under-shown bins. Steering alone favours the steps that suit it (in the shared clip the
+    straighter snippets are the slower ones, so a fish chasing goals would glide more than
+    the source did); this keeps the played distributions on the source's. A move that would still leave the legal area is replaced by turning on the
+    spot, so a fish that starts inside never leaves.
 
-    The model predicts the state after ``delta`` frames; each frame moves the motion area
-    ``1/delta`` of the way to that prediction and takes the predicted (rounded) mode.
+    Appearance: the model gets the state and the snippet's control over the next ``delta``
+    frames (``disp_delta``, ``turn_delta``, turned by the mirror sign) and predicts the
+    state after ``delta`` frames; each frame moves the motion area ``1/delta`` of the way
+    there and takes the predicted (rounded) mode. The image is the database image of that
+    mode (any mode if none) in the orientation bin nearest the heading with the closest
+    motion area; the state's ``heading_deg`` stays exact, so the image is drawn rotated by
+    the heading minus its own.
     """
 
-    def __init__(self, weights, db_table, *, speeds, turn_limit_deg, legal, body_length,
-                 delta=1, rng, n_candidates=13):
+    def __init__(self, weights, db_table, motion, *, legal, body_length, delta=1, rng,
+                 n_candidates=8, horizon=None, replan=None, tolerance_deg=20.0, slack=0.25):
         check_weights(weights)
         self.weights = {k: np.asarray(v, np.float64) for k, v in weights.items()}
-        self.speeds = np.asarray(speeds, float)
-        self.speeds = self.speeds[np.isfinite(self.speeds) & (self.speeds >= 0)]
-        if len(self.speeds) == 0:
-            raise ValueError("speeds: need at least one finite, non-negative displacement")
-        if not turn_limit_deg > 0:
-            raise ValueError(f"turn_limit_deg must be > 0, got {turn_limit_deg}")
-        self.turn_limit = float(turn_limit_deg)
-        self.body_length = float(body_length)
         self.delta = int(delta)
+        self.steps = motion_snippets(motion, delta=self.delta)
+        if len(self.steps["speed"]) == 0:
+            raise ValueError("motion: no two consecutive valid frames to take the fish's motion from")
+        if not body_length > 0:
+            raise ValueError(f"body_length must be > 0, got {body_length}")
+        self.body_length = float(body_length)
         self.rng = rng
-        self.candidates = np.linspace(-self.turn_limit, self.turn_limit, n_candidates)
+        self.n_candidates = int(n_candidates)
+        self.horizon = int(horizon) if horizon else 2 * self.delta
+        self.replan = int(replan) if replan else self.delta
+        self.tolerance = float(tolerance_deg)
+        self.slack = float(slack)
+        if self.n_candidates < 1 or self.horizon < 1 or self.replan < 1:
+            raise ValueError(f"n_candidates, horizon and replan must be >= 1, got {self.n_candidates}, "
+                             f"{self.horizon}, {self.replan}")
+        left = self.steps["left"]
+        self.starts = np.flatnonzero(left >= min(self.horizon, int(left.max())))
+        self.mean_speed = float(self.steps["speed"].mean())
+        # a sustained turn: how fast the source turned over the model's interval
+        self.turn_rate = float(np.percentile(np.abs(self.steps["turn_delta"]), 95)) / self.delta
+        q = np.linspace(0.0, 1.0, _N_SHARES + 1)[1:-1]
+        self._edges = (np.quantile(self.steps["speed"], q),
+                       np.quantile(np.abs(self.steps["turn_deg"]), q))
+        self._speed_bin = np.searchsorted(self._edges[0], self.steps["speed"], side="right")
+        self._turn_bin = np.searchsorted(self._edges[1], np.abs(self.steps["turn_deg"]), side="right")
+        self._shown = np.zeros((2, _N_SHARES))  # frames played per speed bin and per |turn| bin
         self._set_legal(legal)
         self._index_db(db_table)
 
@@ -85,17 +208,14 @@ class NNPlayer:
         legal = np.asarray(legal)
         if legal.ndim == 2:
             self.mask = legal.astype(bool)
-            rows, cols = np.nonzero(self.mask)
-            if len(rows) == 0:
+            if not self.mask.any():
                 raise ValueError("legal: the mask has no legal pixel")
-            self.centre = (cols.mean(), rows.mean())
         elif legal.shape == (4,):
             self.mask = None
             self.rect = tuple(float(v) for v in legal)
             x0, y0, x1, y1 = self.rect
             if not (x1 > x0 and y1 > y0):
                 raise ValueError(f"legal: rectangle (x0, y0, x1, y1) is empty: {self.rect}")
-            self.centre = ((x0 + x1) / 2, (y0 + y1) / 2)
         else:
             raise ValueError(f"legal: expected (x0, y0, x1, y1) or a 2-D bool mask, got shape "
                              f"{legal.shape}")
@@ -110,88 +230,138 @@ class NNPlayer:
                             np.asarray(db["image"])[rows])
         if not self.db:
             raise ValueError("db_table is empty: no image to show")
+        self._cells = {}
+
+    def legal_points(self, x, y):
+        """Whether each point (x, y) lies in the legal area (arrays of one shape)."""
+        x, y = np.asarray(x, float), np.asarray(y, float)
+        if self.mask is None:
+            x0, y0, x1, y1 = self.rect
+            return (x >= x0) & (x < x1) & (y >= y0) & (y < y1)
+        r, c = np.round(y), np.round(x)
+        inside = (r >= 0) & (r < self.mask.shape[0]) & (c >= 0) & (c < self.mask.shape[1])
+        out = np.zeros(np.shape(x), bool)
+        out[inside] = self.mask[r[inside].astype(np.int64), c[inside].astype(np.int64)]
+        return out
 
     def is_legal(self, x, y):
         """Whether the point (x, y) lies in the legal area."""
-        if self.mask is None:
-            x0, y0, x1, y1 = self.rect
-            return x0 <= x < x1 and y0 <= y < y1
-        r, c = int(round(y)), int(round(x))
-        return 0 <= r < self.mask.shape[0] and 0 <= c < self.mask.shape[1] and bool(self.mask[r, c])
+        return bool(self.legal_points(x, y))
+
+    def _cell(self, b, mode):
+        """Areas and images of the nearest orientation bin to ``b`` holding images of ``mode``
+        (of any mode if the database has none of it)."""
+        if (b, mode) not in self._cells:
+            keys = [k for k in self.db if k[1] == mode] or list(self.db)
+            gap = lambda k: abs((k[0] - b + N_BINS // 2) % N_BINS - N_BINS // 2)  # noqa: E731
+            near = min(gap(k) for k in keys)
+            keys = sorted(k for k in keys if gap(k) == near)
+            self._cells[(b, mode)] = (np.concatenate([self.db[k][0] for k in keys]),
+                                      np.concatenate([self.db[k][1] for k in keys]))
+        return self._cells[(b, mode)]
 
     def pick_image(self, heading_deg, mode, motion_area):
-        """Database image of this orientation bin and mode (any mode if none) closest in area."""
-        b = int(orientation_bin(heading_deg))
-        keys = [(b, mode)] if (b, mode) in self.db else [k for k in self.db if k[0] == b]
-        if not keys:
-            raise ValueError(f"db_table has no image in orientation bin {b}")
-        areas = np.concatenate([self.db[k][0] for k in keys])
-        images = np.concatenate([self.db[k][1] for k in keys])
+        """Database image of ``mode`` in the orientation bin nearest ``heading_deg`` closest in area."""
+        areas, images = self._cell(int(orientation_bin(heading_deg)), int(mode))
         return int(images[np.argmin(np.abs(areas - motion_area))])
 
-    def control(self, state, goal):
-        """Control ``(displacement, turn_deg)`` over delta frames toward ``goal`` (x, y)."""
-        x, y, heading = state["x"], state["y"], state["heading_deg"]
+    def _choose(self, state, goal, going=None):
+        """``(step, mirror)`` of the snippet to play from ``state`` toward ``goal``; ``going`` is
+        the playing snippet's, if it may go on (see the class notes)."""
+        st, H = self.steps, self.horizon
+        ks = self.rng.choice(self.starts, size=self.n_candidates)
+        k = np.concatenate([ks, ks])
+        sign = np.repeat([1.0, -1.0], self.n_candidates)
+        if going is not None:
+            k, sign = np.r_[going[0], k], np.r_[float(going[1]), sign]
+        j = np.arange(H)
+        live = j < st["left"][k][:, None]
+        idx = np.minimum(k[:, None] + j, len(st["speed"]) - 1)
+        speed = np.where(live, st["speed"][idx], 0.0)
+        heading = state["heading_deg"] + np.cumsum(np.where(live, st["turn_deg"][idx], 0.0)
+                                                   * sign[:, None], axis=1)
+        u = unit_vector(heading)
+        px = state["x"] + np.cumsum(speed * u[..., 0], axis=1)
+        py = state["y"] + np.cumsum(speed * u[..., 1], axis=1)
+        inside = self.legal_points(px, py) | ~live
+        legal_for = np.where(inside.all(axis=1), H, np.argmin(inside, axis=1))
         gx, gy = float(goal[0]), float(goal[1])
-        dist = math.hypot(gx - x, gy - y)
-        desired = float(angle_diff(screen_angle(gx - x, gy - y), heading))
-        turns = np.append(self.candidates, np.clip(desired, -self.turn_limit, self.turn_limit))
-        probe = min(self.body_length, dist)
-        ok = []
-        for turn in turns:
-            ux, uy = unit_vector(heading + turn / self.delta)
-            ok.append(self.is_legal(x + probe * ux, y + probe * uy))
-        ok = np.array(ok)
-        disp = float(self.rng.choice(self.speeds))
-        if ok.any():
-            turn = turns[ok][np.argmin(np.abs(turns[ok] - desired))]
-            hard = abs(desired) > self.turn_limit
-        else:
-            cx, cy = self.centre
-            to_centre = angle_diff(screen_angle(cx - x, cy - y), heading)
-            turn = math.copysign(self.turn_limit, to_centre)
-            hard = True
-        if hard:
-            disp = float(self.speeds.min())
-        return min(disp, dist * self.delta), float(turn)
+        aim = float(screen_angle(gx - state["x"], gy - state["y"]))
+        # a pursuit point may lie nearer than a body length: reaching it means heading at it
+        reach = min(self.body_length, 0.5 * math.hypot(gx - state["x"], gy - state["y"]))
+        to_goal = np.hypot(gx - px, gy - py)
+        reaches = ((to_goal <= reach) & live & (j < legal_for[:, None])).any(axis=1)
+        c = np.arange(len(k))
+        end = live.sum(axis=1) - 1
+        ex, ey, eh = px[c, end], py[c, end], heading[c, end]
+        error = np.where(reaches, 0.0, np.abs(angle_diff(aim, eh)))
+        probe = np.minimum(self.body_length, to_goal[c, end])
+        ahead = self.legal_points(ex + probe * u[c, end, 0], ey + probe * u[c, end, 1])
+        rank = 2 * legal_for + ahead
+        best = rank == rank.max()
+        now = abs(float(angle_diff(aim, state["heading_deg"])))
+        least = error[best].min()
+        good = best & (error <= max(self.tolerance, least + self.slack * max(now - least, 0.0)))
+        if going is not None and good[0]:
+            return going
+        cand = self.rng.permutation(np.flatnonzero(good))  # ties go to a random one
+        shown = self._shown.sum(axis=1, keepdims=True)
+        excess = self._shown / np.maximum(shown, 1) - np.where(shown > 0, 1.0 / _N_SHARES, 0.0)
+        near = live[cand, :self.replan]
+        steps = idx[cand, :self.replan]
+        cost = ((excess[0][self._speed_bin[steps]] + excess[1][self._turn_bin[steps]]) * near).sum(axis=1)
+        pick = cand[np.argmin(cost / np.maximum(near.sum(axis=1), 1))]
+        return int(k[pick]), int(sign[pick])
 
     def step(self, state, goal):
         """Advance one output frame toward ``goal`` (x, y).
 
-        ``state`` is a mapping with ``x, y, heading_deg, motion_area, mode`` (``image``
-        optional); returns a new dict with the same keys and ``image``.
+        ``state`` is a mapping with ``x, y, heading_deg, motion_area, mode`` (``image`` and
+        the snippet cursor ``snippet, mirror, age`` optional: without them a new snippet is
+        chosen); returns a new dict with all these keys.
         """
-        state = _as_state(state)
-        disp, turn = self.control(state, goal)
-        nxt = predict(self.weights, np.array([state["motion_area"], state["mode"], disp, turn]))
-        heading = float(np.mod(state["heading_deg"] + turn / self.delta, 360.0))
+        s = _as_state(state)
+        st = self.steps
+        k, sign, age = s["snippet"], s["mirror"], s["age"]
+        if not 0 <= k < len(st["speed"]):
+            (k, sign), age = self._choose(s, goal), 0
+        elif age >= self.replan:
+            (k, sign), age = self._choose(s, goal, going=(k, sign)), 0
+        heading = float(np.mod(s["heading_deg"] + sign * st["turn_deg"][k], 360.0))
         ux, uy = unit_vector(heading)
-        x, y = state["x"] + disp / self.delta * ux, state["y"] + disp / self.delta * uy
+        x, y = s["x"] + st["speed"][k] * ux, s["y"] + st["speed"][k] * uy
+        nxt = k + 1 if st["left"][k] > 1 else -1
         if not self.is_legal(x, y):
-            x, y = state["x"], state["y"]
-        area = state["motion_area"] + (nxt[0] - state["motion_area"]) / self.delta
-        mode = int(np.clip(np.round(nxt[1]), -1, 1))
+            x, y, nxt = s["x"], s["y"], -1
+        self._shown[0, np.searchsorted(self._edges[0], math.hypot(x - s["x"], y - s["y"]), side="right")] += 1
+        self._shown[1, np.searchsorted(self._edges[1], abs(st["turn_deg"][k]), side="right")] += 1
+        pred = predict(self.weights, np.array([s["motion_area"], s["mode"], st["disp_delta"][k],
+                                               sign * st["turn_delta"][k]]))
+        area = s["motion_area"] + (pred[0] - s["motion_area"]) / self.delta
+        mode = int(np.clip(np.round(pred[1]), -1, 1))
         return {"x": float(x), "y": float(y), "heading_deg": heading, "motion_area": float(area),
-                "mode": mode, "image": self.pick_image(heading, mode, area)}
+                "mode": mode, "image": self.pick_image(heading, mode, area),
+                "snippet": int(nxt), "mirror": int(sign), "age": age + 1}
 
 
-def play(weights, db_table, start, goals, *, speeds, turn_limit_deg, legal, body_length,
-         delta=1, seed=0, budget_factor=3.0):
+def play(weights, db_table, start, goals, *, motion, legal, body_length, delta=1, seed=0,
+         budget_factor=3.0):
     """Chase ``goals`` in turn in neural-network play mode (the paper's Fig. 11).
 
     Parameters
     ----------
-    weights, db_table, speeds, turn_limit_deg, legal, body_length, delta
+    weights, db_table, motion, legal, body_length, delta
         As for ``NNPlayer``.
     start : mapping
         ``x, y, heading_deg, motion_area, mode``.
     goals : ndarray of shape (g, 2)
         Goal points (x, y); a goal is reached within one body length.
     seed : int
-        Seed of the speed draws.
+        Seed of the snippet draws.
     budget_factor : float
         Frames allowed per goal: ``budget_factor * (distance / mean speed + frames to turn
-        about)``; when spent the fish moves on to the next goal.
+        about)`` (the source's mean speed per frame, and its 95th-percentile turn over delta
+        frames); when spent the fish moves on to the next goal.
 
     Returns
     -------
@@ -199,9 +369,8 @@ def play(weights, db_table, start, goals, *, speeds, turn_limit_deg, legal, body
         One row per output frame: ``frame, image, x, y, heading_deg, mode, motion_area,
         goal`` (index into goals).
     """
-    player = NNPlayer(weights, db_table, speeds=speeds, turn_limit_deg=turn_limit_deg,
-                      legal=legal, body_length=body_length, delta=delta,
-                      rng=np.random.default_rng(seed))
+    player = NNPlayer(weights, db_table, motion, legal=legal, body_length=body_length,
+                      delta=delta, rng=np.random.default_rng(seed))
     state = _as_state(start)
     rows = []
     for g, goal in enumerate(np.asarray(goals, float).reshape(-1, 2)):
@@ -224,8 +393,8 @@ def play(weights, db_table, start, goals, *, speeds, turn_limit_deg, legal, body
 
 def _budget(player, dist, budget_factor):
     """Frames allowed for a goal ``dist`` px away: distance at the mean speed plus a half turn."""
-    speed = max(float(player.speeds.mean()) / player.delta, 1e-6)
-    turn_frames = 180.0 / (player.turn_limit / player.delta)
+    speed = max(player.mean_speed, 1e-6)
+    turn_frames = 180.0 / max(player.turn_rate, 1e-6)
     return math.ceil(budget_factor * (dist / speed + turn_frames))
 
 
@@ -265,14 +434,14 @@ def random_trials(motion, legal, n, *, seed):
     return starts, goals
 
 
-def goal_trials(weights, db_table, starts, goals, *, speeds, turn_limit_deg, legal, body_length,
-                delta=1, seed=0, budget_factor=3.0):
+def goal_trials(weights, db_table, starts, goals, *, motion, legal, body_length, delta=1, seed=0,
+                budget_factor=3.0):
     """Independent chases, start i -> goal i, each from a fresh state, scored.
 
     Parameters
     ----------
-    weights, db_table, speeds, turn_limit_deg, legal, body_length, delta, seed, budget_factor
-        As for ``play``; trial i draws its speeds with seed ``seed + i``.
+    weights, db_table, motion, legal, body_length, delta, seed, budget_factor
+        As for ``play``; trial i draws its snippets with seed ``seed + i``.
     starts : sequence of mapping
         Start states (``x, y, heading_deg, motion_area, mode``), one per trial.
     goals : ndarray of shape (n, 2)
@@ -290,20 +459,19 @@ def goal_trials(weights, db_table, starts, goals, *, speeds, turn_limit_deg, leg
     goals = np.asarray(goals, float).reshape(-1, 2)
     if len(starts) != len(goals):
         raise ValueError(f"{len(starts)} starts but {len(goals)} goals: one goal per start")
-    player = NNPlayer(weights, db_table, speeds=speeds, turn_limit_deg=turn_limit_deg,
-                      legal=legal, body_length=body_length, delta=delta,
-                      rng=np.random.default_rng(seed))
-    speed = max(float(player.speeds.mean()) / player.delta, 1e-6)
+    player = NNPlayer(weights, db_table, motion, legal=legal, body_length=body_length,
+                      delta=delta, rng=np.random.default_rng(seed))
+    speed = max(player.mean_speed, 1e-6)
     cols = {k: [] for k in ("distance", "frames", "budget", "reached", "final_distance",
                             "outside", "frames_per_straight")}
     for i, (start, goal) in enumerate(zip(starts, goals)):
-        tab = play(weights, db_table, start, goal[None], speeds=speeds,
-                   turn_limit_deg=turn_limit_deg, legal=legal, body_length=body_length,
-                   delta=delta, seed=seed + i, budget_factor=budget_factor)
+        tab = play(weights, db_table, start, goal[None], motion=motion, legal=legal,
+                   body_length=body_length, delta=delta, seed=seed + i,
+                   budget_factor=budget_factor)
         dist = math.hypot(goal[0] - start["x"], goal[1] - start["y"])
         end = (tab["x"][-1], tab["y"][-1]) if len(tab["x"]) else (start["x"], start["y"])
         final = math.hypot(goal[0] - end[0], goal[1] - end[1])
-        outside = sum(not player.is_legal(x, y) for x, y in zip(tab["x"], tab["y"]))
+        outside = int((~player.legal_points(tab["x"], tab["y"])).sum())
         for k, v in zip(cols, (dist, len(tab["x"]), _budget(player, dist, budget_factor),
                                final <= body_length, final, outside,
                                len(tab["x"]) / max(dist / speed, 1e-9))):

@@ -63,12 +63,12 @@ def test_nn_play_reaches_random_goals_with_the_pipeline_model(run):
     info = objs["source"].load("info")
     pp, delta = record["params"]["plan"], record["params"]["posture"]["delta"]
     factor = record["params"]["nn_play"]["budget_factor"]
-    length, speeds, turn = gl.motion_limits(motion)
+    length, _, _ = gl.motion_limits(motion)
     legal = gl.legal_area(info["width"], info["height"], legal=pp["legal"], margin=pp["legal_margin"] * length)
     w, db = objs["train_model"].arrays("weights"), objs["synth_db"].table("table")
     for seed in (0, 1):
         starts, goals = nnplay.random_trials(motion, legal, 20, seed=seed)
-        trials = nnplay.goal_trials(w, db, starts, goals, speeds=speeds, turn_limit_deg=turn, legal=legal,
+        trials = nnplay.goal_trials(w, db, starts, goals, motion=motion, legal=legal,
                                     body_length=length, delta=delta, seed=seed, budget_factor=factor)
         assert trials["reached"].all(), trials["final_distance"][~trials["reached"]]
         assert (trials["final_distance"] <= length).all()

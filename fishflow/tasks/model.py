@@ -101,15 +101,15 @@ def nn_play(ctx):
     """Neural-network play mode: the motion model chases the goals A, B, C ... in turn (Fig. 11)."""
     motion, info = ctx.input("motion"), ctx.input("info")
     weights, db = ctx.input("weights"), ctx.input("db")
-    length, speeds, turn, legal, goals = world_of(ctx.params["plan"], motion, info, ctx.params["segment"].roi)
+    length, _, _, legal, goals = world_of(ctx.params["plan"], motion, info, ctx.params["segment"].roi)
     v = np.flatnonzero(motion["valid"])
     i = v[len(v) // 2]
     cx, cy = (legal[0] + legal[2]) / 2, (legal[1] + legal[3]) / 2
     start = {"x": cx, "y": cy, "heading_deg": float(motion["heading_deg"][i]),
              "motion_area": float(motion["motion_area"][i]), "mode": int(motion["mode"][i])}
-    table = nnplay.play(weights, db, start, goals, speeds=speeds, turn_limit_deg=turn,
-                        legal=legal, body_length=length, delta=ctx.params["posture"].delta,
-                        seed=ctx.params["plan"].seed, budget_factor=ctx.params["nn_play"].budget_factor)
+    table = nnplay.play(weights, db, start, goals, motion=motion, legal=legal, body_length=length,
+                        delta=ctx.params["posture"].delta, seed=ctx.params["plan"].seed,
+                        budget_factor=ctx.params["nn_play"].budget_factor)
     ctx.out.write_table("play", table)
     ctx.out.write_bytes("plot", plots.trajectory_png(table["x"], table["y"], goals=goals, legal=legal,
                                                      title="Neural-network play (Fig. 11)",
@@ -123,8 +123,7 @@ def nn_play(ctx):
     ctx.metric("frames", len(table["frame"]))
     # Independent chases from random starts to random goals (the acceptance test of NN play).
     starts, targets = nnplay.random_trials(motion, legal, N_TRIALS, seed=ctx.params["plan"].seed)
-    trials = nnplay.goal_trials(weights, db, starts, targets, speeds=speeds,
-                                turn_limit_deg=turn, legal=legal, body_length=length,
+    trials = nnplay.goal_trials(weights, db, starts, targets, motion=motion, legal=legal, body_length=length,
                                 delta=ctx.params["posture"].delta, seed=ctx.params["plan"].seed,
                                 budget_factor=ctx.params["nn_play"].budget_factor)
     ctx.metric("trials", N_TRIALS)

@@ -64,8 +64,8 @@ def graph(ctx):
 
 def make_planner(G, motion, loops, table, weights, db_table, *, legal, length, speeds, turn, delta, pp, seed):
     """A hybrid planner over graph ``G`` with the neural-network mode stepped by the motion model."""
-    player = nnplay.NNPlayer(weights, db_table, speeds=speeds, turn_limit_deg=turn, legal=legal,
-                             body_length=length, delta=delta, rng=np.random.default_rng(seed))
+    player = nnplay.NNPlayer(weights, db_table, motion, legal=legal, body_length=length, delta=delta,
+                             rng=np.random.default_rng(seed))
     return HybridPlanner(G, motion, loops, table, player.step, legal=legal, body_length=length,
                          cost_bound=pp.cost_bound, horizon=pp.horizon, max_turn_deg=pp.max_turn_deg,
                          min_nn_frames=pp.min_nn_frames)
