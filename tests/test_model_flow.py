@@ -6,6 +6,7 @@ from conftest import SHORT_FRAMES as FRAMES
 from fishflow import goals as gl
 from fishflow import model, nnplay
 from fishflow.geometry import N_BINS
+from fishflow.realism import realism
 from fishflow.store import Store
 
 
@@ -82,4 +83,9 @@ def test_nn_play_reaches_random_goals_with_the_pipeline_model(run):
     play = objs["nn_play"].table("play")
     x0, y0, x1, y1 = legal
     assert ((play["x"] >= x0) & (play["x"] < x1) & (play["y"] >= y0) & (play["y"] < y1)).all()
+    assert m["goals_reached"] == 1.0 and m["frames_outside_legal"] == 0
+    # the realism metrics are those of the stored play list against the stored source
+    r = realism(play, motion)
+    for k in ("ks_speed", "ks_turn", "turn_median", "source_turn_median"):
+        assert m[k] == pytest.approx(r[k]), k
     assert np.isin(play["image"], db["image"]).all()
