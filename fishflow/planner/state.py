@@ -215,26 +215,15 @@ class HybridPlanner:
 
     def _switch_back(self, goal):
         heading = self._state["heading_deg"]
-        # one gateway per check, in turn over the image's cheapest ones: a check costs one search
-        gws = self.ix.gw_in.get(self._node, [])[: self.max_gateways]
-        self._gw_turn = getattr(self, "_gw_turn", -1) + 1
-        for _, iv in gws[self._gw_turn % len(gws):][:1] if gws else []:
+        for _, iv in self.ix.gw_in.get(self._node, [])[: self.max_gateways]:
             theta = float(angle_diff(heading, self.ix.heading[iv])) if self.ix.rotation else 0.0
             if abs(float(angle_diff(self.ix.heading[iv] + theta, heading))) > self.max_turn_deg:
                 continue
             self.decisions += 1
             nodes, _ = self.search.video_plan(iv, self._xy, theta, goal, pace=self._pace())
-            if nodes and (len(nodes) >= 2 * self.min_nn_frames or self._arrives(iv, theta, nodes, goal)):
+            if nodes:
                 return iv, theta, nodes
         return None, 0.0, None
-
-    def _arrives(self, s, theta, nodes, goal):
-        """Whether playing ``nodes`` after ``s`` brings the fish to the goal. A switch back to video is
-        worth its seam only for a plan that arrives or lasts: short ones would hand back at once."""
-        if goal is None:
-            return False
-        pos, _ = self.search.walk(s, self._xy, theta, nodes)
-        return bool(np.hypot(*(pos[-1] - goal)) <= self.body_length)
 
     def _nn_frame(self):
         goal = self._goal()
