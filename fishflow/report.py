@@ -320,14 +320,9 @@ def _run_page(store, record, flow, out: Path) -> None:
                 src = _copy_output(obj, tid, name, kind, out)
                 if kind == "gif":
                     tag = f"<img src=\"{_e(src)}\" alt=\"{_e(tid)}.{_e(name)}\">"
-                else:  # browsers do not decode mp4v: the page plays a WebM copy, the mp4 is a download
-                    from .video import to_webm
-
-                    webm = f"{src}.webm"
-                    link = f"<a href=\"{_e(src)}\">{_e(src)}</a> (MPEG-4, for video players)"
-                    tag = (f"<video controls loop muted src=\"{_e(webm)}\"></video><br>{link}"
-                           if to_webm(out / src, out / webm) else
-                           f"<p class=\"src\">Too long to show here: {link}; the GIF preview plays above.</p>")
+                else:  # H.264 with its index first: browsers play it as it loads
+                    tag = (f"<video controls loop muted preload=\"metadata\" src=\"{_e(src)}\"></video><br>"
+                           f"<a href=\"{_e(src)}\">{_e(src)}</a> (H.264)")
                 media.append(f"<figure>{tag}<figcaption>{_e(_caption(flow, tid, name))} "
                              f"<span class=\"src\">{_e(tid)}.{_e(name)}</span></figcaption></figure>")
     body += figures or [_missing("No task of this run produced a figure.")]

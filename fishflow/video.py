@@ -334,23 +334,72 @@ def iter_blocks(info: VideoInfo, start: int, stop: int, block: int, *, buffers: 
 
 
 class VideoWriter:
-    """Write BGR frames to a video file: mp4 (mp4v), or avi (MJPG)."""
+    """Write BGR frames to a video file that plays everywhere.
+
+    - ``.mp4`` / ``.mov``: H.264 (libx264 through PyAV), yuv420p, the index at the front (faststart),
+      which every browser plays as it downloads;
+    - ``.webm``: VP9 (libvpx-vp9 through PyAV);
+    - ``.avi``: Motion JPEG (OpenCV), the format the readers here seek fastest in.
+
+    yuv420p needs even sides: an odd-sized frame is padded by one row or column (the edge repeated).
+    """
+
+    _CODECS = {".mp4": "libx264", ".mov": "libx264", ".webm": "libvpx-vp9"}
 
     def __init__(self, path, fps, size):
         path = str(path)
-        if os.path.splitext(path)[1].lower() not in (".avi", ".mp4", ".mov"):
-            raise FishflowError(f"cannot write video {path}: name it .avi (MJPG), .mp4 or .mov (mp4v)")
-        fourcc = cv2.VideoWriter_fourcc(*("MJPG" if path.lower().endswith(".avi") else "mp4v"))
+        ext = os.path.splitext(path)[1].lower()
+        if ext not in (".avi", *self._CODECS):
+            raise FishflowError(f"cannot write video {path}: name it .mp4 or .mov (H.264), .webm (VP9) or .avi "
+                                "(Motion JPEG)")
         os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-        self._w = cv2.VideoWriter(path, fourcc, float(fps), (int(size[0]), int(size[1])))
-        if not self._w.isOpened():
-            raise FishflowError(f"cannot write video {path}")
+        self.size = (int(size[0]), int(size[1]))
+        self._cv = self._av = None
+        if ext == ".avi":
+            self._cv = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"MJPG"), float(fps), self.size)
+            if not self._cv.isOpened():
+                raise FishflowError(f"cannot write video {path}")
+            return
+        import av
+        from fractions import Fraction
+
+        try:
+            options = {"movflags": "+faststart"} if ext != ".webm" else {}
+            self._av = av.open(path, "w", options=options)
+            stream = self._av.add_stream(self._CODECS[ext], rate=Fraction(float(fps)).limit_denominator(1001))
+        except (OSError, ValueError, av.error.FFmpegError) as e:
+            raise FishflowError(f"cannot write video {path}: {e}") from None
+        stream.width, stream.height = self.size[0] + self.size[0] % 2, self.size[1] + self.size[1] % 2
+        stream.pix_fmt = "yuv420p"
+        # ultrafast: the tank is still and the fish small, so the faster presets cost little in size, and
+        # encoding stays about as fast as compositing the frame
+        stream.options = ({"crf": "20", "preset": "ultrafast"} if ext != ".webm"
+                          else {"crf": "32", "b": "0", "deadline": "realtime", "cpu-used": "8"})
+        self._stream = stream
 
     def write(self, frame):
-        self._w.write(np.ascontiguousarray(frame[..., :3]))
+        frame = np.ascontiguousarray(frame[..., :3])
+        if self._cv is not None:
+            self._cv.write(frame)
+            return
+        import av
+
+        w, h = self._stream.width, self._stream.height
+        if frame.shape[1] != w or frame.shape[0] != h:
+            frame = cv2.copyMakeBorder(frame, 0, h - frame.shape[0], 0, w - frame.shape[1], cv2.BORDER_REPLICATE)
+        # OpenCV's conversion to planar 4:2:0 is several times faster than the encoder's own
+        yuv = av.VideoFrame.from_ndarray(cv2.cvtColor(frame, cv2.COLOR_BGR2YUV_I420), format="yuv420p")
+        for packet in self._stream.encode(yuv):
+            self._av.mux(packet)
 
     def close(self):
-        self._w.release()
+        if self._cv is not None:
+            self._cv.release()
+        elif self._av is not None:
+            for packet in self._stream.encode():
+                self._av.mux(packet)
+            self._av.close()
+            self._av = None
 
     def __enter__(self):
         return self
@@ -380,30 +429,3 @@ def write_gif(path, frames, duration_ms, *, palette_samples=16):
     images = [Image.fromarray(f).quantize(palette=palette, dither=Image.Dither.NONE) for f in frames]
     images[0].save(str(path), format="GIF", save_all=True, append_images=images[1:], duration=duration_ms,
                    loop=0)
-
-
-def to_webm(src, dest, *, max_frames=1500) -> bool:
-    """Re-encode the video ``src`` as VP8 WebM at ``dest``, which browsers play (the mp4v of
-    :class:`VideoWriter` they do not). False, writing nothing, when ``src`` is longer than
-    ``max_frames`` (VP8 encodes at roughly 50 frames/s of 640x480 here) or cannot be read."""
-    cap = cv2.VideoCapture(str(src))
-    try:
-        n, fps = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), cap.get(cv2.CAP_PROP_FPS) or 25.0
-        w, h = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
-        if not cap.isOpened() or not 0 < n <= max_frames:
-            return False
-        out = cv2.VideoWriter(str(dest), cv2.VideoWriter_fourcc(*"VP80"), float(fps), (w, h))
-        if not out.isOpened():
-            return False
-        try:
-            while True:
-                ok, frame = cap.read()
-                if not ok:
-                    break
-                out.write(frame)
-        finally:
-            out.release()
-        return True
-    finally:
-        cap.release()
-

@@ -304,8 +304,8 @@ def test_reports_render_in_chromium(run, browser, tmp_path):
 
 
 def test_the_animation_plays_in_a_browser(tmp_path, browser):
-    """The render's mp4 (mp4v, which browsers do not decode) is shown as a WebM copy; the mp4 stays a
-    download link."""
+    """The render's mp4 (H.264, index first) is the page's video: Chromium loads it whole, knows its
+    duration, and decodes its frames when it plays."""
     from fishflow.video import VideoWriter
 
     store = Store(tmp_path / "store")
@@ -321,11 +321,16 @@ def test_the_animation_plays_in_a_browser(tmp_path, browser):
               "tasks": [{"id": "render", "key": "d" * 24, "status": "ran", "seconds": 1.0}]}
     path = build_report(store, record, flow)
     page = _parse(path)
-    assert page.videos == ["render.video.mp4.webm"] and "render.video.mp4" in page.links
-    assert (path.parent / "render.video.mp4.webm").read_bytes()[:4] == b"\x1a\x45\xdf\xa3"  # EBML: WebM
+    assert page.videos == ["render.video.mp4"] and "render.video.mp4" in page.links
     browser.get(path.as_uri())
     state = browser.execute_async_script("""const done = arguments[arguments.length - 1];
         const v = document.querySelector('video');
-        const report = () => done([v.readyState, v.error ? v.error.code : null, v.videoWidth]);
-        if (v.readyState >= 1 || v.error) report(); else { v.onloadedmetadata = report; v.onerror = report; }""")
-    assert state[0] >= 1 and state[1] is None and state[2] == 64, state
+        v.preload = 'auto';
+        const report = () => done([v.readyState, v.error ? v.error.code : null, v.videoWidth, v.duration,
+                                   v.getVideoPlaybackQuality().totalVideoFrames]);
+        v.onerror = report;
+        v.onended = report;
+        v.oncanplaythrough = () => { v.loop = false; v.play(); };
+        v.load();""")
+    assert state[1] is None and state[0] == 4 and state[2] == 64, state
+    assert abs(state[3] - 0.8) < 0.05 and state[4] >= 15, state
