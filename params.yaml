@@ -24,7 +24,9 @@ background:
   samples: 50         # evenly spaced frames whose median is the clean tank plate
 
 segment:
-  polarity: dark      # dark: fish darker than the tank; light: fish lighter than the tank
+  polarity: auto      # auto: decided from the frames sampled for the plate (background.samples), the
+                      # decision and its evidence in the run log; dark: the fish is darker than the
+                      # tank; light: the fish is lighter than the tank
   threshold: 25       # grey-level difference from the plate that marks a fish pixel
   edge_fraction: 0.5  # refine each outline at this fraction of the blob's own contrast (0 = off)
   open_radius: 1      # morphological opening radius, px (removes noise specks)

@@ -108,7 +108,9 @@ class BackgroundParams:
 
 @section("segment")
 class SegmentParams:
-    polarity: Literal["dark", "light"] = _p("dark", help="dark fish on a light tank, or light on dark")
+    polarity: Literal["auto", "dark", "light"] = _p(
+        "auto", help="auto: decided from the frames sampled for the plate (logged); dark: fish darker than "
+                     "the tank; light: fish lighter than the tank")
     threshold: int = _p(25, 1, 255, "grey-level difference from the plate that marks a fish pixel")
     edge_fraction: float = _p(0.5, 0.0, 1.0, "outline refinement: keep pixels above this fraction of the "
                               "blob's own contrast (0 = off)")

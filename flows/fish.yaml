@@ -14,7 +14,7 @@ tasks:
   - id: segment
     run: segment
     inputs: {frames: source.frames, plate: background.plate}
-    params: [segment]
+    params: [segment, background.samples]
     outputs: [labels, blobs]
   - id: track
     run: track

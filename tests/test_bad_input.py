@@ -72,7 +72,7 @@ def test_clip_without_fish(tmp_path, store):
     tank = np.full((120, 160, 3), 200, np.uint8)
     p = _avi(tmp_path / "tank.avi", [tank] * 20)
     r = fishflow("run", "-S", f"source.path={p}", store=store)
-    _check_bad(r, "no fish found in any of the 20 frames", "polarity", store=store,
+    _check_bad(r, "no fish found in any of the 20 frames", "segment.polarity=auto -> dark", store=store,
                allow_committed=("source", "background"))
 
 

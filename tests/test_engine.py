@@ -96,7 +96,7 @@ def test_unknown_and_mistyped_parameters(tmp_path):
     msg = str(e.value)
     assert "4 problems" in msg
     assert "unknown parameter 'segment.treshold'; did you mean 'segment.threshold'?" in msg
-    assert "'segment.polarity' = 'green' is not one of 'dark', 'light'" in msg
+    assert "'segment.polarity' = 'green' is not one of 'auto', 'dark', 'light'" in msg
     assert "out of range" in msg
     assert "unknown section 'segmnt'; did you mean 'segment'?" in msg
 

@@ -80,6 +80,30 @@ def test_one_pass_gives_the_outputs_of_the_tasks_run_one_by_one(tmp_path, video,
     assert not any((tmp_path / "one" / "staging").iterdir())
 
 
+@pytest.mark.parametrize("color, want", [("dark", "dark"), ("koi", "light")])
+def test_auto_polarity_is_decided_alike_by_the_one_pass_and_by_segment(tmp_path, color, want):
+    """``segment.polarity: auto`` (the default) on a dark fish and on a pale one, on two threads (two sample
+    tasks): the one pass and segment run on its own decide the same side, with the same evidence in the
+    log and the metrics, and segment the frames as the polarity forced to that side does."""
+    overrides = [*SMALL, ("synthetic.color", color)]
+    st1, inst1, one_pass, _ = _run(tmp_path / "one", overrides, fuse=True, scheduler="threads")
+    st2, inst2, apart, _ = _run(tmp_path / "apart", overrides, fuse=False, scheduler="threads")
+    assert "one pass" in one_pass["segment"].reason and "one pass" not in apart["segment"].reason
+    notes = [st.committed("segment", inst["segment"].key).meta["notes"] for st, inst in ((st1, inst1), (st2, inst2))]
+    assert notes[0] == notes[1] and len(notes[0]) == 1 and notes[0][0].startswith(f"polarity auto -> {want} (")
+    assert one_pass["segment"].metrics == apart["segment"].metrics
+    assert apart["segment"].metrics["polarity_light"] == (want == "light")
+    assert apart["segment"].metrics["polarity_votes_" + want] == 20  # background.samples, all for one side
+    _assert_same(_outputs(st1, inst1), _outputs(st2, inst2))
+    st3, inst3, forced, _ = _run(tmp_path / "apart", [*overrides, ("segment.polarity", want)], fuse=False)
+    assert forced["background"].status == "cached" and forced["segment"].status == "ran"
+    a, b = _outputs(st2, inst2), _outputs(st3, inst3)
+    assert [k for k in a if k.startswith("segment.")] and all(np.array_equal(a[k], b[k]) for k in a
+                                                              if k.startswith("segment."))
+    assert forced["segment"].metrics["polarity_light"] == (want == "light")
+    assert "polarity_votes_light" not in forced["segment"].metrics
+
+
 def test_frames_sampled_otherwise_than_decoded_fall_back_to_the_tasks(tmp_path, monkeypatch):
     """Sampled frames that differ from those the chunk tasks decode: the plate and the labels are not
     kept; background and segment run on the stored frames, and give what they give on their own."""
@@ -238,3 +262,6 @@ def test_the_sampled_frames_are_decoded_on_every_worker(tmp_path):
     assert len({t["worker"] for t in samples}) == 2, samples
     # the plate's median is taken on the workers, a band of rows each, not on the driver
     assert len([t for t in ts.data if t["key"].startswith("source_median-")]) == 2
+    # the polarity's evidence is counted where each sample task's frames lie
+    evidence = [t for t in ts.data if t["key"].startswith("segment_polarity-")]
+    assert sorted(t["worker"] for t in evidence) == sorted(t["worker"] for t in samples)

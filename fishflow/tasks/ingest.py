@@ -47,7 +47,9 @@ class _OnePass:
     (by digest: the samples themselves never travel to the chunk tasks)."""
 
     def __init__(self, pass_args, chunk, write):
-        make, plate_bands, labels_loc, kw, self.idx, digests, own = pass_args
+        make, plate_bands, labels_loc, kw, choice, self.idx, digests, own = pass_args
+        if choice is not None:  # segment.polarity auto, decided from the samples
+            kw = {**kw, "polarity": choice.polarity}
         self.segmenter = make(_join_bands(plate_bands), labels_loc, kw, chunk, write)
         flat = [d for part in digests for d in part]
         self.digests = [flat[k] for k in own]
@@ -147,8 +149,9 @@ class _Source:
 
     def tasks(self, one_pass=None):
         """The chunk tasks (delayed) that store the frames. With ``one_pass`` (``BlockSegmenter``, the
-        plate's bands, the labels' location, ``segment_frames``' options, the sampled frame numbers and
-        the sample tasks' digests), each also segments its frames and returns their blobs
+        plate's bands, the labels' location, ``segment_frames``' options, the ``auto`` polarity's
+        decision or None, the sampled frame numbers and the sample tasks' digests), each also segments
+        its frames and returns their blobs
         (:class:`_OnePass`); it checks only the samples that lie in its frames."""
         ctx, n, chunk = self.ctx, self.n, self.chunk
         # a decoding task seeks once, which costs about 16 decodes (OpenCV lands early and decodes forward):
@@ -279,7 +282,9 @@ def background(ctx):
 def ingest_one_pass(contexts):
     """``source``, ``background`` and ``segment`` in one pass over the frames, where a run computes all
     three: the sampled frames are decoded first (video.read_frames, by stream copy for Motion JPEG) and
-    their median, a band of rows on each worker, is the plate; then each chunk task decodes its frames,
+    their median, a band of rows on each worker, is the plate; ``segment.polarity: auto`` is decided from
+    the same samples and the plate, counted where the samples were decoded, as ``segment`` decides it
+    from the stored frames; then each chunk task decodes its frames,
     writes them and segments them while they are in memory, so ``segment`` never reads the stored frames
     back (3.85 GiB for 4480 frames of 640x480, the most expensive part of an ingest on a slow disk).
     Same outputs as the three tasks run one by one: each chunk task compares the sampled frames it
@@ -295,7 +300,8 @@ def ingest_one_pass(contexts):
     # code (tasks/segment.py), so source's cache key leaves it out (registry.code_fingerprint follows
     # module globals); the labels and blobs do, and segment's key holds it. (fishflow/segment.py, the
     # stage, is in source's key already: background_plate lives there.)
-    from .segment import BlockSegmenter, concat_tables, create_labels, finish_segment, segment_options
+    from .segment import (BlockSegmenter, choose_polarity, concat_tables, create_labels, finish_segment,
+                          report_polarity, segment_options)
 
     src_ctx, bg_ctx, seg_ctx = contexts
     src = _Source(src_ctx)
@@ -305,17 +311,26 @@ def ingest_one_pass(contexts):
     except FishflowError:
         return 0
     # one graph: the sample tasks, the plate's bands (their median, on the workers) and the chunk tasks,
-    # which take the bands and the samples' digests; the driver waits for none of it and the samples never
-    # pass through it (44 MB for 50 frames of 640x480). Each sample task's frames are cut into the bands'
-    # rows where they lie, so a band's median fetches its own rows only, however many workers there are.
+    # which take the bands, the polarity and the samples' digests; the driver waits for none of it and the
+    # samples never pass through it (44 MB for 50 frames of 640x480). Each sample task's frames are cut into
+    # the bands' rows where they lie, so a band's median fetches its own rows only, however many workers
+    # there are; the polarity's counts are taken where the samples lie too (a few numbers per frame).
     idx = sample_index(n, bg_ctx.params["background"].samples)
     parts = src.samples(idx)
     bands = [src_ctx.delayed(_median_of, [src_ctx.delayed(_band_rows, p, a, b, part="rows") for p in parts],
                              part="median") for a, b in _row_bands(h, src_ctx.runner.parallelism, _BANDS)]
     digests = [src_ctx.delayed(_digests, p, part="digest") for p in parts]
+    plate = src_ctx.delayed(_join_bands, bands, part="plate")
+    choice = None
+    if kw["polarity"] == "auto":  # decided from the samples where they were decoded, as segment does
+        evidence = [seg_ctx.delayed(seg.polarity_evidence, p, plate, threshold=kw["threshold"], roi=kw["roi"],
+                                    part="polarity") for p in parts]
+        choice = seg_ctx.delayed(choose_polarity, evidence, kw["min_area"], part="polarity_vote")
     labels = create_labels(seg_ctx, n, h, w, src.chunk)
-    chunks = src.tasks((BlockSegmenter, bands, labels, kw, idx, digests))
-    *results, plate = src_ctx.compute([*chunks, src_ctx.delayed(_join_bands, bands, part="plate")])
+    chunks = src.tasks((BlockSegmenter, bands, labels, kw, choice, idx, digests))
+    done = src_ctx.compute([*chunks, plate] + ([choice] if choice is not None else []))
+    results, (plate, *decided) = done[:len(chunks)], done[len(chunks):]
+    choice = decided[0] if decided else None
     src.finish()
     if not all(same for _, same in results):
         src_ctx.note("the frames sampled for the plate differ from those the chunk tasks decoded: the plate and "
@@ -323,8 +338,8 @@ def ingest_one_pass(contexts):
         return 1
     bg_ctx.out.write_array("plate", plate)
     blobs = concat_tables([table for table, _ in results])
-    try:
-        finish_segment(seg_ctx, blobs, n)
-    except FishflowError:
+    if not len(blobs["frame"]):
         return 2
+    polarity = kw["polarity"] if choice is None else report_polarity(seg_ctx, choice, plate)
+    finish_segment(seg_ctx, blobs, n, polarity)
     return 3

@@ -7,7 +7,7 @@ from .. import segment as seg
 from .. import tracking
 from ..errors import FishflowError
 from ..registry import task
-from ..store import iter_row_blocks, read_block, write_behind, write_block
+from ..store import iter_row_blocks, read_block, read_rows, write_behind, write_block
 
 
 class BlockSegmenter:
@@ -74,32 +74,67 @@ def create_labels(ctx, n, h, w, chunk):
     return ctx.out.create_array("labels", (n, h, w), "uint16", (chunk, h, w), kind="frames")
 
 
-def finish_segment(ctx, blobs, n):
-    """Write the blobs table and the metrics, or refuse a clip in which no fish was ever found."""
+def choose_polarity(evidence, min_area):
+    """``seg.choose_polarity`` of the evidence of every part (:func:`seg.polarity_evidence`), in order."""
+    return seg.choose_polarity(np.concatenate(evidence), min_area=min_area)
+
+
+def report_polarity(ctx, choice, plate):
+    """Log the ``auto`` decision (``choice``, a ``seg.PolarityChoice``) with its evidence and keep it as
+    metrics; returns the polarity."""
+    p = ctx.params["segment"]
+    ctx.note(f"polarity auto -> {choice.explain(float(np.mean(plate)), p.threshold)}")
+    ctx.metric("polarity_votes_light", choice.light_frames)
+    ctx.metric("polarity_votes_dark", choice.dark_frames)
+    return choice.polarity
+
+
+def _polarity_rows(frames_loc, idx, plate, kw):
+    """``seg.polarity_evidence`` of the stored frames ``idx``."""
+    return seg.polarity_evidence(read_rows(frames_loc, idx), plate, threshold=kw["threshold"], roi=kw["roi"])
+
+
+def finish_segment(ctx, blobs, n, polarity):
+    """Write the blobs table and the metrics, or refuse a clip in which no fish was ever found;
+    ``polarity`` is the one the frames were segmented with."""
     p = ctx.params["segment"]
     found = len(np.unique(blobs["frame"]))
     if found == 0:
-        raise FishflowError(f"no fish found in any of the {n} frames (segment.polarity={p.polarity}, "
+        used = p.polarity if p.polarity == polarity else f"{p.polarity} -> {polarity}"
+        raise FishflowError(f"no fish found in any of the {n} frames (segment.polarity={used}, "
                             f"segment.threshold={p.threshold}, segment.min_area={p.min_area}): try the other "
                             "polarity, a lower threshold or a smaller min_area")
     ctx.out.write_table("blobs", blobs)
+    ctx.metric("polarity_light", polarity == "light")
     ctx.metric("frames_with_fish", found / n)
     ctx.metric("blobs_per_frame", len(blobs["frame"]) / n)
 
 
 @task("segment", inputs=("frames", "plate"), outputs={"labels": "frames", "blobs": "table"},
-      sections=("segment",), stages=("fishflow.segment",))
+      sections=("segment", "background"), stages=("fishflow.segment",))
 def segment(ctx):
-    """Background subtraction, clean-up and connected components: every fish blob of every frame."""
+    """Background subtraction, clean-up and connected components: every fish blob of every frame.
+
+    ``segment.polarity: auto`` is decided from the frames the plate was made of
+    (``background.samples``), counted where they are read, a part per task."""
+    from .ingest import sample_index
+
     frames = ctx.input("frames")
     n, h, w = frames.shape[:3]
     kw = segment_options(ctx.params["segment"], w, h)
     chunk = frames.chunks[0]
     loc = create_labels(ctx, n, h, w, chunk)
-    plate = ctx.share(np.asarray(ctx.input("plate")), "plate")
-    blobs = concat_tables(ctx.map_chunks(_segment_span, n, ctx.span(n, chunk), ctx.input_location("frames"), plate,
-                                   loc, kw, chunk))
-    finish_segment(ctx, blobs, n)
+    plate_array = np.asarray(ctx.input("plate"))
+    plate = ctx.share(plate_array, "plate")
+    frames_loc = ctx.input_location("frames")
+    if kw["polarity"] == "auto":
+        idx = sample_index(n, ctx.params["background"].samples)
+        parts = np.array_split(np.asarray(idx), min(len(idx), max(1, ctx.runner.parallelism)))
+        evidence = ctx.compute([ctx.delayed(_polarity_rows, frames_loc, part.tolist(), plate, kw, part="polarity")
+                                for part in parts])
+        kw["polarity"] = report_polarity(ctx, choose_polarity(evidence, kw["min_area"]), plate_array)
+    blobs = concat_tables(ctx.map_chunks(_segment_span, n, ctx.span(n, chunk), frames_loc, plate, loc, kw, chunk))
+    finish_segment(ctx, blobs, n, kw["polarity"])
 
 
 def _mask_chunk(start, stop, labels_loc, label, mask_loc, truth_loc, truth_xy):
