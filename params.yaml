@@ -19,6 +19,8 @@ synthetic:            # the built-in synthetic clip (used when source.path is nu
   color: dark         # fish colour scheme: dark (dark fish, light tank) or koi (pale fish, dark tank)
   fish_length: null   # body length, px; null = 0.18 x min(width, height)
   fps: 25.0           # frames per second
+  rest_fraction: 0.0  # share of the time the fish rests (stops within 0.3 s, keeps its heading, only its
+                      # tail and fins stir), in bouts of 2-5 s; 0 = it never rests (e.g. 0.5: half the time)
 
 background:
   samples: 50         # evenly spaced frames whose median is the clean tank plate

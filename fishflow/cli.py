@@ -473,8 +473,8 @@ def cmd_synth(args):
 
     try:
         traj = synthetic.simulate(args.frames, width=args.width, height=args.height, seed=args.seed,
-                                  fish_length=args.fish_length)
-    except ValueError as e:  # a tank too small for the fish
+                                  fish_length=args.fish_length, rest_fraction=args.rest_fraction)
+    except ValueError as e:  # a tank too small for the fish, a rest fraction out of [0, 1)
         raise FishflowError(f"synth: {e}") from None
     with VideoWriter(args.out, 25.0, (args.width, args.height)) as w:
         for s in range(0, args.frames, 64):
@@ -583,6 +583,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--color", default="dark", choices=_synthetic_colors(), help="the fish (default dark)")
     p.add_argument("--fish-length", type=_bounded(float, 0, above=True), default=None,
                    help="body length, px (default: in proportion to the tank)")
+    p.add_argument("--rest-fraction", type=_bounded(float, 0), default=0.0,
+                   help="share of the time the fish rests, in bouts of 2-5 s, below 1 (default 0: never)")
     p.set_defaults(fn=cmd_synth)
     ap.commands = tuple(sub.choices)  # for _Parser.error: a command's own --help
     return ap

@@ -99,6 +99,8 @@ class SyntheticParams:
     color: Literal["dark", "koi"] = _p("dark", help="fish colour scheme: dark (a dark carp) or koi (a pale koi)")
     fish_length: Optional[float] = _p(None, 8, None, "body length, px; null = 0.18 x min(width, height)")
     fps: float = _p(25.0, 1, 1000, "frames per second")
+    rest_fraction: float = _p(0.0, 0.0, 0.95, "share of the time the fish rests (stops, keeps its heading), in "
+                              "bouts of 2-5 s; 0 = it never rests")
 
 
 @section("background")

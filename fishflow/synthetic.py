@@ -71,6 +71,12 @@ WAVE_AMP = (0.5, 0.06)                         # rad, burst / coast amplitude of
 WAVE_TAU = 0.12                                # s
 FIN_ANGLE = 55.0                               # deg, pectoral fins fully out
 FIN_TAU = 0.2                                  # s
+REST_TIME = (2.0, 5.0)                         # s, a rest bout (rest_fraction > 0)
+ACTIVE_SPREAD = (0.5, 1.5)                     # an active bout, in multiples of its mean length
+REST_TAU = 0.15                                # s, exponential speed decay into a rest ...
+REST_DECEL = 2.0                               # body lengths / s^2, ... and a braking that stops it
+REST_WAVE_AMP = 0.03                           # rad, the tail's slight motion at rest
+REST_FIN = 0.3                                 # pectoral fins partly out at rest
 
 # Shape, in body lengths, in the local frame (back, lateral) where it is not a profile.
 MAX_HALF_WIDTH = 0.1
@@ -125,6 +131,9 @@ class Trajectory:
         Pivot displacement from frame t to t + 1, pixels per frame.
     mode : ndarray of shape (t,), int8
         Intended turning state: +1 left (CCW), -1 right, 0 straight.
+    resting : ndarray of shape (t,), bool
+        The fish is in a rest bout (``simulate``'s ``rest_fraction``): it stops within 0.3 s of the
+        bout's start (``speed`` exactly 0 from then on) and keeps its heading to the bout's end.
     fin : ndarray of shape (t,)
         Pectoral fin extension, 0 (folded) to 1 (out at ``FIN_ANGLE``).
     spine : ndarray of shape (t, N_NODES, 2)
@@ -148,6 +157,7 @@ class Trajectory:
     turn_rate: np.ndarray
     speed: np.ndarray
     mode: np.ndarray
+    resting: np.ndarray
     fin: np.ndarray
     spine: np.ndarray
     normal: np.ndarray
@@ -187,11 +197,15 @@ def _escape(pos, phi, rate, v, side, length, dt, lo, hi):
     return worst
 
 
-def _behaviour(n_frames, length, fps, lo, hi, rng):
+def _behaviour(n_frames, length, fps, lo, hi, rng, rest_fraction, rests):
     """Run the swimming state machine.
 
-    Returns the pivot (t, 2), the mode (t,) and a dict of per-frame columns: phi (deg), rate
-    (deg/frame), speed (px/frame), amp and psi (wave amplitude and phase, rad), fin (0..1).
+    With ``rest_fraction`` > 0, rest bouts of ``REST_TIME`` alternate with active ones, their lengths
+    drawn from ``rests`` (a generator of their own, so that without rests ``rng`` gives today's clip).
+
+    Returns the pivot (t, 2), the mode (t,), whether the fish rests (t,) and a dict of per-frame
+    columns: phi (deg), rate (deg/frame), speed (px/frame), amp and psi (wave amplitude and phase,
+    rad), fin (0..1).
     """
     dt = 1.0 / fps
     pos = rng.uniform(lo + 0.25 * (hi - lo), hi - 0.25 * (hi - lo))
@@ -206,67 +220,86 @@ def _behaviour(n_frames, length, fps, lo, hi, rng):
     bursting, burst_left = False, 0.0
     burst_v, coast_tau, coast_end = BURST_SPEED[0], COAST_TAU[0], COAST_END[0]
     amp, psi, fin, fin_target = WAVE_AMP[1], rng.uniform(0, 2 * np.pi), 0.0, 0.0
+    resting, still = False, np.zeros(n_frames, bool)
+    rests = rests if rest_fraction > 0 else None
+    if rests is not None:  # the mean active bout that makes the rests rest_fraction of the time
+        active_time = float(np.mean(REST_TIME)) * (1 - rest_fraction) / rest_fraction
+        bout_left = rests.uniform(*ACTIVE_SPREAD) * active_time
     for t in range(n_frames):
-        # Burst-and-coast speed.
-        if bursting:
-            burst_left -= dt
-            if burst_left <= 0:
-                bursting = False
-                coast_tau, coast_end = rng.uniform(*COAST_TAU), rng.uniform(*COAST_END)
-        elif v < coast_end and not avoiding:
-            bursting, burst_left, burst_v = True, rng.uniform(*BURST_TIME), rng.uniform(*BURST_SPEED)
-
-        # Wall avoidance: can the pivot, at the speed it is about to swim, still turn away
-        # before it reaches the safe box?
-        v_plan = max(v, burst_v) if bursting else v
-        v_px = v_plan * length * dt
-        need = v_px / np.radians(AVOID_RATE * dt) + 0.15 * length + 3 * v_px
-        ahead = _ray_exit(pos, unit_vector(phi), lo, hi)
-        if ahead < need and not avoiding:
-            room = {side: _escape(pos, phi, rate, v, side, length, dt, lo, hi) for side in (1, -1)}
-            # Keep turning the way the fish already turns if that gets it clear.
-            keep = state != 0 and not ending and room[state] >= 0
-            side = state if keep else max(room, key=room.get)
-            avoiding, ending, bursting = True, False, False
-            state, state_left, target, fin_target = side, AVOID_MIN_TIME, side * AVOID_RATE, 1.0
-        elif avoiding and state_left <= 0 and ahead > need + 0.5 * length:
-            avoiding, ending = False, True
-        elif state != 0 and not avoiding and not ending and state_left <= 0:
-            ending = True
-        elif state == 0 and state_left <= 0:                 # a turn follows a straight phase
-            state = int(rng.choice([-1, 1]))
-            if ahead < 2 * need + length:                    # near a wall: turn the open way
-                room = {side: _escape(pos, phi, rate, v, side, length, dt, lo, hi) for side in (1, -1)}
-                state = max(room, key=room.get)
-            state_left, target = rng.uniform(*TURN_TIME), state * rng.uniform(*TURN_RATE)
-            fin_target = float(rng.random() < 0.6)
-        if ending and abs(rate) <= DRIFT_RATE:
-            state, ending, state_left = 0, False, rng.uniform(*STRAIGHT_TIME)
-            fin_target = float(rng.random() < 0.2)
-        state_left -= dt
-        if state == 0 or ending:
-            drift = np.clip(0.9 * drift + rng.normal(0, 0.3 * DRIFT_RATE), -DRIFT_RATE, DRIFT_RATE)
-            target = drift
-        rate = float(np.clip(target, rate - RATE_ACCEL * dt, rate + RATE_ACCEL * dt))
-
-        if avoiding:
-            v += (BRAKE_SPEED - v) * (1 - np.exp(-dt / BRAKE_TAU))
-        elif bursting:
-            v += (burst_v - v) * (1 - np.exp(-dt / ACCEL_TAU))
+        if rests is not None:  # the fish rests in bouts, about rest_fraction of the time
+            bout_left -= dt
+            if resting and bout_left <= 0:
+                resting, bout_left = False, rests.uniform(*ACTIVE_SPREAD) * active_time
+                state, ending, state_left = 0, False, rng.uniform(*STRAIGHT_TIME)
+            elif not resting and bout_left <= 0 and not avoiding:
+                resting, bout_left = True, rests.uniform(*REST_TIME)
+                state, ending, bursting, fin_target = 0, False, False, REST_FIN
+        if resting:  # it stops, and keeps its heading; the tail and the fins barely move
+            rate = float(np.clip(0.0, rate - RATE_ACCEL * dt, rate + RATE_ACCEL * dt))
+            v = max(0.0, v * np.exp(-dt / REST_TAU) - REST_DECEL * dt)
+            amp += (REST_WAVE_AMP - amp) * (1 - np.exp(-dt / WAVE_TAU))
+            fin += (fin_target - fin) * (1 - np.exp(-dt / FIN_TAU))
         else:
-            v *= np.exp(-dt / coast_tau)
-        amp += ((WAVE_AMP[0] if bursting else WAVE_AMP[1]) - amp) * (1 - np.exp(-dt / WAVE_TAU))
-        fin += (fin_target - fin) * (1 - np.exp(-dt / FIN_TAU))
+            # Burst-and-coast speed.
+            if bursting:
+                burst_left -= dt
+                if burst_left <= 0:
+                    bursting = False
+                    coast_tau, coast_end = rng.uniform(*COAST_TAU), rng.uniform(*COAST_END)
+            elif v < coast_end and not avoiding:
+                bursting, burst_left, burst_v = True, rng.uniform(*BURST_TIME), rng.uniform(*BURST_SPEED)
+
+            # Wall avoidance: can the pivot, at the speed it is about to swim, still turn away
+            # before it reaches the safe box?
+            v_plan = max(v, burst_v) if bursting else v
+            v_px = v_plan * length * dt
+            need = v_px / np.radians(AVOID_RATE * dt) + 0.15 * length + 3 * v_px
+            ahead = _ray_exit(pos, unit_vector(phi), lo, hi)
+            if ahead < need and not avoiding:
+                room = {side: _escape(pos, phi, rate, v, side, length, dt, lo, hi) for side in (1, -1)}
+                # Keep turning the way the fish already turns if that gets it clear.
+                keep = state != 0 and not ending and room[state] >= 0
+                side = state if keep else max(room, key=room.get)
+                avoiding, ending, bursting = True, False, False
+                state, state_left, target, fin_target = side, AVOID_MIN_TIME, side * AVOID_RATE, 1.0
+            elif avoiding and state_left <= 0 and ahead > need + 0.5 * length:
+                avoiding, ending = False, True
+            elif state != 0 and not avoiding and not ending and state_left <= 0:
+                ending = True
+            elif state == 0 and state_left <= 0:                 # a turn follows a straight phase
+                state = int(rng.choice([-1, 1]))
+                if ahead < 2 * need + length:                    # near a wall: turn the open way
+                    room = {side: _escape(pos, phi, rate, v, side, length, dt, lo, hi) for side in (1, -1)}
+                    state = max(room, key=room.get)
+                state_left, target = rng.uniform(*TURN_TIME), state * rng.uniform(*TURN_RATE)
+                fin_target = float(rng.random() < 0.6)
+            if ending and abs(rate) <= DRIFT_RATE:
+                state, ending, state_left = 0, False, rng.uniform(*STRAIGHT_TIME)
+                fin_target = float(rng.random() < 0.2)
+            state_left -= dt
+            if state == 0 or ending:
+                drift = np.clip(0.9 * drift + rng.normal(0, 0.3 * DRIFT_RATE), -DRIFT_RATE, DRIFT_RATE)
+                target = drift
+            rate = float(np.clip(target, rate - RATE_ACCEL * dt, rate + RATE_ACCEL * dt))
+
+            if avoiding:
+                v += (BRAKE_SPEED - v) * (1 - np.exp(-dt / BRAKE_TAU))
+            elif bursting:
+                v += (burst_v - v) * (1 - np.exp(-dt / ACCEL_TAU))
+            else:
+                v *= np.exp(-dt / coast_tau)
+            amp += ((WAVE_AMP[0] if bursting else WAVE_AMP[1]) - amp) * (1 - np.exp(-dt / WAVE_TAU))
+            fin += (fin_target - fin) * (1 - np.exp(-dt / FIN_TAU))
 
         # Safety net, normally idle: never step out of the safe box (slow down, never jump).
         step_px = min(v * length * dt, _ray_exit(pos, unit_vector(phi), lo, hi))
-        pivot[t], mode[t] = pos, state
+        pivot[t], mode[t], still[t] = pos, state, resting
         out["phi"][t], out["rate"][t], out["speed"][t] = phi, rate * dt, step_px
         out["amp"][t], out["psi"][t], out["fin"][t] = amp, psi, fin
         pos = pos + step_px * unit_vector(phi)
         phi += rate * dt
         psi += 2 * np.pi * max(v / STRIDE, MIN_BEAT) * dt
-    return pivot, mode, out
+    return pivot, mode, still, out
 
 
 def _body(length, phi, bend, amp, psi, fin):
@@ -308,7 +341,7 @@ def _body(length, phi, bend, amp, psi, fin):
     return spine, normal, outline, np.stack(fins, axis=1)
 
 
-def simulate(n_frames, *, width=640, height=480, fish_length=None, seed=0, fps=25.0):
+def simulate(n_frames, *, width=640, height=480, fish_length=None, seed=0, fps=25.0, rest_fraction=0.0):
     """Simulate the swimming of one fish in a ``width`` x ``height`` tank.
 
     Parameters
@@ -323,6 +356,10 @@ def simulate(n_frames, *, width=640, height=480, fish_length=None, seed=0, fps=2
         Seed of the behaviour (start position, phases, speeds).
     fps : float
         Frame rate; behaviour is defined per second, so speeds in px/frame scale with 1/fps.
+    rest_fraction : float
+        Share of the time, in [0, 1), the fish spends resting, in bouts of 2-5 s between active
+        bouts: it stops within 0.3 s (its speed exactly 0 from then on), stops turning, and only its
+        tail and fins stir. 0 (the default) is the clip without rests, unchanged.
 
     Returns
     -------
@@ -340,7 +377,8 @@ def simulate(n_frames, *, width=640, height=480, fish_length=None, seed=0, fps=2
     left and right turns of 2.5-8 deg/frame lasting 10-60 frames; the body bends by
     ``BEND_TIME`` times the turn rate. Speed follows bursts (accelerating toward 1-2.4 body
     lengths per second) and exponential coasts. When the pivot is about to leave the safe
-    box, the fish brakes and turns toward the tank centre until its path is clear.
+    box, the fish brakes and turns toward the tank centre until its path is clear. A rest begins
+    only once such a turn is over; the fish then bursts away from it in the heading it rested in.
     """
     length = float(0.18 * min(width, height) if fish_length is None else fish_length)
     margin = max(3.0, 0.1 * length)
@@ -349,14 +387,17 @@ def simulate(n_frames, *, width=640, height=480, fish_length=None, seed=0, fps=2
     if np.any(hi - lo < 1.2 * length):
         raise ValueError(f"a {width}x{height} tank is too small for a fish of length {length:.1f} px; "
                          f"need at least {2 * inset + 1.2 * length:.0f} px in each direction")
+    if not 0 <= rest_fraction < 1:
+        raise ValueError(f"rest_fraction {rest_fraction}: a share of the time in [0, 1)")
     rng = np.random.default_rng(seed)
-    pivot, mode, s = _behaviour(int(n_frames), length, float(fps), lo, hi, rng)
+    pivot, mode, resting, s = _behaviour(int(n_frames), length, float(fps), lo, hi, rng, float(rest_fraction),
+                                         np.random.default_rng([seed, 6151]))
     bend = BEND_TIME * s["rate"] * fps
     spine, normal, outline, fins = _body(length, s["phi"], bend, s["amp"], s["psi"], s["fin"])
     at = pivot[:, None]
     return Trajectory(width=int(width), height=int(height), fish_length=length, fps=float(fps),
                       margin=margin, seed=int(seed), pivot=pivot, swim_heading=s["phi"],
-                      turn_rate=s["rate"], speed=s["speed"], mode=mode, fin=s["fin"],
+                      turn_rate=s["rate"], speed=s["speed"], mode=mode, resting=resting, fin=s["fin"],
                       spine=spine + at, normal=normal, outline=outline + at,
                       pectoral=fins + pivot[:, None, None])
 

@@ -247,3 +247,84 @@ def test_behaviour_is_defined_per_second():
     slow = S.simulate(600, width=640, height=480, seed=2, fps=50.0)
     fast = S.simulate(300, width=640, height=480, seed=2, fps=25.0)
     assert np.median(slow.speed) * 2 == pytest.approx(np.median(fast.speed), rel=0.35)
+
+
+# -- a fish that rests -----------------------------------------------------------------------
+
+def _bouts(flag):
+    """(start, stop) of each run of True in ``flag``."""
+    edges = np.flatnonzero(np.diff(np.r_[0, flag.astype(np.int8), 0]))
+    return list(zip(edges[::2], edges[1::2]))
+
+
+@pytest.fixture(scope="module")
+def resting_runs():
+    return [(f, S.simulate(3000, seed=seed, rest_fraction=f)) for seed in range(3) for f in (0.2, 0.5)]
+
+
+def test_no_rest_is_the_clip_without_rests():
+    """rest_fraction 0 draws nothing for rests: the clip is the one without the option, and a clip with
+    rests is that same clip up to its first rest (the rests have a generator of their own)."""
+    plain = S.simulate(600, seed=4)
+    assert not plain.resting.any()
+    rests = S.simulate(600, seed=4, rest_fraction=0.5)
+    first = int(np.argmax(rests.resting))
+    assert first > 0 and rests.resting.any()
+    assert np.array_equal(rests.pivot[:first + 1], plain.pivot[:first + 1])
+    assert np.array_equal(rests.spine[:first], plain.spine[:first])
+    with pytest.raises(ValueError, match="rest_fraction"):
+        S.simulate(10, rest_fraction=1.0)
+
+
+def test_the_fish_rests_about_the_asked_share_in_bouts_of_a_few_seconds(resting_runs):
+    for f, traj in resting_runs:
+        mid = traj.midline.astype(float)  # the truth table's heading and bend, without its centroids
+        front, rear = screen_angle(*(mid[:, 0] - mid[:, 1]).T), screen_angle(*(mid[:, -2] - mid[:, -1]).T)
+        truth = {"speed": traj.speed, "heading_deg": front, "bend": angle_diff(front, rear)}
+        rest = traj.resting
+        assert abs(rest.mean() - f) < 0.08, (traj.seed, f, rest.mean())
+        still = truth["speed"] == 0
+        assert abs(still.mean() - f) < 0.1 and not still[~rest].any()
+        bouts = _bouts(rest)
+        assert len(bouts) >= 5
+        for a, b in bouts:
+            if b < len(traj):  # the last bout may run past the clip's end
+                assert 2.0 * traj.fps - 1 <= b - a <= 5.0 * traj.fps + 1
+            stop = a + int(0.3 * traj.fps)  # stopped within 0.3 s: speed exactly 0, heading kept
+            assert still[stop:b].all()
+            assert (traj.mode[a:b] == 0).all() and (traj.turn_rate[stop:b] == 0).all()
+            heading = truth["heading_deg"][stop:b]
+            assert np.abs(angle_diff(heading, heading[0])).max() < 1  # the tail's stir only
+            assert np.abs(truth["bend"][stop:b]).max() < 3
+        assert np.median(truth["speed"][~rest]) > 0.02 * traj.fish_length  # it swims between rests
+
+
+def test_a_fish_that_rests_stays_inside_and_never_jumps(resting_runs):
+    for _, traj in resting_runs:
+        pts = np.concatenate([traj.outline, traj.pectoral.reshape(len(traj), -1, 2)], axis=1)
+        assert pts[..., 0].min() >= traj.margin and pts[..., 1].min() >= traj.margin
+        assert pts[..., 0].max() <= traj.width - 1 - traj.margin
+        assert pts[..., 1].max() <= traj.height - 1 - traj.margin
+        assert np.linalg.norm(np.diff(traj.pivot, axis=0), axis=1).max() < 0.12 * traj.fish_length
+        assert np.abs(np.diff(traj.speed)).max() < 0.03 * traj.fish_length  # it brakes, it does not halt
+
+
+@pytest.mark.parametrize("color", S.COLORS)
+def test_a_clip_that_rests_half_the_time_renders_and_segments(color):
+    """The plate (the median of 50 frames over the clip) has no fish in it, though the fish sits still
+    for seconds at a time: every frame, resting or not, gives one blob on the fish."""
+    from fishflow import segment as seg
+
+    traj = S.simulate(1200, width=320, height=240, seed=3, rest_fraction=0.5)
+    sampled = np.linspace(0, 1199, 50).round().astype(int)
+    plate = seg.background_plate(np.concatenate([S.render(traj, i, i + 1, color=color, seed=3)[0] for i in sampled]))
+    shown = np.arange(5, 1200, 30)
+    frames, masks = (np.concatenate(a) for a in zip(*(S.render(traj, i, i + 1, color=color, seed=3) for i in shown)))
+    polarity = seg.auto_polarity(frames, plate).polarity
+    assert polarity == ("dark" if color == "dark" else "light")
+    labels, blobs = seg.segment_frames(frames, plate, polarity=polarity)
+    assert np.array_equal(np.unique(blobs["frame"]), np.arange(len(shown)))
+    fish = labels == 1
+    iou = (fish & masks).sum((1, 2)) / (fish | masks).sum((1, 2))
+    resting = traj.resting[shown]
+    assert resting.sum() >= 10 and iou[resting].min() > 0.85 and np.median(iou) > 0.93

@@ -126,7 +126,7 @@ class _Source:
                 raise FishflowError(f"source.start/stop select no frames of the {total}-frame synthetic clip")
             self.info = None
             self.traj = synthetic.simulate(total, width=s.width, height=s.height, fish_length=s.fish_length,
-                                           seed=s.seed, fps=s.fps)
+                                           seed=s.seed, fps=s.fps, rest_fraction=s.rest_fraction)
             self.loc = ctx.out.create_array("frames", (n, s.height, s.width, 3), "uint8",
                                             (chunk, s.height, s.width, 3), kind="frames", compress=p.compress,
                                             direct_io=p.direct_io)
