@@ -198,8 +198,8 @@ def choose_polarity(evidence, *, min_area=60):
     votes = np.maximum(dark, light) >= min_area
     n_light = int(np.count_nonzero(votes & (light > dark)))
     n_dark = int(np.count_nonzero(votes & (dark > light)))
-    med = (lambda v: float(np.median(v))) if len(e) else (lambda v: 0.0)
-    return PolarityChoice("light" if n_light > n_dark else "dark", n_dark, n_light, len(e), med(dark), med(light))
+    dark_px, light_px = (float(np.median(dark)), float(np.median(light))) if len(e) else (0.0, 0.0)
+    return PolarityChoice("light" if n_light > n_dark else "dark", n_dark, n_light, len(e), dark_px, light_px)
 
 
 def auto_polarity(frames, plate, *, threshold=25, min_area=60, roi=None):
@@ -231,8 +231,9 @@ def auto_polarity(frames, plate, *, threshold=25, min_area=60, roi=None):
     >>> c = auto_polarity(frames, 255 - plate)
     >>> c.polarity, c.light_frames, c.dark_frames
     ('dark', 1, 4)
-    >>> c.explain(205, 25)
-    'dark (dark fish on a light tank, mean grey 205: lighter than the plate in 1 and darker in 4 of 5 sampled frames; a median of 0 px lighter and 300 px darker by 25 grey levels or more)'
+    >>> print(c.explain(205, 25))  # doctest: +NORMALIZE_WHITESPACE
+    dark (dark fish on a light tank, mean grey 205: lighter than the plate in 1 and darker in 4 of 5
+    sampled frames; a median of 0 px lighter and 300 px darker by 25 grey levels or more)
 
     An empty tank gives no vote, and the usual setting:
 
