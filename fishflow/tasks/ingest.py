@@ -151,8 +151,8 @@ class _Source:
         """The chunk tasks (delayed) that store the frames. With ``one_pass`` (``BlockSegmenter``, the
         plate's bands, the labels' location, ``segment_frames``' options, the ``auto`` polarity's
         decision or None, the sampled frame numbers and the sample tasks' digests), each also segments
-        its frames and returns their blobs
-        (:class:`_OnePass`); it checks only the samples that lie in its frames."""
+        its frames and returns their blobs (:class:`_OnePass`); it checks only the samples that lie in
+        its frames."""
         ctx, n, chunk = self.ctx, self.n, self.chunk
         # a decoding task seeks once, which costs about 16 decodes (OpenCV lands early and decodes forward):
         # up to 8 chunks a task halve those against 4 (4480 frames: 18 tasks; 0.5-1.8 s less in 3 of 3 rounds)
