@@ -380,8 +380,9 @@ def _blob_percentiles_90(blob, values, n_blobs):
 
 
 def _refine(canvas, km, lab, remap, n_blobs, ys, xs, blob, threshold, edge_fraction):
-    """Each blob's outline at ``edge_fraction`` of its own contrast, within a 1-px ring, as each blob
-    refined alone (its own dilation, its own cut) would have it.
+    """Each blob's outline at ``edge_fraction`` of its own contrast, within a 1-px ring (its outer
+    pixels and the pixels around them), as each blob refined alone (its own dilation, erosion and cut)
+    would have it.
 
     ``km``: the canvas's blob pixels (255); ``lab``, ``remap``: a canvas pixel's blob is
     ``remap[lab]`` (0: none), 1..n_blobs; ``ys, xs, blob``: the blob pixels. Returns the refined blobs' pixels
@@ -402,7 +403,14 @@ def _refine(canvas, km, lab, remap, n_blobs, ys, xs, blob, threshold, edge_fract
     least = np.where(near > 0, near, n_blobs + 1).min(axis=1)
     one = least == top  # next to one blob only
     rv = dc[ry, rx]
-    stay = dv >= cut[blob]
+    # only the outline moves: a pixel found at the threshold whose 4 neighbours are all of its blob (or
+    # off its crop, as a crop's erosion reads its border) stays below the cut, so a fish's own markings
+    # of lower contrast (a pale fish's eyes: 98 grey levels against a cut at 100) leave no holes in it
+    on_crop, at_blob = canvas.inside.reshape(-1), ys * wid + xs
+    inner = dv >= threshold
+    for o in (-1, 1, -wid, wid):
+        inner &= (remap[flat[at_blob + o]] == blob) | (on_crop[at_blob + o] == 0)
+    stay = inner | (dv >= cut[blob])
     grow = one & (rv >= cut[top])
     out = [(ys[stay], xs[stay], blob[stay]), (ry[grow], rx[grow], top[grow])]
     two = ~one
@@ -483,7 +491,9 @@ def segment_frames(frames, plate, *, polarity="dark", threshold=25, edge_fractio
     edge_fraction : float
         The outline is refined to pixels whose difference reaches this fraction of the blob's own
         contrast (its 90th-percentile difference), so anti-aliased borders are split where the fish
-        really ends rather than where faint shading starts. 0 turns refinement off.
+        really ends rather than where faint shading starts: the pixels around the blob and its outer
+        pixels are kept or dropped by it; inside, the pixels found at ``threshold`` stay (markings
+        of lower contrast, such as a pale fish's eyes, make no holes). 0 turns refinement off.
     open_radius, close_radius : int
         Morphological clean-up radii, px.
     min_area : int

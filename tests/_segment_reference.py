@@ -1,6 +1,6 @@
-"""The per-frame, per-crop segmentation that fishflow used before the batched one (commit 9503843): the
-oracle of ``tests/test_segment.py``, which checks that :func:`fishflow.segment.segment_frames` gives the
-same labels and blob table, bit for bit."""
+"""The per-frame, per-crop segmentation that fishflow used before the batched one (commit 9503843; since
+then the refinement keeps the pixels inside the outline): the oracle of ``tests/test_segment.py``, which
+checks that :func:`fishflow.segment.segment_frames` gives the same labels and blob table, bit for bit."""
 import cv2
 import numpy as np
 
@@ -59,10 +59,13 @@ def _blobs_in_frame(d, *, threshold, edge_fraction, k_open, k_close, min_area, p
                 continue
             blob = lab == j
             if edge_fraction > 0:
-                # Refine the outline at a fraction of this blob's own contrast, within a 1-px ring.
+                # Refine the outline at a fraction of this blob's own contrast, within a 1-px ring;
+                # inside it, the pixels found at the threshold stay.
                 contrast = _percentile(dc[blob], 90)
                 cut = max(threshold * 0.5, edge_fraction * contrast)
-                blob = cv2.dilate(blob.astype(np.uint8), _disk(1)).astype(bool) & (dc >= cut)
+                b8 = blob.astype(np.uint8)
+                inner = cv2.erode(b8, _disk(1)).astype(bool) & (dc >= threshold)
+                blob = (cv2.dilate(b8, _disk(1)).astype(bool) & (dc >= cut)) | inner
                 if blob.sum() < min_area:
                     continue
             found.append((blob, xa, ya))

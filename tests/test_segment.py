@@ -35,6 +35,27 @@ def test_polarity_roi_wall_margin_and_min_area():
     assert len(b["frame"]) == 1 and b["area"][0] == 100 and bool(b["edge"][0])
 
 
+def test_refinement_moves_the_outline_and_makes_no_holes():
+    """A pale 12 x 30 px fish (contrast 170, so the outline's cut is 85) with two eyes of contrast 70: one
+    inside, which stays, one on the outline, whose outer pixels go; a corner of faint shading (contrast
+    30) goes too. The cut used to punch the inner eye out of the mask as well."""
+    plate = _tank(value=50)
+    f = plate.copy()
+    f[20:32, 20:50] = 220
+    f[24:26, 24:26] = 120  # the inner eye, 4 px
+    f[20:22, 40:42] = 120  # an eye on the top edge, 2 of its 4 px on the outline
+    f[31, 49] = 80  # faint shading at a corner
+    labels, b = seg.segment_frames(f[None], plate, polarity="light", min_area=20, open_radius=0, close_radius=0)
+    m = labels[0] == 1
+    assert m[24:26, 24:26].all()
+    assert not m[20, 40:42].any() and m[21, 40:42].all()
+    assert not m[31, 49]
+    assert b["area"][0] == 12 * 30 - 3
+    from _segment_reference import reference_segment_frames
+    ref, _ = reference_segment_frames(f[None], plate, polarity="light", min_area=20, open_radius=0, close_radius=0)
+    assert np.array_equal(ref, labels)
+
+
 def test_blobs_are_numbered_by_area_and_frames_by_first_frame():
     plate = _tank()
     f = plate.copy()
