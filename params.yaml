@@ -19,12 +19,16 @@ synthetic:            # the built-in synthetic clip (used when source.path is nu
   color: dark         # fish colour scheme: dark (dark fish, light tank) or koi (pale fish, dark tank)
   fish_length: null   # body length, px; null = 0.18 x min(width, height)
   fps: 25.0           # frames per second
+  rest_fraction: 0.0  # share of the time the fish rests (stops within 0.3 s, keeps its heading, only its
+                      # tail and fins stir), in bouts of 2-5 s; 0 = it never rests (e.g. 0.5: half the time)
 
 background:
   samples: 50         # evenly spaced frames whose median is the clean tank plate
 
 segment:
-  polarity: dark      # dark: fish darker than the tank; light: fish lighter than the tank
+  polarity: auto      # auto: decided from the frames sampled for the plate (background.samples), the
+                      # decision and its evidence in the run log; dark: the fish is darker than the
+                      # tank; light: the fish is lighter than the tank
   threshold: 25       # grey-level difference from the plate that marks a fish pixel
   edge_fraction: 0.5  # refine each outline at this fraction of the blob's own contrast (0 = off)
   open_radius: 1      # morphological opening radius, px (removes noise specks)

@@ -99,6 +99,8 @@ class SyntheticParams:
     color: Literal["dark", "koi"] = _p("dark", help="fish colour scheme: dark (a dark carp) or koi (a pale koi)")
     fish_length: Optional[float] = _p(None, 8, None, "body length, px; null = 0.18 x min(width, height)")
     fps: float = _p(25.0, 1, 1000, "frames per second")
+    rest_fraction: float = _p(0.0, 0.0, 0.95, "share of the time the fish rests (stops, keeps its heading), in "
+                              "bouts of 2-5 s; 0 = it never rests")
 
 
 @section("background")
@@ -108,7 +110,9 @@ class BackgroundParams:
 
 @section("segment")
 class SegmentParams:
-    polarity: Literal["dark", "light"] = _p("dark", help="dark fish on a light tank, or light on dark")
+    polarity: Literal["auto", "dark", "light"] = _p(
+        "auto", help="auto: decided from the frames sampled for the plate (logged); dark: fish darker than "
+                     "the tank; light: fish lighter than the tank")
     threshold: int = _p(25, 1, 255, "grey-level difference from the plate that marks a fish pixel")
     edge_fraction: float = _p(0.5, 0.0, 1.0, "outline refinement: keep pixels above this fraction of the "
                               "blob's own contrast (0 = off)")
