@@ -71,6 +71,7 @@ def graph(ctx):
                  f"{report['n_video_kept']}): the animation plays in the neural-network mode only; a larger "
                  "loops.threshold_factor finds more loops")
         kept = G.subgraph([n for n, k in G.nodes(data="kind") if k == "db"]).copy()
+        report["n_video_kept"] = 0
     ctx.out.write_arrays("graph", gr.to_arrays(kept))
     ctx.out.write_json("report", report)
     ctx.metric("video_nodes_kept", report["n_video_kept"])
