@@ -1,14 +1,10 @@
 """The registered tasks a flow file may name. Nothing else can be run from a flow file."""
 from __future__ import annotations
 
-import hashlib
-import inspect
-import sys
 from dataclasses import dataclass, field
-from types import ModuleType
 from typing import Callable
 
-__all__ = ["TaskSpec", "TASKS", "task", "Fusion", "FUSIONS", "fusion", "code_fingerprint"]
+__all__ = ["TaskSpec", "TASKS", "task", "Fusion", "FUSIONS", "fusion", "code_fingerprint", "code_versions_of"]
 
 
 @dataclass(frozen=True)
@@ -79,29 +75,23 @@ def fusion(*runs):
     return deco
 
 
-def _fishflow_modules(roots) -> list[ModuleType]:
-    """``roots`` and every fishflow module they reach through their globals (imports, functions, classes)."""
-    seen: dict[str, ModuleType] = {}
-    todo = [sys.modules[r] if isinstance(r, str) else r for r in roots]
-    while todo:
-        mod = todo.pop()
-        if mod.__name__ in seen:
-            continue
-        seen[mod.__name__] = mod
-        for v in vars(mod).values():
-            name = v.__name__ if isinstance(v, ModuleType) else getattr(v, "__module__", None)
-            if isinstance(name, str) and name.split(".")[0] == "fishflow" and name in sys.modules:
-                todo.append(sys.modules[name])
-    # The engine's own machinery is versioned by SCHEMA_VERSION, not by its source.
-    skip = {"fishflow.registry", "fishflow.engine", "fishflow.errors", "fishflow.params", "fishflow.flow",
-            "fishflow.store", "fishflow.daskutil", "fishflow.cli"}
-    return [seen[k] for k in sorted(seen) if k not in skip]
+# The engine's own machinery is versioned by SCHEMA_VERSION, not by its source.
+ENGINE_MODULES = frozenset({"fishflow.registry", "fishflow.engine", "fishflow.errors", "fishflow.params",
+                            "fishflow.flow", "fishflow.store", "fishflow.daskutil", "fishflow.cli",
+                            "fishflow.fingerprint"})
+
+
+def code_versions_of(spec: TaskSpec) -> dict:
+    """``{function: hash}`` of the task's function and every fishflow function and class it reaches
+    (:func:`fishflow.fingerprint.code_versions`): what its cache key holds of its code."""
+    from .fingerprint import code_versions
+
+    return code_versions(spec.fn, skip=ENGINE_MODULES)
 
 
 def code_fingerprint(spec: TaskSpec) -> str:
-    """Hash of the source of the task's module, its declared stage modules, and every fishflow module
-    they use (so editing a shared helper, e.g. the orientation bins, makes the tasks using it stale)."""
-    h = hashlib.sha256()
-    for mod in _fishflow_modules((spec.fn.__module__, *spec.stages)):
-        h.update(mod.__name__.encode() + b"\0" + inspect.getsource(mod).encode())
-    return h.hexdigest()[:16]
+    """One hash of :func:`code_versions_of`: a comment or a docstring changes nothing, an edit to a function
+    the task reaches changes it."""
+    from .fingerprint import code_fingerprint as fingerprint
+
+    return fingerprint(code_versions_of(spec))

@@ -139,7 +139,7 @@ def test_a_bad_video_leaves_no_store_behind(tmp_path, store):
 @pytest.mark.parametrize("args, says", [
     (["synth", "--out", "c.avi", "--color", "purple"], "argument --color: invalid choice: 'purple'"),
     (["synth", "--out", "c.avi", "--frames", "0"], "argument --frames: 0 is less than 1"),
-    (["synth", "--out", "c.txt", "--frames", "3"], "name it .avi (MJPG), .mp4 or .mov"),
+    (["synth", "--out", "c.txt", "--frames", "3"], "name it .mp4 or .mov (H.264), .webm (VP9) or .avi"),
     (["synth", "--out", "c.avi", "--frames", "3", "--width", "40", "--height", "40", "--fish-length", "60"],
      "tank is too small"),
     (["gc", "--keep", "abc"], "argument --keep: invalid int value: 'abc'"),

@@ -688,15 +688,14 @@ def test_a_section_the_task_reads_must_be_declared(tmp_path):
 
 
 def test_code_fingerprint_follows_shared_helpers():
-    from fishflow.registry import TASKS, _fishflow_modules
+    from fishflow.registry import TASKS, code_versions_of
 
     for name in ("posture", "loops", "train_model", "plan"):
-        spec = TASKS[name]
-        mods = {m.__name__ for m in _fishflow_modules((spec.fn.__module__, *spec.stages))}
-        assert "fishflow.geometry" in mods, (name, mods)
-    spec = TASKS["plan"]
-    assert {"fishflow.graph", "fishflow.model", "fishflow.tasks.model"} <= {
-        m.__name__ for m in _fishflow_modules((spec.fn.__module__, *spec.stages))}
+        fns = code_versions_of(TASKS[name])
+        assert any(f.startswith("fishflow.geometry.") for f in fns), (name, fns)
+    fns = code_versions_of(TASKS["plan"])
+    assert {"fishflow.graph.from_arrays", "fishflow.model.predict", "fishflow.tasks.model.world_of",
+            "fishflow.planner.state.HybridPlanner"} <= set(fns)
 
 
 def test_thinning_choice_is_validated():

@@ -1,0 +1,61 @@
+"""Code versions per function: comments and docstrings change no key; an edit re-runs what reaches it."""
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+from conftest import ROOT
+
+from fishflow.fingerprint import changed_functions, code_fingerprint, code_versions
+
+SCRIPT = """
+import json
+import fishflow.tasks
+from fishflow.registry import TASKS, code_versions_of
+print(json.dumps({name: code_versions_of(spec) for name, spec in TASKS.items()}))
+"""
+
+
+def versions_of(package_root):
+    out = subprocess.run([sys.executable, "-c", SCRIPT], cwd=package_root, capture_output=True, text=True,
+                         env={"PYTHONPATH": str(package_root), "PATH": "/usr/bin:/bin"}, check=True)
+    return json.loads(out.stdout)
+
+
+def copy_package(dest):
+    shutil.copytree(ROOT / "fishflow", dest / "fishflow", ignore=shutil.ignore_patterns("__pycache__"))
+    return dest / "fishflow"
+
+
+def test_comments_and_docstrings_change_no_task_and_an_edit_changes_only_what_reaches_it(tmp_path):
+    before = versions_of(ROOT)
+    assert len({code_fingerprint(v) for v in before.values()}) == len(before)  # every task its own version
+    pkg = copy_package(tmp_path)
+    for py in pkg.rglob("*.py"):  # a comment at the end of every module, and a docstring reworded
+        text = py.read_text()
+        py.write_text(text.replace('"""', '"""Reworded. ', 1) + "\n# a comment that changes nothing\n")
+    assert versions_of(tmp_path) == before
+    # one stage edited: only the tasks whose code reaches it change, and the change names it
+    loops = pkg / "loops.py"
+    text = loops.read_text()
+    loops.write_text(text.replace("    x, y = np.asarray(x, float), np.asarray(y, float)\n    nodes =",
+                                  "    x, y = np.asarray(x, float) + 0.0, np.asarray(y, float)\n    nodes =", 1))
+    after = versions_of(tmp_path)
+    changed = {t for t in before if before[t] != after[t]}
+    assert changed == {"position_table"}
+    assert changed_functions(before["position_table"], after["position_table"]) == ["fishflow.loops.position_table"]
+
+
+def test_module_constants_are_part_of_the_functions_reading_them():
+    import fishflow.planner.search as search
+
+    v = code_versions(search.Search.video_plan.__wrapped__ if hasattr(search.Search.video_plan, "__wrapped__")
+                      else search.Search)
+    old = search.PACE_BAND
+    try:
+        search.PACE_BAND = old * 2
+        assert code_versions(search.Search) != v
+    finally:
+        search.PACE_BAND = old
+    assert code_versions(search.Search) == v
