@@ -18,9 +18,9 @@ from dataclasses import dataclass, field
 import dask
 import numpy as np
 
-from .errors import FishflowError, io_cause
+from .errors import FishflowError, ProblemList, io_cause, short
 from .flow import Flow
-from .params import Params
+from .params import Params, frame_fields, frame_problems
 from .registry import FUSIONS, TASKS, code_fingerprint
 from .store import Committed, Store
 
@@ -118,7 +118,34 @@ def plan(flow: Flow, params: Params, targets=None) -> dict[str, Instance]:
         }
         key = hashlib.sha256(_canon(material).encode()).hexdigest()[:24]
         out[tid] = Instance(tid, ft.run, key, material, inputs, views, values)
+    check_frame(params, out)
     return out
+
+
+def clip_frame(params: Params) -> tuple[int, int, str]:
+    """Width and height (px) of the clip's frames, and what to call the frame in a message: the video's
+    (``source.path``, probed), else the synthetic clip's."""
+    path = params["source"].path
+    if path:
+        from .video import probe
+
+        info = probe(path)
+        return info.width, info.height, f"frame of {path}"
+    syn = params["synthetic"]
+    return syn.width, syn.height, "frame of the synthetic clip"
+
+
+def check_frame(params: Params, instances: dict[str, Instance]):
+    """Refuse the regions and points (``params.frame_fields``) that the planned tasks read and that do
+    not lie in the clip's frame, all in one :class:`ProblemList`, before anything runs. The frame is
+    looked up only where such a parameter is set."""
+    kinds = frame_fields()
+    values = {k: v for inst in instances.values() for k, v in inst.values.items() if k in kinds and v is not None}
+    if not values:
+        return
+    problems = frame_problems(values, *clip_frame(params))
+    if problems:
+        raise ProblemList("the parameters", problems)
 
 
 def why_stale(store: Store, inst: Instance) -> str | None:
@@ -142,7 +169,7 @@ def why_stale(store: Store, inst: Instance) -> str | None:
         a, b = old_values.get(k, "<unset>"), new_values.get(k, "<unset>")
         if a != b:
             # a value the key leaves out (a video's path, how frames are written) is named, and marked
-            reasons.append(f"parameter {k} changed: {a!r} -> {b!r}{'' if k in keyed else ' (not part of the key)'}")
+            reasons.append(f"parameter {k} changed: {short(a, 300)} -> {short(b, 300)}{'' if k in keyed else ' (not part of the key)'}")
     for k in sorted(set(old.get("inputs", {})) | set(inst.material["inputs"])):
         if old.get("inputs", {}).get(k) != inst.material["inputs"].get(k):
             reasons.append(f"input {k} ({inst.material['inputs'].get(k, '?').split('/')[0]}) changed")

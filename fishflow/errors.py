@@ -2,8 +2,10 @@
 from __future__ import annotations
 
 import difflib
+import math
+import reprlib
 
-__all__ = ["FishflowError", "ProblemList", "did_you_mean", "io_cause", "yaml_problem"]
+__all__ = ["FishflowError", "ProblemList", "did_you_mean", "io_cause", "short", "yaml_problem"]
 
 
 class FishflowError(Exception):
@@ -19,6 +21,30 @@ class ProblemList(FishflowError):
         n = len(self.problems)
         head = f"{n} problem{'s' if n != 1 else ''} in {where}: "
         super().__init__(head + "; ".join(self.problems))
+
+
+class _Short(reprlib.Repr):
+    """reprlib stops at these sizes while it formats, so a value that stands for billions (YAML aliases)
+    is never expanded to be shown; an integer too long to print (Python refuses over 4300 digits) is
+    described instead."""
+
+    def __init__(self, width):
+        super().__init__()
+        self.maxlevel = 3
+        self.maxtuple = self.maxlist = self.maxarray = self.maxdict = self.maxset = self.maxfrozenset = 6
+        self.maxdeque = 6
+        self.maxstring, self.maxlong, self.maxother = max(20, width), 40, max(20, width)
+
+    def repr_int(self, x, level):
+        if x.bit_length() > 200:
+            return f"<an integer of about {int(x.bit_length() * math.log10(2)) + 1} digits>"
+        return super().repr_int(x, level)
+
+
+def short(value, width: int = 80) -> str:
+    """``repr(value)`` for a message, cut to at most ``width`` characters (``...`` where cut)."""
+    text = _Short(width).repr(value)
+    return text if len(text) <= width else text[:width - 3] + "..."
 
 
 def did_you_mean(name: str, choices, prefix: str = "", *, list_allowed: bool = True) -> str:

@@ -6,10 +6,8 @@ import heapq
 from dataclasses import dataclass
 from pathlib import Path
 
-import yaml
-
-from .errors import FishflowError, ProblemList, did_you_mean, yaml_problem
-from .params import SECTIONS
+from .errors import FishflowError, ProblemList, did_you_mean
+from .params import SECTIONS, read_text_bounded, read_yaml_text
 from .registry import TASKS
 
 __all__ = ["FlowTask", "Flow", "load_flow"]
@@ -129,12 +127,7 @@ class Flow:
 def load_flow(path) -> Flow:
     """Read and validate a flow file; every problem is collected and reported together."""
     path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text())
-    except OSError as e:
-        raise FishflowError(f"cannot read flow file {path}: {e.strerror}") from None
-    except yaml.YAMLError as e:
-        raise FishflowError(f"flow file {path} is not valid YAML: {yaml_problem(e)}") from None
+    data = read_yaml_text(read_text_bounded(path, "flow file"), f"flow file {path}")
     where = str(path)
     if not isinstance(data, dict) or not isinstance(data.get("tasks"), list):
         raise FishflowError(f"{where}: expected a mapping with a 'tasks' list")

@@ -6,6 +6,7 @@ sync. Values given on the command line (``-S section.key=value``) are read as YA
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 import warnings
 from dataclasses import dataclass, field
@@ -14,9 +15,10 @@ from typing import Any, Literal, Optional, Union
 
 import yaml
 
-from .errors import FishflowError, ProblemList, did_you_mean, yaml_problem
+from .errors import FishflowError, ProblemList, did_you_mean, short, yaml_problem
 
-__all__ = ["SECTIONS", "Params", "load_params", "parse_override", "split_sweep_values", "section"]
+__all__ = ["SECTIONS", "Params", "load_params", "parse_override", "split_sweep_values", "section", "frame_fields",
+           "frame_problems", "read_yaml_text", "LARGEST"]
 
 SECTIONS: dict[str, type] = {}
 # Old parameter names kept working, with a warning: {"section.old": "section.new"}.
@@ -35,20 +37,121 @@ def section(name: str):
     return deco
 
 
-def _p(default, lo=None, hi=None, help="", check=None):
-    """A parameter: default, allowed range, meaning; ``check(value)`` returns what is wrong or None."""
-    return field(default=default, metadata={"min": lo, "max": hi, "help": help, "check": check})
+def _p(default, lo=None, hi=None, help="", check=None, frame=None):
+    """A parameter: default, allowed range, meaning; ``check(value)`` returns what is wrong or None.
+    ``frame``: ``"box"`` ([x0, y0, x1, y1]) or ``"points"`` ([[x, y], ...]), px, which must lie in the
+    frame (checked once its size is known: :func:`frame_problems`)."""
+    return field(default=default, metadata={"min": lo, "max": hi, "help": help, "check": check, "frame": frame})
+
+
+# Every number must be finite, and where no range bounds it, within +-2**53: float64 holds every integer
+# only up to there, and nothing the parameters measure (pixels, frames, seeds, costs) comes near it.
+LARGEST = 2 ** 53
+
+# What YAML may stand for. An alias repeats what its anchor names without copying it, so a few hundred
+# bytes can stand for billions of values (10 levels of 9 aliases: 9**10), which formatting a message or
+# a cache key would expand. The largest real value, a list of goals, is some thousands.
+MAX_VALUES = 100_000
+MAX_CHARS = 1_000_000  # of all strings, as expanded
+MAX_DEPTH = 20  # lists and mappings inside one another
+MAX_FILE_BYTES = 4 << 20
 
 
 def _number(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
+def _bad_number(value, lo=None, hi=None):
+    """``(number, what is wrong)`` for the first number in ``value`` (a number, or lists and mappings of
+    them) that is NaN, infinite or beyond ``LARGEST`` in a direction ``lo``/``hi`` leave open; or None."""
+    todo = [value]
+    while todo:
+        v = todo.pop()
+        if isinstance(v, dict):
+            todo.extend(v.values())
+        elif isinstance(v, (list, tuple, set, frozenset)):
+            todo.extend(v)
+        elif _number(v):
+            if isinstance(v, float) and not math.isfinite(v):
+                return v, "is not a finite number"
+            if (hi is None and v > LARGEST) or (lo is None and v < -LARGEST):
+                return v, "is beyond +-2**53, larger than any value a parameter takes"
+    return None
+
+
+def _container(v) -> bool:
+    return isinstance(v, (list, tuple, dict, set, frozenset))
+
+
+def _children(v):
+    if isinstance(v, dict):
+        return [x for kv in v.items() for x in kv]
+    return list(v)
+
+
+def expansion_problem(data):
+    """What is wrong with the size of ``data`` (as ``yaml.safe_load`` built it), or None: its values
+    and characters counted as if every alias were written out, without expanding any (each list or
+    mapping is counted once, then reused); an alias inside what it names (a recursive value) and
+    lists nested deeper than ``MAX_DEPTH`` are refused too."""
+    if not _container(data):
+        return f"a string of {len(data)} characters is over {MAX_CHARS}" if isinstance(data, str) and \
+            len(data) > MAX_CHARS else None
+    sizes: dict[int, tuple[int, int]] = {}  # id -> (values, characters) as expanded
+    on_path: set[int] = set()
+    stack = [(data, False, 1)]
+    while stack:
+        obj, finished, depth = stack.pop()
+        k = id(obj)
+        if finished:
+            on_path.discard(k)
+            n, c = 1, 0
+            for x in _children(obj):
+                xn, xc = sizes[id(x)] if _container(x) else (1, len(x) if isinstance(x, (str, bytes)) else 0)
+                n, c = n + xn, c + xc
+            sizes[k] = (n, c)
+            if n > MAX_VALUES or c > MAX_CHARS:  # totals only grow from here on
+                break
+            continue
+        if k in sizes:
+            continue
+        if k in on_path:
+            return "an alias refers to a value that holds it (a recursive value)"
+        if depth > MAX_DEPTH:
+            return f"lists and mappings are nested more than {MAX_DEPTH} deep"
+        on_path.add(k)
+        stack.append((obj, True, depth))
+        stack.extend((x, False, depth + 1) for x in _children(obj) if _container(x) and id(x) not in sizes)
+    n, c = sizes.get(id(obj), (0, 0))
+    if n > MAX_VALUES:
+        return f"it stands for more than {MAX_VALUES} values once its aliases (*name) are expanded"
+    if c > MAX_CHARS:
+        return f"it stands for more than {MAX_CHARS} characters once its aliases (*name) are expanded"
+    return None
+
+
+def read_yaml_text(text: str, what: str):
+    """``text`` read with ``yaml.safe_load``, refused (FishflowError naming ``what``) unless valid YAML
+    of a size :func:`expansion_problem` allows: checked before anything formats or copies it."""
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        raise FishflowError(f"{what} is not valid YAML: {yaml_problem(e)}") from None
+    except RecursionError:
+        raise FishflowError(f"{what} is not valid YAML: lists and mappings are nested too deep") from None
+    except ValueError as e:  # what a constructor refuses: an integer of more than 4300 digits
+        raise FishflowError(f"{what} is not valid YAML: {str(e)[:120]}") from None
+    wrong = expansion_problem(data)
+    if wrong:
+        raise FishflowError(f"{what}: {wrong}; no parameter needs that many: write the values out") from None
+    return data
+
+
 def _box(value):
     """None, or [x0, y0, x1, y1] in px with x0 < x1 and y0 < y1."""
     if value is None:
         return None
-    if len(value) != 4 or not all(_number(v) for v in value):
+    if not isinstance(value, (list, tuple)) or len(value) != 4 or not all(_number(v) for v in value):
         return "expected [x0, y0, x1, y1] (4 numbers, px) or null"
     if not (value[0] < value[2] and value[1] < value[3]):
         return "expected x0 < x1 and y0 < y1"
@@ -59,11 +162,13 @@ def _points(value):
     """None, or a non-empty list of [x, y] positions in px."""
     if value is None:
         return None
+    if not isinstance(value, (list, tuple)):
+        return "expected a list of goals [[x, y], ...] (px) or null"
     if not len(value):
         return "give at least one goal, e.g. [[100, 80]], or null for the A-B-C scenario"
     for g in value:
         if not isinstance(g, (list, tuple)) or len(g) != 2 or not all(_number(v) for v in g):
-            return f"each goal is [x, y] in px, e.g. [[100, 80], [500, 300]]; {g!r} is not"
+            return f"each goal is [x, y] in px, e.g. [[100, 80], [500, 300]]; {short(g)} is not"
     return None
 
 
@@ -116,7 +221,7 @@ class SegmentParams:
     close_radius: int = _p(1, 0, 20, "morphological closing radius, px (fills small holes)")
     min_area: int = _p(60, 1, None, "smallest blob kept, px")
     roi: Optional[list] = _p(None, help="region of interest [x0, y0, x1, y1] in px; null = whole frame",
-                             check=_box)
+                             check=_box, frame="box")
     wall_margin: int = _p(2, 0, None, "a blob within this many px of the ROI/frame border touches the wall")
 
 
@@ -214,11 +319,11 @@ class GraphParams:
 @section("plan")
 class PlanParams:
     goals: Optional[list] = _p(None, help="goal positions [[x, y], ...], px; null = scenario A-B-C",
-                               check=_points)
+                               check=_points, frame="points")
     random_goals: int = _p(0, 0, 10_000, "instead of goals: this many random goals in the legal area")
     seed: int = _p(0, 0, None, "seed of random goals and of the NN mode's speed draws")
     legal: Optional[list] = _p(None, help="legal area [x0, y0, x1, y1], px; null = frame (or ROI) minus margin",
-                               check=_box)
+                               check=_box, frame="box")
     legal_margin: float = _p(0.6, 0, 10, "margin of the default legal area, in body lengths")
     cost_bound: float = _p(2.0, 0, None, "largest graph cost of the way to a loop or gateway")
     horizon: int = _p(150, 1, 100_000, "most frames of one committed plan")
@@ -280,31 +385,61 @@ def _check_value(sec: str, f: dataclasses.Field, value, hints, problems: list[st
     if not ok:
         hint = did_you_mean(value, typing.get_args(hints[f.name]), list_allowed=False) if (
             typing.get_origin(hints[f.name]) is Literal and isinstance(value, str)) else ""
-        problems.append(f"{where}: '{sec}.{f.name}' = {value!r} is not {allowed}{hint}")
+        problems.append(f"{where}: '{sec}.{f.name}' = {short(value)} is not {allowed}{hint}")
+        return value
+    lo, hi = f.metadata.get("min"), f.metadata.get("max")
+    bad = _bad_number(value, lo, hi)  # before the range: every comparison with NaN is false
+    if bad:
+        number, wrong = bad
+        inside = "" if number is value else f": {short(number)}"
+        problems.append(f"{where}: '{sec}.{f.name}' = {short(value)}{inside} {wrong}")
         return value
     if isinstance(value, int) and not isinstance(value, bool) and hints[f.name] in (float, Optional[float]):
         value = float(value)
-    lo, hi = f.metadata.get("min"), f.metadata.get("max")
     if isinstance(value, (int, float)) and not isinstance(value, bool):
         if lo is not None and value < lo or hi is not None and value > hi:
             rng = f"[{lo if lo is not None else '-inf'}, {hi if hi is not None else 'inf'}]"
-            problems.append(f"{where}: '{sec}.{f.name}' = {value!r} is out of range {rng}")
+            problems.append(f"{where}: '{sec}.{f.name}' = {short(value)} is out of range {rng}")
     check = f.metadata.get("check")
     wrong = check(value) if check is not None else None
     if wrong:
-        problems.append(f"{where}: '{sec}.{f.name}' = {value!r}: {wrong}")
+        problems.append(f"{where}: '{sec}.{f.name}' = {short(value)}: {wrong}")
     return value
+
+
+def frame_fields() -> dict[str, str]:
+    """``{"section.key": "box" | "points"}``: the parameters that are regions or points of the frame."""
+    return {f"{sec}.{f.name}": f.metadata["frame"] for sec, cls in SECTIONS.items()
+            for f in dataclasses.fields(cls) if f.metadata.get("frame")}
+
+
+def frame_problems(values: dict, width: int, height: int, frame: str = "frame") -> list[str]:
+    """What lies outside the ``width`` x ``height`` frame (px, x right, y down; ``frame`` names it in the
+    messages) among ``values`` (``{"section.key": value}``, already validated), for the parameters
+    :func:`frame_fields` names; values of other parameters and None are passed over."""
+    kinds, problems = frame_fields(), []
+    inside = f"inside the {width}x{height} {frame} (x from 0 to {width}, y from 0 to {height})"
+    for name, value in values.items():
+        kind = kinds.get(name)
+        if value is None or kind is None:
+            continue
+        if kind == "box":
+            x0, y0, x1, y1 = value
+            if min(x0, y0) < 0 or x1 > width or y1 > height:
+                problems.append(f"'{name}' = {short(value)} is not {inside}")
+        else:
+            out = next((g for g in value if not (0 <= g[0] <= width and 0 <= g[1] <= height)), None)
+            if out is not None:
+                problems.append(f"'{name}': the goal {short(out)} is not {inside}")
+    return problems
 
 
 def parse_override(text: str) -> tuple[str, Any]:
     """``"segment.threshold=30"`` -> ``("segment.threshold", 30)``; the value is read as YAML."""
     key, eq, raw = text.partition("=")
     if not eq or "." not in key:
-        raise FishflowError(f"-S {text!r}: expected section.key=value, e.g. -S segment.threshold=30")
-    try:
-        return key.strip(), yaml.safe_load(raw)
-    except yaml.YAMLError as e:
-        raise FishflowError(f"-S {text!r}: the value is not valid YAML ({e.problem})") from None
+        raise FishflowError(f"-S {short(text)}: expected section.key=value, e.g. -S segment.threshold=30")
+    return key.strip(), read_yaml_text(raw, f"-S {short(text)}: the value")
 
 
 def split_sweep_values(raw: str) -> list[str]:
@@ -324,15 +459,25 @@ def split_sweep_values(raw: str) -> list[str]:
     return [v.strip() for v in out]
 
 
-def _read_yaml(path: Path) -> dict:
+def read_text_bounded(path, what: str, most: int = MAX_FILE_BYTES) -> str:
+    """The text of the file ``path``, refused (FishflowError naming ``what``) if it cannot be read, is
+    not UTF-8, or holds more than ``most`` bytes (a device or a log named by mistake)."""
     try:
-        text = Path(path).read_text()
+        with open(path, "rb") as f:
+            raw = f.read(most + 1)
     except OSError as e:
-        raise FishflowError(f"cannot read parameters file {path}: {e.strerror}") from None
+        raise FishflowError(f"cannot read {what} {path}: {e.strerror}") from None
+    if len(raw) > most:
+        raise FishflowError(f"{what} {path} holds more than {most >> 20} MiB: is it the right file?")
     try:
-        data = yaml.safe_load(text) or {}
-    except yaml.YAMLError as e:
-        raise FishflowError(f"{path} is not valid YAML: {yaml_problem(e)}") from None
+        return raw.decode()
+    except UnicodeDecodeError as e:
+        raise FishflowError(f"{what} {path} is not UTF-8 text (byte {e.start})") from None
+
+
+def _read_yaml(path: Path) -> dict:
+    text = read_text_bounded(path, "parameters file")
+    data = read_yaml_text(text, str(path)) or {}
     if not isinstance(data, dict):
         raise FishflowError(f"{path}: expected a mapping of sections, got {type(data).__name__}")
     return data
@@ -365,6 +510,9 @@ def load_params(files, overrides=()) -> Params:
                 merged[sec][k] = v
                 origin[f"{sec}.{k}"] = str(path)
     for key, v in overrides:
+        wrong = expansion_problem(v)  # values given here, not read by parse_override, are held to it too
+        if wrong:
+            raise FishflowError(f"-S {short(key)}: {wrong}")
         if key in RENAMED:
             warnings.warn(f"parameter '{key}' is now '{RENAMED[key]}'; please use the new name", stacklevel=2)
             key = RENAMED[key]
