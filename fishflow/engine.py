@@ -152,9 +152,12 @@ def why_stale(store: Store, inst: Instance) -> str | None:
     """None if up to date, else the reason the task would run."""
     if store.committed(inst.id, inst.key):
         return None
+    damage = store.damage(inst.id, inst.key)
+    if damage:
+        return f"its stored output is damaged ({damage}): it is set aside in quarantine/ and recomputed"
     ref = store.read_ref(inst.id)
     if ref is None:
-        return "never run"
+        return "never run" if not store.ref_damaged(inst.id) else "never run (its ref cannot be read)"
     if ref.get("key") == inst.key:  # committed once with these very inputs: the output went since
         return "output removed after it was committed (by gc, or by hand)"
     old = ref.get("material", {})
@@ -282,15 +285,20 @@ class Outcome:
 
 
 def run_instance(store: Store, inst: Instance, runner, log) -> Outcome:
-    """Run ``inst`` unless its output is committed. An I/O failure (the store or a file went away)
-    becomes one clear error naming the task; what finished before it stays committed."""
-    return _io_errors_named(f"task '{inst.id}'", store, _run_instance, store, inst, runner, log)
+    """Run ``inst`` unless its output is committed. An I/O failure (the store or a file went away) and
+    an input removed while the task ran each become one clear error naming the task; what finished
+    before it stays committed."""
+    return _errors_named(f"task '{inst.id}'", store, runner, [inst], _run_instance, store, inst, runner, log)
 
 
-def _io_errors_named(what, store, fn, *args):
+def _errors_named(what, store, runner, insts, fn, *args):
     try:
         return fn(*args)
     except Exception as e:
+        if not isinstance(e, FishflowError):
+            gone = _gone_inputs(store, insts)
+            if gone:
+                raise FishflowError(f"{what} failed: {gone}") from None
         cause = io_cause(e)
         if cause is None:
             raise
@@ -299,10 +307,28 @@ def _io_errors_named(what, store, fn, *args):
                             f"again to resume") from e
 
 
+def _gone_inputs(store: Store, insts) -> str | None:
+    """What went of the inputs of ``insts`` (from outside them) since they were planned: the first
+    input whose committed output is no longer whole (removed, or damaged), said in a sentence; or
+    None. Zarr reads a chunk file that is not there as its fill value, so an input removed while a
+    task reads it may not fail the task at all: this is checked before every commit too."""
+    own = {i.key for i in insts}
+    for inst in insts:
+        for name, (up, key, _) in inst.inputs.items():
+            if key not in own and store.committed(up, key) is None:
+                why = store.damage(up, key)
+                return (f"its input '{name}' (the output of '{up}', {store.where(up, key)}) "
+                        f"{'is damaged (' + why + ')' if why else 'was removed'} while the task ran; nothing "
+                        f"of it was committed; run again to recompute it")
+    return None
+
+
 def _run_instance(store: Store, inst: Instance, runner, log) -> Outcome:
     reason = why_stale(store, inst)
     if reason is None:
         meta = store.committed(inst.id, inst.key).meta
+        if store.read_ref(inst.id) is None and store.ref_damaged(inst.id):  # a torn ref, mended
+            store.write_ref(inst.id, {"key": inst.key, "material": inst.material, "values": inst.values})
         return Outcome(inst.id, inst.key, "cached", 0.0, None, meta.get("metrics", {}))
     t0, started = time.perf_counter(), time.time()
     staging = store.staging(inst.id, inst.key)
@@ -312,6 +338,9 @@ def _run_instance(store: Store, inst: Instance, runner, log) -> Outcome:
         missing = [o for o in inst.spec.outputs if o not in staging.kinds]
         if missing:
             raise RuntimeError(f"task {inst.id} did not write outputs {missing}")
+        gone = _gone_inputs(store, [inst])
+        if gone:
+            raise FishflowError(f"task '{inst.id}' failed: {gone}")
         secs = time.perf_counter() - t0
         staging.commit({"material": inst.material, "metrics": ctx.metrics, "seconds": secs,
                         "notes": ctx.notes})
@@ -375,8 +404,8 @@ def run_fused(store: Store, fu, chain: list[Instance], runner, log, on_commit=No
     own run would commit it. Returns their outcomes (the rest are left to run the usual way);
     ``on_commit(outcome)`` is called as each one commits, so a caller knows of it even if a later commit
     fails. The first task's seconds are the pass's; each later one's, its own commit's."""
-    return _io_errors_named(f"task '{chain[0].id}' (one pass with {', '.join(i.id for i in chain[1:])})", store,
-                            _run_fused, store, fu, chain, runner, log, on_commit)
+    return _errors_named(f"task '{chain[0].id}' (one pass with {', '.join(i.id for i in chain[1:])})", store,
+                         runner, chain, _run_fused, store, fu, chain, runner, log, on_commit)
 
 
 def _run_fused(store, fu, chain, runner, log, on_commit):
@@ -390,6 +419,9 @@ def _run_fused(store, fu, chain, runner, log, on_commit):
         finished = int(fu.fn(ctxs))
         names = ", ".join(i.id for i in chain[:finished])
         t_pass = time.perf_counter() - t0
+        gone = _gone_inputs(store, chain)
+        if gone:
+            raise FishflowError(f"task '{chain[0].id}' (one pass) failed: {gone}")
         for inst, st, ctx, reason in list(zip(chain, stagings, ctxs, reasons))[:finished]:
             missing = [o for o in inst.spec.outputs if o not in st.kinds]
             if missing:

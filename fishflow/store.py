@@ -4,7 +4,10 @@ Layout under the store root::
 
     objects/<task>/<key>/        a committed task output: a zarr group, one member per output,
                                  and the marker ``_fishflow.json`` (written last, before the rename)
-    staging/<task>-<key>-<rand>/  an output being written (owner host and pid in _owner.json); never read
+    staging/<task>-<key>-<rand>/  an output being written (owner host and pid in _owner.json, there from
+                                 the folder's first moment on); never read
+    quarantine/<task>-<key>-<rand>/  a committed output found damaged (files missing, marker unreadable),
+                                 set aside by the run that found it, which recomputes it; removed by gc
     refs/<task>.json             what the last run of each flow task used (for ``status``)
     runs/<run>.json              run records; runs/<run>-dask-report.html
     sweeps/<sweep>.csv           sweep metric tables
@@ -55,6 +58,7 @@ __all__ = ["Store", "RemoteStore", "open_store", "Staging", "Committed", "open_a
 
 MARKER = "_fishflow.json"
 OWNER = "_owner.json"
+SUBFOLDERS = ("objects", "staging", "quarantine", "refs", "runs", "sweeps", "gc", "readers")
 FIRST = "_first.json"  # in a URL store's key folder: which attempt committed first
 _ATTEMPT = re.compile(r"^[0-9a-f]{16}-[0-9a-f]{8}$")
 _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
@@ -681,10 +685,22 @@ class Staging:
         self.store, self.task_id, self.key = store, task_id, key
         self.token = uuid.uuid4().hex[:8]  # unique to this attempt (engine: dask key suffix)
         self.path = store.root / "staging" / f"{task_id}-{key}-{self.token}"
-        self.path.mkdir(parents=True)
-        self.group = zarr.open_group(str(self.path), mode="w", zarr_format=3)
         self._started = time.time()
-        self._beat()
+        # born with its owner: the folder and its owner file are made under a hidden name and renamed
+        # into place, so a staging folder without an owner is never a live one (clean_staging removes it)
+        nascent = self.path.with_name(f".{self.path.name}.new")
+        try:
+            nascent.mkdir(parents=True)
+            (nascent / OWNER).write_text(_owner_record(self._started))
+            os.rename(nascent, self.path)
+        except BaseException:
+            shutil.rmtree(nascent, ignore_errors=True)  # a full disk, say: no debris
+            raise
+        try:
+            self.group = zarr.open_group(str(self.path), mode="a", zarr_format=3)  # "w" would delete the owner
+        except BaseException:
+            shutil.rmtree(self.path, ignore_errors=True)
+            raise
         self._heartbeat = _Heartbeat(self._beat)
         self.kinds: dict[str, str] = {}
 
@@ -799,13 +815,19 @@ class Staging:
         (self.path / MARKER).write_text(_dumps(meta))
         final = self.store.object_path(self.task_id, self.key)
         final.parent.mkdir(parents=True, exist_ok=True)
-        try:
-            os.rename(self.path, final)
-        except OSError:
-            if not (final / MARKER).exists():
-                raise
-            shutil.rmtree(self.path, ignore_errors=True)  # another run committed the same key first
-        return Committed(final)
+        for again in (False, True):
+            try:
+                os.rename(self.path, final)
+                return Committed(final)
+            except OSError:
+                # another run committed the same key first, or a damaged object is in the way:
+                # committed() sets that aside (quarantine/), and the rename is tried once more
+                there = self.store.committed(self.task_id, self.key)
+                if there is not None:
+                    shutil.rmtree(self.path, ignore_errors=True)
+                    return there
+                if again:
+                    raise
 
     def abort(self):
         self._heartbeat.stop()
@@ -837,12 +859,68 @@ def _jsonable(o):
     raise TypeError(type(o).__name__)
 
 
+class Damaged(Exception):
+    """A committed output that cannot be what its marker says (internal: the store treats it as absent)."""
+
+
+def _read_marker(path: Path) -> dict:
+    """The marker of the object at ``path``; FileNotFoundError where there is none, :class:`Damaged`
+    where it cannot be read as one (truncated, not JSON, not a marker)."""
+    try:
+        text = (path / MARKER).read_text()
+    except (NotADirectoryError, IsADirectoryError):
+        raise Damaged("not a folder with a marker") from None
+    try:
+        meta = json.loads(text)
+    except ValueError:
+        raise Damaged(f"its marker {MARKER} is unreadable (truncated?)") from None
+    if not isinstance(meta, dict) or not isinstance(meta.get("outputs"), dict) or "task" not in meta:
+        raise Damaged(f"its marker {MARKER} is not a fishflow marker")
+    return meta
+
+
+def _group_members(group: Path, attr: str):
+    """The member names a table or named-arrays group lists in its ``attr``, or None if its metadata
+    cannot be read."""
+    try:
+        names = json.loads((group / "zarr.json").read_text()).get("attributes", {}).get(attr)
+    except (OSError, ValueError, AttributeError):
+        return None
+    return names if isinstance(names, list) else None
+
+
+def _missing_files(path: Path, outputs: dict) -> str | None:
+    """What is missing from the committed object at ``path`` whose marker lists ``outputs`` (name ->
+    kind): the first output (a table's column, a named array) whose metadata or file is gone; None
+    when everything is there. Chunks are not counted (a gated map skips tiles)."""
+    for name, kind in outputs.items():
+        if not (isinstance(name, str) and _NAME.fullmatch(name) and isinstance(kind, str)):
+            return f"its marker names an output {name!r} of kind {kind!r}"
+        if kind in ("table", "arrays"):
+            members = _group_members(path / name, "columns" if kind == "table" else "names")
+            if members is None:
+                return f"output '{name}' is missing or its metadata is unreadable"
+            gone = next((m for m in members if not (path / name / str(m) / "zarr.json").is_file()), None)
+            if gone is not None:
+                return f"output '{name}' has lost its {'column' if kind == 'table' else 'array'} '{gone}'"
+        elif kind in ("array", "frames", "symmetric"):
+            if not (path / name / "zarr.json").is_file():
+                return f"output '{name}' is missing"
+        elif not (path / f"{name}.{kind}").is_file():
+            return f"output '{name}' ({name}.{kind}) is missing"
+    return None
+
+
 class Committed:
     """A committed task output, read-only."""
 
     def __init__(self, path: Path):
         self.path = Path(path)
-        self.meta = json.loads((self.path / MARKER).read_text())
+        self.meta = _read_marker(self.path)
+
+    def missing(self) -> str | None:
+        """What is missing from this output's files (see :func:`_missing_files`), or None."""
+        return _missing_files(self.path, self.meta["outputs"])
 
     def kind(self, name):
         try:
@@ -920,10 +998,13 @@ class Store:
                                 "a fishflow store)")
         if mode in ("a", "e") and not (self.root / "objects").is_dir():
             raise FishflowError(f"no fishflow store at {self.root}: run 'fishflow run' first (or give --store)")
+        self.mode = mode
+        self._damaged: dict = {}  # (task, key) -> why its committed output was found damaged
+        self._bad_refs: set = set()  # tasks whose ref could not be read
         if mode in ("r", "e"):
             return
         try:
-            for sub in ("objects", "staging", "refs", "runs", "sweeps", "gc", "readers"):
+            for sub in SUBFOLDERS:
                 (self.root / sub).mkdir(parents=True, exist_ok=True)
                 probe = self.root / sub / f".probe-{os.getpid()}-{uuid.uuid4().hex[:6]}"
                 probe.write_text("ok")
@@ -936,15 +1017,50 @@ class Store:
     def object_path(self, task_id, key) -> Path:
         p = self.root / "objects" / _safe(task_id, "task id") / _check_key(key)
         if self.root not in p.resolve().parents:
-            raise FishflowError(f"store key {task_id}/{key} escapes the store")
+            raise FishflowError(f"store key {task_id}/{key} escapes the store {self.root} (a symbolic link "
+                                f"out of it; 'fishflow run' removes such links from objects/, never their targets)")
         return p
 
+    def where(self, task_id, key) -> str:
+        """Where the output of ``task_id`` at ``key`` lives, for a message."""
+        return str(self.object_path(task_id, key))
+
     def committed(self, task_id, key) -> Committed | None:
+        """The committed output, or None: never committed, taken out by gc, or damaged (files missing, an
+        unreadable marker: :meth:`damage` says why). A store opened to write sets a damaged output
+        aside in ``quarantine/``, so that the run recomputes it; commands that only read leave it."""
         p = self.object_path(task_id, key)
+        for _ in range(2):  # twice: gc may take an object out, and a run commit it anew, while it is checked
+            try:
+                c = Committed(p)
+                why = c.missing()
+            except FileNotFoundError:  # never committed, or just taken out by gc
+                return None
+            except Damaged as e:
+                why = str(e)
+            if why is None:
+                return c
+        if not os.path.lexists(p):
+            return None  # taken out (by gc) while it was being checked: absent, not damaged
+        self._damaged[task_id, key] = why
+        if self.mode in ("w", "a"):
+            self._quarantine(task_id, key, p)
+        return None
+
+    def damage(self, task_id, key) -> str | None:
+        """Why the committed output of ``task_id`` at ``key`` was found damaged by this store handle, or
+        None."""
+        return getattr(self, "_damaged", {}).get((task_id, key))
+
+    def _quarantine(self, task_id, key, p: Path):
+        """Move a damaged object out of ``objects/`` into ``quarantine/`` (atomically: a reader finds it
+        whole or absent), where gc removes it."""
+        dest = self.root / "quarantine" / f"{task_id}-{key}-{uuid.uuid4().hex[:8]}"
         try:
-            return Committed(p)
-        except FileNotFoundError:  # never committed, or just taken out by gc
-            return None
+            dest.parent.mkdir(exist_ok=True)
+            os.rename(p, dest)
+        except FileNotFoundError:
+            pass  # another run set it aside first
 
     def staging(self, task_id, key) -> Staging:
         return Staging(self, _safe(task_id, "task id"), _check_key(key))
@@ -960,22 +1076,73 @@ class Store:
         than ``STALE_AFTER`` s."""
         removed = []
         host = socket.gethostname()
-        for p in (self.root / "staging").iterdir():
+        for e in self._entries("staging"):
+            p = Path(e.path)
+            if e.is_symlink():  # never a staging folder: the link goes, never what it points to
+                self._remove_tree(p)
+                removed.append(p.name)
+                continue
+            if not e.is_dir(follow_symlinks=False):
+                continue
             try:
                 owner = json.loads((p / OWNER).read_text())
             except (OSError, ValueError):
-                owner = None  # a folder being created this instant, or debris: judge by age
-                if p.is_dir() and time.time() - p.stat().st_mtime < 3600:
+                # a staging folder has its owner from its first moment on (Staging): one without is
+                # debris (a late worker write after an abort, a gc that died); only one still being
+                # born (.<name>.new) may be ownerless this instant, and is judged by its age
+                owner = None
+                if e.name.startswith(".") and time.time() - e.stat(follow_symlinks=False).st_mtime < 3600:
                     continue
-            if _is_dead(owner, host):
-                shutil.rmtree(p, ignore_errors=True)
+            if not isinstance(owner, dict) or _is_dead(owner, host):
+                self._remove_tree(p)
                 removed.append(p.name)
-        for tdir in (self.root / "objects").iterdir():
-            for p in tdir.iterdir() if tdir.is_dir() else ():
-                if not (p / MARKER).exists():
+        for tdir in self._entries("objects"):
+            if tdir.is_symlink():
+                self._remove_tree(Path(tdir.path))
+                removed.append(f"{tdir.name} (a symbolic link; what it points to is left alone)")
+                continue
+            for e in self._entries(f"objects/{tdir.name}") if tdir.is_dir(follow_symlinks=False) else ():
+                p = Path(e.path)
+                if e.is_symlink():
+                    self._remove_tree(p)
+                    removed.append(f"{tdir.name}/{e.name} (a symbolic link; what it points to is left alone)")
+                elif not os.path.lexists(p / MARKER):
                     self._delete(p)
-                    removed.append(f"{tdir.name}/{p.name}")
+                    removed.append(f"{tdir.name}/{e.name}")
         return removed
+
+    # -- deleting, only ever inside the store
+    def _inside(self, path) -> bool:
+        """Whether ``path``, its last part not followed if a link, lies in the store (every folder above
+        it resolved)."""
+        parent = os.path.realpath(os.path.dirname(os.path.abspath(path)))
+        return parent == str(self.root) or parent.startswith(str(self.root) + os.sep)
+
+    def _entries(self, rel: str) -> list:
+        """The entries (``os.DirEntry``, name order) of the store's folder ``rel``, which must be a real
+        folder inside the store (FishflowError otherwise: a link out of the store is never walked)."""
+        folder = self.root / rel
+        real = os.path.realpath(folder)
+        if real != str(folder):
+            raise FishflowError(f"{folder} leads out of the store {self.root} (to {real}): fishflow deletes only "
+                                f"inside the store; remove that link by hand")
+        try:
+            with os.scandir(folder) as it:
+                return sorted(it, key=lambda e: e.name)
+        except (FileNotFoundError, NotADirectoryError):
+            return []
+
+    def _remove_tree(self, p: Path):
+        """Delete ``p``: a link itself (never what it points to), or a folder and everything in it
+        (links inside it removed as links: ``shutil.rmtree`` does not follow them); refused (nothing
+        deleted) unless ``p`` lies in the store."""
+        if not self._inside(p):
+            raise FishflowError(f"refusing to delete {p}: it is not inside the store {self.root}")
+        if os.path.islink(p) or os.path.isfile(p):
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(p)
+            return
+        shutil.rmtree(p, ignore_errors=True)
 
     # -- refs: what each flow task last ran with
     def write_ref(self, task_id, info: dict):
@@ -983,10 +1150,26 @@ class Store:
         tmp = p.with_suffix(f".tmp{os.getpid()}-{uuid.uuid4().hex[:6]}")
         tmp.write_text(_dumps(info))
         os.replace(tmp, p)
+        self._bad_refs.discard(task_id)
 
     def read_ref(self, task_id) -> dict | None:
+        """What the last run of ``task_id`` used, or None: none recorded, or a ref that cannot be read
+        (truncated; :meth:`ref_damaged` then says so, and gc keeps every object of that task)."""
         p = self.root / "refs" / f"{_safe(task_id, 'task id')}.json"
-        return json.loads(p.read_text()) if p.exists() else None
+        try:
+            ref = json.loads(p.read_text())
+        except FileNotFoundError:
+            return None
+        except (ValueError, IsADirectoryError):
+            ref = None
+        if not isinstance(ref, dict):
+            self._bad_refs.add(task_id)
+            return None
+        return ref
+
+    def ref_damaged(self, task_id) -> bool:
+        """Whether :meth:`read_ref` found the ref of ``task_id`` unreadable."""
+        return task_id in getattr(self, "_bad_refs", ())
 
     # -- small files beside the objects (sweep tables): written whole, atomically
     def put_text(self, rel: str, text: str) -> str:
@@ -1140,41 +1323,70 @@ class Store:
 
     def gc(self, keep_runs: int = 5) -> list[str]:
         """Remove objects that neither the last ``keep_runs`` runs, nor a run still in progress (its
-        record is written first with every key it plans), nor the refs refer to."""
+        record is written first with every key it plans), nor the refs refer to (a ref that cannot be
+        read keeps every object of its task); and what ``quarantine/`` holds. Links are never
+        followed: one in ``objects/`` is removed itself, what it points to is left alone; nothing
+        outside the store is deleted."""
         live = self._live_keys(keep_runs)
-        doomed = [(tdir.name, p) for tdir in sorted((self.root / "objects").iterdir())
-                  for p in sorted(tdir.iterdir()) if (tdir.name, p.name) not in live]
+        doomed = []
+        for tdir in self._entries("objects"):
+            if tdir.is_symlink() or not tdir.is_dir(follow_symlinks=False):
+                continue  # links: clean_staging below removes them, never what they point to
+            doomed += [(tdir.name, Path(e.path)) for e in self._entries(f"objects/{tdir.name}")
+                       if not e.is_symlink() and not _is_live(live, tdir.name, e.name)]
         removed = []
         with self._gc_intent():
             live |= self._live_keys(keep_runs)  # a run or reader that started (or even finished) meanwhile
             for tid, p in doomed:
-                if (tid, p.name) not in live and self._delete(p):
+                if not _is_live(live, tid, p.name) and self._delete(p):
                     removed.append(f"{tid}/{p.name}")
+            for e in self._entries("quarantine"):
+                self._remove_tree(Path(e.path))
+                removed.append(f"quarantine/{e.name}")
         return removed + self.clean_staging() + self._clean_readers()
 
     def _live_keys(self, keep_runs) -> set:
         """What gc keeps: the keys of the last ``keep_runs`` runs, of runs still in progress, and of
-        each task's ref (its latest result)."""
+        each task's ref (its latest result); ``(task, None)`` keeps every key of a task whose ref
+        cannot be read."""
         runs = self.runs()
         live = {(t["id"], t["key"]) for rec in (runs[-keep_runs:] if keep_runs > 0 else []) for t in rec.get("tasks", [])}
         live |= _running_keys(runs + self._readers())
-        live |= {(tid, ref.get("key")) for tid, ref in self._refs()}
+        live |= {(tid, ref.get("key") if isinstance(ref, dict) else None) for tid, ref in self._refs()}
         return live
 
     def _refs(self):
-        for p in (self.root / "refs").glob("*.json"):
-            yield p.stem, json.loads(p.read_text())
+        """``(task, ref)`` for every ref; ref None where it cannot be read."""
+        for e in self._entries("refs"):
+            if e.name.endswith(".json") and not e.name.startswith("."):
+                try:
+                    ref = json.loads(Path(e.path).read_text())
+                except FileNotFoundError:
+                    continue  # replaced this instant by a run writing it
+                except (OSError, ValueError):
+                    ref = None
+                yield e.name[:-len(".json")], ref if isinstance(ref, dict) else None
 
     def _delete(self, p: Path) -> bool:
         """Take an object out of objects/ atomically (its marker goes with it), then delete it; False if
-        it was gone already (another gc)."""
+        it was gone already (another gc). A link is removed itself, never what it points to."""
+        if os.path.islink(p):
+            self._remove_tree(p)
+            return True
         gone = self.root / "staging" / f"gc-{uuid.uuid4().hex[:8]}"
+        if not (self._inside(p) and self._inside(gone)):
+            raise FishflowError(f"refusing to delete {p}: it is not inside the store {self.root}")
         try:
             os.rename(p, gone)
         except FileNotFoundError:
             return False
-        shutil.rmtree(gone, ignore_errors=True)
+        self._remove_tree(gone)
         return True
+
+
+def _is_live(live: set, task_id, key) -> bool:
+    """Whether gc keeps ``task_id``'s ``key`` (``live`` from ``_live_keys``)."""
+    return (task_id, key) in live or (task_id, None) in live
 
 
 # ------------------------------------------------------------------ stores at fsspec URLs
@@ -1282,6 +1494,9 @@ class RemoteStore(Store):
 
     def key_dir(self, task_id, key) -> str:
         return f"{self.root}/objects/{_safe(task_id, 'task id')}/{_check_key(key)}"
+
+    def where(self, task_id, key) -> str:
+        return self.url(self.key_dir(task_id, key))
 
     def _ls(self, path) -> list[str]:
         try:
@@ -1423,10 +1638,11 @@ class RemoteStore(Store):
         return self._read_json(f"{self.root}/refs/{_safe(task_id, 'task id')}.json")
 
     def _refs(self):
+        """``(task, ref)`` for every ref; ref None where it cannot be read (gc keeps all of that task)."""
         for name in self._ls(f"{self.root}/refs"):
-            ref = self._read_json(f"{self.root}/refs/{name}") if name.endswith(".json") else None
-            if ref:
-                yield name[:-len(".json")], ref
+            if name.endswith(".json"):
+                ref = self._read_json(f"{self.root}/refs/{name}")
+                yield name[:-len(".json")], ref if isinstance(ref, dict) else None
 
     def run_path(self, run_id, suffix=".json") -> str:
         return self.url(f"{self.root}/runs/{run_id}{suffix}")
@@ -1487,13 +1703,13 @@ class RemoteStore(Store):
         doomed = []
         for tid, key in self._each_key():
             committed = [p for p, _ in self._committed_attempts(tid, key)]
-            doomed += [(tid, key, path, (tid, key) in live, path == committed[0]) for path in
-                       (committed if (tid, key) not in live else committed[1:])]
+            doomed += [(tid, key, path, _is_live(live, tid, key), path == committed[0]) for path in
+                       (committed if not _is_live(live, tid, key) else committed[1:])]
         removed = []
         with self._gc_intent():
             live |= self._live_keys(keep_runs)  # a run or reader that started (or even finished) meanwhile
             for tid, key, path, extra_copy, first in doomed:
-                if extra_copy or (tid, key) not in live:
+                if extra_copy or not _is_live(live, tid, key):
                     try:
                         self.fs.rm_file(f"{path}/{MARKER}")  # no longer committed before any data goes
                     except FileNotFoundError:

@@ -2,9 +2,12 @@
 gc that never leaves the store, exports that never leave a partial file, a lost scheduler, workers
 started any way, runs that were killed. Each case gives one line and exit status 2, or completes."""
 import dataclasses
+import errno
+import hashlib
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 
@@ -15,7 +18,7 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 from fishflow.cli import main
 from fishflow.params import SECTIONS
 
-from conftest import REAL_CLIP, ROOT
+from conftest import ROOT
 
 
 def _one_line_error(capsys, argv, *needles):
@@ -152,3 +155,168 @@ def test_any_parameter_value_is_one_line_or_accepted(tmp_path, capsys, name, val
     err = capsys.readouterr().err
     assert code in (0, 2), err
     assert code == 0 or (err.count("\n") == 1 and err.startswith("fishflow: error: ")), err
+
+
+# ---------------------------------------------------------------- a store that checks what it reads
+SMALL = ["-S", "synthetic.frames=64", "-S", "synthetic.width=320", "-S", "synthetic.height=240", "-S", "source.chunk=16"]
+
+
+@pytest.fixture
+def small_flow(tmp_path):
+    """flows/fish.yaml up to `sprites`: a whole-flow run of it (no task named) recomputes every missing output."""
+    flow = yaml.safe_load((ROOT / "flows" / "fish.yaml").read_text())
+    ids = ["source", "background", "segment", "track", "sprites"]
+    flow["tasks"] = [t for t in flow["tasks"] if t["id"] in ids]
+    path = tmp_path / "small.yaml"
+    path.write_text(yaml.safe_dump(flow))
+    return path
+
+
+def _run(flow, store, *extra):
+    return main(["run", "--flow", str(flow), *SMALL, "--scheduler", "sync", "--store", str(store), *extra])
+
+
+def _digests(store):
+    """sha256 of each committed object's files (its marker and owner record, which hold times, aside),
+    by task."""
+    out = {}
+    for obj in sorted((store / "objects").glob("*/*")):
+        h = hashlib.sha256()
+        for f in sorted(p for p in obj.rglob("*") if p.is_file() and p.name not in ("_fishflow.json", "_owner.json")):
+            h.update(str(f.relative_to(obj)).encode() + b"\0" + f.read_bytes())
+        out[obj.parent.name] = (obj.name, h.hexdigest())
+    return out
+
+
+def _truncate(path, keep=40):
+    path.write_bytes(path.read_bytes()[:keep])
+
+
+def test_a_damaged_store_heals_in_one_run(tmp_path, small_flow, capsys):
+    """A deleted array (a table's column), a deleted output folder, a deleted array of frames, a truncated
+    marker and a truncated ref: status names each damage (and changes nothing), gc keeps what the
+    unreadable ref may name, and one run sets the damaged objects aside and recomputes them, to outputs
+    whose files hash as a clean run's do."""
+    clean, store = tmp_path / "clean", tmp_path / "store"
+    assert _run(small_flow, clean) == 0 and _run(small_flow, store) == 0
+    expected = _digests(clean)
+    assert _digests(store) == expected  # the comparison holds between two clean runs
+    obj = {tid: key for tid, (key, _) in expected.items()}
+    o = lambda tid: store / "objects" / tid / obj[tid]  # noqa: E731
+    shutil.rmtree(o("segment") / "blobs" / "area")  # an array
+    shutil.rmtree(o("track") / "mask")  # an output folder
+    shutil.rmtree(o("source") / "frames")
+    _truncate(o("sprites") / "_fishflow.json")
+    _truncate(store / "refs" / "background.json")
+    capsys.readouterr()
+    assert main(["status", "--flow", str(small_flow), *SMALL, "--store", str(store)]) == 0
+    st = capsys.readouterr().out
+    for tid, says in [("source", "output 'frames' is missing"), ("segment", "output 'blobs' has lost its column 'area'"),
+                      ("track", "output 'mask' is missing"), ("sprites", "its marker _fishflow.json is unreadable")]:
+        line = next(ln for ln in st.splitlines() if ln.startswith(tid + " "))
+        assert "stale" in line and says in line, st
+    assert not any((store / "quarantine").iterdir())  # status only reads
+    assert main(["gc", "--keep", "0", "--flow", str(small_flow), "--store", str(store)]) == 0
+    assert (o("background") / "_fishflow.json").exists()  # its ref cannot be read: kept
+    assert _run(small_flow, store) == 0
+    out = capsys.readouterr().out
+    assert "background       cached" in out and "set aside in quarantine/ and recomputed" in out, out
+    assert _digests(store) == expected
+    assert sorted(p.name.split("-")[0] for p in (store / "quarantine").iterdir()) == ["segment", "source", "sprites",
+                                                                                       "track"]
+    assert json.loads((store / "refs" / "background.json").read_text())["key"] == obj["background"]  # mended
+    assert main(["status", "--flow", str(small_flow), *SMALL, "--store", str(store)]) == 0
+    assert capsys.readouterr().out.count("up to date") == 5
+    assert main(["gc", "--keep", "1", "--flow", str(small_flow), "--store", str(store)]) == 0
+    assert not any((store / "quarantine").iterdir()) and _digests(store) == expected
+
+
+def test_a_truncated_ref_does_not_crash_gc_and_keeps_its_task(tmp_path, small_flow, capsys):
+    store = tmp_path / "store"
+    assert _run(small_flow, store) == 0
+    assert _run(small_flow, store, "-S", "segment.threshold=30") == 0  # a second segment, track, sprites
+    _truncate(store / "refs" / "segment.json", 10)
+    (store / "refs" / "track.json").write_text("[1, 2]")  # JSON, but not a ref
+    assert main(["gc", "--keep", "0", "--flow", str(small_flow), "--store", str(store)]) == 0
+    out = capsys.readouterr().out
+    assert len(list((store / "objects" / "segment").iterdir())) == 2, out  # both kept
+    assert len(list((store / "objects" / "track").iterdir())) == 2, out
+    assert len(list((store / "objects" / "sprites").iterdir())) == 1, out  # its ref is fine: the old one went
+
+
+def test_an_input_removed_while_a_task_runs_is_one_line(tmp_path, small_flow, capsys, monkeypatch):
+    """`source` is deleted while `track` reads from it: one line naming the task and the path, exit 2,
+    nothing of `track` committed or left in staging; the next run recomputes both."""
+    from fishflow import engine
+
+    store = tmp_path / "store"
+    assert main(["run", "segment", "--flow", str(small_flow), *SMALL, "--scheduler", "sync", "--store", str(store)]) == 0
+    src = next((store / "objects" / "source").iterdir())
+    real = engine.Context.input_location
+
+    def location_then_removed(self, name):
+        loc = real(self, name)
+        if self.name == "track" and name == "truth_mask":
+            shutil.rmtree(src)  # after the task has its location, before it reads there
+        return loc
+
+    monkeypatch.setattr(engine.Context, "input_location", location_then_removed)
+    capsys.readouterr()
+    err = _one_line_error(capsys, ["run", "--flow", str(small_flow), *SMALL, "--scheduler", "sync", "--store", str(store)],
+                          "task 'track' failed: its input 'truth", f"(the output of 'source', {src}) was removed while "
+                          "the task ran", "run again")
+    assert "Traceback" not in err
+    assert not (store / "objects" / "track").exists() and not any((store / "staging").iterdir())
+    monkeypatch.undo()
+    assert _run(small_flow, store) == 0
+    assert "source           ran" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------- gc never leaves the store
+def _outside(tmp_path, name):
+    d = tmp_path / name
+    (d / "sub").mkdir(parents=True)
+    (d / "a.txt").write_text("keep me")
+    (d / "sub" / "b.txt").write_text("keep me too")
+    return d
+
+
+def _intact(d):
+    return (d / "a.txt").read_text() == "keep me" and (d / "sub" / "b.txt").read_text() == "keep me too"
+
+
+def test_gc_never_follows_a_link_out_of_the_store(tmp_path, small_flow, capsys):
+    """Links in objects/ (a task folder, a key folder) and in staging/ to folders outside: gc removes the
+    links and leaves what they point to intact; nothing is left behind in staging/ and the next gc has
+    nothing to say; a run on such a store goes ahead."""
+    store = tmp_path / "store"
+    assert main(["run", "source", "--flow", str(small_flow), *SMALL, "--scheduler", "sync", "--store", str(store)]) == 0
+    task_dir, key_dir, staged = (_outside(tmp_path, n) for n in ("task_dir", "key_dir", "staged"))
+    (store / "objects" / "evil_task").symlink_to(task_dir)
+    (store / "objects" / "source" / ("ab" * 12)).symlink_to(key_dir)
+    (store / "staging" / "source-0123-link").symlink_to(staged)
+    capsys.readouterr()
+    assert main(["gc", "--keep", "0", "--flow", str(small_flow), "--store", str(store)]) == 0
+    out = capsys.readouterr().out
+    assert all(_intact(d) for d in (task_dir, key_dir, staged)), out
+    assert not any(os.path.islink(p) for p in (store / "objects").rglob("*")), out
+    assert not any((store / "staging").iterdir()), out
+    assert "what it points to is left alone" in out, out
+    assert main(["gc", "--keep", "0", "--flow", str(small_flow), "--store", str(store)]) == 0
+    assert capsys.readouterr().out.strip() == "gc: 0 entries removed"
+    (store / "objects" / "source").rename(store / "objects" / "source_real")
+    (store / "objects" / "source").symlink_to(task_dir)  # a run refuses to read through it, and removes it
+    assert main(["run", "source", "--flow", str(small_flow), *SMALL, "--scheduler", "sync", "--store", str(store)]) == 0
+    assert _intact(task_dir) and not (store / "objects" / "source").is_symlink()
+
+
+def test_gc_refuses_a_store_folder_that_leads_out_of_the_store(tmp_path, small_flow, capsys):
+    store = tmp_path / "store"
+    assert main(["run", "source", "--flow", str(small_flow), *SMALL, "--scheduler", "sync", "--store", str(store)]) == 0
+    elsewhere = tmp_path / "elsewhere"
+    (store / "objects").rename(elsewhere)
+    (store / "objects").symlink_to(elsewhere)
+    before = sorted(p.relative_to(elsewhere) for p in elsewhere.rglob("*"))
+    _one_line_error(capsys, ["gc", "--keep", "0", "--flow", str(small_flow), "--store", str(store)],
+                    "leads out of the store", "fishflow deletes only inside the store")
+    assert sorted(p.relative_to(elsewhere) for p in elsewhere.rglob("*")) == before
