@@ -129,7 +129,7 @@ def cmd_run(args):
     report: list[str] = []
     try:
         store.wait_for_gc()  # ...or, if a gc was already deleting, it has finished before anything is looked up
-        store.clean_staging([(i.id, i.key) for i in instances.values()])  # dead runs' debris of these keys
+        _clean_up_after_the_dead(store, run_id, [(i.id, i.key) for i in instances.values()])
         need = engine.to_run(store, instances, set(args.tasks) if args.tasks else None)
         idle = not need
         with _runner_for(args, idle) as runner:
@@ -165,6 +165,15 @@ def cmd_run(args):
     print(f"done: {ran} ran, {len(done) - ran - skipped} cached{f', {skipped} skipped' if skipped else ''} in "
           f"{record['seconds']:.1f}s; record {store.run_path(run_id)}")
     return 0
+
+
+def _clean_up_after_the_dead(store, run_id, keys):
+    """At a run's start: the records of runs that were killed are marked dead, and the debris of dead
+    runs (staging of these ``keys``; of every key in a local store) is removed."""
+    dead = store.mark_dead_runs(run_id)
+    if dead:
+        print(f"marked {len(dead)} killed run{'s' if len(dead) > 1 else ''} dead: {', '.join(dead)}", flush=True)
+    store.clean_staging(keys)
 
 
 def cmd_status(args):
@@ -214,7 +223,7 @@ def cmd_sweep(args):
     t0, done = time.perf_counter(), {}
     try:
         store.wait_for_gc()
-        store.clean_staging([(i.id, k) for k, i in planned.items()])
+        _clean_up_after_the_dead(store, run_id, [(i.id, k) for k, i in planned.items()])
         idle = all(store.committed(i.id, k) for k, i in planned.items())
         with _runner_for(args, idle, progress=False) as runner:
             # no need given: a sweep recomputes every missing output, so its table has every task's metrics

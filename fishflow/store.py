@@ -512,7 +512,11 @@ class RawChunks:
         else:
             buf = data.reshape(-1).view(np.uint8)
         path = self.path(coords)
-        path.parent.mkdir(parents=True, exist_ok=True)
+        if not path.parent.is_dir():
+            if not self.root.is_dir():  # removed (an aborted attempt): never made again by a late write
+                raise FileNotFoundError(errno.ENOENT, "the array was removed while it was being written",
+                                        str(self.root))
+            path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:12]}.part")
         try:
             if not (self.direct and self._write_direct(tmp, buf, self.chunk_bytes)):
@@ -601,14 +605,32 @@ def local_output(location: str):
         fs.put_file(path, remote)
 
 
-def _pid_alive(pid: int) -> bool:
+def _pid_alive(pid: int, since: float | None = None) -> bool:
+    """Whether process ``pid`` of this host is alive; with ``since`` (a time.time() the process was
+    already running at), a process that started later (Linux's /proc tells) is another one that was
+    given the same pid, and the one asked about is gone."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
     except PermissionError:
-        return True
+        pass
+    if since is not None:
+        started = _process_start(pid)
+        if started is not None and started > float(since) + 2.0:  # /proc/stat's boot time is whole seconds
+            return False
     return True
+
+
+def _process_start(pid: int) -> float | None:
+    """When process ``pid`` started (time.time() scale), from /proc; None where there is no /proc."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        boot = next(float(ln.split()[1]) for ln in Path("/proc/stat").read_text().splitlines()
+                    if ln.startswith("btime "))
+        return boot + int(fields[19]) / os.sysconf("SC_CLK_TCK")  # field 22, starttime, in clock ticks
+    except (OSError, ValueError, IndexError, StopIteration):
+        return None
 
 
 # A running attempt rewrites its owner file every HEARTBEAT seconds. An uncommitted attempt whose owner
@@ -628,7 +650,7 @@ def _is_dead(owner, host) -> bool:
     if owner is None:
         return True
     if owner.get("host") == host:
-        return not _pid_alive(int(owner["pid"]))
+        return not _pid_alive(int(owner["pid"]), since=owner.get("started"))
     alive = owner.get("alive")  # owners written before heartbeats existed have none: kept
     return alive is not None and time.time() - float(alive) > STALE_AFTER
 
@@ -638,13 +660,17 @@ RUN_MAX_AGE = 86400.0  # a "running" record of another host older than this is a
 
 
 def _in_progress(rec) -> bool:
-    """A run (or reader) record with status ``running`` whose process is alive (this host) or that
-    started less than ``RUN_MAX_AGE`` s ago (another host)."""
-    if rec.get("status") != "running" or "pid" not in rec:
+    """A run (or reader) record with status ``running`` whose process is alive (this host: the same
+    process, not a later one with its pid) or that started less than ``RUN_MAX_AGE`` s ago (another
+    host)."""
+    if not isinstance(rec, dict) or rec.get("status") != "running" or "pid" not in rec:
         return False
-    if rec.get("host") == socket.gethostname():
-        return _pid_alive(int(rec["pid"]))
-    return time.time() - float(rec.get("started", 0)) < RUN_MAX_AGE
+    try:
+        if rec.get("host") == socket.gethostname():
+            return _pid_alive(int(rec["pid"]), since=float(rec.get("started", 0)) or None)
+        return time.time() - float(rec.get("started", 0)) < RUN_MAX_AGE
+    except (TypeError, ValueError):
+        return False  # a record that is not one of ours
 
 
 def _running_keys(records):
@@ -1224,12 +1250,32 @@ class Store:
     def runs(self) -> list[dict]:
         return self._list_json("runs")
 
+    def mark_dead_runs(self, by: str) -> list[str]:
+        """Mark the records of runs that were killed (status ``running``, and no longer in progress: their
+        process gone from this host, or another host's run older than ``RUN_MAX_AGE``) as ``dead``;
+        ``by`` is the run that found them. Returns their ids."""
+        found = []
+        for name, rec in self._named_json("runs"):
+            if not isinstance(rec, dict) or rec.get("status") != "running" or "pid" not in rec or _in_progress(rec):
+                continue
+            rec["status"] = "dead"
+            rec["error"] = (f"the run's process (pid {rec.get('pid')} on {rec.get('host')}) was gone when run {by} "
+                            f"started: it was killed, or its machine stopped")
+            self.put_text(f"runs/{name}", _dumps(rec))
+            found.append(str(rec.get("run", name[:-len(".json")])))
+        return found
+
     def _list_json(self, sub) -> list[dict]:
         """The JSON records in ``<root>/<sub>/``, in name order; a torn or vanished one is skipped."""
+        return [rec for _, rec in self._named_json(sub)]
+
+    def _named_json(self, sub) -> list[tuple[str, object]]:
+        """``(file name, record)`` of the JSON records in ``<root>/<sub>/``, in name order; a torn or
+        vanished one is skipped."""
         out = []
         for p in sorted((self.root / sub).glob("*.json")):
             try:
-                out.append(json.loads(p.read_text()))
+                out.append((p.name, json.loads(p.read_text())))
             except (OSError, ValueError):
                 continue
         return out
@@ -1647,10 +1693,10 @@ class RemoteStore(Store):
     def run_path(self, run_id, suffix=".json") -> str:
         return self.url(f"{self.root}/runs/{run_id}{suffix}")
 
-    def _list_json(self, sub) -> list[dict]:
-        recs = (self._read_json(f"{self.root}/{sub}/{name}") for name in self._ls(f"{self.root}/{sub}")
+    def _named_json(self, sub) -> list[tuple[str, object]]:
+        recs = ((name, self._read_json(f"{self.root}/{sub}/{name}")) for name in self._ls(f"{self.root}/{sub}")
                 if name.endswith(".json"))
-        return [r for r in recs if r is not None]
+        return [(name, r) for name, r in recs if r is not None]
 
     def remove_file(self, rel: str):
         try:

@@ -10,6 +10,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 
 import pytest
 import yaml
@@ -320,3 +321,59 @@ def test_gc_refuses_a_store_folder_that_leads_out_of_the_store(tmp_path, small_f
     _one_line_error(capsys, ["gc", "--keep", "0", "--flow", str(small_flow), "--store", str(store)],
                     "leads out of the store", "fishflow deletes only inside the store")
     assert sorted(p.relative_to(elsewhere) for p in elsewhere.rglob("*")) == before
+
+
+# ---------------------------------------------------------------- runs that were killed
+def test_killed_runs_are_marked_dead_and_their_staging_removed_at_the_next_run(tmp_path, small_flow, capsys):
+    import socket
+
+    from fishflow.store import OWNER
+
+    store = tmp_path / "store"
+    assert main(["run", "source", "--flow", str(small_flow), *SMALL, "--scheduler", "sync", "--store", str(store)]) == 0
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait()
+    host, now = socket.gethostname(), time.time()
+    records = {"killed": dict(host=host, pid=gone.pid, started=now - 60),
+               "pid_reused": dict(host=host, pid=os.getpid(), started=1000.0),  # this pid is a later process
+               "elsewhere_long_ago": dict(host="another-host", pid=1, started=now - 3 * 86400),
+               "alive": dict(host=host, pid=os.getpid(), started=now - 1),
+               "finished": dict(host=host, pid=gone.pid, started=now - 60, status="ok")}
+    for name, rec in records.items():
+        rec = {"run": name, "status": "running", "tasks": [], **rec}
+        (store / "runs" / f"0-{name}.json").write_text(json.dumps(rec))
+    staging = store / "staging"
+    (staging / "source-abc-dead0001").mkdir()
+    (staging / "source-abc-dead0001" / OWNER).write_text(json.dumps({"host": host, "pid": gone.pid, "started": now}))
+    (staging / "track-abc-noowner1" / "mask" / "c").mkdir(parents=True)  # a write after its attempt was removed
+    (staging / ".segment-abc-born0001.new").mkdir()  # being born this instant: kept
+    (staging / "sprites-abc-live0001").mkdir()
+    (staging / "sprites-abc-live0001" / OWNER).write_text(json.dumps({"host": host, "pid": os.getpid(), "started": now}))
+    capsys.readouterr()
+    assert main(["run", "source", "--flow", str(small_flow), *SMALL, "--scheduler", "sync", "--store", str(store)]) == 0
+    assert "marked 3 killed runs dead" in capsys.readouterr().out
+    status = {n: json.loads((store / "runs" / f"0-{n}.json").read_text()) for n in records}
+    assert {n: r["status"] for n, r in status.items()} == {"killed": "dead", "pid_reused": "dead",
+                                                           "elsewhere_long_ago": "dead", "alive": "running",
+                                                           "finished": "ok"}
+    assert f"pid {gone.pid}" in status["killed"]["error"] and "was gone when run" in status["killed"]["error"]
+    assert sorted(p.name for p in staging.iterdir()) == [".segment-abc-born0001.new", "sprites-abc-live0001"]
+
+
+def test_a_full_disk_leaves_no_staging_folder_behind(tmp_path, monkeypatch):
+    import pathlib
+
+    from fishflow.store import OWNER, Store
+
+    st = Store(tmp_path / "store")
+    real = pathlib.Path.write_text
+
+    def full(self, *a, **kw):
+        if self.name == OWNER:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(self, *a, **kw)
+
+    monkeypatch.setattr(pathlib.Path, "write_text", full)
+    with pytest.raises(OSError, match="No space left"):
+        st.staging("source", "ab" * 12)
+    assert not any((tmp_path / "store" / "staging").iterdir())
