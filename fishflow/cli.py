@@ -11,6 +11,7 @@ import os
 import socket
 import sys
 import time
+import uuid
 from pathlib import Path
 
 import numpy as np
@@ -392,13 +393,36 @@ def _export(store, tid, inst, out, args, fps=lambda: None):
         if allowed == (".npy",) and kind == "frames":
             what = f"a {arr.dtype} array of shape {arr.shape}, not colour frames"
         raise FishflowError(f"--out {args.out}: {tid}.{out} is {what}; name the file with {' or '.join(allowed)}")
-    dest.parent.mkdir(parents=True, exist_ok=True)
+    if dest.is_dir():
+        raise FishflowError(f"--out {args.out} is a folder: name the file to write, e.g. {dest / (tid + allowed[0])}")
+    if os.path.lexists(dest) and not args.force:
+        raise FishflowError(f"--out {args.out} already exists: give --force to overwrite it, or another name")
+    # written beside the destination under a hidden name and renamed over it at the end: a failed
+    # export (a full disk) leaves no partial file, and an existing file stays as it was
+    tmp = dest.with_name(f".{dest.stem}.{uuid.uuid4().hex[:8]}.part{dest.suffix}")
+    try:
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        note = _write_export(c, out, kind, arr, tmp, fps)
+        os.replace(tmp, dest)
+    except OSError as e:
+        why = e.strerror or str(e) or type(e).__name__
+        raise FishflowError(f"export of {tid}.{out} to {dest} failed: {why}; nothing was written there") from None
+    finally:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+    print(f"wrote {dest} ({tid}.{out}, {kind}{note})")
+    return 0
+
+
+def _write_export(c, out, kind, arr, path, fps) -> str:
+    """Write output ``out`` of the committed ``c`` to the file ``path`` (its suffix says how); returns a
+    note for the message. An OSError (a full disk) is the caller's to report."""
     note = ""
     if kind == "table":
-        write_csv(c.table(out), dest)
+        write_csv(c.table(out), path)
     elif kind in ("array", "frames"):
-        if dest.suffix.lower() in (".mp4", ".avi"):
-            from .video import VideoWriter
+        if path.suffix.lower() in (".mp4", ".avi"):
+            from .video import VideoWriter, frame_count
 
             rate = fps()
             if rate is None:
@@ -409,20 +433,23 @@ def _export(store, tid, inst, out, args, fps=lambda: None):
             pad = ((0, h % 2), (0, w_ % 2), (0, 0))  # the codecs take even sizes: pad, never crop
             if h % 2 or w_ % 2:
                 note += f"; {w_}x{h} padded to {w_ + w_ % 2}x{h + h % 2} (the codec needs even sizes)"
-            with VideoWriter(dest, rate, (w_ + w_ % 2, h + h % 2)) as w:
+            with VideoWriter(path, rate, (w_ + w_ % 2, h + h % 2)) as w:
                 for s in range(0, arr.shape[0], arr.chunks[0]):
                     for f in arr[s:s + arr.chunks[0]]:
                         w.write(np.pad(f[..., :3], pad, mode="edge") if h % 2 or w_ % 2 else f[..., :3])
+            # OpenCV's writer says nothing when a write fails (a full disk): the file is read back
+            if frame_count(path) != arr.shape[0]:
+                raise OSError(f"the video written holds {frame_count(path)} of {arr.shape[0]} frames (is the disk "
+                              f"full?)")
         else:
-            np.save(dest, arr[...], allow_pickle=False)
+            np.save(path, arr[...], allow_pickle=False)
     elif kind == "symmetric":
-        np.save(dest, c.load(out), allow_pickle=False)
+        np.save(path, c.load(out), allow_pickle=False)
     elif kind == "arrays":
-        np.savez(dest, **c.arrays(out))
+        np.savez(path, **c.arrays(out))
     else:
-        dest.write_bytes(c.bytes(out))
-    print(f"wrote {dest} ({tid}.{out}, {kind}{note})")
-    return 0
+        path.write_bytes(c.bytes(out))
+    return note
 
 
 def write_csv(table: dict, dest):
@@ -566,6 +593,7 @@ def build_parser() -> argparse.ArgumentParser:
                                          "colour frames to .mp4 or .avi")
     p.add_argument("name", metavar="TASK[.OUTPUT]")
     p.add_argument("--out", required=True, metavar="FILE")
+    p.add_argument("--force", action="store_true", help="overwrite FILE if it exists")
     _common(p, scheduler=False)
     p.set_defaults(fn=cmd_export)
     p = sub.add_parser("gc", help="remove store entries that no recent run refers to")

@@ -24,7 +24,7 @@ import numpy as np  # noqa: E402
 from .errors import FishflowError
 from .store import aligned_empty
 
-__all__ = ["VideoInfo", "probe", "fingerprint", "read_range", "iter_blocks", "VideoWriter", "write_gif",
+__all__ = ["VideoInfo", "probe", "fingerprint", "frame_count", "read_range", "iter_blocks", "VideoWriter", "write_gif",
            "IMAGE_EXTS"]
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
@@ -94,6 +94,16 @@ def probe(path, fps_default: float = 25.0) -> VideoInfo:
                 raise FishflowError(f"source {p} is truncated or corrupt: its header says {n} frames, "
                                     f"only {readable} can be read")
         return VideoInfo(str(p), "video", n, w or frame.shape[1], h or frame.shape[0], fps, fourcc=_fourcc(cap))
+    finally:
+        cap.release()
+
+
+def frame_count(path) -> int:
+    """The frames a video file's header says it holds (0 where OpenCV cannot open it): how a writer's
+    output is checked, since ``cv2.VideoWriter`` says nothing when a write fails."""
+    cap = cv2.VideoCapture(str(path))
+    try:
+        return int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0) if cap.isOpened() else 0
     finally:
         cap.release()
 

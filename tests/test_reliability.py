@@ -323,6 +323,86 @@ def test_gc_refuses_a_store_folder_that_leads_out_of_the_store(tmp_path, small_f
     assert sorted(p.relative_to(elsewhere) for p in elsewhere.rglob("*")) == before
 
 
+# ---------------------------------------------------------------- exports
+@pytest.fixture
+def export_argv(tmp_path, small_flow):
+    """``fishflow export`` arguments for a store with the small flow run."""
+    store = tmp_path / "store"
+    assert _run(small_flow, store) == 0
+    return lambda *args: ["export", *args, "--flow", str(small_flow), *SMALL, "--store", str(store)]
+
+
+def _no_partial_files(folder):
+    return [p.name for p in folder.iterdir() if ".part" in p.name] == []
+
+
+def test_export_refuses_to_overwrite_without_force(tmp_path, export_argv, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    dest = out / "fish.csv"
+    dest.write_text("mine")
+    _one_line_error(capsys, export_argv("track.fish", "--out", str(dest)), "already exists: give --force to overwrite it")
+    assert dest.read_text() == "mine"
+    assert main(export_argv("track.fish", "--out", str(dest), "--force")) == 0
+    assert dest.read_text().startswith("frame,") and _no_partial_files(out)
+    (out / "a.csv").mkdir()
+    _one_line_error(capsys, export_argv("track.fish", "--out", str(out / "a.csv"), "--force"), "is a folder")
+
+
+def _full_disk_after(n_bytes):
+    """A write that writes up to ``n_bytes`` of what it is given and then fails as a full disk does."""
+    def write(f, data):
+        f.write(bytes(memoryview(data).cast("B")[:n_bytes]))
+        raise OSError(errno.ENOSPC, "No space left on device")
+    return write
+
+
+@pytest.mark.parametrize("what, suffix", [("source.frames", ".npy"), ("track.fish", ".csv"),
+                                          ("source.frames", ".mp4"), ("distance", None)])
+def test_an_export_to_a_full_disk_leaves_no_partial_file(tmp_path, export_argv, capsys, monkeypatch, what, suffix):
+    """Each writer fails part way as on a full disk (numpy's array write, the CSV writer, the video
+    writer's frames; and OpenCV's silent failure: a video that holds fewer frames than written): one
+    line naming the destination, exit 2, and no file at --out (nor a temporary one beside it); an
+    existing file given --force stays as it was."""
+    import numpy as np
+
+    from fishflow import cli, video
+
+    out = tmp_path / "out"
+    out.mkdir()
+    if suffix == ".npy":
+        monkeypatch.setattr(np.lib.format, "write_array", lambda f, a, **kw: _full_disk_after(1000)(f, a.tobytes()))
+    elif suffix == ".csv":
+        def write_csv(table, path):
+            with open(path, "wb") as f:
+                _full_disk_after(10)(f, b"frame,x,y\n0,1,2\n")
+
+        monkeypatch.setattr(cli, "write_csv", write_csv)
+    elif suffix == ".mp4":
+        real_write = video.VideoWriter.write
+        count = [0]
+
+        def write(self, frame):
+            count[0] += 1
+            if count[0] > 5:
+                raise OSError(errno.ENOSPC, "No space left on device")
+            real_write(self, frame)
+
+        monkeypatch.setattr(video.VideoWriter, "write", write)
+    else:  # OpenCV's writer fails without a word
+        what, suffix = "source.frames", ".avi"
+        monkeypatch.setattr(video, "frame_count", lambda path: 3)
+    dest = out / f"x{suffix}"
+    err = _one_line_error(capsys, export_argv(what, "--out", str(dest)), f"to {dest} failed", "nothing was written there")
+    assert ("No space left on device" in err) != (what == "source.frames" and suffix == ".avi"), err
+    assert not dest.exists() and _no_partial_files(out), list(out.iterdir())
+    dest.write_bytes(b"before")
+    assert main(export_argv(what, "--out", str(dest), "--force")) == 2
+    assert dest.read_bytes() == b"before" and _no_partial_files(out)
+    monkeypatch.undo()
+    assert main(export_argv(what, "--out", str(dest), "--force")) == 0 and dest.read_bytes() != b"before"
+
+
 # ---------------------------------------------------------------- runs that were killed
 def test_killed_runs_are_marked_dead_and_their_staging_removed_at_the_next_run(tmp_path, small_flow, capsys):
     import socket
