@@ -100,12 +100,26 @@ def _dask_report(runner, store, run_id):
     with tempfile.TemporaryDirectory(prefix="fishflow-report-") as tmp:
         local = os.path.join(tmp, "report.html")
         failed = False
+        report = performance_report(filename=local)
+        report.__enter__()
         try:
-            with performance_report(filename=local):
-                yield stored
-        except BaseException:
+            yield stored
+        except BaseException as e:
             failed = True
+            # the report asks the scheduler for its records: when the run failed because the scheduler went
+            # away, that waits for it and then fails too, and the run's own error is the one to report
+            if runner.lost() is None:
+                with contextlib.suppress(Exception):
+                    report.__exit__(type(e), e, e.__traceback__)
             raise
+        else:
+            try:
+                report.__exit__(None, None, None)
+            except Exception:
+                if runner.lost() is None:
+                    raise
+                print(f"no dask performance report: the dask scheduler at {runner.lost()} went away at the end "
+                      f"of the run", flush=True)
         finally:
             if os.path.exists(local):
                 try:

@@ -250,9 +250,26 @@ class Runner:
                 text_progress(futures)
             return self.client.gather(futures)
         except BaseException:  # interrupted, or one task failed: the others need not go on
-            with contextlib.suppress(Exception):
-                self.client.cancel(futures)
+            if self.lost() is None:  # (a client without its scheduler would wait for it to cancel them)
+                with contextlib.suppress(Exception):
+                    self.client.cancel(futures)
             raise
+
+    def lost(self, error: BaseException | None = None) -> str | None:
+        """Where the dask scheduler was, if this runner's client has lost it (the scheduler or its
+        machine went away: the client then cancels every future and tries to reconnect), or ``error``
+        is a future cancelled for that reason (the client may have reconnected since, to a scheduler
+        that knows nothing of the run); else None."""
+        if self.client is None:
+            return None
+        cancelled, seen = False, set()
+        while error is not None and not cancelled and id(error) not in seen:
+            seen.add(id(error))
+            cancelled = getattr(error, "reason", None) == "scheduler-connection-lost"
+            error = error.__cause__ or error.__context__
+        if not cancelled and self.client.status in ("running", "newly-created"):
+            return None
+        return self._address or getattr(self.client.scheduler, "address", None) or "the local cluster"
 
     @property
     def parallelism(self) -> int:
@@ -290,6 +307,9 @@ def connect(scheduler: str = "local", *, dashboard: bool = False, progress: bool
     from distributed import Client, LocalCluster
 
     logging.getLogger("distributed").setLevel(logging.ERROR)
+    # a client whose scheduler went away logs its failed reconnection, traceback and all: the run says
+    # it in one line (Runner.lost)
+    logging.getLogger("distributed.client").setLevel(logging.CRITICAL)
     if scheduler == "local":
         # distributed sets MALLOC_TRIM_THRESHOLD_=65536 in workers, which also switches off glibc's
         # dynamic mmap threshold: every frame-sized array is then a fresh mmap that page-faults in
@@ -316,14 +336,20 @@ def connect(scheduler: str = "local", *, dashboard: bool = False, progress: bool
         except BaseException:
             client.close()
             raise
+    runner = None
     try:
         client.register_plugin(_one_thread_plugin(), name="fishflow-one-thread")
         if cluster is None:
             plugin = same_source_plugin()
             client.register_plugin(plugin, name=plugin.name)
-        yield Runner(client, "distributed", progress, **({} if cluster is not None else
-                                                          {"checked": checked, "address": scheduler}))
+        runner = Runner(client, "distributed", progress, **({} if cluster is not None else
+                                                            {"checked": checked, "address": scheduler}))
+        yield runner
     finally:
-        client.close()
+        if runner is not None and runner.lost():
+            with contextlib.suppress(Exception):  # nothing to tell a scheduler that is gone
+                client.close(timeout=2)
+        else:
+            client.close()
         if cluster is not None:
             cluster.close()

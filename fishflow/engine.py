@@ -285,9 +285,9 @@ class Outcome:
 
 
 def run_instance(store: Store, inst: Instance, runner, log) -> Outcome:
-    """Run ``inst`` unless its output is committed. An I/O failure (the store or a file went away) and
-    an input removed while the task ran each become one clear error naming the task; what finished
-    before it stays committed."""
+    """Run ``inst`` unless its output is committed. An I/O failure (the store or a file went away), an
+    input removed while the task ran, and a lost dask scheduler each become one clear error naming
+    the task; what finished before it stays committed."""
     return _errors_named(f"task '{inst.id}'", store, runner, [inst], _run_instance, store, inst, runner, log)
 
 
@@ -295,6 +295,10 @@ def _errors_named(what, store, runner, insts, fn, *args):
     try:
         return fn(*args)
     except Exception as e:
+        lost = getattr(runner, "lost", lambda e: None)(e)
+        if lost:
+            raise FishflowError(f"the dask scheduler at {lost} went away during {what}; nothing of it was "
+                                f"committed; the tasks committed before it are kept: run again to resume") from None
         if not isinstance(e, FishflowError):
             gone = _gone_inputs(store, insts)
             if gone:

@@ -1,6 +1,7 @@
 """Hostile but realistic input and damage: parameters that validate only when sane, a store that heals,
 gc that never leaves the store, exports that never leave a partial file, a lost scheduler, workers
 started any way, runs that were killed. Each case gives one line and exit status 2, or completes."""
+import contextlib
 import dataclasses
 import errno
 import hashlib
@@ -19,7 +20,7 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 from fishflow.cli import main
 from fishflow.params import SECTIONS
 
-from conftest import ROOT
+from conftest import ROOT, _n_workers, free_port
 
 
 def _one_line_error(capsys, argv, *needles):
@@ -401,6 +402,70 @@ def test_an_export_to_a_full_disk_leaves_no_partial_file(tmp_path, export_argv, 
     assert dest.read_bytes() == b"before" and _no_partial_files(out)
     monkeypatch.undo()
     assert main(export_argv(what, "--out", str(dest), "--force")) == 0 and dest.read_bytes() != b"before"
+
+
+# ---------------------------------------------------------------- a lost scheduler
+@contextlib.contextmanager
+def _cluster(worker_args=(), workers=2):
+    """A `dask scheduler` and `workers` one-thread `dask worker` processes on loopback (``worker_args``
+    added to theirs): yields (address, scheduler process). Workers are stopped before the scheduler."""
+    port = free_port()
+    env = {**os.environ, "DASK_DISTRIBUTED__WORKER__DAEMON": "False",
+           "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
+    quiet = dict(stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, cwd=ROOT)
+    sched = subprocess.Popen(["dask", "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+                             **quiet)
+    procs = []
+    try:
+        while not _listening(port):
+            time.sleep(0.1)
+        procs = [subprocess.Popen(["dask", "worker", f"tcp://127.0.0.1:{port}", "--nthreads", "1", "--no-dashboard",
+                                   "--host", "127.0.0.1", *worker_args], **quiet) for _ in range(workers)]
+        while _n_workers(port) < workers:
+            time.sleep(0.1)
+        yield f"tcp://127.0.0.1:{port}", sched
+    finally:
+        for group in (procs, [sched]):
+            for p in group:
+                p.terminate()
+            for p in group:
+                p.wait(timeout=60)
+
+
+def _listening(port):
+    import socket
+
+    try:
+        socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+        return True
+    except OSError:
+        return False
+
+
+@pytest.mark.slow
+def test_a_scheduler_killed_mid_run_is_one_line(tmp_path):
+    """The scheduler of a `--scheduler tcp://...` cluster is killed while `source` runs on it: one line
+    naming the scheduler and the task, exit 2, no traceback (the performance report's exit among
+    them), nothing committed; the run's record says failed, and the next run leaves no debris."""
+    store = tmp_path / "store"
+    args = [sys.executable, "-m", "fishflow", "run", "source", "-S", "synthetic.frames=2000", "-S", "synthetic.width=320",
+            "-S", "synthetic.height=240", "--store", str(store)]
+    with _cluster() as (address, sched):
+        run = subprocess.Popen(args + ["--scheduler", address], cwd=ROOT, stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True)
+        while run.poll() is None and not (store.joinpath("staging").is_dir() and any(store.joinpath("staging").iterdir())):
+            time.sleep(0.02)
+        time.sleep(0.5)
+        assert run.poll() is None, "the run ended before the scheduler could be killed"
+        sched.kill()
+        out, err = run.communicate(timeout=120)
+    assert run.returncode == 2 and err.count("\n") == 1, err
+    assert f"the dask scheduler at {address} went away during task 'source'" in err and "run again to resume" in err
+    assert not (store / "objects" / "source").exists()
+    rec, = [json.loads(p.read_text()) for p in (store / "runs").glob("*.json")]
+    assert rec["status"] == "failed" and "went away" in rec["error"]
+    subprocess.run(args + ["--scheduler", "sync"], cwd=ROOT, check=True, capture_output=True)
+    assert not any((store / "staging").iterdir())
 
 
 # ---------------------------------------------------------------- runs that were killed
