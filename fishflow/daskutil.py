@@ -25,10 +25,24 @@ def _one_thread_plugin():
         name = "fishflow-one-thread"
 
         def setup(self, worker=None):
+            import os
             import sys
 
             import cv2
 
+            # However the worker was started (a LocalCluster's or a `dask worker` nanny sets these
+            # before it starts; `dask worker --no-nanny` does not): BLAS and OpenMP libraries loaded
+            # from now on read these, those loaded already are limited through threadpoolctl. A
+            # distance map's GEMM tiles differ in their last bits on another BLAS thread count.
+            for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "BLIS_NUM_THREADS",
+                        "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS"):
+                os.environ[var] = "1"
+            try:
+                from threadpoolctl import threadpool_limits
+            except ImportError:
+                pass
+            else:
+                threadpool_limits(limits=1)
             cv2.setNumThreads(1)
             if "torch" in sys.modules:
                 sys.modules["torch"].set_num_threads(1)

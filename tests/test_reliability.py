@@ -468,6 +468,41 @@ def test_a_scheduler_killed_mid_run_is_one_line(tmp_path):
     assert not any((store / "staging").iterdir())
 
 
+# ---------------------------------------------------------------- workers started any way
+@pytest.mark.slow
+def test_a_distance_map_does_not_depend_on_how_workers_were_started(tmp_path):
+    """The full and gated distance maps of a 200-frame clip in 32-row tiles (28 GEMM tasks), from a
+    LocalCluster (its nanny sets one BLAS thread per worker before it starts) and from `dask worker
+    --no-nanny` processes (nothing set: the worker plugin sets it), are equal bit for bit (without the
+    plugin's limits, 7452 of the 40000 entries differed in their last bits)."""
+    import numpy as np
+
+    from fishflow.store import Store
+
+    from conftest import fishflow
+
+    args = ["-S", "synthetic.frames=200", "-S", "synthetic.width=320", "-S", "synthetic.height=240",
+            "-S", "distance.tile=32"]
+    upstream = tmp_path / "upstream"
+    assert main(["run", "features", *args, "--scheduler", "sync", "--store", str(upstream)]) == 0
+    stores = {}
+    for how in ("local", "no-nanny"):
+        store = stores[how] = tmp_path / how
+        for tid in ("posture", "features"):  # what distance_map reads; nothing upstream of them is needed
+            key_dir = next((upstream / "objects" / tid).iterdir())
+            shutil.copytree(key_dir, store / "objects" / tid / key_dir.name)
+        if how == "local":
+            r = fishflow("run", "distance_map", *args, store=store, check=0)
+        else:
+            with _cluster(["--no-nanny"]) as (address, _):
+                r = fishflow("run", "distance_map", *args, "--scheduler", address, store=store, check=0)
+        assert "distance_map     ran" in r.stdout, r.stdout
+    key = next((stores["local"] / "objects" / "distance_map").iterdir()).name
+    a, b = (Store(stores[h]).committed("distance_map", key) for h in ("local", "no-nanny"))
+    for name in ("full", "gated"):
+        np.testing.assert_array_equal(a.load(name), b.load(name), err_msg=name)
+
+
 # ---------------------------------------------------------------- runs that were killed
 def test_killed_runs_are_marked_dead_and_their_staging_removed_at_the_next_run(tmp_path, small_flow, capsys):
     import socket
