@@ -395,6 +395,10 @@ def _clip_fps(planned, store):
 def _export(store, tid, inst, out, args, fps=lambda: None):
     c = store.committed(tid, inst.key)
     if c is None:
+        damage = store.damage(tid, inst.key)
+        if damage:
+            raise FishflowError(f"the stored output of '{tid}' is damaged ({damage}): run 'fishflow run {tid}' to "
+                                f"recompute it")
         raise FishflowError(f"'{tid}' is not up to date for these parameters: run 'fishflow run {tid}' first")
     kind = c.kind(out)
     dest = Path(args.out)

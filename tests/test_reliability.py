@@ -217,7 +217,9 @@ def test_a_damaged_store_heals_in_one_run(tmp_path, small_flow, capsys):
                       ("track", "output 'mask' is missing"), ("sprites", "its marker _fishflow.json is unreadable")]:
         line = next(ln for ln in st.splitlines() if ln.startswith(tid + " "))
         assert "stale" in line and says in line, st
-    assert not any((store / "quarantine").iterdir())  # status only reads
+    _one_line_error(capsys, ["export", "track.mask", "--out", str(tmp_path / "mask.npy"), "--flow", str(small_flow),
+                             *SMALL, "--store", str(store)], "the stored output of 'track' is damaged (output 'mask'")
+    assert not any((store / "quarantine").iterdir())  # status and export only read
     assert main(["gc", "--keep", "0", "--flow", str(small_flow), "--store", str(store)]) == 0
     assert (o("background") / "_fishflow.json").exists()  # its ref cannot be read: kept
     assert _run(small_flow, store) == 0
