@@ -20,7 +20,7 @@ from . import engine
 from .errors import FishflowError, io_cause
 from .flow import load_flow
 from .params import load_params, parse_override, split_sweep_values
-from .store import open_store
+from .store import open_store, process_start
 
 __all__ = ["main"]
 
@@ -136,7 +136,7 @@ def cmd_run(args):
     run_id = store.new_run_id()
     record = {"run": run_id, "command": "run", "flow": flow.path, "params_files": files,
               "overrides": args.set, "params": params.as_dict(), "started": time.time(),
-              "host": socket.gethostname(), "pid": os.getpid(), "status": "running",
+              "host": socket.gethostname(), "pid": os.getpid(), "pid_start": process_start(), "status": "running",
               "tasks": [{"id": i.id, "key": i.key, "status": "planned"} for i in instances.values()]}
     store.write_run(run_id, record)  # first as "running": gc keeps what a run in progress uses
     t0 = time.perf_counter()
@@ -232,7 +232,7 @@ def cmd_sweep(args):
             # the parameters without the swept keys, and each point's values of those
             "params": _without(load_params(files, fixed).as_dict(), [k for k, _ in points[0]]),
             "points": [{k: v for k, v in pt} for pt in points],
-            "started": time.time(), "host": socket.gethostname(), "pid": os.getpid()}
+            "started": time.time(), "host": socket.gethostname(), "pid": os.getpid(), "pid_start": process_start()}
     store.write_run(run_id, dict(base, status="running",  # gc keeps what a run in progress uses
                                  tasks=[{"id": i.id, "key": k, "status": "planned"} for k, i in planned.items()]))
     t0, done = time.perf_counter(), {}

@@ -264,7 +264,7 @@ class Runner:
                 text_progress(futures)
             return self.client.gather(futures)
         except BaseException:  # interrupted, or one task failed: the others need not go on
-            if self.lost() is None:  # (a client without its scheduler would wait for it to cancel them)
+            if self.lost() is None:  # a client that lost its scheduler would wait out its reconnection
                 with contextlib.suppress(Exception):
                     self.client.cancel(futures)
             raise

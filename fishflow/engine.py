@@ -7,8 +7,10 @@ file fingerprint, and the engine schema version. A task whose key is committed i
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
+import os
 import threading
 import time
 import traceback
@@ -127,12 +129,23 @@ def clip_frame(params: Params) -> tuple[int, int, str]:
     (``source.path``, probed), else the synthetic clip's."""
     path = params["source"].path
     if path:
-        from .video import probe
-
-        info = probe(path)
-        return info.width, info.height, f"frame of {path}"
+        try:
+            st = os.stat(path)
+        except OSError:
+            st = None
+        return (*_video_size(path, st and (st.st_size, st.st_mtime_ns)), f"frame of {path}")
     syn = params["synthetic"]
     return syn.width, syn.height, "frame of the synthetic clip"
+
+
+@functools.lru_cache(maxsize=8)
+def _video_size(path, version):
+    """A video's width and height (px), probed once per ``version`` of the file (its size and time) in
+    this process: a sweep plans every point."""
+    from .video import probe
+
+    info = probe(path)
+    return info.width, info.height
 
 
 def check_frame(params: Params, instances: dict[str, Instance]):
@@ -154,7 +167,7 @@ def why_stale(store: Store, inst: Instance) -> str | None:
         return None
     damage = store.damage(inst.id, inst.key)
     if damage:
-        return f"its stored output is damaged ({damage}): it is set aside in quarantine/ and recomputed"
+        return f"its stored output is damaged ({damage}); a run sets it aside in quarantine/ and recomputes it"
     ref = store.read_ref(inst.id)
     if ref is None:
         return "never run" if not store.ref_damaged(inst.id) else "never run (its ref cannot be read)"
@@ -172,7 +185,8 @@ def why_stale(store: Store, inst: Instance) -> str | None:
         a, b = old_values.get(k, "<unset>"), new_values.get(k, "<unset>")
         if a != b:
             # a value the key leaves out (a video's path, how frames are written) is named, and marked
-            reasons.append(f"parameter {k} changed: {short(a, 300)} -> {short(b, 300)}{'' if k in keyed else ' (not part of the key)'}")
+            reasons.append(f"parameter {k} changed: {short(a, 300)} -> {short(b, 300)}"
+                           f"{'' if k in keyed else ' (not part of the key)'}")
     for k in sorted(set(old.get("inputs", {})) | set(inst.material["inputs"])):
         if old.get("inputs", {}).get(k) != inst.material["inputs"].get(k):
             reasons.append(f"input {k} ({inst.material['inputs'].get(k, '?').split('/')[0]}) changed")
@@ -295,7 +309,7 @@ def _errors_named(what, store, runner, insts, fn, *args):
     try:
         return fn(*args)
     except Exception as e:
-        lost = getattr(runner, "lost", lambda e: None)(e)
+        lost = runner.lost(e)
         if lost:
             raise FishflowError(f"the dask scheduler at {lost} went away during {what}; nothing of it was "
                                 f"committed; the tasks committed before it are kept: run again to resume") from None
@@ -312,10 +326,10 @@ def _errors_named(what, store, runner, insts, fn, *args):
 
 
 def _gone_inputs(store: Store, insts) -> str | None:
-    """What went of the inputs of ``insts`` (from outside them) since they were planned: the first
-    input whose committed output is no longer whole (removed, or damaged), said in a sentence; or
-    None. Zarr reads a chunk file that is not there as its fill value, so an input removed while a
-    task reads it may not fail the task at all: this is checked before every commit too."""
+    """The first input of ``insts`` (from outside them) whose committed output is no longer whole
+    (removed, or damaged) since they were planned, said in a sentence; or None. Zarr reads a chunk
+    file that is not there as its fill value, so an input removed while a task reads it may not fail
+    the task at all: this is checked before every commit too."""
     own = {i.key for i in insts}
     for inst in insts:
         for name, (up, key, _) in inst.inputs.items():

@@ -53,7 +53,7 @@ from .errors import FishflowError
 
 __all__ = ["Store", "RemoteStore", "open_store", "Staging", "Committed", "open_array", "read_block", "read_rows",
            "iter_row_blocks", "write_behind", "aligned_empty", "RawChunks", "raw_rows", "row_pieces", "chunk_views",
-           "write_chunk", "create_raw_array",
+           "write_chunk", "create_raw_array", "process_start",
            "read_symmetric", "write_block", "local_output", "MARKER"]
 
 MARKER = "_fishflow.json"
@@ -605,32 +605,36 @@ def local_output(location: str):
         fs.put_file(path, remote)
 
 
-def _pid_alive(pid: int, since: float | None = None) -> bool:
-    """Whether process ``pid`` of this host is alive; with ``since`` (a time.time() the process was
-    already running at), a process that started later (Linux's /proc tells) is another one that was
-    given the same pid, and the one asked about is gone."""
+def _pid_alive(pid: int, start=None) -> bool:
+    """Whether process ``pid`` of this host is alive; with ``start`` (its start time as
+    :func:`process_start` gave it), a process under that pid that started at another time is another
+    one, given the pid after the one asked about was gone."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
     except PermissionError:
         pass
-    if since is not None:
-        started = _process_start(pid)
-        if started is not None and started > float(since) + 2.0:  # /proc/stat's boot time is whole seconds
+    if start is not None:
+        now = _start_ticks(pid)
+        if now is not None and now != start:
             return False
     return True
 
 
-def _process_start(pid: int) -> float | None:
-    """When process ``pid`` started (time.time() scale), from /proc; None where there is no /proc."""
+def _start_ticks(pid: int) -> int | None:
+    """When process ``pid`` started, in clock ticks since boot (/proc's field 22, which no clock change
+    moves); None where there is no /proc."""
     try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        boot = next(float(ln.split()[1]) for ln in Path("/proc/stat").read_text().splitlines()
-                    if ln.startswith("btime "))
-        return boot + int(fields[19]) / os.sysconf("SC_CLK_TCK")  # field 22, starttime, in clock ticks
-    except (OSError, ValueError, IndexError, StopIteration):
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[19])
+    except (OSError, ValueError, IndexError):
         return None
+
+
+def process_start() -> int | None:
+    """This process's start (see :func:`_start_ticks`), for records that say which process they are
+    of: with the pid, it tells a dead process from a later one given its pid."""
+    return _start_ticks(os.getpid())
 
 
 # A running attempt rewrites its owner file every HEARTBEAT seconds. An uncommitted attempt whose owner
@@ -641,18 +645,21 @@ STALE_AFTER = 900.0
 
 
 def _owner_record(started):
-    return json.dumps({"host": socket.gethostname(), "pid": os.getpid(), "started": started,
-                       "alive": time.time()})
+    return json.dumps({"host": socket.gethostname(), "pid": os.getpid(), "pid_start": process_start(),
+                       "started": started, "alive": time.time()})
 
 
 def _is_dead(owner, host) -> bool:
     """Whether the run that owns an uncommitted attempt is gone (``owner`` None: debris)."""
-    if owner is None:
+    if not isinstance(owner, dict):
         return True
-    if owner.get("host") == host:
-        return not _pid_alive(int(owner["pid"]), since=owner.get("started"))
-    alive = owner.get("alive")  # owners written before heartbeats existed have none: kept
-    return alive is not None and time.time() - float(alive) > STALE_AFTER
+    try:
+        if owner.get("host") == host:
+            return not _pid_alive(int(owner["pid"]), owner.get("pid_start"))
+        alive = owner.get("alive")  # owners written before heartbeats existed have none: kept
+        return alive is not None and time.time() - float(alive) > STALE_AFTER
+    except (KeyError, TypeError, ValueError):
+        return True  # not an owner record fishflow wrote: debris
 
 
 GC_HEARTBEAT = 10.0  # a gc rewrites its record this often while it deletes
@@ -667,7 +674,7 @@ def _in_progress(rec) -> bool:
         return False
     try:
         if rec.get("host") == socket.gethostname():
-            return _pid_alive(int(rec["pid"]), since=float(rec.get("started", 0)) or None)
+            return _pid_alive(int(rec["pid"]), rec.get("pid_start"))
         return time.time() - float(rec.get("started", 0)) < RUN_MAX_AGE
     except (TypeError, ValueError):
         return False  # a record that is not one of ours
@@ -1351,7 +1358,8 @@ class Store:
         rel = f"readers/{rid}.json"
         try:
             self.put_text(rel, _dumps({"run": rid, "command": command, "status": "running",
-                                       "host": socket.gethostname(), "pid": os.getpid(), "started": time.time(),
+                                       "host": socket.gethostname(), "pid": os.getpid(),
+                                       "pid_start": process_start(), "started": time.time(),
                                        "tasks": [{"id": t, "key": k} for t, k in keys]}))
         except OSError as e:
             # a store this user may only read (permissions, a read-only mount) is still exported from; its

@@ -224,7 +224,7 @@ def test_a_damaged_store_heals_in_one_run(tmp_path, small_flow, capsys):
     assert (o("background") / "_fishflow.json").exists()  # its ref cannot be read: kept
     assert _run(small_flow, store) == 0
     out = capsys.readouterr().out
-    assert "background       cached" in out and "set aside in quarantine/ and recomputed" in out, out
+    assert "background       cached" in out and "a run sets it aside in quarantine/ and recomputes it" in out, out
     assert _digests(store) == expected
     assert sorted(p.name.split("-")[0] for p in (store / "quarantine").iterdir()) == ["segment", "source", "sprites",
                                                                                        "track"]
@@ -509,7 +509,7 @@ def test_a_distance_map_does_not_depend_on_how_workers_were_started(tmp_path):
 def test_killed_runs_are_marked_dead_and_their_staging_removed_at_the_next_run(tmp_path, small_flow, capsys):
     import socket
 
-    from fishflow.store import OWNER
+    from fishflow.store import OWNER, process_start
 
     store = tmp_path / "store"
     assert main(["run", "source", "--flow", str(small_flow), *SMALL, "--scheduler", "sync", "--store", str(store)]) == 0
@@ -517,9 +517,9 @@ def test_killed_runs_are_marked_dead_and_their_staging_removed_at_the_next_run(t
     gone.wait()
     host, now = socket.gethostname(), time.time()
     records = {"killed": dict(host=host, pid=gone.pid, started=now - 60),
-               "pid_reused": dict(host=host, pid=os.getpid(), started=1000.0),  # this pid is a later process
+               "pid_reused": dict(host=host, pid=os.getpid(), pid_start=1, started=now - 60),  # a later process
                "elsewhere_long_ago": dict(host="another-host", pid=1, started=now - 3 * 86400),
-               "alive": dict(host=host, pid=os.getpid(), started=now - 1),
+               "alive": dict(host=host, pid=os.getpid(), pid_start=process_start(), started=now - 1),
                "finished": dict(host=host, pid=gone.pid, started=now - 60, status="ok")}
     for name, rec in records.items():
         rec = {"run": name, "status": "running", "tasks": [], **rec}
