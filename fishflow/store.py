@@ -49,7 +49,7 @@ import numpy as np
 import zarr
 from zarr.codecs import BloscCodec
 
-from .errors import FishflowError
+from .errors import FishflowError, short
 
 __all__ = ["Store", "RemoteStore", "open_store", "Staging", "Committed", "open_array", "read_block", "read_rows",
            "iter_row_blocks", "write_behind", "aligned_empty", "RawChunks", "raw_rows", "row_pieces", "chunk_views",
@@ -928,7 +928,7 @@ def _missing_files(path: Path, outputs: dict) -> str | None:
     when everything is there. Chunks are not counted (a gated map skips tiles)."""
     for name, kind in outputs.items():
         if not (isinstance(name, str) and _NAME.fullmatch(name) and isinstance(kind, str)):
-            return f"its marker names an output {name!r} of kind {kind!r}"
+            return f"its marker names an output {short(name)} of kind {short(kind)}"
         if kind in ("table", "arrays"):
             members = _group_members(path / name, "columns" if kind == "table" else "names")
             if members is None:
