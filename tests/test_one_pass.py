@@ -102,11 +102,11 @@ def test_frames_sampled_otherwise_than_decoded_fall_back_to_the_tasks(tmp_path, 
     _assert_same(_outputs(st1, inst1), _outputs(st2, inst2))
 
 
-@pytest.mark.parametrize("bad, message", [(("segment.roi", [-5, 0, 100, 100]), "segment.roi = [-5, 0, 100, 100]"),
-                                          (("segment.threshold", 255), "no fish found in any of the 72 frames")])
+@pytest.mark.parametrize("bad, message", [(("segment.threshold", 255), "no fish found in any of the 72 frames")])
 def test_what_segment_refuses_it_refuses_after_source_and_background_are_kept(tmp_path, bad, message):
-    """Wrong segment params and a clip without a fish: the error segment gives on its own, with source
-    and background committed, as when the tasks run one by one."""
+    """A clip in which segment finds no fish: the error segment gives on its own, with source and
+    background committed, as when the tasks run one by one. (A region of interest outside the frame is
+    refused when the run is planned, before anything is stored: tests/test_reliability.py.)"""
     store = tmp_path / "store"
     with pytest.raises(FishflowError, match=message.replace("[", r"\[").replace("]", r"\]")):
         _run(store, [*SMALL, bad], fuse=True)
