@@ -96,7 +96,8 @@ def test_an_alias_bomb_is_refused_with_little_memory(tmp_path, where):
             "from fishflow.cli import main\n"
             "codes = [main(['status', '--params', sys.argv[1], '--store', sys.argv[3]]),\n"
             "         main(['status', '-S', sys.argv[2], '--store', sys.argv[3]])]\n"
-            "print(codes, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024)\n")
+            # this process's own peak (ru_maxrss would count the parent's, which exec folds into it)
+            "print(codes, int(open('/proc/self/status').read().split('VmHWM:')[1].split()[0]) // 1024)\n")
     r = subprocess.run([sys.executable, "-c", code, str(bomb), f"{key}={value}", str(tmp_path / "s")], cwd=ROOT,
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
