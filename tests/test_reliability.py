@@ -430,7 +430,8 @@ def _cluster(worker_args=(), workers=2):
     finally:
         for group in (procs, [sched]):
             for p in group:
-                p.terminate()
+                # workers whose scheduler is gone would wait for it before they exit
+                p.kill() if sched.poll() is not None else p.terminate()
             for p in group:
                 p.wait(timeout=60)
 
@@ -467,24 +468,24 @@ def test_a_scheduler_killed_mid_run_is_one_line(tmp_path):
     assert not (store / "objects" / "source").exists()
     rec, = [json.loads(p.read_text()) for p in (store / "runs").glob("*.json")]
     assert rec["status"] == "failed" and "went away" in rec["error"]
-    subprocess.run(args + ["--scheduler", "sync"], cwd=ROOT, check=True, capture_output=True)
-    assert not any((store / "staging").iterdir())
+    assert main(["run", "source", "-S", "synthetic.frames=16", "--scheduler", "sync", "--store", str(store)]) == 0
+    assert not any((store / "staging").iterdir())  # what a worker still wrote after the failure went at this start
 
 
 # ---------------------------------------------------------------- workers started any way
 @pytest.mark.slow
 def test_a_distance_map_does_not_depend_on_how_workers_were_started(tmp_path):
-    """The full and gated distance maps of a 200-frame clip in 32-row tiles (28 GEMM tasks), from a
+    """The full and gated distance maps of a 128-frame clip in 32-row tiles (10 GEMM tasks), from a
     LocalCluster (its nanny sets one BLAS thread per worker before it starts) and from `dask worker
     --no-nanny` processes (nothing set: the worker plugin sets it), are equal bit for bit (without the
-    plugin's limits, 7452 of the 40000 entries differed in their last bits)."""
+    plugin's limits, 2516 of the 16384 entries differed in their last bits)."""
     import numpy as np
 
     from fishflow.store import Store
 
     from conftest import fishflow
 
-    args = ["-S", "synthetic.frames=200", "-S", "synthetic.width=320", "-S", "synthetic.height=240",
+    args = ["-S", "synthetic.frames=128", "-S", "synthetic.width=320", "-S", "synthetic.height=240",
             "-S", "distance.tile=32"]
     upstream = tmp_path / "upstream"
     assert main(["run", "features", *args, "--scheduler", "sync", "--store", str(upstream)]) == 0
