@@ -11,6 +11,7 @@ import os
 import socket
 import sys
 import time
+import uuid
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +20,7 @@ from . import engine
 from .errors import FishflowError, io_cause
 from .flow import load_flow
 from .params import load_params, parse_override, split_sweep_values
-from .store import open_store
+from .store import open_store, process_start
 
 __all__ = ["main"]
 
@@ -99,12 +100,26 @@ def _dask_report(runner, store, run_id):
     with tempfile.TemporaryDirectory(prefix="fishflow-report-") as tmp:
         local = os.path.join(tmp, "report.html")
         failed = False
+        report = performance_report(filename=local)
+        report.__enter__()
         try:
-            with performance_report(filename=local):
-                yield stored
-        except BaseException:
+            yield stored
+        except BaseException as e:
             failed = True
+            # the report asks the scheduler for its records: when the run failed because the scheduler went
+            # away, that waits for it and then fails too, and the run's own error is the one to report
+            if runner.lost() is None:
+                with contextlib.suppress(Exception):
+                    report.__exit__(type(e), e, e.__traceback__)
             raise
+        else:
+            try:
+                report.__exit__(None, None, None)
+            except Exception:
+                if runner.lost() is None:
+                    raise
+                print(f"no dask performance report: the dask scheduler at {runner.lost()} went away at the end "
+                      f"of the run", flush=True)
         finally:
             if os.path.exists(local):
                 try:
@@ -121,7 +136,7 @@ def cmd_run(args):
     run_id = store.new_run_id()
     record = {"run": run_id, "command": "run", "flow": flow.path, "params_files": files,
               "overrides": args.set, "params": params.as_dict(), "started": time.time(),
-              "host": socket.gethostname(), "pid": os.getpid(), "status": "running",
+              "host": socket.gethostname(), "pid": os.getpid(), "pid_start": process_start(), "status": "running",
               "tasks": [{"id": i.id, "key": i.key, "status": "planned"} for i in instances.values()]}
     store.write_run(run_id, record)  # first as "running": gc keeps what a run in progress uses
     t0 = time.perf_counter()
@@ -129,7 +144,7 @@ def cmd_run(args):
     report: list[str] = []
     try:
         store.wait_for_gc()  # ...or, if a gc was already deleting, it has finished before anything is looked up
-        store.clean_staging([(i.id, i.key) for i in instances.values()])  # dead runs' debris of these keys
+        _clean_up_after_the_dead(store, run_id, [(i.id, i.key) for i in instances.values()])
         need = engine.to_run(store, instances, set(args.tasks) if args.tasks else None)
         idle = not need
         with _runner_for(args, idle) as runner:
@@ -165,6 +180,15 @@ def cmd_run(args):
     print(f"done: {ran} ran, {len(done) - ran - skipped} cached{f', {skipped} skipped' if skipped else ''} in "
           f"{record['seconds']:.1f}s; record {store.run_path(run_id)}")
     return 0
+
+
+def _clean_up_after_the_dead(store, run_id, keys):
+    """At a run's start: the records of runs that were killed are marked dead, and the debris of dead
+    runs (staging of these ``keys``; of every key in a local store) is removed."""
+    dead = store.mark_dead_runs(run_id)
+    if dead:
+        print(f"marked {len(dead)} killed run{'s' if len(dead) > 1 else ''} dead: {', '.join(dead)}", flush=True)
+    store.clean_staging(keys)
 
 
 def cmd_status(args):
@@ -208,13 +232,13 @@ def cmd_sweep(args):
             # the parameters without the swept keys, and each point's values of those
             "params": _without(load_params(files, fixed).as_dict(), [k for k, _ in points[0]]),
             "points": [{k: v for k, v in pt} for pt in points],
-            "started": time.time(), "host": socket.gethostname(), "pid": os.getpid()}
+            "started": time.time(), "host": socket.gethostname(), "pid": os.getpid(), "pid_start": process_start()}
     store.write_run(run_id, dict(base, status="running",  # gc keeps what a run in progress uses
                                  tasks=[{"id": i.id, "key": k, "status": "planned"} for k, i in planned.items()]))
     t0, done = time.perf_counter(), {}
     try:
         store.wait_for_gc()
-        store.clean_staging([(i.id, k) for k, i in planned.items()])
+        _clean_up_after_the_dead(store, run_id, [(i.id, k) for k, i in planned.items()])
         idle = all(store.committed(i.id, k) for k, i in planned.items())
         with _runner_for(args, idle, progress=False) as runner:
             # no need given: a sweep recomputes every missing output, so its table has every task's metrics
@@ -371,6 +395,10 @@ def _clip_fps(planned, store):
 def _export(store, tid, inst, out, args, fps=lambda: None):
     c = store.committed(tid, inst.key)
     if c is None:
+        damage = store.damage(tid, inst.key)
+        if damage:
+            raise FishflowError(f"the stored output of '{tid}' is damaged ({damage}): run 'fishflow run {tid}' to "
+                                f"recompute it")
         raise FishflowError(f"'{tid}' is not up to date for these parameters: run 'fishflow run {tid}' first")
     kind = c.kind(out)
     dest = Path(args.out)
@@ -383,13 +411,36 @@ def _export(store, tid, inst, out, args, fps=lambda: None):
         if allowed == (".npy",) and kind == "frames":
             what = f"a {arr.dtype} array of shape {arr.shape}, not colour frames"
         raise FishflowError(f"--out {args.out}: {tid}.{out} is {what}; name the file with {' or '.join(allowed)}")
-    dest.parent.mkdir(parents=True, exist_ok=True)
+    if dest.is_dir():
+        raise FishflowError(f"--out {args.out} is a folder: name the file to write, e.g. {dest / (tid + allowed[0])}")
+    if os.path.lexists(dest) and not args.force:
+        raise FishflowError(f"--out {args.out} already exists: give --force to overwrite it, or another name")
+    # written beside the destination under a hidden name and renamed over it at the end: a failed
+    # export (a full disk) leaves no partial file, and an existing file stays as it was
+    tmp = dest.with_name(f".{dest.stem}.{uuid.uuid4().hex[:8]}.part{dest.suffix}")
+    try:
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        note = _write_export(c, out, kind, arr, tmp, fps)
+        os.replace(tmp, dest)
+    except OSError as e:
+        why = e.strerror or str(e) or type(e).__name__
+        raise FishflowError(f"export of {tid}.{out} to {dest} failed: {why}; nothing was written there") from None
+    finally:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+    print(f"wrote {dest} ({tid}.{out}, {kind}{note})")
+    return 0
+
+
+def _write_export(c, out, kind, arr, path, fps) -> str:
+    """Write output ``out`` of the committed ``c`` to the file ``path`` (its suffix says how); returns a
+    note for the message. An OSError (a full disk) is the caller's to report."""
     note = ""
     if kind == "table":
-        write_csv(c.table(out), dest)
+        write_csv(c.table(out), path)
     elif kind in ("array", "frames"):
-        if dest.suffix.lower() in (".mp4", ".avi"):
-            from .video import VideoWriter
+        if path.suffix.lower() in (".mp4", ".avi"):
+            from .video import VideoWriter, frame_count
 
             rate = fps()
             if rate is None:
@@ -400,20 +451,23 @@ def _export(store, tid, inst, out, args, fps=lambda: None):
             pad = ((0, h % 2), (0, w_ % 2), (0, 0))  # the codecs take even sizes: pad, never crop
             if h % 2 or w_ % 2:
                 note += f"; {w_}x{h} padded to {w_ + w_ % 2}x{h + h % 2} (the codec needs even sizes)"
-            with VideoWriter(dest, rate, (w_ + w_ % 2, h + h % 2)) as w:
+            with VideoWriter(path, rate, (w_ + w_ % 2, h + h % 2)) as w:
                 for s in range(0, arr.shape[0], arr.chunks[0]):
                     for f in arr[s:s + arr.chunks[0]]:
                         w.write(np.pad(f[..., :3], pad, mode="edge") if h % 2 or w_ % 2 else f[..., :3])
+            # OpenCV's writer says nothing when a write fails (a full disk): the file is read back
+            if frame_count(path) != arr.shape[0]:
+                raise OSError(f"the video written holds {frame_count(path)} of {arr.shape[0]} frames (is the disk "
+                              f"full?)")
         else:
-            np.save(dest, arr[...], allow_pickle=False)
+            np.save(path, arr[...], allow_pickle=False)
     elif kind == "symmetric":
-        np.save(dest, c.load(out), allow_pickle=False)
+        np.save(path, c.load(out), allow_pickle=False)
     elif kind == "arrays":
-        np.savez(dest, **c.arrays(out))
+        np.savez(path, **c.arrays(out))
     else:
-        dest.write_bytes(c.bytes(out))
-    print(f"wrote {dest} ({tid}.{out}, {kind}{note})")
-    return 0
+        path.write_bytes(c.bytes(out))
+    return note
 
 
 def write_csv(table: dict, dest):
@@ -557,6 +611,7 @@ def build_parser() -> argparse.ArgumentParser:
                                          "colour frames to .mp4 or .avi")
     p.add_argument("name", metavar="TASK[.OUTPUT]")
     p.add_argument("--out", required=True, metavar="FILE")
+    p.add_argument("--force", action="store_true", help="overwrite FILE if it exists")
     _common(p, scheduler=False)
     p.set_defaults(fn=cmd_export)
     p = sub.add_parser("gc", help="remove store entries that no recent run refers to")

@@ -7,8 +7,10 @@ file fingerprint, and the engine schema version. A task whose key is committed i
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
+import os
 import threading
 import time
 import traceback
@@ -18,9 +20,9 @@ from dataclasses import dataclass, field
 import dask
 import numpy as np
 
-from .errors import FishflowError, io_cause
+from .errors import FishflowError, ProblemList, io_cause, short
 from .flow import Flow
-from .params import Params
+from .params import Params, frame_fields, frame_problems
 from .registry import FUSIONS, TASKS, code_fingerprint
 from .store import Committed, Store
 
@@ -118,16 +120,57 @@ def plan(flow: Flow, params: Params, targets=None) -> dict[str, Instance]:
         }
         key = hashlib.sha256(_canon(material).encode()).hexdigest()[:24]
         out[tid] = Instance(tid, ft.run, key, material, inputs, views, values)
+    check_frame(params, out)
     return out
+
+
+def clip_frame(params: Params) -> tuple[int, int, str]:
+    """Width and height (px) of the clip's frames, and what to call the frame in a message: the video's
+    (``source.path``, probed), else the synthetic clip's."""
+    path = params["source"].path
+    if path:
+        try:
+            st = os.stat(path)
+        except OSError:
+            st = None
+        return (*_video_size(path, st and (st.st_size, st.st_mtime_ns)), f"frame of {path}")
+    syn = params["synthetic"]
+    return syn.width, syn.height, "frame of the synthetic clip"
+
+
+@functools.lru_cache(maxsize=8)
+def _video_size(path, version):
+    """A video's width and height (px), probed once per ``version`` of the file (its size and time) in
+    this process: a sweep plans every point."""
+    from .video import probe
+
+    info = probe(path)
+    return info.width, info.height
+
+
+def check_frame(params: Params, instances: dict[str, Instance]):
+    """Refuse the regions and points (``params.frame_fields``) that the planned tasks read and that do
+    not lie in the clip's frame, all in one :class:`ProblemList`, before anything runs. The frame is
+    looked up only where such a parameter is set."""
+    kinds = frame_fields()
+    values = {k: v for inst in instances.values() for k, v in inst.values.items() if k in kinds and v is not None}
+    if not values:
+        return
+    problems = frame_problems(values, *clip_frame(params))
+    if problems:
+        raise ProblemList("the parameters", problems)
 
 
 def why_stale(store: Store, inst: Instance) -> str | None:
     """None if up to date, else the reason the task would run."""
     if store.committed(inst.id, inst.key):
         return None
+    damage = store.damage(inst.id, inst.key)
+    if damage:
+        return f"its stored output is damaged ({damage}); a run sets it aside in quarantine/ and recomputes it"
     ref = store.read_ref(inst.id)
     if ref is None:
-        return "never run"
+        return "never run" if not store.ref_damaged(inst.id) else "never run (its ref cannot be read)"
     if ref.get("key") == inst.key:  # committed once with these very inputs: the output went since
         return "output removed after it was committed (by gc, or by hand)"
     old = ref.get("material", {})
@@ -142,7 +185,8 @@ def why_stale(store: Store, inst: Instance) -> str | None:
         a, b = old_values.get(k, "<unset>"), new_values.get(k, "<unset>")
         if a != b:
             # a value the key leaves out (a video's path, how frames are written) is named, and marked
-            reasons.append(f"parameter {k} changed: {a!r} -> {b!r}{'' if k in keyed else ' (not part of the key)'}")
+            reasons.append(f"parameter {k} changed: {short(a, 300)} -> {short(b, 300)}"
+                           f"{'' if k in keyed else ' (not part of the key)'}")
     for k in sorted(set(old.get("inputs", {})) | set(inst.material["inputs"])):
         if old.get("inputs", {}).get(k) != inst.material["inputs"].get(k):
             reasons.append(f"input {k} ({inst.material['inputs'].get(k, '?').split('/')[0]}) changed")
@@ -255,15 +299,24 @@ class Outcome:
 
 
 def run_instance(store: Store, inst: Instance, runner, log) -> Outcome:
-    """Run ``inst`` unless its output is committed. An I/O failure (the store or a file went away)
-    becomes one clear error naming the task; what finished before it stays committed."""
-    return _io_errors_named(f"task '{inst.id}'", store, _run_instance, store, inst, runner, log)
+    """Run ``inst`` unless its output is committed. An I/O failure (the store or a file went away), an
+    input removed while the task ran, and a lost dask scheduler each become one clear error naming
+    the task; what finished before it stays committed."""
+    return _errors_named(f"task '{inst.id}'", store, runner, [inst], _run_instance, store, inst, runner, log)
 
 
-def _io_errors_named(what, store, fn, *args):
+def _errors_named(what, store, runner, insts, fn, *args):
     try:
         return fn(*args)
     except Exception as e:
+        lost = runner.lost(e)
+        if lost:
+            raise FishflowError(f"the dask scheduler at {lost} went away during {what}; nothing of it was "
+                                f"committed; the tasks committed before it are kept: run again to resume") from None
+        if not isinstance(e, FishflowError):
+            gone = _gone_inputs(store, insts)
+            if gone:
+                raise FishflowError(f"{what} failed: {gone}") from None
         cause = io_cause(e)
         if cause is None:
             raise
@@ -272,10 +325,28 @@ def _io_errors_named(what, store, fn, *args):
                             f"again to resume") from e
 
 
+def _gone_inputs(store: Store, insts) -> str | None:
+    """The first input of ``insts`` (from outside them) whose committed output is no longer whole
+    (removed, or damaged) since they were planned, said in a sentence; or None. Zarr reads a chunk
+    file that is not there as its fill value, so an input removed while a task reads it may not fail
+    the task at all: this is checked before every commit too."""
+    own = {i.key for i in insts}
+    for inst in insts:
+        for name, (up, key, _) in inst.inputs.items():
+            if key not in own and store.committed(up, key) is None:
+                why = store.damage(up, key)
+                return (f"its input '{name}' (the output of '{up}', {store.where(up, key)}) "
+                        f"{'is damaged (' + why + ')' if why else 'was removed'} while the task ran; nothing "
+                        f"of it was committed; run again to recompute it")
+    return None
+
+
 def _run_instance(store: Store, inst: Instance, runner, log) -> Outcome:
     reason = why_stale(store, inst)
     if reason is None:
         meta = store.committed(inst.id, inst.key).meta
+        if store.read_ref(inst.id) is None and store.ref_damaged(inst.id):  # a torn ref, mended
+            store.write_ref(inst.id, {"key": inst.key, "material": inst.material, "values": inst.values})
         return Outcome(inst.id, inst.key, "cached", 0.0, None, meta.get("metrics", {}))
     t0, started = time.perf_counter(), time.time()
     staging = store.staging(inst.id, inst.key)
@@ -285,6 +356,9 @@ def _run_instance(store: Store, inst: Instance, runner, log) -> Outcome:
         missing = [o for o in inst.spec.outputs if o not in staging.kinds]
         if missing:
             raise RuntimeError(f"task {inst.id} did not write outputs {missing}")
+        gone = _gone_inputs(store, [inst])
+        if gone:
+            raise FishflowError(f"task '{inst.id}' failed: {gone}")
         secs = time.perf_counter() - t0
         staging.commit({"material": inst.material, "metrics": ctx.metrics, "seconds": secs,
                         "notes": ctx.notes})
@@ -348,8 +422,8 @@ def run_fused(store: Store, fu, chain: list[Instance], runner, log, on_commit=No
     own run would commit it. Returns their outcomes (the rest are left to run the usual way);
     ``on_commit(outcome)`` is called as each one commits, so a caller knows of it even if a later commit
     fails. The first task's seconds are the pass's; each later one's, its own commit's."""
-    return _io_errors_named(f"task '{chain[0].id}' (one pass with {', '.join(i.id for i in chain[1:])})", store,
-                            _run_fused, store, fu, chain, runner, log, on_commit)
+    return _errors_named(f"task '{chain[0].id}' (one pass with {', '.join(i.id for i in chain[1:])})", store,
+                         runner, chain, _run_fused, store, fu, chain, runner, log, on_commit)
 
 
 def _run_fused(store, fu, chain, runner, log, on_commit):
@@ -363,6 +437,9 @@ def _run_fused(store, fu, chain, runner, log, on_commit):
         finished = int(fu.fn(ctxs))
         names = ", ".join(i.id for i in chain[:finished])
         t_pass = time.perf_counter() - t0
+        gone = _gone_inputs(store, chain)
+        if gone:
+            raise FishflowError(f"task '{chain[0].id}' (one pass) failed: {gone}")
         for inst, st, ctx, reason in list(zip(chain, stagings, ctxs, reasons))[:finished]:
             missing = [o for o in inst.spec.outputs if o not in st.kinds]
             if missing:
