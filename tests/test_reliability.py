@@ -207,7 +207,7 @@ def test_a_damaged_store_heals_in_one_run(tmp_path, small_flow, capsys):
     obj = {tid: key for tid, (key, _) in expected.items()}
     o = lambda tid: store / "objects" / tid / obj[tid]  # noqa: E731
     shutil.rmtree(o("segment") / "blobs" / "area")  # an array
-    shutil.rmtree(o("track") / "mask")  # an output folder
+    shutil.rmtree(o("track") / "tracks")  # an output folder
     shutil.rmtree(o("source") / "frames")
     _truncate(o("sprites") / "_fishflow.json")
     _truncate(store / "refs" / "background.json")
@@ -215,11 +215,11 @@ def test_a_damaged_store_heals_in_one_run(tmp_path, small_flow, capsys):
     assert main(["status", "--flow", str(small_flow), *SMALL, "--store", str(store)]) == 0
     st = capsys.readouterr().out
     for tid, says in [("source", "output 'frames' is missing"), ("segment", "output 'blobs' has lost its column 'area'"),
-                      ("track", "output 'mask' is missing"), ("sprites", "its marker _fishflow.json is unreadable")]:
+                      ("track", "output 'tracks' is missing"), ("sprites", "its marker _fishflow.json is unreadable")]:
         line = next(ln for ln in st.splitlines() if ln.startswith(tid + " "))
         assert "stale" in line and says in line, st
-    _one_line_error(capsys, ["export", "track.mask", "--out", str(tmp_path / "mask.npy"), "--flow", str(small_flow),
-                             *SMALL, "--store", str(store)], "the stored output of 'track' is damaged (output 'mask'")
+    _one_line_error(capsys, ["export", "track.tracks", "--out", str(tmp_path / "tracks.csv"), "--flow", str(small_flow),
+                             *SMALL, "--store", str(store)], "the stored output of 'track' is damaged (output 'tracks'")
     assert not any((store / "quarantine").iterdir())  # status and export only read
     assert main(["gc", "--keep", "0", "--flow", str(small_flow), "--store", str(store)]) == 0
     assert (o("background") / "_fishflow.json").exists()  # its ref cannot be read: kept
