@@ -26,11 +26,11 @@ import zarr
 from scipy.spatial.distance import cdist
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-from fishflow import distance as d  # noqa: E402
-from fishflow.geometry import angle_diff, orientation_bin  # noqa: E402
-from fishflow.params import DistanceParams  # noqa: E402
+from fishflow.core import distance as d  # noqa: E402
+from fishflow.core.geometry import angle_diff, orientation_bin  # noqa: E402
+from fishflow.engine.params import DistanceParams  # noqa: E402
 from fishflow.store import read_symmetric  # noqa: E402
-from fishflow.tiled import create_distance_array, gathers_in_gate_order, tiled_distance  # noqa: E402
+from fishflow.runtime.tiling import create_distance_array, gathers_in_gate_order, tiled_distance  # noqa: E402
 
 
 def blas_report():
@@ -200,12 +200,12 @@ def main():
     globals()["SETTLE"] = a.settle
     # as fishflow's CLI does for its driver, where the threads scheduler runs the tiles (and the
     # LocalCluster for its workers): frame- and tile-sized arrays reuse warm heap memory
-    from fishflow.daskutil import keep_big_arrays_on_the_heap
+    from fishflow.runtime.cluster import keep_big_arrays_on_the_heap
     keep_big_arrays_on_the_heap()
     print(blas_report())
     client, stack = None, contextlib.ExitStack()
     if a.cluster:  # the flow's own LocalCluster: 2 workers x 1 thread, BLAS on 1 thread, glibc heap settings
-        from fishflow.daskutil import connect
+        from fishflow.runtime.cluster import connect
         client = stack.enter_context(connect("local", n_workers=2, progress=False)).client
         for worker, report in client.run(blas_report).items():
             print(f"worker {worker}: " + report.replace("\n", "; "))

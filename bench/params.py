@@ -2,7 +2,7 @@
 
 Run: ``python bench/params.py``. The bomb is a params file of about 400 bytes: 10 levels of 9 aliases
 under ``segment.threshold`` (9**10 values once expanded), given once as ``--params`` and once as one
-``-S`` value. Each is read and validated as a command does (``fishflow.params.load_params``), timed
+``-S`` value. Each is read and validated as a command does (``fishflow.engine.params.load_params``), timed
 in this process against ``load_params`` of ``params.yaml`` alone; the peak of Python's allocations
 during each is shown too (tracemalloc).
 """
@@ -14,7 +14,7 @@ import tracemalloc
 from pathlib import Path
 
 from fishflow.errors import FishflowError
-from fishflow.params import load_params, parse_override
+from fishflow.engine.params import load_params, parse_override
 
 ROOT = Path(__file__).resolve().parents[1]
 

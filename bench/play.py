@@ -23,9 +23,9 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-from fishflow import goals as gl  # noqa: E402
-from fishflow import graph as gr  # noqa: E402
-from fishflow import render as rd  # noqa: E402
+from fishflow.core import goals as gl  # noqa: E402
+from fishflow.core import graph as gr  # noqa: E402
+from fishflow.core import render as rd  # noqa: E402
 from fishflow.store import Store, open_array  # noqa: E402
 from fishflow.tasks.play import goal_report, make_planner, start_of  # noqa: E402
 

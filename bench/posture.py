@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 from skimage.morphology import skeletonize
 
-from fishflow import posture, synthetic
+from fishflow.core import posture, synthetic
 
 REAL_CLIP = Path(__file__).resolve().parents[2] / "shared" / "data" / "idtracker_test_A.avi"
 

@@ -1,7 +1,7 @@
 """Motion-model training benchmark: 200 epochs on 4480 samples vs a bare numpy GEMM.
 
 The paper trains its 4-20-2 back-propagation network on the 4480 frames of its clip in
-about 70 s for 200 epochs (Table 1). This trains ``fishflow.model.train`` with the
+about 70 s for 200 epochs (Table 1). This trains ``fishflow.core.model.train`` with the
 paper's settings on 4480 samples and prints the seconds and the ratio to one numpy
 GEMM of the same floating-point operations, timed in the same process (best of
 ``--repeat``). Both run single-threaded.
@@ -29,8 +29,8 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-from fishflow import model, posture  # noqa: E402
-from fishflow import synthetic as syn  # noqa: E402
+from fishflow.core import model, posture  # noqa: E402
+from fishflow.core import synthetic as syn  # noqa: E402
 
 
 def synthetic_motion(n_frames, seed):

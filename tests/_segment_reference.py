@@ -1,10 +1,10 @@
 """The per-frame, per-crop segmentation that fishflow used before the batched one (commit 9503843; since
 then the refinement keeps the pixels inside the outline): the oracle of ``tests/test_segment.py``, which
-checks that :func:`fishflow.segment.segment_frames` gives the same labels and blob table, bit for bit."""
+checks that :func:`fishflow.core.segment.segment_frames` gives the same labels and blob table, bit for bit."""
 import cv2
 import numpy as np
 
-from fishflow.segment import BLOB_COLUMNS, _disk, _percentile, difference
+from fishflow.core.segment import BLOB_COLUMNS, _disk, _percentile, difference
 
 _CELL = 8  # coarse cell side: full-frame work is one threshold; the rest runs on crops around fish
 
@@ -74,7 +74,7 @@ def _blobs_in_frame(d, *, threshold, edge_fraction, k_open, k_close, min_area, p
 
 def reference_segment_frames(frames, plate, *, polarity="dark", threshold=25, edge_fraction=0.5, open_radius=1,
                    close_radius=1, min_area=60, roi=None, wall_margin=2, first_frame=0):
-    """:func:`fishflow.segment.segment_frames` (the same parameters and results), one frame and one crop at a time."""
+    """:func:`fishflow.core.segment.segment_frames` (the same parameters and results), one frame and one crop at a time."""
     frames = np.asarray(frames)
     t, h, w = frames.shape[:3]
     x0r, y0r, x1r, y1r = (0, 0, w, h) if roi is None else [int(v) for v in roi]

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from conftest import fishflow, run_record
-from fishflow.loops import threshold_scale
+from fishflow.core.loops import threshold_scale
 
 
 def test_the_threshold_scale_is_taken_where_the_fish_moves():

@@ -7,10 +7,10 @@ import zarr
 from hypothesis import given, settings, strategies as st
 from scipy.spatial.distance import cdist
 
-from fishflow import distance as d
-from fishflow.features import sprite_features
+from fishflow.core import distance as d
+from fishflow.core.features import sprite_features
 from fishflow.store import read_symmetric
-from fishflow.tiled import create_distance_array, tiled_distance
+from fishflow.runtime.tiling import create_distance_array, tiled_distance
 
 
 def features(n, f, seed, offset=3.0):
@@ -335,7 +335,7 @@ def test_tile_writers_skip_zarrs_emptiness_check(tmp_path):
     # zarr keeps runtime config out of the metadata, so each task's open must re-apply
     # write_empty_chunks; without it zarr compares every tile with the fill value first (tiles that
     # go through zarr: a remote or compressed map; a local map's tiles are written as chunk files)
-    from fishflow.tiled import _open
+    from fishflow.runtime.tiling import _open
 
     out = str(tmp_path / "d.zarr")
     create_distance_array(out, 8, tile=4)
@@ -430,7 +430,7 @@ def test_a_map_of_fewer_tasks_than_workers_uses_their_cores_for_blas(tmp_path, m
     threads for its GEMM, and a map with a task for every worker keeps one each."""
     from threadpoolctl import threadpool_info, threadpool_limits
 
-    import fishflow.tiled as tiled
+    import fishflow.runtime.tiling as tiled
 
     seen = []
     real = tiled.distance_tile

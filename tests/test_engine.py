@@ -13,10 +13,10 @@ import pytest
 import yaml
 
 import fishflow.tasks  # noqa: F401
-from fishflow import engine
+from fishflow.engine import run as engine
 from fishflow.errors import FishflowError, ProblemList
-from fishflow.flow import load_flow
-from fishflow.params import SECTIONS, load_params, split_sweep_values
+from fishflow.engine.flow import load_flow
+from fishflow.engine.params import SECTIONS, load_params, split_sweep_values
 from fishflow.store import Store
 
 from conftest import ROOT, assert_reads_back, assert_same_outputs, dask_processes, fishflow
@@ -113,7 +113,7 @@ def test_unknown_and_mistyped_parameters(tmp_path):
     ("synthetic.color=kio", "is not one of 'dark', 'koi'; did you mean 'koi'?"),
 ])
 def test_parameter_values_are_checked_before_anything_runs(override, says):
-    from fishflow.params import parse_override
+    from fishflow.engine.params import parse_override
 
     with pytest.raises(ProblemList) as e:
         load_params([ROOT / "params.yaml"], [parse_override(override)])
@@ -123,7 +123,7 @@ def test_parameter_values_are_checked_before_anything_runs(override, says):
 
 
 def test_a_relative_video_path_in_a_params_file_is_relative_to_that_file(tmp_path):
-    from fishflow.params import parse_override
+    from fishflow.engine.params import parse_override
 
     (tmp_path / "sub").mkdir()
     (tmp_path / "sub" / "p.yaml").write_text("source:\n  path: clips/a.avi\n")
@@ -136,8 +136,8 @@ def test_a_relative_video_path_in_a_params_file_is_relative_to_that_file(tmp_pat
 def test_synthetic_colours_are_the_ones_the_parameters_allow():
     import typing
 
-    from fishflow import synthetic
-    from fishflow.params import SyntheticParams
+    from fishflow.core import synthetic
+    from fishflow.engine.params import SyntheticParams
 
     assert typing.get_args(typing.get_type_hints(SyntheticParams)["color"]) == synthetic.COLORS
 
@@ -211,7 +211,8 @@ def test_cached_run_needs_no_cluster(tmp_path):
 
 
 def test_synthetic_settings_do_not_key_a_real_video(tmp_path):
-    from fishflow import synthetic, video
+    from fishflow.core import synthetic
+    from fishflow.io import video
 
     traj = synthetic.simulate(20, width=320, height=240, seed=1, fps=25)
     frames, _ = synthetic.render(traj, 0, 20, color="dark", seed=1)
@@ -353,7 +354,7 @@ def test_scheduler_without_this_fishflow_is_one_clear_error(tmp_path, cluster):
         (shadow / "__init__.py").write_text("raise ImportError('fishflow is not installed here')\n")
     else:
         shutil.copytree(ROOT / "fishflow", shadow, ignore=shutil.ignore_patterns("__pycache__"))
-        with open(shadow / "segment.py", "a") as f:
+        with open(shadow / "core" / "segment.py", "a") as f:
             f.write("\n# an older checkout\n")
     with dask_processes(env={"PYTHONPATH": str(shadow.parent)}) as address:
         r = fishflow("run", "source", *SMALL, "--scheduler", address, store=tmp_path / "s", check=None)
@@ -379,12 +380,12 @@ def test_workers_that_join_later_are_checked_before_they_get_work(tmp_path):
 
     import dask
 
-    from fishflow.daskutil import connect, source_resource
+    from fishflow.runtime.cluster import connect, source_resource
     from fishflow.errors import FishflowError
 
     shadow = tmp_path / "shadow" / "fishflow"
     shutil.copytree(ROOT / "fishflow", shadow, ignore=shutil.ignore_patterns("__pycache__"))
-    with open(shadow / "segment.py", "a") as f:
+    with open(shadow / "core" / "segment.py", "a") as f:
         f.write("\n# an older checkout\n")
     late = []
 
@@ -439,7 +440,7 @@ def test_progress_bar_ends_at_the_first_failed_task():
 
     from distributed import Client
 
-    from fishflow.daskutil import text_progress
+    from fishflow.runtime.cluster import text_progress
 
     def boom(x):
         raise ValueError(x)
@@ -642,7 +643,7 @@ def test_commands_do_not_import_the_heavy_libraries_of_the_stages():
     took most of a second of each command's start)."""
     heavy = ["scipy.interpolate", "scipy.ndimage", "scipy.optimize", "scipy.sparse", "skimage", "torch",
              "distributed"]
-    code = ("import sys, fishflow.cli, fishflow.tasks; "
+    code = ("import sys, fishflow.app.cli, fishflow.tasks; "
             f"print(' '.join(m for m in {heavy!r} if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
     assert out.stdout.split() == [], out.stdout
@@ -688,14 +689,14 @@ def test_a_section_the_task_reads_must_be_declared(tmp_path):
 
 
 def test_code_fingerprint_follows_shared_helpers():
-    from fishflow.registry import TASKS, code_versions_of
+    from fishflow.engine.registry import TASKS, code_versions_of
 
     for name in ("posture", "loops", "train_model", "plan"):
         fns = code_versions_of(TASKS[name])
-        assert any(f.startswith("fishflow.geometry.") for f in fns), (name, fns)
+        assert any(f.startswith("fishflow.core.geometry.") for f in fns), (name, fns)
     fns = code_versions_of(TASKS["plan"])
-    assert {"fishflow.graph.from_arrays", "fishflow.model.predict", "fishflow.tasks.model.world_of",
-            "fishflow.planner.state.HybridPlanner"} <= set(fns)
+    assert {"fishflow.core.graph.from_arrays", "fishflow.core.model.predict", "fishflow.tasks.model.world_of",
+            "fishflow.core.planner.state.HybridPlanner"} <= set(fns)
 
 
 def test_thinning_choice_is_validated():
@@ -831,7 +832,7 @@ def test_flow_order_and_cycles_without_networkx(seed):
 
     import networkx as nx
 
-    from fishflow.flow import Flow, FlowTask
+    from fishflow.engine.flow import Flow, FlowTask
 
     rng = random.Random(seed)
     ids = [f"t{k}" for k in range(12)]

@@ -7,12 +7,12 @@ from pathlib import Path
 
 from conftest import ROOT
 
-from fishflow.fingerprint import changed_functions, code_fingerprint, code_versions
+from fishflow.engine.keys import changed_functions, code_fingerprint, code_versions
 
 SCRIPT = """
 import json
 import fishflow.tasks
-from fishflow.registry import TASKS, code_versions_of
+from fishflow.engine.registry import TASKS, code_versions_of
 print(json.dumps({name: code_versions_of(spec) for name, spec in TASKS.items()}))
 """
 
@@ -37,18 +37,18 @@ def test_comments_and_docstrings_change_no_task_and_an_edit_changes_only_what_re
         py.write_text(text.replace('"""', '"""Reworded. ', 1) + "\n# a comment that changes nothing\n")
     assert versions_of(tmp_path) == before
     # one stage edited: only the tasks whose code reaches it change, and the change names it
-    loops = pkg / "loops.py"
+    loops = pkg / "core" / "loops.py"
     text = loops.read_text()
     loops.write_text(text.replace("    x, y = np.asarray(x, float), np.asarray(y, float)\n    nodes =",
                                   "    x, y = np.asarray(x, float) + 0.0, np.asarray(y, float)\n    nodes =", 1))
     after = versions_of(tmp_path)
     changed = {t for t in before if before[t] != after[t]}
     assert changed == {"position_table"}
-    assert changed_functions(before["position_table"], after["position_table"]) == ["fishflow.loops.position_table"]
+    assert changed_functions(before["position_table"], after["position_table"]) == ["fishflow.core.loops.position_table"]
 
 
 def test_module_constants_are_part_of_the_functions_reading_them():
-    import fishflow.planner.search as search
+    import fishflow.core.planner.search as search
 
     v = code_versions(search.Search.video_plan.__wrapped__ if hasattr(search.Search.video_plan, "__wrapped__")
                       else search.Search)
@@ -59,3 +59,27 @@ def test_module_constants_are_part_of_the_functions_reading_them():
     finally:
         search.PACE_BAND = old
     assert code_versions(search.Search) == v
+
+
+def test_status_names_the_function_that_changed_and_ignores_comments(tmp_path):
+    """Through the CLI, on a copy of the package: a comment re-runs nothing; an edit to one stage function
+    makes the tasks reaching it stale, and status names the function."""
+    pkg = copy_package(tmp_path)
+    store = tmp_path / "store"
+    env = {"PYTHONPATH": str(tmp_path), "PATH": "/usr/bin:/bin"}
+    small = ["-S", "synthetic.frames=16", "-S", "synthetic.width=96", "-S", "synthetic.height=64",
+             "-S", "source.chunk=8", "--store", str(store)]
+
+    def cli(*args):
+        return subprocess.run([sys.executable, "-m", "fishflow", *args, *small], cwd=tmp_path, env=env,
+                              capture_output=True, text=True, check=True).stdout
+
+    cli("run", "background", "--scheduler", "sync")
+    synthetic = pkg / "core" / "synthetic.py"
+    synthetic.write_text(synthetic.read_text() + "\n# a comment\n")
+    assert "stale" not in cli("status", "background")
+    text = synthetic.read_text()
+    synthetic.write_text(text.replace("    pal = _PALETTE[color]\n", "    pal = dict(_PALETTE[color])\n", 1))
+    lines = {ln.split()[0]: ln for ln in cli("status", "background").splitlines() if ln.strip()}
+    assert "stale" in lines["source"] and "code changed: fishflow.core.synthetic.tank_texture" in lines["source"]
+    assert "stale" in lines["background"] and "input frames (source) changed" in lines["background"]

@@ -42,7 +42,7 @@ def test_exports_have_the_documented_columns(synthetic_store, tmp_path):
     fishflow("run", "nn_play", store=synthetic_store, check=0)
 
     def export(name, out):  # in this process: a command's start (about 1.3 s) would be most of each export
-        from fishflow import cli
+        from fishflow.app import cli
         assert cli.main(["export", name, "--out", str(out), "--store", str(synthetic_store)]) == 0, name
 
     for name, cols in want.items():

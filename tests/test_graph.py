@@ -2,8 +2,8 @@ import networkx as nx
 import numpy as np
 import pytest
 
-from fishflow.gateways import find_gateways
-from fishflow.graph import build_graph, from_arrays, largest_scc, to_arrays
+from fishflow.core.gateways import find_gateways
+from fishflow.core.graph import build_graph, from_arrays, largest_scc, to_arrays
 
 
 def straight_motion(n, *, invalid=(), dx=2.0):

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from conftest import SHORT_FRAMES as FRAMES, committed, fishflow, run_record
 
-from fishflow import goals as gl
+from fishflow.core import goals as gl
 
 # frames spent on all goals <= K * distance / median speed + C per goal; on any one goal, twice that: the
 # fish swims at the source's paces and turns at its rates, so near a wall it may swing round the long way

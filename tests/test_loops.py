@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from fishflow import distance as d
-from fishflow.loops import find_loops, future_costs, loop_motion, position_table
+from fishflow.core import distance as d
+from fishflow.core.loops import find_loops, future_costs, loop_motion, position_table
 
 
 def periodic(n, period, f=30, noise=0.05, seed=0):

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from fishflow import model
+from fishflow.core import model
 
 
 def _table(**cols):

@@ -3,10 +3,10 @@ import numpy as np
 import pytest
 
 from conftest import SHORT_FRAMES as FRAMES
-from fishflow import goals as gl
-from fishflow import model, nnplay
-from fishflow.geometry import N_BINS
-from fishflow.realism import realism
+from fishflow.core import goals as gl
+from fishflow.core import model, nnplay
+from fishflow.core.geometry import N_BINS
+from fishflow.core.realism import realism
 from fishflow.store import Store
 
 

@@ -4,8 +4,8 @@ import cv2
 import numpy as np
 import pytest
 
-from fishflow import model, nnplay, realism
-from fishflow.geometry import N_BINS, angle_diff, orientation_bin
+from fishflow.core import model, nnplay, realism
+from fishflow.core.geometry import N_BINS, angle_diff, orientation_bin
 
 DELTA = 3
 BODY = 20.0

@@ -7,11 +7,11 @@ import pytest
 
 import fishflow.tasks  # noqa: F401  (registers the tasks and the fusion)
 from conftest import ROOT, fishflow
-from fishflow import engine
-from fishflow.daskutil import connect
+from fishflow.engine import run as engine
+from fishflow.runtime.cluster import connect
 from fishflow.errors import FishflowError
-from fishflow.flow import load_flow
-from fishflow.params import load_params
+from fishflow.engine.flow import load_flow
+from fishflow.engine.params import load_params
 from fishflow.store import Store
 
 SMALL = [("synthetic.frames", 72), ("synthetic.width", 320), ("synthetic.height", 240), ("source.chunk", 16),
@@ -215,7 +215,9 @@ def test_read_frames_after_an_inexact_seek_decodes_forward(tmp_path, monkeypatch
     stream copy of an MJPG file's packets gives up on such a seek, and the plain decode takes over)."""
     import cv2
 
-    from fishflow import synthetic, video
+    from fishflow.core import synthetic
+
+    from fishflow.io import video
 
     traj = synthetic.simulate(40, width=160, height=120, seed=1, fps=25)
     frames, _ = synthetic.render(traj, 0, 40, color="dark", seed=1)

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 import fishflow.tasks  # noqa: F401
-from fishflow.flow import load_flow
-from fishflow.params import load_params
+from fishflow.engine.flow import load_flow
+from fishflow.engine.params import load_params
 from fishflow.store import Store
 from fishflow.tasks.play import load_world
 

@@ -2,10 +2,10 @@ import networkx as nx
 import numpy as np
 import pytest
 
-from fishflow.gateways import find_gateways
-from fishflow.geometry import angle_diff, orientation_bin, quadrant, screen_angle, unit_vector
-from fishflow.graph import build_graph, largest_scc
-from fishflow.planner import PLAY_COLUMNS, HybridPlanner
+from fishflow.core.gateways import find_gateways
+from fishflow.core.geometry import angle_diff, orientation_bin, quadrant, screen_angle, unit_vector
+from fishflow.core.graph import build_graph, largest_scc
+from fishflow.core.planner import PLAY_COLUMNS, HybridPlanner
 
 SPEED = 3.0
 

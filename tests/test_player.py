@@ -19,11 +19,11 @@ from tornado.httpserver import HTTPServer
 from tornado.testing import bind_unused_port
 from tornado.websocket import websocket_connect
 
-from fishflow.geometry import unit_vector
-from fishflow.graph import build_graph, largest_scc
-from fishflow.planner import HybridPlanner
-from fishflow.player import World, make_app
-from fishflow.render import composite
+from fishflow.core.geometry import unit_vector
+from fishflow.core.graph import build_graph, largest_scc
+from fishflow.core.planner import HybridPlanner
+from fishflow.app.player import World, make_app
+from fishflow.core.render import composite
 from test_planner import circle_world, make_db, make_gateways, make_nn_step, position_table
 
 CHROMIUM, CHROMEDRIVER = shutil.which("chromium"), "/usr/bin/chromedriver"

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from conftest import committed
-from fishflow import segment as seg
-from fishflow import synthetic
+from fishflow.core import segment as seg
+from fishflow.core import synthetic
 
 
 def test_the_stage_examples_hold():

@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 from scipy.stats import spearmanr
 
-from fishflow import posture as P
-from fishflow.geometry import angle_diff, screen_angle
+from fishflow.core import posture as P
+from fishflow.core.geometry import angle_diff, screen_angle
 
 cv2.setNumThreads(1)
 
@@ -290,7 +290,7 @@ def test_measure_sequence_table():
 
 
 def test_synthetic_ground_truth():
-    synthetic = pytest.importorskip("fishflow.synthetic")
+    synthetic = pytest.importorskip("fishflow.core.synthetic")
     n = 160
     traj = synthetic.simulate(n, width=640, height=480, seed=4)
     frames, masks = synthetic.render(traj, 0, n, seed=4)
@@ -346,7 +346,7 @@ def crude_blobs(path, roi=955):
 
 
 def test_real_clip_chosen_fish(real_clip):
-    from fishflow.tracking import choose_fish, track_blobs
+    from fishflow.core.tracking import choose_fish, track_blobs
     blobs, masks, n = crude_blobs(real_clip)
     fish = choose_fish(track_blobs(blobs, gate_px=20, max_gap=2), blobs, n, choice="longest")
     pts = np.full((n, 16, 2), np.nan)

@@ -3,9 +3,9 @@ import cv2
 import numpy as np
 import pytest
 
-from fishflow import posture, segment as seg, synthetic
+from fishflow.core import posture, segment as seg, synthetic
 from fishflow.tasks.motion import truth_metrics
-from fishflow.tracking import choose_fish, track_blobs
+from fishflow.core.tracking import choose_fish, track_blobs
 
 CASES = [((640, 480), 0, "dark"), ((640, 480), 1, "koi"), ((640, 480), 4, "dark"),
          ((1280, 720), 2, "dark"), ((1280, 720), 3, "koi")]

@@ -108,7 +108,7 @@ def test_workers_keep_frame_sized_arrays_on_the_heap():
     code = """
 import ctypes, resource, sys
 import numpy as np
-from fishflow.daskutil import keep_big_arrays_on_the_heap
+from fishflow.runtime.cluster import keep_big_arrays_on_the_heap
 ctypes.CDLL("libc.so.6").mallopt(-1, 65536)  # what the nanny's environment does
 if sys.argv[1] == "fix":
     keep_big_arrays_on_the_heap()

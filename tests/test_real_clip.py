@@ -1,7 +1,7 @@
 """Behaviour on real footage: ../shared/data/idtracker_test_A.avi (eight zebrafish that touch and cross)."""
 import numpy as np
 
-from fishflow.geometry import angle_diff, screen_angle
+from fishflow.core.geometry import angle_diff, screen_angle
 
 from conftest import committed, run_record
 

@@ -17,8 +17,8 @@ import pytest
 import yaml
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from fishflow.cli import main
-from fishflow.params import SECTIONS
+from fishflow.app.cli import main
+from fishflow.engine.params import SECTIONS
 
 from conftest import ROOT, _n_workers, free_port
 
@@ -93,7 +93,7 @@ def test_an_alias_bomb_is_refused_with_little_memory(tmp_path, where):
     key = where.replace(":\n  ", ".").rstrip(":")
     code = ("import resource, sys\n"
             "resource.setrlimit(resource.RLIMIT_AS, (1536 << 20, 1536 << 20))\n"
-            "from fishflow.cli import main\n"
+            "from fishflow.app.cli import main\n"
             "codes = [main(['status', '--params', sys.argv[1], '--store', sys.argv[3]]),\n"
             "         main(['status', '-S', sys.argv[2], '--store', sys.argv[3]])]\n"
             # this process's own peak (ru_maxrss would count the parent's, which exec folds into it)
@@ -252,7 +252,7 @@ def test_a_truncated_ref_does_not_crash_gc_and_keeps_its_task(tmp_path, small_fl
 def test_an_input_removed_while_a_task_runs_is_one_line(tmp_path, small_flow, capsys, monkeypatch):
     """`source` is deleted while `track` reads from it: one line naming the task and the path, exit 2,
     nothing of `track` committed or left in staging; the next run recomputes both."""
-    from fishflow import engine
+    from fishflow.engine import run as engine
 
     store = tmp_path / "store"
     assert main(["run", "segment", "--flow", str(small_flow), *SMALL, "--scheduler", "sync", "--store", str(store)]) == 0
@@ -370,7 +370,9 @@ def test_an_export_to_a_full_disk_leaves_no_partial_file(tmp_path, export_argv, 
     existing file given --force stays as it was."""
     import numpy as np
 
-    from fishflow import cli, video
+    from fishflow.app import cli
+
+    from fishflow.io import video
 
     out = tmp_path / "out"
     out.mkdir()

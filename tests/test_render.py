@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from fishflow.render import composite, render_play, seam_differences
+from fishflow.core.render import composite, render_play, seam_differences
 
 
 def slow_composite(plate, sprite, x, y):

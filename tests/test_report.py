@@ -13,8 +13,8 @@ from matplotlib.figure import Figure
 from PIL import Image
 
 from fishflow.errors import FishflowError
-from fishflow.flow import Flow, FlowTask
-from fishflow.report import build_report, build_sweep_report
+from fishflow.engine.flow import Flow, FlowTask
+from fishflow.app.report import build_report, build_sweep_report
 from fishflow.store import Store
 
 RUN = "20260101-000000-1-abcd"
@@ -306,7 +306,7 @@ def test_reports_render_in_chromium(run, browser, tmp_path):
 def test_the_animation_plays_in_a_browser(tmp_path, browser):
     """The render's mp4 (H.264, index first) is the page's video: Chromium loads it whole, knows its
     duration, and decodes its frames when it plays."""
-    from fishflow.video import VideoWriter
+    from fishflow.io.video import VideoWriter
 
     store = Store(tmp_path / "store")
     clip = tmp_path / "a.mp4"

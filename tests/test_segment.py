@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 import zarr
 
-from fishflow import segment as seg
-from fishflow import synthetic
+from fishflow.core import segment as seg
+from fishflow.core import synthetic
 
 
 def _tank(h=60, w=80, value=200):
@@ -180,7 +180,7 @@ def test_worker_writes_keep_every_chunk(tmp_path):
 
 def test_partial_sort_percentile_is_numpys_bit_for_bit():
     # the outline cut is compared exactly with grey levels, so even the last bit must agree
-    from fishflow.segment import _percentile
+    from fishflow.core.segment import _percentile
 
     rng = np.random.default_rng(0)
     for n in list(range(1, 60)) + rng.integers(60, 3000, 300).tolist():
@@ -289,7 +289,7 @@ def test_batched_segmentation_of_real_frames_is_the_reference(real_clip):
 @pytest.mark.parametrize("n_blobs", [1, 50, 5000])
 def test_percentiles_of_many_blobs_at_once_are_each_blobs_own(n_blobs):
     """From histograms (few blobs) or by one sort (many, 5000 > 4096): numpy's value, bit for bit."""
-    from fishflow.segment import _blob_percentiles_90, _percentile
+    from fishflow.core.segment import _blob_percentiles_90, _percentile
 
     rng = np.random.default_rng(n_blobs)
     blob = np.concatenate([np.full(int(rng.integers(1, 120)), j) for j in range(1, n_blobs + 1)])

@@ -2,8 +2,8 @@ import cv2
 import numpy as np
 import pytest
 
-from fishflow import synthdb
-from fishflow.geometry import N_BINS, angle_diff, orientation_bin, screen_angle, unit_vector
+from fishflow.core import synthdb
+from fishflow.core.geometry import N_BINS, angle_diff, orientation_bin, screen_angle, unit_vector
 
 cv2.setNumThreads(1)
 

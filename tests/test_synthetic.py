@@ -5,8 +5,8 @@ import pytest
 from hypothesis import given, settings, strategies as st
 from matplotlib.path import Path
 
-from fishflow import synthetic as S
-from fishflow.geometry import angle_diff, orientation_bin, quadrant, screen_angle
+from fishflow.core import synthetic as S
+from fishflow.core.geometry import angle_diff, orientation_bin, quadrant, screen_angle
 
 cv2.setNumThreads(1)
 
@@ -313,7 +313,7 @@ def test_a_fish_that_rests_stays_inside_and_never_jumps(resting_runs):
 def test_a_clip_that_rests_half_the_time_renders_and_segments(color):
     """The plate (the median of 50 frames over the clip) has no fish in it, though the fish sits still
     for seconds at a time: every frame, resting or not, gives one blob on the fish."""
-    from fishflow import segment as seg
+    from fishflow.core import segment as seg
 
     traj = S.simulate(1200, width=320, height=240, seed=3, rest_fraction=0.5)
     sampled = np.linspace(0, 1199, 50).round().astype(int)

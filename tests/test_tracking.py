@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from fishflow.tracking import choose_fish, track_blobs
+from fishflow.core.tracking import choose_fish, track_blobs
 
 
 def table(rows):

@@ -3,7 +3,9 @@ import cv2
 import numpy as np
 import pytest
 
-from fishflow import synthetic, video
+from fishflow.core import synthetic
+
+from fishflow.io import video
 from fishflow.errors import FishflowError
 
 
@@ -88,7 +90,7 @@ def test_gif_has_one_palette_so_still_pixels_keep_their_colour(tmp_path):
     the still tank decodes to the same colours in every frame and the fish is close to its RGB."""
     from PIL import Image
 
-    from fishflow.video import write_gif
+    from fishflow.io.video import write_gif
 
     rng = np.random.default_rng(3)
     tank = cv2.GaussianBlur(rng.integers(150, 220, (120, 160, 3), dtype=np.uint8), (0, 0), 3)

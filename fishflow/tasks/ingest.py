@@ -6,10 +6,13 @@ import hashlib
 
 import numpy as np
 
-from .. import segment as seg
-from .. import synthetic, video
+from ..core import segment as seg
+from ..core import synthetic
+from ..io import video
 from ..errors import FishflowError
-from ..registry import fusion, task
+from ..engine.registry import fusion, task
+from .segment import (BlockSegmenter, choose_polarity, concat_tables, create_labels, finish_segment, report_polarity,
+                      segment_options)
 from ..store import raw_rows, read_rows, write_behind
 
 
@@ -200,7 +203,7 @@ class _Source:
 
 @task("source", outputs={"frames": "frames", "truth": "table", "truth_midline": "array",
                          "truth_mask": "frames", "info": "json"},
-      sections=("source", "synthetic"), stages=("fishflow.video", "fishflow.synthetic"),
+      sections=("source", "synthetic"),
       fingerprint=_source_fingerprint, key_params=_source_key_params)
 def source(ctx):
     """Read a video, an image folder or the built-in synthetic clip into the store (streaming)."""
@@ -251,8 +254,7 @@ def _join_bands(bands):
     return np.concatenate(bands, axis=0)
 
 
-@task("background", inputs=("frames",), outputs={"plate": "array"}, sections=("background",),
-      stages=("fishflow.segment",))
+@task("background", inputs=("frames",), outputs={"plate": "array"}, sections=("background",))
 def background(ctx):
     """The clean tank plate: the median of evenly sampled frames, one task per band of image rows (as
     many as the workers).
@@ -296,13 +298,6 @@ def ingest_one_pass(contexts):
     wrong (``segment`` reports them, after ``source`` and ``background`` ran, as it always does), 2
     where no fish is found (``segment``, run on its own, says so), else 3.
     """
-    # imported here, not with the module: the source's own outputs do not depend on the segment task's
-    # code (tasks/segment.py), so source's cache key leaves it out (registry.code_fingerprint follows
-    # module globals); the labels and blobs do, and segment's key holds it. (fishflow/segment.py, the
-    # stage, is in source's key already: background_plate lives there.)
-    from .segment import (BlockSegmenter, choose_polarity, concat_tables, create_labels, finish_segment,
-                          report_polarity, segment_options)
-
     src_ctx, bg_ctx, seg_ctx = contexts
     src = _Source(src_ctx)
     n, h, w = src.shape

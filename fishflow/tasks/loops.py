@@ -3,9 +3,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import distance, features, loops as lp, plots, tiled
+from ..core import distance, features, loops as lp, plots
+from ..runtime import tiling
 from ..errors import FishflowError
-from ..registry import task
+from ..engine.registry import task
 from ..store import read_block
 
 
@@ -26,7 +27,7 @@ def rotation_invariant(ctx):
 
 @task("features", inputs=("rgba", "motion"),
       outputs={"x": "array", "frames": "array", "mean": "array", "sq_norms": "array"},
-      sections=("features", "loops"), stages=("fishflow.features",))
+      sections=("features", "loops"))
 def features_task(ctx):
     """One float32 vector per valid library row: the alpha-masked sprite, downsampled (section 4.1), with
     the fish turned to face +x where transitions are rotation-invariant."""
@@ -102,7 +103,7 @@ def _spread(D, samples=4000, seed=0):
 @task("distance_map", inputs=("x", "mean", "sq_norms", "frames", "motion"),
       outputs={"full": "symmetric", "gated": "symmetric", "gate_order": "array", "png_full": "png",
                "png_gated": "png"},
-      sections=("distance", "loops"), stages=("fishflow.distance", "fishflow.tiled", "fishflow.plots", "fishflow.loops"))
+      sections=("distance", "loops"))
 def distance_map(ctx):
     """D_ij (Eq. 5) and the gated map (Eq. 6) as parallel GEMM tiles written straight into zarr."""
     p = ctx.params["distance"]
@@ -116,7 +117,7 @@ def distance_map(ctx):
     full = ctx.out.create_array("full", (n, n), "float32", (tile, tile), fill_value=np.inf, compress=False,
                                 kind="symmetric")
     centre, norms = np.asarray(ctx.input("mean")[...]), np.asarray(ctx.input("sq_norms")[...])
-    ctx.compute(tiled.tiled_distance(ctx.input_location("x"), full, tile=tile, name=ctx.name, centre=centre,
+    ctx.compute(tiling.tiled_distance(ctx.input_location("x"), full, tile=tile, name=ctx.name, centre=centre,
                                      norms=norms, workers=ctx.runner.parallelism))
     gate = _gate(ctx.input("motion"), frames, p.area_threshold, rotation_invariant(ctx))
     gtile = min(p.gated_tile, n)
@@ -125,8 +126,8 @@ def distance_map(ctx):
                                  kind="symmetric")
     # the tiles gather their rows in gate order from the features' chunk files; only compressed or remote
     # features get a sorted copy first (an extra output of this attempt, read by nothing downstream)
-    gf = None if tiled.gathers_in_gate_order(ctx.input_location("x")) else ctx.out.adopt("gate_features")
-    ctx.compute(tiled.tiled_distance(ctx.input_location("x"), gated, tile=gtile, name=f"{ctx.name}_gated",
+    gf = None if tiling.gathers_in_gate_order(ctx.input_location("x")) else ctx.out.adopt("gate_features")
+    ctx.compute(tiling.tiled_distance(ctx.input_location("x"), gated, tile=gtile, name=f"{ctx.name}_gated",
                                      gate=gate, gate_features=gf, centre=centre, norms=norms,
                                      workers=ctx.runner.parallelism))
     ctx.out.write_array("gate_order", order.astype(np.int64))
@@ -143,7 +144,7 @@ def distance_map(ctx):
 
 @task("loops", inputs=("full", "gated", "gate_order", "frames", "motion"),
       outputs={"loops": "table", "plot_map": "png", "plot_full": "png", "plot_gated": "png", "plot_arrows": "png"},
-      sections=("loops", "distance"), stages=("fishflow.loops", "fishflow.distance", "fishflow.plots"))
+      sections=("loops", "distance"))
 def loops_task(ctx):
     """Video loops: local minima of the filtered jump cost under a threshold, with the future cost."""
     p, dp = ctx.params["loops"], ctx.params["distance"]
@@ -208,7 +209,7 @@ def loops_task(ctx):
 
 
 @task("position_table", inputs=("loops", "motion"), outputs={"table": "table", "plot": "png"},
-      sections=("loops",), stages=("fishflow.loops", "fishflow.plots"))
+      sections=("loops",))
 def position_table(ctx):
     """The video loop position table (Fig. 7): quadrant of the later position relative to the earlier."""
     p = ctx.params["loops"]

@@ -5,11 +5,11 @@ import time
 
 import numpy as np
 
-from .. import goals as gl
-from .. import model, nnplay, plots, synthdb
+from ..core import goals as gl
+from ..core import model, nnplay, plots, synthdb
 from ..errors import FishflowError
-from ..realism import realism
-from ..registry import task
+from ..core.realism import realism
+from ..engine.registry import task
 from ..store import open_array
 
 
@@ -27,7 +27,7 @@ def _train(X, Y, train_idx, val_idx, kw):
 
 
 @task("train_model", inputs=("motion",), outputs={"weights": "arrays", "plot_loss": "png"},
-      sections=("model", "posture"), stages=("fishflow.model",))
+      sections=("model", "posture"))
 def train_model(ctx):
     """The fish's motion model: State(t+delta) from State(t) and Control(t) (Eqs. 2-4), by back-propagation."""
     p, delta = ctx.params["model"], ctx.params["posture"].delta
@@ -55,7 +55,7 @@ def _build_db(rgba_loc, motion, frames, min_per_cell):
 
 
 @task("synth_db", inputs=("rgba", "motion"), outputs={"rgba": "frames", "table": "table", "sheet": "png"},
-      sections=("synth_db",), stages=("fishflow.synthdb",))
+      sections=("synth_db",))
 def synth_db(ctx):
     """Source images straight / left / right, rotated to all 24 orientations (section 3.3)."""
     p = ctx.params["synth_db"]
@@ -97,8 +97,7 @@ def world_of(pp, motion, info, roi=None):
 
 
 @task("nn_play", inputs=("weights", "db", "motion", "info"), outputs={"play": "table", "plot": "png"},
-      sections=("nn_play", "plan", "posture", "segment"),
-      stages=("fishflow.nnplay", "fishflow.goals", "fishflow.realism"))
+      sections=("nn_play", "plan", "posture", "segment"))
 def nn_play(ctx):
     """Neural-network play mode: the motion model chases the goals A, B, C ... in turn (Fig. 11)."""
     motion, info = ctx.input("motion"), ctx.input("info")

@@ -4,9 +4,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .. import plots, posture
-from ..geometry import angle_diff
-from ..registry import task
+from ..core import plots, posture
+from ..core.geometry import angle_diff
+from ..engine.registry import task
 from ..store import read_block
 
 
@@ -94,7 +94,7 @@ def truth_metrics(motion, truth, *, stable=3) -> dict:
 @task("posture", inputs=("labels", "fish", "frames", "truth"),
       outputs={"motion": "table", "backbone": "array", "ctrl": "array", "plot_area": "png",
                "plot_mode": "png", "contact": "png"},
-      sections=("posture",), stages=("fishflow.posture", "fishflow.plots"))
+      sections=("posture",))
 def posture_task(ctx):
     """Per-row backbone (two-pass pruning), motion area, heading, orientation bin, mode and controls."""
     from .segment import row_columns, source_chunks

@@ -4,18 +4,18 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .. import features as ft
-from .. import gateways as gw
-from .. import graph as gr
-from .. import loops as lp
-from .. import nnplay, plots, render as rd
-from ..engine import plan as engine_plan
+from ..core import features as ft
+from ..core import gateways as gw
+from ..core import graph as gr
+from ..core import loops as lp
+from ..core import nnplay, plots, render as rd
+from ..engine.run import plan as engine_plan
 from ..errors import FishflowError
-from ..planner import HybridPlanner
-from ..realism import realism
-from ..registry import task
+from ..core.planner import HybridPlanner
+from ..core.realism import realism
+from ..engine.registry import task
 from ..store import local_output, open_array
-from ..video import VideoWriter, write_gif
+from ..io.video import VideoWriter, write_gif
 from .model import world_of
 
 
@@ -25,7 +25,7 @@ def _db_features(db_loc, size, channels, heading):
 
 
 @task("gateways", inputs=("db", "db_table", "x", "frames", "motion"), outputs={"table": "table"},
-      sections=("gateways", "features", "loops"), stages=("fishflow.gateways", "fishflow.features", "fishflow.loops"))
+      sections=("gateways", "features", "loops"))
 def gateways(ctx):
     """Source frames that look like each synthetic image (same features and metric): gateways both ways."""
     from .loops import moving_steps, rotation_invariant
@@ -59,7 +59,7 @@ def gateways(ctx):
 
 
 @task("graph", inputs=("motion", "loops", "gateways", "db_table"), outputs={"graph": "arrays", "report": "json"},
-      sections=("graph",), stages=("fishflow.graph",))
+      sections=("graph",))
 def graph(ctx):
     """The networkx transition graph, cut to the largest strongly connected video component."""
     p = ctx.params["graph"]
@@ -126,7 +126,7 @@ def goal_report(play, goals, length):
 
 @task("plan", inputs=("graph", "motion", "loops", "table", "weights", "db_table", "info"),
       outputs={"play": "table", "plot": "png", "switches": "table"},
-      sections=("plan", "posture", "segment", "loops"), stages=("fishflow.planner", "fishflow.goals", "fishflow.nnplay"))
+      sections=("plan", "posture", "segment", "loops"))
 def plan(ctx):
     """Hybrid play toward the goals: video loops where they lead the right way, the NN mode where not."""
     pp = ctx.params["plan"]
@@ -209,7 +209,7 @@ def consecutive_rows(motion, most=300):
 
 
 @task("render", inputs=("play", "plate", "rgba", "db", "info", "motion"), outputs={"mp4": "mp4", "gif": "gif"},
-      sections=("render",), stages=("fishflow.render",))
+      sections=("render",))
 def render(ctx):
     """Composite every frame's sprite on the clean tank, crossfading at seams; mp4 and a GIF preview."""
     p = ctx.params["render"]
@@ -234,7 +234,7 @@ def render(ctx):
 
 def load_world(store, flow, params):
     """The interactive player's :class:`fishflow.player.World` from a finished run in the store."""
-    from ..player import World
+    from ..app.player import World
 
     inst = engine_plan(flow, params, ["plan"])
     need = ("background", "source", "sprites", "posture", "loops", "position_table", "train_model", "synth_db",

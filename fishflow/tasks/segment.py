@@ -3,10 +3,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import segment as seg
-from .. import tracking
+from ..core import segment as seg
+from ..core import tracking
 from ..errors import FishflowError
-from ..registry import task
+from ..engine.registry import task
 from ..store import iter_row_blocks, read_block, read_rows, write_behind, write_block
 
 
@@ -111,7 +111,7 @@ def finish_segment(ctx, blobs, n, polarity):
 
 
 @task("segment", inputs=("frames", "plate"), outputs={"labels": "frames", "blobs": "table"},
-      sections=("segment", "background"), stages=("fishflow.segment",))
+      sections=("segment", "background"))
 def segment(ctx):
     """Background subtraction, clean-up and connected components: every fish blob of every frame.
 
@@ -172,7 +172,7 @@ def _truth_chunk(start, stop, labels_loc, truth_loc, rows, cols, truth_xy):
 
 @task("track", inputs=("labels", "blobs", "truth", "truth_mask"),
       outputs={"fish": "table", "tracks": "table"},
-      sections=("track",), stages=("fishflow.tracking",))
+      sections=("track",))
 def track(ctx):
     """Track blobs over time and make the source library: every fish's runs of frames, or one fish."""
     p = ctx.params["track"]
@@ -242,7 +242,7 @@ def _write_sprites(a, b, loc, size, *parts):
 
 
 @task("sprites", inputs=("frames", "labels", "fish"), outputs={"rgba": "frames", "offset": "table"},
-      sections=("sprites",), stages=("fishflow.segment",))
+      sections=("sprites",))
 def sprites(ctx):
     """Fixed-size RGBA crops centred on each library fish, its feathered mask as alpha, with their offsets."""
     p = ctx.params["sprites"]

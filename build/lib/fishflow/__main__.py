@@ -1,0 +1,3 @@
+from .app.cli import console
+
+console()

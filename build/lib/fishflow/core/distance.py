@@ -1,0 +1,667 @@
+"""Distance map between fish images (paper section 4.1, Eqs. 5-6) and its dynamics filter.
+
+Pure numpy kernels. The map is built tile by tile from a BLAS GEMM,
+``D_ij = sqrt(max(|a_i|^2 + |b_j|^2 - 2 a_i . b_j, 0))``, on mean-centred float32
+features (Video Textures, Schödl et al. 2000). ``fishflow.tiled`` runs the same tiles as
+dask tasks over zarr arrays.
+
+Gating (Eq. 6): a pair (i, j) is compared only if both frames have the same orientation
+bin and swimming mode (6-b) and their motion areas differ by at most a threshold (6-c).
+Every other cell holds ``MAX``, which is ``+inf`` here rather than the float32 maximum,
+so a gated cell can never pass a threshold or a minimum, and the dynamics filter keeps it
+infinite without overflow. Sorting the rows by ``gate_order`` groups equal
+(bin, mode) frames together, so whole tiles fail and are never computed.
+"""
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from math import comb
+
+import numpy as np
+
+__all__ = [
+    "MAX",
+    "Gate",
+    "center",
+    "column_mean",
+    "sq_norms",
+    "centred_sq_norms",
+    "norms_sum",
+    "clamp_root",
+    "mirror_lower",
+    "distance_tile",
+    "tile_distances",
+    "distance_matrix",
+    "gate_order",
+    "gate_pass",
+    "gated_tiles",
+    "tile_plan",
+    "tile_spans",
+    "from_gate_order",
+    "tile_tasks",
+    "gated_tasks",
+    "filter_dynamics",
+    "filtered_cells",
+    "pair_distances",
+]
+
+MAX = np.float32(np.inf)
+
+
+@dataclass(frozen=True, eq=False)
+class Gate:
+    """Per-row motion parameters for Eq. 6, in feature-row order.
+
+    Parameters
+    ----------
+    orientation_bin, mode : ndarray of shape (n,), int
+        Head orientation bin (0..23) and swimming mode (-1, 0, +1) of each row.
+    motion_area : ndarray of shape (n,), float
+        Motion area of each row (``posture.motion_area``: signed, divided by the squared body
+        length, so dimensionless).
+    area_threshold : float
+        Largest allowed ``|MA(i) - MA(j)|`` (Eq. 6-c), in the same units.
+    """
+
+    orientation_bin: np.ndarray
+    mode: np.ndarray
+    motion_area: np.ndarray
+    area_threshold: float
+
+    def order(self):
+        """``gate_order`` of these rows."""
+        return gate_order(self.orientation_bin, self.mode, self.motion_area)
+
+    def take(self, rows):
+        """``(orientation_bin, mode, motion_area)`` of ``rows``."""
+        return (np.asarray(self.orientation_bin)[rows], np.asarray(self.mode)[rows],
+                np.asarray(self.motion_area)[rows])
+
+
+def center(X):
+    """Mean-centred float32 copy of ``X`` (n, F), C order.
+
+    Centring leaves distances unchanged but shrinks ``|a|^2`` so the float32 GEMM form
+    loses less precision to cancellation.
+    """
+    X = np.asarray(X, np.float32)
+    return np.ascontiguousarray(X - column_mean(X))
+
+
+def column_mean(X):
+    """The float32 column mean of ``X`` (n, F), accumulated in float64: the one vector every tile of
+    a map subtracts (the features task stores it as ``features.mean``)."""
+    return np.asarray(X, np.float32).mean(axis=0, dtype=np.float64).astype(np.float32)
+
+
+def sq_norms(X, *, chunk=256):
+    """Squared row norms of ``X`` (n, F), returned as float32.
+
+    Float32 dot products over ``chunk`` columns at a time, added in float64: 0.43 ms for
+    1120 x 2304 against 1.8 ms for a float64 ``einsum``, with a largest relative error of
+    1.0e-7 at F = 2304 and 1.8e-7 at F = 257, against up to 8.2e-7 for a float32 sum over all
+    columns at once and 5.9e-8 (the final rounding) for float64 (measured, normal rows).
+    The GEMM form cancels most for near-duplicate frames, so the norms must stay close to
+    exact; up to ``chunk`` columns the sum runs in float64 throughout.
+    """
+    X = np.asarray(X, np.float32)
+    if X.ndim != 2 or X.shape[1] <= chunk:
+        return np.einsum("ij,ij->i", X, X, dtype=np.float64).astype(np.float32)
+    total = np.zeros(len(X), np.float64)
+    for k in range(0, X.shape[1], chunk):
+        part = X[:, k:k + chunk]
+        total += np.vecdot(part, part)
+    return total.astype(np.float32)
+
+
+def centred_sq_norms(X, centre, *, rows=1024):
+    """``sq_norms(X - centre)``, ``rows`` rows at a time (no centred copy of all of ``X``): the values a
+    tile takes of its own rows, row by row (the ``features`` task stores them as ``features.sq_norms``)."""
+    X = np.asarray(X, np.float32)
+    centre = np.asarray(centre, np.float32)
+    out = np.empty(len(X), np.float32)
+    for r0 in range(0, len(X), rows):
+        out[r0:r0 + rows] = sq_norms(X[r0:r0 + rows] - centre)
+    return out
+
+
+def _blas():
+    """scipy's BLAS wrappers (``ssyrk``, ``sgemm``), imported on first use: commands that build no map
+    do not load scipy.linalg."""
+    from scipy.linalg import blas
+    return blas
+
+
+_BAND = 128  # rows per band of the passes after the GEMM, so each band's cells stay in cache
+
+
+def norms_sum(a_sq, b_sq, *, lower=False):
+    """The (p, q) float32 array ``a_sq[i] + b_sq[j]``, band by band (no (p, q) temporary): the ``C`` a
+    tile's GEMM adds ``-2 A B^T`` to (:func:`distance_tile`). ``lower`` (a square diagonal tile): only
+    the lower triangle, diagonal included, and ``MAX`` above it."""
+    a_sq, b_sq = np.asarray(a_sq, np.float32), np.asarray(b_sq, np.float32)
+    G = np.empty((len(a_sq), len(b_sq)), np.float32)
+    for r0 in range(0, len(G), _BAND):
+        r1 = min(len(G), r0 + _BAND)
+        if not lower:
+            np.add(a_sq[r0:r1, None], b_sq[None, :], out=G[r0:r1])
+            continue
+        np.add(a_sq[r0:r1, None], b_sq[None, :r1], out=G[r0:r1, :r1])
+        G[r0:r1, r1:] = MAX
+        G[r0:r1, r0:r1][_strict_upper(r1 - r0)] = MAX
+    return G
+
+
+def clamp_root(G, *, lower=False):
+    """``G = sqrt(max(G, 0))`` in place, band by band; ``lower``: only the lower triangle, diagonal
+    included (a diagonal tile, whose other triangle is mirrored or left ``MAX``).
+
+    A float32 array of contiguous rows goes through OpenCV's max and sqrt, in place on each band's
+    view (the same values: IEEE square roots): 0.56-0.58 against 1.25 ms a 1000-row diagonal tile.
+    ``G`` must hold no NaN: OpenCV's max turns it into 0 (:func:`distance_tile` checks its rows' norms).
+    """
+    fast = G.ndim == 2 and G.dtype == np.float32 and G.strides[1] == G.itemsize and G.strides[0] > 0
+    if fast:
+        import cv2
+    for r0 in range(0, len(G), _BAND):
+        g = G[r0:r0 + _BAND, :r0 + _BAND] if lower else G[r0:r0 + _BAND]
+        if fast and g.shape[1] >= 8:  # OpenCV reads an array of up to 4 values as a scalar
+            cv2.max(g, 0.0, dst=g)  # rows of float32 in forward order: OpenCV writes into g itself
+            cv2.sqrt(g, dst=g)
+        else:
+            np.maximum(g, 0.0, out=g)
+            np.sqrt(g, out=g)
+    return G
+
+
+def distance_tile(A, B, a_sq, b_sq, *, diagonal=False, mirror=True):
+    """Euclidean distances between the rows of ``A`` (p, F) and ``B`` (q, F).
+
+    Parameters
+    ----------
+    A, B : ndarray, float32, C order
+        Feature rows; for a diagonal tile, ``B`` is ``A`` (only ``A`` is read).
+    a_sq, b_sq : ndarray of shape (p,) and (q,)
+        Squared row norms (``sq_norms``).
+    diagonal : bool
+        The tile lies on the map's diagonal (``B`` is ``A``): BLAS then runs a symmetric rank-k
+        update, half the work of a GEMM, the other triangle is mirrored (``mirror``), so the tile
+        is exactly symmetric, and its diagonal is set to exactly 0, which float32 rounding would otherwise
+        leave as noise.
+    mirror : bool
+        For a diagonal tile: fill the upper triangle from the lower one. ``False`` leaves ``MAX``
+        above the diagonal, the form a ``symmetric`` store output keeps (a reader mirrors it,
+        :func:`fishflow.store.read_symmetric`), which saves the mirror's pass over the tile
+        (1.0-1.3 ms of a 1000-row tile) where the map is written.
+
+    Returns
+    -------
+    ndarray of shape (p, q), float32
+        ``sqrt(max(a_sq + b_sq - 2 A B^T, 0))``.
+
+    Notes
+    -----
+    The norms' sum ``a_sq[i] + b_sq[j]`` is formed first and handed to BLAS as ``C`` with
+    ``beta = 1``, ``alpha = -2``, so the GEMM adds ``-2 a.b`` to it in the same pass that writes
+    it (``-2`` scales exactly, so a fused multiply-add rounds as a multiply and an add do): the
+    additions round alike in whichever tile a pair falls (full or gated map, any tile side);
+    the GEMM's own rounding can still differ with the BLAS kernel a row meets (1.8e-5 relative
+    measured with numpy 2.4's OpenBLAS 0.3.30). A C-order (p, q) tile is the Fortran-order
+    (q, p) array BLAS fills, so no copy is made on the way in or out.
+    """
+    blas = _blas()
+    A = np.ascontiguousarray(A, np.float32)
+    B = A if diagonal else np.ascontiguousarray(B, np.float32)
+    p, q = len(A), len(B)
+    if not (np.isfinite(a_sq).all() and np.isfinite(b_sq).all()):
+        raise ValueError("feature rows with NaN or infinite values (their squared norms are not finite): "
+                         "their distances are undefined")
+    G = norms_sum(a_sq, b_sq, lower=diagonal)
+    if p and q and A.shape[1]:
+        if diagonal:
+            # G.T (Fortran order) is G's transpose; ssyrk fills its upper triangle with A A^T, that
+            # is G's lower triangle, diagonal included
+            out = blas.ssyrk(-2.0, A.T, beta=1.0, c=G.T, trans=1, overwrite_c=1)
+        else:
+            # G.T = -2 B A^T + G.T: a = B.T read transposed gives B, b = A.T
+            out = blas.sgemm(-2.0, B.T, A.T, beta=1.0, c=G.T, trans_a=1, overwrite_c=1)
+        if not np.shares_memory(out, G):  # f2py copied C instead of filling it: take its result
+            G[...] = out.T
+    clamp_root(G, lower=diagonal)
+    if diagonal:
+        if mirror:
+            mirror_lower(G)
+        np.fill_diagonal(G, 0.0)
+    return G
+
+
+@functools.cache
+def _strict_upper(k):
+    return np.triu(np.ones((k, k), bool), 1)
+
+
+def mirror_lower(G):
+    """Copy the lower triangle of the square ``G`` onto its upper one, in place, band by band: the
+    panel right of each band's diagonal block as one transposed copy, the block's own upper triangle
+    through a mask (2.8-3.5 ms for 1000 x 1000 by index arrays, 1.0-1.3 ms so, on the 2-core VM)."""
+    p = len(G)
+    for r0 in range(0, p, _BAND):
+        r1 = min(p, r0 + _BAND)
+        G[r0:r1, r1:] = G[r1:, r0:r1].T
+        blk = G[r0:r1, r0:r1]
+        np.copyto(blk, blk.T.copy(), where=_strict_upper(r1 - r0))
+    return G
+
+
+def tile_distances(A, B=None, *, passing=None):
+    """One tile of the map from centred features; ``B=None`` means the diagonal tile of ``A``.
+
+    ``passing`` (p, q) bool marks the pairs that pass the gate; the others are set to ``MAX``.
+    """
+    diagonal = B is None
+    B = A if diagonal else B
+    a_sq = sq_norms(A)
+    D = distance_tile(A, B, a_sq, a_sq if diagonal else sq_norms(B), diagonal=diagonal)
+    if passing is not None:
+        D[~passing] = MAX
+    return D
+
+
+def gate_order(orientation_bin, mode, motion_area):
+    """Permutation of the rows sorted by (orientation bin, mode, motion area).
+
+    Equal (bin, mode) rows become contiguous and, inside a group, similar motion areas
+    sit together, so the pairs that pass Eq. 6 cluster in a few tiles near the diagonal.
+
+    Returns
+    -------
+    ndarray of shape (n,), int64
+        ``rows[order]`` is the gate order; the sort is stable.
+    """
+    return np.lexsort((np.asarray(motion_area), np.asarray(mode), np.asarray(orientation_bin)))
+
+
+def gate_pass(bin_i, mode_i, area_i, bin_j, mode_j, area_j, *, area_threshold):
+    """Which pairs pass Eq. 6: same bin and mode (6-b) and close motion areas (6-c).
+
+    Returns
+    -------
+    ndarray of shape (len(bin_i), len(bin_j)), bool
+    """
+    same = np.equal.outer(np.asarray(bin_i), np.asarray(bin_j))
+    same &= np.equal.outer(np.asarray(mode_i), np.asarray(mode_j))
+    same &= np.abs(np.subtract.outer(np.asarray(area_i, float), np.asarray(area_j, float))) <= area_threshold
+    return same
+
+
+def tile_spans(n, tile):
+    """Row spans ``(start, stop)`` of the tiles of an n-row map."""
+    return [(a, min(a + tile, n)) for a in range(0, n, tile)]
+
+
+def gated_tiles(orientation_bin, mode, motion_area, *, tile, area_threshold):
+    """Tiles (on or above the diagonal) that contain at least one pair passing Eq. 6.
+
+    The rows are taken in the order given; pass them in ``gate_order`` to make whole
+    tiles fail.
+
+    Returns
+    -------
+    tiles : ndarray of shape (k, 2), int
+        Block indices ``(I, J)``, ``I <= J``, of the tiles to compute.
+    work_saved : float
+        Fraction of the n x n pair distances that need not be computed.
+    """
+    b, m, a = (np.asarray(v) for v in (orientation_bin, mode, motion_area))
+    blocks = tile_spans(len(b), tile)
+    passing = _passing_blocks(b, m, np.asarray(a, float), tile, len(blocks), area_threshold)
+    if passing is None:  # rows far from gate order: every (bin, mode) group spans most blocks
+        passing = np.zeros((len(blocks), len(blocks)), bool)
+        for I, (i0, i1) in enumerate(blocks):
+            for J in range(I, len(blocks)):
+                j0, j1 = blocks[J]
+                passing[I, J] = gate_pass(b[i0:i1], m[i0:i1], a[i0:i1], b[j0:j1], m[j0:j1], a[j0:j1],
+                                          area_threshold=area_threshold).any()
+    keep, done = [], 0
+    for I, J in zip(*np.nonzero(np.triu(passing))):
+        (i0, i1), (j0, j1) = blocks[I], blocks[J]
+        keep.append((I, J))
+        done += (i1 - i0) * (j1 - j0) * (1 if I == J else 2)
+    return np.array(keep, dtype=np.int64).reshape(-1, 2), 1.0 - done / max(len(b) ** 2, 1)
+
+
+def _passing_blocks(b, m, a, tile, nb, area_threshold):
+    """(nb, nb) bool, upper triangle: which block pairs hold a pair of rows passing Eq. 6, found group
+    by group. Rows of one (bin, mode) group pass when their motion areas are within the threshold,
+    so for two blocks holding rows of a group it is enough to compare each row's area with the
+    nearest of the other block's (sorted) areas. Exactly what ``gate_pass`` over the block pair
+    says (a NaN area passes with nothing), at a cost that follows the blocks each group spans: None
+    when the groups span so many blocks that trying every block pair is cheaper."""
+    ok = ~np.isnan(a)
+    rows = np.flatnonzero(ok)
+    if not len(rows):
+        return np.zeros((nb, nb), bool)
+    _, group = np.unique(np.stack([np.asarray(b)[rows], np.asarray(m)[rows]]), axis=1, return_inverse=True)
+    group = np.asarray(group).ravel()
+    order = np.lexsort((a[rows], group))  # by group, then area
+    rows, group = rows[order], group[order]
+    groups = np.split(rows, np.flatnonzero(np.diff(group)) + 1)
+    spans = [np.unique(g // tile) for g in groups]
+    if sum(len(s) * (len(s) + 1) // 2 for s in spans) > nb * (nb + 1) // 2:
+        return None
+    passing = np.zeros((nb, nb), bool)
+    for g_rows, blocks in zip(groups, spans):
+        blk = g_rows // tile
+        areas = {int(B): a[g_rows[blk == B]] for B in blocks}  # sorted: rows are by area
+        keys = sorted(areas)
+        for x, I in enumerate(keys):
+            passing[I, I] = True  # a row with itself
+            for J in keys[x + 1:]:
+                if passing[I, J]:
+                    continue
+                A, Bv = areas[I], areas[J]
+                k = np.searchsorted(Bv, A)
+                near = np.minimum(np.abs(A - Bv[np.clip(k - 1, 0, len(Bv) - 1)]),
+                                  np.abs(A - Bv[np.clip(k, 0, len(Bv) - 1)]))
+                passing[I, J] = bool((near <= area_threshold).any())
+    return passing
+
+
+def tile_tasks(tiles):
+    """Group the tiles of a plan into tasks of about equal work.
+
+    A diagonal tile is a symmetric rank-k update, half the work of an off-diagonal tile,
+    so diagonal tiles go two to a task: every task then costs about one GEMM tile (one
+    diagonal tile is left alone when their number is odd), and equal tasks balance over
+    the workers without a tail. Each task reads two row blocks, as an off-diagonal tile does.
+
+    Returns
+    -------
+    list of list of (I, J)
+        Off-diagonal tiles first, one per task, then the paired diagonal tiles.
+    """
+    tiles = [(int(I), int(J)) for I, J in np.asarray(tiles).reshape(-1, 2)]
+    off = [[t] for t in tiles if t[0] != t[1]]
+    diag = [t for t in tiles if t[0] == t[1]]
+    return off + [diag[k:k + 2] for k in range(0, len(diag), 2)]
+
+
+def gated_tasks(tiles, spans, *, workers=2, per_worker=4, smallest_pairs=512 ** 2, largest_pairs=1536 ** 2,
+                largest_rows=3072):
+    """Group the (small) tiles of a gated map into tasks that share row blocks.
+
+    A gated map's tiles are small (so whole tiles fail the gate) and cluster near the diagonal
+    in gate order; one task per tile would pay a task's fixed costs and two block reads for a
+    GEMM of a few milliseconds. Tiles are taken in (I, J) order and added to a task while its
+    work stays under a share of the whole (``per_worker`` tasks per worker, at least
+    ``smallest_pairs`` and at most ``largest_pairs`` pair distances) and the rows it reads under
+    ``largest_rows``, which bounds its memory. A task reads each of its row blocks once.
+    ``smallest_pairs`` keeps a task's fixed costs (opening the arrays, scheduling: a few ms) small
+    beside its work: with 64-row tiles over 2304 features, on 2 workers (best of 3), the gated map
+    took 0.068 s instead of 0.146 s at N = 1000 (one task instead of ten) and 0.083 s instead of
+    0.109 s at N = 2000; at N = 4480 and 9000, 0.203 and 0.544 s against 0.210 and 0.609 s.
+
+    Returns
+    -------
+    list of list of (I, J)
+    """
+    tiles = [(int(I), int(J)) for I, J in np.asarray(tiles).reshape(-1, 2)]
+    size = lambda b: spans[b][1] - spans[b][0]
+    cost = lambda t: size(t[0]) * size(t[1]) / (2 if t[0] == t[1] else 1)
+    total = sum(map(cost, tiles))
+    budget = min(largest_pairs, max(total / max(1, per_worker * workers), max(map(cost, tiles), default=0),
+                                    smallest_pairs))
+    groups, group, work, blocks = [], [], 0.0, set()
+    for t in sorted(tiles):
+        rows = sum(size(b) for b in blocks | set(t))
+        if group and (work + cost(t) > budget or rows > largest_rows):
+            groups.append(group)
+            group, work, blocks = [], 0.0, set()
+        group.append(t)
+        work += cost(t)
+        blocks |= set(t)
+    return groups + ([group] if group else [])
+
+
+def _balance(k, workers):
+    """Makespan of the tasks of a k-block map over ``workers``, as a multiple of a perfect split
+    (largest task first to the least loaded worker)."""
+    costs = sorted([1.0] * (k * (k - 1) // 2) + [1.0] * (k // 2) + [0.5] * (k % 2), reverse=True)
+    loads = [0.0] * workers
+    for c in costs:
+        loads[loads.index(min(loads))] += c
+    return max(loads) / (sum(costs) / workers)
+
+
+def auto_tile(n, workers=2, *, smallest=1024, largest=2240, slack=1.05):
+    """Tile side for an n x n map on ``workers`` parallel workers.
+
+    The fewest row blocks k (at least 2 on several workers) such that the side is at most
+    ``largest`` and the ``tile_tasks`` of the map keep every worker busy to within ``slack``
+    of a perfect split, or, when that takes a side under ``smallest``, the blocks just before
+    the side would drop under it. Fewer blocks
+    mean bigger GEMMs and fewer reads (each feature row is read about k times); ``largest``
+    bounds the memory of a task, about ``2 * side * F + side**2`` floats whatever n (61 MB at
+    side 2240, F = 2304). Measured on 2 workers, F = 2304, best of 7: at n = 4480, side 2240
+    (two equal tasks) took 0.345 s against 0.394 s for side 1120; at n = 9000 the sides 1500,
+    1800 (this rule's) and 2250 took 1.29-1.31, 1.37 and 1.35 s (median 1.45, 1.47, 1.56), and
+    bigger tiles need more memory. A map of ``n <= smallest`` rows is one tile of side n
+    (splitting it would only add fixed costs).
+
+    The side depends on ``workers``, so the same features give the same map on another
+    cluster only to float32 rounding (which pairs sit on diagonal tiles differs).
+    """
+    n, workers = max(1, int(n)), max(1, int(workers))
+    if n <= smallest or (workers == 1 and n <= largest):
+        return n
+    k = max(2 if workers > 1 else 1, -(-n // largest))
+    while -(-n // (k + 1)) >= smallest and _balance(k, workers) > slack:
+        k += 1
+    return -(-n // k)
+
+
+def tile_plan(n, *, tile, gate=None):
+    """Which tiles of an n x n map to compute, and in which row order.
+
+    Returns
+    -------
+    order : ndarray of shape (n,) or None
+        Gate order of the map's rows (None without a gate: row order).
+    tiles : ndarray of shape (k, 2), int
+        Block indices ``(I, J)``, ``I <= J``.
+    work_saved : float
+        Fraction of pair distances skipped (0 without a gate).
+    """
+    if gate is None:
+        nb = len(tile_spans(n, tile))
+        I, J = np.triu_indices(nb)
+        return None, np.stack([I, J], axis=1).astype(np.int64), 0.0
+    order = gate.order()
+    tiles, saved = gated_tiles(*gate.take(order), tile=tile, area_threshold=gate.area_threshold)
+    return order, tiles, saved
+
+
+def from_gate_order(D, order):
+    """Reorder a map computed in gate order (``order``) back to feature-row order."""
+    inv = np.argsort(order)
+    return D[np.ix_(inv, inv)]
+
+
+def distance_matrix(X, *, tile=1024, gate=None):
+    """The full distance map (Eq. 5), or the gated map (Eq. 6), in memory.
+
+    Parameters
+    ----------
+    X : ndarray of shape (n, F)
+        Feature rows (``features.x``).
+    tile : int
+        Tile side; the result does not depend on it beyond float32 rounding.
+    gate : Gate, optional
+        With a gate, pairs failing Eq. 6-b/6-c are ``MAX`` (+inf) and tiles holding no
+        passing pair are never computed.
+
+    Returns
+    -------
+    ndarray of shape (n, n), float32
+        In the row order of ``X``; symmetric, zero diagonal.
+    """
+    Xc = center(X)
+    n = len(Xc)
+    order, tiles, _ = tile_plan(n, tile=tile, gate=gate)
+    if order is not None:
+        Xc = Xc[order]
+        g = gate.take(order)
+    blocks = tile_spans(n, tile)
+    D = np.full((n, n), MAX, np.float32)
+    for I, J in tiles:
+        (i0, i1), (j0, j1) = blocks[I], blocks[J]
+        passing = None
+        if order is not None:
+            passing = gate_pass(*(v[i0:i1] for v in g), *(v[j0:j1] for v in g),
+                                area_threshold=gate.area_threshold)
+        T = tile_distances(Xc[i0:i1], None if I == J else Xc[j0:j1], passing=passing)
+        D[i0:i1, j0:j1] = T
+        if I != J:
+            D[j0:j1, i0:i1] = T.T
+    return D if order is None else from_gate_order(D, order)
+
+
+def filter_dynamics(D, *, m=2, contiguous=None, chunk=1024):
+    """Dynamics-preserving filter: ``D'_ij = sum_{k=-m}^{m-1} w_k D_{i+k, j+k}``.
+
+    Parameters
+    ----------
+    D : ndarray of shape (n, n)
+        Distance map in feature-row (time) order.
+    m : int
+        Half window; the 2m binomial weights are ``C(2m-1, k) / 2^(2m-1)``
+        (m=2: [1, 3, 3, 1] / 8); 0 returns a copy of the map.
+    contiguous : ndarray of shape (n - 1,), bool, optional
+        ``contiguous[r]`` is True when row r + 1 is the source frame right after row r
+        (``np.diff(frames) == 1``). Default: all rows contiguous.
+    chunk : int
+        Rows filtered at a time (bounds the temporary memory).
+
+    Returns
+    -------
+    ndarray of shape (n, n), float32
+        ``+inf`` where the window of row i or column j leaves the matrix or spans a
+        non-contiguous pair of rows; gated (infinite) cells stay infinite.
+    """
+    D = np.asarray(D, np.float32)
+    n = len(D)
+    _check_contiguous(n, contiguous)
+    if m == 0:  # no window: the map itself
+        return D.copy()
+    w = _binomial(m)
+    lo, hi = m, n - m + 1  # rows i with i - m >= 0 and i + m - 1 <= n - 1
+    ok = _window_ok(n, m, contiguous)
+    out = np.full((n, n), np.inf, np.float32)
+    with np.errstate(over="ignore", invalid="ignore"):
+        for r0 in range(lo, hi, chunk):
+            r1 = min(r0 + chunk, hi)
+            view = out[r0:r1, lo:hi]
+            view[...] = 0.0
+            for k, wk in zip(range(-m, m), w):
+                view += wk * D[r0 + k:r1 + k, lo + k:hi + k]
+    out[~ok, :] = np.inf
+    out[:, ~ok] = np.inf
+    return out
+
+
+def _binomial(m):
+    """The dynamics filter's 2m weights ``C(2m-1, k) / 2^(2m-1)``, float32."""
+    return np.array([comb(2 * m - 1, k) for k in range(2 * m)], np.float32) / 2 ** (2 * m - 1)
+
+
+def _check_contiguous(n, contiguous):
+    if contiguous is not None and len(contiguous) != n - 1:
+        raise ValueError(f"contiguous must have n - 1 = {n - 1} entries; got {len(contiguous)}")
+
+
+def _window_ok(n, m, contiguous):
+    """Rows whose filter window ``i - m .. i + m - 1`` lies inside the map and inside one run of
+    contiguous rows (``filter_dynamics``)."""
+    ok = np.zeros(n, bool)
+    lo, hi = m, n - m + 1
+    ok[lo:hi] = True
+    if contiguous is not None and hi > lo:
+        breaks = np.concatenate([[0], np.cumsum(~np.asarray(contiguous, bool))])
+        i = np.arange(lo, hi)
+        ok[lo:hi] = breaks[i + m - 1] == breaks[i - m]
+    return ok
+
+
+def pair_distances(X, a, b, *, centre=None, batch=4096):
+    """``D_ab`` for the row pairs ``(a[k], b[k])`` of the features ``X`` (n, F), without a map.
+
+    The rows are centred on ``centre`` (default: their column mean) and the distance takes the
+    tiles' form, ``sqrt(max(|a|^2 + |b|^2 - 2 a.b, 0))`` with the norms of ``sq_norms``, so it
+    agrees with the map's cell to float32 rounding; a row's distance to itself is 0.
+    """
+    X = np.asarray(X, np.float32)
+    a, b = np.asarray(a, np.int64), np.asarray(b, np.int64)
+    centre = column_mean(X) if centre is None else np.asarray(centre, np.float32)
+    rows, back = np.unique(np.concatenate([a, b]), return_inverse=True)  # each row centred, normed once
+    Xc = X[rows] - centre
+    norm = sq_norms(Xc)
+    ia, ib = back[:len(a)], back[len(a):]
+    out = np.empty(len(a), np.float32)
+    for k0 in range(0, len(a), batch):
+        pa, pb = ia[k0:k0 + batch], ib[k0:k0 + batch]
+        dot = np.einsum("ij,ij->i", Xc[pa], Xc[pb], dtype=np.float64).astype(np.float32)
+        out[k0:k0 + batch] = np.sqrt(np.maximum((norm[pa] + norm[pb]) - np.float32(2) * dot, 0))
+    out[a == b] = 0
+    return out
+
+
+def filtered_cells(X, rows, cols, *, m=2, contiguous=None, centre=None, stats=None):
+    """Cells of the full map's ``filter_dynamics`` (``m = 0``: of the map itself), from the features.
+
+    For a gated map's failing cells, whose ungated value the map never computed: each cell takes
+    its 2m pair distances (``pair_distances``) and sums them with the filter's weights in the
+    filter's order, in float32, so it equals ``filter_dynamics(D)`` at that cell to float32
+    rounding of the distances. Cells whose window leaves the map or a run of contiguous rows
+    are +inf, as there.
+
+    Parameters
+    ----------
+    X : ndarray of shape (n, F)
+        Feature rows, in map (time) order.
+    rows, cols : ndarray of shape (k,), int
+        The cells.
+    m, contiguous
+        As for ``filter_dynamics``.
+    centre : ndarray of shape (F,), optional
+        What the map's tiles subtracted (``features.mean``).
+    stats : dict, optional
+        Incremented with the work done: ``cells`` computed (not +inf by the window rules) and
+        ``pairs``, the distinct pair distances they took.
+
+    Returns
+    -------
+    ndarray of shape (k,), float32
+    """
+    X = np.asarray(X, np.float32)
+    rows, cols = np.asarray(rows, np.int64), np.asarray(cols, np.int64)
+    n = len(X)
+    _check_contiguous(n, contiguous)
+    stats = {} if stats is None else stats
+    # m = 0 is a window of one tap, weight 1, that never leaves the map
+    w, ks = (_binomial(m), np.arange(-m, m)) if m else (np.ones(1, np.float32), np.zeros(1, np.int64))
+    ok = _window_ok(n, m, contiguous) if m else np.ones(n, bool)
+    good = ok[rows] & ok[cols]
+    r, c = rows[good], cols[good]
+    pa, pb = (r[:, None] + ks).ravel(), (c[:, None] + ks).ravel()
+    lo, hi = np.minimum(pa, pb), np.maximum(pa, pb)
+    pairs, back = np.unique(lo * n + hi, return_inverse=True)
+    stats["cells"] = stats.get("cells", 0) + len(r)
+    stats["pairs"] = stats.get("pairs", 0) + len(pairs)
+    d = pair_distances(X, pairs // n, pairs % n, centre=centre)[back].reshape(len(r), len(ks))
+    acc = np.zeros(len(r), np.float32)
+    for k in range(len(ks)):
+        acc += w[k] * d[:, k]
+    out = np.full(len(rows), np.inf, np.float32)
+    out[good] = acc
+    return out

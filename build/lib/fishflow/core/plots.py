@@ -1,0 +1,116 @@
+"""Figures as PNG bytes (matplotlib, Agg): pure functions of arrays, stored by the tasks."""
+from __future__ import annotations
+
+import io
+
+import numpy as np
+
+__all__ = ["series_png", "map_png", "arrows_png", "trajectory_png", "to_png"]
+
+
+class _Pyplot:
+    """``matplotlib.pyplot`` (Agg), imported on first use: dask workers that never draw a figure
+    (every per-frame task) then skip its half-second import."""
+
+    _module = None
+
+    def __getattr__(self, name):
+        if _Pyplot._module is None:
+            import matplotlib
+
+            matplotlib.use("Agg")  # once, at first use: a backend the caller picks later stays theirs
+            import matplotlib.pyplot
+
+            _Pyplot._module = matplotlib.pyplot
+        return getattr(_Pyplot._module, name)
+
+
+plt = _Pyplot()
+
+
+def to_png(fig) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def series_png(x, y, *, title, ylabel, xlabel="frame", step=False, yticks=None) -> bytes:
+    """One series over frames (the paper's Fig. 4)."""
+    fig, ax = plt.subplots(figsize=(9, 2.8))
+    (ax.step if step else ax.plot)(x, y, lw=0.8, color="#1f5fa8")
+    ax.set(title=title, xlabel=xlabel, ylabel=ylabel)
+    if yticks is not None:
+        ax.set_yticks(yticks)
+    ax.grid(alpha=0.3)
+    return to_png(fig)
+
+
+def map_png(D, *, title, marks=None, max_side=1000) -> bytes:
+    """A distance map as an image, darker = more similar (Fig. 5); ``marks`` (k, 2) (row, col) cells."""
+    D = np.asarray(D, np.float32)
+    step = max(1, int(np.ceil(len(D) / max_side)))
+    S = D[::step, ::step].copy()
+    finite = np.isfinite(S)
+    hi = np.percentile(S[finite], 99) if finite.any() else 1.0
+    S[~finite] = hi
+    fig, ax = plt.subplots(figsize=(5.5, 5))
+    ax.imshow(S, cmap="gray", vmin=0, vmax=hi, interpolation="nearest",
+              extent=(0, len(D), len(D), 0))
+    if marks is not None and len(marks):
+        m = np.asarray(marks)
+        ax.scatter(m[:, 1], m[:, 0], s=14, facecolors="none", edgecolors="#e0301e", lw=0.9)
+    ax.set(title=title, xlabel="frame j", ylabel="frame i")
+    return to_png(fig)
+
+
+def arrows_png(dx, dy, *, title) -> bytes:
+    """Displacement vectors from one origin (Fig. 7a), drawn in screen orientation (y down)."""
+    fig, ax = plt.subplots(figsize=(5, 5))
+    dx, dy = np.asarray(dx, float), np.asarray(dy, float)
+    ax.quiver(np.zeros_like(dx), np.zeros_like(dy), dx, dy, angles="xy", scale_units="xy", scale=1,
+              width=0.004, color="#1f5fa8", alpha=0.7)
+    r = max(1.0, float(np.nanmax(np.abs(np.concatenate([dx, dy, [1.0]])))) * 1.1)
+    ax.set_xlim(-r, r)
+    ax.set_ylim(r, -r)
+    ax.axhline(0, color="k", lw=0.5)
+    ax.axvline(0, color="k", lw=0.5)
+    for q, (tx, ty) in {1: (0.6, -0.85), 2: (-0.85, -0.85), 3: (-0.85, 0.85), 4: (0.6, 0.85)}.items():
+        ax.text(tx * r, ty * r, f"Q{q}", fontsize=11, color="#888")
+    ax.set(title=title, xlabel="dx (px)", ylabel="dy (px, down)")
+    ax.set_aspect("equal")
+    return to_png(fig)
+
+
+def trajectory_png(x, y, *, goals, legal, mode=None, title, size=None, reach=None) -> bytes:
+    """A fish path with goals A, B, C ... and the legal area (Figs. 11-12); colour by mode if given;
+    ``reach`` (px, one body length): the circle around each goal within which it counts as reached."""
+    fig, ax = plt.subplots(figsize=(8.6, 5.5))
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    if mode is None:
+        ax.plot(x, y, lw=1.2, color="#1f5fa8", label="fish path")
+    else:
+        mode = np.asarray(mode)
+        for name, colour in (("video", "#1f5fa8"), ("nn", "#e0301e")):
+            sel = np.where(mode == name, 1.0, np.nan)
+            ax.plot(x * sel, y * sel, lw=1.6, color=colour, label=f"{name} mode")
+    x0, y0, x1, y1 = legal
+    ax.add_patch(plt.Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, ls="--", color="#666",
+                               label="legal area"))
+    for k, (gx, gy) in enumerate(goals):
+        ax.plot(gx, gy, "o", color="#f0a000", ms=9, label="goal" if k == 0 else None)
+        if reach:
+            ax.add_patch(plt.Circle((gx, gy), reach, fill=False, color="#f0a000", lw=1,
+                                    label="reached within this (1 body length)" if k == 0 else None))
+        ax.text(gx + 6, gy - 6, chr(ord("A") + k % 26), fontsize=12, weight="bold")
+    if len(x):
+        ax.plot(x[0], y[0], "s", color="k", ms=6, label="start")
+    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8, frameon=False)  # off the tank
+    if size is not None:
+        ax.set_xlim(0, size[0])
+        ax.set_ylim(size[1], 0)
+    else:
+        ax.invert_yaxis()
+    ax.set_aspect("equal")
+    ax.set(title=title, xlabel="x (px)", ylabel="y (px)")
+    return to_png(fig)

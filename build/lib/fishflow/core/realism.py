@@ -1,0 +1,98 @@
+"""How much an animation moves like the source fish (pure functions).
+
+An animation is realistic in motion when its per-frame speed and its per-frame turn rate are
+distributed as the source fish's are over consecutive measured frames. Both are compared by the
+two-sample Kolmogorov-Smirnov statistic (0 = the same distribution, 1 = disjoint). Angles follow
+:mod:`fishflow.geometry` (degrees, counter-clockwise on screen).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .geometry import angle_diff
+
+__all__ = ["step_motion", "source_steps", "ks_statistic", "realism"]
+
+
+def step_motion(x, y, heading_deg, linked=None):
+    """Speed (px/frame) and absolute turn rate (deg/frame) of each step between consecutive rows.
+
+    Parameters
+    ----------
+    x, y, heading_deg : ndarray of shape (n,)
+    linked : ndarray of shape (n - 1,), bool, optional
+        Which steps ``r -> r + 1`` count (default all).
+
+    Returns
+    -------
+    speed, turn : ndarray of shape (k,)
+        One value per counted step with finite values.
+
+    Examples
+    --------
+    >>> s, t = step_motion(np.array([0., 3., 3.]), np.array([0., 4., 4.]), np.array([10., 20., 350.]))
+    >>> s.tolist(), t.tolist()
+    ([5.0, 0.0], [10.0, 30.0])
+    """
+    x, y, h = (np.asarray(v, float) for v in (x, y, heading_deg))
+    speed = np.hypot(np.diff(x), np.diff(y))
+    turn = np.abs(angle_diff(h[1:], h[:-1]))
+    keep = np.isfinite(speed) & np.isfinite(turn)
+    if linked is not None:
+        keep &= np.asarray(linked, bool)
+    return speed[keep], turn[keep]
+
+
+def source_steps(motion):
+    """Speed and turn of the source fish over consecutive valid rows of ``posture.motion``.
+
+    Rows ``r`` and ``r + 1`` are consecutive when both are valid and their ``frame`` values differ
+    by one (library rows of different tracks never do).
+    """
+    frame = np.asarray(motion["frame"], np.int64)
+    valid = np.asarray(motion["valid"], bool)
+    linked = valid[1:] & valid[:-1] & (np.diff(frame) == 1)
+    return step_motion(motion["x"], motion["y"], motion["heading_deg"], linked)
+
+
+def ks_statistic(a, b):
+    """Two-sample Kolmogorov-Smirnov statistic of samples ``a`` and ``b``; 1.0 if either is empty.
+
+    >>> ks_statistic([1, 2, 3], [1, 2, 3]), ks_statistic([0, 0], [5, 6])
+    (0.0, 1.0)
+    """
+    a, b = np.sort(np.asarray(a, float)), np.sort(np.asarray(b, float))
+    if not len(a) or not len(b):
+        return 1.0
+    grid = np.concatenate([a, b])
+    cdf_a = np.searchsorted(a, grid, side="right") / len(a)
+    cdf_b = np.searchsorted(b, grid, side="right") / len(b)
+    return float(np.max(np.abs(cdf_a - cdf_b)))
+
+
+def realism(play, motion):
+    """Video share and the KS statistics of speed and |turn rate| of a play list against the source.
+
+    Parameters
+    ----------
+    play : table
+        ``plan.play`` or ``nn_play.play``: x, y, heading_deg (the fish's heading in the world),
+        and ``mode`` ("video"/"nn") where there is one.
+    motion : table
+        ``posture.motion`` of the source.
+
+    Returns
+    -------
+    dict
+        ``video_share`` (fraction of frames played from the source video; 0 without a mode
+        column), ``ks_speed``, ``ks_turn``, and the medians ``speed_median``, ``turn_median``,
+        ``source_speed_median``, ``source_turn_median`` (px/frame, deg/frame).
+    """
+    speed, turn = step_motion(play["x"], play["y"], play["heading_deg"])
+    s_speed, s_turn = source_steps(motion)
+    mode = np.asarray(play.get("mode", np.zeros(0)))
+    med = lambda v: float(np.median(v)) if len(v) else float("nan")  # noqa: E731
+    return {"video_share": float(np.mean(mode == "video")) if len(mode) else 0.0,
+            "ks_speed": ks_statistic(speed, s_speed), "ks_turn": ks_statistic(turn, s_turn),
+            "speed_median": med(speed), "turn_median": med(turn),
+            "source_speed_median": med(s_speed), "source_turn_median": med(s_turn)}

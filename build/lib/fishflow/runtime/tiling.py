@@ -1,0 +1,318 @@
+"""Dask adapter for the distance map: one delayed task per tile, zarr in and zarr out.
+
+The map is symmetric, so it is stored once: each task reads only its two row blocks of
+the features and writes its tile on or above the diagonal (of a diagonal tile, only its
+lower triangle: MAX above it); the tiles below are never written, and
+:func:`fishflow.store.read_symmetric` mirrors both on read (the store's ``symmetric``
+output kind). Memory per task is about ``2 * tile * F + 2 * tile**2``
+floats whatever n. Every tile subtracts one vector, the features' column mean (stored by
+the ``features`` task, or summed here by a few parallel tasks), and its rows' squared
+norms (stored by ``features`` too, or taken by the tile from its own rows), so with a
+stored mean no task reads the whole feature array before the tiles start. A gated map's tiles take their rows in gate order straight from
+the features' chunk files, mapped (``store.chunk_views``), where the features are uncompressed
+on a local disk, as the ``features`` task stores them; other features are first copied in
+gate order (a few tasks of ``permute_rows`` rows each), so that tiles read contiguous blocks.
+Tasks receive store *locations*, never open handles: a location is a path to a zarr
+array, or a ``(store_path, array_path)`` pair for an array inside a group, opened with
+``store.open_array``.
+"""
+from __future__ import annotations
+
+import functools
+import os
+import threading
+
+import dask
+import numpy as np
+import zarr
+from dask.base import tokenize
+
+from ..core.distance import (MAX, _blas, column_mean, distance_tile, gate_pass, gated_tasks, sq_norms, tile_plan, tile_spans,
+                       tile_tasks)
+from ..store import chunk_views, create_raw_array, open_array as _open, raw_rows, row_pieces, write_chunk
+
+__all__ = ["create_distance_array", "tiled_distance"]
+
+
+def create_distance_array(location, n, *, tile):
+    """Create the (n, n) float32 output array with chunks (tile, tile), uncompressed, filled with MAX;
+    returns ``location`` (as the flow's ``Staging.create_array`` does: tasks open it themselves).
+
+    Only the tiles on or above the diagonal get written; read the map back whole with
+    :func:`fishflow.store.read_symmetric`.
+    """
+    store, path = location if isinstance(location, tuple) else (location, "")
+    if "://" in str(store):
+        zarr.create_array(store=str(store), name=path or None, shape=(n, n), chunks=(tile, tile),
+                          dtype="float32", compressors=None, fill_value=MAX, overwrite=True)
+        return location
+    return create_raw_array(location, (n, n), np.float32, (tile, tile), fill_value=MAX, overwrite=True)
+
+
+def _rows(X, i0, i1, centre=None):
+    """Feature rows ``i0:i1`` as a new float32 block, ``centre`` subtracted as they are copied out of
+    the store (one pass over the rows, none through zarr's buffers for an uncompressed array)."""
+    pieces = row_pieces(X, i0, i1)
+    if len(pieces) == 1 and centre is None:
+        return np.array(pieces[0], np.float32, order="C")
+    block, r = np.empty((sum(len(p) for p in pieces), X.shape[1]), np.float32), 0
+    for p in pieces:
+        if centre is None:
+            block[r:r + len(p)] = p
+        else:
+            np.subtract(p, centre, out=block[r:r + len(p)])
+        r += len(p)
+    return block
+
+
+def _block_sum(features, r0, r1):
+    """Column sum of feature rows ``r0:r1``, accumulated in float64."""
+    return _open(features, "r")[r0:r1].sum(axis=0, dtype=np.float64)
+
+
+def _mean_task(sums, n):
+    return (np.sum(np.stack(sums), axis=0) / n).astype(np.float32)
+
+
+def _gather_centred(X, views, index, centre=None, norms=None):
+    """Feature rows ``index`` (any order) as a new float32 block centred on ``centre`` (None: on their own
+    mean), and their squared norms (``norms[index]`` where the norms of all rows are given): taken from
+    the mapped chunks ``views`` (``store.chunk_views``), or through zarr where those are None."""
+    index = np.asarray(index, np.int64)
+    if views is None:
+        block = np.ascontiguousarray(X.get_orthogonal_selection((index, slice(None))), np.float32)
+    else:
+        c0 = len(views[0])
+        block = np.empty((len(index), X.shape[1]), np.float32)
+        chunk = index // c0
+        for k in np.unique(chunk):
+            sel = np.flatnonzero(chunk == k)
+            block[sel] = views[k][index[sel] - k * c0]
+    block -= column_mean(block) if centre is None else centre
+    return block, sq_norms(block) if norms is None else norms[index]
+
+
+def gathers_in_gate_order(features) -> bool:
+    """True when a gated map's tiles can take their rows in gate order straight from the features'
+    chunk files (uncompressed, on a local disk): no sorted copy of the features is written first.
+    ``features``: their location, or the array already open."""
+    return raw_rows(features if isinstance(features, zarr.Array) else _open(features, "r")) is not None
+
+
+def _read_centred(X, i0, i1, centre=None, norms=None):
+    """Feature rows ``i0:i1`` as float32, centred on ``centre`` (None: on their own mean), and their
+    squared norms (``norms[i0:i1]`` where the norms of all rows are given)."""
+    block = _rows(X, i0, i1, centre)
+    if centre is None:
+        block -= column_mean(block)
+    return block, sq_norms(block) if norms is None else norms[i0:i1]
+
+
+def _permute_task(features, permuted, rows, r0):
+    X = _open(features, "r")
+    _open(permuted, "r+")[r0:r0 + len(rows)] = X.get_orthogonal_selection((rows, slice(None)))
+
+
+@functools.cache
+def _blas_controller():
+    """threadpoolctl's view of this process's BLAS, found once (a search of the loaded libraries costs
+    1.5-6 ms; a limit set through it afterwards, 0.03 ms); None without threadpoolctl. The tiles' GEMMs
+    run in scipy's BLAS, a library apart from numpy's, so it is loaded first to be among those found."""
+    try:
+        from threadpoolctl import ThreadpoolController
+    except ImportError:
+        return None
+    _blas()
+    return ThreadpoolController()
+
+
+_running = [0]  # tile tasks running in this process (the threaded scheduler, a worker of several threads)
+_running_lock = threading.Lock()
+
+
+def _tile_task(features, out, centre, norms, work, blas_threads, *_after):
+    """Compute and write ``work.tiles`` (``_Work``), a list of ``(spans, passing_args, index)``; each row
+    block is read once.
+
+    ``blas_threads`` > 1: the map has fewer tasks than workers (a map of one tile, for instance), so
+    this task's GEMMs may use the cores the idle workers leave, up to this machine's count (a worker
+    of fishflow's LocalCluster runs BLAS on one thread). BLAS limits hold for the whole process, so
+    only a task that starts alone in its process raises them, and it restores them on leaving;
+    tasks that start meanwhile leave them alone."""
+    tiles = work.tiles
+    with _running_lock:
+        alone = _running[0] == 0
+        _running[0] += 1
+    try:
+        controller = _blas_controller() if blas_threads > 1 and alone else None
+        if controller is None:
+            return _tile_work(features, out, centre, norms, tiles)
+        with controller.limit(limits=min(blas_threads, os.cpu_count() or 1), user_api="blas"):
+            return _tile_work(features, out, centre, norms, tiles)
+    finally:
+        with _running_lock:
+            _running[0] -= 1
+
+
+def _tile_work(features, out, centre, norms, tiles):
+    X = _open(features, "r")
+    Z = _open(out, "r+")
+    blocks = {}
+    views = []  # the features' mapped chunks, once a tile gathers rows in gate order
+
+    def rows(span, index, own_mean=False):
+        if span not in blocks:
+            c, sq = (None, None) if own_mean else (centre, norms)
+            if index is None:
+                blocks[span] = _read_centred(X, *span, c, sq)
+            else:
+                if not views:
+                    views.append(chunk_views(X))
+                blocks[span] = _gather_centred(X, views[0], index, c, sq)
+        return blocks[span]
+
+    if centre is None:  # the whole map is one diagonal tile: its own rows give the mean
+        spans, _, index = tiles[0]
+        rows(spans[0], None if index is None else index[0], own_mean=True)
+
+    for spans, passing_args, index in tiles:
+        diagonal = spans[0] == spans[1]
+        (A, a_sq), (B, b_sq) = (rows(spans[k], None if index is None else index[k]) for k in (0, 1))
+        D = distance_tile(A, B, a_sq, b_sq, diagonal=diagonal, mirror=False)  # readers mirror a diagonal tile
+        A = B = None
+        if passing_args is not None:
+            D[~gate_pass(*passing_args[0], *passing_args[1], area_threshold=passing_args[2])] = MAX
+        write_chunk(Z, (spans[0][0] // Z.chunks[0], spans[1][0] // Z.chunks[1]), D)
+        D = None  # free before the next tile
+    return [spans for spans, _, _ in tiles]
+
+
+def tiled_distance(features_zarr, out_zarr, *, tile, name="distance_map", gate=None, gate_features=None,
+                   permute_rows=2048, centre=None, norms=None, workers=2):
+    """Delayed tasks that fill ``out_zarr`` with the distance map of ``features_zarr``.
+
+    Parameters
+    ----------
+    features_zarr : str or (str, str)
+        Location of the (n, F) float32 features array (``features.x``).
+    out_zarr : str or (str, str)
+        Location of the (n, n) float32 output, created beforehand with chunks
+        ``(tile, tile)`` and ``fill_value=MAX`` (``create_distance_array``).
+    tile : int
+        Tile side; must equal the output chunk side so every write is chunk-aligned.
+    name : str
+        Prefix of every dask key (``<name>-<token>``), as shown by the dashboard.
+    gate : fishflow.distance.Gate, optional
+        Eq. 6 gate over the feature rows. Rows and columns of the output are then in
+        ``gate.order()`` order (``distance.from_gate_order`` restores row order), failing
+        pairs hold ``MAX`` (+inf), and tiles with no passing pair get no task at all.
+    gate_features : str or (str, str), optional
+        With a gate: where to write a copy of the features in gate order (an (n, F)
+        float32 array, created here with chunks ``(tile, F)``), which the tiles then read;
+        rows of one (bin, mode) group are spread over the whole clip. Required unless the
+        features are uncompressed on a local disk (``gathers_in_gate_order``); None there
+        lets every tile gather its rows from the features' chunk files instead.
+    permute_rows : int
+        Rows per task that writes the sorted copy (rounded to whole tiles).
+    centre : ndarray of shape (F,), optional
+        The vector every tile subtracts from its rows before the GEMM form (for precision;
+        distances do not depend on it): the features' column mean, which the ``features``
+        task stores (``distance.column_mean``). Without it, a few parallel tasks sum blocks
+        of the features first.
+    norms : ndarray of shape (n,), optional
+        With ``centre``: the squared norms of the centred rows, ``distance.sq_norms(X - centre)``,
+        which the ``features`` task stores (``features.sq_norms``), so that no tile takes them
+        again (1.6-3 ms a 1000-row block of 2304 features). Without them, each tile takes the
+        norms of its own rows: the same values, row by row.
+    workers : int
+        Parallel workers the tasks will run on: a gated map's small tiles are grouped into
+        about 4 tasks per worker (``distance.gated_tasks``), and a map of fewer tasks than
+        workers runs each task's BLAS on ``workers // tasks`` threads (at most the cores).
+
+    Returns
+    -------
+    list of dask.delayed.Delayed
+        One task per group of ``distance.tile_tasks`` (an off-diagonal tile, or two
+        diagonal tiles, half the work each) or, with a gate, of ``distance.gated_tasks``
+        (tiles sharing row blocks), all on or above the diagonal; each writes only its
+        tiles and returns their ``((i0, i1), (j0, j1))`` row spans. Their
+        dependencies (also keyed ``<name>-<token>``): with a gate and ``gate_features``,
+        the tasks writing the sorted copy; without ``centre``, the tasks summing the features.
+
+    Raises
+    ------
+    ValueError
+        If the output's shape or chunks do not match, or a gate over compressed or remote
+        features comes without ``gate_features``.
+    """
+    X = _open(features_zarr, "r")
+    n, n_features = X.shape
+    out = _open(out_zarr, "r")
+    if out.shape != (n, n) or out.chunks != (tile, tile):
+        raise ValueError(f"output {out_zarr!r} must have shape {(n, n)} and chunks {(tile, tile)}; "
+                         f"got shape {out.shape} and chunks {out.chunks}")
+    gather = gate is not None and gate_features is None
+    if gather and not gathers_in_gate_order(X):
+        raise ValueError("a gate over compressed or remote features needs gate_features=<location> for a "
+                         "copy of the features in gate order")
+    order, tiles, _ = tile_plan(n, tile=tile, gate=gate)
+    blocks = tile_spans(n, tile)
+    token = tokenize(features_zarr, out_zarr, tile, centre, norms, None if gate is None else
+                     (gate_features, order, *gate.take(order), gate.area_threshold))
+    key = lambda *parts: f"{name}-{tokenize(token, *parts)}"
+    if centre is not None:
+        centre = np.asarray(centre, np.float32)
+        if centre.shape != (n_features,):
+            raise ValueError(f"centre must have shape ({n_features},); got {centre.shape}")
+        if norms is not None:
+            norms = np.asarray(norms, np.float32)
+            if norms.shape != (n,):
+                raise ValueError(f"norms must have shape ({n},); got {norms.shape}")
+    elif norms is not None:
+        raise ValueError("norms are the norms of rows centred on a given centre: give centre too")
+    elif len(blocks) > 1:  # blocks of whole tiles, at least 1024 rows: a few parallel reads of the features
+        step = tile * -(-1024 // tile)
+        sums = [dask.delayed(_block_sum)(features_zarr, r0, min(n, r0 + step), dask_key_name=key("sum", r0))
+                for r0 in range(0, n, step)]
+        centre = dask.delayed(_mean_task)(sums, n, dask_key_name=key("mean"))
+    source, written = features_zarr, {}
+    if gate is not None and not gather:
+        store, path = gate_features if isinstance(gate_features, tuple) else (gate_features, "")
+        zarr.create_array(store=str(store), name=path or None, shape=(n, n_features), chunks=(tile, n_features),
+                          dtype="float32", compressors=None, overwrite=True)
+        step = tile * max(1, permute_rows // tile)
+        for r0 in range(0, n, step):
+            task = dask.delayed(_permute_task)(features_zarr, gate_features, order[r0:r0 + step], r0,
+                                               dask_key_name=key("permute", r0))
+            written.update((I, task) for I in range(r0 // tile, (r0 + step) // tile))
+        source = gate_features
+        if norms is not None:  # the tiles read the sorted copy's rows
+            norms = norms[order]
+    tasks = []
+    groups = tile_tasks(tiles) if gate is None else gated_tasks(tiles, blocks, workers=workers)
+    blas_threads = max(1, int(workers) // max(1, len(groups)))
+    for group in groups:
+        work, deps = [], {}
+        for I, J in group:
+            spans = (blocks[I], blocks[J])
+            passing_args = None
+            if gate is not None:
+                passing_args = (gate.take(order[slice(*spans[0])]), gate.take(order[slice(*spans[1])]),
+                                gate.area_threshold)
+            index = None if not gather else (order[slice(*spans[0])], order[slice(*spans[1])])
+            work.append((spans, passing_args, index))
+            deps.update((t.key, t) for t in (written.get(I), written.get(J)) if t is not None)
+        tasks.append(dask.delayed(_tile_task)(source, out_zarr, centre, norms, _Work(work), blas_threads,
+                                              *deps.values(),
+                                              dask_key_name=key(*(int(b) for t in group for b in t))))
+    return tasks
+
+
+class _Work:
+    """A task's tiles, handed over whole: dask does not walk into it looking for collections (a gated
+    map's tiles carry their rows' gate arrays, and walking them cost more than planning the map)."""
+
+    __slots__ = ("tiles",)
+
+    def __init__(self, tiles):
+        self.tiles = tiles

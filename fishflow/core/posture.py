@@ -1,0 +1,779 @@
+"""Fish posture: backbone, head/tail, motion area, heading, swimming mode (paper section 2).
+
+Coordinates follow ``docs/design.md``: points are ``(x, y)`` with x right and y down; masks are
+indexed ``(row, col)``; angles are degrees counter-clockwise as seen on screen
+(:func:`fishflow.geometry.screen_angle`). A backbone is a polyline of equally spaced points.
+
+The per-frame pipeline is :func:`skeleton_backbone` (thin, prune, extend, resample) on each mask
+crop, then :func:`orient_sequence` (head vs tail over the whole sequence), then
+:func:`measure_sequence` (control points, B-spline, motion area, heading, swimming mode, Eq. (3)
+controls).
+"""
+from __future__ import annotations
+
+from collections import deque
+
+import cv2
+import numpy as np
+
+from fishflow.core.geometry import angle_diff, orientation_bin, screen_angle
+
+# scipy and scikit-image are imported where they are used: they take most of a second to import,
+# which every fishflow command would pay (the registry imports every task's stages).
+
+__all__ = [
+    "skeleton_backbone",
+    "prune_branches",
+    "crop_backbones",
+    "measure_library",
+    "orient_sequence",
+    "control_points",
+    "bspline",
+    "motion_area",
+    "heading",
+    "swim_mode",
+    "controls",
+    "measure_sequence",
+    "CTRL_FRACTIONS",
+    "REASONS",
+    "heading_gate",
+]
+
+#: Arc-length fractions of the six control points of section 2.2 (head ... tail).
+CTRL_FRACTIONS = np.array([0.0, 1 / 6, 1 / 3, 1 / 2, 5 / 6, 1.0])
+
+#: Reasons a mask crop does not make a fish; ``crop_backbones`` reports their index (0 = ok).
+REASONS = ("", "empty", "too small", "too round", "too short")
+
+_NEIGHBOURS = ((-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (-1, 1), (1, -1), (1, 1))
+
+
+# ----------------------------------------------------------------------------- polylines
+
+
+def _arclength(points):
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    return np.concatenate([[0.0], np.cumsum(seg)])
+
+
+def _along(points, fractions):
+    """Points at the given fractions of the arc length of the polyline ``points`` (n, 2)."""
+    s = _arclength(points)
+    target = np.asarray(fractions, float) * s[-1]
+    return np.stack([np.interp(target, s, points[:, 0]), np.interp(target, s, points[:, 1])], -1)
+
+
+def _resample(points, n):
+    return _along(points, np.linspace(0.0, 1.0, n))
+
+
+# ----------------------------------------------------------------------------- skeleton
+
+
+def _pixels(skeleton) -> set:
+    """The skeleton's pixels as a set of ``(row, col)`` Python ints, for :func:`_numbers`."""
+    rows, cols = np.nonzero(skeleton)
+    return set(zip(rows.tolist(), cols.tolist()))
+
+
+def _numbers(on, start) -> dict:
+    """Pass 1 of the paper's pruning: breadth-first numbers from ``start`` (1) over 8-neighbours, as
+    ``{(row, col): number}`` for the pixels of ``on`` (:func:`_pixels`) connected to ``start``. Python
+    ints in a set and a dict, not numpy scalars: indexing an array pixel by pixel took half of the
+    posture stage's time."""
+    num = {start: 1}
+    queue = deque([start])
+    while queue:
+        r, c = queue.popleft()
+        n = num[r, c] + 1
+        for dr, dc in _NEIGHBOURS:
+            q = (r + dr, c + dc)
+            if q in on and q not in num:
+                num[q] = n
+                queue.append(q)
+    return num
+
+
+def _farthest(num) -> tuple:
+    """The pixel with the highest number; among ties the first in raster order."""
+    top = max(num.values())
+    return min(p for p, v in num.items() if v == top)
+
+
+def prune_branches(skeleton, start):
+    """The paper's two-pass branch pruning (section 2.2.1).
+
+    Parameters
+    ----------
+    skeleton : ndarray of shape (h, w), bool
+        One-pixel-wide skeleton (8-connected).
+    start : tuple of int
+        ``(row, col)`` of the skeleton pixel where numbering starts (the paper's fish head, A).
+
+    Returns
+    -------
+    path : ndarray of shape (k, 2), int
+        ``(row, col)`` of the backbone from ``start`` to the end with the highest number.
+
+    Notes
+    -----
+    Pass 1 numbers the pixels from ``start`` (1) with increasing numbers; where the skeleton
+    branches every branch receives the same next number, i.e. the number is the breadth-first
+    distance in pixels. The pixel with the highest number ends the backbone (D in Fig. 2; ties go
+    to the first in raster order). Pass 2 traces back from it to ``start``, always stepping to a
+    neighbour whose number is one less (4-neighbours before diagonals).
+    """
+    skeleton = np.asarray(skeleton, bool)
+    start = (int(start[0]), int(start[1]))
+    if not skeleton[start]:
+        raise ValueError(f"start {start} is not a skeleton pixel")
+    return _trace(_numbers(_pixels(skeleton), start))
+
+
+def _trace(num):
+    """Pass 2 of :func:`prune_branches`, from pass 1's numbers: the path back from the highest number."""
+    r, c = _farthest(num)
+    path = [(r, c)]
+    while num[r, c] > 1:
+        want = num[r, c] - 1
+        for dr, dc in _NEIGHBOURS:
+            if num.get((r + dr, c + dc)) == want:
+                r, c = r + dr, c + dc
+                break
+        path.append((r, c))
+    return np.array(path[::-1], dtype=np.int64)
+
+
+def _thin(mask, method):
+    if method == "skimage":
+        from skimage.morphology import skeletonize
+
+        return skeletonize(mask)
+    if method == "opencv":
+        return cv2.ximgproc.thinning(mask.astype(np.uint8) * 255) > 0
+    raise ValueError(f"unknown thinning method {method!r}; allowed: 'skimage', 'opencv'")
+
+
+def _march(mask, p, direction, max_len, step=0.1):
+    """Walk from ``p`` (x, y) along ``direction`` while inside ``mask``; the boundary point."""
+    d = direction / (np.linalg.norm(direction) + 1e-12)
+    q = p + np.arange(1, int(max_len / step) + 1)[:, None] * step * d
+    c, r = np.floor(q + 0.5).astype(int).T
+    inside = (r >= 0) & (r < mask.shape[0]) & (c >= 0) & (c < mask.shape[1])
+    inside[inside] = mask[r[inside], c[inside]]
+    if inside.all():
+        return q[-1]
+    k = int(np.argmin(inside))  # first sample outside the mask
+    return (q[k - 1] if k else p) + 0.5 * step * d
+
+
+def _extend(xy, mask, dist, fixed=(False, False)):
+    """Trim each end of the skeleton path by about half a body width (where thinning forks and
+    curls into corners) and extend it along its direction to the mask boundary. Ends flagged in
+    ``fixed`` (cut at a caudal fork: already the fork centre) are kept as they are."""
+    s = _arclength(xy)
+    length = s[-1]
+    half_width = float(np.median(dist[xy[:, 1].astype(int), xy[:, 0].astype(int)]))
+    trim = min(half_width, 0.1 * length)
+    lever = max(3.0, 0.15 * length)
+    keep = (s >= (0.0 if fixed[0] else trim)) & (s <= length - (0.0 if fixed[1] else trim))
+    core = xy[keep] if keep.sum() >= 2 else xy
+    ends = []
+    for path, keep_tip in ((core, fixed[0]), (core[::-1], fixed[1])):
+        tip = path[0]
+        if keep_tip:
+            ends.append(tip)
+            continue
+        back = _along(path, [min(1.0, lever / max(_arclength(path)[-1], 1e-9))])[0]
+        ends.append(_march(mask, tip, tip - back, 3 * half_width + trim + 3))
+    return np.vstack([ends[0], core, ends[1]])
+
+
+def _cut_forks(skeleton, path, dist, ratio, zone):
+    """Cut the path at a fork near either end whose side branch is at least ``ratio`` times as
+    long as the path beyond the fork and where the body is thin (less than half its largest
+    half-width): a forked caudal fin, whose longest path runs into one lobe. Pectoral fins leave
+    the body where it is widest and are kept off the path by the pruning alone."""
+    if ratio is None or len(path) < 4:
+        return path, (False, False)
+    from scipy import ndimage as ndi
+
+    on_path = np.zeros(skeleton.shape, np.int64)
+    on_path[path[:, 0], path[:, 1]] = np.arange(1, len(path) + 1)
+    side, n = ndi.label(skeleton & (on_path == 0), structure=np.ones((3, 3)))
+    k = len(path) - 1
+    lo, hi = 0, k
+    thin = dist[path[:, 0], path[:, 1]] < 0.5 * dist[path[:, 0], path[:, 1]].max()
+    for label, sl in enumerate(ndi.find_objects(side), start=1):
+        size = int((side[sl] == label).sum())
+        touch = ndi.binary_dilation(side == label, structure=np.ones((3, 3))) & (on_path > 0)
+        for i in on_path[touch] - 1:
+            if not thin[i]:
+                continue
+            if i <= zone * k and size >= ratio * i:
+                lo = max(lo, int(i))
+            if i >= (1 - zone) * k and size >= ratio * (k - i):
+                hi = min(hi, int(i))
+    if hi - lo < 2:
+        return path, (False, False)
+    return path[lo:hi + 1], (lo > 0, hi < k)
+
+
+def _failed(n_points, reason):
+    nan2 = np.full(2, np.nan)
+    return dict(points=np.full((n_points, 2), np.nan), thickness=nan2, darkness=nan2.copy(),
+                length=np.nan, ok=False, reason=reason)
+
+
+def skeleton_backbone(mask, *, method="skimage", n_points=16, gray=None, min_area=20,
+                      min_length=8.0, min_elongation=1.3, end_fraction=0.2, fork_ratio=0.5,
+                      fork_zone=0.35):
+    """Backbone of one fish mask crop: thin, prune branches, extend the ends, resample.
+
+    Parameters
+    ----------
+    mask : ndarray of shape (h, w), bool
+        Mask crop of one fish; only its largest 8-connected component is used, holes filled.
+    method : {'skimage', 'opencv'}
+        Thinning: ``skimage.morphology.skeletonize`` (default, faster on fish crops) or
+        ``cv2.ximgproc.thinning`` (Zhang-Suen).
+    n_points : int
+        Number of equally spaced backbone points returned.
+    gray : ndarray of shape (h, w), optional
+        Grey levels of the same crop; gives ``darkness`` (the eyes make the head end darker).
+    min_area : int
+        Smaller masks are rejected ("too small").
+    min_length : float
+        Shorter backbones (pixels) are rejected ("too short").
+    min_elongation : float
+        Masks whose ratio of principal axes (square root of the second-moment eigenvalue ratio)
+        is lower are rejected ("too round").
+    end_fraction : float
+        Share of the length at each end over which ``thickness`` and ``darkness`` are averaged.
+    fork_ratio : float or None
+        A side branch leaving the pruned path within ``fork_zone`` of an end and at least
+        ``fork_ratio`` times as long as the path beyond it, where the body is thinner than half
+        its largest half-width, is a caudal fin lobe: the path is cut at the fork (None: never
+        cut).
+    fork_zone : float
+        Share of the path length at each end where forks are looked for.
+
+    Returns
+    -------
+    result : dict
+        ``points`` (n_points, 2) float (x, y) crop coordinates from end A to end B; ``thickness``
+        (2,) mean distance transform over the last ``end_fraction`` at A and at B; ``darkness``
+        (2,) mean grey of the mask pixels nearest those ends (NaN without ``gray``); ``length``
+        float; ``ok`` bool; ``reason`` str ("" when ok). Failed crops have NaN values.
+
+    Notes
+    -----
+    Numbering for :func:`prune_branches` starts at the skeleton pixel farthest (breadth-first)
+    from an arbitrary skeleton pixel, which is an end of the longest path, so the pruned path is
+    the main body axis. The longest path of a forked caudal fin runs into one lobe; it is cut
+    at the fork (``fork_ratio``) and that end is not extended: it sits at the fork centre.
+    Thinning eats about half a body width at each end and often forks there,
+    so each end is trimmed by the median half-width and extended along its direction to the mask
+    boundary. Which end is the head is decided over time by :func:`orient_sequence`.
+    """
+    from scipy import ndimage as ndi
+
+    mask = np.asarray(mask, bool)
+    if not mask.any():
+        return _failed(n_points, "empty")
+    lab, n = ndi.label(mask, structure=np.ones((3, 3)))
+    if n > 1:
+        mask = lab == 1 + int(np.argmax(ndi.sum_labels(mask, lab, range(1, n + 1))))
+    mask = ndi.binary_fill_holes(mask)
+    rows, cols = np.nonzero(mask)
+    if rows.size < max(min_area, 3):
+        return _failed(n_points, "too small")
+    ev = np.linalg.eigvalsh(np.cov(np.stack([cols, rows]).astype(float)))
+    if ev[1] < min_elongation**2 * max(ev[0], 1e-12):
+        return _failed(n_points, "too round")
+
+    padded = np.pad(mask, 1)
+    skel = _thin(padded, method)
+    if skel.sum() < 2:
+        return _failed(n_points, "too short")
+    dist = ndi.distance_transform_edt(padded)
+    on = _pixels(skel)  # numbered twice: from any pixel to find an end, then from that end
+    start = _farthest(_numbers(on, min(on)))
+    path, cut = _cut_forks(skel, _trace(_numbers(on, start)), dist, fork_ratio, fork_zone)
+    xy = _extend(path[:, ::-1].astype(float), padded, dist, cut)
+    length = float(_arclength(xy)[-1])
+    if length < min_length:
+        return _failed(n_points, "too short")
+
+    dense = _resample(xy, max(2 * n_points, int(np.ceil(length)) + 1))
+    s = np.linspace(0.0, 1.0, len(dense))
+    end_a, end_b = s <= end_fraction, s >= 1.0 - end_fraction
+    d = ndi.map_coordinates(dist, [dense[:, 1], dense[:, 0]], order=1)
+    thickness = np.array([d[end_a].mean(), d[end_b].mean()])
+    darkness = np.full(2, np.nan)
+    if gray is not None:
+        g = np.asarray(gray, float)[rows, cols]
+        pix = np.stack([cols + 1.0, rows + 1.0], -1)
+        nearest = np.argmin((dense**2).sum(1)[None, :] - 2.0 * pix @ dense.T, axis=1)
+        darkness = np.array([g[end_a[nearest]].mean(), g[end_b[nearest]].mean()])
+    return dict(points=_resample(xy, n_points) - 1.0, thickness=thickness, darkness=darkness,
+                length=length, ok=True, reason="")
+
+
+def crop_backbones(mask, x0, y0, x1, y1, valid, *, gray=None, pad=2, label=None, index=None, **kwargs):
+    """:func:`skeleton_backbone` on the fish box of every fish of a block of frames, in world coordinates.
+
+    Parameters
+    ----------
+    mask : ndarray of shape (t, row, col), bool, or a label image with ``label``
+        Mask of the fish in each frame, or the blob labels of which fish ``k`` is ``label[k]``.
+    x0, y0, x1, y1 : ndarray of shape (k,)
+        Fish bounding boxes (x1, y1 exclusive) from ``track.fish``.
+    valid : ndarray of shape (k,), bool
+        Fish to measure; others are returned as failed (reason index 1, "empty").
+    gray : ndarray of shape (t, row, col), optional
+        Grey frames, for the darkness of each end.
+    pad : int
+        Margin in pixels added around each box.
+    label : ndarray of shape (k,), int, optional
+        Blob label of each fish in ``mask`` (a label image).
+    index : ndarray of shape (k,), int, optional
+        Frame each fish is in; default fish ``k`` is in frame ``k``.
+    **kwargs
+        Passed on to :func:`skeleton_backbone` (``method``, ``n_points`` ...).
+
+    Returns
+    -------
+    result : dict
+        ``points`` (k, n_points, 2), ``thickness`` (k, 2), ``darkness`` (k, 2), ``length`` (k,),
+        ``ok`` (k,) bool, ``reason`` (k,) int index into :data:`REASONS`.
+    """
+    mask = np.asarray(mask)
+    rows, cols = mask.shape[1:3]
+    out = []
+    for i in range(len(valid)):
+        if not valid[i]:
+            out.append(_failed(kwargs.get("n_points", 16), "empty"))
+            continue
+        f = i if index is None else int(index[i])
+        r0, c0 = max(int(y0[i]) - pad, 0), max(int(x0[i]) - pad, 0)
+        r1, c1 = min(int(y1[i]) + pad, rows), min(int(x1[i]) + pad, cols)
+        g = None if gray is None else gray[f, r0:r1, c0:c1]
+        m = mask[f, r0:r1, c0:c1]
+        m = m == label[i] if label is not None else m.astype(bool)
+        res = skeleton_backbone(m, gray=g, **kwargs)
+        res["points"] = res["points"] + np.array([c0, r0], float)
+        out.append(res)
+    if not out:
+        n_points = kwargs.get("n_points", 16)
+        return dict(points=np.zeros((0, n_points, 2)), thickness=np.zeros((0, 2)), darkness=np.zeros((0, 2)),
+                    length=np.zeros(0), ok=np.zeros(0, bool), reason=np.zeros(0, np.int64))
+    return dict(points=np.stack([o["points"] for o in out]),
+                thickness=np.stack([o["thickness"] for o in out]),
+                darkness=np.stack([o["darkness"] for o in out]),
+                length=np.array([o["length"] for o in out]),
+                ok=np.array([o["ok"] for o in out], bool),
+                reason=np.array([REASONS.index(o["reason"]) for o in out], np.int64))
+
+
+# ----------------------------------------------------------------------------- head vs tail
+
+
+def _velocity(centroid, valid):
+    """Centred (or one-sided) finite-difference velocity between valid neighbouring frames."""
+    t = len(centroid)
+    v = np.full((t, 2), np.nan)
+    for i in np.flatnonzero(valid):
+        lo = i - 1 if i > 0 and valid[i - 1] else i
+        hi = i + 1 if i + 1 < t and valid[i + 1] else i
+        if hi > lo:
+            v[i] = (centroid[hi] - centroid[lo]) / (hi - lo)
+    return v
+
+
+def orient_sequence(points, thickness, centroid, valid, *, fps_motion_px=1.5, darkness=None,
+                    w_thick=1.0, w_dark=0.5, w_motion=2.0, w_cont=3.0, thick_scale=0.15,
+                    dark_scale=10.0):
+    """Decide head vs tail on every frame, consistently over time (Viterbi over two states).
+
+    Parameters
+    ----------
+    points : ndarray of shape (T, n, 2)
+        Backbones from end A (``points[:, 0]``) to end B, world coordinates.
+    thickness : ndarray of shape (T, 2)
+        Mean half-width at ends A and B (:func:`skeleton_backbone`).
+    centroid : ndarray of shape (T, 2)
+        Blob centroid (x, y) per frame.
+    valid : ndarray of shape (T,), bool
+        Frames with a backbone.
+    fps_motion_px : float
+        Speed (pixels per frame) above which the head is expected to point along the motion.
+    darkness : ndarray of shape (T, 2), optional
+        Mean grey at ends A and B; the darker end (eyes) is favoured as head.
+    w_thick, w_dark, w_motion, w_cont : float
+        Weights of the thickness, darkness, motion and temporal-continuity terms.
+    thick_scale : float
+        Relative thickness difference ``(a - b) / (a + b)`` that counts as fully convincing.
+    dark_scale : float
+        Grey-level difference that counts as fully convincing.
+
+    Returns
+    -------
+    flip : ndarray of shape (T,), bool
+        True where end B is the head (reverse ``points[t]`` to get head -> tail). False on
+        invalid frames.
+
+    Notes
+    -----
+    Each valid frame has two states (head = A or head = B). The unary cost of a state is
+    ``-w * clip(evidence / scale, -1, 1)`` for thickness (head thicker, as for adult fish and
+    juvenile zebrafish) and darkness, plus ``-w_motion * cos`` of the angle between the
+    head direction (mid-point to head) and the centroid velocity when the fish moves faster than
+    ``fps_motion_px``. The pairwise cost between consecutive valid frames is
+    ``w_cont * (|head_t - head_s| + |tail_t - tail_s|) / length / gap``: a swap moves both ends by
+    about a body length, so it needs several frames of contrary evidence. The minimum-cost labelling
+    of the whole sequence is found by dynamic programming (Viterbi), not greedily.
+    """
+    points = np.asarray(points, float)
+    valid = np.asarray(valid, bool) & np.isfinite(points).all(axis=(1, 2))
+    t_all = np.flatnonzero(valid)
+    flip = np.zeros(len(points), bool)
+    if t_all.size == 0:
+        return flip
+    ends = np.stack([points[:, 0], points[:, -1]], 1)  # (T, 2 ends, 2)
+
+    def evidence(pair, scale, relative):
+        a, b = pair[:, 0], pair[:, 1]
+        e = (a - b) / (a + b + 1e-12) if relative else (a - b)
+        e = np.clip(np.nan_to_num(e / scale), -1.0, 1.0)
+        return np.stack([-e, e], 1)  # cost for head = A, head = B
+
+    unary = w_thick * evidence(np.asarray(thickness, float), thick_scale, True)
+    if darkness is not None:
+        unary += w_dark * evidence(-np.asarray(darkness, float), dark_scale, False)
+    vel = _velocity(np.asarray(centroid, float), valid)
+    speed = np.linalg.norm(vel, axis=1)
+    fast = np.nan_to_num(speed) > fps_motion_px
+    mid = points[:, points.shape[1] // 2]
+    for k in range(2):
+        hd = ends[:, k] - mid
+        cos = (hd * vel).sum(1) / (np.linalg.norm(hd, axis=1) * speed + 1e-12)
+        unary[:, k] -= np.where(fast, w_motion * np.nan_to_num(cos), 0.0)
+
+    length = np.linalg.norm(np.diff(points, axis=1), axis=2).sum(1)
+    cost = unary[t_all[0]].copy()
+    back = np.zeros((t_all.size, 2), np.int64)
+    for j in range(1, t_all.size):
+        s, t = t_all[j - 1], t_all[j]
+        scale = w_cont / (max(length[s], length[t], 1e-9) * (t - s))
+        pair = np.empty((2, 2))  # pair[prev, cur]
+        for p in range(2):
+            for c in range(2):
+                pair[p, c] = scale * (np.linalg.norm(ends[t, c] - ends[s, p])
+                                      + np.linalg.norm(ends[t, 1 - c] - ends[s, 1 - p]))
+        total = cost[:, None] + pair
+        back[j] = np.argmin(total, axis=0)
+        cost = total[back[j], [0, 1]] + unary[t]
+    state = int(np.argmin(cost))
+    for j in range(t_all.size - 1, -1, -1):
+        flip[t_all[j]] = state == 1
+        state = back[j, state]
+    return flip
+
+
+# ----------------------------------------------------------------------------- shape measures
+
+
+def control_points(points):
+    """The six control points of section 2.2: head, 1/6, 1/3, 1/2, 5/6 of the arc length, tail.
+
+    Parameters
+    ----------
+    points : ndarray of shape (n, 2)
+        Backbone head -> tail.
+
+    Returns
+    -------
+    ctrl : ndarray of shape (6, 2)
+    """
+    return _along(np.asarray(points, float), CTRL_FRACTIONS)
+
+
+def bspline(ctrl, n=64):
+    """Cubic B-spline interpolating the control points, sampled at ``n`` points.
+
+    Parameters
+    ----------
+    ctrl : ndarray of shape (m, 2)
+        Control points head -> tail (m >= 4).
+    n : int
+        Number of samples, evenly spaced in the chord-length parameter.
+
+    Returns
+    -------
+    curve : ndarray of shape (n, 2)
+        From the head (``curve[0] == ctrl[0]``) to the tail.
+    """
+    ctrl = np.asarray(ctrl, float)
+    u = _arclength(ctrl)
+    from scipy.interpolate import make_interp_spline
+
+    spline = make_interp_spline(u / u[-1], ctrl, k=3)
+    return spline(np.linspace(0.0, 1.0, n))
+
+
+def motion_area(ctrl, n=64):
+    """Signed area between the B-spline of the control points and the head-tail chord.
+
+    Parameters
+    ----------
+    ctrl : ndarray of shape (6, 2)
+        Control points head -> tail, pixel coordinates (x right, y down).
+    n : int
+        Spline samples.
+
+    Returns
+    -------
+    area : float
+        Area divided by the squared spline length. Positive when the body is bent like a left
+        turn: the head direction is rotated counter-clockwise on screen relative to the tail.
+
+    Notes
+    -----
+    Shoelace formula on the spline closed by the chord. Walked head -> tail, a body bent to the
+    fish's left bulges to its right, so the closed polygon runs clockwise on screen, which is
+    positive in pixel coordinates (y down): no sign change is needed. For a circular arc of turning
+    angle theta the value is ``(theta - sin theta) / (2 theta**2)``.
+    """
+    curve = bspline(ctrl, n)
+    x, y = curve[:, 0], curve[:, 1]
+    area = 0.5 * np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y)
+    length = _arclength(curve)[-1]
+    return float(area / length**2) if length > 0 else float("nan")
+
+
+def heading(points):
+    """Head direction in degrees: from the point 1/6 along the backbone to the head.
+
+    Parameters
+    ----------
+    points : ndarray of shape (n, 2) or (T, n, 2)
+        Backbone(s) head -> tail.
+
+    Returns
+    -------
+    angle : float or ndarray of shape (T,)
+        Screen angle in [0, 360) (NaN for NaN backbones).
+    """
+    points = np.asarray(points, float)
+    if points.ndim == 2:
+        return float(heading(points[None])[0])
+    out = np.full(len(points), np.nan)
+    for i, p in enumerate(points):
+        if np.isfinite(p).all():
+            q = _along(p, [1 / 6])[0]
+            out[i] = screen_angle(p[0, 0] - q[0], p[0, 1] - q[1])
+    return out
+
+
+# ----------------------------------------------------------------------------- time series
+
+
+def _window(n, delta, centred):
+    """Indices (a, b) of the frames compared for each t, and a mask of those inside the clip."""
+    t = np.arange(n)
+    if centred:
+        a, b = t - delta // 2, t + (delta - delta // 2)
+    else:
+        a, b = t, t + delta
+    inside = (a >= 0) & (b < n)
+    return np.clip(a, 0, n - 1), np.clip(b, 0, n - 1), inside
+
+
+def swim_mode(heading_deg, valid, *, delta=5, threshold_deg=10.0, centred=True, return_valid=False):
+    """Swimming mode per frame (Fig. 4b): +1 turning left, -1 turning right, 0 straight.
+
+    Parameters
+    ----------
+    heading_deg : ndarray of shape (T,)
+        Head direction per frame.
+    valid : ndarray of shape (T,), bool
+    delta : int
+        Window in frames over which the heading change is measured.
+    threshold_deg : float
+        Heading change over the window above which the fish is turning.
+    centred : bool
+        Compare frames ``t - delta//2`` and ``t + delta - delta//2`` (default) rather than
+        ``t`` and ``t + delta``. The centred window puts the mode on the frames where the turn
+        happens; the forward one anticipates the turn by ``delta/2`` frames.
+    return_valid : bool
+        Also return whether the mode could be measured.
+
+    Returns
+    -------
+    mode : ndarray of shape (T,), int
+        0 where the frame or either window end is invalid or outside the clip.
+    measured : ndarray of shape (T,), bool
+        Only with ``return_valid``: False where ``mode`` was forced to 0.
+    """
+    h = np.asarray(heading_deg, float)
+    v = np.asarray(valid, bool) & np.isfinite(h)
+    a, b, inside = _window(len(h), delta, centred)
+    ok = inside & v & v[a] & v[b]
+    d = np.where(ok, angle_diff(h[b], h[a]), 0.0)
+    mode = np.where(d > threshold_deg, 1, np.where(d < -threshold_deg, -1, 0)).astype(np.int64)
+    return (mode, ok) if return_valid else mode
+
+
+def controls(x, y, heading_deg, valid, *, delta=5):
+    """Control values of Eq. (3): displacement and included heading angle over ``delta`` frames.
+
+    Parameters
+    ----------
+    x, y : ndarray of shape (T,)
+        Fish position.
+    heading_deg : ndarray of shape (T,)
+    valid : ndarray of shape (T,), bool
+    delta : int
+
+    Returns
+    -------
+    displacement : ndarray of shape (T,)
+        ``|p(t + delta) - p(t)|``.
+    turn_deg : ndarray of shape (T,)
+        ``angle_diff(heading(t + delta), heading(t))``, positive counter-clockwise (left).
+        Both NaN where frame t or t + delta is invalid or past the end.
+    """
+    x, y, h = (np.asarray(v, float) for v in (x, y, heading_deg))
+    v = np.asarray(valid, bool)
+    a, b, inside = _window(len(x), delta, centred=False)
+    ok = inside & v[a] & v[b]
+    disp = np.where(ok, np.hypot(x[b] - x[a], y[b] - y[a]), np.nan)
+    turn = np.where(ok, angle_diff(h[b], h[a]), np.nan)
+    return disp, turn
+
+
+def heading_gate(heading_deg, valid, *, max_jump_deg=90.0):
+    """Frames whose heading turned more than ``max_jump_deg`` since the frame before (both measured).
+
+    A turn that fast between two frames cannot be followed at the clip's frame rate (a C-start, or a
+    head/tail error), so, as stytra's tracking gate does, the later frame is not used.
+
+    >>> heading_gate(np.array([10.0, 20.0, 140.0, 150.0]), np.ones(4, bool)).tolist()
+    [False, False, True, False]
+    """
+    h = np.asarray(heading_deg, float)
+    valid = np.asarray(valid, bool)
+    out = np.zeros(len(h), bool)
+    if len(h) > 1:
+        both = valid[1:] & valid[:-1]
+        out[1:] = both & (np.abs(angle_diff(h[1:], h[:-1])) > max_jump_deg)
+    return out
+
+
+def measure_sequence(points, thickness, centroid, valid, *, darkness=None, frame=None, delta=5,
+                     threshold_deg=10.0, centred=True, fps_motion_px=1.5, max_jump_deg=90.0):
+    """The motion table of a sequence of backbones (``posture.motion`` of docs/design.md).
+
+    Parameters
+    ----------
+    points : ndarray of shape (T, n, 2)
+        Backbones end A -> end B in world coordinates (:func:`crop_backbones`).
+    thickness : ndarray of shape (T, 2)
+    centroid : ndarray of shape (T, 2)
+        Blob centroids (x, y); they are the table's x, y and the positions of Eq. (3).
+    valid : ndarray of shape (T,), bool
+        Frames with a measured backbone.
+    darkness : ndarray of shape (T, 2), optional
+    frame : ndarray of shape (T,), int, optional
+        Frame numbers (default ``arange(T)``).
+    delta, threshold_deg, centred
+        See :func:`swim_mode` and :func:`controls`.
+    fps_motion_px : float
+        See :func:`orient_sequence`.
+
+    Returns
+    -------
+    result : dict
+        ``motion``: table with frame, valid, x, y, head_x, head_y, tail_x, tail_y, heading_deg,
+        orientation_bin (-1 invalid), motion_area, mode, displacement, turn_deg, length;
+        ``backbone``: float32 (T, n, 2) head -> tail; ``ctrl``: float32 (T, 6, 2). Invalid frames
+        hold NaN (mode 0).
+    """
+    points = np.asarray(points, float)
+    centroid = np.asarray(centroid, float)
+    t = len(points)
+    valid = (np.asarray(valid, bool) & np.isfinite(points).all(axis=(1, 2))
+             & np.isfinite(centroid).all(axis=1))
+    flip = orient_sequence(points, thickness, centroid, valid, fps_motion_px=fps_motion_px,
+                           darkness=darkness)
+    backbone = np.where(flip[:, None, None], points[:, ::-1], points)
+    backbone[~valid] = np.nan
+    ctrl = np.full((t, 6, 2), np.nan)
+    area = np.full(t, np.nan)
+    length = np.full(t, np.nan)
+    for i in np.flatnonzero(valid):
+        ctrl[i] = control_points(backbone[i])
+        area[i] = motion_area(ctrl[i])
+        length[i] = _arclength(backbone[i])[-1]
+    head = heading(backbone)
+    jumped = heading_gate(head, valid, max_jump_deg=max_jump_deg)
+    if jumped.any():
+        valid = valid & ~jumped
+        backbone[jumped], ctrl[jumped] = np.nan, np.nan
+        area[jumped] = length[jumped] = head[jumped] = np.nan
+    mode = swim_mode(head, valid, delta=delta, threshold_deg=threshold_deg, centred=centred)
+    disp, turn = controls(centroid[:, 0], centroid[:, 1], head, valid, delta=delta)
+    motion = dict(
+        frame=np.arange(t) if frame is None else np.asarray(frame),
+        valid=valid,
+        x=np.where(valid, centroid[:, 0], np.nan), y=np.where(valid, centroid[:, 1], np.nan),
+        head_x=backbone[:, 0, 0], head_y=backbone[:, 0, 1],
+        tail_x=backbone[:, -1, 0], tail_y=backbone[:, -1, 1],
+        heading_deg=head,
+        orientation_bin=np.where(valid, orientation_bin(np.nan_to_num(head)), -1),
+        motion_area=area, mode=mode, displacement=disp, turn_deg=turn, length=length,
+    )
+    return dict(motion=motion, backbone=backbone.astype(np.float32), ctrl=ctrl.astype(np.float32))
+
+
+def run_spans(run):
+    """(start, stop) of each block of equal values of ``run`` (a library's runs and separator rows)."""
+    run = np.asarray(run)
+    cuts = np.flatnonzero(run[1:] != run[:-1]) + 1
+    edges = np.concatenate([[0], cuts, [len(run)]])
+    return list(zip(edges[:-1].tolist(), edges[1:].tolist()))
+
+
+def measure_library(points, thickness, centroid, valid, run, *, darkness=None, frame=None, **kwargs):
+    """:func:`measure_sequence` on each run of a library (``track.fish``), one fish's frames at a time.
+
+    Head/tail decisions, the swimming mode's window and the controls over ``delta`` frames never reach
+    across two runs, which are different fish (or one fish before and after a gap).
+
+    Parameters
+    ----------
+    points, thickness, centroid, valid, darkness, frame
+        As for :func:`measure_sequence`, one row per library row.
+    run : ndarray of shape (T,), int
+        Run of each row (``track.fish`` column ``run``).
+    **kwargs
+        Passed on to :func:`measure_sequence`.
+
+    Returns
+    -------
+    dict
+        As :func:`measure_sequence`, over all rows.
+    """
+    t = len(points)
+    frame = np.arange(t) if frame is None else np.asarray(frame)
+    parts = []
+    for a, b in run_spans(run):
+        parts.append(measure_sequence(points[a:b], thickness[a:b], centroid[a:b], valid[a:b],
+                                      darkness=None if darkness is None else darkness[a:b],
+                                      frame=frame[a:b], **kwargs))
+    if not parts:
+        return measure_sequence(points, thickness, centroid, valid, darkness=darkness, frame=frame, **kwargs)
+    motion = {k: np.concatenate([p["motion"][k] for p in parts]) for k in parts[0]["motion"]}
+    return dict(motion=motion, backbone=np.concatenate([p["backbone"] for p in parts]),
+                ctrl=np.concatenate([p["ctrl"] for p in parts]))

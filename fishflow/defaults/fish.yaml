@@ -1,0 +1,1 @@
+../../flows/fish.yaml

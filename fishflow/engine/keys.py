@@ -1,0 +1,190 @@
+"""Code versions of tasks, per function: what a task's cache key says about its code.
+
+A task's code version is the hash of every fishflow function and class it calls, found from its own
+function by resolving the names it uses (as Hamilton versions its nodes), each hashed from its syntax
+tree with docstrings dropped and printed back without comments. So a comment or a docstring changes no
+key, an edit to one stage re-runs only the tasks that reach that stage, and where an import sits (at the
+top of a module or inside a function) makes no difference. Module-level constants a function reads (a
+threshold, a table of names) are part of it by value.
+"""
+from __future__ import annotations
+
+import ast
+import builtins
+import hashlib
+import importlib
+import inspect
+import sys
+import textwrap
+from types import FunctionType, ModuleType
+
+__all__ = ["code_versions", "code_fingerprint", "changed_functions"]
+
+_ROOT = "fishflow"
+_CONSTANTS = (int, float, complex, str, bytes, bool, type(None))
+
+
+def _ours(obj) -> bool:
+    name = obj.__name__ if isinstance(obj, ModuleType) else getattr(obj, "__module__", None)
+    return isinstance(name, str) and (name == _ROOT or name.startswith(_ROOT + "."))
+
+
+def _constant(value, depth=0):
+    """``repr`` of a plain value (numbers, strings, numpy arrays, and tuples, lists, dicts, sets of them),
+    else None."""
+    if isinstance(value, _CONSTANTS):
+        return repr(value)
+    if type(value).__module__ == "numpy" and hasattr(value, "tobytes"):
+        return f"{value.dtype}{getattr(value, 'shape', ())}:{hashlib.sha256(value.tobytes()).hexdigest()}"
+    if depth > 4:
+        return None
+    if isinstance(value, (tuple, list, frozenset, set)):
+        parts = [_constant(v, depth + 1) for v in value]
+        return None if None in parts else f"{type(value).__name__}({sorted(parts) if isinstance(value, (set, frozenset)) else parts})"
+    if isinstance(value, dict):
+        parts = [(_constant(k, depth + 1), _constant(v, depth + 1)) for k, v in value.items()]
+        return None if any(None in p for p in parts) else f"dict({parts})"
+    return None
+
+
+class _Strip(ast.NodeTransformer):
+    """Drop docstrings: the first string expression of a module, class or function body."""
+
+    def _body(self, node):
+        self.generic_visit(node)
+        body = node.body
+        if body and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant) \
+                and isinstance(body[0].value.value, str):
+            node.body = body[1:] or [ast.Pass()]
+        return node
+
+    visit_FunctionDef = visit_AsyncFunctionDef = visit_ClassDef = _body
+
+
+def _tree(obj):
+    source = textwrap.dedent(inspect.getsource(obj))
+    return _Strip().visit(ast.parse(source))
+
+
+def _references(tree):
+    """Dotted names the code reads (``a``, ``a.b``, ``a.b.c``) and the modules it imports inside."""
+    names, imports = set(), []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Attribute):
+            chain, n = [], node
+            while isinstance(n, ast.Attribute):
+                chain.append(n.attr)
+                n = n.value
+            if isinstance(n, ast.Name):
+                names.add(".".join([n.id, *reversed(chain)]))
+        elif isinstance(node, ast.Name):
+            names.add(node.id)
+        elif isinstance(node, (ast.Import, ast.ImportFrom)):
+            imports.append(node)
+    return names, imports
+
+
+def _resolve(dotted, scope):
+    """The object ``dotted`` names in ``scope`` (a module's globals), following attributes of modules and
+    classes; None when it names nothing there (a local, an argument, a builtin)."""
+    head, *rest = dotted.split(".")
+    if head not in scope:
+        return None
+    obj = scope[head]
+    for attr in rest:
+        if not isinstance(obj, (ModuleType, type)) or not hasattr(obj, attr):
+            break
+        obj = getattr(obj, attr)
+    return obj
+
+
+def _imported(node, module):
+    """Objects bound by an import statement found inside a function of ``module``."""
+    out = []
+    if isinstance(node, ast.Import):
+        for a in node.names:
+            if a.name.split(".")[0] == _ROOT:
+                out.append(importlib.import_module(a.name))
+        return out
+    base = node.module or ""
+    if node.level:
+        package = module.__name__ if hasattr(module, "__path__") else module.__name__.rpartition(".")[0]
+        for _ in range(node.level - 1):
+            package = package.rpartition(".")[0]
+        base = f"{package}.{base}" if base else package
+    if base.split(".")[0] != _ROOT:
+        return out
+    mod = importlib.import_module(base)
+    for a in node.names:
+        obj = getattr(mod, a.name, None)
+        out.append(obj if obj is not None else importlib.import_module(f"{base}.{a.name}"))
+    return out
+
+
+def _key(obj):
+    return f"{obj.__module__}.{obj.__qualname__}"
+
+
+def code_versions(fn, *, skip=()) -> dict[str, str]:
+    """``{qualified name: hash}`` of ``fn`` and every fishflow function and class it reaches.
+
+    Parameters
+    ----------
+    fn : function
+    skip : iterable of str
+        Modules (and packages) whose functions are left out (the engine's own machinery, versioned by
+        its schema).
+
+    Returns
+    -------
+    dict
+        One entry per function or class (its syntax tree without docstrings, printed back without
+        comments, and the plain module-level values it reads).
+    """
+    skip = tuple(skip)
+    versions, todo, seen = {}, [fn], set()
+    while todo:
+        obj = todo.pop()
+        if id(obj) in seen:
+            continue
+        seen.add(id(obj))
+        module = sys.modules.get(obj.__module__)
+        if module is None or any(obj.__module__ == s or obj.__module__.startswith(s + ".") for s in skip):
+            continue
+        try:
+            tree = _tree(obj)
+        except (OSError, TypeError):  # no source (a builtin, a generated class): nothing of ours to hash
+            continue
+        h = hashlib.sha256(ast.unparse(tree).encode())
+        names, imports = _references(tree)
+        scope = dict(vars(module))
+        for node in imports:
+            for bound, alias in zip(_imported(node, module), node.names):
+                scope[alias.asname or alias.name.split(".")[0]] = bound
+        for dotted in sorted(names):
+            target = _resolve(dotted, scope)
+            if target is None or target is getattr(builtins, dotted, object()):
+                continue
+            if isinstance(target, (FunctionType, type)) and _ours(target):
+                todo.append(target)
+            elif isinstance(target, ModuleType):
+                continue
+            elif hasattr(target, "__wrapped__") and _ours(target.__wrapped__):
+                todo.append(target.__wrapped__)
+            else:
+                value = _constant(target)
+                if value is not None and dotted.split(".")[0] in vars(module):
+                    h.update(f"\0{dotted}={value}".encode())
+        versions[_key(obj)] = h.hexdigest()[:16]
+    return dict(sorted(versions.items()))
+
+
+def code_fingerprint(versions) -> str:
+    """One hash of a task's code versions (what its cache key holds)."""
+    return hashlib.sha256(repr(sorted(versions.items())).encode()).hexdigest()[:16]
+
+
+def changed_functions(old, new) -> list[str]:
+    """Names of the functions whose version differs between two ``code_versions`` maps (added, removed or
+    edited), sorted."""
+    return sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
