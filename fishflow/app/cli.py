@@ -76,7 +76,7 @@ def _store(args, mode="w"):
 def _connect(args, progress=True):
     from ..runtime.cluster import connect
 
-    return connect(args.scheduler, dashboard=args.dashboard, progress=progress)
+    return connect(args.scheduler, dashboard=args.dashboard, progress=progress, preload=("fishflow.tasks",))
 
 
 def _runner_for(args, idle, progress=True):

@@ -16,7 +16,9 @@ from ..errors import FishflowError
 __all__ = ["connect", "Runner", "check_environment", "text_progress"]
 
 
-def _one_thread_plugin():
+def _one_thread_plugin(preload=()):
+    """The worker plugin that holds every worker to one thread (BLAS, OpenMP, OpenCV, torch) and imports
+    the modules ``preload`` names while the cluster starts."""
     from distributed.diagnostics.plugin import WorkerPlugin
 
     class OneThread(WorkerPlugin):
@@ -54,8 +56,11 @@ def _one_thread_plugin():
             # The task modules (zarr, OpenCV, scikit-image: about 1 s on the 2-core development VM),
             # imported while the cluster starts rather than inside a run's first task. Only a head
             # start: a module that fails here fails again, with its own error, in the task that needs it.
-            with contextlib.suppress(Exception):
-                import fishflow.tasks  # noqa: F401
+            import importlib
+
+            for name in preload:
+                with contextlib.suppress(Exception):
+                    importlib.import_module(name)
 
     return OneThread()
 
@@ -311,9 +316,11 @@ def check_scheduler(scheduler: str):
 
 
 @contextlib.contextmanager
-def connect(scheduler: str = "local", *, dashboard: bool = False, progress: bool = True, n_workers=None):
+def connect(scheduler: str = "local", *, dashboard: bool = False, progress: bool = True, n_workers=None,
+            preload=()):
     """Yield a :class:`Runner` for ``scheduler``: ``local`` (a LocalCluster sized to the machine, the
-    default), ``threads`` or ``sync`` (in-process), or the address of a running dask scheduler."""
+    default), ``threads`` or ``sync`` (in-process), or the address of a running dask scheduler. The
+    workers import the modules named in ``preload`` as they start (the tasks', for a head start)."""
     if scheduler in ("sync", "threads", "synchronous"):
         yield Runner(None, "sync" if scheduler != "threads" else "threads", progress)
         return
@@ -352,7 +359,7 @@ def connect(scheduler: str = "local", *, dashboard: bool = False, progress: bool
             raise
     runner = None
     try:
-        client.register_plugin(_one_thread_plugin(), name="fishflow-one-thread")
+        client.register_plugin(_one_thread_plugin(tuple(preload)), name="fishflow-one-thread")
         if cluster is None:
             plugin = same_source_plugin()
             client.register_plugin(plugin, name=plugin.name)

@@ -103,8 +103,9 @@ def posture_task(ctx):
     fish = ctx.input("fish")
     n = len(fish["frame"])
     frames = ctx.input("frames")
-    parts = ctx.compute([ctx.delayed(_backbone_chunk, s, e, ctx.input_location("labels"),
-                                     ctx.input_location("frames"), rows, row_columns(fish, rows, _BOX_COLUMNS),
+    labels_loc, frames_loc = ctx.input_location("labels"), ctx.input_location("frames")
+    parts = ctx.compute([ctx.delayed(_backbone_chunk, s, e, labels_loc, frames_loc, rows,
+                                     row_columns(fish, rows, _BOX_COLUMNS),
                                      p.method)
                          for s, e, rows in source_chunks(fish, frames.shape[0], frames.chunks[0])])
     bb = _library_backbones(parts, n)

@@ -197,8 +197,8 @@ def track(ctx):
     res = []
     if has_truth:
         txy = ctx.share((truth["x"], truth["y"]), "truth_xy")
-        res = ctx.compute([ctx.delayed(_truth_chunk, s, e, ctx.input_location("labels"),
-                                       ctx.input_location("truth_mask"), rows,
+        labels_loc, truth_loc = ctx.input_location("labels"), ctx.input_location("truth_mask")
+        res = ctx.compute([ctx.delayed(_truth_chunk, s, e, labels_loc, truth_loc, rows,
                                        row_columns(fish, rows, ("source_frame", "label")), txy)
                            for s, e, rows in source_chunks(fish, n, labels.chunks[0])])
     ctx.out.write_table("fish", fish)
@@ -256,8 +256,9 @@ def sprites(ctx):
     frames = ctx.input("frames")
     chunk = frames.chunks[0]
     loc = ctx.out.create_array("rgba", (n, size, size, 4), "uint8", (chunk, size, size, 4), kind="frames")
-    crops = [(rows, ctx.delayed(_crop_chunk, s, e, ctx.input_location("frames"), ctx.input_location("labels"),
-                                rows, row_columns(fish, rows, _SPRITE_COLUMNS), size, p.feather, part="crop"))
+    frames_loc, labels_loc = ctx.input_location("frames"), ctx.input_location("labels")
+    crops = [(rows, ctx.delayed(_crop_chunk, s, e, frames_loc, labels_loc, rows,
+                                row_columns(fish, rows, _SPRITE_COLUMNS), size, p.feather, part="crop"))
              for s, e, rows in source_chunks(fish, frames.shape[0], chunk)]
     writes = []
     for a in range(0, n, chunk):

@@ -1,0 +1,1 @@
+"""What users touch: the command line, the run report and the interactive player."""
