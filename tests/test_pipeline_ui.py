@@ -9,7 +9,7 @@ import fishflow.tasks  # noqa: F401
 from fishflow.engine.flow import load_flow
 from fishflow.engine.params import load_params
 from fishflow.store import Store
-from fishflow.tasks.play import load_world
+from fishflow.app.world import load_world
 
 from conftest import ROOT, fishflow
 from test_player import ask, browser, click_at, connect, open_page, page_state, serve_in_thread  # noqa: F401

@@ -174,7 +174,7 @@ def test_the_first_commit_wins_whatever_the_clocks_say(s3, monkeypatch):
         s.write_array("x", np.arange(4))
     a.commit({"material": {}})
     now = time.time()
-    monkeypatch.setattr(sm.time, "time", lambda: now - 100.0)  # b's host clock is 100 s behind
+    monkeypatch.setattr(time, "time", lambda: now - 100.0)  # b's host clock is 100 s behind
     b.commit({"material": {}})
     monkeypatch.undo()
     fresh = RemoteStore("s3://fish/first")
@@ -405,7 +405,9 @@ def test_attempts_of_dead_runs_on_other_hosts_are_cleaned_by_heartbeat(where, tm
     from fishflow import store as sm
     from fishflow.errors import FishflowError
 
-    monkeypatch.setattr(sm, "HEARTBEAT", 0.2)
+    from fishflow.store import liveness
+
+    monkeypatch.setattr(liveness, "HEARTBEAT", 0.2)
     if where == "s3":
         request.getfixturevalue("s3")
         st = sm.RemoteStore(f"s3://fish/beat-{tmp_path.name}")

@@ -495,7 +495,7 @@ def cmd_gc(args):
 
 def cmd_play(args):
     from .player import serve
-    from ..tasks.play import load_world
+    from .world import load_world
 
     flow, _, params, store = _setup(args, store="e")
     serve(load_world(store, flow, params), host=args.host, port=args.port)  # it keeps gc off what it loads

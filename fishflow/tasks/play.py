@@ -9,7 +9,6 @@ from ..core import gateways as gw
 from ..core import graph as gr
 from ..core import loops as lp
 from ..core import nnplay, plots, render as rd
-from ..engine.run import plan as engine_plan
 from ..errors import FishflowError
 from ..core.planner import HybridPlanner
 from ..core.realism import realism
@@ -179,8 +178,6 @@ def _render(play, plate, rgba_loc, db_loc, fps, mp4_path, gif_path, crossfade, s
     get_sprite = sprite_lookup(rgba, np.asarray(open_array(db_loc, "r")[...]))
 
     seams = np.asarray(play["seam"], bool)
-    mode = np.asarray(play["mode"])
-    nodes = list(play["node"])
     diffs, gif = [], []
     prev = None
     h, w = plate.shape[:2]
@@ -230,48 +227,3 @@ def render(ctx):
     ctx.metric("consecutive_p95", base)
     ctx.metric("seam_worst", float(at_seams.max()) if at_seams.size else 0.0)
     ctx.metric("seams_within_p95", float(np.mean(at_seams <= base)) if at_seams.size else 1.0)
-
-
-def load_world(store, flow, params):
-    """The interactive player's :class:`fishflow.player.World` from a finished run in the store."""
-    from ..app.player import World
-
-    inst = engine_plan(flow, params, ["plan"])
-    need = ("background", "source", "sprites", "posture", "loops", "position_table", "train_model", "synth_db",
-            "graph")
-    with store.reading([(t, inst[t].key) for t in need], "play"):  # gc keeps them while they load
-        return _world(store, inst, need, params, World)
-
-
-def _world(store, inst, need, params, World):
-    got = {}
-    for tid in need:
-        c = store.committed(tid, inst[tid].key)
-        if c is None:
-            raise FishflowError(f"task '{tid}' has not run with these parameters: run 'fishflow run plan' "
-                                "(with the same -S/--params) first")
-        got[tid] = c
-    pp = params["plan"]
-    motion, info = got["posture"].table("motion"), got["source"].json("info")
-    length, speeds, turn, legal, _ = world_of(pp, motion, info, params["segment"].roi)
-    G = gr.from_arrays(got["graph"].arrays("graph"))
-    loops, table = got["loops"].table("loops"), got["position_table"].table("table")
-    weights, db_table = got["train_model"].arrays("weights"), got["synth_db"].table("table")
-    sprite = sprite_lookup(np.asarray(got["sprites"].array("rgba")[...]),
-                           np.asarray(got["synth_db"].array("rgba")[...]))
-    delta = params["posture"].delta
-    seeds = iter(range(pp.seed, pp.seed + 1_000_000))
-    rotation = params["loops"].max_rotation_deg > 0
-    shared = {}
-
-    def new_planner():  # every viewer's planner searches one frozen index of the graph
-        planner = make_planner(G, motion, loops, table, weights, db_table, legal=legal, length=length,
-                               speeds=speeds, turn=turn, delta=delta, pp=pp, seed=next(seeds), rotation=rotation,
-                               index=shared.get("index"))
-        shared.setdefault("index", planner.ix)
-        return planner
-
-    node, xy = start_of(G, motion, legal, db_table)
-    return World(plate=np.asarray(got["background"].array("plate")[...]), fps=float(info["fps"]),
-                 legal=legal, body_length=length, sprite=sprite, make_planner=new_planner,
-                 start_node=node, start_xy=xy)

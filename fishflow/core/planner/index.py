@@ -66,7 +66,6 @@ class PlayIndex:
 
     def __init__(self, G, motion, loops, position_table, *, db_table=None, horizon=150, max_turn_deg=135.0,
                  rotation=False):
-        from scipy.sparse import csr_matrix  # here: scipy is slow to import
 
         self.G, self.rotation = G, bool(rotation)
         self.horizon, self.max_turn_deg = max(1, int(horizon)), float(max_turn_deg)
