@@ -5,9 +5,9 @@ import pytest
 
 from conftest import committed, fishflow, run_record
 from fishflow.core import posture
-from fishflow.core.segment import crop_sprites
+from fishflow.core.sprites import crop_sprites
 from fishflow.tasks.segment import source_chunks
-from fishflow.core.tracking import REASON_EDGE, REASON_NO_FISH, REASON_OK, library, track_blobs
+from fishflow.core.tracking import REASON_EDGE, REASON_NO_FISH, library, track_blobs
 
 
 def blob_table(rows):

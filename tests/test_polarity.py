@@ -8,6 +8,7 @@ import pytest
 
 from conftest import committed
 from fishflow.core import segment as seg
+from fishflow.core import polarity as pol
 from fishflow.core import synthetic
 
 
@@ -18,7 +19,7 @@ def test_the_stage_examples_hold():
 
 
 def _plain_evidence(frames, plate, threshold, roi):
-    """The counts of ``seg.polarity_evidence`` written out in integers, frame by frame."""
+    """The counts of ``pol.polarity_evidence`` written out in integers, frame by frame."""
     h, w = plate.shape[:2]
     x0, y0, x1, y1 = (0, 0, w, h) if roi is None else roi
     base = plate[y0:y1, x0:x1].astype(np.int16)
@@ -41,7 +42,7 @@ def test_evidence_counts_are_the_plain_integer_counts(seed):
     frames = np.clip(plate[None].astype(int) + shift + rng.integers(-50, 50, (4, h, w, 3)), 0, 255).astype(np.uint8)
     threshold = int(rng.integers(1, 60))
     roi = None if seed % 2 else [1, 2, int(w) - 1, int(h) - 3]
-    got = seg.polarity_evidence(frames, plate, threshold=threshold, roi=roi)
+    got = pol.polarity_evidence(frames, plate, threshold=threshold, roi=roi)
     assert got.dtype == np.int64 and got.shape == (4, 2)
     assert np.array_equal(got, _plain_evidence(frames, plate, threshold, roi))
 
@@ -53,7 +54,7 @@ def test_auto_polarity_of_the_synthetic_fish(color, size, want):
     fish's side."""
     traj = synthetic.simulate(120, width=size[0], height=size[1], seed=5)
     frames = np.concatenate([synthetic.render(traj, i, i + 1, color=color, seed=5)[0] for i in range(0, 120, 6)])
-    choice = seg.auto_polarity(frames, seg.background_plate(frames))
+    choice = pol.auto_polarity(frames, seg.background_plate(frames))
     assert choice.polarity == want
     assert (choice.light_frames if want == "light" else choice.dark_frames) == len(frames)
     other = choice.dark_px if want == "light" else choice.light_px
@@ -67,16 +68,16 @@ def test_a_tank_lit_unevenly_from_frame_to_frame_still_gives_the_fish():
     frames = np.concatenate([synthetic.render(traj, i, i + 1, color="dark", seed=2)[0] for i in range(0, 50, 10)])
     plate = seg.background_plate(frames)
     frames[1:4] = np.minimum(frames[1:4].astype(int) + 40, 255).astype(np.uint8)
-    assert seg.auto_polarity(frames, plate).polarity == "dark"
+    assert pol.auto_polarity(frames, plate).polarity == "dark"
 
 
 def test_choose_polarity_votes_per_frame():
     ev = np.array([[0, 900], [5, 800], [4000, 0], [10, 20], [0, 850]])  # one glint frame, one without a fish
-    c = seg.choose_polarity(ev, min_area=60)
+    c = pol.choose_polarity(ev, min_area=60)
     assert (c.polarity, c.light_frames, c.dark_frames, c.frames) == ("light", 3, 1, 5)
     assert (c.dark_px, c.light_px) == (5.0, 800.0)
-    assert seg.choose_polarity(np.zeros((0, 2)), min_area=60).polarity == "dark"
-    assert seg.choose_polarity([[100, 0], [0, 100]], min_area=60).polarity == "dark"  # a tie: the usual setting
+    assert pol.choose_polarity(np.zeros((0, 2)), min_area=60).polarity == "dark"
+    assert pol.choose_polarity([[100, 0], [0, 100]], min_area=60).polarity == "dark"  # a tie: the usual setting
 
 
 def test_segment_frames_needs_the_polarity_decided():

@@ -164,7 +164,6 @@ def test_the_first_commit_wins_whatever_the_clocks_say(s3, monkeypatch):
     is behind: the first to commit stays the output (the key's _first.json, created exclusively),
     not the one the clocks would pick. A committer that died before claiming is claimed by the first
     reader, and a later commit never displaces it; gc takes the claim with the key's output."""
-    import fishflow.store as sm
     from fishflow.store import RemoteStore
 
     st = RemoteStore("s3://fish/first")

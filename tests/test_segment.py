@@ -4,6 +4,7 @@ import pytest
 import zarr
 
 from fishflow.core import segment as seg
+from fishflow.core import sprites as sp
 from fishflow.core import synthetic
 
 
@@ -91,7 +92,7 @@ def test_sprites_are_centred_and_alpha_is_the_mask():
     frames = np.zeros((1, 50, 60, 3), np.uint8)
     frames[0, 20:30, 25:35] = 255
     masks = frames[..., 0] > 0
-    rgba, x0, y0 = seg.crop_sprites(frames, masks, np.array([29.5]), np.array([24.5]), np.array([True]),
+    rgba, x0, y0 = sp.crop_sprites(frames, masks, np.array([29.5]), np.array([24.5]), np.array([True]),
                                     size=16, feather=0)
     assert (x0[0], y0[0]) == (30 - 8, 24 - 8) or (x0[0], y0[0]) == (29 - 8, 24 - 8)
     a = rgba[0, ..., 3] > 0

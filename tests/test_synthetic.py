@@ -313,6 +313,7 @@ def test_a_fish_that_rests_stays_inside_and_never_jumps(resting_runs):
 def test_a_clip_that_rests_half_the_time_renders_and_segments(color):
     """The plate (the median of 50 frames over the clip) has no fish in it, though the fish sits still
     for seconds at a time: every frame, resting or not, gives one blob on the fish."""
+    from fishflow.core import polarity as pol
     from fishflow.core import segment as seg
 
     traj = S.simulate(1200, width=320, height=240, seed=3, rest_fraction=0.5)
@@ -320,7 +321,7 @@ def test_a_clip_that_rests_half_the_time_renders_and_segments(color):
     plate = seg.background_plate(np.concatenate([S.render(traj, i, i + 1, color=color, seed=3)[0] for i in sampled]))
     shown = np.arange(5, 1200, 30)
     frames, masks = (np.concatenate(a) for a in zip(*(S.render(traj, i, i + 1, color=color, seed=3) for i in shown)))
-    polarity = seg.auto_polarity(frames, plate).polarity
+    polarity = pol.auto_polarity(frames, plate).polarity
     assert polarity == ("dark" if color == "dark" else "light")
     labels, blobs = seg.segment_frames(frames, plate, polarity=polarity)
     assert np.array_equal(np.unique(blobs["frame"]), np.arange(len(shown)))

@@ -6,6 +6,7 @@ import hashlib
 
 import numpy as np
 
+from ..core import polarity as pol
 from ..core import segment as seg
 from ..core import synthetic
 from ..io import video
@@ -318,7 +319,7 @@ def ingest_one_pass(contexts):
     plate = src_ctx.delayed(_join_bands, bands, part="plate")
     choice = None
     if kw["polarity"] == "auto":  # decided from the samples where they were decoded, as segment does
-        evidence = [seg_ctx.delayed(seg.polarity_evidence, p, plate, threshold=kw["threshold"], roi=kw["roi"],
+        evidence = [seg_ctx.delayed(pol.polarity_evidence, p, plate, threshold=kw["threshold"], roi=kw["roi"],
                                     part="polarity") for p in parts]
         choice = seg_ctx.delayed(choose_polarity, evidence, kw["min_area"], part="polarity_vote")
     labels = create_labels(seg_ctx, n, h, w, src.chunk)

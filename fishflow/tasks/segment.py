@@ -3,7 +3,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..core import polarity as pol
 from ..core import segment as seg
+from ..core import sprites as sp
 from ..core import tracking
 from ..errors import FishflowError
 from ..engine.registry import task
@@ -75,12 +77,12 @@ def create_labels(ctx, n, h, w, chunk):
 
 
 def choose_polarity(evidence, min_area):
-    """``seg.choose_polarity`` of the evidence of every part (:func:`seg.polarity_evidence`), in order."""
-    return seg.choose_polarity(np.concatenate(evidence), min_area=min_area)
+    """``pol.choose_polarity`` of the evidence of every part (:func:`pol.polarity_evidence`), in order."""
+    return pol.choose_polarity(np.concatenate(evidence), min_area=min_area)
 
 
 def report_polarity(ctx, choice, plate):
-    """Log the ``auto`` decision (``choice``, a ``seg.PolarityChoice``) with its evidence and keep it as
+    """Log the ``auto`` decision (``choice``, a ``pol.PolarityChoice``) with its evidence and keep it as
     metrics; returns the polarity."""
     p = ctx.params["segment"]
     ctx.note(f"polarity auto -> {choice.explain(float(np.mean(plate)), p.threshold)}")
@@ -90,8 +92,8 @@ def report_polarity(ctx, choice, plate):
 
 
 def _polarity_rows(frames_loc, idx, plate, kw):
-    """``seg.polarity_evidence`` of the stored frames ``idx``."""
-    return seg.polarity_evidence(read_rows(frames_loc, idx), plate, threshold=kw["threshold"], roi=kw["roi"])
+    """``pol.polarity_evidence`` of the stored frames ``idx``."""
+    return pol.polarity_evidence(read_rows(frames_loc, idx), plate, threshold=kw["threshold"], roi=kw["roi"])
 
 
 def finish_segment(ctx, blobs, n, polarity):
@@ -224,7 +226,7 @@ _SPRITE_COLUMNS = ("source_frame", "label", "x", "y")
 def _crop_chunk(start, stop, frames_loc, labels_loc, rows, cols, size, feather):
     """Sprites of the library rows in video frames ``start:stop``."""
     ones = np.ones(len(rows), bool)
-    rgba, x0, y0 = seg.crop_sprites(read_block(frames_loc, start, stop), read_block(labels_loc, start, stop),
+    rgba, x0, y0 = sp.crop_sprites(read_block(frames_loc, start, stop), read_block(labels_loc, start, stop),
                                     cols["x"], cols["y"], ones, size=size, feather=feather, label=cols["label"],
                                     index=cols["source_frame"] - start)
     return rows, rgba, x0, y0
@@ -252,7 +254,7 @@ def sprites(ctx):
         raise FishflowError("no valid fish frame to cut sprites from (see 'fishflow status' / track)")
     n = len(valid)
     extent = np.maximum(fish["x1"] - fish["x0"], fish["y1"] - fish["y0"])[valid]
-    size = p.size or seg.sprite_size(float(np.percentile(extent, 90)))
+    size = p.size or sp.sprite_size(float(np.percentile(extent, 90)))
     frames = ctx.input("frames")
     chunk = frames.chunks[0]
     loc = ctx.out.create_array("rgba", (n, size, size, 4), "uint8", (chunk, size, size, 4), kind="frames")
