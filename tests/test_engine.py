@@ -519,7 +519,6 @@ def test_gc_keeps_what_a_run_in_progress_uses(tmp_path):
     st.write_run(running, {"run": running, "status": "running", "host": socket.gethostname(),
                            "pid": os.getpid(), "started": time.time(),
                            "tasks": [{"id": "segment", "key": first["segment"], "status": "planned"}]})
-    time.sleep(1.1)  # run ids are dated in seconds
     fishflow("run", "segment", *SMALL, "-S", "segment.threshold=40", "--scheduler", "sync", store=store, check=0)
     rec = st.runs()[-1]
     assert rec["status"] == "ok" and rec["tasks"][0]["status"] in ("ran", "cached")
@@ -628,8 +627,7 @@ def test_gc_keeps_what_a_reader_reads_and_a_run_that_finished_meanwhile(tmp_path
         live = first_look(self, keep)
         calls.append(1)
         if len(calls) == 1:  # between gc's two looks, a run uses the old key and finishes
-            time.sleep(1.1)  # run ids are dated in seconds: this one sorts last
-            rid = self.new_run_id()
+            rid = self.new_run_id()  # dated to the nanosecond: this one sorts last
             self.write_run(rid, {"run": rid, "status": "ok", "tasks": [{"id": "segment", "key": old}]})
         return live
 

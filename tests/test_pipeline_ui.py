@@ -27,7 +27,7 @@ def port(real_world):
     yield from serve_in_thread(real_world)
 
 
-def test_report_of_the_default_run_renders(synthetic_store, browser):  # noqa: F811
+def test_report_of_the_default_run_renders(synthetic_store, browser, tmp_path):  # noqa: F811
     r = fishflow("report", store=synthetic_store, check=0)
     path = r.stdout.split("report:")[-1].strip()
     from pathlib import Path
@@ -40,7 +40,7 @@ def test_report_of_the_default_run_renders(synthetic_store, browser):  # noqa: F
         assert fig in names, (fig, names)
     height = browser.execute_script("return document.documentElement.scrollHeight")
     browser.set_window_size(1280, min(int(height) + 200, 8000))
-    browser.save_screenshot("/tmp/report_default_run.png")
+    browser.save_screenshot(str(tmp_path / "report_default_run.png"))
     browser.set_window_size(900, 700)
 
 

@@ -294,13 +294,13 @@ def test_reports_render_in_chromium(run, browser, tmp_path):
     assert len(imgs) == 6 and len(figures) == 5
     height = browser.execute_script("return document.documentElement.scrollHeight")
     browser.set_window_size(1280, min(int(height) + 200, 6000))
-    browser.save_screenshot("/tmp/report_screenshot.png")
+    browser.save_screenshot(str(tmp_path / "report_screenshot.png"))
     browser.set_window_size(1280, 900)
 
     _sweep(store)
     imgs, figures = _open(browser, build_sweep_report(store, "s1"))
     assert [s for s, _ in imgs] == ["metric-0.png", "metric-1.png"] and len(figures) == 2
-    browser.save_screenshot("/tmp/sweep_report_screenshot.png")
+    browser.save_screenshot(str(tmp_path / "sweep_report_screenshot.png"))
 
 
 def test_the_animation_plays_in_a_browser(tmp_path, browser):

@@ -15,7 +15,11 @@ class RunRecords:
     """Run records of a store (mixed into :class:`Store`)."""
 
     def new_run_id(self) -> str:
-        return time.strftime("%Y%m%d-%H%M%S", time.gmtime()) + f"-{os.getpid()}-{uuid.uuid4().hex[:4]}"
+        """``<date>-<time>-<nanoseconds>-<pid>-<random>``: ids sort in the order runs started, to the
+        nanosecond, and never collide."""
+        ns = time.time_ns()
+        return (time.strftime("%Y%m%d-%H%M%S", time.gmtime(ns // 10**9))
+                + f"-{ns % 10**9:09d}-{os.getpid()}-{uuid.uuid4().hex[:4]}")
 
     def run_path(self, run_id, suffix=".json") -> Path:
         return self.root / "runs" / f"{run_id}{suffix}"
