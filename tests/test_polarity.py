@@ -14,7 +14,7 @@ from fishflow.core import synthetic
 
 def test_the_stage_examples_hold():
     """The examples of ``auto_polarity``: noise, a lamp that dims in most frames, a glint, an empty tank."""
-    result = doctest.testmod(seg, optionflags=doctest.ELLIPSIS)
+    result = doctest.testmod(pol, optionflags=doctest.ELLIPSIS)
     assert result.attempted >= 10 and result.failed == 0
 
 

@@ -370,7 +370,7 @@ def test_an_export_to_a_full_disk_leaves_no_partial_file(tmp_path, export_argv, 
     existing file given --force stays as it was."""
     import numpy as np
 
-    from fishflow.app import cli
+    from fishflow.app import exports
 
     from fishflow.io import video
 
@@ -383,7 +383,7 @@ def test_an_export_to_a_full_disk_leaves_no_partial_file(tmp_path, export_argv, 
             with open(path, "wb") as f:
                 _full_disk_after(10)(f, b"frame,x,y\n0,1,2\n")
 
-        monkeypatch.setattr(cli, "write_csv", write_csv)
+        monkeypatch.setattr(exports, "write_csv", write_csv)
     elif suffix == ".mp4":
         real_write = video.VideoWriter.write
         count = [0]
