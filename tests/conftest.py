@@ -12,13 +12,33 @@ SHARED = ROOT.parent / "shared"
 REAL_CLIP = SHARED / "data" / "idtracker_test_A.avi"
 
 
-def fishflow(*args, store=None, check=None, timeout=600, env=None):
-    """Run the fishflow CLI in a subprocess; returns CompletedProcess (text)."""
-    cmd = [sys.executable, "-m", "fishflow", *args]
+def fishflow(*args, store=None, check=None, timeout=600, env=None, process=False):
+    """Run the fishflow CLI and return a CompletedProcess (text): in this process (``fishflow.app.cli.main``
+    with its output captured, from the project's folder), or, with ``env`` or ``process=True``, in a
+    subprocess of its own (a clean interpreter; the exit status of the real command)."""
+    argv = [*map(str, args)]
     if store is not None and args and args[0] in ("run", "status", "sweep", "export", "gc", "dag", "report", "play"):
-        cmd += ["--store", str(store)]
-    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout,
-                       env={**os.environ, **(env or {})})
+        argv += ["--store", str(store)]
+    if env is not None or process:
+        p = subprocess.run([sys.executable, "-m", "fishflow", *argv], cwd=ROOT, capture_output=True, text=True,
+                           timeout=timeout, env={**os.environ, **(env or {})})
+    else:
+        import contextlib
+        import io
+
+        from fishflow.app.cli import main
+
+        out, err, here = io.StringIO(), io.StringIO(), os.getcwd()
+        try:
+            os.chdir(ROOT)
+            with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+                try:
+                    code = main(argv)
+                except SystemExit as e:  # argparse's own errors
+                    code = e.code if isinstance(e.code, int) else 2
+        finally:
+            os.chdir(here)
+        p = subprocess.CompletedProcess([sys.executable, "-m", "fishflow", *argv], code, out.getvalue(), err.getvalue())
     if check is not None:
         assert p.returncode == check, f"exit {p.returncode}\nSTDOUT:\n{p.stdout}\nSTDERR:\n{p.stderr}"
     return p

@@ -14,3 +14,4 @@ def test_the_import_contracts_hold():
     r = subprocess.run(lint, cwd=ROOT, capture_output=True, text=True)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-2000:]
     assert "0 broken" in r.stdout
+
