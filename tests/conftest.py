@@ -210,6 +210,10 @@ def _shared_fixtures(item):
     return out
 
 
+# session fixtures that run a whole flow: the tests that use them are slow (``pytest -m "not slow"``)
+WHOLE_FLOWS = {"real_store", "synthetic_store", "short_flow"}
+
+
 def pytest_collection_modifyitems(config, items):
     """With pytest-xdist (README's test command runs the suite on two processes), tests that share a
     module- or session-scoped fixture of this suite (a flow run, a server, a browser), directly or
@@ -223,6 +227,9 @@ def pytest_collection_modifyitems(config, items):
         return k
 
     uses = [(item, sorted(_shared_fixtures(item))) for item in items]
+    for item, keys in uses:
+        if WHOLE_FLOWS.intersection(keys):
+            item.add_marker(pytest.mark.slow)
     for _, keys in uses:
         for k in keys[1:]:
             parent[root(k)] = root(keys[0])

@@ -68,6 +68,7 @@ def test_zero_frames(tmp_path, store):
     _check_bad(r, "empty.avi", store=store)
 
 
+@pytest.mark.slow
 def test_clip_without_fish(tmp_path, store):
     tank = np.full((120, 160, 3), 200, np.uint8)
     p = _avi(tmp_path / "tank.avi", [tank] * 20)
@@ -154,6 +155,7 @@ def test_bad_command_arguments_are_one_line(tmp_path, args, says):
     assert not list(tmp_path.glob("c.*"))
 
 
+@pytest.mark.slow
 def test_a_closed_pipe_is_the_usual_exit_status_and_no_message(tmp_path):
     import subprocess
     import sys

@@ -346,6 +346,7 @@ def test_tile_writers_skip_zarrs_emptiness_check(tmp_path):
 @settings(max_examples=25, deadline=None)
 @given(n=st.integers(2, 45), f=st.integers(1, 20), tile=st.integers(1, 50), seed=st.integers(0, 2**16),
        gated=st.booleans(), compress=st.booleans())
+@pytest.mark.slow
 def test_tiled_zarr_map_does_not_depend_on_tile_size(n, f, tile, seed, gated, compress):
     """The dask/zarr path (block sums, per-tile norms, upper tiles only, mirrored on read) at any tile
     side equals the float64 reference where Eq. 6 passes, and is +inf exactly where it fails."""
@@ -464,6 +465,7 @@ def _gated_tiles_brute(b, m, a, tile, area_threshold):
 @settings(max_examples=60, deadline=None)
 @given(n=st.integers(1, 300), tile=st.integers(1, 80), seed=st.integers(0, 2**16), sort=st.booleans(),
        bins=st.integers(1, 24), threshold=st.floats(0, 5), nan=st.booleans())
+@pytest.mark.slow
 def test_gated_tiles_equal_a_check_of_every_tile(n, tile, seed, sort, bins, threshold, nan):
     """The group-by-group plan keeps exactly the tiles that hold a passing pair, in gate order (its
     fast path) and in any order (where it falls back to trying every tile)."""

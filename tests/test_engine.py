@@ -199,6 +199,7 @@ def test_rerun_is_cached_and_param_change_reruns_only_downstream(tmp_path):
     assert all(t["started"] is None for t in rec["tasks"] if t["status"] == "cached")
 
 
+@pytest.mark.slow
 def test_cached_run_needs_no_cluster(tmp_path):
     store = tmp_path / "store"
     fishflow("run", "background", *SMALL, "--scheduler", "sync", store=store, check=0)
@@ -250,6 +251,7 @@ def _committed_objects(store):
                   if (p / "_fishflow.json").exists())
 
 
+@pytest.mark.slow
 def test_sigkill_midrun_then_resume(tmp_path):
     store = tmp_path / "store"
     args = ["run", "sprites", "-S", "synthetic.frames=400", "-S", "source.chunk=16", "--scheduler", "sync",
@@ -281,6 +283,7 @@ def test_sigkill_midrun_then_resume(tmp_path):
         assert_reads_back(s.committed(tid, key))
 
 
+@pytest.mark.slow
 def test_two_concurrent_runs_agree(tmp_path):
     store = tmp_path / "store"
     args = [sys.executable, "-m", "fishflow", "run", "sprites", *SMALL, "--scheduler", "sync", "--store", str(store)]
@@ -330,6 +333,7 @@ def test_sweep_shares_upstream(tmp_path):
     assert table(again.stdout) == table(r.stdout), again.stdout
 
 
+@pytest.mark.slow
 def test_external_scheduler_gives_same_outputs(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     with dask_processes() as address:
@@ -341,6 +345,7 @@ def test_external_scheduler_gives_same_outputs(tmp_path):
         assert_same_outputs(sa.committed(tid, key), sb.committed(tid, key))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("cluster", ["no fishflow", "other source"])
 def test_scheduler_without_this_fishflow_is_one_clear_error(tmp_path, cluster):
     """A cluster whose processes cannot import fishflow cannot read its task graphs, and one that runs
@@ -371,6 +376,7 @@ def test_scheduler_without_this_fishflow_is_one_clear_error(tmp_path, cluster):
     assert not any((tmp_path / "s").rglob("_fishflow.json"))
 
 
+@pytest.mark.slow
 def test_workers_that_join_later_are_checked_before_they_get_work(tmp_path):
     """A worker that joins an external cluster later gets the run's tasks only once a plugin has found
     this fishflow there (so even one that joins in the middle of a computation never computes with
@@ -433,6 +439,7 @@ def test_workers_that_join_later_are_checked_before_they_get_work(tmp_path):
                 p.wait(timeout=30)
 
 
+@pytest.mark.slow
 def test_progress_bar_ends_at_the_first_failed_task():
     """A failed (or rejected) future ends the bar at once, so gather raises without waiting for the
     rest of the work."""
@@ -541,6 +548,7 @@ def _gc_record(st, pid, age=0.0):
     return rel
 
 
+@pytest.mark.slow
 def test_a_run_waits_for_a_gc_that_is_deleting(tmp_path):
     """A gc that is deleting has a record in gc/: a run that starts meanwhile writes its own record,
     then waits, and looks nothing up until gc has finished; a dead gc's record holds nobody."""
@@ -655,6 +663,7 @@ def test_dag_text_and_png(tmp_path):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow
 def test_dashboard_link_and_dask_keys_named_after_tasks(tmp_path):
     store = tmp_path / "store"
     r = fishflow("run", "background", *SMALL, "--dashboard", store=store, check=0)

@@ -4,6 +4,8 @@ import shutil
 import subprocess
 import sys
 
+import pytest
+
 from conftest import ROOT
 
 from fishflow.engine.keys import changed_functions, code_fingerprint, code_versions
@@ -27,6 +29,7 @@ def copy_package(dest):
     return dest / "fishflow"
 
 
+@pytest.mark.slow
 def test_comments_and_docstrings_change_no_task_and_an_edit_changes_only_what_reaches_it(tmp_path):
     before = versions_of(ROOT)
     assert len({code_fingerprint(v) for v in before.values()}) == len(before)  # every task its own version
@@ -60,6 +63,7 @@ def test_module_constants_are_part_of_the_functions_reading_them():
     assert code_versions(search.Search) == v
 
 
+@pytest.mark.slow
 def test_status_names_the_function_that_changed_and_ignores_comments(tmp_path):
     """Through the CLI, on a copy of the package: a comment re-runs nothing; an edit to one stage function
     makes the tasks reaching it stale, and status names the function."""

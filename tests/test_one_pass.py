@@ -244,6 +244,7 @@ def test_read_frames_after_an_inexact_seek_decodes_forward(tmp_path, monkeypatch
     assert np.array_equal(video.read_frames(info, [2, 30, 31, 39]), want)
 
 
+@pytest.mark.slow
 def test_the_sampled_frames_are_decoded_on_every_worker(tmp_path):
     """On a cluster of two workers the two tasks that decode the plate's samples run on both, side by side:
     tasks that depend on one shared graph node all went to the worker holding it, one after the other.

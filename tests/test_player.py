@@ -304,6 +304,7 @@ def click_at(driver, canvas, x, y, shift=False):
     chain.perform()
 
 
+@pytest.mark.slow
 @pytest.mark.browser
 def test_page_fish_chases_a_clicked_goal_at_the_source_frame_rate(port, browser):
     from selenium.webdriver.common.keys import Keys

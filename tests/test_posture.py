@@ -289,6 +289,7 @@ def test_measure_sequence_table():
 # ----------------------------------------------------------------------------- accuracy
 
 
+@pytest.mark.slow
 def test_synthetic_ground_truth():
     synthetic = pytest.importorskip("fishflow.core.synthetic")
     n = 160
@@ -345,6 +346,7 @@ def crude_blobs(path, roi=955):
     return {k: np.array(v) for k, v in cols.items()}, masks, len(frames)
 
 
+@pytest.mark.slow
 def test_real_clip_chosen_fish(real_clip):
     from fishflow.core.tracking import choose_fish, track_blobs
     blobs, masks, n = crude_blobs(real_clip)

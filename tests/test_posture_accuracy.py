@@ -28,6 +28,7 @@ def _measure(size, seed, color):
     return truth_metrics(res["motion"], synthetic.truth_table(traj)), res["motion"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("size,seed,color", CASES)
 def test_motion_parameters_against_ground_truth(size, seed, color):
     m, motion = _measure(size, seed, color)

@@ -142,6 +142,7 @@ _VALUES = st.recursive(_SCALARS, lambda kids: st.lists(kids, max_size=5)
                        | st.dictionaries(st.text(max_size=5), kids, max_size=3), max_leaves=20)
 
 
+@pytest.mark.slow
 @settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(name=st.sampled_from(_FIELDS), value=_VALUES, as_file=st.booleans())
 def test_any_parameter_value_is_one_line_or_accepted(tmp_path, capsys, name, value, as_file):
@@ -195,6 +196,7 @@ def _truncate(path, keep=40):
     path.write_bytes(path.read_bytes()[:keep])
 
 
+@pytest.mark.slow
 def test_a_damaged_store_heals_in_one_run(tmp_path, small_flow, capsys):
     """A deleted array (a table's column), a deleted output folder, a deleted array of frames, a truncated
     marker and a truncated ref: status names each damage (and changes nothing), gc keeps what the
@@ -236,6 +238,7 @@ def test_a_damaged_store_heals_in_one_run(tmp_path, small_flow, capsys):
     assert not any((store / "quarantine").iterdir()) and _digests(store) == expected
 
 
+@pytest.mark.slow
 def test_a_truncated_ref_does_not_crash_gc_and_keeps_its_task(tmp_path, small_flow, capsys):
     store = tmp_path / "store"
     assert _run(small_flow, store) == 0

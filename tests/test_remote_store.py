@@ -61,6 +61,7 @@ def s3():
                     os.environ[k] = v
 
 
+@pytest.mark.slow
 def test_flow_on_s3_store_with_separate_workers(s3, tmp_path):
     from fishflow.store import RemoteStore, Store
 
@@ -100,6 +101,7 @@ def test_flow_on_s3_store_with_separate_workers(s3, tmp_path):
     assert remote.fs.exists(f"{url}/reports/{rec['run']}/dag.svg")
 
 
+@pytest.mark.slow
 def test_remote_commit_is_the_marker(s3):
     """An attempt without its marker is never read; a dead run's attempt is cleaned; two committed
     attempts of one key read as the earlier one and gc drops the later; names cannot leave the store."""
@@ -264,6 +266,7 @@ def test_s3_reads_are_one_get_unless_the_user_configured_otherwise(user, want):
     assert out.stdout.split() == [str(want)], out.stdout + out.stderr
 
 
+@pytest.mark.slow
 def test_unreachable_bucket_is_one_clear_error(s3, tmp_path):
     r = fishflow("run", "source", *SMALL, "--scheduler", "sync", store="s3://no-such-bucket/store", env=s3)
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
@@ -296,6 +299,7 @@ def _committed_attempts(st):
     return {(tid, key): [p for p, _ in st._committed_attempts(tid, key)] for tid, key in st._each_key()}
 
 
+@pytest.mark.slow
 def test_sigkill_then_resume_on_s3(s3):
     """A run killed mid-flow on an S3 store: the next run reuses what was committed, removes the dead
     run's attempts, and every committed output reads back whole."""
@@ -334,6 +338,7 @@ def test_sigkill_then_resume_on_s3(s3):
         assert_reads_back(st.committed(tid, key))
 
 
+@pytest.mark.slow
 def test_two_concurrent_runs_on_s3_agree(s3):
     from conftest import ROOT
     from fishflow.store import RemoteStore
@@ -366,6 +371,7 @@ def test_two_concurrent_runs_on_s3_agree(s3):
     assert st.committed("sprites", keys["sprites"]).array("rgba").shape[0] == 64
 
 
+@pytest.mark.slow
 def test_store_lost_mid_run_is_one_clear_error(tmp_path):
     """The S3 server dies after the first task committed: one line naming the task and the I/O error,
     exit status 2, no traceback; the store's own clean-up failing too does not bury that line."""

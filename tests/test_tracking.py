@@ -109,6 +109,7 @@ def test_empty_blobs():
     assert fish["reason"].tolist() == [1, 1, 1] and not fish["valid"].any()
 
 
+@pytest.mark.slow
 def test_real_clip_tracks(real_clip):
     from test_posture import crude_blobs
     blobs, _, n = crude_blobs(real_clip)
