@@ -169,7 +169,8 @@ def dask_processes(env=None, cwd=None, workers=2):
     import time
 
     port = free_port()
-    env = {**os.environ, **(env or {}), "DASK_DISTRIBUTED__WORKER__DAEMON": "False"}
+    # this checkout's fishflow, whichever one is installed (unless a test names another)
+    env = {**os.environ, "PYTHONPATH": str(ROOT), **(env or {}), "DASK_DISTRIBUTED__WORKER__DAEMON": "False"}
     quiet = dict(stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
     procs = [subprocess.Popen(["dask", "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
                               **quiet)]

@@ -405,7 +405,7 @@ def test_workers_that_join_later_are_checked_before_they_get_work(tmp_path):
 
     def join(n, env=None):
         late.append(subprocess.Popen(["dask", "worker", address, "--nthreads", "1", "--no-dashboard", "--host",
-                                      "127.0.0.1"], env={**os.environ, **(env or {})},
+                                      "127.0.0.1"], env={**os.environ, "PYTHONPATH": str(ROOT), **(env or {})},
                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         for _ in range(300):
             if len(runner.client.nthreads()) == n:

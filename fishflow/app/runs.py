@@ -7,15 +7,13 @@ import io
 import itertools
 import json
 import os
-import socket
-import time
 
 import numpy as np
 
 from ..engine import run as engine
+from ..engine.lifecycle import recorded_run
 from ..engine.params import load_params, parse_override, split_sweep_values
 from ..errors import FishflowError, io_cause
-from ..store import process_start
 from .setup import _runner_for, _setup, _store
 
 
@@ -67,62 +65,39 @@ def cmd_run(args):
     flow, files, params, _ = _setup(args, store=None)
     instances = engine.plan(flow, params, args.tasks or None)  # a bad video is reported here, store untouched
     store = _store(args)
-    run_id = store.new_run_id()
-    record = {"run": run_id, "command": "run", "flow": flow.path, "params_files": files,
-              "overrides": args.set, "params": params.as_dict(), "started": time.time(),
-              "host": socket.gethostname(), "pid": os.getpid(), "pid_start": process_start(), "status": "running",
-              "tasks": [{"id": i.id, "key": i.key, "status": "planned"} for i in instances.values()]}
-    store.write_run(run_id, record)  # first as "running": gc keeps what a run in progress uses
-    t0 = time.perf_counter()
+    planned = {i.key: i for i in instances.values()}
     done: dict = {}
-    report: list[str] = []
-    try:
-        store.wait_for_gc()  # ...or, if a gc was already deleting, it has finished before anything is looked up
-        _clean_up_after_the_dead(store, run_id, [(i.id, i.key) for i in instances.values()])
+    record = {"command": "run", "flow": flow.path, "params_files": files, "overrides": args.set,
+              "params": params.as_dict()}
+    with recorded_run(store, record, planned, done, log=_say):
         need = engine.to_run(store, instances, set(args.tasks) if args.tasks else None)
         idle = not need
         with _runner_for(args, idle) as runner:
-            print(f"fishflow run {run_id}: {len(instances)} tasks, store {store.url_root}, scheduler "
-                  f"{'none needed (nothing to compute)' if idle else args.scheduler}", flush=True)
+            _say(f"fishflow run {record['run']}: {len(instances)} tasks, store {store.url_root}, scheduler "
+                 f"{'none needed (nothing to compute)' if idle else args.scheduler}")
             if args.dashboard and runner.dashboard_link:
-                print(f"dask dashboard: {runner.dashboard_link}", flush=True)
+                _say(f"dask dashboard: {runner.dashboard_link}")
             elif args.dashboard:
                 why = ("nothing to compute, so no cluster was started" if idle else
                        f"--scheduler {args.scheduler} runs without a dask cluster; use local or a scheduler address")
-                print(f"dask dashboard: none ({why}); no dask performance report either", flush=True)
-            with _dask_report(runner, store, run_id) as report:
-                engine.execute(store, [instances], runner, log=lambda m: print(m, flush=True), done=done,
-                               need=need, fuse=args.one_pass)
-        record["status"] = "ok"
-    except BaseException as e:
-        record["status"] = "failed"
-        record["error"] = engine.format_exception(e)
-        raise
-    finally:
-        record["seconds"] = time.perf_counter() - t0
-        record["tasks"] = _task_records({i.key: i for i in instances.values()}, done)
-        if report:
-            record["dask_report"] = report[0]
-        try:
-            store.write_run(run_id, record)
-        except Exception as e:
-            if record["status"] == "ok" or io_cause(e) is None:
-                raise
-            # the run failed, most likely on this same store: its own error is the one to report
+                _say(f"dask dashboard: none ({why}); no dask performance report either")
+            report: list[str] = []
+            try:
+                with _dask_report(runner, store, record["run"]) as report:
+                    engine.execute(store, [instances], runner, log=_say, done=done, need=need,
+                                   fuse=args.one_pass)
+            finally:
+                if report:
+                    record["dask_report"] = report[0]
     ran = sum(o.status == "ran" for o in done.values())
     skipped = sum(o.status == "skipped" for o in done.values())
     print(f"done: {ran} ran, {len(done) - ran - skipped} cached{f', {skipped} skipped' if skipped else ''} in "
-          f"{record['seconds']:.1f}s; record {store.run_path(run_id)}")
+          f"{record['seconds']:.1f}s; record {store.run_path(record['run'])}")
     return 0
 
 
-def _clean_up_after_the_dead(store, run_id, keys):
-    """At a run's start: the records of runs that were killed are marked dead, and the debris of dead
-    runs (staging of these ``keys``; of every key in a local store) is removed."""
-    dead = store.mark_dead_runs(run_id)
-    if dead:
-        print(f"marked {len(dead)} killed run{'s' if len(dead) > 1 else ''} dead: {', '.join(dead)}", flush=True)
-    store.clean_staging(keys)
+def _say(msg):
+    print(msg, flush=True)
 
 
 def cmd_sweep(args):
@@ -152,30 +127,16 @@ def cmd_sweep(args):
     n_unique = len(planned)
     print(f"fishflow sweep: {len(points)} points, {sum(len(g) for g in groups)} task instances, "
           f"{n_unique} unique", flush=True)
-    run_id = store.new_run_id()
-    base = {"run": run_id, "command": "sweep", "flow": flow.path, "params_files": files, "overrides": args.set,
-            # the parameters without the swept keys, and each point's values of those
-            "params": _without(load_params(files, fixed).as_dict(), [k for k, _ in points[0]]),
-            "points": [{k: v for k, v in pt} for pt in points],
-            "started": time.time(), "host": socket.gethostname(), "pid": os.getpid(), "pid_start": process_start()}
-    store.write_run(run_id, dict(base, status="running",  # gc keeps what a run in progress uses
-                                 tasks=[{"id": i.id, "key": k, "status": "planned"} for k, i in planned.items()]))
-    t0, done = time.perf_counter(), {}
-    try:
-        store.wait_for_gc()
-        _clean_up_after_the_dead(store, run_id, [(i.id, k) for k, i in planned.items()])
+    done: dict = {}
+    record = {"command": "sweep", "flow": flow.path, "params_files": files, "overrides": args.set,
+              # the parameters without the swept keys, and each point's values of those
+              "params": _without(load_params(files, fixed).as_dict(), [k for k, _ in points[0]]),
+              "points": [{k: v for k, v in pt} for pt in points]}
+    with recorded_run(store, record, planned, done, log=_say):
         idle = all(store.committed(i.id, k) for k, i in planned.items())
         with _runner_for(args, idle, progress=False) as runner:
             # no need given: a sweep recomputes every missing output, so its table has every task's metrics
-            engine.execute(store, groups, runner, log=lambda m: print(m, flush=True), parallel=True, done=done,
-                           fuse=args.one_pass)
-    except BaseException as e:
-        with contextlib.suppress(Exception):  # the sweep's own error is the one to report
-            store.write_run(run_id, dict(base, seconds=time.perf_counter() - t0, status="failed",
-                                         error=engine.format_exception(e), tasks=_task_records(planned, done)))
-        raise
-    store.write_run(run_id, dict(base, seconds=time.perf_counter() - t0, status="ok",
-                                 tasks=_task_records(planned, done)))
+            engine.execute(store, groups, runner, log=_say, parallel=True, done=done, fuse=args.one_pass)
     rows = []
     for pt, g in zip(points, groups):
         row = {k: v for k, v in pt}
@@ -192,7 +153,7 @@ def cmd_sweep(args):
         w.writerow([_fmt(r.get(c, "")) for c in cols])
     path = store.put_text(f"sweeps/{sweep_id}.csv", table.getvalue())
     store.put_text(f"sweeps/{sweep_id}.json", json.dumps(
-        {"sweep": sweep_id, "axes": [[k for k, _ in a][0] for a in axes], "rows": rows}, default=str))
+        {"sweep": sweep_id, "axes": [a[0][0] for a in axes], "rows": rows}, default=str))
     print(_sweep_text(cols, rows))
     print(f"sweep table: {path}")
     return 0
@@ -218,15 +179,6 @@ def _sweep_text(cols, rows) -> str:
         grid = [list(cols), *cells]
     widths = [max(len(row[k]) for row in grid) for k in range(len(grid[0]))]
     return "\n".join("  ".join(v.ljust(w) for v, w in zip(row, widths)).rstrip() for row in grid)
-
-
-def _task_records(planned, done):
-    """A run record's tasks: each planned instance (``{key: instance}``) with its outcome, or "not run"."""
-    return [{"id": i.id, "key": k, "status": done[k].status if k in done else "not run",
-             "seconds": done[k].seconds if k in done else 0.0, "reason": done[k].reason if k in done else None,
-             "metrics": done[k].metrics if k in done else {},
-             "started": done[k].started if k in done else None,
-             "finished": done[k].finished if k in done else None} for k, i in planned.items()]
 
 
 def _fmt(v):

@@ -351,33 +351,21 @@ def _run_instance(store: Store, inst: Instance, runner, log) -> Outcome:
     if reason is None:
         meta = store.committed(inst.id, inst.key).meta
         if store.read_ref(inst.id) is None and store.ref_damaged(inst.id):  # a torn ref, mended
-            store.write_ref(inst.id, {"key": inst.key, "material": inst.material, "values": inst.values,
-                                        "functions": inst.functions})
+            _write_ref(store, inst)
         return Outcome(inst.id, inst.key, "cached", 0.0, None, meta.get("metrics", {}))
     t0, started = time.perf_counter(), time.time()
     staging = store.staging(inst.id, inst.key)
     ctx = Context(inst, store, staging, runner, log)
     try:
         inst.spec.fn(ctx)
-        missing = [o for o in inst.spec.outputs if o not in staging.kinds]
-        if missing:
-            raise RuntimeError(f"task {inst.id} did not write outputs {missing}")
         gone = _gone_inputs(store, [inst])
         if gone:
             raise FishflowError(f"task '{inst.id}' failed: {gone}")
         secs = time.perf_counter() - t0
-        staging.commit({"material": inst.material, "metrics": ctx.metrics, "seconds": secs,
-                        "notes": ctx.notes})
+        _commit(store, inst, staging, ctx, seconds=secs)
     except BaseException:
-        try:
-            staging.abort()
-        except Exception as e:
-            if io_cause(e) is None:
-                raise
-            # a store that failed fails the clean-up too; clean_staging removes the attempt later
+        _abort(staging)
         raise
-    store.write_ref(inst.id, {"key": inst.key, "material": inst.material, "values": inst.values,
-                                        "functions": inst.functions})
     return Outcome(inst.id, inst.key, "ran", secs, reason, ctx.metrics, started=started, finished=time.time())
 
 
@@ -448,14 +436,9 @@ def _run_fused(store, fu, chain, runner, log, on_commit):
         if gone:
             raise FishflowError(f"task '{chain[0].id}' (one pass) failed: {gone}")
         for inst, st, ctx, reason in list(zip(chain, stagings, ctxs, reasons))[:finished]:
-            missing = [o for o in inst.spec.outputs if o not in st.kinds]
-            if missing:
-                raise RuntimeError(f"task {inst.id} did not write outputs {missing}")
             t1 = time.perf_counter()
-            st.commit({"material": inst.material, "metrics": ctx.metrics, "seconds": time.perf_counter() - t0,
-                       "notes": ctx.notes, "one_pass": [i.id for i in chain[:finished]], "one_pass_seconds": t_pass})
-            store.write_ref(inst.id, {"key": inst.key, "material": inst.material, "values": inst.values,
-                                        "functions": inst.functions})
+            _commit(store, inst, st, ctx, seconds=time.perf_counter() - t0,
+                    one_pass=[i.id for i in chain[:finished]], one_pass_seconds=t_pass)
             secs = time.perf_counter() - (t0 if not outcomes else t1)  # the pass is counted once, in the first
             outcomes.append(Outcome(inst.id, inst.key, "ran", secs, f"{reason}; one pass: {names}", ctx.metrics,
                                     started=started, finished=time.time()))
@@ -463,20 +446,40 @@ def _run_fused(store, fu, chain, runner, log, on_commit):
                 on_commit(outcomes[-1])
     finally:
         for st in stagings[len(outcomes):]:  # what was not committed (all of it, after a failure)
-            try:
-                st.abort()
-            except Exception as e:
-                if io_cause(e) is None:
-                    raise
+            _abort(st)
     return outcomes
+
+
+def _commit(store: Store, inst: Instance, staging, ctx: Context, **meta):
+    """Commit ``inst``'s staged outputs with its metadata, then point its ref at them."""
+    missing = [o for o in inst.spec.outputs if o not in staging.kinds]
+    if missing:
+        raise RuntimeError(f"task {inst.id} did not write outputs {missing}")
+    staging.commit({"material": inst.material, "metrics": ctx.metrics, "notes": ctx.notes, **meta})
+    _write_ref(store, inst)
+
+
+def _write_ref(store: Store, inst: Instance):
+    store.write_ref(inst.id, {"key": inst.key, "material": inst.material, "values": inst.values,
+                              "functions": inst.functions})
+
+
+def _abort(staging):
+    try:
+        staging.abort()
+    except Exception as e:
+        if io_cause(e) is None:
+            raise
+        # a store that failed fails the clean-up too; clean_staging removes the attempt later
 
 
 def execute(store: Store, groups: list[dict[str, Instance]], runner, log=print, parallel=False, done=None,
             need=None, fuse=True):
     """Run every instance of every group (a group = one parameter point), each unique key once.
 
-    Instances shared by several groups (same key) run once. With ``parallel``, independent instances run
-    at the same time (their dask work shares the cluster). Returns ``{key: Outcome}``; ``done``, if given,
+    Instances shared by several groups (same key) run once. With ``parallel`` (True, or how many at
+    once), independent instances run at the same time (their dask work shares the cluster; True: as many
+    as the cluster has threads, at least 2). Returns ``{key: Outcome}``; ``done``, if given,
     is filled as tasks finish, so a caller still knows what finished when a later task fails.
     ``need`` (keys, from ``to_run``; None: all): an instance outside it whose output is missing is
     ``skipped``, not run. ``fuse``: tasks that a registered fusion can run in one pass (``source``,
@@ -538,7 +541,9 @@ def execute(store: Store, groups: list[dict[str, Instance]], runner, log=print, 
         return done
     pending = set(order)
     running = {}
-    with ThreadPoolExecutor(max_workers=4) as pool:
+    # as many tasks at once as the cluster has threads: each task's own dask work keeps them busy
+    at_once = parallel if parallel is not True else max(2, int(getattr(runner, "parallelism", 2)))
+    with ThreadPoolExecutor(max_workers=at_once) as pool:
         while pending or running:
             with lock:
                 pending -= set(done)
