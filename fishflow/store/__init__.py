@@ -1,6 +1,7 @@
 """The one package that owns the zarr store: :mod:`.layout` (names on disk), :mod:`.arrays` (worker-side
-block I/O), :mod:`.liveness` (who is alive), :mod:`.objects` (staging and committed outputs), :mod:`.local`
-(the store), :mod:`.records` (run records), :mod:`.gc`, :mod:`.remote` (fsspec URLs).
+block I/O), :mod:`.liveness` (who is alive), :mod:`.objects` (staging and committed outputs), :mod:`.base`
+(what every store shares), :mod:`.local` (the store on a disk), :mod:`.records` (run records),
+:mod:`.gc`, :mod:`.remote` (fsspec URLs).
 
 Layout under the store root::
 
@@ -51,6 +52,7 @@ from .arrays import (  # noqa: F401
     write_block,
     write_chunk,
 )
+from .base import BaseStore  # noqa: F401
 from .gc import Collector  # noqa: F401
 from .layout import FIRST, MARKER, OWNER, SUBFOLDERS  # noqa: F401
 from .liveness import GC_HEARTBEAT, HEARTBEAT, RUN_MAX_AGE, STALE_AFTER, process_start  # noqa: F401
@@ -59,7 +61,7 @@ from .objects import Committed, Damaged, Staging  # noqa: F401
 from .records import RunRecords  # noqa: F401
 from .remote import RemoteStore, _RemoteCommitted, open_store  # noqa: F401
 
-__all__ = ['Collector', 'Committed', 'DIRECT_IO_ATTR', 'Damaged', 'FIRST', 'GC_HEARTBEAT', 'HEARTBEAT', 'MARKER',
+__all__ = ['BaseStore', 'Collector', 'Committed', 'DIRECT_IO_ATTR', 'Damaged', 'FIRST', 'GC_HEARTBEAT', 'HEARTBEAT', 'MARKER',
            'OWNER', 'RUN_MAX_AGE', 'RawChunks', 'RemoteStore', 'RunRecords', 'STALE_AFTER', 'SUBFOLDERS',
            'Staging', 'Store', 'aligned_empty', 'chunk_views', 'create_raw_array', 'is_url', 'iter_row_blocks',
            'local_output', 'open_array', 'open_store', 'process_start', 'raw_rows', 'read_block', 'read_rows',

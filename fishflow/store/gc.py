@@ -26,7 +26,7 @@ from .liveness import (
 
 
 class Collector:
-    """Readers' records and gc of a store (mixed into :class:`Store`)."""
+    """Readers' records and the gc protocol of a store, over its file operations."""
 
     @contextlib.contextmanager
     def _gc_intent(self):
@@ -112,6 +112,20 @@ class Collector:
                 with contextlib.suppress(OSError):
                     self.remove_file(rel)
 
+    def _live_keys(self, keep_runs) -> set:
+        """What gc keeps: the keys of the last ``keep_runs`` runs, of runs still in progress, and of
+        each task's ref (its latest result); ``(task, None)`` keeps every key of a task whose ref
+        cannot be read."""
+        runs = self.runs()
+        recent = runs[-keep_runs:] if keep_runs > 0 else []
+        live = {(t["id"], t["key"]) for rec in recent for t in rec.get("tasks", [])}
+        live |= _running_keys(runs + self._readers())
+        live |= {(tid, ref.get("key") if isinstance(ref, dict) else None) for tid, ref in self._refs()}
+        return live
+
+class LocalCollector:
+    """gc on a local disk: objects taken out by rename, links never followed."""
+
     def gc(self, keep_runs: int = 5) -> list[str]:
         """Remove objects that neither the last ``keep_runs`` runs, nor a run still in progress (its
         record is written first with every key it plans), nor the refs refer to (a ref that cannot be
@@ -135,17 +149,6 @@ class Collector:
                 self._remove_tree(Path(e.path))
                 removed.append(f"quarantine/{e.name}")
         return removed + self.clean_staging() + self._clean_readers()
-
-    def _live_keys(self, keep_runs) -> set:
-        """What gc keeps: the keys of the last ``keep_runs`` runs, of runs still in progress, and of
-        each task's ref (its latest result); ``(task, None)`` keeps every key of a task whose ref
-        cannot be read."""
-        runs = self.runs()
-        recent = runs[-keep_runs:] if keep_runs > 0 else []
-        live = {(t["id"], t["key"]) for rec in recent for t in rec.get("tasks", [])}
-        live |= _running_keys(runs + self._readers())
-        live |= {(tid, ref.get("key") if isinstance(ref, dict) else None) for tid, ref in self._refs()}
-        return live
 
     def _refs(self):
         """``(task, ref)`` for every ref; ref None where it cannot be read."""
@@ -174,7 +177,6 @@ class Collector:
             return False
         self._remove_tree(gone)
         return True
-
 
 
 def _is_live(live: set, task_id, key) -> bool:

@@ -11,14 +11,15 @@ import uuid
 from pathlib import Path
 
 from ..errors import FishflowError
-from .gc import Collector
+from .base import BaseStore
+from .gc import LocalCollector
 from .layout import MARKER, OWNER, SUBFOLDERS, _check_key, _check_rel, _check_report, _dumps, _safe, _valid_rel
 from .liveness import _is_dead
 from .objects import Committed, Damaged, Staging
-from .records import RunRecords
+from .records import LocalRecords
 
 
-class Store(RunRecords, Collector):
+class Store(LocalRecords, LocalCollector, BaseStore):
     """A fishflow store at a local path (or ``file://`` URL) that every dask worker can reach."""
 
     def __init__(self, root, mode="w"):
@@ -33,15 +34,12 @@ class Store(RunRecords, Collector):
             raise FishflowError(f"store {root!r}: only local or shared-filesystem paths (or file:// URLs) "
                                 "are supported")
         self.root = Path(root).resolve()
-        self.url_root = str(self.root)
+        super().__init__(str(self.root), mode)
         if self.root.exists() and not self.root.is_dir():
             raise FishflowError(f"store {self.root} is a file, not a store folder: give --store a folder (new or "
                                 "a fishflow store)")
         if mode in ("a", "e") and not (self.root / "objects").is_dir():
             raise FishflowError(f"no fishflow store at {self.root}: run 'fishflow run' first (or give --store)")
-        self.mode = mode
-        self._damaged: dict = {}  # (task, key) -> why its committed output was found damaged
-        self._bad_refs: set = set()  # tasks whose ref could not be read
         if mode in ("r", "e"):
             return
         try:
@@ -87,11 +85,6 @@ class Store(RunRecords, Collector):
         if self.mode in ("w", "a"):
             self._quarantine(task_id, key, p)
         return None
-
-    def damage(self, task_id, key) -> str | None:
-        """Why the committed output of ``task_id`` at ``key`` was found damaged by this store handle, or
-        None."""
-        return getattr(self, "_damaged", {}).get((task_id, key))
 
     def _quarantine(self, task_id, key, p: Path):
         """Move a damaged object out of ``objects/`` into ``quarantine/`` (atomically: a reader finds it
@@ -207,10 +200,6 @@ class Store(RunRecords, Collector):
             self._bad_refs.add(task_id)
             return None
         return ref
-
-    def ref_damaged(self, task_id) -> bool:
-        """Whether :meth:`read_ref` found the ref of ``task_id`` unreadable."""
-        return task_id in getattr(self, "_bad_refs", ())
 
     # -- small files beside the objects (sweep tables): written whole, atomically
     def put_text(self, rel: str, text: str) -> str:

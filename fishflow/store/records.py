@@ -12,7 +12,7 @@ from .liveness import _in_progress
 
 
 class RunRecords:
-    """Run records of a store (mixed into :class:`Store`)."""
+    """Run records of a store, over its ``put_text`` and ``_named_json``."""
 
     def new_run_id(self) -> str:
         """``<date>-<time>-<nanoseconds>-<pid>-<random>``: ids sort in the order runs started, to the
@@ -20,9 +20,6 @@ class RunRecords:
         ns = time.time_ns()
         return (time.strftime("%Y%m%d-%H%M%S", time.gmtime(ns // 10**9))
                 + f"-{ns % 10**9:09d}-{os.getpid()}-{uuid.uuid4().hex[:4]}")
-
-    def run_path(self, run_id, suffix=".json") -> Path:
-        return self.root / "runs" / f"{run_id}{suffix}"
 
     def write_run(self, run_id, record: dict):
         self.put_text(f"runs/{run_id}.json", _dumps(record))
@@ -49,6 +46,13 @@ class RunRecords:
         """The JSON records in ``<root>/<sub>/``, in name order; a torn or vanished one is skipped."""
         return [rec for _, rec in self._named_json(sub)]
 
+
+class LocalRecords:
+    """The file operations :class:`RunRecords` needs, on a local disk."""
+
+    def run_path(self, run_id, suffix=".json") -> Path:
+        return self.root / "runs" / f"{run_id}{suffix}"
+
     def _named_json(self, sub) -> list[tuple[str, object]]:
         """``(file name, record)`` of the JSON records in ``<root>/<sub>/``, in name order; a torn or
         vanished one is skipped."""
@@ -62,5 +66,3 @@ class RunRecords:
 
     def remove_file(self, rel: str):
         self._rel(rel).unlink(missing_ok=True)
-
-    # -- gc, and runs or readers that start while it deletes

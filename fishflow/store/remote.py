@@ -30,12 +30,13 @@ from .layout import (
     _valid_rel,
 )
 from .liveness import _Heartbeat, _is_dead, _owner_record, _removed_while_written
+from .base import BaseStore
 from .local import Store
 from .objects import Committed, Staging
 
 
 # ------------------------------------------------------------------ stores at fsspec URLs
-def open_store(root, mode="w") -> "Store":
+def open_store(root, mode="w") -> BaseStore:
     """The store at ``root``: a local path or ``file://`` URL (:class:`Store`), or an fsspec URL such as
     ``s3://bucket/store`` that every worker can reach (:class:`RemoteStore`). ``mode`` as for
     :class:`Store` (a URL store has no folders to create)."""
@@ -150,7 +151,7 @@ class _RemoteFiles:
         return self.url(f"{self.root}/reports/{_check_report(name)}/index.html")
 
 
-class RemoteStore(_RemoteFiles, Store):
+class RemoteStore(_RemoteFiles, BaseStore):
     """A fishflow store at an fsspec URL (``s3://bucket/store``, ``gs://...``) that every worker reaches.
 
     Credentials and endpoints come from the filesystem's own configuration (for S3: the AWS
@@ -161,7 +162,7 @@ class RemoteStore(_RemoteFiles, Store):
     def __init__(self, url):
         import fsspec
 
-        self.url_root = str(url).rstrip("/")
+        super().__init__(str(url).rstrip("/"))
         try:
             self.fs, self.root = fsspec.core.url_to_fs(self.url_root)
         except (ImportError, ValueError) as e:
