@@ -291,8 +291,8 @@ def _canvas_blobs(crops, *, threshold, edge_fraction, k_open, k_close, min_area,
         m = canvas.dilate(canvas.erode(m, k_open), k_open)
     if k_close is not None:
         m = canvas.erode(canvas.dilate(m, k_close), k_close)
-    # the labels alone, areas from the pixels gathered anyway: with its statistics OpenCV's labelling
-    # took 3.5 ms of a 2720 x 152 canvas of 32 frames, against 0.6 ms without (the same labels)
+    # the labels alone, areas from the pixels gathered anyway: OpenCV's labelling with statistics costs
+    # about six times the labels alone on a canvas of a chunk's frames
     nb, lab = cv2.connectedComponents(m, connectivity=8)
     ys, xs = _nonzero(m)
     lab_fg = lab[ys, xs]

@@ -8,7 +8,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import typing
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Optional, Union
@@ -21,8 +20,6 @@ __all__ = ["SECTIONS", "Params", "load_params", "parse_override", "split_sweep_v
            "frame_problems", "read_yaml_text", "LARGEST"]
 
 SECTIONS: dict[str, type] = {}
-# Old parameter names kept working, with a warning: {"section.old": "section.new"}.
-RENAMED: dict[str, str] = {}
 
 
 def section(name: str):
@@ -524,9 +521,6 @@ def load_params(files, overrides=()) -> Params:
         wrong = expansion_problem(v)  # values given here, not read by parse_override, are held to it too
         if wrong:
             raise FishflowError(f"-S {short(key)}: {wrong}")
-        if key in RENAMED:
-            warnings.warn(f"parameter '{key}' is now '{RENAMED[key]}'; please use the new name", stacklevel=2)
-            key = RENAMED[key]
         sec, _, k = key.partition(".")
         merged.setdefault(sec, {})[k] = v
         origin[key] = "-S"

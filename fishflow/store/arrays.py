@@ -102,8 +102,8 @@ def create_raw_array(location, shape, dtype, chunks, *, fill_value=0, attributes
 
     The metadata is the zarr v3 specification's, the same zarr itself writes for these arguments with
     ``compressors=None`` (tested), written to a temporary file that is renamed into place, so a
-    reader never sees part of it. ``zarr.create_array`` took 1.7-2.3 ms for this on the 2-core
-    development VM, most of it in zarr's event loop; writing the file takes about 0.1 ms. Booleans,
+    reader never sees part of it. ``zarr.create_array`` costs about twenty times as much, most of it
+    in zarr's event loop, and a task creates many of these. Booleans,
     integers and floats only, in this machine's byte order (little-endian, as zarr writes them)."""
     store, path = location if isinstance(location, tuple) else (location, "")
     dtype = np.dtype(dtype)
