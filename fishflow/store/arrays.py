@@ -40,6 +40,10 @@ def open_array(location, mode: str = "r"):
     return arr if mode == "r" else arr.with_config(_ARRAY_CONFIG)
 
 
+# FISHFLOW_STORE_IO=zarr: every array through zarr's own API (no chunk files written or read beside it),
+# the baseline bench/store_io.py measures the store's own chunk I/O against
+_OWN_IO = os.environ.get("FISHFLOW_STORE_IO", "own") != "zarr"
+
 _PARSED: dict = {}  # the bytes of an array's zarr.json -> its parsed metadata, never handed out itself
 _PARSED_MAX = 256
 
@@ -107,6 +111,11 @@ def create_raw_array(location, shape, dtype, chunks, *, fill_value=0, attributes
     integers and floats only, in this machine's byte order (little-endian, as zarr writes them)."""
     store, path = location if isinstance(location, tuple) else (location, "")
     dtype = np.dtype(dtype)
+    if not _OWN_IO:
+        zarr.create_array(store=str(store), name=path or None, shape=shape, chunks=chunks, dtype=dtype,
+                          compressors=None, fill_value=fill_value, attributes=dict(attributes or {}),
+                          overwrite=overwrite)
+        return location
     if dtype.kind not in _SPEC_DTYPES or "://" in str(store) or sys.byteorder != "little":
         raise ValueError(f"create_raw_array: a local array of booleans, integers or floats; got {dtype} at {store}")
     shape = tuple(int(s) for s in shape)
@@ -293,7 +302,10 @@ class RawChunks:
 
     @classmethod
     def of(cls, arr):
-        """The raw view of ``arr``, or None when its chunks are not plain files of plain bytes."""
+        """The raw view of ``arr``, or None when its chunks are not plain files of plain bytes (or the
+        store's own I/O is turned off: ``FISHFLOW_STORE_IO=zarr``)."""
+        if not _OWN_IO:
+            return None
         from zarr.codecs import BytesCodec
         from zarr.core.chunk_key_encodings import DefaultChunkKeyEncoding
         from zarr.storage import LocalStore
