@@ -51,8 +51,14 @@ def test_params_yaml_matches_dataclasses():
 
 
 def test_flow_file_is_valid_and_every_task_declares_its_params():
+    from fishflow.engine.registry import TASKS
+
     flow = load_flow(ROOT / "flows" / "fish.yaml")
     assert flow.order()[0] == "source"
+    assert len(flow.tasks) == len(TASKS)  # the default flow runs every registered task
+    for tid, t in flow.tasks.items():
+        declared = {p.partition(".")[0] for p in t.params}
+        assert declared == set(TASKS[t.run].sections), (tid, sorted(declared), TASKS[t.run].sections)
 
 
 def test_cycle_is_printed(tmp_path):
