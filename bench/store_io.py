@@ -36,6 +36,7 @@ def one_run(clip, store, target, io, extra):
         print(p.stdout[-3000:], p.stderr[-3000:])
         sys.exit(p.returncode)
     done = [line for line in p.stdout.splitlines() if line.startswith("done:")]
+    shutil.rmtree(store, ignore_errors=True)  # a 4480-frame store holds about 4 GiB of frames
     return wall, done[-1] if done else ""
 
 
@@ -67,8 +68,6 @@ def main():
         print(f"round {r + 1}: zarr / own = {ratios[-1]:.2f}", flush=True)
     print(f"median zarr / own over {len(ratios)} rounds: {statistics.median(ratios):.2f} "
           f"(the store's own I/O stays only at >= 1.5)")
-    shutil.rmtree(work / "store-own", ignore_errors=True)
-    shutil.rmtree(work / "store-zarr", ignore_errors=True)
 
 
 if __name__ == "__main__":
