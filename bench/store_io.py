@@ -52,10 +52,13 @@ def main():
     args = ap.parse_args()
     work = Path(args.workdir or tempfile.mkdtemp(prefix="fishflow-storeio-"))
     clip = work / "clip.avi"
-    if not clip.exists():
-        subprocess.run([sys.executable, "-m", "fishflow", "synth", "--out", str(clip), "--frames", str(args.frames),
+    if not clip.exists():  # written beside, then renamed: a bench killed while writing leaves no half clip
+        part = work / "clip.part.avi"
+        part.unlink(missing_ok=True)
+        subprocess.run([sys.executable, "-m", "fishflow", "synth", "--out", str(part), "--frames", str(args.frames),
                         "--width", str(args.width), "--height", str(args.height)], check=True, cwd=ROOT,
                        stdout=subprocess.DEVNULL)
+        part.rename(clip)
     print(f"clip: {args.frames} frames {args.width}x{args.height}; fishflow run {args.target}, fresh store each time")
     ratios = []
     for r in range(args.repeat):
