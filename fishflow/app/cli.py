@@ -153,7 +153,8 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p, scheduler=False)
     p.set_defaults(fn=cmd_dag)
     p = sub.add_parser("export", help="a task output to a file: tables to CSV, arrays to .npy, "
-                                         "colour frames to .mp4 or .avi")
+                                         "colour frames to .mp4 or .avi; 'bundle' writes a folder for game "
+                                         "engines and web pages")
     p.add_argument("name", metavar="TASK[.OUTPUT]")
     p.add_argument("--out", required=True, metavar="FILE")
     p.add_argument("--force", action="store_true", help="overwrite FILE if it exists")

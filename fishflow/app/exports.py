@@ -76,6 +76,10 @@ _EXPORT_SUFFIXES = {"table": (".csv",), "array": (".npy",), "frames": (".npy", "
 
 def cmd_export(args):
     flow, _, params, store = _setup(args, store="e")
+    if args.name == "bundle":  # a folder for game engines and web pages (fishflow/app/export_bundle.py)
+        from .export_bundle import export_bundle
+
+        return export_bundle(store, flow, params, args.out, force=getattr(args, "force", False))
     tid, out = flow.find_output(args.name)
     planned = engine.plan(flow, params, [tid])  # tid and everything upstream of it
     inst = planned[tid]
