@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from tornado.httpclient import HTTPClientError, HTTPRequest
 from tornado.httpserver import HTTPServer
+from tornado.netutil import bind_sockets
 from tornado.testing import bind_unused_port
 from tornado.websocket import websocket_connect
 
@@ -27,11 +28,14 @@ from fishflow.core.render import composite
 from test_planner import circle_world, make_db, make_gateways, make_nn_step, position_table
 
 CHROMIUM, CHROMEDRIVER = shutil.which("chromium"), "/usr/bin/chromedriver"
+SHOTS = Path(__import__("tempfile").gettempdir()) / "fishflow-player-shots"  # screenshots to look at
+SHOTS.mkdir(exist_ok=True)
 LEGAL, BODY, FPS, S = (20.0, 20.0, 380.0, 280.0), 15.0, 30.0, 31
 
 
-def toy_world():
-    """The planner tests' circle world in a 400 x 300 tank, with drawn fish sprites."""
+def toy_world(atlas=True):
+    """The planner tests' circle world in a 400 x 300 tank, with drawn fish sprites (every node's in the
+    atlas, or with ``atlas=False`` none: each is sent with the first frame that shows it)."""
     motion, loops = circle_world()
     dbt = make_db()
     G = largest_scc(build_graph(motion, loops, make_gateways(motion, dbt), dbt, play_cost=0.01))[0]
@@ -56,8 +60,9 @@ def toy_world():
         return HybridPlanner(G, motion, loops, ptab, make_nn_step(dbt), legal=LEGAL, body_length=BODY,
                              cost_bound=2.0, horizon=60, db_table=dbt)
 
+    nodes = None if atlas else []  # None: the nodes of the planner's index
     return World(plate=plate, fps=FPS, legal=LEGAL, body_length=BODY, sprite=sprite,
-                 make_planner=make_planner, start_node="v:0", start_xy=(200.0, 150.0))
+                 make_planner=make_planner, start_node="v:0", start_xy=(200.0, 150.0), nodes=nodes)
 
 
 @pytest.fixture(scope="module")
@@ -65,40 +70,70 @@ def world():
     return toy_world()
 
 
-def serve_in_thread(world):
+class Server:
+    """The player for ``world`` served from a background thread on 127.0.0.1 (a free port, or ``port``)."""
+
+    def __init__(self, world, port=None, **options):
+        if port is None:
+            sock, port = bind_unused_port()
+        else:
+            sock, = bind_sockets(port, address="127.0.0.1")
+        self.port, self.box, ready = port, {}, threading.Event()
+        box = self.box
+
+        def run():
+            loop = asyncio.new_event_loop()
+            asyncio.set_event_loop(loop)
+
+            async def start():
+                box["app"] = make_app(world, **options)
+                box["server"] = HTTPServer(box["app"])
+                box["server"].add_sockets([sock])
+                ready.set()
+
+            loop.run_until_complete(start())
+            box["loop"] = loop
+            loop.run_forever()
+            for v in list(box["app"].settings["viewers"]):  # websockets are not the HTTP server's to close
+                v.close(1001, "server stopped")
+            loop.run_until_complete(box["server"].close_all_connections())
+            loop.run_until_complete(loop.shutdown_default_executor())
+            loop.close()
+
+        self.thread = threading.Thread(target=run, name="player-server", daemon=True)
+        self.thread.start()
+        assert ready.wait(30)
+
+    def stop(self):
+        if not self.thread.is_alive():
+            return
+        self.box["loop"].call_soon_threadsafe(self.box["server"].stop)
+        self.box["loop"].call_soon_threadsafe(self.box["loop"].stop)
+        self.thread.join(10)
+
+
+def serve_in_thread(world, **options):
     """Serve the player for ``world`` from a background thread on a free port; yields the port."""
-    sock, port = bind_unused_port()
-    box, ready = {}, threading.Event()
-
-    def run():
-        loop = asyncio.new_event_loop()
-        asyncio.set_event_loop(loop)
-
-        async def start():
-            box["server"] = HTTPServer(make_app(world))
-            box["server"].add_sockets([sock])
-            ready.set()
-
-        loop.run_until_complete(start())
-        box["loop"] = loop
-        loop.run_forever()
-        loop.run_until_complete(box["server"].close_all_connections())
-        loop.run_until_complete(loop.shutdown_default_executor())
-        loop.close()
-
-    thread = threading.Thread(target=run, name="player-server", daemon=True)
-    thread.start()
-    assert ready.wait(10)
-    yield port
-    box["loop"].call_soon_threadsafe(box["server"].stop)
-    box["loop"].call_soon_threadsafe(box["loop"].stop)
-    thread.join(10)
+    server = Server(world, **options)
+    yield server.port
+    server.stop()
 
 
 @pytest.fixture(scope="module")
 def port(world):
     """The player served from a background thread on a free port."""
     yield from serve_in_thread(world)
+
+
+@pytest.fixture(scope="module")
+def plain_world():
+    return toy_world(atlas=False)
+
+
+@pytest.fixture(scope="module")
+def plain_port(plain_world):
+    """A player whose world packs no atlas: sprites go with the frames (and a client may pull 30 s ahead)."""
+    yield from serve_in_thread(plain_world, ahead_s=30.0)
 
 
 async def connect(port, **kw):
@@ -124,7 +159,8 @@ def test_page_and_plate_are_served(port, world):
     assert np.array_equal(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR), world.plate)
 
 
-def test_frames_follow_the_planner_and_each_sprite_is_sent_once(port, world):
+def test_frames_follow_the_planner_and_each_sprite_is_sent_once(plain_port, plain_world):
+    port, world = plain_port, plain_world
     goal = (330.0, 90.0)
 
     async def run():
@@ -159,6 +195,43 @@ def test_frames_follow_the_planner_and_each_sprite_is_sent_once(port, world):
             assert np.array_equal(img, world.sprite(node))
         seen |= new
     print(f"\n360 frames used {len(seen)} distinct sprites; goal reached at frame {reached[0]}")
+
+
+def http_get(port, path):
+    with urllib.request.urlopen(f"http://127.0.0.1:{port}{path}", timeout=10) as r:
+        return r.read(), dict(r.headers)
+
+
+def test_the_atlas_holds_every_sprite_and_frames_carry_none(port, world):
+    async def run():
+        conn, hello = await connect(port)
+        replies = [await ask(conn, {"type": "next", "n": 30}) for _ in range(6)]
+        conn.close()
+        return hello, replies
+
+    hello, replies = asyncio.run(run())
+    assert hello["atlas"].startswith("/atlas.json?v=")
+    body, headers = http_get(port, hello["atlas"])
+    assert "immutable" in headers["Cache-Control"]
+    doc = json.loads(body)
+    names = set()
+    for tex in doc["textures"]:
+        png, headers = http_get(port, tex["image"])
+        assert "immutable" in headers["Cache-Control"]
+        page = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
+        assert (page.shape[1], page.shape[0]) == (tex["size"]["w"], tex["size"]["h"])
+        for f in tex["frames"]:
+            r, t = f["frame"], f["spriteSourceSize"]
+            want = np.zeros((S, S, 4), np.uint8)
+            want[t["y"]:t["y"] + r["h"], t["x"]:t["x"] + r["w"]] = page[r["y"]:r["y"] + r["h"], r["x"]:r["x"] + r["w"]]
+            assert np.array_equal(want, world.sprite(f["filename"]))  # trimmed, nothing visible lost
+            names.add(f["filename"])
+    ix = world.make_planner().ix
+    assert names == set(ix.names) | set(ix.db_names)
+    assert all(rep["sprites"] == {} for rep in replies)
+    sizes = [len(json.dumps(rep, separators=(",", ":"))) / len(rep["frames"]) for rep in replies]
+    print(f"\natlas of {len(names)} sprites; bytes per frame on the websocket: median {statistics.median(sizes):.0f}")
+    assert statistics.median(sizes) <= 1000
 
 
 BAD = [
@@ -347,13 +420,157 @@ def test_page_fish_chases_a_clicked_goal_at_the_source_frame_rate(port, browser)
     time.sleep(0.1)
     st = page_state(browser)
     assert len(st["goals"]) == 1  # steering replaces the goals
-    # two body lengths up from where the fish was when the key went down (the fish moves on meanwhile:
-    # on a slow VM it went 17 px between the read before the key and the key itself)
+    # two body lengths from where the fish was when the key went down, up unless a wall is nearer (the
+    # fish moves on meanwhile: on a slow VM it went 17 px between the read before the key and the key)
     fx, fy = st["steer"]["from"]
     assert np.hypot(fx - before["x"], fy - before["y"]) <= 2 * BODY  # the key came soon after that read
-    want = (min(max(fx, LEGAL[0]), LEGAL[2]), min(max(fy - 2 * BODY, LEGAL[1]), LEGAL[3]))
-    assert st["goal"] == pytest.approx(want, abs=1.5)
+    gx, gy = st["steer"]["goal"]
+    assert np.hypot(gx - fx, gy - fy) == pytest.approx(2 * BODY, abs=1e-6)
+    assert LEGAL[0] <= gx <= LEGAL[2] and LEGAL[1] <= gy <= LEGAL[3]
+    if fy - 2 * BODY >= LEGAL[1]:
+        assert (gx, gy) == pytest.approx((fx, fy - 2 * BODY), abs=1e-6) and st["steer"]["turn"] == 0
     assert st["goal"] == pytest.approx(st["steer"]["goal"], abs=1.5)  # the server took the page's goal
+
+    # bytes a viewer receives per frame once the atlas is in (the rows only)
+    end = page_state(browser)
+    after = [b / n for b, n, t in end["replies"] if t > end["atlasReady"] + 1000]
+    print(f"  page bytes per frame after warm-up: median {statistics.median(after):.0f} B over {len(after)} replies "
+          f"(atlas {end['atlasBytes'] / 1e3:.0f} kB once); frames carried sprites: "
+          f"{sum(1 for e in end['errors'] if 'sprite' in e)} errors")
+    assert statistics.median(after) <= 1000 and len(after) >= 10
+
+    click_at(browser, canvas, 5, 150)  # outside the legal area: moved to its edge, and the page says so
+    time.sleep(0.3)
+    st = page_state(browser)
+    assert st["goal"] == pytest.approx((LEGAL[0], 150), abs=1.5)
+    assert "outside the legal area: goal moved to its edge" in browser.find_element("id", "note").text
+    assert browser.find_element("id", "note").text == st["note"]
+    browser.save_screenshot(str(SHOTS / "player_page.png"))
+
+
+@pytest.mark.browser
+def test_an_arrow_toward_a_near_wall_sets_a_goal_that_leads_away(port, browser):
+    """Near the top wall, arrow up: the goal is turned along the wall, two body lengths from the fish,
+    and is not reached at once (the old page clamped it onto the fish and the fish wandered off)."""
+    from selenium.webdriver.common.keys import Keys
+
+    canvas = open_page(browser, port)
+    click_at(browser, canvas, 200, LEGAL[1] + 2)  # the fish swims to the top wall
+    for _ in range(80):
+        time.sleep(0.1)
+        st = page_state(browser)
+        if st["y"] < LEGAL[1] + BODY and not st["goals"]:
+            break
+    assert st["y"] < LEGAL[1] + BODY
+    canvas.send_keys(Keys.ARROW_UP)
+    time.sleep(0.05)
+    st = page_state(browser)
+    fx, fy = st["steer"]["from"]
+    gx, gy = st["steer"]["goal"]
+    note = browser.find_element("id", "note").text
+    print(f"\narrow up {fy - LEGAL[1]:.0f} px from the top wall: goal turned {st['steer']['turn']} deg to ({gx:.0f}, {gy:.0f}); "
+          f"note '{note}'")
+    assert abs(st["steer"]["turn"]) >= 45 and "wall ahead" in note
+    assert np.hypot(gx - fx, gy - fy) == pytest.approx(2 * BODY, abs=1e-6) and LEGAL[1] <= gy
+    time.sleep(0.5)
+    st = page_state(browser)
+    assert st["goals"] and st["goal"] == pytest.approx((gx, gy), abs=1.5)  # not reached at once
+    for _ in range(60):  # ... but reached soon after
+        time.sleep(0.1)
+        st = page_state(browser)
+        if not st["goals"]:
+            break
+    assert not st["goals"]
+
+
+@pytest.mark.browser
+def test_the_page_reconnects_after_the_server_restarts(world, browser):
+    server = Server(world)
+    port = server.port
+    try:
+        open_page(browser, port)
+        click_at(browser, browser.find_element("id", "tank"), 300, 220)
+        time.sleep(0.2)
+        server.stop()
+        for _ in range(50):
+            time.sleep(0.1)
+            if not page_state(browser)["connected"]:
+                break
+        gone = page_state(browser)
+        status = browser.find_element("id", "status").text
+        assert not gone["connected"] and "reconnecting" in status
+        time.sleep(1.0)
+        server = Server(world, port=port)  # the same address, a new server
+        for _ in range(100):
+            time.sleep(0.1)
+            st = page_state(browser)
+            if st["connected"] and st["played"] > gone["played"] + 10:
+                break
+        print(f"\nserver stopped: page showed '{status}'; restarted after 1 s: reconnected "
+              f"{st['reconnects']} time(s), {st['played'] - gone['played']} frames played since, goals {st['goals']}")
+        assert st["connected"] and st["reconnects"] == 1 and st["played"] > gone["played"] + 10
+        assert st["goals"] == [[300, 220]] or st["goals"] == []  # the page's goal was set again (or reached)
+        assert "reconnected" in browser.find_element("id", "note").text
+    finally:
+        server.stop()
+
+
+FAST_CLIENTS = r"""
+import asyncio, json, sys, time
+from tornado.websocket import websocket_connect
+
+async def one(port, secs, k):
+    conn = await websocket_connect(f"ws://127.0.0.1:{port}/ws")
+    hello = json.loads(await conn.read_message())
+    await conn.write_message(json.dumps({"type": "goal", "x": 60 + 35 * k, "y": 60 + 20 * k}))
+    await conn.read_message()
+    got, refused, t0 = 0, 0, time.monotonic()
+    while time.monotonic() - t0 < secs:  # as fast as the answers come, the most frames a message may ask for
+        await conn.write_message(json.dumps({"type": "next", "n": hello["max_frames"]}))
+        msg = json.loads(await conn.read_message())
+        if msg["type"] == "frames":
+            got += len(msg["frames"])
+        else:
+            refused += 1
+    conn.close()
+    return {"frames": got, "refused": refused, "seconds": time.monotonic() - t0}
+
+async def main(port, n, secs):
+    print(json.dumps(await asyncio.gather(*(one(port, secs, k) for k in range(n)))))
+
+asyncio.run(main(int(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3])))
+"""
+
+
+@pytest.mark.browser
+def test_eight_fast_clients_do_not_starve_an_open_page(port, browser):
+    import subprocess
+    import sys
+
+    open_page(browser, port)
+    click_at(browser, browser.find_element("id", "tank"), 330, 240)
+    seconds = 6.0
+    # the clients run in a process of their own, as real ones would: not on this process's interpreter lock
+    proc = subprocess.Popen([sys.executable, "-c", FAST_CLIENTS, str(port), "8", str(seconds)],
+                            stdout=subprocess.PIPE, text=True)
+    time.sleep(0.5)  # they have connected
+    start, samples = page_state(browser), []
+    while proc.poll() is None:
+        time.sleep(0.25)
+        samples.append(page_state(browser)["fps"])
+    end = page_state(browser)
+    clients = json.loads(proc.stdout.read())
+    rate = 1000 * (end["drawn"] - start["drawn"]) / (end["now"] - start["now"])
+    rtt = [ms for t, ms in end["pulls"] if t > start["now"]]
+    each = ", ".join(f"{c['frames'] / c['seconds']:.0f}" for c in clients)
+    print(f"\n8 clients pulling 64 frames a message as fast as answered, {seconds:.0f} s: "
+          f"{each} frames/s each; the open page meanwhile: "
+          f"drawn {rate:.1f} fps, in-page fps median {statistics.median(samples[2:]):.0f} min {min(samples[2:])}, "
+          f"stalls {end['stalls'] - start['stalls']}, pull round trip median {statistics.median(rtt):.1f} ms "
+          f"max {max(rtt):.1f} ms")
+    assert rate >= 24 and statistics.median(samples[2:]) >= 24
+    for c in clients:  # each was served in real time (at least), none refused
+        assert c["frames"] >= 0.9 * FPS * c["seconds"] and c["refused"] == 0
 
 
 async def realtime_viewer(port, goal, seconds):
@@ -443,3 +660,58 @@ def test_four_viewers_at_once(port, browser, world):
     ends = np.array([[v["last"]["x"], v["last"]["y"]] for v in out["viewers"]])
     assert len({tuple(np.round(e)) for e in ends}) == 4
     assert end["played"] > start["played"] + 2 * FPS
+
+
+async def pull_like_a_page(port, goal, seconds):
+    """A new viewer pulling in real time (lead_frames ahead); returns hello and (bytes, frames, t) per reply."""
+    conn, hello = await connect(port)
+    await ask(conn, {"type": "goal", "x": goal[0], "y": goal[1]})
+    per, n, t0 = [], 0, time.perf_counter()
+    while (el := time.perf_counter() - t0) < seconds:
+        need = int(el * hello["fps"]) + hello["lead_frames"] - n
+        if need <= 0:
+            await asyncio.sleep(0.01)
+            continue
+        await conn.write_message(json.dumps({"type": "next", "n": min(need, hello["max_frames"])}))
+        text = await conn.read_message()
+        rep = json.loads(text)
+        assert rep["type"] == "frames", rep
+        n += len(rep["frames"])
+        per.append((len(text), len(rep["frames"]), time.perf_counter() - t0))
+    conn.close()
+    return hello, per
+
+
+@pytest.mark.slow
+def test_a_new_viewer_of_the_real_clip_gets_about_a_row_per_frame(real_store):
+    """The shared clip's library: a fish shows a new row nearly every frame, so per-node sprites cost a
+    PNG a frame; with the atlas fetched once, a frame is its row."""
+    import dataclasses
+
+    from conftest import REAL_CLIP
+    from fishflow.app.cli import _setup, build_parser
+    from fishflow.tasks.play import load_world
+
+    args = build_parser().parse_args(["play", "--params", "flows/idtracker.params.yaml", "-S",
+                                      f"source.path={REAL_CLIP}", "--store", str(real_store)])
+    flow, _, params, store = _setup(args, store="e")
+    world = load_world(store, flow, params)
+    figures = {}
+    for label, w in (("sprites with the frames", dataclasses.replace(world, nodes=[])), ("atlas", world)):
+        server = Server(w)
+        try:
+            hello, per = asyncio.run(pull_like_a_page(server.port, (800.0, 200.0), 8.0))
+            atlas = 0
+            if hello["atlas"]:
+                doc, _ = http_get(server.port, hello["atlas"])
+                atlas = len(doc) + sum(len(http_get(server.port, t["image"])[0]) for t in json.loads(doc)["textures"])
+        finally:
+            server.stop()
+        after = [(b, f) for b, f, t in per if t > 2.0]  # after two seconds of warm-up
+        figures[label] = (statistics.median(b / f for b, f in after), sum(b for b, _ in after) / sum(f for _, f in after),
+                          atlas)
+    print("\nreal clip, a new viewer's bytes per frame after 2 s of warm-up: " + "; ".join(
+        f"{k}: median {m:.0f} B, mean {mean:.0f} B" + (f" (atlas {a / 1e6:.1f} MB once)" if a else "")
+        for k, (m, mean, a) in figures.items()))
+    assert figures["atlas"][0] <= 1000 and figures["atlas"][1] <= 1000
+    assert figures["sprites with the frames"][0] > 1000  # what the atlas saves: the measure sees the difference

@@ -1,27 +1,39 @@
 """Interactive real-time player: a fish in the browser that a person steers, as in computer games.
 
 The server keeps one :class:`fishflow.planner.HybridPlanner` per viewer and streams the
-*play list*, not pixels: each frame is a small row (node, mode, x, y, heading_deg, seam),
-and the sprite of a node is sent as a PNG the first time that viewer needs it; the page
-caches sprites by node and composites plate + sprite in a canvas at the source frame rate.
-The plate (clean tank) is fetched once over HTTP. A frame costs the server one planner
-step and the wire ~100 bytes, instead of a full-frame render and JPEG encode per viewer.
+*play list*, not pixels: each frame is a small row (node, mode, x, y, heading_deg, seam).
+The sprites of every node the fish can show are packed once per server into atlas pages
+(:func:`fishflow.core.bundle.pack_atlas`), which a page fetches over HTTP when it connects (the
+browser caches them: a reconnect fetches nothing); a node outside the atlas has its sprite
+sent as a PNG the first time that viewer needs it. The page composites plate + sprite in a
+canvas at the source frame rate. After the atlas, a frame costs the server one planner step
+and the wire ~120 bytes, instead of a full-frame render and JPEG encode per viewer.
 
 The page pulls: it asks for the next ``n`` frames whenever fewer than ``lead_s`` seconds
 are buffered, so it never falls behind and the server is never flooded. A goal therefore
 takes effect after the frames already buffered (at most ``lead_s`` seconds) have played.
 
+Fairness: the planners of all viewers run on one worker thread, a slice of at most
+``slice_frames`` frames at a time, the viewer whose served frames run out first (if played in
+real time) first, so a page playing along waits for at most one slice of another viewer,
+never for a long request of a fast one. And no viewer is served more than ``ahead_s`` seconds of frames ahead of
+real time (at the source rate, counted from its connection): a client pulling as fast as it
+can is answered at the pace of a page playing in real time, and cannot starve the others.
+
 Protocol (JSON text messages on ``/ws``)
 ---------------------------------------
 server -> page, on connect:
     ``{"type": "world", "width", "height", "fps", "legal", "body_length", "max_goals",
-    "max_frames", "lead_frames"}``
+    "max_frames", "lead_frames", "atlas"}``; ``atlas`` is the URL of the atlas index
+    (``/atlas.json?v=<hash>``, Phaser 3 multi-page layout: frames named by node, on pages
+    ``/atlas/<k>.png?v=<hash>``), or null when no node is packed
 page -> server:
     ``{"type": "next", "n": int}``: the next ``n`` (1..max_frames) frames;
     ``{"type": "goal", "x", "y", "queue": bool}``: replace the goals by (x, y), or append it
     when ``queue`` is true; ``{"type": "clear"}``: drop every goal.
 server -> page, answers:
-    ``{"type": "frames", "frames": [row, ...], "sprites": {node: base64 PNG}}``; a row is
+    ``{"type": "frames", "frames": [row, ...], "sprites": {node: base64 PNG}}`` (sprites: of the
+    nodes outside the atlas, each once per viewer); a row is
     frame, node, mode ("video"/"nn"), x, y, heading_deg, seam, rotation_deg (the turn the sprite is
     drawn with, counter-clockwise on screen), and, on the frame where
     the remaining goals change (one is reached), ``goals`` (list of [x, y]) and ``gv``;
@@ -42,10 +54,13 @@ import asyncio
 import base64
 import difflib
 import errno
+import hashlib
 import json
 import logging
 import math
 import time
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -88,6 +103,11 @@ class World:
         ``next_frame() -> row`` (:class:`fishflow.planner.HybridPlanner`); called once per viewer.
     start_node : str
     start_xy : (float, float)
+    nodes : list of str, optional
+        Every node the fish can show: their sprites are packed into the atlas the page fetches
+        once; others are sent with the frames that first show them. Default: the video rows and
+        database images of a planner's index (``planner.ix.names`` and ``planner.ix.db_names``, as
+        :class:`fishflow.planner.PlayIndex` has them); ``[]``: no atlas.
     """
 
     plate: np.ndarray
@@ -98,6 +118,7 @@ class World:
     make_planner: Callable[[], object]
     start_node: str
     start_xy: tuple
+    nodes: list | None = None
 
     def __post_init__(self):
         plate = np.asarray(self.plate)
@@ -149,12 +170,59 @@ def _parse(text):
     return msg
 
 
-class _Viewer(tornado.websocket.WebSocketHandler):
-    """One viewer: its own planner, goals, sprite set and rate limit."""
+class _Fair:
+    """The viewers' planner work on one thread, a slice at a time, earliest deadline first.
 
-    def initialize(self, world, opts, encode, viewers):
+    A viewer's deadline is when the frames it has been served would run out if it played them in real
+    time since it connected: a page playing along is due soon, a client that pulled ahead is not, so a
+    page asking for a few frames waits for at most one slice of another viewer's work.
+    """
+
+    def __init__(self, slice_frames, fps):
+        self.slice, self.fps = max(1, int(slice_frames)), float(fps)
+        self.pool = ThreadPoolExecutor(1, thread_name_prefix="fishflow-planner")
+        self.ready = []  # viewers with a job
+        self.busy = False
+
+    def _deadline(self, v):
+        return v.since + (v.served + len(v.job["rows"])) / self.fps
+
+    async def play(self, viewer, n):
+        """The next ``n`` rows of ``viewer``'s planner, played in slices between the other viewers'."""
+        job = viewer.job = {"n": n, "rows": [], "done": asyncio.get_running_loop().create_future()}
+        self.ready.append(viewer)
+        if not self.busy:
+            self.busy = True
+            asyncio.get_running_loop().create_task(self._run())
+        return await job["done"]
+
+    async def _run(self):
+        loop = asyncio.get_running_loop()
+        try:
+            while self.ready:
+                v = min(self.ready, key=self._deadline)
+                job = v.job
+                k = min(self.slice, job["n"] - len(job["rows"]))
+                try:
+                    job["rows"] += await loop.run_in_executor(self.pool, v.step_rows, k)
+                except Exception as e:  # a planner bug is that viewer's error, not the others'
+                    self.ready.remove(v)
+                    job["done"].set_exception(e)
+                    continue
+                if len(job["rows"]) >= job["n"] or v.closed:
+                    self.ready.remove(v)
+                    job["done"].set_result(job["rows"])
+        finally:
+            self.busy = False
+
+
+class _Viewer(tornado.websocket.WebSocketHandler):
+    """One viewer: its own planner, goals, sprite set, rate limit and pace."""
+
+    def initialize(self, world, opts, encode, viewers, fair, atlas):
         self.world, self.opts, self.encode, self.viewers = world, opts, encode, viewers
-        self.planner = None
+        self.fair, self.atlas = fair, atlas
+        self.planner, self.closed = None, False
 
     async def open(self):
         if len(self.viewers) >= self.opts["max_viewers"]:
@@ -177,13 +245,15 @@ class _Viewer(tornado.websocket.WebSocketHandler):
             self.close(1011, "planner failed")
             return
         self.planner = planner
+        self.served, self.since = 0, time.monotonic()
         H, W = np.asarray(w.plate).shape[:2]
         self._send({"type": "world", "width": W, "height": H, "fps": w.fps, "legal": list(w.legal),
                     "body_length": w.body_length, "max_goals": self.opts["max_goals"],
                     "max_frames": self.opts["max_frames"],
-                    "lead_frames": max(2, math.ceil(self.opts["lead_s"] * w.fps))})
+                    "lead_frames": max(2, math.ceil(self.opts["lead_s"] * w.fps)), "atlas": self.atlas})
 
     def on_close(self):
+        self.closed = True
         self.viewers.discard(self)
 
     def _send(self, msg):
@@ -211,7 +281,7 @@ class _Viewer(tornado.websocket.WebSocketHandler):
                 n = msg.get("n")
                 if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= self.opts["max_frames"]:
                     raise BadMessage(f"'n' must be an integer in 1..{self.opts['max_frames']}; got {n!r}")
-                reply = await IOLoop.current().run_in_executor(None, self._play, n)
+                reply = await self._play(n)
             elif kind == "goal":
                 reply = self._goal(_number(msg, "x"), _number(msg, "y"), msg.get("queue", False))
             else:
@@ -239,12 +309,18 @@ class _Viewer(tornado.websocket.WebSocketHandler):
         self.planner.set_goals([tuple(g) for g in goals])
         return {"type": "goals", "goals": self.goals, "gv": self.gv}
 
-    def _play(self, n):
-        """The next ``n`` frames and the sprites this viewer has not been sent yet."""
+    async def _play(self, n):
+        """The next ``n`` frames, no sooner than real time allows, and the sprites this viewer lacks."""
+        # a viewer is served at most ahead_s seconds of frames ahead of the clock since it connected
+        early = (self.served + n - self.opts["ahead_s"] * self.world.fps) / self.world.fps \
+            - (time.monotonic() - self.since)
+        if early > 0:
+            await asyncio.sleep(early)
+        rows = await self.fair.play(self, n)
+        self.served += len(rows)
         frames, sprites = [], {}
         body = self.world.body_length
-        for _ in range(n):
-            r = self.planner.next_frame()
+        for r in rows:
             row = {"frame": int(r["frame"]), "node": str(r["node"]), "mode": str(r["mode"]),
                    "x": round(float(r["x"]), 2), "y": round(float(r["y"]), 2),
                    "heading_deg": round(float(r["heading_deg"]), 1), "seam": bool(r["seam"]),
@@ -256,9 +332,14 @@ class _Viewer(tornado.websocket.WebSocketHandler):
                 row["goals"], row["gv"] = self.goals, self.gv
             if row["node"] not in self.sent:
                 self.sent.add(row["node"])
-                sprites[row["node"]] = self.encode(row["node"])
+                if not self.encode.packed(row["node"]):
+                    sprites[row["node"]] = self.encode(row["node"])
             frames.append(row)
         return {"type": "frames", "frames": frames, "sprites": sprites}
+
+    def step_rows(self, k):
+        """``k`` planner frames (on the planner thread)."""
+        return [self.planner.next_frame() for _ in range(k)]
 
 
 class _Index(tornado.web.RequestHandler):
@@ -267,18 +348,69 @@ class _Index(tornado.web.RequestHandler):
         self.write((STATIC / "index.html").read_bytes())
 
 
-class _Plate(tornado.web.RequestHandler):
-    def initialize(self, png):
-        self.png = png
+class _Bytes(tornado.web.RequestHandler):
+    """Fixed bytes: the plate, and the atlas index and pages (named by their hash, so cached for good)."""
 
-    def get(self):
-        self.set_header("Content-Type", "image/png")
-        self.set_header("Cache-Control", "no-cache")
-        self.write(self.png)
+    def initialize(self, files):
+        self.files = files
+
+    def get(self, name):
+        got = self.files.get(name)
+        if got is None:
+            raise tornado.web.HTTPError(404)
+        data, ctype, cache = got
+        self.set_header("Content-Type", ctype)
+        self.set_header("Cache-Control", cache)
+        self.write(data)
 
 
-def make_app(world, *, max_goals=8, max_frames=64, rate=30.0, burst=60, lead_s=0.35, max_viewers=32):
-    """The player's tornado application (page, static files, plate and websocket).
+class _Sprites:
+    """Sprites by node: the atlas of ``world.nodes`` (built once per server), the rest as PNGs on demand."""
+
+    def __init__(self, world):
+        self.world, self.cache = world, {}
+        nodes = world.nodes
+        if nodes is None:  # what a planner's index can show (load_world's planners share one index)
+            ix = getattr(world.make_planner(), "ix", None)
+            nodes = list(getattr(ix, "names", [])) + list(getattr(ix, "db_names", []))
+        self.names = list(dict.fromkeys(nodes))
+        self.files, self.url = {}, None
+        if self.names:
+            from ..core.bundle import atlas_json, pack_atlas, png_bytes
+
+            imgs = [self._sprite(n) for n in self.names]
+            pages, places = pack_atlas(imgs)
+            pngs = [png_bytes(p, level=3) for p in pages]  # fast to build at start, 7 % above the smallest
+            tag = hashlib.sha1(b"".join(hashlib.sha1(p).digest() for p in pngs)).hexdigest()[:12]
+            doc = atlas_json(self.names, places, pages, [f"/atlas/{k}.png?v={tag}" for k in range(len(pages))],
+                             [{} for _ in self.names])
+            forever = "public, max-age=31536000, immutable"  # the URL changes with the content
+            self.files = {f"atlas/{k}.png": (p, "image/png", forever) for k, p in enumerate(pngs)}
+            self.files["atlas.json"] = (json.dumps(doc, separators=(",", ":")).encode(), "application/json", forever)
+            self.url = f"/atlas.json?v={tag}"
+            self.bytes = sum(len(p) for p in pngs) + len(self.files["atlas.json"][0])
+            log.info("player: atlas of %d sprites on %d pages, %.1f MB", len(self.names), len(pngs), self.bytes / 1e6)
+        self._packed = set(self.names)
+
+    def _sprite(self, node):
+        sprite = np.asarray(self.world.sprite(node), np.uint8)
+        if sprite.ndim != 3 or sprite.shape[2] != 4:
+            raise ValueError(f"sprite({node!r}) must be (S, S, 4) uint8 BGRA; got {sprite.shape}")
+        return sprite
+
+    def packed(self, node):
+        return node in self._packed
+
+    def __call__(self, node):
+        # Shared by all viewers: each sprite is encoded once per server, sent once per viewer.
+        if node not in self.cache:
+            self.cache[node] = base64.b64encode(cv2.imencode(".png", self._sprite(node))[1].tobytes()).decode("ascii")
+        return self.cache[node]
+
+
+def make_app(world, *, max_goals=8, max_frames=64, rate=30.0, burst=60, lead_s=0.35, max_viewers=32, ahead_s=5.0,
+             slice_frames=8):
+    """The player's tornado application (page, static files, plate, atlas and websocket).
 
     Parameters
     ----------
@@ -293,34 +425,33 @@ def make_app(world, *, max_goals=8, max_frames=64, rate=30.0, burst=60, lead_s=0
         Seconds of frames the page keeps buffered (the latency of a new goal).
     max_viewers : int
         Connections beyond this are refused.
+    ahead_s : float
+        Most seconds of frames a viewer is served ahead of real time; a ``next`` beyond is answered
+        when the clock catches up. At least what a page buffers plus one full ``next``.
+    slice_frames : int
+        Frames one viewer's planner plays before the next viewer with work has its turn.
 
     Returns
     -------
     tornado.web.Application
-        Routes: ``/`` (page), ``/static/...``, ``/plate.png``, ``/ws`` (websocket).
+        Routes: ``/`` (page), ``/static/...``, ``/plate.png``, ``/atlas.json``, ``/atlas/<k>.png``,
+        ``/ws`` (websocket); ``settings["viewers"]`` is the set of open viewers.
     """
     ok, png = cv2.imencode(".png", np.asarray(world.plate, np.uint8))
     if not ok:
         raise ValueError("the plate could not be encoded as PNG")
-    cache = {}
-
-    def encode(node):
-        # Shared by all viewers: each sprite is encoded once per server, sent once per viewer.
-        if node not in cache:
-            sprite = np.asarray(world.sprite(node), np.uint8)
-            if sprite.ndim != 3 or sprite.shape[2] != 4:
-                raise ValueError(f"sprite({node!r}) must be (S, S, 4) uint8 BGRA; got {sprite.shape}")
-            cache[node] = base64.b64encode(cv2.imencode(".png", sprite)[1].tobytes()).decode("ascii")
-        return cache[node]
-
+    encode = _Sprites(world)
+    files = dict(encode.files, **{"plate.png": (png.tobytes(), "image/png", "no-cache")})
     opts = {"max_goals": int(max_goals), "max_frames": int(max_frames), "rate": float(rate),
-            "burst": int(burst), "lead_s": float(lead_s), "max_viewers": int(max_viewers)}
-    viewers = set()
+            "burst": int(burst), "lead_s": float(lead_s), "max_viewers": int(max_viewers),
+            "ahead_s": max(float(ahead_s), (max_frames + 2 * lead_s * world.fps) / world.fps)}
+    viewers = set()  # also in the settings: whoever stops the server closes their connections
     return tornado.web.Application(
         [(r"/", _Index),
-         (r"/plate.png", _Plate, {"png": png.tobytes()}),
-         (r"/ws", _Viewer, {"world": world, "opts": opts, "encode": encode, "viewers": viewers})],
-        static_path=str(STATIC), websocket_max_message_size=4096, websocket_ping_interval=20)
+         (r"/(plate\.png|atlas\.json|atlas/\d+\.png)", _Bytes, {"files": files}),
+         (r"/ws", _Viewer, {"world": world, "opts": opts, "encode": encode, "viewers": viewers,
+                            "fair": _Fair(slice_frames, world.fps), "atlas": encode.url})],
+        static_path=str(STATIC), websocket_max_message_size=4096, websocket_ping_interval=20, viewers=viewers)
 
 
 def serve(world, *, host="127.0.0.1", port=8765, **options):

@@ -525,11 +525,11 @@ def dumps(obj):
     return json.dumps(obj, separators=(",", ":"), allow_nan=False)
 
 
-def png_bytes(bgra):
-    """PNG bytes of a BGRA (or BGR) image."""
+def png_bytes(bgra, level=6):
+    """PNG bytes of a BGRA (or BGR) image at zlib ``level`` (9 is 4x slower than 6 for 3 % less)."""
     import cv2
 
-    ok, buf = cv2.imencode(".png", np.asarray(bgra, np.uint8), [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    ok, buf = cv2.imencode(".png", np.asarray(bgra, np.uint8), [cv2.IMWRITE_PNG_COMPRESSION, int(level)])
     if not ok:
         raise ValueError("the image could not be encoded as PNG")
     return buf.tobytes()

@@ -1,29 +1,40 @@
-// fishflow player: plays the server's play list (rows + sprites) on a canvas at the source
-// frame rate. Protocol and design: fishflow/player.py. World coordinates: x right, y down, pixels.
+// fishflow player: plays the server's play list (rows; sprites from the atlas, fetched once) on a
+// canvas at the source frame rate. Protocol and design: fishflow/player.py. World coordinates:
+// x right, y down, pixels; angles degrees counter-clockwise on screen.
 "use strict";
 (() => {
   const canvas = document.getElementById("tank");
   const ctx = canvas.getContext("2d");
-  const hud = Object.fromEntries(["mode", "fps", "goals", "status"].map((id) => [id, document.getElementById(id)]));
-  const STEER_BODY_LENGTHS = 2, STEER_EVERY_MS = 150;
+  const hud = Object.fromEntries(["mode", "fps", "goals", "status", "note"].map((id) => [id, document.getElementById(id)]));
+  const STEER_BODY_LENGTHS = 2, STEER_EVERY_MS = 150, NOTE_MS = 4000;
   const ARROWS = { ArrowLeft: [-1, 0], ArrowRight: [1, 0], ArrowUp: [0, -1], ArrowDown: [0, 1] };
 
   // Read by the tests; also handy from the console.
   const state = window.fishflowState = {
     connected: false, world: null, x: null, y: null, heading: null, node: null, mode: null, frame: -1,
-    goal: null, goals: [], gv: 0, fps: 0, played: 0, drawn: 0, stalls: 0, spriteStalls: 0, buffered: 0, sprites: 0, errors: [], pulls: [], low: 0,
-    steer: null, // the fish's position when an arrow key last set a goal, and that goal
+    goal: null, goals: [], gv: 0, fps: 0, played: 0, drawn: 0, stalls: 0, spriteStalls: 0, buffered: 0, sprites: 0,
+    errors: [], pulls: [], low: 0, reconnects: 0, note: "",
+    steer: null, // the fish's position when an arrow key last set a goal, that goal and the turn off the arrow
+    wsBytes: 0, replies: [], atlasBytes: 0, atlasReady: null, // [bytes, frames, when] of each frames message
   };
-  const sprites = new Map(); // node -> decoded Image (null if it failed to decode)
+  const sprites = new Map(); // node -> decoded Image, for nodes sent with the frames (null if it failed)
+  const frames = new Map();  // node -> [page index, atlas frame]
+  let pages = [], pageReady = [], atlasUrl = null;
   const buffer = [];         // rows received, not yet shown
   const drawTimes = [];      // performance.now() of each drawn frame in the last second
   const plate = new Image();
   let plateReady = false, ws = null, inflight = false, t0 = null, current = null, lastSteer = 0, lastHud = 0;
+  let attempt = 0, noteUntil = 0;
   plate.onload = () => { plateReady = true; };
   plate.src = "/plate.png";
 
   function send(msg) {
     if (ws && ws.readyState === WebSocket.OPEN) ws.send(JSON.stringify(msg));
+  }
+
+  function note(text, kind) { // a message that stays a few seconds, then the status shows again
+    state.note = text; hud.note.textContent = text; hud.note.className = kind || "note";
+    noteUntil = performance.now() + NOTE_MS;
   }
 
   function setGoals(goals, gv) {
@@ -37,7 +48,7 @@
   function pull() {
     const w = state.world;
     state.buffered = buffer.length;
-    if (!w || inflight) return;
+    if (!w || inflight || !state.connected) return;
     const step = Math.ceil(w.lead_frames / 3);
     const worst = Math.max(0, ...state.pulls.slice(-20).map((p) => p[1]));
     state.low = Math.min(w.max_frames - step, Math.max(w.lead_frames - step, Math.ceil((1.5 * worst * w.fps) / 1000)));
@@ -50,19 +61,50 @@
     const img = new Image();
     img.src = "data:image/png;base64," + b64;
     img.decode().then(() => sprites.set(node, img), () => sprites.set(node, null))
-      .finally(() => { state.sprites = sprites.size; });
+      .finally(() => { state.sprites = sprites.size + frames.size; });
   }
 
-  function handle(msg) {
+  function loadAtlas(url) { // once per atlas: its pages come from the browser's cache after that
+    if (!url || url === atlasUrl) return;
+    atlasUrl = url;
+    fetch(url).then((r) => r.json()).then((doc) => {
+      frames.clear();
+      pages = doc.textures.map((t) => { const img = new Image(); img.src = t.image; return img; });
+      pageReady = pages.map(() => false);
+      doc.textures.forEach((t, p) => t.frames.forEach((f) => frames.set(f.filename, [p, f])));
+      return Promise.all(pages.map((img, p) => img.decode().then(() => { pageReady[p] = true; })));
+    }).then(() => {
+      state.atlasReady = performance.now(); state.sprites = sprites.size + frames.size;
+      state.atlasBytes = performance.getEntriesByType("resource").filter((e) => e.name.includes("/atlas"))
+        .reduce((s, e) => s + (e.transferSize || e.encodedBodySize || 0), 0);
+    }, (err) => { state.errors.push(`atlas: ${err}`); note(`could not load the sprites: ${err}`, "error"); });
+  }
+
+  function hasSprite(node) {
+    const f = frames.get(node);
+    return f ? pageReady[f[0]] : sprites.has(node);
+  }
+
+  function handle(msg, bytes) {
     if (msg.type === "world") {
-      state.world = msg; state.connected = true;
+      const again = state.world !== null;
+      state.world = msg; state.connected = true; attempt = 0;
       canvas.width = msg.width; canvas.height = msg.height;
-      hud.status.textContent = "connected";
+      buffer.length = 0; inflight = false; t0 = null; state.gv = 0; // a new server: its own play list and goal lists
+      hud.status.textContent = "connected"; hud.status.className = "";
+      loadAtlas(msg.atlas);
+      if (again) { // the goals this page had are set again on the new server
+        state.reconnects += 1;
+        state.goals.forEach(([x, y], k) => send({ type: "goal", x, y, queue: k > 0 }));
+        note("reconnected: the server restarted, so the fish starts over");
+      }
       pull();
     } else if (msg.type === "frames") {
       for (const [node, b64] of Object.entries(msg.sprites)) addSprite(node, b64);
       buffer.push(...msg.frames);
       const now = performance.now();
+      state.replies.push([bytes, msg.frames.length, now]);
+      if (state.replies.length > 2000) state.replies.shift();
       state.pulls.push([now, now - inflight]); // [when answered, round trip ms]
       if (state.pulls.length > 200) state.pulls.shift();
       inflight = false;
@@ -72,17 +114,21 @@
     } else if (msg.type === "error") {
       if (msg.request === "next") inflight = false;
       state.errors.push(msg.message);
-      hud.status.textContent = msg.message; hud.status.className = "error";
+      note(msg.request === "goal" ? `goal refused: ${msg.message}` : msg.message, "error");
     }
   }
 
   function connect() {
     const proto = location.protocol === "https:" ? "wss:" : "ws:";
     ws = new WebSocket(`${proto}//${location.host}/ws`);
-    ws.onmessage = (ev) => handle(JSON.parse(ev.data));
-    ws.onclose = () => {
-      state.connected = false;
-      hud.status.textContent = "disconnected: reload the page"; hud.status.className = "error";
+    ws.onmessage = (ev) => { state.wsBytes += ev.data.length; handle(JSON.parse(ev.data), ev.data.length); };
+    ws.onclose = () => { // the server went away (or restarts): try again, less often the longer it is gone
+      state.connected = false; inflight = false;
+      const wait = Math.min(5000, 250 * 2 ** attempt);
+      attempt += 1;
+      hud.status.textContent = `disconnected: reconnecting in ${(wait / 1000).toFixed(1)} s`;
+      hud.status.className = "error";
+      setTimeout(connect, wait);
     };
   }
 
@@ -90,12 +136,12 @@
   // sprite) is not there yet, the clock waits instead of jumping ahead later.
   function advance(now) {
     const w = state.world;
-    if (t0 === null) t0 = now;
+    if (t0 === null) t0 = now - (state.played * 1000) / w.fps;
     const due = Math.floor(((now - t0) * w.fps) / 1000);
     let moved = false;
     while (state.played < due) {
       const row = buffer[0];
-      if (!row || !plateReady || !sprites.has(row.node)) {
+      if (!row || !plateReady || !hasSprite(row.node)) {
         t0 = now - (state.played * 1000) / w.fps;
         state.stalls += 1;
         if (row) state.spriteStalls += 1;
@@ -112,31 +158,54 @@
     return moved;
   }
 
-  function draw() {
+  function drawLegal() { // the legal area: the rest of the tank dimmed, a dashed black-and-white edge
+    const [x0, y0, x1, y1] = state.world.legal;
+    ctx.fillStyle = "rgba(0,0,0,0.28)";
+    ctx.beginPath(); ctx.rect(0, 0, canvas.width, canvas.height); ctx.rect(x0, y0, x1 - x0, y1 - y0);
+    ctx.fill("evenodd");
+    ctx.lineWidth = 2; ctx.setLineDash([6, 6]);
+    ctx.strokeStyle = "rgba(0,0,0,0.9)"; ctx.strokeRect(x0, y0, x1 - x0, y1 - y0);
+    ctx.lineDashOffset = 6; ctx.strokeStyle = "rgba(255,255,255,0.95)"; ctx.strokeRect(x0, y0, x1 - x0, y1 - y0);
+    ctx.setLineDash([]); ctx.lineDashOffset = 0;
+  }
+
+  function drawGoals() { // each goal's reach circle, shrunk where it would leave the canvas
     const w = state.world;
-    ctx.drawImage(plate, 0, 0);
-    const [x0, y0, x1, y1] = w.legal;
-    ctx.setLineDash([4, 4]); ctx.strokeStyle = "rgba(255,255,255,0.35)"; ctx.lineWidth = 1;
-    ctx.strokeRect(x0, y0, x1 - x0, y1 - y0); ctx.setLineDash([]);
     let prev = [current.x, current.y];
     state.goals.forEach(([gx, gy], k) => {
-      ctx.strokeStyle = k === 0 ? "rgba(255,230,90,0.9)" : "rgba(255,230,90,0.5)";
+      ctx.strokeStyle = k === 0 ? "rgba(255,230,90,0.95)" : "rgba(255,230,90,0.55)"; ctx.lineWidth = 2;
       ctx.beginPath(); ctx.moveTo(prev[0], prev[1]); ctx.lineTo(gx, gy); ctx.stroke();
-      ctx.beginPath(); ctx.arc(gx, gy, w.body_length, 0, 2 * Math.PI); ctx.stroke();
-      ctx.fillStyle = ctx.strokeStyle; ctx.font = "12px sans-serif"; ctx.fillText(String(k + 1), gx + 4, gy - 4);
+      const r = Math.max(4, Math.min(w.body_length, gx, gy, canvas.width - gx, canvas.height - gy));
+      ctx.beginPath(); ctx.arc(gx, gy, r, 0, 2 * Math.PI); ctx.stroke();
+      ctx.fillStyle = ctx.strokeStyle; ctx.font = "bold 13px sans-serif";
+      const lx = Math.min(canvas.width - 12, gx + 5), ly = Math.max(14, gy - 5);
+      ctx.fillText(String(k + 1), lx, ly);
       prev = [gx, gy];
     });
-    const img = sprites.get(current.node);
-    if (img) {
-      const cx = Math.floor(current.x + 0.5), cy = Math.floor(current.y + 0.5);
-      const turn = current.rotation_deg || 0;
-      if (Math.abs(turn) < 1e-3) {
-        ctx.drawImage(img, cx - (img.width >> 1), cy - (img.height >> 1));
-      } else {  // counter-clockwise on screen is a negative canvas angle (y points down)
-        ctx.save(); ctx.translate(cx, cy); ctx.rotate(-turn * Math.PI / 180);
-        ctx.drawImage(img, -(img.width >> 1), -(img.height >> 1)); ctx.restore();
-      }
+  }
+
+  function drawFish() {
+    const cx = Math.floor(current.x + 0.5), cy = Math.floor(current.y + 0.5);
+    const turn = current.rotation_deg || 0;
+    ctx.save(); ctx.translate(cx, cy);
+    if (Math.abs(turn) >= 1e-3) ctx.rotate(-turn * Math.PI / 180); // counter-clockwise on screen: y points down
+    const f = frames.get(current.node);
+    if (f) { // the pivot is the fish position: the sprite's centre pixel lands on (cx, cy)
+      const [p, a] = f, s = a.spriteSourceSize, src = a.sourceSize;
+      ctx.drawImage(pages[p], a.frame.x, a.frame.y, a.frame.w, a.frame.h,
+        s.x - (src.w >> 1), s.y - (src.h >> 1), a.frame.w, a.frame.h);
+    } else {
+      const img = sprites.get(current.node);
+      if (img) ctx.drawImage(img, -(img.width >> 1), -(img.height >> 1));
     }
+    ctx.restore();
+  }
+
+  function draw() {
+    ctx.drawImage(plate, 0, 0);
+    drawLegal();
+    drawGoals();
+    drawFish();
   }
 
   function updateHud(now) {
@@ -145,7 +214,9 @@
     hud.mode.textContent = state.mode === "nn" ? "neural network" : state.mode === "video" ? "video loop" : "-";
     hud.mode.className = state.mode || "";
     hud.fps.textContent = state.fps.toFixed(0);
-    hud.goals.textContent = state.goals.length ? state.goals.map(([x, y]) => `(${x.toFixed(0)}, ${y.toFixed(0)})`).join(" ") : "none";
+    hud.goals.textContent = state.goals.length
+      ? state.goals.map(([x, y]) => `(${x.toFixed(0)}, ${y.toFixed(0)})`).join(" ") : "none";
+    if (now > noteUntil && state.note) { state.note = ""; hud.note.textContent = ""; }
   }
 
   function tick(now) {
@@ -163,6 +234,11 @@
     requestAnimationFrame(tick);
   }
 
+  function inside(x, y) {
+    const [x0, y0, x1, y1] = state.world.legal;
+    return x >= x0 && x <= x1 && y >= y0 && y <= y1;
+  }
+
   function clampToLegal(x, y) {
     const [x0, y0, x1, y1] = state.world.legal;
     return [Math.min(x1, Math.max(x0, x)), Math.min(y1, Math.max(y0, y))];
@@ -171,10 +247,30 @@
   canvas.addEventListener("click", (e) => {
     if (!state.world) return;
     const r = canvas.getBoundingClientRect();
-    const [x, y] = clampToLegal(((e.clientX - r.left) * canvas.width) / r.width, ((e.clientY - r.top) * canvas.height) / r.height);
+    const cx = ((e.clientX - r.left) * canvas.width) / r.width, cy = ((e.clientY - r.top) * canvas.height) / r.height;
+    const [x, y] = clampToLegal(cx, cy);
+    if (Math.hypot(x - cx, y - cy) > 0.5) {
+      note(`(${cx.toFixed(0)}, ${cy.toFixed(0)}) is outside the legal area: goal moved to its edge at (${x.toFixed(0)}, ${y.toFixed(0)})`);
+    }
     send({ type: "goal", x, y, queue: e.shiftKey });
     canvas.focus();
   });
+
+  // An arrow sets a goal two body lengths away that way; where a wall is nearer, the direction is
+  // turned (the smallest turn first, toward the fish's heading on a tie) until the goal lies inside,
+  // so the goal leads along or away from the wall instead of being reached where the fish is.
+  function steerGoal(dir) {
+    const reach = STEER_BODY_LENGTHS * state.world.body_length, a0 = Math.atan2(dir[1], dir[0]);
+    const h = (state.heading || 0) * Math.PI / 180, hv = [Math.cos(h), -Math.sin(h)];
+    for (let d = 0; d <= 180; d += 15) {
+      const tries = (d === 0 || d === 180 ? [d] : [d, -d]).map((t) => {
+        const a = a0 + (t * Math.PI) / 180;
+        return { turn: t, goal: [state.x + reach * Math.cos(a), state.y + reach * Math.sin(a)], dot: Math.cos(a) * hv[0] + Math.sin(a) * hv[1] };
+      }).filter((c) => inside(c.goal[0], c.goal[1]));
+      if (tries.length) return tries.sort((a, b) => b.dot - a.dot)[0];
+    }
+    return { turn: null, goal: clampToLegal(state.x + dir[0] * reach, state.y + dir[1] * reach) };
+  }
 
   document.addEventListener("keydown", (e) => {
     if (!state.world || state.x === null) return;
@@ -185,10 +281,10 @@
     const now = performance.now();
     if (now - lastSteer < STEER_EVERY_MS) return; // key repeat would otherwise flood the server
     lastSteer = now;
-    const reach = STEER_BODY_LENGTHS * state.world.body_length;
-    const [x, y] = clampToLegal(state.x + dir[0] * reach, state.y + dir[1] * reach);
-    state.steer = { from: [state.x, state.y], goal: [x, y] };
-    send({ type: "goal", x, y, queue: false });
+    const { turn, goal } = steerGoal(dir);
+    state.steer = { from: [state.x, state.y], goal, turn };
+    if (turn) note(`wall ahead: goal turned ${Math.abs(turn)}° ${turn > 0 ? "clockwise" : "counter-clockwise"} to stay in the legal area`);
+    send({ type: "goal", x: goal[0], y: goal[1], queue: false });
   });
 
   connect();
