@@ -408,7 +408,7 @@ class _Sprites:
         return self.cache[node]
 
 
-def make_app(world, *, max_goals=8, max_frames=64, rate=30.0, burst=60, lead_s=0.35, max_viewers=32, ahead_s=5.0,
+def make_app(world, *, max_goals=8, max_frames=64, rate=30.0, burst=60, lead_s=0.35, max_viewers=32, ahead_s=3.0,
              slice_frames=8):
     """The player's tornado application (page, static files, plate, atlas and websocket).
 
