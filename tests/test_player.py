@@ -449,6 +449,31 @@ def test_page_fish_chases_a_clicked_goal_at_the_source_frame_rate(port, browser)
 
 
 @pytest.mark.browser
+def test_the_hud_keeps_its_place_and_a_refused_goal_says_so(port, browser):
+    canvas = open_page(browser, port)
+    where = lambda: [browser.find_element("id", i).rect["x"] for i in ("mode", "fps", "goals", "status")]  # noqa: E731
+    click_at(browser, canvas, 300, 200)
+    time.sleep(0.4)
+    before = where()
+    for k in range(9):  # nine more goals: the goals text grows far past its column, and one is too many
+        click_at(browser, canvas, 40 + 35 * k, 60 + 20 * k, shift=True)
+    time.sleep(0.4)
+    st = page_state(browser)
+    note = browser.find_element("id", "note").text
+    after = where()
+    legend = browser.find_element("css selector", ".legend").text
+    print(f"\nHUD x positions with 1 goal {before}, with {len(st['goals'])}: {after}; note '{note}'")
+    assert after == before
+    assert len(st["goals"]) == 8 and "goal refused: too many goals: at most 8 queued" in note
+    for words in ("legal area", "reach", "video loop", "neural network"):
+        assert words in legend or words == "reach" and "reached within one body length" in legend
+    from selenium.webdriver.common.keys import Keys
+
+    canvas.send_keys(Keys.ESCAPE)
+    time.sleep(0.2)
+    assert page_state(browser)["goals"] == []
+
+@pytest.mark.browser
 def test_an_arrow_toward_a_near_wall_sets_a_goal_that_leads_away(port, browser):
     """Near the top wall, arrow up: the goal is turned along the wall, two body lengths from the fish,
     and is not reached at once (the old page clamped it onto the fish and the fish wandered off)."""
