@@ -324,3 +324,15 @@ def test_static_player_reaches_a_click_from_file_url(bundle_dir, browser, tmp_pa
     assert played == pytest.approx(m["source"]["fps"], rel=0.08)
     x0, y0 = m["legal"][:2]
     assert after["goal"] == pytest.approx([x0, y0], abs=1.0) and "moved to its edge" in note
+
+
+def test_without_database_images_the_client_holds_the_fish_inside():
+    G = toy_graph()
+    G.remove_nodes_from([n for n, k in G.nodes(data="kind") if k == "db"])
+    doc = bd.graph_json(G, start=("v:0", 200.0, 150.0))
+    pol = bd.policy_json(doc, bd.policy_tables(doc, speed=4.0, turn_rate=10.0, directions=8))
+    c = bd.TableClient(doc, pol, legal=(150, 100, 250, 200))  # smaller than the fish's loops
+    c.reset("v:0", (200.0, 150.0))
+    rows = [c.step((240.0, 190.0)) for _ in range(300)]
+    assert all(150 <= r["x"] <= 250 and 100 <= r["y"] <= 200 for r in rows)
+    assert all(r["mode"] == "video" for r in rows) and any(r["how"] == "wall: held at the edge" for r in rows)

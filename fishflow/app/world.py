@@ -51,6 +51,8 @@ def _world(store, inst, need, params, World):
         return planner
 
     node, xy = start_of(G, motion, legal, db_table)
+    # the atlas a page fetches once: the graph's video rows and every database image (the network shows any)
+    nodes = [n for n, k in G.nodes(data="kind") if k == "video"] + [gr.db_node(i) for i in db_table["image"]]
     return World(plate=np.asarray(got["background"].array("plate")[...]), fps=float(info["fps"]),
                  legal=legal, body_length=length, sprite=sprite, make_planner=new_planner,
-                 start_node=node, start_xy=xy)
+                 start_node=node, start_xy=xy, nodes=nodes)

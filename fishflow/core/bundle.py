@@ -414,7 +414,7 @@ class TableClient:
     from the tables), and with none it leaves the graph through its cheapest gateway, or, without one,
     onto the database image nearest its heading (a seam). On a database image it swims (turns toward the
     goal by at most ``turn_rate_deg``, moves ``speed_px``, kept inside the legal area) or takes a gateway
-    back, as the table says.
+    back, as the table says. A bundle without database images holds the fish at the legal area's edge.
     """
 
     def __init__(self, graph, policy, *, legal, min_swim_frames=8):
@@ -488,6 +488,13 @@ class TableClient:
                 rb = b * self.w
                 legal.sort(key=lambda x: self.q(x, rb, b))
                 e, how = (legal[0], "wall: best edge that stays inside") if legal else (None, "wall: off the graph")
+            if e is None and not self.db:  # nowhere off the graph either: the table's edge, held at the wall
+                e, how = self.links[self.best[self.k, b]], "wall: held at the edge"
+                xy, theta = self._move(e)
+                x0, y0, x1, y1 = self.legal
+                self.k, self.xy = self.pos[e["target"]], np.array([min(max(xy[0], x0), x1), min(max(xy[1], y0), y1)])
+                self.H = float(np.mod(self.nodes[self.k]["heading_deg"] + theta, 360.0))
+                return self._row(seam=e["kind"] == "jump", how=how)
             if e is None:  # no edge stays inside: the database image nearest the fish's heading, turned to it
                 k = min(self.db, key=lambda d: abs(float(angle_diff(self.nodes[d]["heading_deg"], self.H))))
                 self.k, self.swum, self.forced = k, 0, self.min_swim

@@ -69,6 +69,13 @@
       e = ok.length ? ok[0] : null; how = "wall";
       state.wall += 1;
     }
+    if (e === null && !db.length) { // nowhere off the graph either: the table's edge, held at the wall
+      e = links[policy.best_edge[k][b]];
+      const [to, theta] = move(e);
+      goTo(pos.get(e.target)); xy = clamp(to);
+      H = (((nodes[k].heading_deg + theta) % 360) + 360) % 360;
+      return e.kind === "jump";
+    }
     if (e === null) { // no edge stays inside: the database image nearest the heading, turned to it
       let bestK = db[0], gap = Infinity;
       for (const d of db) { const g = Math.abs(angleDiff(nodes[d].heading_deg, H)); if (g < gap) { gap = g; bestK = d; } }
