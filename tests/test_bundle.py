@@ -245,11 +245,15 @@ def test_policy_tables_steer_to_20_random_goals_in_1000_steps(bundle_dir):
             pytest.fail(f"{a['node']} -> {b['node']} is not a link")
 
 
-def test_export_bundle_refuses_a_folder_of_other_files(synthetic_store, tmp_path):
+def test_export_bundle_replaces_a_folder_only_with_force(synthetic_store, bundle_dir, tmp_path):
+    p = fishflow("export", "bundle", "--out", str(bundle_dir), store=synthetic_store)
+    assert p.returncode == 2 and "already exists: give --force" in p.stderr
     (tmp_path / "notes.txt").write_text("mine")
     p = fishflow("export", "bundle", "--out", str(tmp_path), store=synthetic_store)
-    assert p.returncode == 2 and "holds other files" in p.stderr
-    assert [f.name for f in tmp_path.iterdir()] == ["notes.txt"]
+    assert p.returncode == 2 and [f.name for f in tmp_path.iterdir()] == ["notes.txt"]
+    fishflow("export", "bundle", "--out", str(tmp_path), "--force", store=synthetic_store, check=0)
+    assert not (tmp_path / "notes.txt").exists() and (tmp_path / "manifest.json").exists()
+    assert [f.name for f in tmp_path.parent.iterdir() if f.name.startswith(f".{tmp_path.name}.")] == []
 
 
 # ---- the static web player --------------------------------------------------------------------------

@@ -157,7 +157,7 @@ def build_parser() -> argparse.ArgumentParser:
                                          "engines and web pages")
     p.add_argument("name", metavar="TASK[.OUTPUT]")
     p.add_argument("--out", required=True, metavar="FILE")
-    p.add_argument("--force", action="store_true", help="overwrite FILE if it exists")
+    p.add_argument("--force", action="store_true", help="overwrite FILE if it exists (a bundle: replace the folder)")
     _common(p, scheduler=False)
     p.set_defaults(fn=cmd_export)
     p = sub.add_parser("gc", help="remove store entries that no recent run refers to")

@@ -172,8 +172,8 @@ def export_bundle(store, flow, params, out, *, force=False, directions=16):
     """Write the bundle of the run ``params`` describes (``fishflow export bundle --out DIR``).
 
     The files are written to a new folder beside ``out`` and moved into place at the end, so ``out``
-    never holds half a bundle. An existing ``out`` is replaced when it is a bundle (or empty) or with
-    ``force``.
+    never holds half a bundle. A folder ``out`` that holds anything is replaced whole with ``force``,
+    and refused without.
     """
     from ..engine.run import plan as engine_plan
     from ..tasks.model import world_of
@@ -182,8 +182,8 @@ def export_bundle(store, flow, params, out, *, force=False, directions=16):
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise FishflowError(f"--out {out}: is a file; a bundle is a folder")
-    if out.is_dir() and any(out.iterdir()) and not force and not (out / "manifest.json").exists():
-        raise FishflowError(f"--out {out}: the folder holds other files; name a new or empty folder (or --force)")
+    if out.is_dir() and any(out.iterdir()) and not force:
+        raise FishflowError(f"--out {out} already exists: give --force to replace the folder, or a new name")
     inst = engine_plan(flow, params, ["plan"])
     with store.reading([(t, inst[t].key) for t in NEED], "export"):
         got = {}
@@ -216,6 +216,10 @@ def export_bundle(store, flow, params, out, *, force=False, directions=16):
                 shutil.rmtree(old, ignore_errors=True)
             else:
                 os.replace(tmp, out)
+        except OSError as e:
+            shutil.rmtree(tmp, ignore_errors=True)
+            why = e.strerror or str(e) or type(e).__name__
+            raise FishflowError(f"export of the bundle to {out} failed: {why}; nothing was written there") from None
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise

@@ -79,7 +79,7 @@ def cmd_export(args):
     if args.name == "bundle":  # a folder for game engines and web pages (fishflow/app/export_bundle.py)
         from .export_bundle import export_bundle
 
-        return export_bundle(store, flow, params, args.out, force=getattr(args, "force", False))
+        return export_bundle(store, flow, params, args.out, force=args.force)
     tid, out = flow.find_output(args.name)
     planned = engine.plan(flow, params, [tid])  # tid and everything upstream of it
     inst = planned[tid]
