@@ -714,8 +714,9 @@ def test_a_new_viewer_of_the_real_clip_gets_about_a_row_per_frame(real_store):
     import dataclasses
 
     from conftest import REAL_CLIP
-    from fishflow.app.cli import _setup, build_parser
-    from fishflow.tasks.play import load_world
+    from fishflow.app.cli import build_parser
+    from fishflow.app.setup import _setup
+    from fishflow.app.world import load_world
 
     args = build_parser().parse_args(["play", "--params", "flows/idtracker.params.yaml", "-S",
                                       f"source.path={REAL_CLIP}", "--store", str(real_store)])
