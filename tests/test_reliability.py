@@ -339,6 +339,31 @@ def export_argv(tmp_path, small_flow):
     return lambda *args: ["export", *args, "--flow", str(small_flow), *SMALL, "--store", str(store)]
 
 
+def test_export_takes_the_latest_run_and_names_what_differs(tmp_path, export_argv, small_flow, capsys):
+    """Right after ``fishflow run ... -S``, an export without the -S takes that run's output; other values
+    are refused with the keys that differ and both values; --run names a run (a wrong id: the closest)."""
+    store = tmp_path / "store"
+    run_id = json.loads(next((store / "runs").glob("*.json")).read_text())["run"]
+
+    def bare(*args):
+        return ["export", *args, "--flow", str(small_flow), "--store", str(store)]
+
+    capsys.readouterr()
+    assert main(bare("track.fish", "--out", str(tmp_path / "a.csv"))) == 0
+    said = capsys.readouterr().out
+    assert f"exporting from run {run_id}" in said and "synthetic.frames=64" in said, said
+    assert main(export_argv("track.fish", "--out", str(tmp_path / "b.csv"))) == 0  # the same values given
+    assert (tmp_path / "a.csv").read_text() == (tmp_path / "b.csv").read_text()
+    _one_line_error(capsys, export_argv("track.fish", "--out", str(tmp_path / "c.csv"), "-S", "segment.threshold=37"),
+                    f"differ from run {run_id}", "segment.threshold (that run: ", "here: 37)",
+                    "leave out -S/--params")
+    assert main(bare("track.fish", "--out", str(tmp_path / "d.csv"), "--run", run_id)) == 0
+    _one_line_error(capsys, bare("track.fish", "--out", str(tmp_path / "e.csv"), "--run", run_id[:-1]),
+                    f"did you mean '{run_id}'?")
+    _one_line_error(capsys, export_argv("track.fish", "--out", str(tmp_path / "e.csv"), "--run", run_id),
+                    "give --run ID or -S/--params, not both")
+
+
 def _no_partial_files(folder):
     return [p.name for p in folder.iterdir() if ".part" in p.name] == []
 

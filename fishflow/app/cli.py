@@ -158,6 +158,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("name", metavar="TASK[.OUTPUT]")
     p.add_argument("--out", required=True, metavar="FILE")
     p.add_argument("--force", action="store_true", help="overwrite FILE if it exists (a bundle: replace the folder)")
+    p.add_argument("--run", metavar="ID", help="export what this run made (default: the latest run that made it, "
+                                               "when no -S/--params are given)")
     _common(p, scheduler=False)
     p.set_defaults(fn=cmd_export)
     p = sub.add_parser("gc", help="remove store entries that no recent run refers to")

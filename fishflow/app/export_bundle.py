@@ -168,8 +168,9 @@ def write_bundle(out, *, G, motion, sprites, db_sprites, plate, weights, info, l
     return manifest
 
 
-def export_bundle(store, flow, params, out, *, force=False, directions=16):
-    """Write the bundle of the run ``params`` describes (``fishflow export bundle --out DIR``).
+def export_bundle(store, flow, params, out, *, force=False, directions=16, keys=None):
+    """Write the bundle of the run ``params`` describes (``fishflow export bundle --out DIR``); ``keys``
+    (task id -> cache key, from a run record) names the stored outputs to read instead of planning them.
 
     The files are written to a new folder beside ``out`` and moved into place at the end, so ``out``
     never holds half a bundle. A folder ``out`` that holds anything is replaced whole with ``force``,
@@ -184,11 +185,12 @@ def export_bundle(store, flow, params, out, *, force=False, directions=16):
         raise FishflowError(f"--out {out}: is a file; a bundle is a folder")
     if out.is_dir() and any(out.iterdir()) and not force:
         raise FishflowError(f"--out {out} already exists: give --force to replace the folder, or a new name")
-    inst = engine_plan(flow, params, ["plan"])
-    with store.reading([(t, inst[t].key) for t in NEED], "export"):
+    if keys is None:
+        keys = {t: i.key for t, i in engine_plan(flow, params, ["plan"]).items()}
+    with store.reading([(t, keys[t]) for t in NEED], "export"):
         got = {}
         for tid in NEED:
-            c = store.committed(tid, inst[tid].key)
+            c = store.committed(tid, keys[tid])
             if c is None:
                 raise FishflowError(f"'{tid}' is not up to date for these parameters: run 'fishflow run plan' "
                                     "(with the same -S/--params) first")
@@ -207,7 +209,7 @@ def export_bundle(store, flow, params, out, *, force=False, directions=16):
                 db_sprites=np.asarray(got["synth_db"].array("rgba")[...]),
                 plate=np.asarray(got["background"].array("plate")[...]), weights=got["train_model"].arrays("weights"),
                 info=info, legal=legal, body_length=length, start=(node, *xy), max_turn_deg=pp.max_turn_deg,
-                directions=directions, delta=params["posture"].delta, plan_key=inst["plan"].key)
+                directions=directions, delta=params["posture"].delta, plan_key=keys.get("plan"))
             os.chmod(tmp, 0o755)
             if out.exists():
                 old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old.", dir=out.parent))

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import json
 import os
 import uuid
 from pathlib import Path
@@ -75,25 +76,114 @@ _EXPORT_SUFFIXES = {"table": (".csv",), "array": (".npy",), "frames": (".npy", "
 
 
 def cmd_export(args):
+    given = bool(args.set or args.params)
+    if args.run and given:
+        raise FishflowError("export: give --run ID or -S/--params, not both (--run exports what that run made, "
+                            "with its parameters)")
     flow, _, params, store = _setup(args, store="e")
-    if args.name == "bundle":  # a folder for game engines and web pages (fishflow/app/export_bundle.py)
+    bundle = args.name == "bundle"
+    if bundle:
+        from .export_bundle import NEED
+
+        tids, shown = list(NEED), "plan"
+    else:
+        tid, out = flow.find_output(args.name)
+        tids, shown = [tid], tid
+    # with no -S/--params the latest run's outputs are exported, as they stand in the store: what a user
+    # just ran is what they mean, even if params.yaml or the code changed since
+    record = _run_record(store, args.run) if args.run else None if given else _latest_run_with(store, tids)
+    keys = None
+    if record is not None:
+        keys = {t["id"]: t["key"] for t in record.get("tasks", []) if t.get("id") and t.get("key")}
+        lacking = [t for t in tids if t not in keys]
+        if lacking:
+            raise FishflowError(f"run {record['run']} did not include task '{lacking[0]}': name a run that did "
+                                f"(--run ID), or run 'fishflow run {shown}' first")
+        print(f"exporting from run {record['run']}" + (f" (-S {' -S '.join(record['overrides'])})"
+                                                       if record.get("overrides") else ""), flush=True)
+    if bundle:
         from .export_bundle import export_bundle
 
-        return export_bundle(store, flow, params, args.out, force=args.force)
-    tid, out = flow.find_output(args.name)
-    planned = engine.plan(flow, params, [tid])  # tid and everything upstream of it
-    inst = planned[tid]
-    with store.reading([(tid, inst.key)], "export"):  # gc keeps what is being exported
-        return _export(store, tid, inst, out, args, fps=lambda: _clip_fps(planned, store))
+        if record is not None:
+            params = _params_of(record)
+        elif given:
+            _explain_missing(store, flow, params, tids, shown)
+        return export_bundle(store, flow, params, args.out, force=args.force, keys=keys)
+    if keys is None:
+        planned = engine.plan(flow, params, [tid])  # tid and everything upstream of it
+        if given:
+            _explain_missing(store, flow, params, [tid], tid, planned)
+        keys = {t: i.key for t, i in planned.items()}
+    source = next((t for t in flow.order([tid]) if flow.tasks[t].run == "source" and t in keys), None)
+    with store.reading([(tid, keys[tid])], "export"):  # gc keeps what is being exported
+        return _export(store, tid, keys[tid], out, args,
+                       fps=lambda: _clip_fps(store, source, keys[source]) if source else None)
 
 
-def _clip_fps(planned, store):
-    """Frame rate of the clip the exported output came from (the upstream ``source`` task's ``info``), or
-    None when no such output is committed."""
-    src = next((i for i in planned.values() if i.run == "source"), None)
-    if src is None:
-        return None
-    c = store.committed(src.id, src.key)
+def _run_record(store, run_id):
+    """The record of ``fishflow run`` ``run_id``; a wrong id is one line with the closest ids."""
+    runs = {r.get("run"): r for r in store.runs() if r.get("command") == "run"}
+    if run_id not in runs:
+        from ..errors import did_you_mean
+
+        raise FishflowError(f"--run {run_id}: no such run in {store.url_root}/runs"
+                            + (did_you_mean(run_id, runs, list_allowed=False) if runs else " (none recorded)"))
+    return runs[run_id]
+
+
+def _latest_run_with(store, tids):
+    """The newest run record whose outputs of every task in ``tids`` are in the store (committed, or
+    damaged: the export then says so), or None."""
+    for r in reversed([r for r in store.runs() if r.get("command") == "run"]):
+        keys = {t.get("id"): t.get("key") for t in r.get("tasks", [])}
+        if all(keys.get(t) and (store.committed(t, keys[t]) is not None or store.damage(t, keys[t]))
+               for t in tids):
+            return r
+    return None
+
+
+def _params_of(record):
+    """The run's parameters, as validated values, from its record."""
+    from ..engine.params import load_params
+
+    return load_params([], [(f"{sec}.{k}", v) for sec, body in (record.get("params") or {}).items()
+                            if isinstance(body, dict) for k, v in body.items()])
+
+
+def _flat(params: dict) -> dict:
+    # JSON-normal values, so a tuple of the parameters equals the list its record holds
+    return {f"{sec}.{k}": json.dumps(v, default=str, sort_keys=True) for sec, body in params.items()
+            if isinstance(body, dict) for k, v in body.items()}
+
+
+def _explain_missing(store, flow, params, tids, shown, planned=None):
+    """Raise, naming what differs, when the outputs of ``tids`` for ``params`` are not in the store but a
+    recorded run's are: the parameter keys whose values differ from the latest such run, or, when none
+    does, that the code or an input changed since."""
+    planned = planned or engine.plan(flow, params, [shown])
+    stale = next((t for t in tids if store.committed(t, planned[t].key) is None), None)
+    if stale is None or store.damage(stale, planned[stale].key):
+        return  # all there, or damaged: the export says which
+    record = _latest_run_with(store, tids)
+    if record is None:
+        return  # no run made them at all: the export's own message
+    here, there = _flat(params.as_dict()), _flat(record.get("params") or {})
+    differ = [k for k in here if k in there and here[k] != there[k]]
+    run = record["run"]
+    if not differ:
+        raise FishflowError(f"'{stale}' is not up to date for these parameters, which are those of run {run}: the "
+                            f"code of a task or an input changed since; export that run's output with --run {run}, "
+                            f"or run 'fishflow run {shown}' first")
+    said = "; ".join(f"{k} (that run: {there[k]}, here: {here[k]})" for k in differ[:3])
+    more = f"; and {len(differ) - 3} more" if len(differ) > 3 else ""
+    raise FishflowError(f"'{stale}' is not up to date for these parameters: they differ from run {run}, the latest "
+                        f"that made it, in {said}{more}; leave out -S/--params (or give --run {run}) to export that run's "
+                        f"output, or run 'fishflow run {shown}' with these parameters first")
+
+
+def _clip_fps(store, source, key):
+    """Frame rate of the clip (the ``source`` task's ``info``), or None when it is not committed."""
+    c = store.committed(source, key)
     try:
         fps = float(c.json("info")["fps"]) if c is not None else None
     except (KeyError, TypeError, ValueError, OSError):
@@ -101,10 +191,10 @@ def _clip_fps(planned, store):
     return fps if fps and fps > 0 else None
 
 
-def _export(store, tid, inst, out, args, fps=lambda: None):
-    c = store.committed(tid, inst.key)
+def _export(store, tid, key, out, args, fps=lambda: None):
+    c = store.committed(tid, key)
     if c is None:
-        damage = store.damage(tid, inst.key)
+        damage = store.damage(tid, key)
         if damage:
             raise FishflowError(f"the stored output of '{tid}' is damaged ({damage}): run 'fishflow run {tid}' to "
                                 f"recompute it")
