@@ -1,7 +1,9 @@
 """The run report and the sweep report: built from a small store written exactly as the engine writes it,
 checked as HTML and in headless Chromium (no console errors, every image decodes, no empty figure)."""
+import html
 import io
 import json
+import re
 import shutil
 import tempfile
 from html.parser import HTMLParser
@@ -14,6 +16,7 @@ from PIL import Image
 
 from fishflow.errors import FishflowError
 from fishflow.engine.flow import Flow, FlowTask
+from fishflow.app import dagdraw
 from fishflow.app.report import build_report, build_sweep_report
 from fishflow.store import Store
 
@@ -183,12 +186,58 @@ def test_report_holds_every_figure_table_and_missing_piece(run):
     assert "&lt;script&gt;alert(1)&lt;/script&gt;" in text and "&lt;b&gt;dark&lt;/b&gt;" in text
 
 
-def test_dag_shows_each_task_status_and_time(run):
+def _svg_texts(svg: str) -> list[str]:
+    return [html.unescape(t).replace("\xa0", " ").strip() for t in re.findall(r"<text[^>]*>([^<]*)</text>", svg)]
+
+
+@pytest.mark.parametrize("dot", [True, False], ids=["graphviz", "matplotlib"])
+def test_dag_shows_each_task_status_and_time(run, dot, monkeypatch):
+    """Graphviz's dot draws the DAG where it is installed; without it, matplotlib's layers do."""
+    from fishflow.app import report
+
+    if dot and dagdraw.dot_program() is None:
+        pytest.skip("graphviz's dot is not installed (apt-get install graphviz)")
+    if not dot:
+        monkeypatch.setattr(report.dagdraw, "dot_program", lambda: None)
     store, record = run
     svg = (build_report(store, record, _flow()).parent / "dag.svg").read_text()
+    texts = _svg_texts(svg)
     for line in ("source", "ran  1.2 s", "posture", "cached  0.0 s", "ran  2.5 s", "plan", "not run"):
-        assert f">{line}<" in svg, line
-    assert svg.count("fill: #8fd18f") >= 3 + 1  # three ran boxes and the legend
+        assert line in texts, (line, texts)
+    ran = svg.count('fill="#8fd18f"') if dot else svg.count("fill: #8fd18f")
+    assert ran >= 3 + 1  # three ran boxes and the legend
+
+
+def _bezier_points(ctrl, n=24):
+    """Points along a dot edge: its control points are cubic Bezier pieces end to end."""
+    out = []
+    for k in range(0, len(ctrl) - 3, 3):
+        p0, p1, p2, p3 = (np.array(ctrl[k + i]) for i in range(4))
+        for t in np.linspace(0, 1, n):
+            out.append((1 - t) ** 3 * p0 + 3 * (1 - t) ** 2 * t * p1 + 3 * (1 - t) * t ** 2 * p2 + t ** 3 * p3)
+    return out
+
+
+def test_the_flows_dag_has_no_edge_through_a_task_box():
+    """The default flow as the report draws it: no edge passes through the box (and so the label) of a
+    task other than its two ends."""
+    if dagdraw.dot_program() is None:
+        pytest.skip("graphviz's dot is not installed (apt-get install graphviz)")
+    import fishflow.tasks  # noqa: F401  (registers the tasks the flow names)
+    from fishflow.app.setup import DEFAULTS
+    from fishflow.engine.flow import load_flow
+
+    g = load_flow(DEFAULTS / "fish.yaml").graph()
+    nodes, edges = dagdraw.plain_layout(dagdraw.dot_source(g, {n: f"{n}\nran  12.3 s" for n in g}, {}))
+    assert len(edges) == g.number_of_edges() > 20 and set(nodes) == set(g)
+    through = []
+    for tail, head, ctrl in edges:
+        for name, (x, y, w, h) in nodes.items():
+            if name not in (tail, head) and any(abs(px - x) < w / 2 and abs(py - y) < h / 2
+                                                for px, py in _bezier_points(ctrl)):
+                through.append((tail, head, name))
+    print(f"\nthe flow's DAG by dot: {len(nodes)} tasks, {len(edges)} edges, {len(through)} through a box")
+    assert through == []
 
 
 def test_report_says_plainly_what_is_missing(tmp_path):

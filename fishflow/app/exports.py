@@ -12,6 +12,7 @@ import numpy as np
 
 from ..engine import run as engine
 from ..errors import FishflowError
+from . import dagdraw
 from .runs import _fmt
 from .setup import _setup
 
@@ -35,12 +36,17 @@ def _dag_png(flow, st, path):
     if Path(path).suffix.lower() not in (".png", ".svg", ".pdf"):
         raise FishflowError(f"--png {path}: name the picture .png (or .svg, .pdf)")
     Path(path).parent.mkdir(parents=True, exist_ok=True)
+    g = flow.graph()
+    src = dagdraw.dot_source(g, {n: f"{n}\n{'up to date' if st.get(n) is None else 'stale'}" for n in g},
+                             {n: "#9bd29b" if st.get(n) is None else "#f3c77b" for n in g},
+                             legend=[("up to date", "#9bd29b"), ("stale", "#f3c77b")])
+    if dagdraw.draw(src, path):
+        return
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    g = flow.graph()
     order = flow.order()
     layer = {}
     for n in order:

@@ -28,6 +28,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
 from ..errors import FishflowError
+from . import dagdraw
 
 __all__ = ["CAPTIONS", "TABLES", "build_report", "build_sweep_report"]
 
@@ -121,7 +122,28 @@ def _dag_graph(record, flow) -> nx.DiGraph:
     return g
 
 
+def _task_label(n, t) -> str:
+    if t is None:
+        return f"{n}\nnot in this run"
+    if t["status"] == "not run":
+        return f"{n}\nnot run"
+    return f"{n}\n{t['status']}  {float(t.get('seconds') or 0):.1f} s"
+
+
+_LEGEND = ("ran", "cached", "skipped", "failed", "not run")
+
+
 def _draw_dag(g: nx.DiGraph, tasks: dict, path: Path) -> None:
+    """Tasks laid out by Graphviz's ``dot`` (edges routed around the boxes), boxes coloured by status;
+    without ``dot``, in layers drawn by matplotlib."""
+    src = dagdraw.dot_source(g, {n: _task_label(n, tasks.get(n)) for n in g},
+                             {n: _COLORS.get((tasks.get(n) or {}).get("status"), "#ffffff") for n in g},
+                             dashed={n for n in g if n not in tasks}, legend=[(s, _COLORS[s]) for s in _LEGEND])
+    if not dagdraw.draw(src, path, "svg"):
+        _draw_dag_layers(g, tasks, path)
+
+
+def _draw_dag_layers(g: nx.DiGraph, tasks: dict, path: Path) -> None:
     """Tasks in layers top to bottom (topological generations), boxes coloured by status."""
     layers = list(nx.topological_generations(g)) if nx.is_directed_acyclic_graph(g) else [list(g)]
     order = {n: i for i, n in enumerate(g)}  # flow order
@@ -140,12 +162,7 @@ def _draw_dag(g: nx.DiGraph, tasks: dict, path: Path) -> None:
     for n, (x, y) in pos.items():
         t = tasks.get(n)
         status = t["status"] if t else None
-        if t is None:
-            label = f"{n}\nnot in this run"
-        elif status == "not run":
-            label = f"{n}\nnot run"
-        else:
-            label = f"{n}\n{status}  {float(t.get('seconds') or 0):.1f} s"
+        label = _task_label(n, t)
         boxes[n] = ax.text(x, y, label, ha="center", va="center", fontsize=9, family="DejaVu Sans",
                            bbox=dict(boxstyle="round,pad=0.4", fc=_COLORS.get(status, "#ffffff"),
                                      ec="#333" if t else "#aaa", ls="-" if t else "--"))
@@ -162,7 +179,7 @@ def _draw_dag(g: nx.DiGraph, tasks: dict, path: Path) -> None:
     ax.set_xlim(-wide / 2 - 0.1, wide / 2 + 0.1)
     ax.set_ylim(-len(layers) + 0.5, 0.5)
     fig.legend(handles=[Patch(fc=_COLORS[s], ec="#333", label=s)
-                        for s in ("ran", "cached", "skipped", "failed", "not run")],
+                        for s in _LEGEND],
                loc="lower center", fontsize=8, ncol=4, frameon=False)
     with rc_context({"svg.fonttype": "none"}):  # keep labels as text: searchable, selectable
         fig.savefig(path, format="svg")
