@@ -152,10 +152,10 @@ def test_report_holds_every_figure_table_and_missing_piece(run):
     path = build_report(store, record, _flow())
     assert path == store.root / "reports" / RUN / "index.html"
     page = _parse(path)
-    expected = {"posture.plot_area.png": ("posture", "plot_area"),
-                "posture.plot_mode.png": ("posture", "plot_mode"),
-                "position_table.plot.png": ("position_table", "plot"), "render.still.png": ("render", "still"),
-                "render.anim.gif": ("render", "anim")}
+    expected = {"posture_plot_area.png": ("posture", "plot_area"),
+                "posture_plot_mode.png": ("posture", "plot_mode"),
+                "position_table_plot.png": ("position_table", "plot"), "render_still.png": ("render", "still"),
+                "render_anim.gif": ("render", "anim")}
     assert sorted(page.imgs) == sorted(["dag.svg", *expected])
     for src, (tid, name) in expected.items():
         key = next(t["key"] for t in record["tasks"] if t["id"] == tid)
@@ -169,9 +169,10 @@ def test_report_holds_every_figure_table_and_missing_piece(run):
     pos = _table_with(page, ["from", "to", "quadrant", "dx", "dy"])
     assert len(pos) == 1 + 20 and "First 20 of 30 rows." in text and "Each transition endpoint and the next one" in text
     assert pos[1] == ["10", "0", "1", "-5", "3"] and pos[20][:3] == ["29", "19", "4"]
-    metrics = _table_with(page, ["task", "metric", "value", "meaning"])
+    metrics = _table_with(page, ["task", "metric", "value", "meaning", "unit"])
     assert [r[:3] for r in metrics[1:]] == [["posture", "valid_fraction", "0.9"], ["position_table", "loops", "30"]]
-    assert metrics[1][3].startswith("fraction of library rows measurable") and metrics[2][3] == ""
+    assert metrics[1][3].startswith("library rows measurable") and metrics[1][4] == "fraction"
+    assert metrics[2][3:] == ["", ""]  # a metric no task of fishflow publishes
     tasks = _table_with(page, ["task", "status", "seconds"])
     assert [r[:3] for r in tasks[1:]] == [["source", "ran", "1.25"], ["posture", "cached", "0"],
                                          ["position_table", "ran", "2.5"], ["render", "ran", "0.5"],
@@ -188,6 +189,61 @@ def test_report_holds_every_figure_table_and_missing_piece(run):
 
 def _svg_texts(svg: str) -> list[str]:
     return [html.unescape(t).replace("\xa0", " ").strip() for t in re.findall(r"<text[^>]*>([^<]*)</text>", svg)]
+
+
+def test_a_copied_store_keeps_its_dask_link(run, tmp_path):
+    """The record names the dask report by its path in the store it ran on; a copy of that store (the
+    original gone) still links its own copy, relatively."""
+    store, record = run
+    copy = tmp_path / "copied"
+    shutil.copytree(store.root, copy)
+    shutil.rmtree(store.root)
+    page = build_report(Store(copy), record, _flow())
+    dask = next(h for h in _parse(page).links if h.endswith("-dask-report.html"))
+    assert not Path(dask).is_absolute() and (page.parent / dask).resolve() == copy / "runs" / Path(dask).name
+    assert "not in this store" not in page.read_text()
+
+
+@pytest.mark.parametrize("value, shown", [(10420.0, "10,420"), (1.042e4, "10,420"), (float("nan"), "none"),
+                                          (0.9, "0.9"), (1.25, "1.25"), (3.7376496, "3.738"), (0.0123456, "0.01235"),
+                                          (2844, "2,844"), (0.0, "0"), (1e-5, "1.000e-05"), (-0.0663, "-0.0663"),
+                                          (float("inf"), "infinite"), (True, "True")])
+def test_numbers_are_shown_for_people(value, shown):
+    from fishflow.app.report import _num
+
+    assert _num(value) == shown
+
+
+def test_the_same_map_is_shown_once(run):
+    """The loops task's full and gated maps with loops marked repeat distance_map's figures: the page shows
+    each map once (Fig. 5a, 5b, and 5c the filtered map), and the captions carry the figures' numbers."""
+    store, record = run
+    for key, tid, names in (("1" * 24, "distance_map", ("png_full", "png_gated")),
+                            ("2" * 24, "loops", ("plot_map", "plot_full", "plot_gated"))):
+        _commit(store, tid, key, lambda s, names=names: [s.write_bytes(n, _png(k), kind="png")
+                                                          for k, n in enumerate(names)], {})
+        record["tasks"].append({"id": tid, "key": key, "status": "ran", "seconds": 1.0, "metrics": {}})
+    flow = _flow()
+    flow.tasks["distance_map"] = FlowTask("distance_map", "distance_map", {}, (), ("png_full", "png_gated"))
+    flow.tasks["loops"] = FlowTask("loops", "loops", {}, (), ("plot_map", "plot_full", "plot_gated"))
+    page = _parse(build_report(store, record, flow))
+    maps = [c for c in page.captions if "map" in c]
+    assert maps == ["Fig. 5a distance map D, Eq. 5 (darker: more alike) distance_map.png_full",
+                    "Fig. 5b gated map, Eq. 6 (white: pairs the gate skips) distance_map.png_gated",
+                    "Fig. 5c filtered map with the loops kept (red circles) loops.plot_map"], maps
+    assert "loops_plot_full.png" not in page.imgs and "distance_map_full.png" in page.imgs
+
+
+def test_every_metric_of_a_run_has_a_meaning_and_a_unit(synthetic_store):
+    """Each metric the default flow's tasks publish on the synthetic clip is explained in the report."""
+    from fishflow.app.report import METRICS
+
+    records = [json.loads(p.read_text()) for p in (synthetic_store / "runs").glob("*.json")]
+    published = {m for r in records for t in r.get("tasks", []) for m in (t.get("metrics") or {})}
+    missing = sorted(published - set(METRICS))
+    print(f"\n{len(published)} metrics published, {len(missing)} without a meaning and unit")
+    assert len(published) > 60 and missing == []
+    assert all(meaning and unit for meaning, unit in METRICS.values())
 
 
 @pytest.mark.parametrize("dot", [True, False], ids=["graphviz", "matplotlib"])
@@ -254,7 +310,7 @@ def test_report_says_plainly_what_is_missing(tmp_path):
         assert said in page, said
     assert "<img src=\"dag.svg\"" in page and page.count("<img") == 1
     record["dask_report"] = str(tmp_path / "gone.html")
-    assert "but the file is gone" in build_report(store, record).read_text()
+    assert "gone.html, but it is not in this store&#x27;s runs/ folder" in build_report(store, record).read_text()
     with pytest.raises(FishflowError, match="invalid report name '../x'"):
         build_report(store, dict(record, run="../x"))
 
@@ -370,7 +426,7 @@ def test_the_animation_plays_in_a_browser(tmp_path, browser):
               "tasks": [{"id": "render", "key": "d" * 24, "status": "ran", "seconds": 1.0}]}
     path = build_report(store, record, flow)
     page = _parse(path)
-    assert page.videos == ["render.video.mp4"] and "render.video.mp4" in page.links
+    assert page.videos == ["render_video.mp4"] and "render_video.mp4" in page.links
     browser.get(path.as_uri())
     state = browser.execute_async_script("""const done = arguments[arguments.length - 1];
         const v = document.querySelector('video');

@@ -36,19 +36,26 @@ __all__ = ["CAPTIONS", "TABLES", "build_report", "build_sweep_report"]
 CAPTIONS = {
     "posture.plot_area": "Fig. 4a motion area",
     "posture.plot_mode": "Fig. 4b swimming mode",
-    "posture.contact": "backbone contact sheet",
-    "distance_map.png_full": "Fig. 5 distance maps (full)",
-    "distance_map.png_gated": "Fig. 5 distance maps (gated)",
-    "loops.plot_map": "Fig. 5 filtered map with loops",
-    "loops.plot_full": "Fig. 5a distance map with loops",
-    "loops.plot_gated": "Fig. 5b gated map with loops",
+    "posture.contact": "Backbones of evenly spaced frames: each fish's outline, skeleton, B-spline and control "
+                       "points (the key under the sheet), labelled with its library row and motion area a",
+    "distance_map.png_full": "Fig. 5a distance map D, Eq. 5 (darker: more alike)",
+    "distance_map.png_gated": "Fig. 5b gated map, Eq. 6 (white: pairs the gate skips)",
+    "loops.plot_map": "Fig. 5c filtered map with the loops kept (red circles)",
+    "loops.plot_full": "Fig. 5a distance map D with the loops kept",
+    "loops.plot_gated": "Fig. 5b gated map with the loops kept",
     "loops.plot_arrows": "Fig. 7a loop displacements",
     "position_table.plot": "Fig. 7 position table displacements",
     "train_model.plot_loss": "Fig. 10 training error",
     "nn_play.plot": "Fig. 11 NN play",
     "plan.plot": "Fig. 12 hybrid play",
-    "synth_db.sheet": "synthetic fish database",
+    "render.mp4": "The hybrid play rendered on the clean tank (H.264)",
+    "render.gif": "Its GIF preview",
+    "synth_db.sheet": "Synthetic fish database: the median-area image of each swimming mode and heading",
 }
+# Figures left out of the page because another one shows the same thing: the full and gated maps with the
+# loops marked repeat Fig. 5a and 5b, and the loops are drawn on Fig. 5c. They stay in the store
+# (``fishflow export loops.plot_full --out FILE.png``).
+REPEATS = {"loops.plot_full": "distance_map.png_full", "loops.plot_gated": "distance_map.png_gated"}
 # Table outputs shown as a preview of their first rows.
 TABLES = {"position_table.table": "Position table (loops by quadrant of displacement)"}
 TABLE_HELP = {"position_table.table": "Each transition endpoint and the next one that playing on reaches (every "
@@ -78,10 +85,23 @@ def _e(x) -> str:
 
 
 def _num(v) -> str:
+    """A number as people read it: 4 significant digits, thousands grouped, no exponent between 0.001 and
+    10^15, and "none" for a missing value (NaN)."""
     if isinstance(v, (bool, np.bool_)):
         return str(bool(v))
+    if isinstance(v, (int, np.integer)):
+        return f"{int(v):,}"
     if isinstance(v, (float, np.floating)):
-        return format(float(v), ".4g")
+        v = float(v)
+        if math.isnan(v):
+            return "none"
+        if math.isinf(v):
+            return "infinite" if v > 0 else "minus infinite"
+        if v == 0 or 1e-3 <= abs(v) < 1e15:
+            digits = max(0, 3 - math.floor(math.log10(abs(v)))) if v else 0
+            text = f"{round(v, digits):,.{digits}f}"
+            return text.rstrip("0").rstrip(".") if "." in text else text
+        return format(v, ".3e")
     return str(v)
 
 
@@ -185,68 +205,99 @@ def _draw_dag_layers(g: nx.DiGraph, tasks: dict, path: Path) -> None:
         fig.savefig(path, format="svg")
 
 
-# What the metrics the tasks publish mean (fractions are 0-1, lengths px unless said).
-METRIC_HELP = {
-    "frames_with_fish": "fraction of frames with at least one fish blob",
-    "blobs_per_frame": "blobs per frame, on average",
-    "valid_fraction": "fraction of library rows measurable (the fish found whole, not merged, off the wall)",
-    "mask_iou_median": "median mask IoU against the synthetic ground truth",
-    "centroid_err_median": "median centroid error against the ground truth, px",
-    "tracks": "fish tracks found", "sprite_size": "sprite side, px", "body_length": "fish body length, px",
-    "heading_jump_frames": "tracked frames that posture found unmeasurable",
-    "n_rows": "feature vectors (measurable frames)", "feature_size": "values per feature vector",
-    "tile": "tile side of the distance map, rows",
-    "work_saved": "fraction of pair-distance work the Eq. 6 gate skipped",
-    "pairs_passing_gate": "fraction of frame pairs that pass the Eq. 6 gate",
-    "typical_consecutive": "median distance between consecutive frames",
-    "loops_full": "loops found on the full (ungated) map", "n_loops": "video loops kept",
-    "gated_recall_of_full_passing": "fraction of the full map's loops that pass the gate also found on the "
-                                    "gated map",
-    "gated_extra": "loops found on the gated map only",
-    "loops_full_passing_gate": "loops of the full map whose filtered cost passes the gate",
-    "gated_cells_filled": "gated-out cells around gated candidates read from the full map",
-    "cost_in_consecutive_range": "fraction of loops whose jump cost lies within the consecutive-frame range",
-    "quadrants_covered": "quadrants (of 4) the position table reaches",
-    "train_seconds": "training time, s", "samples": "training samples",
-    "loss_epoch20_over_final": "training loss at epoch 20 over the final loss",
-    "images": "images in the database", "modes": "swimming modes present",
-    "orientation_coverage": "fraction of the 24 orientation bins x 3 modes with an image",
-    "goals": "goals set", "goals_reached": "fraction of goals reached (within a body length)",
-    "trials": "random chases run", "trials_reached": "fraction of random chases that reached their goal",
-    "trials_frames_outside_legal": "frames outside the legal area, over all chases",
-    "trials_frames_per_straight_max": "worst chase: frames played over the frames a straight swim at mean "
-                                      "speed would take",
-    "frames": "frames played", "frames_outside_legal": "frames outside the legal area",
-    "video_share": "fraction of frames played from video loops (the rest: neural-network mode)",
-    "mode_switches": "switches between video-loop and neural-network mode", "seams": "seams (jumps) played",
-    "gateways": "gateways found", "images_with_gateway": "fraction of synthetic images with a gateway",
-    "threshold": "gateway distance threshold", "video_nodes_kept": "video frames in the transition graph",
-    "video_nodes_cut": "video frames cut off (dead ends)", "loops_cut": "loops cut off (dead ends)",
-    "edges": "edges of the transition graph",
-    "consecutive_p95": "95th percentile of the change between consecutive source frames (the source video "
-                       "playing on), grey levels",
-    "ks_speed": "two-sample KS statistic of per-frame speed, play list against the source's consecutive "
-                "frames (0 = same distribution)",
-    "ks_turn": "two-sample KS statistic of per-frame |turn rate|, play list against the source's",
-    "speed_median": "median speed of the play list, px/frame",
-    "turn_median": "median |turn rate| of the play list, deg/frame",
-    "source_speed_median": "median speed of the source fish, px/frame",
-    "source_turn_median": "median |turn rate| of the source fish, deg/frame",
-    "library_rows": "fish images in the source library (every valid frame of every track used)",
-    "runs": "runs of consecutive frames in the library (one fish each)",
-    "fish_in_library": "tracks that contribute frames to the library",
-    "n_transitions": "transitions kept: loops and jumps between runs",
-    "transitions_between_runs": "transitions from one run (fish) of the library to another",
-    "rotation_abs_median": "median turn a transition applies to what follows, deg",
-    "seam_worst": "largest change at a seam", "seams_within_p95": "fraction of seams no more visible than "
-                                                                 "consecutive_p95",
-    **{f"quadrant_{q}": f"position-table entries in quadrant {q}" for q in range(1, 5)},
+# What each metric the tasks publish means, and its unit. "fraction" is 0-1; "distance" is the feature
+# distance of Eq. 5 (grey levels per pixel of a sprite); a test keeps every metric of a run listed here.
+FRACTION, COUNT, DISTANCE = "fraction", "count", "feature distance"
+METRICS = {
+    "polarity_votes_light": ("sampled frames in which the fish looked lighter than the tank", "frames"),
+    "polarity_votes_dark": ("sampled frames in which the fish looked darker than the tank", "frames"),
+    "polarity_light": ("segmented as a light fish on a dark tank (1) or dark on light (0)", "yes/no"),
+    "frames_with_fish": ("frames with at least one fish blob", FRACTION),
+    "blobs_per_frame": ("blobs per frame, on average", "blobs"),
+    "valid_fraction": ("library rows measurable (the fish found whole, not merged, off the wall)", FRACTION),
+    "mask_iou_median": ("median mask IoU against the synthetic ground truth", FRACTION),
+    "centroid_err_median": ("median centroid error against the ground truth", "px"),
+    "heading_err_median": ("median heading error against the ground truth", "deg"),
+    "heading_err_p95": ("95th percentile of the heading error against the ground truth", "deg"),
+    "head_tail_swaps": ("frames whose head and tail are swapped against the ground truth", FRACTION),
+    "mode_agreement": ("frames whose swimming mode equals the ground truth's (where it holds 3 frames)", FRACTION),
+    "area_bend_spearman": ("rank correlation of the motion area with the true body bend", "Spearman rho"),
+    "tracks": ("fish tracks found", COUNT), "sprite_size": ("sprite side", "px"),
+    "body_length": ("fish body length", "px"),
+    "heading_jump_frames": ("tracked frames that posture found unmeasurable", "frames"),
+    "n_rows": ("feature vectors (measurable frames)", COUNT), "feature_size": ("values per feature vector", COUNT),
+    "tile": ("tile side of the distance map", "rows"),
+    "work_saved": ("pair-distance work the Eq. 6 gate skipped", FRACTION),
+    "pairs_passing_gate": ("frame pairs that pass the Eq. 6 gate", FRACTION),
+    "typical_consecutive": ("median distance between consecutive frames where the fish moves", DISTANCE),
+    "loops_full": ("loops found on the full (ungated) map", COUNT), "n_loops": ("video loops kept", COUNT),
+    "gated_recall_of_full_passing": ("the full map's loops that pass the gate also found on the gated map",
+                                     FRACTION),
+    "gated_extra": ("loops found on the gated map only", COUNT),
+    "loops_full_passing_gate": ("loops of the full map whose filtered cost passes the gate", COUNT),
+    "gated_cells_filled": ("gated-out cells around gated candidates read from the full map", "cells"),
+    "cost_in_consecutive_range": ("loops whose jump cost lies within the consecutive-frame range", FRACTION),
+    "quadrants_covered": ("quadrants (of 4) the position table reaches", COUNT),
+    "train_seconds": ("training time", "s"), "samples": ("training samples", COUNT),
+    "n_train": ("samples the network was trained on", COUNT),
+    "n_val": ("samples held out to validate the network", COUNT),
+    "rmse_area_model": ("error of the network's predicted motion area on the held-out samples (RMSE)",
+                        "motion area"),
+    "rmse_area_persistence": ("the same error when the state is taken not to change (a baseline)", "motion area"),
+    "rmse_area_linear": ("the same error of a least-squares linear model (a baseline)", "motion area"),
+    "mode_acc_model": ("held-out samples whose rounded predicted mode is right", FRACTION),
+    "mode_acc_persistence": ("the same when the mode is taken not to change (a baseline)", FRACTION),
+    "mode_acc_linear": ("the same for a least-squares linear model (a baseline)", FRACTION),
+    "loss_epoch20_over_final": ("training loss at epoch 20 over the final loss", "ratio"),
+    "images": ("images in the database", COUNT), "modes": ("swimming modes present", COUNT),
+    "orientation_coverage": ("of the 24 orientation bins x 3 modes, those with an image", FRACTION),
+    "goals": ("goals set", COUNT), "goals_reached": ("goals reached (within a body length)", FRACTION),
+    "trials": ("random chases run", COUNT), "trials_reached": ("random chases that reached their goal", FRACTION),
+    "trials_frames_outside_legal": ("frames outside the legal area, over all chases", "frames"),
+    "trials_frames_per_straight_max": (("worst chase: frames played over the frames a straight swim at mean speed "
+                                        "would take"), "ratio"),
+    "frames": ("frames played", "frames"), "frames_outside_legal": ("frames outside the legal area", "frames"),
+    "video_share": ("frames played from video loops (the rest: neural-network mode)", FRACTION),
+    "mode_switches": ("switches between video-loop and neural-network mode", COUNT),
+    "seams": ("seams (jumps) played", COUNT),
+    "gateways": ("gateways found", COUNT), "images_with_gateway": ("synthetic images with a gateway", FRACTION),
+    "threshold": ("gateway distance threshold", DISTANCE),
+    "video_nodes_kept": ("video frames in the transition graph", "frames"),
+    "video_nodes_cut": ("video frames cut off (dead ends)", "frames"),
+    "loops_cut": ("loops cut off (dead ends)", COUNT), "edges": ("edges of the transition graph", COUNT),
+    "consecutive_p95": (("95th percentile of the change between consecutive source frames (the source video "
+                         "playing on)"), "grey levels"),
+    "ks_speed": (("two-sample KS statistic of per-frame speed, play list against the source's consecutive "
+                  "frames (0 = same distribution)"), "KS statistic"),
+    "ks_turn": ("two-sample KS statistic of per-frame |turn rate|, play list against the source's",
+                "KS statistic"),
+    "speed_median": ("median speed of the play list", "px/frame"),
+    "turn_median": ("median |turn rate| of the play list", "deg/frame"),
+    "source_speed_median": ("median speed of the source fish", "px/frame"),
+    "source_turn_median": ("median |turn rate| of the source fish", "deg/frame"),
+    "library_rows": ("fish images in the source library (every valid frame of every track used)", "rows"),
+    "runs": ("runs of consecutive frames in the library (one fish each)", COUNT),
+    "fish_in_library": ("tracks that contribute frames to the library", COUNT),
+    "n_transitions": ("transitions kept: loops and jumps between runs", COUNT),
+    "transitions_between_runs": ("transitions from one run (fish) of the library to another", COUNT),
+    "rotation_abs_median": ("median turn a transition applies to what follows", "deg"),
+    "seam_worst": ("largest change at a seam", "grey levels"),
+    "seams_within_p95": ("seams no more visible than consecutive_p95", FRACTION),
+    **{f"quadrant_{q}": (f"position-table entries in quadrant {q}", COUNT) for q in range(1, 5)},
 }
+METRIC_HELP = {k: meaning for k, (meaning, _) in METRICS.items()}
 
 
 # ------------------------------------------------------------------ the run report
+def _file_name(tid, name, kind) -> str:
+    """``render.mp4``, ``distance_map_full.png``, ``posture_plot_area.png``: the task, then the output's
+    name less its kind (the file's suffix says it), joined by underscores."""
+    words = [w for w in name.split("_") if w != kind]
+    return "_".join([tid, *words]) + f".{kind}"
+
+
 def _copy_output(committed, tid, name, kind, out: Path) -> str:
-    fname = f"{tid}.{name}.{kind}"
+    fname = _file_name(tid, name, kind)
     (out / fname).write_bytes(committed.bytes(name))
     return fname
 
@@ -325,8 +376,12 @@ def _run_page(store, record, flow, out: Path) -> None:
 
     body.append("<h2 id=\"figures\">Figures</h2>")
     figures, media = [], []
+    shown = {f"{_run_name(flow, tid) or tid}.{name}" for tid, obj in committed.items()
+             for name in obj.meta.get("outputs", {})}
     for tid, obj in committed.items():
         for name, kind in obj.meta.get("outputs", {}).items():
+            if REPEATS.get(f"{_run_name(flow, tid) or tid}.{name}") in shown:
+                continue
             if kind == "png":
                 src = _copy_output(obj, tid, name, kind, out)
                 figures.append(f"<figure><a href=\"{_e(src)}\" title=\"full size\"><img src=\"{_e(src)}\" "
@@ -375,9 +430,9 @@ def _run_page(store, record, flow, out: Path) -> None:
     body += media or [_missing("No task of this run rendered an animation (gif or mp4 output).")]
 
     body.append("<h2 id=\"metrics\">Metrics</h2>")
-    rows = [(tid, m, v, METRIC_HELP.get(m, "")) for tid, t in tasks.items()
+    rows = [(tid, m, v, *METRICS.get(m, ("", ""))) for tid, t in tasks.items()
             for m, v in (t.get("metrics") or {}).items()]
-    body.append(_table(("task", "metric", "value", "meaning"), rows, numeric=(2,)) if rows
+    body.append(_table(("task", "metric", "value", "meaning", "unit"), rows, numeric=(2,)) if rows
                 else _missing("No task of this run reported metrics."))
 
     body += _params_section(record)
@@ -390,7 +445,8 @@ def _run_page(store, record, flow, out: Path) -> None:
         body.append(f"<p><a href=\"../../{_e(rel)}\">{_e(rel[5:])}</a> (task stream, worker profile "
                     "and bandwidth of this run)</p>")
     elif dask:
-        body.append(_missing(f"The run wrote a dask performance report to {dask}, but the file is gone."))
+        body.append(_missing(f"The run wrote a dask performance report, {str(dask).rsplit('/', 1)[-1]}, but it is "
+                             "not in this store's runs/ folder."))
     else:
         body.append(_missing("No dask performance report: it is written only when the run uses a "
                              "dask distributed scheduler."))
@@ -400,13 +456,10 @@ def _run_page(store, record, flow, out: Path) -> None:
 
 def _stored_file(store, location, sub: str) -> str | None:
     """``<sub>/<name>`` when ``location`` is that file of ``store`` and it exists; else None."""
-    location = str(location)
-    rel = f"{sub}/{location.replace(os.sep, '/').rsplit('/', 1)[-1]}"
-    if not store.has_file(rel):
-        return None
-    here = store.file_location(rel)
-    same = location == here or ("://" not in location + here and Path(location).resolve() == Path(here).resolve())
-    return rel if same else None
+    # by name only: a record holds the file's name under <sub>/ (older ones its full path), so a store that
+    # was copied or moved still finds it; the name holds the run id, so it is this run's
+    rel = f"{sub}/{str(location).replace(os.sep, '/').rsplit('/', 1)[-1]}"
+    return rel if store.has_file(rel) else None
 
 
 # ------------------------------------------------------------------ the sweep report
