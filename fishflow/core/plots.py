@@ -35,13 +35,18 @@ def to_png(fig) -> bytes:
     return buf.getvalue()
 
 
-def series_png(x, y, *, title, ylabel, xlabel="frame", step=False, yticks=None) -> bytes:
-    """One series over frames (the paper's Fig. 4)."""
-    fig, ax = plt.subplots(figsize=(9, 2.8))
+def series_png(x, y, *, title, ylabel, xlabel="frame", step=False, yticks=None, yticklabels=None) -> bytes:
+    """One series over frames (the paper's Fig. 4); ``yticklabels`` names the ``yticks`` (a coded value
+    such as the swimming mode reads as its name)."""
+    fig, ax = plt.subplots(figsize=(7, 2.6))
     (ax.step if step else ax.plot)(x, y, lw=0.8, color="#1f5fa8")
-    ax.set(title=title, xlabel=xlabel, ylabel=ylabel)
+    ax.set_title(title, fontsize=12)
+    ax.set_xlabel(xlabel, fontsize=11)
+    ax.set_ylabel(ylabel, fontsize=11)
     if yticks is not None:
-        ax.set_yticks(yticks)
+        ax.set_yticks(yticks, yticklabels)
+        ax.set_ylim(min(yticks) - 0.3, max(yticks) + 0.3)
+    ax.tick_params(labelsize=10)
     ax.grid(alpha=0.3)
     return to_png(fig)
 
@@ -85,7 +90,7 @@ def arrows_png(dx, dy, *, title) -> bytes:
 def trajectory_png(x, y, *, goals, legal, mode=None, title, size=None, reach=None) -> bytes:
     """A fish path with goals A, B, C ... and the legal area (Figs. 11-12); colour by mode if given;
     ``reach`` (px, one body length): the circle around each goal within which it counts as reached."""
-    fig, ax = plt.subplots(figsize=(8.6, 5.5))
+    fig, ax = plt.subplots(figsize=(7, 6))
     x, y = np.asarray(x, float), np.asarray(y, float)
     if mode is None:
         ax.plot(x, y, lw=1.2, color="#1f5fa8", label="fish path")
@@ -93,7 +98,8 @@ def trajectory_png(x, y, *, goals, legal, mode=None, title, size=None, reach=Non
         mode = np.asarray(mode)
         for name, colour in (("video", "#1f5fa8"), ("nn", "#e0301e")):
             sel = np.where(mode == name, 1.0, np.nan)
-            ax.plot(x * sel, y * sel, lw=1.6, color=colour, label=f"{name} mode")
+            ax.plot(x * sel, y * sel, lw=1.6, color=colour,
+                    label="video loops" if name == "video" else "neural network")
     x0, y0, x1, y1 = legal
     ax.add_patch(plt.Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, ls="--", color="#666",
                                label="legal area"))
@@ -101,16 +107,20 @@ def trajectory_png(x, y, *, goals, legal, mode=None, title, size=None, reach=Non
         ax.plot(gx, gy, "o", color="#f0a000", ms=9, label="goal" if k == 0 else None)
         if reach:
             ax.add_patch(plt.Circle((gx, gy), reach, fill=False, color="#f0a000", lw=1,
-                                    label="reached within this (1 body length)" if k == 0 else None))
+                                    label="reached within (1 body length)" if k == 0 else None))
         ax.text(gx + 6, gy - 6, chr(ord("A") + k % 26), fontsize=12, weight="bold")
     if len(x):
         ax.plot(x[0], y[0], "s", color="k", ms=6, label="start")
-    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8, frameon=False)  # off the tank
+    # under the tank, in rows: beside it, the legend took a third of the width and shrank the tank
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=3, fontsize=10, frameon=False)
+    ax.tick_params(labelsize=10)
     if size is not None:
         ax.set_xlim(0, size[0])
         ax.set_ylim(size[1], 0)
     else:
         ax.invert_yaxis()
     ax.set_aspect("equal")
-    ax.set(title=title, xlabel="x (px)", ylabel="y (px)")
+    ax.set_title(title, fontsize=12)
+    ax.set_xlabel("x (px)", fontsize=11)
+    ax.set_ylabel("y (px)", fontsize=11)
     return to_png(fig)

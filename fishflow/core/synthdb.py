@@ -156,36 +156,48 @@ def build_db(rgba, motion, frames, *, min_per_cell=1):
     return db, table
 
 
-def contact_sheet_png(db_rgba, table):
-    """PNG bytes: one row per mode, one column per orientation bin (median-area image).
+def contact_sheet_png(db_rgba, table, *, per_row=12):
+    """PNG bytes: the median-area image of each swimming mode and orientation bin, one band of
+    ``per_row`` bins per row (the 24 bins in one row would be too wide to read at page size), a row per
+    mode in each band, each band headed by its headings in degrees.
 
-    Sprites are taken as BGR + alpha (OpenCV order) and composited over light grey.
+    Sprites are taken as BGR + alpha (OpenCV order) and composited over light grey; a missing cell stays
+    grey.
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    modes = [m for m in MODES if np.any(table["mode"] == m)]
+    modes = [m for m in MODES if np.any(table["mode"] == m)] or [0]
     S = db_rgba.shape[1]
-    sheet = np.full((max(len(modes), 1) * S, N_BINS * S, 3), 0.85)
+    bands = -(-N_BINS // per_row)
+    rows = bands * len(modes)
+    sheet = np.full((rows * S, per_row * S, 3), 0.85)
     for i, m in enumerate(modes):
         for b in range(N_BINS):
-            rows = np.flatnonzero((table["mode"] == m) & (table["orientation_bin"] == b))
-            if len(rows) == 0:
+            sel = np.flatnonzero((table["mode"] == m) & (table["orientation_bin"] == b))
+            if len(sel) == 0:
                 continue
-            r = rows[np.argsort(table["motion_area"][rows], kind="stable")[len(rows) // 2]]
+            r = sel[np.argsort(table["motion_area"][sel], kind="stable")[len(sel) // 2]]
             img = db_rgba[table["image"][r]].astype(float) / 255.0
             a = img[..., 3:4]
-            cell = sheet[i * S:(i + 1) * S, b * S:(b + 1) * S]
+            row, col = (b // per_row) * len(modes) + i, b % per_row
+            cell = sheet[row * S:(row + 1) * S, col * S:(col + 1) * S]
             cell[:] = img[..., 2::-1] * a + cell * (1 - a)
-    fig = Figure(figsize=(N_BINS * 0.6, max(len(modes), 1) * 0.8 + 0.8), dpi=100)
+    fig = Figure(figsize=(7, 0.5 * rows + 1.1), dpi=100)
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
     ax.imshow(sheet, interpolation="nearest")
-    ax.set_xticks((np.arange(N_BINS) + 0.5) * S, [str(b) for b in range(N_BINS)], fontsize=6)
-    names = {1: "left", 0: "straight", -1: "right"}
-    ax.set_yticks((np.arange(len(modes)) + 0.5) * S, [names[m] for m in modes], fontsize=7)
-    ax.set_xlabel("orientation bin (15 deg each, counter-clockwise from +x)", fontsize=7)
-    fig.tight_layout()
+    names = {1: "turning left", 0: "straight", -1: "turning right"}
+    ax.set_yticks((np.arange(rows) + 0.5) * S, [names[modes[r % len(modes)]] for r in range(rows)], fontsize=10)
+    ax.set_xticks([])
+    for k in range(bands):  # each band's headings, so the sheet reads without counting columns
+        for c in range(min(per_row, N_BINS - k * per_row)):
+            ax.text((c + 0.5) * S, k * len(modes) * S + 1, f"{(k * per_row + c) * 360 // N_BINS}°", ha="center",
+                    va="top", fontsize=8, color="#222")
+    for k in range(1, bands):
+        ax.axhline(k * len(modes) * S - 0.5, color="white", lw=3)
+    ax.set_title("Synthetic fish database: one image per mode and heading", fontsize=12)
+    ax.set_xlabel("heading (orientation bin x 15°, counter-clockwise from +x)", fontsize=10)
     buf = io.BytesIO()
-    fig.savefig(buf, format="png")
+    fig.savefig(buf, format="png", bbox_inches="tight", pad_inches=0.05)
     return buf.getvalue()

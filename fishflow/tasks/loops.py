@@ -138,7 +138,7 @@ def distance_map(ctx):
     ctx.metric("pairs_passing_gate", pair_pass)
     scale, _ = consecutive_scale(D, frames, ctx.input("motion"))
     ctx.metric("typical_consecutive", scale)
-    ctx.out.write_bytes("png_full", plots.map_png(D, title="Distance map, Eq. 5 (Fig. 5a)"))
+    ctx.out.write_bytes("png_full", plots.map_png(D, title="Distance map D, Eq. 5 (Fig. 5a)"))
     ctx.out.write_bytes("png_gated", plots.map_png(G, title=f"Gated map, Eq. 6 (Fig. 5b): {saved:.0%} work saved"))
 
 
@@ -200,7 +200,8 @@ def loops_task(ctx):
         ctx.metric("cost_in_consecutive_range", float(np.mean((table["cost"] >= cons.min())
                                                               & (table["cost"] <= cons.max()))))
     marks = np.array([[row[e] + 1, row[s]] for s, e in zip(table["start"], table["end"])]).reshape(-1, 2)
-    ctx.out.write_bytes("plot_map", plots.map_png(Dp, title=f"Filtered map with {n} loops (Fig. 5)", marks=marks))
+    ctx.out.write_bytes("plot_map", plots.map_png(Dp, title=f"Filtered map with the {n} loops kept (Fig. 5c)",
+                                                  marks=marks))
     ctx.out.write_bytes("plot_full", plots.map_png(D, title=f"Distance map, Eq. 5, with {n} loops (Fig. 5a)",
                                                    marks=marks))
     ctx.out.write_bytes("plot_gated", plots.map_png(G, title=f"Gated map, Eq. 6, with {n} loops (Fig. 5b)",

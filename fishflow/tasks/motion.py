@@ -56,13 +56,29 @@ def _contact_sheet(frames_loc, labels_loc, motion, fish, backbone, ctrl, picks, 
         pad = cv2.copyMakeBorder(img, half, half, half, half, cv2.BORDER_CONSTANT, value=(40, 40, 40))
         crop = pad[y0 + half:y0 + 3 * half, x0 + half:x0 + 3 * half]
         crop = cv2.resize(crop, (cell, cell), interpolation=cv2.INTER_NEAREST)
-        cv2.putText(crop, f"{f} a={motion['motion_area'][f]:+.3f}", (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.38,
-                    (255, 255, 255), 1, cv2.LINE_AA)
+        label = f"{f} a={motion['motion_area'][f]:+.3f}"
+        (tw, th), _ = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)
+        cv2.rectangle(crop, (0, 0), (tw + 6, th + 8), (40, 40, 40), -1)  # legible on a light tank
+        cv2.putText(crop, label, (3, th + 3), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
         tiles.append(crop)
     while len(tiles) % 4:
         tiles.append(np.full_like(tiles[0], 40))
     rows = [np.hstack(tiles[i:i + 4]) for i in range(0, len(tiles), 4)]
-    return cv2.imencode(".png", np.vstack(rows))[1].tobytes()
+    return cv2.imencode(".png", np.vstack([*rows, _contact_key(rows[0].shape[1])]))[1].tobytes()
+
+
+def _contact_key(width):
+    """The strip under the contact sheet that says what its colours and labels are."""
+    key = np.full((58, width, 3), 255, np.uint8)
+    x = 6
+    for colour, name in (((0, 200, 255), "blob outline"), ((255, 80, 0), "skeleton"), ((0, 0, 230), "B-spline"),
+                         ((0, 160, 0), "control points"), ((0, 0, 255), "head")):
+        cv2.circle(key, (x + 6, 14), 5, colour, -1, cv2.LINE_AA)
+        cv2.putText(key, name, (x + 15, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (30, 30, 30), 1, cv2.LINE_AA)
+        x += 22 + cv2.getTextSize(name, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)[0][0]
+    cv2.putText(key, "label: library row, a = its signed motion area (Fig. 4a)", (6, 45), cv2.FONT_HERSHEY_SIMPLEX,
+                0.45, (30, 30, 30), 1, cv2.LINE_AA)
+    return key
 
 
 def truth_metrics(motion, truth, *, stable=3) -> dict:
@@ -124,7 +140,8 @@ def posture_task(ctx):
     ctx.out.write_bytes("plot_area", plots.series_png(frames, motion["motion_area"], title="Motion area (Fig. 4a)",
                                                       ylabel="motion area / length²"))
     ctx.out.write_bytes("plot_mode", plots.series_png(frames, motion["mode"], title="Swimming mode (Fig. 4b)",
-                                                      ylabel="mode", step=True, yticks=[-1, 0, 1]))
+                                                      ylabel="swimming mode", step=True, yticks=[-1, 0, 1],
+                                                      yticklabels=["turning right", "straight", "turning left"]))
     good = np.flatnonzero(motion["valid"])
     picks = good[np.linspace(0, len(good) - 1, min(p.contact_frames, len(good))).astype(int)] if len(good) else []
     sheet = cv2.imencode(".png", np.full((16, 16, 3), 40, np.uint8))[1].tobytes()

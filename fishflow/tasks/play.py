@@ -147,7 +147,7 @@ def plan(ctx):
                                                   else np.int64) for k in ("frame", "to", "via", "reason")})
     ctx.out.write_bytes("plot", plots.trajectory_png(play["x"], play["y"], goals=goals, legal=legal,
                                                      mode=np.asarray(play["mode"]),
-                                                     title="Hybrid play (Fig. 12): video / NN mode",
+                                                     title="Hybrid play (Fig. 12): video loops and neural network",
                                                      size=(info["width"], info["height"]), reach=length))
     reached, spent = goal_report(play, goals, length)
     x0, y0, x1, y1 = legal
