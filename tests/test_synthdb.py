@@ -119,4 +119,6 @@ def test_contact_sheet_png_decodes():
     db, table = synthdb.build_db(rgba, m, [0, 1])
     img = cv2.imdecode(np.frombuffer(synthdb.contact_sheet_png(db, table), np.uint8),
                        cv2.IMREAD_COLOR)
-    assert img is not None and img.shape[1] == 24 * 60 and img.std() > 5
+    # two bands of 12 headings: at most 720 px wide, shown near full size on a report page (one row of
+    # 24 was 1440 px, shrunk to unreadable)
+    assert img is not None and 500 <= img.shape[1] <= 720 and img.shape[0] < img.shape[1] and img.std() > 5
