@@ -27,7 +27,7 @@ from ..core import bundle as bd
 from ..core import graph as gr
 from ..errors import FishflowError
 
-__all__ = ["export_bundle", "write_bundle", "source_motion_rates"]
+__all__ = ["export_bundle", "source_motion_rates", "write_bundle"]
 
 STATIC = Path(__file__).with_name("bundle_static")
 NEED = ("background", "source", "sprites", "posture", "train_model", "synth_db", "graph")
@@ -146,7 +146,7 @@ def write_bundle(out, *, G, motion, sprites, db_sprites, plate, weights, info, l
                    "atlas_pages": len(pages)},
         "onnx": {"input": "x (n, 4) float32: motion_area, mode, displacement_px, turn_deg",
                  "output": "y (n, 2) float32: motion_area, mode after model_delta_frames",
-                 "max_abs_diff_vs_numpy": diff, "checked_inputs": int(len(X))},
+                 "max_abs_diff_vs_numpy": diff, "checked_inputs": len(X)},
     }
     out.mkdir(parents=True, exist_ok=True)
     texts = {"manifest.json": json.dumps(manifest, indent=1), "atlas.json": bd.dumps(atlas),

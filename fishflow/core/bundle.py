@@ -36,8 +36,19 @@ import numpy as np
 
 from .geometry import angle_diff, screen_angle, unit_vector
 
-__all__ = ["pack_atlas", "atlas_json", "graph_json", "policy_tables", "policy_json", "onnx_model",
-           "onnx_check", "TableClient", "SWIM", "FORMAT", "FORMAT_VERSION"]
+__all__ = [
+    "FORMAT",
+    "FORMAT_VERSION",
+    "SWIM",
+    "TableClient",
+    "atlas_json",
+    "graph_json",
+    "onnx_check",
+    "onnx_model",
+    "pack_atlas",
+    "policy_json",
+    "policy_tables",
+]
 
 FORMAT, FORMAT_VERSION = "fishflow-bundle", 1
 SWIM = -1  # best_edge of a database node that swims on (no graph edge)
