@@ -204,7 +204,7 @@ def test_a_copied_store_keeps_its_dask_link(run, tmp_path):
     assert "not in this store" not in page.read_text()
 
 
-@pytest.mark.parametrize("value, shown", [(10420.0, "10,420"), (1.042e4, "10,420"), (float("nan"), "none"),
+@pytest.mark.parametrize("value, shown", [(1.042e4, "10,420"), (float("nan"), "none"),
                                           (0.9, "0.9"), (1.25, "1.25"), (3.7376496, "3.738"), (0.0123456, "0.01235"),
                                           (2844, "2,844"), (0.0, "0"), (1e-5, "1.000e-05"), (-0.0663, "-0.0663"),
                                           (float("inf"), "infinite"), (True, "True")])
@@ -439,3 +439,57 @@ def test_the_animation_plays_in_a_browser(tmp_path, browser):
         v.load();""")
     assert state[1] is None and state[0] == 4 and state[2] == 64, state
     assert abs(state[3] - 0.8) < 0.05 and state[4] >= 15, state
+
+
+def _plays(browser, page):
+    """Open ``page`` and play its first video to the end: (readyState, error code, width, duration, frames
+    decoded)."""
+    browser.get(page.as_uri())
+    return browser.execute_async_script("""const done = arguments[arguments.length - 1];
+        const v = document.querySelector('video');
+        v.preload = 'auto'; v.muted = true; v.loop = false; v.playbackRate = 4;
+        const report = () => done([v.readyState, v.error ? v.error.code : null, v.videoWidth, v.duration,
+                                   v.getVideoPlaybackQuality().totalVideoFrames]);
+        v.onerror = report;
+        v.onended = report;
+        v.oncanplaythrough = () => { v.oncanplaythrough = null; v.play(); };
+        v.load();""")
+
+
+@pytest.mark.slow
+def test_export_after_a_run_with_values_and_its_videos_play(synthetic_store, browser, tmp_path):
+    """The issue's steps: `fishflow run render -S plan.goals=...`, then `fishflow export render.mp4 --out
+    x.mp4` without the -S; the mp4 and the report's video play in Chromium (readyState 4, the play's
+    duration, frames decoded)."""
+    import os
+
+    from conftest import fishflow
+
+    store = tmp_path / "store"  # a copy of hard links: this test's run leaves the shared store's newest run be
+    shutil.copytree(synthetic_store, store, copy_function=os.link)
+    fishflow("run", "render", "-S", "plan.goals=[[100,80],[500,300],[200,400]]", store=store, check=0)
+    fishflow("export", "render.mp4", "--out", str(tmp_path / "x.mp4"), store=store, check=0)
+    frames = len(committed_play(store))
+    (tmp_path / "x.html").write_text('<!DOCTYPE html><video src="x.mp4"></video>')
+    state = _plays(browser, tmp_path / "x.html")
+    print(f"\nexported mp4 in Chromium: readyState {state[0]}, {state[2]} px wide, {state[3]:.2f} s, "
+          f"{state[4]} frames decoded of {frames}")
+    assert state[1] is None and state[0] == 4 and state[2] == 640 and abs(state[3] - frames / 25) < 0.1, state
+    assert state[4] >= frames // 2, state  # at 4x speed a browser may drop some; it decoded the clip
+    p = fishflow("report", store=store, check=0)
+    page = Path(p.stdout.strip().rpartition("report: ")[2])
+    state = _plays(browser, page)
+    print(f"report's video: readyState {state[0]}, {state[3]:.2f} s, {state[4]} frames decoded")
+    assert state[1] is None and state[0] == 4 and abs(state[3] - frames / 25) < 0.1 and state[4] >= frames // 2
+    browser.set_window_size(1280, 900)
+    height = browser.execute_script("return document.documentElement.scrollHeight")
+    browser.set_window_size(1280, min(int(height) + 100, 12000))
+    browser.save_screenshot(str(tmp_path / "report_screenshot.png"))
+    browser.set_window_size(1280, 900)
+
+
+def committed_play(store):
+    from conftest import run_record
+
+    rec = run_record(store)
+    return Store(store).committed("plan", rec["by_id"]["plan"]["key"]).table("play")["frame"]
