@@ -35,9 +35,10 @@ def test_report_of_the_default_run_renders(synthetic_store, browser, tmp_path): 
     imgs, figures = _open(browser, Path(path))
     names = " ".join(src for src, _ in imgs)
     print(r.stdout, names)
-    for fig in ("posture.plot_area", "posture.plot_mode", "distance_map.png_full", "loops.plot_map",
-                "position_table.plot", "train_model.plot_loss", "plan.plot", "render.gif"):
-        assert fig in names, (fig, names)
+    for fig in ("posture_plot_area.png", "posture_plot_mode.png", "distance_map_full.png", "loops_plot_map.png",
+                "position_table_plot.png", "train_model_plot_loss.png", "plan_plot.png", "render.gif"):
+        assert fig in names.split(), (fig, names)
+    assert "loops_plot_full.png" not in names  # the same map as distance_map_full.png
     height = browser.execute_script("return document.documentElement.scrollHeight")
     browser.set_window_size(1280, min(int(height) + 200, 8000))
     browser.save_screenshot(str(tmp_path / "report_default_run.png"))
