@@ -67,6 +67,12 @@ distance:
   gated_tile: 64      # tile side of the gated map, rows (smaller tiles skip more failing pairs)
   area_threshold: 0.02  # Eq. 6-c: largest motion-area difference of a compared pair (area / length^2)
   filter_m: 2         # dynamics filter half-window m: binomial weights over 2m frames (0 = off)
+  method: auto        # transitions from: dense (the whole N x N map, stored: the paper's figures), knn (each
+                      # row's cheapest cells of the filtered map, found tile by tile: memory O(N k), nothing of
+                      # size N x N), auto = dense up to dense_max_rows rows
+  dense_max_rows: 5000  # method auto: the most rows of a dense map (a 5000-row map is 100 MB of float32)
+  knn_k: 32           # method knn: candidates kept per row; a row with all k under the loop threshold may
+                      # have more transitions (the loops task says how many rows)
 
 loops:
   min_length: 10      # shortest loop, frames

@@ -40,12 +40,12 @@ tasks:
     run: distance_map
     inputs: {x: features.x, mean: features.mean, sq_norms: features.sq_norms, frames: features.frames,
              motion: posture.motion}
-    params: [distance, loops.max_rotation_deg]
-    outputs: [full, gated, gate_order, png_full, png_gated]
+    params: [distance, loops.max_rotation_deg, loops.use_gate, loops.min_length, loops.neighbourhood]
+    outputs: [full, gated, gate_order, knn, png_full, png_gated]
   - id: loops
     run: loops
     inputs: {full: distance_map.full, gated: distance_map.gated, gate_order: distance_map.gate_order,
-             frames: features.frames, motion: posture.motion}
+             knn: distance_map.knn, frames: features.frames, motion: posture.motion}
     params: [loops, distance.filter_m]
     outputs: [loops, plot_map, plot_full, plot_gated, plot_arrows]
   - id: position_table

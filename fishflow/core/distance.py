@@ -2,7 +2,7 @@
 
 Pure numpy kernels. The map is built tile by tile from a BLAS GEMM,
 ``D_ij = sqrt(max(|a_i|^2 + |b_j|^2 - 2 a_i . b_j, 0))``, on mean-centred float32
-features (Video Textures, Schödl et al. 2000). ``fishflow.tiled`` runs the same tiles as
+features (Video Textures, Schödl et al. 2000). ``fishflow.runtime.tiling`` runs the same tiles as
 dask tasks over zarr arrays.
 
 Gating (Eq. 6): a pair (i, j) is compared only if both frames have the same orientation
@@ -44,6 +44,22 @@ __all__ = [
     "filter_dynamics",
     "filtered_cells",
     "pair_distances",
+    "take_rows",
+    "window_gate",
+    "run_ids",
+    "window_ok",
+    "halo",
+    "knn_eligible",
+    "filter_block",
+    "gate_fold",
+    "knn_tile",
+    "merge_knn",
+    "knn_plan",
+    "knn_table",
+    "probe_plan",
+    "gather_probes",
+    "knn_reference",
+    "choose_method",
 ]
 
 MAX = np.float32(np.inf)
@@ -593,6 +609,28 @@ def _window_ok(n, m, contiguous):
     return ok
 
 
+def take_rows(X, rows):
+    """Rows ``rows`` (sorted, distinct) of ``X``, an ndarray or a zarr array (only those rows read), as
+    float32."""
+    if isinstance(X, np.ndarray):
+        return np.asarray(X[rows], np.float32)
+    return np.asarray(X.get_orthogonal_selection((np.asarray(rows, np.int64), slice(None))), np.float32)
+
+
+def window_gate(gate, rows, cols, m):
+    """Which cells ``(rows, cols)`` have a whole filter window (``r + k, c + k`` for k = -m .. m - 1, or
+    the cell itself for m = 0) that passes Eq. 6: where the filtered gated map can be finite."""
+    b, md, a = (np.asarray(v) for v in (gate.orientation_bin, gate.mode, gate.motion_area))
+    rows, cols = np.asarray(rows, np.int64), np.asarray(cols, np.int64)
+    top = len(b) - 1
+    out = np.ones(len(rows), bool)
+    for k in range(-m, m) if m else (0,):
+        ri, ci = np.clip(rows + k, 0, top), np.clip(cols + k, 0, top)
+        out &= (b[ri] == b[ci]) & (md[ri] == md[ci])
+        out &= np.abs(np.asarray(a[ri], float) - np.asarray(a[ci], float)) <= gate.area_threshold
+    return out
+
+
 def pair_distances(X, a, b, *, centre=None, batch=4096):
     """``D_ab`` for the row pairs ``(a[k], b[k])`` of the features ``X`` (n, F), without a map.
 
@@ -600,11 +638,13 @@ def pair_distances(X, a, b, *, centre=None, batch=4096):
     tiles' form, ``sqrt(max(|a|^2 + |b|^2 - 2 a.b, 0))`` with the norms of ``sq_norms``, so it
     agrees with the map's cell to float32 rounding; a row's distance to itself is 0.
     """
-    X = np.asarray(X, np.float32)
     a, b = np.asarray(a, np.int64), np.asarray(b, np.int64)
-    centre = column_mean(X) if centre is None else np.asarray(centre, np.float32)
+    if centre is None:
+        X = np.asarray(X, np.float32)
+        centre = column_mean(X)
+    centre = np.asarray(centre, np.float32)
     rows, back = np.unique(np.concatenate([a, b]), return_inverse=True)  # each row centred, normed once
-    Xc = X[rows] - centre
+    Xc = take_rows(X, rows) - centre
     norm = sq_norms(Xc)
     ia, ib = back[:len(a)], back[len(a):]
     out = np.empty(len(a), np.float32)
@@ -627,8 +667,8 @@ def filtered_cells(X, rows, cols, *, m=2, contiguous=None, centre=None, stats=No
 
     Parameters
     ----------
-    X : ndarray of shape (n, F)
-        Feature rows, in map (time) order.
+    X : ndarray or zarr array of shape (n, F)
+        Feature rows, in map (time) order; only the rows the cells need are read.
     rows, cols : ndarray of shape (k,), int
         The cells.
     m, contiguous
@@ -643,9 +683,8 @@ def filtered_cells(X, rows, cols, *, m=2, contiguous=None, centre=None, stats=No
     -------
     ndarray of shape (k,), float32
     """
-    X = np.asarray(X, np.float32)
     rows, cols = np.asarray(rows, np.int64), np.asarray(cols, np.int64)
-    n = len(X)
+    n = X.shape[0]
     _check_contiguous(n, contiguous)
     stats = {} if stats is None else stats
     # m = 0 is a window of one tap, weight 1, that never leaves the map
@@ -665,3 +704,513 @@ def filtered_cells(X, rows, cols, *, m=2, contiguous=None, centre=None, stats=No
     out = np.full(len(rows), np.inf, np.float32)
     out[good] = acc
     return out
+
+
+# ---------------------------------------------------------------- k nearest neighbours (no N x N map)
+#
+# For libraries too big for a map (36,000 rows are 5.2 GB of float32, 108,000 are 47 GB), each tile of
+# the map is computed as above but with a halo of the filter's window: rows i0 - m .. i1 + m - 2 around
+# the block's rows i0 .. i1 - 1 (and so for the columns). The dynamics filter of every cell of the block
+# is then exact inside the tile (its 2m shifted cells are all there), the tile keeps only the k cheapest
+# cells of each row and of each column (the map is symmetric), and the tiles' candidates are merged per
+# row: memory O(n k), whatever n.
+
+def run_ids(contiguous, n):
+    """Run number of each of ``n`` rows: rows r and r + 1 share a run where ``contiguous[r]``."""
+    if contiguous is None:
+        return np.zeros(n, np.int64)
+    _check_contiguous(n, contiguous)
+    return np.concatenate([[0], np.cumsum(~np.asarray(contiguous, bool))]).astype(np.int64)
+
+
+def window_ok(n, m, contiguous=None):
+    """Rows whose filter window ``r - m .. r + m - 1`` lies inside the map and inside one run (all rows
+    for ``m = 0``): the rows and columns where ``filter_dynamics`` is finite."""
+    _check_contiguous(n, contiguous)
+    return _window_ok(n, m, contiguous) if m else np.ones(n, bool)
+
+
+def halo(span, n, m, size=1):
+    """The rows a kNN tile reads for the block ``span = (i0, i1)``: the block, the local-minimum window
+    of side ``size`` around it (``size // 2`` rows before, ``size - size // 2 - 1`` after) and the
+    filter's window around those (``m`` rows before, ``m - 1`` after), inside the map."""
+    i0, i1 = span
+    before = m + size // 2
+    after = max(m - 1, 0) + size - size // 2 - 1
+    return max(0, i0 - before), min(n, i1 + after)
+
+
+def knn_eligible(rows, cols, run, min_length):
+    """Cells ``(rows, cols)`` that can be candidates: rows of different runs, or of one run at least
+    ``min_length`` rows apart (symmetric, so a map tile serves its rows and its columns alike). Inside a
+    run only backward jumps of ``min_length`` frames or more are loops (``loops.find_loops``); nearer
+    cells are the fish's own neighbouring frames, which would fill every row's k best."""
+    run = np.asarray(run)
+    rows, cols = np.asarray(rows), np.asarray(cols)
+    return (run[rows] != run[cols]) | (np.abs(rows - cols) >= min_length)
+
+
+def filter_block(T, origin, rows, cols, *, m, ok):
+    """The dynamics filter (``filter_dynamics``) of the cells ``rows x cols`` of a map, from a tile ``T``
+    of it whose cell ``[0, 0]`` is the map's ``origin`` and which holds the block's halo (:func:`halo`).
+
+    The sum runs in ``filter_dynamics``'s order (one weighted cell at a time, in float32), so a cell
+    equals the dense filter's wherever the two maps' cells are equal. ``ok`` (n,) bool: ``window_ok``.
+
+    Returns
+    -------
+    ndarray of shape (i1 - i0, j1 - j0), float32
+        +inf where the window of the row or of the column is not ``ok``.
+    """
+    (a0, b0), (i0, i1), (j0, j1) = origin, rows, cols
+    out = np.full((i1 - i0, j1 - j0), MAX, np.float32)
+    if m == 0:
+        out[...] = T[i0 - a0:i1 - a0, j0 - b0:j1 - b0]
+        return out
+    w, ks = _binomial(m), range(-m, m)
+    a1, b1 = a0 + T.shape[0], b0 + T.shape[1]
+    r_lo, r_hi = max(i0, a0 + m), min(i1, a1 - m + 1)
+    c_lo, c_hi = max(j0, b0 + m), min(j1, b1 - m + 1)
+    if r_hi > r_lo and c_hi > c_lo:
+        tmp = np.empty((min(_BAND, r_hi - r_lo), c_hi - c_lo), np.float32)
+        for r0 in range(r_lo, r_hi, _BAND):
+            r1 = min(r_hi, r0 + _BAND)
+            view, t = out[r0 - i0:r1 - i0, c_lo - j0:c_hi - j0], tmp[:r1 - r0]
+            for x, (k, wk) in enumerate(zip(ks, w)):
+                cell = T[r0 + k - a0:r1 + k - a0, c_lo + k - b0:c_hi + k - b0]
+                if x == 0:
+                    np.multiply(cell, wk, out=view)
+                else:
+                    np.multiply(cell, wk, out=t)
+                    np.add(view, t, out=view)
+    ok = np.asarray(ok, bool)
+    out[~ok[i0:i1], :] = MAX
+    out[:, ~ok[j0:j1]] = MAX
+    return out
+
+
+def gate_fold(T, gate_rows, gate_cols, area_threshold):
+    """Set the cells of tile ``T`` that fail Eq. 6 to +inf, in place, band by band (as ``gate_pass``
+    decides them: same bin and mode, motion areas within the threshold, in float64).
+
+    ``gate_rows``, ``gate_cols``: ``(orientation_bin, mode, motion_area)`` of the tile's rows and columns.
+    Filtered afterwards (:func:`filter_block`), a cell is finite exactly where every cell of its window
+    passes, as in the filtered gated map."""
+    (bi, mi, ai), (bj, mj, aj) = gate_rows, gate_cols
+    bi, bj, mi, mj = (np.asarray(v) for v in (bi, bj, mi, mj))
+    ai, aj = np.asarray(ai, float), np.asarray(aj, float)
+    one_bin = bi.size and bj.size and bi.min() == bi.max() == bj.min() == bj.max()  # rotation-invariant
+    for r0 in range(0, len(T), _BAND // 2):
+        r1 = min(len(T), r0 + _BAND // 2)
+        fail = np.abs(np.subtract.outer(ai[r0:r1], aj)) <= area_threshold
+        fail &= np.equal.outer(mi[r0:r1], mj)
+        if not one_bin:
+            fail &= np.equal.outer(bi[r0:r1], bj)
+        np.logical_not(fail, out=fail)
+        np.copyto(T[r0:r1], MAX, where=fail)
+    return T
+
+
+def _mask_near(V, rows, cols, run, min_length):
+    """Set the cells of block ``V`` (map rows ``rows``, columns ``cols``) that are not
+    :func:`knn_eligible` to +inf, in place: those of one run less than ``min_length`` rows apart."""
+    (i0, i1), (j0, j1) = rows, cols
+    if j0 - i1 >= min_length - 1 or i0 - j1 >= min_length - 1:
+        return V
+    run = np.asarray(run)
+    for off in range(-(min_length - 1), min_length):  # cells (i, i + off)
+        i = np.arange(max(i0, j0 - off), min(i1, j1 - off))
+        i = i[run[i] == run[i + off]]
+        V[i - i0, i + off - j0] = MAX
+    return V
+
+
+_IDX_BITS = 13  # a tile's local row or column index in a candidate's sort key: tiles of at most 8192 rows
+
+
+def _topk_groups(group, idx, value, n_groups, k):
+    """The ``k`` smallest ``(value, idx)`` of each group (0 .. n_groups - 1), ``idx`` < 2**13 and values
+    >= 0: one sort of 64-bit keys (group, the value's bits, which order as the values do for floats
+    >= 0, idx). Returns ``(n_groups, k)`` idx (-1 where a group has fewer) and values (+inf there)."""
+    out_idx = np.full((n_groups, k), -1, np.int64)
+    out_val = np.full((n_groups, k), MAX, np.float32)
+    if not len(group):
+        return out_idx, out_val
+    bits = (np.asarray(value, np.float32) + np.float32(0)).view(np.uint32).astype(np.uint64)  # -0 -> +0
+    key = (np.asarray(group, np.uint64) << np.uint64(32 + _IDX_BITS)) | (bits << np.uint64(_IDX_BITS)) \
+        | np.asarray(idx, np.uint64)
+    key.sort()
+    g = (key >> np.uint64(32 + _IDX_BITS)).astype(np.int64)
+    rank = np.arange(len(g)) - np.searchsorted(g, g, side="left")
+    keep = rank < k
+    key, g, rank = key[keep], g[keep], rank[keep]
+    out_idx[g, rank] = (key & np.uint64((1 << _IDX_BITS) - 1)).astype(np.int64)
+    out_val[g, rank] = ((key >> np.uint64(_IDX_BITS)) & np.uint64(0xFFFFFFFF)).astype(np.uint32).view(np.float32)
+    return out_idx, out_val
+
+
+def _kth_bound(S, k):
+    """Per row of ``S`` (a sample of a line's cells): its k-th smallest, an upper bound of the line's
+    k-th smallest (at least k of its cells are no larger); +inf where fewer than k are finite."""
+    if S.shape[1] < k:
+        return np.full(len(S), MAX, np.float32)
+    return np.partition(S, k - 1, axis=1)[:, k - 1]
+
+
+def _sample_cols(q, sample):
+    return np.unique(np.linspace(0, q - 1, min(q, sample)).astype(np.int64))
+
+
+def _stretches(p, sample, parts=8):
+    """Up to ``sample`` of ``p`` rows as ``parts`` evenly spread stretches of contiguous rows."""
+    if p <= sample:
+        return [(0, p)]
+    size = max(1, sample // parts)
+    starts = np.linspace(0, p - size, parts).astype(np.int64)
+    return [(int(a), int(a) + size) for a in np.unique(starts)]
+
+
+def _window_min(W, lo, size, rows, cols):
+    """Whether each cell of ``rows x cols`` (indices into ``W``) is the minimum of its ``size`` x ``size``
+    window (``lo`` cells before it), as ``W <= scipy.ndimage.minimum_filter(W, size, mode="constant",
+    cval=inf)``: two passes of shifted minima (a tenth of the time of scipy's filter on a 2240-row
+    tile). ``W`` must hold the window's cells, +inf where they lie off the map."""
+    (r0, r1), (c0, c1) = rows, cols
+    R = W[r0 - lo:r1 - lo + size - 1, c0 - lo:c1 - lo].copy()
+    for b in range(1, size):
+        np.minimum(R, W[r0 - lo:r1 - lo + size - 1, c0 - lo + b:c1 - lo + b], out=R)
+    C = R[:r1 - r0].copy()
+    for a in range(1, size):
+        np.minimum(C, R[a:a + r1 - r0], out=C)
+    return W[r0:r1, c0:c1] <= C
+
+
+def _window_pass(gate_rows, gate_cols, area_threshold, rows, cols, m):
+    """Whether the whole filter window of each cell of ``rows x cols`` (indices into the halo arrays
+    ``gate_rows``, ``gate_cols``: ``(bin, mode, area)``) passes Eq. 6 (``gate_pass``, in float64)."""
+    (r0, r1), (c0, c1) = rows, cols
+    ks = range(-m, m) if m else (0,)
+    lo, hi = ks[0], ks[-1]
+    (bi, mi, ai), (bj, mj, aj) = gate_rows, gate_cols
+    # a window that leaves the halo leaves the map, where the filtered cell is +inf whatever the gate says
+    sl_r = np.clip(np.arange(r0 + lo, r1 + hi), 0, len(ai) - 1)
+    sl_c = np.clip(np.arange(c0 + lo, c1 + hi), 0, len(aj) - 1)
+    P = np.abs(np.subtract.outer(np.asarray(ai, float)[sl_r], np.asarray(aj, float)[sl_c])) <= area_threshold
+    P &= np.equal.outer(np.asarray(mi)[sl_r], np.asarray(mj)[sl_c])
+    b_r, b_c = np.asarray(bi)[sl_r], np.asarray(bj)[sl_c]
+    if not (b_r.size and b_c.size and b_r.min() == b_r.max() == b_c.min() == b_c.max()):  # one bin: rotation-invariant
+        P &= np.equal.outer(b_r, b_c)
+    out = P[-lo:-lo + r1 - r0, -lo:-lo + c1 - c0].copy()
+    for k in ks:
+        if k != 0:
+            out &= P[k - lo:k - lo + r1 - r0, k - lo:k - lo + c1 - c0]
+    return out
+
+
+def knn_tile(A, B, a_sq, b_sq, *, rows, cols, halo_rows, halo_cols, n, k, m, ok, run, min_length, size=1,
+             gate_rows=None, gate_cols=None, area_threshold=None, bound_rows=None, bound_cols=None,
+             probes=None, sample=1024):
+    """The k cheapest transition candidates of each row and column of one block of the filtered map.
+
+    A candidate is a cell of the block that is :func:`knn_eligible`, the minimum of its ``size`` x
+    ``size`` window of the (ungated) filtered map (``loops.find_loops``' local minimum), and, with a
+    gate, a cell whose whole filter window passes Eq. 6. The tile is computed with the halo both
+    windows need (:func:`halo`), so all three tests are exact.
+
+    Parameters
+    ----------
+    A, B : ndarray, float32
+        Centred feature rows of the halo spans ``halo_rows`` and ``halo_cols``; for a diagonal block
+        (``rows == cols``) ``B`` is ``A``.
+    a_sq, b_sq : ndarray
+        Their squared norms.
+    rows, cols : (int, int)
+        The block's map rows and columns.
+    n, k, m : int
+        Map rows, candidates kept per row, the filter's half window.
+    ok : ndarray of shape (n,), bool
+        ``window_ok`` of every map row.
+    run : ndarray of shape (n,), int
+        ``run_ids`` of every map row; with ``min_length``, which cells are :func:`knn_eligible`.
+    size : int
+        Side of the local-minimum window (``loops.neighbourhood``; 1: every cell).
+    gate_rows, gate_cols : (bin, mode, area) of the halo rows and columns, optional
+        The Eq. 6 gate.
+    bound_rows, bound_cols : ndarray of shape (i1 - i0,) and (j1 - j0,), optional
+        Upper bounds of each row's (column's) final k-th cost, from tiles computed before (a row's
+        k-th within its own diagonal block bounds its k-th over the whole map): only cells no larger
+        are looked at. Where a bound is missing or +inf, the k-th of a sample of ``sample`` cells
+        of the line is taken instead.
+    probes : (ndarray, ndarray), optional
+        Map cells ``(r, c)`` inside the block whose distance and ungated filtered cost are wanted
+        (the threshold's scale: consecutive frames, random pairs).
+
+    Returns
+    -------
+    dict
+        ``rows``: (idx, cost) of shape (i1 - i0, k), global column indices (-1 where a row has fewer
+        than k candidates, cost +inf there); ``cols``: the same per column (None for a diagonal
+        block, which is symmetric); ``probes``: (D, D') at the probes, or None.
+
+    Notes
+    -----
+    After the GEMM, the filtered cells are tested and compared with the bounds 128 rows at a time, so
+    each band stays in cache; only the few candidates under a bound are kept, and the k best of each
+    line are found among them with one sort.
+    """
+    diagonal = rows == cols
+    if max(rows[1] - rows[0], cols[1] - cols[0]) > 1 << _IDX_BITS:
+        raise ValueError(f"a kNN tile has at most {1 << _IDX_BITS} rows and columns; got {rows}, {cols}")
+    T = distance_tile(A, B, a_sq, b_sq, diagonal=diagonal)  # a diagonal tile mirrored: every cell
+    (a0, _), (b0, _) = halo_rows, halo_cols
+    out = {"probes": None, "cols": None}
+    if probes is not None:
+        out["probes"] = _probe_values(T, (a0, b0), *probes, m=m, ok=ok)
+    (i0, i1), (j0, j1) = rows, cols
+    p, q = i1 - i0, j1 - j0
+    lo = size // 2
+    # the filtered map over the block and its local-minimum window, +inf off the map
+    w0, v0 = i0 - lo, j0 - lo
+    W = np.full((p + size - 1, q + size - 1), MAX, np.float32)
+    r_in, c_in = (max(0, w0), min(n, i1 + size - lo - 1)), (max(0, v0), min(n, j1 + size - lo - 1))
+    W[r_in[0] - w0:r_in[1] - w0, c_in[0] - v0:c_in[1] - v0] = filter_block(T, (a0, b0), r_in, c_in, m=m, ok=ok)
+    finite_max = np.float32(np.finfo(np.float32).max)
+
+    def band(r0, r1):  # the candidates' costs of block rows r0 .. r1 - 1, +inf elsewhere
+        V = W[r0 + lo:r1 + lo, lo:lo + q].copy()
+        keep = _window_min(W, lo, size, (r0 + lo, r1 + lo), (lo, lo + q)) if size > 1 else np.ones(V.shape, bool)
+        if gate_rows is not None:
+            keep &= _window_pass(gate_rows, gate_cols, area_threshold, (i0 + r0 - a0, i0 + r1 - a0),
+                                 (j0 - b0, j1 - b0), m)
+        np.copyto(V, MAX, where=~keep)
+        return _mask_near(V, (i0 + r0, i0 + r1), cols, run, min_length)
+
+    def given(bound, count):
+        return np.full(count, MAX, np.float32) if bound is None else np.asarray(bound, np.float32).copy()
+
+    br = given(bound_rows, p)
+    bc = given(bound_cols, q) if not diagonal else None
+    if bc is not None and not np.isfinite(bc).all():
+        S = np.concatenate([band(a, b) for a, b in _stretches(p, sample)])
+        bc = np.minimum(bc, _kth_bound(np.ascontiguousarray(S.T), k))
+    if bc is not None:
+        bc = np.minimum(bc, finite_max)  # +inf cells are never candidates
+    picks = _sample_cols(q, sample)
+    rr, cc, vv = [], [], []
+    for r0 in range(0, p, _BAND):
+        r1 = min(p, r0 + _BAND)
+        V = band(r0, r1)
+        b = br[r0:r1]
+        loose = ~np.isfinite(b)
+        if loose.any():
+            b[loose] = _kth_bound(V[:, picks][loose], k)
+        np.minimum(b, finite_max, out=b)
+        M = V <= b[:, None]
+        if bc is not None:
+            M |= V <= bc[None, :]
+        flat = np.flatnonzero(M)  # a fifth of the time of a 2-D nonzero
+        r, c = np.divmod(flat, q)
+        rr.append(r + r0)
+        cc.append(c)
+        vv.append(V.ravel()[flat])
+    T = W = None
+    r, c, v = np.concatenate(rr), np.concatenate(cc), np.concatenate(vv)
+    on = v <= br[r]
+    ri, rv = _topk_groups(r[on], c[on], v[on], p, k)
+    out["rows"] = (np.where(ri >= 0, ri + j0, -1), rv)
+    if bc is not None:
+        on = v <= bc[c]
+        ci, cv = _topk_groups(c[on], r[on], v[on], q, k)
+        out["cols"] = (np.where(ci >= 0, ci + i0, -1), cv)
+    return out
+
+
+def _probe_values(T, origin, r, c, *, m, ok):
+    """``(D, D')`` at map cells ``(r, c)`` from a halo tile (:func:`filter_block`'s sum, cell by cell)."""
+    (a0, b0) = origin
+    r, c = np.asarray(r, np.int64), np.asarray(c, np.int64)
+    D = T[r - a0, c - b0].astype(np.float32)
+    if m == 0:
+        return D, D.copy()
+    good = np.asarray(ok, bool)[r] & np.asarray(ok, bool)[c]
+    Dp = np.full(len(r), MAX, np.float32)
+    acc = np.zeros(int(good.sum()), np.float32)
+    for k, wk in zip(range(-m, m), _binomial(m)):
+        acc += wk * T[r[good] + k - a0, c[good] + k - b0]
+    Dp[good] = acc
+    return D, Dp
+
+
+def merge_knn(parts, k):
+    """Merge candidate lists of the same rows: each part ``(idx, cost)`` of shape (p, k_part); the k
+    cheapest per row by (cost, idx), padded with -1 / +inf. The result does not depend on the order of
+    the parts."""
+    idx = np.concatenate([np.asarray(p[0], np.int64) for p in parts], axis=1)
+    cost = np.concatenate([np.asarray(p[1], np.float32) for p in parts], axis=1)
+    key_idx = np.where(idx >= 0, idx, np.iinfo(np.int64).max)  # padding last, whatever its cost
+    order = np.lexsort((key_idx, cost), axis=1)[:, :k]
+    idx, cost = np.take_along_axis(idx, order, 1), np.take_along_axis(cost, order, 1)
+    if idx.shape[1] < k:
+        pad = k - idx.shape[1]
+        idx = np.pad(idx, ((0, 0), (0, pad)), constant_values=-1)
+        cost = np.pad(cost, ((0, 0), (0, pad)), constant_values=np.inf)
+    return idx, cost
+
+
+def knn_plan(n, tile):
+    """Tasks of a kNN table: the diagonal tiles first (two to a task, as ``tile_tasks``), then the
+    off-diagonal ones, one per task. Returns ``(diagonal tasks, off-diagonal tiles)``, block indices."""
+    nb = len(tile_spans(n, tile))
+    diag = [[(I, I) for I in range(b, min(nb, b + 2))] for b in range(0, nb, 2)]
+    off = [(I, J) for I in range(nb) for J in range(I + 1, nb)]
+    return diag, off
+
+
+def knn_table(X, *, k, m=2, contiguous=None, min_length=1, size=1, gate=None, tile=1024, centre=None, probes=None):
+    """The kNN table of the filtered map of features ``X``, in memory, tile by tile as the flow's tasks
+    compute it (``fishflow.runtime.tiling.tiled_knn``).
+
+    Parameters
+    ----------
+    X : ndarray of shape (n, F)
+        Feature rows in time order.
+    k : int
+        Candidates kept per row.
+    m, contiguous
+        As for ``filter_dynamics``.
+    min_length : int
+        Cells of one run nearer than this are not candidates (:func:`knn_eligible`).
+    size : int
+        A candidate is the minimum of its ``size`` x ``size`` window of the ungated filtered map
+        (``loops.neighbourhood``); 1 keeps every cell.
+    gate : Gate, optional
+        Eq. 6 over the rows: a candidate's whole filter window passes it.
+    tile : int
+        Block side; the table does not depend on it beyond float32 rounding of near-ties.
+    centre : ndarray of shape (F,), optional
+        What every tile subtracts (default the column mean).
+    probes : (ndarray, ndarray), optional
+        Cells whose distance and ungated filtered cost are returned too.
+
+    Returns
+    -------
+    index : ndarray of shape (n, k), int64
+        Each row's k cheapest eligible columns by (cost, index), -1 where it has fewer finite ones.
+    cost : ndarray of shape (n, k), float32
+        Their filtered costs, +inf where ``index`` is -1.
+    probed : (D, D') ndarrays, or None
+        At ``probes``.
+
+    Notes
+    -----
+    ``filter_dynamics`` with binomial weights ``w`` is ``D'_ij = sum_k w_k ||x_{i+k} - x_{j+k}||``: a
+    weighted sum of norms, not the norm of stacked features (that would be ``sqrt(sum_k w_k D_k^2)``,
+    which is at least ``D'_ij`` and at most ``D'_ij / sqrt(min w)``: a bound, not the cost). Each tile
+    therefore computes the plain distances of its block's rows and columns with the window's halo, and
+    filters them exactly.
+    """
+    X = np.asarray(X, np.float32)
+    n = len(X)
+    centre = column_mean(X) if centre is None else np.asarray(centre, np.float32)
+    Xc = np.ascontiguousarray(X - centre)
+    sq = sq_norms(Xc)
+    tile = max(1, min(int(tile), n))
+    ok, run = window_ok(n, m, contiguous), run_ids(contiguous, n)
+    spans = tile_spans(n, tile)
+    plan = probe_plan(n, tile, probes)
+    diag, off = knn_plan(n, tile)
+    rows = {I: [] for I in range(len(spans))}
+    probed = []
+
+    def one(I, J, bound_rows=None, bound_cols=None):
+        hr, hc = halo(spans[I], n, m, size), halo(spans[J], n, m, size)
+        g = (None, None) if gate is None else (gate.take(slice(*hr)), gate.take(slice(*hc)))
+        res = knn_tile(Xc[slice(*hr)], Xc[slice(*hc)], sq[slice(*hr)], sq[slice(*hc)], rows=spans[I], cols=spans[J],
+                       halo_rows=hr, halo_cols=hc, n=n, k=k, m=m, ok=ok, run=run, min_length=min_length, size=size,
+                       gate_rows=g[0], gate_cols=g[1], area_threshold=None if gate is None else gate.area_threshold,
+                       bound_rows=bound_rows, bound_cols=bound_cols,
+                       probes=plan[(I, J)][:2] if (I, J) in plan else None)
+        rows[I].append(res["rows"])
+        if res["cols"] is not None:
+            rows[J].append(res["cols"])
+        if res["probes"] is not None:
+            probed.append((plan[(I, J)][2], res["probes"]))
+        return res
+
+    bound = {}
+    for task in diag:
+        for I, _ in task:
+            bound[I] = one(I, I)["rows"][1].max(axis=1)  # +inf where a row has fewer than k
+    for I, J in off:
+        one(I, J, bound[I], bound[J])
+    parts = [merge_knn(rows[I], k) for I in range(len(spans))]
+    index = np.concatenate([p[0] for p in parts]) if parts else np.zeros((0, k), np.int64)
+    cost = np.concatenate([p[1] for p in parts]) if parts else np.zeros((0, k), np.float32)
+    return index, cost, gather_probes(probed, probes)
+
+
+def probe_plan(n, tile, probes):
+    """Which tile (I <= J) holds each probe cell ``(r, c)`` (taken as ``(min, max)``, the map being
+    symmetric): ``{(I, J): (rows, cols, positions)}``."""
+    if probes is None:
+        return {}
+    r, c = (np.asarray(v, np.int64) for v in probes)
+    lo, hi = np.minimum(r, c), np.maximum(r, c)
+    I, J = lo // tile, hi // tile
+    out = {}
+    key = I * (n // max(tile, 1) + 2) + J
+    for kk in np.unique(key):
+        pos = np.flatnonzero(key == kk)
+        out[(int(I[pos[0]]), int(J[pos[0]]))] = (lo[pos], hi[pos], pos)
+    return out
+
+
+def gather_probes(probed, probes):
+    """The ``(D, D')`` of every probe, from the tiles' ``(positions, (D, D'))``, or None without probes."""
+    if probes is None:
+        return None
+    size = len(np.asarray(probes[0]))
+    D, Dp = np.full(size, MAX, np.float32), np.full(size, MAX, np.float32)
+    for pos, (d, dp) in probed:
+        D[pos], Dp[pos] = d, dp
+    return D, Dp
+
+
+def knn_reference(Dp, k, *, eligible=None, size=1, gated=None):
+    """The kNN table of a dense filtered map by brute force, for tests and benchmarks: each row's k
+    smallest candidates by (cost, index), a candidate being an ``eligible`` cell ((n, n) bool) that is
+    the minimum of its ``size`` x ``size`` window of ``Dp`` (the ungated filtered map) and finite in
+    ``gated`` (the filtered gated map) where that is given."""
+    from scipy.ndimage import minimum_filter
+
+    Dp = np.asarray(Dp, np.float32)
+    C = Dp.copy()
+    if size > 1:
+        C[Dp > minimum_filter(Dp, size=size, mode="constant", cval=np.inf)] = MAX
+    if gated is not None:
+        C[~np.isfinite(gated)] = MAX
+    if eligible is not None:
+        C[~eligible] = MAX
+    n = len(C)
+    order = np.lexsort((np.broadcast_to(np.arange(n), C.shape), C), axis=1)[:, :k]
+    cost = np.take_along_axis(C, order, 1)
+    index = np.where(np.isfinite(cost), order, -1)
+    if index.shape[1] < k:
+        pad = k - index.shape[1]
+        index = np.pad(index, ((0, 0), (0, pad)), constant_values=-1)
+        cost = np.pad(cost, ((0, 0), (0, pad)), constant_values=np.inf)
+    return index.astype(np.int64), cost
+
+
+METHODS = ("auto", "dense", "knn")
+
+
+def choose_method(n, method="auto", dense_max_rows=5000):
+    """How transitions are found over ``n`` rows: ``"dense"`` (the whole map, stored, for the paper's
+    figures) or ``"knn"`` (a k-nearest-neighbour table, memory O(n k)); ``"auto"`` is dense up to
+    ``dense_max_rows`` rows."""
+    if method not in METHODS:
+        raise ValueError(f"distance.method must be one of {', '.join(METHODS)}; got {method!r}")
+    if method == "auto":
+        return "dense" if n <= dense_max_rows else "knn"
+    return method

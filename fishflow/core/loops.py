@@ -12,7 +12,8 @@ import numpy as np
 
 from .geometry import angle_diff, quadrant
 
-__all__ = ["find_loops", "future_costs", "loop_motion", "position_table", "threshold_scale"]
+__all__ = ["find_loops", "find_loops_knn", "future_costs", "knn_cells", "loop_motion", "position_table",
+           "spread_pairs", "threshold_scale"]
 
 
 def _segment_spans(contiguous):
@@ -224,27 +225,114 @@ def find_loops(Dp, frames, *, min_length, threshold_factor, neighbourhood=5, typ
 
     local_min = minimum_filter(Dp, size=neighbourhood, mode="constant", cval=np.inf)
     r, j = np.nonzero((Dp <= local_min) & (Dp < threshold))  # r = i + 1
-    i = r - 1
-    breaks = np.concatenate([[0], np.cumsum(~contiguous)])
+    keep = _jumps(r, j, contiguous, min_length=min_length, heading=heading, max_rotation_deg=max_rotation_deg,
+                  between_runs=between_runs)
+    r, j = r[keep], j[keep]
+    if fill is not None and len(r):
+        keep = _minimum_once_filled(Dp, r, j, neighbourhood, fill)
+        r, j = r[keep], j[keep]
+    return _transitions(r - 1, j, Dp[r, j].astype(float), frames, contiguous, heading=heading,
+                        max_rotation_deg=max_rotation_deg, alpha=alpha, p=p, future=future)
+
+
+def _jumps(r, j, contiguous, *, min_length, heading, max_rotation_deg, between_runs):
+    """Which cells ``(r, j)`` of the filtered map (r = i + 1) are transitions ``i -> j``: backward loops
+    of at least ``min_length`` frames inside a run, jumps between runs (``between_runs``), turning by
+    at most ``max_rotation_deg`` where that is > 0; row 0 (no frame i before it) is none."""
+    breaks = np.concatenate([[0], np.cumsum(~np.asarray(contiguous, bool))])
     same = breaks[r] == breaks[j]
-    keep = (same & (i - j + 1 >= min_length)) | (~same if between_runs else False)
+    keep = ((same & (r - j >= min_length)) | (~same if between_runs else False)) & (r >= 1)
     if max_rotation_deg > 0:
         if heading is None:
             raise ValueError("find_loops: max_rotation_deg > 0 needs the heading of each row")
         keep &= np.abs(angle_diff(np.asarray(heading)[r], np.asarray(heading)[j])) <= max_rotation_deg
-    i, j = i[keep], j[keep]
-    if fill is not None and len(i):
-        keep = _minimum_once_filled(Dp, i + 1, j, neighbourhood, fill)
-        i, j = i[keep], j[keep]
-    cost = Dp[i + 1, j].astype(float)
+    return keep
+
+
+def _transitions(i, j, cost, frames, contiguous, *, heading, max_rotation_deg, alpha, p, future):
+    """The transitions table of jumps ``i -> j`` (rows) of the given costs (:func:`find_loops`' Returns)."""
+    i, j = np.asarray(i, np.int64), np.asarray(j, np.int64)
+    cost = np.asarray(cost, float)
     future = future_costs(i, j, cost, contiguous, alpha=alpha, p=p) if future else np.full(len(i), np.nan)
     order = np.lexsort((i, j))
     i, j, cost, future = i[order], j[order], cost[order], future[order]
     rot = (angle_diff(np.asarray(heading, float)[i + 1], np.asarray(heading, float)[j]) if max_rotation_deg > 0
            else np.zeros(len(i)))
+    breaks = np.concatenate([[0], np.cumsum(~np.asarray(contiguous, bool))])
     length = np.where(breaks[i + 1] == breaks[j], i - j + 1, 0)
     return {"id": np.arange(len(i)), "start": frames[j], "end": frames[i], "cost": cost,
             "future_cost": future, "length": length, "rotation_deg": np.asarray(rot, float)}
+
+
+def knn_cells(index, cost):
+    """The cells of a kNN table (``distance.knn_table``) in both orientations, the map being symmetric.
+
+    Returns
+    -------
+    rows, cols : ndarray of shape (c,), int64
+        Each distinct cell, sorted by (row, col).
+    cost : ndarray of shape (c,), float32
+        Its cost.
+    """
+    index, cost = np.asarray(index, np.int64), np.asarray(cost, np.float32)
+    n, k = index.shape
+    r = np.repeat(np.arange(n, dtype=np.int64), k)
+    c, v = index.ravel(), cost.ravel()
+    keep = c >= 0
+    r, c, v = r[keep], c[keep], v[keep]
+    key, first = np.unique(np.concatenate([r * n + c, c * n + r]), return_index=True)
+    return key // max(n, 1), key % max(n, 1), np.concatenate([v, v])[first]
+
+
+def find_loops_knn(index, cost, frames, *, min_length, threshold, alpha=0.99, p=2.0, heading=None,
+                   max_rotation_deg=0.0, between_runs=True, future=True, stats=None):
+    """:func:`find_loops` on a kNN table of transition candidates instead of the map.
+
+    The table's cells (``distance.knn_table`` with ``size = neighbourhood``) are already the local minima
+    of the filtered map (gated where the table is), so the transitions are its cells, in either
+    orientation (:func:`knn_cells`), under ``threshold`` that :func:`find_loops`' rules make jumps
+    (backward loops of ``min_length`` frames inside a run, jumps between runs, the rotation limit).
+    They are exactly :func:`find_loops`' wherever no row has more candidates under the threshold than
+    its table holds.
+
+    Parameters
+    ----------
+    index, cost : ndarray of shape (n, k)
+        The kNN table, rows and columns feature rows.
+    frames : ndarray of shape (n,), int
+        Library row of each feature row.
+    threshold : float
+        A transition's cost is below it.
+    min_length, alpha, p, heading, max_rotation_deg, between_runs, future
+        As for :func:`find_loops`.
+    stats : dict, optional
+        Filled with ``rows_at_k``: rows whose k candidates all cost less than the threshold (their table
+        may leave out transitions).
+
+    Returns
+    -------
+    dict of str to ndarray
+        As :func:`find_loops`.
+    """
+    frames = np.asarray(frames)
+    contiguous = np.diff(frames) == 1
+    r, c, v = knn_cells(index, cost)
+    keep = v < threshold
+    r, c, v = r[keep], c[keep], v[keep]
+    keep = _jumps(r, c, contiguous, min_length=min_length, heading=heading, max_rotation_deg=max_rotation_deg,
+                  between_runs=between_runs)
+    if stats is not None:
+        kth = np.asarray(cost, np.float32).max(axis=1) if np.asarray(cost).shape[1] else np.zeros(0)
+        stats["rows_at_k"] = int(np.sum(np.isfinite(kth) & (kth < threshold)))
+    return _transitions(r[keep] - 1, c[keep], v[keep].astype(float), frames, contiguous, heading=heading,
+                        max_rotation_deg=max_rotation_deg, alpha=alpha, p=p, future=future)
+
+
+def spread_pairs(n, samples=4000, seed=0):
+    """The random row pairs whose median distance is the typical distance between any two frames
+    (the floor of :func:`threshold_scale`)."""
+    rng = np.random.default_rng(seed)
+    return rng.integers(0, n, samples), rng.integers(0, n, samples)
 
 
 def loop_motion(loops, x, y, heading_deg):

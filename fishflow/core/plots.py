@@ -51,8 +51,10 @@ def series_png(x, y, *, title, ylabel, xlabel="frame", step=False, yticks=None, 
     return to_png(fig)
 
 
-def map_png(D, *, title, marks=None, max_side=1000) -> bytes:
-    """A distance map as an image, darker = more similar (Fig. 5); ``marks`` (k, 2) (row, col) cells."""
+def map_png(D, *, title, marks=None, max_side=1000, extent=None) -> bytes:
+    """A distance map as an image, darker = more similar (Fig. 5); ``marks`` (k, 2) (row, col) cells;
+    ``extent``: the rows of the map ``D`` stands for, when it is a reduced picture of a bigger one (its
+    axes are then labelled in the big map's rows)."""
     D = np.asarray(D, np.float32)
     step = max(1, int(np.ceil(len(D) / max_side)))
     S = D[::step, ::step].copy()
@@ -60,10 +62,10 @@ def map_png(D, *, title, marks=None, max_side=1000) -> bytes:
     hi = np.percentile(S[finite], 99) if finite.any() else 1.0
     S[~finite] = hi
     fig, ax = plt.subplots(figsize=(5.5, 5))
-    ax.imshow(S, cmap="gray", vmin=0, vmax=hi, interpolation="nearest",
-              extent=(0, len(D), len(D), 0))
+    side = len(D) if extent is None else extent
+    ax.imshow(S, cmap="gray", vmin=0, vmax=hi, interpolation="nearest", extent=(0, side, side, 0))
     if marks is not None and len(marks):
-        m = np.asarray(marks)
+        m = np.asarray(marks) * (side / max(len(D), 1))
         ax.scatter(m[:, 1], m[:, 0], s=14, facecolors="none", edgecolors="#e0301e", lw=0.9)
     ax.set(title=title, xlabel="frame j", ylabel="frame i")
     return to_png(fig)

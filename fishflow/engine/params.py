@@ -270,6 +270,11 @@ class DistanceParams:
     area_threshold: float = _p(0.02, 0, None, "Eq. 6-c: largest motion-area difference of a compared pair "
                                               "(area / length^2)")
     filter_m: int = _p(2, 0, 8, "dynamics filter half-window m (binomial weights over 2m frames)")
+    method: Literal["auto", "dense", "knn"] = _p("auto", help="transitions from the dense map (the paper's "
+                                                 "figures) or a k-nearest-neighbour table (memory O(n k)); "
+                                                 "auto = dense up to dense_max_rows rows")
+    dense_max_rows: int = _p(5000, 2, None, "method auto: the most rows of a dense map")
+    knn_k: int = _p(32, 1, 1024, "method knn: candidates kept per row (the cheapest cells of its filtered map row)")
 
 
 @section("loops")

@@ -27,11 +27,12 @@ import numpy as np
 import zarr
 from dask.base import tokenize
 
-from ..core.distance import (MAX, _blas, column_mean, distance_tile, gate_pass, gated_tasks, sq_norms, tile_plan, tile_spans,
-                       tile_tasks)
+from ..core.distance import (MAX, _blas, column_mean, distance_tile, gate_pass, gated_tasks, halo, knn_plan,
+                             knn_tile, merge_knn, probe_plan, run_ids, sq_norms, tile_plan, tile_spans, tile_tasks,
+                             window_ok)
 from ..store import chunk_views, create_raw_array, open_array as _open, raw_rows, row_pieces, write_chunk
 
-__all__ = ["create_distance_array", "tiled_distance"]
+__all__ = ["create_distance_array", "tiled_distance", "tiled_knn"]
 
 
 def create_distance_array(location, n, *, tile):
@@ -132,23 +133,27 @@ _running_lock = threading.Lock()
 
 def _tile_task(features, out, centre, norms, work, blas_threads, *_after):
     """Compute and write ``work.tiles`` (``_Work``), a list of ``(spans, passing_args, index)``; each row
-    block is read once.
+    block is read once."""
+    return _with_blas(blas_threads, _tile_work, features, out, centre, norms, work.tiles)
+
+
+def _with_blas(blas_threads, fn, *args):
+    """``fn(*args)``, its GEMMs on up to ``blas_threads`` threads.
 
     ``blas_threads`` > 1: the map has fewer tasks than workers (a map of one tile, for instance), so
     this task's GEMMs may use the cores the idle workers leave, up to this machine's count (a worker
     of fishflow's LocalCluster runs BLAS on one thread). BLAS limits hold for the whole process, so
     only a task that starts alone in its process raises them, and it restores them on leaving;
     tasks that start meanwhile leave them alone."""
-    tiles = work.tiles
     with _running_lock:
         alone = _running[0] == 0
         _running[0] += 1
     try:
         controller = _blas_controller() if blas_threads > 1 and alone else None
         if controller is None:
-            return _tile_work(features, out, centre, norms, tiles)
+            return fn(*args)
         with controller.limit(limits=min(blas_threads, os.cpu_count() or 1), user_api="blas"):
-            return _tile_work(features, out, centre, norms, tiles)
+            return fn(*args)
     finally:
         with _running_lock:
             _running[0] -= 1
@@ -316,3 +321,149 @@ class _Work:
 
     def __init__(self, tiles):
         self.tiles = tiles
+
+
+class _Rows:
+    """What every kNN tile reads of the map's rows, put in the graph once (``window_ok``, ``run_ids``, the
+    Eq. 6 gate's columns and threshold) rather than copied into each task."""
+
+    __slots__ = ("ok", "run", "gate", "area_threshold", "min_length", "size")
+
+    def __init__(self, ok, run, gate, area_threshold, min_length, size):
+        self.ok, self.run, self.gate, self.area_threshold = ok, run, gate, area_threshold
+        self.min_length, self.size = min_length, size
+
+
+def _knn_tiles(features, centre, norms, rows, jobs, k, m, *diagonal):
+    """Run the kNN tiles ``jobs`` (``(spans, probes)`` each), reading each halo block once; the bounds of
+    an off-diagonal tile's rows and columns come from the ``diagonal`` tasks' results."""
+    X = _open(features, "r")
+    n = X.shape[0]
+    bounds = {I: cost.max(axis=1) for res in diagonal for I, (_, cost) in res["rows"].items()}
+    blocks, out = {}, {"rows": {}, "probes": []}
+
+    def read(span):
+        if span not in blocks:
+            blocks[span] = _read_centred(X, *span, centre, norms)
+        return blocks[span]
+
+    for (I, J), (si, sj), probes in jobs:
+        hi, hj = halo(si, n, m, rows.size), halo(sj, n, m, rows.size)
+        (A, a_sq), (B, b_sq) = read(hi), read(hj)
+        gate = rows.gate
+        res = knn_tile(A, B, a_sq, b_sq, rows=si, cols=sj, halo_rows=hi, halo_cols=hj, n=n, k=k, m=m, ok=rows.ok,
+                       run=rows.run, min_length=rows.min_length, size=rows.size,
+                       gate_rows=None if gate is None else tuple(v[slice(*hi)] for v in gate),
+                       gate_cols=None if gate is None else tuple(v[slice(*hj)] for v in gate),
+                       area_threshold=rows.area_threshold, bound_rows=bounds.get(I) if I != J else None,
+                       bound_cols=bounds.get(J) if I != J else None, probes=None if probes is None else probes[:2])
+        out["rows"][I] = res["rows"]
+        if res["cols"] is not None:
+            out["rows"][J] = res["cols"]
+        if probes is not None:
+            out["probes"].append((probes[2], res["probes"]))
+        A = B = None
+    return out
+
+
+def _knn_task(blas_threads, *args):
+    return _with_blas(blas_threads, _knn_tiles, *args)
+
+
+def _knn_merge(I, k, *results):
+    return merge_knn([res["rows"][I] for res in results if I in res["rows"]], k)
+
+
+def _knn_probes(size, *results):
+    D, Dp = np.full(size, MAX, np.float32), np.full(size, MAX, np.float32)
+    for res in results:
+        for pos, (d, dp) in res["probes"]:
+            D[pos], Dp[pos] = d, dp
+    return D, Dp
+
+
+def tiled_knn(features_zarr, *, tile, k, m=2, contiguous=None, min_length=1, size=1, gate=None, probes=None,
+              centre=None, norms=None, name="distance_map", workers=2):
+    """Delayed tasks that compute the kNN table of the filtered map of ``features_zarr`` (as
+    ``distance.knn_table`` does in memory), holding no more than a tile of the map at a time.
+
+    Parameters
+    ----------
+    features_zarr : str or (str, str)
+        Location of the (n, F) float32 features, in time order.
+    tile : int
+        Block side (at most 8192).
+    k, m, contiguous, min_length, size, gate
+        As for ``distance.knn_table``.
+    probes : (ndarray, ndarray), optional
+        Cells whose distance and ungated filtered cost are wanted.
+    centre, norms : ndarray, optional
+        As for :func:`tiled_distance` (``features.mean``, ``features.sq_norms``).
+    name : str
+        Prefix of every dask key.
+    workers : int
+        Parallel workers: a table of fewer tasks than workers runs each task's BLAS on more threads.
+
+    Returns
+    -------
+    blocks : list of dask.delayed.Delayed
+        One per row block of ``tile`` rows, in order: its ``(index, cost)``, each (rows, k).
+    probed : dask.delayed.Delayed or None
+        ``(D, D')`` at the probes.
+
+    Notes
+    -----
+    The diagonal tiles run first (two to a task); each off-diagonal tile then takes, as the bound of
+    each row's and column's k-th cost, its k-th within its own diagonal block, so that it looks at a
+    handful of cells per row (``distance.knn_tile``). Per row block, one task merges the candidates
+    of every tile that holds its rows; dask frees a tile's candidates once both its blocks merged.
+    """
+    X = _open(features_zarr, "r")
+    n = X.shape[0]
+    if not 0 < tile <= 8192:
+        raise ValueError(f"a kNN tile side is 1 to 8192 rows; got {tile}")
+    token = tokenize(features_zarr, tile, k, m, contiguous, min_length, size, centre, norms, probes, None if gate is None
+                     else (*gate.take(slice(None)), gate.area_threshold))
+    key = lambda *parts: f"{name}-{tokenize(token, *parts)}"
+    if centre is None:
+        if norms is not None:
+            raise ValueError("norms are the norms of rows centred on a given centre: give centre too")
+        step = tile * -(-1024 // tile)
+        sums = [dask.delayed(_block_sum)(features_zarr, r0, min(n, r0 + step), dask_key_name=key("sum", r0))
+                for r0 in range(0, n, step)]
+        centre = dask.delayed(_mean_task)(sums, n, dask_key_name=key("mean"))
+    else:
+        centre = np.asarray(centre, np.float32)
+        norms = None if norms is None else np.asarray(norms, np.float32)
+    rows = dask.delayed(_Rows(window_ok(n, m, contiguous), run_ids(contiguous, n),
+                              None if gate is None else gate.take(slice(None)),
+                              None if gate is None else float(gate.area_threshold), int(min_length), int(size)),
+                        name=key("rows"))
+    spans = tile_spans(n, tile)
+    plan = probe_plan(n, tile, probes)
+    diag, off = knn_plan(n, tile)
+    blas_threads = max(1, int(workers) // max(1, len(diag) + len(off)))
+    job = lambda I, J: ((I, J), (spans[I], spans[J]), plan.get((I, J)))
+    by_block = {I: [] for I in range(len(spans))}
+    diag_of, with_probes = {}, []
+    for group in diag:
+        t = dask.delayed(_knn_task)(blas_threads, features_zarr, centre, norms, rows, [job(I, J) for I, J in group],
+                                    k, m, dask_key_name=key("diag", *(I for I, _ in group)))
+        for I, _ in group:
+            diag_of[I] = t
+            by_block[I].append(t)
+        if any(tile_ij in plan for tile_ij in group):
+            with_probes.append(t)
+    for I, J in off:
+        deps = list({diag_of[I].key: diag_of[I], diag_of[J].key: diag_of[J]}.values())
+        t = dask.delayed(_knn_task)(blas_threads, features_zarr, centre, norms, rows, [job(I, J)], k, m, *deps,
+                                    dask_key_name=key("tile", I, J))
+        by_block[I].append(t)
+        by_block[J].append(t)
+        if (I, J) in plan:
+            with_probes.append(t)
+    blocks = [dask.delayed(_knn_merge)(I, k, *by_block[I], dask_key_name=key("merge", I)) for I in range(len(spans))]
+    probed = None
+    if probes is not None:
+        probed = dask.delayed(_knn_probes)(len(np.asarray(probes[0])), *with_probes, dask_key_name=key("probes"))
+    return blocks, probed

@@ -67,10 +67,24 @@ def _gate(motion, frames, area_threshold, rotation):
 def consecutive_scale(D, frames, motion, *, log=None, what="thresholds"):
     """The typical consecutive-frame distance of map ``D`` (rows ``frames``) where the fish moves
     (:func:`loops.threshold_scale`), logged with ``log`` when given."""
+    r = np.arange(1, len(D))
+    a, b = lp.spread_pairs(len(D))
+    return scale_of(np.asarray(D[r, r - 1], float), np.asarray(D[a, b], float), frames, motion, log=log, what=what)
+
+
+def scale_of(consecutive, spread, frames, motion, *, log=None, what="thresholds"):
+    """:func:`consecutive_scale` from the map's cells it reads: ``consecutive`` (n - 1,), the cost of
+    row r + 1 against row r, and ``spread``, at ``loops.spread_pairs(n)``. Returns the scale and the
+    consecutive costs of contiguous rows."""
     frames = np.asarray(frames)
     r = np.flatnonzero(np.diff(frames) == 1) + 1
-    cons = np.asarray(D[r, r - 1], float)
-    scale, how = lp.threshold_scale(cons, moving_steps(motion, frames[r - 1]), _spread(D))
+    cons = np.asarray(consecutive, float)[r - 1]
+    n = len(frames)
+    a, b = lp.spread_pairs(n)
+    d = np.asarray(spread, float)[a != b] if n >= 2 else np.zeros(0)
+    d = d[np.isfinite(d)]
+    scale, how = lp.threshold_scale(cons, moving_steps(motion, frames[r - 1]), float(np.median(d)) if d.size
+                                    else float("nan"))
     if log is not None:
         log(f"{what} scale {scale:.4g}: {how}")
     return scale, cons
@@ -88,24 +102,13 @@ def moving_steps(motion, rows, *, body_fraction=0.02):
     return np.nan_to_num(speed, nan=0.0) >= body_fraction * body
 
 
-def _spread(D, samples=4000, seed=0):
-    """Median distance between random pairs of rows of ``D`` (finite ones)."""
-    n = len(D)
-    if n < 2:
-        return float("nan")
-    rng = np.random.default_rng(seed)
-    a, b = rng.integers(0, n, samples), rng.integers(0, n, samples)
-    d = np.asarray(D[a, b], float)[a != b]
-    d = d[np.isfinite(d)]
-    return float(np.median(d)) if d.size else float("nan")
-
-
 @task("distance_map", inputs=("x", "mean", "sq_norms", "frames", "motion"),
-      outputs={"full": "symmetric", "gated": "symmetric", "gate_order": "array", "png_full": "png",
+      outputs={"full": "symmetric", "gated": "symmetric", "gate_order": "array", "knn": "arrays", "png_full": "png",
                "png_gated": "png"},
       sections=("distance", "loops"))
 def distance_map(ctx):
-    """D_ij (Eq. 5) and the gated map (Eq. 6) as parallel GEMM tiles written straight into zarr."""
+    """D_ij (Eq. 5) and the gated map (Eq. 6) as parallel GEMM tiles written straight into zarr; past
+    ``distance.dense_max_rows`` rows (``distance.method: auto``), the kNN table of the filtered map instead."""
     p = ctx.params["distance"]
     X = ctx.input("x")
     n = X.shape[0]
@@ -114,6 +117,11 @@ def distance_map(ctx):
     tile = min(p.tile, n) if p.tile else distance.auto_tile(n, ctx.runner.parallelism)
     ctx.metric("tile", tile)
     frames = np.asarray(ctx.input("frames")[...])
+    method = distance.choose_method(n, p.method, p.dense_max_rows)
+    ctx.metric("knn", method == "knn")
+    if method == "knn":
+        return _knn_map(ctx, p, n, min(tile, 8192), frames)
+    ctx.out.write_arrays("knn", {"index": np.zeros((0, 0), np.int32), "cost": np.zeros((0, 0), np.float32)})
     full = ctx.out.create_array("full", (n, n), "float32", (tile, tile), fill_value=np.inf, compress=False,
                                 kind="symmetric")
     centre, norms = np.asarray(ctx.input("mean")[...]), np.asarray(ctx.input("sq_norms")[...])
@@ -142,7 +150,7 @@ def distance_map(ctx):
     ctx.out.write_bytes("png_gated", plots.map_png(G, title=f"Gated map, Eq. 6 (Fig. 5b): {saved:.0%} work saved"))
 
 
-@task("loops", inputs=("full", "gated", "gate_order", "frames", "motion"),
+@task("loops", inputs=("full", "gated", "gate_order", "knn", "frames", "motion"),
       outputs={"loops": "table", "plot_map": "png", "plot_full": "png", "plot_gated": "png", "plot_arrows": "png"},
       sections=("loops", "distance"))
 def loops_task(ctx):
@@ -150,6 +158,9 @@ def loops_task(ctx):
     p, dp = ctx.params["loops"], ctx.params["distance"]
     frames = np.asarray(ctx.input("frames")[...])
     contiguous = np.diff(frames) == 1
+    knn = ctx.input("knn")
+    if len(knn["index"]):
+        return _knn_loops(ctx, p, dp, knn, frames)
     D = ctx.input("full")
     Dp_full = distance.filter_dynamics(D, m=dp.filter_m, contiguous=contiguous) if dp.filter_m else D
     motion = ctx.input("motion")
@@ -184,6 +195,20 @@ def loops_task(ctx):
     ctx.metric("gated_cells_filled", filled.get("cells", 0))
     table = from_gated if p.use_gate else from_full
     Dp = Dp_gated if p.use_gate else Dp_full
+    table, dx, dy, loop = _write_transitions(ctx, table, motion, typical, cons)
+    n = len(table["id"])
+    marks = np.array([[row[e] + 1, row[s]] for s, e in zip(table["start"], table["end"])]).reshape(-1, 2)
+    ctx.out.write_bytes("plot_map", plots.map_png(Dp, title=f"Filtered map with the {n} loops kept (Fig. 5c)",
+                                                  marks=marks))
+    ctx.out.write_bytes("plot_full", plots.map_png(D, title=f"Distance map, Eq. 5, with {n} loops (Fig. 5a)",
+                                                   marks=marks))
+    ctx.out.write_bytes("plot_gated", plots.map_png(G, title=f"Gated map, Eq. 6, with {n} loops (Fig. 5b)",
+                                                    marks=marks))
+    ctx.out.write_bytes("plot_arrows", plots.arrows_png(dx[loop], dy[loop], title="Loop displacements (Fig. 7a)"))
+
+
+def _write_transitions(ctx, table, motion, typical, cons):
+    """Add each loop's motion to the transitions table, write it, and publish its metrics."""
     dx, dy, turn = lp.loop_motion(table, motion["x"], motion["y"], motion["heading_deg"])
     loop = np.asarray(table["length"]) > 0
     table = dict(table, dx=np.where(loop, dx, np.nan), dy=np.where(loop, dy, np.nan),
@@ -199,14 +224,94 @@ def loops_task(ctx):
     if n:
         ctx.metric("cost_in_consecutive_range", float(np.mean((table["cost"] >= cons.min())
                                                               & (table["cost"] <= cons.max()))))
+    return table, dx, dy, loop
+
+
+def _knn_map(ctx, p, n, tile, frames):
+    """The distance_map task past ``distance.dense_max_rows`` rows: the kNN table of the filtered map
+    (gated where ``loops.use_gate``), and the cells the threshold's scale reads; no N x N array. The
+    full and gated maps are left empty; their figures show a map of every s-th row."""
+    lpar, motion = ctx.params["loops"], ctx.input("motion")
+    contiguous = np.diff(frames) == 1
+    gate = _gate(motion, frames, p.area_threshold, rotation_invariant(ctx))
+    a, b = lp.spread_pairs(n)
+    r = np.arange(1, n)
+    probes = (np.concatenate([r, a]), np.concatenate([r - 1, b]))
+    blocks, probed = tiling.tiled_knn(ctx.input_location("x"), tile=tile, k=p.knn_k, m=p.filter_m,
+                                     contiguous=contiguous, min_length=lpar.min_length, size=lpar.neighbourhood,
+                                     gate=gate if lpar.use_gate else None, probes=probes,
+                                     centre=np.asarray(ctx.input("mean")[...]),
+                                     norms=np.asarray(ctx.input("sq_norms")[...]), name=ctx.name,
+                                     workers=ctx.runner.parallelism)
+    *parts, (D, Dp) = ctx.compute(blocks + [probed])
+    index = np.concatenate([q[0] for q in parts]).astype(np.int32)
+    cost = np.concatenate([q[1] for q in parts])
+    ctx.out.write_arrays("knn", {"index": index, "cost": cost, "consecutive": Dp[:n - 1], "spread": Dp[n - 1:]})
+    for name in ("full", "gated"):
+        ctx.out.write_array(name, np.zeros((0, 0), np.float32), kind="symmetric")
+    ctx.out.write_array("gate_order", np.zeros(0, np.int64))
+    scale, _ = scale_of(D[:n - 1], D[n - 1:], frames, motion)
+    ctx.metric("typical_consecutive", scale)
+    ctx.metric("knn_k", p.knn_k)
+    ctx.metric("knn_rows_full", float(np.mean(np.isfinite(cost[:, -1]))) if p.knn_k else 0.0)
+    ctx.note(f"{n} rows (distance.method {p.method}, dense_max_rows {p.dense_max_rows}): the {p.knn_k} cheapest "
+             f"{'gated ' if lpar.use_gate else ''}transition candidates of each row (kNN), no dense map")
+    # the figures: the maps of every s-th row, as small as the dense ones at 1000 rows
+    step = -(-n // 1000)
+    rows = np.arange(0, n, step)
+    Xs = distance.take_rows(ctx.input("x"), rows)
+    sub = distance.Gate(*gate.take(rows), gate.area_threshold)
+    ctx.out.write_bytes("png_full", plots.map_png(distance.distance_matrix(Xs), extent=n,
+                                                  title=f"Distance map, Eq. 5 (Fig. 5a), every {step}th row"))
+    ctx.out.write_bytes("png_gated", plots.map_png(distance.distance_matrix(Xs, gate=sub), extent=n,
+                                                   title=f"Gated map, Eq. 6 (Fig. 5b), every {step}th row"))
+
+
+def _knn_loops(ctx, p, dp, knn, frames):
+    """The loops task on the kNN table of transition candidates (:func:`loops.find_loops_knn`)."""
+    motion = ctx.input("motion")
+    n = len(frames)
+    typical, cons = scale_of(knn["consecutive"], knn["spread"], frames, motion, log=ctx.note,
+                             what="loop threshold")
+    cons = cons[np.isfinite(cons)]
+    if not cons.size or not np.isfinite(typical):
+        raise FishflowError("no two consecutive measurable frames: cannot find video loops")
+    stats = {}
+    heading = np.asarray(motion["heading_deg"], float)[frames]
+    table = lp.find_loops_knn(knn["index"], knn["cost"], frames, min_length=p.min_length,
+                              threshold=p.threshold_factor * typical, alpha=p.alpha, p=p.p, heading=heading,
+                              max_rotation_deg=p.max_rotation_deg, stats=stats)
+    ctx.metric("knn_rows_at_k", stats["rows_at_k"])
+    if stats["rows_at_k"]:
+        ctx.note(f"{stats['rows_at_k']} of {n} rows have all {knn['index'].shape[1]} kNN candidates under the "
+                 "threshold: they may have more transitions than the table holds (a larger distance.knn_k "
+                 "finds them)")
+    table, dx, dy, loop = _write_transitions(ctx, table, motion, typical, cons)
+    row = {f: k for k, f in enumerate(frames)}
     marks = np.array([[row[e] + 1, row[s]] for s, e in zip(table["start"], table["end"])]).reshape(-1, 2)
-    ctx.out.write_bytes("plot_map", plots.map_png(Dp, title=f"Filtered map with the {n} loops kept (Fig. 5c)",
-                                                  marks=marks))
-    ctx.out.write_bytes("plot_full", plots.map_png(D, title=f"Distance map, Eq. 5, with {n} loops (Fig. 5a)",
-                                                   marks=marks))
-    ctx.out.write_bytes("plot_gated", plots.map_png(G, title=f"Gated map, Eq. 6, with {n} loops (Fig. 5b)",
-                                                    marks=marks))
+    img, step = _table_image(knn["index"], knn["cost"])
+    what = "gated, filtered" if p.use_gate else "filtered"
+    title = f"kNN table ({what}) with {len(table['id'])} transitions (Fig. 5): cheapest per {step} x {step} cells"
+    for name in ("plot_map", "plot_full", "plot_gated"):
+        ctx.out.write_bytes(name, plots.map_png(img, extent=n, marks=marks / step, title=title))
     ctx.out.write_bytes("plot_arrows", plots.arrows_png(dx[loop], dy[loop], title="Loop displacements (Fig. 7a)"))
+
+
+def _table_image(index, cost, side=1000):
+    """A kNN table drawn as a map of at most ``side`` x ``side`` cells, each the cheapest table cell in
+    its square of rows (+inf where it holds none); returns the image and its square's side."""
+    index, cost = np.asarray(index, np.int64), np.asarray(cost, np.float32)
+    n, k = index.shape
+    step = max(1, -(-n // side))
+    s = -(-n // step)
+    img = np.full((s, s), np.inf, np.float32)
+    r = np.repeat(np.arange(n), k)
+    c, v = index.ravel(), cost.ravel()
+    keep = c >= 0
+    r, c, v = r[keep] // step, c[keep] // step, v[keep]
+    np.minimum.at(img, (r, c), v)
+    np.minimum.at(img, (c, r), v)
+    return img, step
 
 
 @task("position_table", inputs=("loops", "motion"), outputs={"table": "table", "plot": "png"},
