@@ -51,7 +51,6 @@ __all__ = [
     "halo",
     "knn_eligible",
     "filter_block",
-    "gate_fold",
     "knn_tile",
     "merge_knn",
     "knn_plan",
@@ -750,7 +749,7 @@ def knn_eligible(rows, cols, run, min_length):
     return (run[rows] != run[cols]) | (np.abs(rows - cols) >= min_length)
 
 
-def filter_block(T, origin, rows, cols, *, m, ok):
+def filter_block(T, origin, rows, cols, *, m, ok, out=None):
     """The dynamics filter (``filter_dynamics``) of the cells ``rows x cols`` of a map, from a tile ``T``
     of it whose cell ``[0, 0]`` is the map's ``origin`` and which holds the block's halo (:func:`halo`).
 
@@ -760,10 +759,11 @@ def filter_block(T, origin, rows, cols, *, m, ok):
     Returns
     -------
     ndarray of shape (i1 - i0, j1 - j0), float32
-        +inf where the window of the row or of the column is not ``ok``.
+        +inf where the window of the row or of the column is not ``ok``; ``out`` where given.
     """
     (a0, b0), (i0, i1), (j0, j1) = origin, rows, cols
-    out = np.full((i1 - i0, j1 - j0), MAX, np.float32)
+    if out is None:
+        out = np.empty((i1 - i0, j1 - j0), np.float32)
     if m == 0:
         out[...] = T[i0 - a0:i1 - a0, j0 - b0:j1 - b0]
         return out
@@ -771,6 +771,10 @@ def filter_block(T, origin, rows, cols, *, m, ok):
     a1, b1 = a0 + T.shape[0], b0 + T.shape[1]
     r_lo, r_hi = max(i0, a0 + m), min(i1, a1 - m + 1)
     c_lo, c_hi = max(j0, b0 + m), min(j1, b1 - m + 1)
+    out[:max(0, r_lo - i0)] = MAX
+    out[max(0, r_hi - i0):] = MAX
+    out[:, :max(0, c_lo - j0)] = MAX
+    out[:, max(0, c_hi - j0):] = MAX
     if r_hi > r_lo and c_hi > c_lo:
         tmp = np.empty((min(_BAND, r_hi - r_lo), c_hi - c_lo), np.float32)
         for r0 in range(r_lo, r_hi, _BAND):
@@ -787,42 +791,6 @@ def filter_block(T, origin, rows, cols, *, m, ok):
     out[~ok[i0:i1], :] = MAX
     out[:, ~ok[j0:j1]] = MAX
     return out
-
-
-def gate_fold(T, gate_rows, gate_cols, area_threshold):
-    """Set the cells of tile ``T`` that fail Eq. 6 to +inf, in place, band by band (as ``gate_pass``
-    decides them: same bin and mode, motion areas within the threshold, in float64).
-
-    ``gate_rows``, ``gate_cols``: ``(orientation_bin, mode, motion_area)`` of the tile's rows and columns.
-    Filtered afterwards (:func:`filter_block`), a cell is finite exactly where every cell of its window
-    passes, as in the filtered gated map."""
-    (bi, mi, ai), (bj, mj, aj) = gate_rows, gate_cols
-    bi, bj, mi, mj = (np.asarray(v) for v in (bi, bj, mi, mj))
-    ai, aj = np.asarray(ai, float), np.asarray(aj, float)
-    one_bin = bi.size and bj.size and bi.min() == bi.max() == bj.min() == bj.max()  # rotation-invariant
-    for r0 in range(0, len(T), _BAND // 2):
-        r1 = min(len(T), r0 + _BAND // 2)
-        fail = np.abs(np.subtract.outer(ai[r0:r1], aj)) <= area_threshold
-        fail &= np.equal.outer(mi[r0:r1], mj)
-        if not one_bin:
-            fail &= np.equal.outer(bi[r0:r1], bj)
-        np.logical_not(fail, out=fail)
-        np.copyto(T[r0:r1], MAX, where=fail)
-    return T
-
-
-def _mask_near(V, rows, cols, run, min_length):
-    """Set the cells of block ``V`` (map rows ``rows``, columns ``cols``) that are not
-    :func:`knn_eligible` to +inf, in place: those of one run less than ``min_length`` rows apart."""
-    (i0, i1), (j0, j1) = rows, cols
-    if j0 - i1 >= min_length - 1 or i0 - j1 >= min_length - 1:
-        return V
-    run = np.asarray(run)
-    for off in range(-(min_length - 1), min_length):  # cells (i, i + off)
-        i = np.arange(max(i0, j0 - off), min(i1, j1 - off))
-        i = i[run[i] == run[i + off]]
-        V[i - i0, i + off - j0] = MAX
-    return V
 
 
 _IDX_BITS = 13  # a tile's local row or column index in a candidate's sort key: tiles of at most 8192 rows
@@ -849,67 +817,46 @@ def _topk_groups(group, idx, value, n_groups, k):
     return out_idx, out_val
 
 
-def _kth_bound(S, k):
-    """Per row of ``S`` (a sample of a line's cells): its k-th smallest, an upper bound of the line's
-    k-th smallest (at least k of its cells are no larger); +inf where fewer than k are finite."""
-    if S.shape[1] < k:
-        return np.full(len(S), MAX, np.float32)
-    return np.partition(S, k - 1, axis=1)[:, k - 1]
+def _running_min(W, size, axis):
+    """Minimum over ``size`` consecutive cells along ``axis`` (output ``size - 1`` shorter there): minima
+    over 1, 2, 4 ... cells, then two overlapping ones (3 passes for a side of 5, instead of 4)."""
+    take = (lambda a, x, y: a[:, x:y]) if axis == 1 else (lambda a, x, y: a[x:y])
+    length = W.shape[axis]
+    M, width = W, 1
+    while 2 * width <= size:
+        L = M.shape[axis]
+        M = np.minimum(take(M, 0, L - width), take(M, width, L))
+        width *= 2
+    out_len = length - size + 1
+    if width == size:
+        return take(M, 0, out_len)
+    return np.minimum(take(M, 0, out_len), take(M, size - width, size - width + out_len))
 
 
-def _sample_cols(q, sample):
-    return np.unique(np.linspace(0, q - 1, min(q, sample)).astype(np.int64))
+def _window_min(W, size):
+    """Whether each cell of ``W`` less its ``size - 1`` border (``size // 2`` cells before, the rest after)
+    is the minimum of its ``size`` x ``size`` window, as ``W <= scipy.ndimage.minimum_filter(W, size)``
+    there (a twentieth of the time of scipy's filter on a 2240-row tile). ``W`` holds +inf off the map."""
+    lo, hi = size // 2, size - size // 2 - 1
+    C = _running_min(_running_min(W, size, 1), size, 0)
+    return W[lo:W.shape[0] - hi, lo:W.shape[1] - hi] <= C
 
 
-def _stretches(p, sample, parts=8):
-    """Up to ``sample`` of ``p`` rows as ``parts`` evenly spread stretches of contiguous rows."""
-    if p <= sample:
-        return [(0, p)]
-    size = max(1, sample // parts)
-    starts = np.linspace(0, p - size, parts).astype(np.int64)
-    return [(int(a), int(a) + size) for a in np.unique(starts)]
-
-
-def _window_min(W, lo, size, rows, cols):
-    """Whether each cell of ``rows x cols`` (indices into ``W``) is the minimum of its ``size`` x ``size``
-    window (``lo`` cells before it), as ``W <= scipy.ndimage.minimum_filter(W, size, mode="constant",
-    cval=inf)``: two passes of shifted minima (a tenth of the time of scipy's filter on a 2240-row
-    tile). ``W`` must hold the window's cells, +inf where they lie off the map."""
-    (r0, r1), (c0, c1) = rows, cols
-    R = W[r0 - lo:r1 - lo + size - 1, c0 - lo:c1 - lo].copy()
-    for b in range(1, size):
-        np.minimum(R, W[r0 - lo:r1 - lo + size - 1, c0 - lo + b:c1 - lo + b], out=R)
-    C = R[:r1 - r0].copy()
-    for a in range(1, size):
-        np.minimum(C, R[a:a + r1 - r0], out=C)
-    return W[r0:r1, c0:c1] <= C
-
-
-def _window_pass(gate_rows, gate_cols, area_threshold, rows, cols, m):
-    """Whether the whole filter window of each cell of ``rows x cols`` (indices into the halo arrays
-    ``gate_rows``, ``gate_cols``: ``(bin, mode, area)``) passes Eq. 6 (``gate_pass``, in float64)."""
-    (r0, r1), (c0, c1) = rows, cols
-    ks = range(-m, m) if m else (0,)
-    lo, hi = ks[0], ks[-1]
-    (bi, mi, ai), (bj, mj, aj) = gate_rows, gate_cols
-    # a window that leaves the halo leaves the map, where the filtered cell is +inf whatever the gate says
-    sl_r = np.clip(np.arange(r0 + lo, r1 + hi), 0, len(ai) - 1)
-    sl_c = np.clip(np.arange(c0 + lo, c1 + hi), 0, len(aj) - 1)
-    P = np.abs(np.subtract.outer(np.asarray(ai, float)[sl_r], np.asarray(aj, float)[sl_c])) <= area_threshold
-    P &= np.equal.outer(np.asarray(mi)[sl_r], np.asarray(mj)[sl_c])
-    b_r, b_c = np.asarray(bi)[sl_r], np.asarray(bj)[sl_c]
-    if not (b_r.size and b_c.size and b_r.min() == b_r.max() == b_c.min() == b_c.max()):  # one bin: rotation-invariant
-        P &= np.equal.outer(b_r, b_c)
-    out = P[-lo:-lo + r1 - r0, -lo:-lo + c1 - c0].copy()
-    for k in ks:
-        if k != 0:
-            out &= P[k - lo:k - lo + r1 - r0, k - lo:k - lo + c1 - c0]
+def _window_pass(gate, rows, cols, area_threshold, m):
+    """Whether the whole filter window of each cell ``(rows[k], cols[k])`` (map rows) passes Eq. 6, as
+    ``gate_pass`` decides each of its cells (float64 areas); ``gate``: ``(bin, mode, area)`` of every row."""
+    b, md, a = gate
+    top = len(b) - 1
+    out = np.ones(len(rows), bool)
+    for k in range(-m, m) if m else (0,):
+        ri, ci = np.clip(rows + k, 0, top), np.clip(cols + k, 0, top)  # off the map: +inf anyway
+        out &= (b[ri] == b[ci]) & (md[ri] == md[ci])
+        out &= np.abs(np.asarray(a[ri], float) - np.asarray(a[ci], float)) <= area_threshold
     return out
 
 
 def knn_tile(A, B, a_sq, b_sq, *, rows, cols, halo_rows, halo_cols, n, k, m, ok, run, min_length, size=1,
-             gate_rows=None, gate_cols=None, area_threshold=None, bound_rows=None, bound_cols=None,
-             probes=None, sample=1024):
+             gate=None, area_threshold=None, bound_rows=None, bound_cols=None, probes=None):
     """The k cheapest transition candidates of each row and column of one block of the filtered map.
 
     A candidate is a cell of the block that is :func:`knn_eligible`, the minimum of its ``size`` x
@@ -934,13 +881,12 @@ def knn_tile(A, B, a_sq, b_sq, *, rows, cols, halo_rows, halo_cols, n, k, m, ok,
         ``run_ids`` of every map row; with ``min_length``, which cells are :func:`knn_eligible`.
     size : int
         Side of the local-minimum window (``loops.neighbourhood``; 1: every cell).
-    gate_rows, gate_cols : (bin, mode, area) of the halo rows and columns, optional
-        The Eq. 6 gate.
+    gate : (bin, mode, area) of every map row, optional
+        The Eq. 6 gate (``Gate.take``), with ``area_threshold``.
     bound_rows, bound_cols : ndarray of shape (i1 - i0,) and (j1 - j0,), optional
         Upper bounds of each row's (column's) final k-th cost, from tiles computed before (a row's
-        k-th within its own diagonal block bounds its k-th over the whole map): only cells no larger
-        are looked at. Where a bound is missing or +inf, the k-th of a sample of ``sample`` cells
-        of the line is taken instead.
+        k-th within its own diagonal block bounds its k-th over the whole map): only candidates no
+        larger are looked at (all of them where a bound is missing or +inf).
     probes : (ndarray, ndarray), optional
         Map cells ``(r, c)`` inside the block whose distance and ungated filtered cost are wanted
         (the threshold's scale: consecutive frames, random pairs).
@@ -954,9 +900,9 @@ def knn_tile(A, B, a_sq, b_sq, *, rows, cols, halo_rows, halo_cols, n, k, m, ok,
 
     Notes
     -----
-    After the GEMM, the filtered cells are tested and compared with the bounds 128 rows at a time, so
-    each band stays in cache; only the few candidates under a bound are kept, and the k best of each
-    line are found among them with one sort.
+    After the GEMM, the block is filtered once, then tested against the bounds 128 rows at a time (so
+    each band stays in cache); the gate is checked on the few cells left, and the k best of each line
+    are found among those with one sort.
     """
     diagonal = rows == cols
     if max(rows[1] - rows[0], cols[1] - cols[0]) > 1 << _IDX_BITS:
@@ -971,50 +917,36 @@ def knn_tile(A, B, a_sq, b_sq, *, rows, cols, halo_rows, halo_cols, n, k, m, ok,
     lo = size // 2
     # the filtered map over the block and its local-minimum window, +inf off the map
     w0, v0 = i0 - lo, j0 - lo
-    W = np.full((p + size - 1, q + size - 1), MAX, np.float32)
+    W = np.empty((p + size - 1, q + size - 1), np.float32)
     r_in, c_in = (max(0, w0), min(n, i1 + size - lo - 1)), (max(0, v0), min(n, j1 + size - lo - 1))
-    W[r_in[0] - w0:r_in[1] - w0, c_in[0] - v0:c_in[1] - v0] = filter_block(T, (a0, b0), r_in, c_in, m=m, ok=ok)
-    finite_max = np.float32(np.finfo(np.float32).max)
-
-    def band(r0, r1):  # the candidates' costs of block rows r0 .. r1 - 1, +inf elsewhere
-        V = W[r0 + lo:r1 + lo, lo:lo + q].copy()
-        keep = _window_min(W, lo, size, (r0 + lo, r1 + lo), (lo, lo + q)) if size > 1 else np.ones(V.shape, bool)
-        if gate_rows is not None:
-            keep &= _window_pass(gate_rows, gate_cols, area_threshold, (i0 + r0 - a0, i0 + r1 - a0),
-                                 (j0 - b0, j1 - b0), m)
-        np.copyto(V, MAX, where=~keep)
-        return _mask_near(V, (i0 + r0, i0 + r1), cols, run, min_length)
-
-    def given(bound, count):
-        return np.full(count, MAX, np.float32) if bound is None else np.asarray(bound, np.float32).copy()
-
-    br = given(bound_rows, p)
-    bc = given(bound_cols, q) if not diagonal else None
-    if bc is not None and not np.isfinite(bc).all():
-        S = np.concatenate([band(a, b) for a, b in _stretches(p, sample)])
-        bc = np.minimum(bc, _kth_bound(np.ascontiguousarray(S.T), k))
-    if bc is not None:
-        bc = np.minimum(bc, finite_max)  # +inf cells are never candidates
-    picks = _sample_cols(q, sample)
+    W[:r_in[0] - w0], W[r_in[1] - w0:], W[:, :c_in[0] - v0], W[:, c_in[1] - v0:] = MAX, MAX, MAX, MAX
+    filter_block(T, (a0, b0), r_in, c_in, m=m, ok=ok, out=W[r_in[0] - w0:r_in[1] - w0, c_in[0] - v0:c_in[1] - v0])
+    T = None
+    finite_max = np.float32(np.finfo(np.float32).max)  # +inf cells are never candidates
+    br = np.full(p, finite_max, np.float32) if bound_rows is None else np.minimum(bound_rows, finite_max)
+    bc = None if diagonal else (np.full(q, finite_max, np.float32) if bound_cols is None
+                                else np.minimum(bound_cols, finite_max))
     rr, cc, vv = [], [], []
     for r0 in range(0, p, _BAND):
         r1 = min(p, r0 + _BAND)
-        V = band(r0, r1)
-        b = br[r0:r1]
-        loose = ~np.isfinite(b)
-        if loose.any():
-            b[loose] = _kth_bound(V[:, picks][loose], k)
-        np.minimum(b, finite_max, out=b)
-        M = V <= b[:, None]
+        Wb = W[r0:r1 + size - 1]
+        V = Wb[lo:lo + r1 - r0, lo:lo + q]
+        keep = V <= br[r0:r1, None]
         if bc is not None:
-            M |= V <= bc[None, :]
-        flat = np.flatnonzero(M)  # a fifth of the time of a 2-D nonzero
+            keep |= V <= bc[None, :]
+        if size > 1:
+            keep &= _window_min(Wb, size)
+        flat = np.flatnonzero(keep)  # a fifth of the time of a 2-D nonzero
         r, c = np.divmod(flat, q)
         rr.append(r + r0)
         cc.append(c)
-        vv.append(V.ravel()[flat])
-    T = W = None
+        vv.append(V[r, c])
+    W = None
     r, c, v = np.concatenate(rr), np.concatenate(cc), np.concatenate(vv)
+    good = knn_eligible(r + i0, c + j0, run, min_length)
+    if gate is not None:
+        good[good] = _window_pass(gate, r[good] + i0, c[good] + j0, area_threshold, m)
+    r, c, v = r[good], c[good], v[good]
     on = v <= br[r]
     ri, rv = _topk_groups(r[on], c[on], v[on], p, k)
     out["rows"] = (np.where(ri >= 0, ri + j0, -1), rv)
@@ -1119,15 +1051,15 @@ def knn_table(X, *, k, m=2, contiguous=None, min_length=1, size=1, gate=None, ti
     spans = tile_spans(n, tile)
     plan = probe_plan(n, tile, probes)
     diag, off = knn_plan(n, tile)
+    g = None if gate is None else gate.take(slice(None))
     rows = {I: [] for I in range(len(spans))}
     probed = []
 
     def one(I, J, bound_rows=None, bound_cols=None):
         hr, hc = halo(spans[I], n, m, size), halo(spans[J], n, m, size)
-        g = (None, None) if gate is None else (gate.take(slice(*hr)), gate.take(slice(*hc)))
         res = knn_tile(Xc[slice(*hr)], Xc[slice(*hc)], sq[slice(*hr)], sq[slice(*hc)], rows=spans[I], cols=spans[J],
                        halo_rows=hr, halo_cols=hc, n=n, k=k, m=m, ok=ok, run=run, min_length=min_length, size=size,
-                       gate_rows=g[0], gate_cols=g[1], area_threshold=None if gate is None else gate.area_threshold,
+                       gate=g, area_threshold=None if gate is None else gate.area_threshold,
                        bound_rows=bound_rows, bound_cols=bound_cols,
                        probes=plan[(I, J)][:2] if (I, J) in plan else None)
         rows[I].append(res["rows"])

@@ -350,11 +350,8 @@ def _knn_tiles(features, centre, norms, rows, jobs, k, m, *diagonal):
     for (I, J), (si, sj), probes in jobs:
         hi, hj = halo(si, n, m, rows.size), halo(sj, n, m, rows.size)
         (A, a_sq), (B, b_sq) = read(hi), read(hj)
-        gate = rows.gate
         res = knn_tile(A, B, a_sq, b_sq, rows=si, cols=sj, halo_rows=hi, halo_cols=hj, n=n, k=k, m=m, ok=rows.ok,
-                       run=rows.run, min_length=rows.min_length, size=rows.size,
-                       gate_rows=None if gate is None else tuple(v[slice(*hi)] for v in gate),
-                       gate_cols=None if gate is None else tuple(v[slice(*hj)] for v in gate),
+                       run=rows.run, min_length=rows.min_length, size=rows.size, gate=rows.gate,
                        area_threshold=rows.area_threshold, bound_rows=bounds.get(I) if I != J else None,
                        bound_cols=bounds.get(J) if I != J else None, probes=None if probes is None else probes[:2])
         out["rows"][I] = res["rows"]
