@@ -990,12 +990,11 @@ def merge_knn(parts, k):
 
 
 def knn_plan(n, tile):
-    """Tasks of a kNN table: the diagonal tiles first (two to a task, as ``tile_tasks``), then the
-    off-diagonal ones, one per task. Returns ``(diagonal tasks, off-diagonal tiles)``, block indices."""
+    """Tasks of a kNN table: the diagonal tiles first, one per task (every off-diagonal tile waits for
+    the two of its blocks, so they must run side by side), then the off-diagonal ones. Returns
+    ``(diagonal tasks, off-diagonal tiles)``: lists of ``[(I, I)]`` and of ``(I, J)``, block indices."""
     nb = len(tile_spans(n, tile))
-    diag = [[(I, I) for I in range(b, min(nb, b + 2))] for b in range(0, nb, 2)]
-    off = [(I, J) for I in range(nb) for J in range(I + 1, nb)]
-    return diag, off
+    return [[(I, I)] for I in range(nb)], [(I, J) for I in range(nb) for J in range(I + 1, nb)]
 
 
 def knn_table(X, *, k, m=2, contiguous=None, min_length=1, size=1, gate=None, tile=1024, centre=None, probes=None):
