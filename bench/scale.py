@@ -12,7 +12,9 @@ Sources: ``synthetic`` features (runs of a swimming cycle: a tail-beat phase and
 2304 values, with noise; mode and motion area from the bend), and with ``--library STORE`` the pooled
 library of a finished run (its ``features.x``, ``features.frames`` and ``posture.motion``; the first N rows).
 
-    python bench/scale.py --sizes 4480 9000 36000 --library /tmp/w32/lib36k/store
+    python bench/scale.py --write-clip lib.avi                  # 8 fish x 4500 frames: 36,000 rows
+    fishflow run render -S source.path=lib.avi --store lib/store
+    python bench/scale.py --sizes 4480 9000 36000 --library lib/store
 """
 from __future__ import annotations
 
@@ -232,8 +234,29 @@ def child(args):
     print(json.dumps(out))
 
 
+def write_clip(path, *, fish, frames, tank, cols, seed=0, fps=25.0):
+    """A long clip of ``fish`` fish, each in its own ``tank`` (w, h) tank (``synthetic.mosaic``), as an AVI:
+    the source of a pooled library of about ``fish * frames`` rows."""
+    from fishflow.core import synthetic
+    from fishflow.io.video import VideoWriter
+    trajs = [synthetic.simulate(frames, width=tank[0], height=tank[1], seed=seed + k, fps=fps) for k in range(fish)]
+    rows = -(-fish // cols)
+    with VideoWriter(path, fps, (cols * tank[0], rows * tank[1])) as out:
+        for s in range(0, frames, 64):
+            block, _ = synthetic.mosaic(trajs, s, min(frames, s + 64), cols=cols, seed=seed)
+            for frame in block:
+                out.write(frame)
+    print(f"wrote {path}: {fish} fish in {cols} x {rows} tanks of {tank[0]} x {tank[1]} px, {frames} frames")
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--write-clip", metavar="AVI", help="only write the several-fish clip (--fish, --frames, --tank, "
+                                                       "--cols) and exit")
+    p.add_argument("--fish", type=int, default=8)
+    p.add_argument("--frames", type=int, default=4500)
+    p.add_argument("--tank", default="256x192", help="each fish's tank, WxH px")
+    p.add_argument("--cols", type=int, default=4)
     p.add_argument("--sizes", type=int, nargs="+", default=[4480, 9000, 36000])
     p.add_argument("--library", help="a store whose newest run has features and posture (the pooled library)")
     p.add_argument("--sources", nargs="+", default=None, help="synthetic and/or library (default: both if "
@@ -249,6 +272,9 @@ def main():
     p.add_argument("-n", type=int, help=argparse.SUPPRESS)
     p.add_argument("--tmp", help=argparse.SUPPRESS)
     a = p.parse_args()
+    if a.write_clip:
+        w, h = (int(v) for v in a.tank.split("x"))
+        return write_clip(a.write_clip, fish=a.fish, frames=a.frames, tank=(w, h), cols=a.cols)
     if a.child:
         return child(a)
     sources = a.sources or (["synthetic", "library"] if a.library else ["synthetic"])

@@ -329,3 +329,24 @@ def test_a_clip_that_rests_half_the_time_renders_and_segments(color):
     iou = (fish & masks).sum((1, 2)) / (fish | masks).sum((1, 2))
     resting = traj.resting[shown]
     assert resting.sum() >= 10 and iou[resting].min() > 0.85 and np.median(iou) > 0.93
+
+
+def test_mosaic_puts_each_fish_in_its_own_tank(small):
+    traj, _, frames, masks = small
+    one, one_masks = S.mosaic([traj], 0, 120, cols=1, seed=5)
+    assert np.array_equal(one, frames) and np.array_equal(one_masks, masks)  # one tank: the clip itself
+    trajs = [S.simulate(40, width=200, height=160, seed=s) for s in range(3)]
+    big, big_masks = S.mosaic(trajs, 10, 40, cols=2, seed=7)
+    assert big.shape == (30, 320, 400, 3) and big_masks.shape == (30, 320, 400)
+    for k, t in enumerate(trajs):  # tank k is that fish's own clip, seeded seed + k
+        y, x = (k // 2) * 160, (k % 2) * 200
+        f, m = S.render(t, 10, 40, seed=7 + k)
+        assert np.array_equal(big[:, y:y + 160, x:x + 200], f) and np.array_equal(big_masks[:, y:y + 160, x:x + 200], m)
+    assert not big_masks[:, 160:, 200:].any()  # the empty fourth tank
+    for k, t in enumerate(trajs):  # each fish keeps its margin from its tank's walls: fish never touch
+        y, x, g = (k // 2) * 160, (k % 2) * 200, int(t.margin)
+        tank = big_masks[:, y:y + 160, x:x + 200]
+        assert tank.any() and not (tank[:, :g].any() or tank[:, -g:].any() or tank[:, :, :g].any()
+                                   or tank[:, :, -g:].any())
+    with pytest.raises(ValueError, match="same frame size and length"):
+        S.mosaic([trajs[0], S.simulate(40, width=160, height=160, seed=0)], 0, 5, cols=2)

@@ -38,7 +38,7 @@ import numpy as np
 
 from fishflow.core.geometry import angle_diff, screen_angle, unit_vector
 
-__all__ = ["COLORS", "Trajectory", "simulate", "render", "truth_table", "silhouette", "rasterize",
+__all__ = ["COLORS", "Trajectory", "simulate", "render", "mosaic", "truth_table", "silhouette", "rasterize",
            "coverage", "tank_texture", "half_width", "N_MIDLINE"]
 
 COLORS = ("dark", "koi")
@@ -703,6 +703,46 @@ def render(traj, start, stop, *, color="dark", seed=0):
         o = int(rng.integers(0, tank.size))
         cv2.add(frame, pos[o:o + tank.size].reshape(frame.shape), dst=frame)
         cv2.subtract(frame, neg[o:o + tank.size].reshape(frame.shape), dst=frame)
+    return frames, masks
+
+
+def mosaic(trajs, start, stop, *, cols, color="dark", seed=0):
+    """Frames of several fish, each in its own tank: the tanks of ``trajs`` side by side, ``cols`` to a
+    row of the mosaic (a long clip with several fish for libraries of many rows).
+
+    Parameters
+    ----------
+    trajs : list of Trajectory
+        One per tank, all of the same frame size and length.
+    start, stop : int
+        Frame range.
+    cols : int
+        Tanks per row of the mosaic; the last row is filled with empty tanks.
+    color : {'dark', 'koi'}
+    seed : int
+        Tank ``k`` is rendered with seed ``seed + k`` (its own texture, flicker and noise).
+
+    Returns
+    -------
+    frames : ndarray of shape (n, rows * height, cols * width, 3), uint8
+        BGR frames; tank ``k`` at row ``k // cols``, column ``k % cols``. A mosaic of one tank is
+        :func:`render`'s frames.
+    masks : ndarray of shape (n, rows * height, cols * width), bool
+    """
+    h, w = trajs[0].height, trajs[0].width
+    if any((t.height, t.width, len(t)) != (h, w, len(trajs[0])) for t in trajs):
+        raise ValueError("mosaic: every trajectory must have the same frame size and length")
+    rows = -(-len(trajs) // cols)
+    n = stop - start
+    frames = np.empty((n, rows * h, cols * w, 3), np.uint8)
+    masks = np.zeros((n, rows * h, cols * w), bool)
+    for k in range(rows * cols):
+        y, x = (k // cols) * h, (k % cols) * w
+        if k < len(trajs):
+            f, m = render(trajs[k], start, stop, color=color, seed=seed + k)
+            frames[:, y:y + h, x:x + w], masks[:, y:y + h, x:x + w] = f, m
+        else:
+            frames[:, y:y + h, x:x + w] = tank_texture(w, h, seed + k, color)
     return frames, masks
 
 
