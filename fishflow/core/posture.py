@@ -70,34 +70,59 @@ def _resample(points, n):
 # ----------------------------------------------------------------------------- skeleton
 
 
-def _pixels(skeleton) -> set:
-    """The skeleton's pixels as a set of ``(row, col)`` Python ints, for :func:`_numbers`."""
-    rows, cols = np.nonzero(skeleton)
-    return set(zip(rows.tolist(), cols.tolist()))
+class _Skeleton:
+    """A one-pixel-wide skeleton as a graph: its pixels in raster order (``rows``, ``cols``) and, for
+    each, the index of its neighbour in each direction of ``_NEIGHBOURS`` (-1 for none), built once per
+    skeleton with numpy; the breadth-first passes then walk integer lists (a third of the time of sets
+    and dicts of pixel tuples)."""
 
+    def __init__(self, skeleton):
+        skeleton = np.asarray(skeleton, bool)
+        self.rows, self.cols = np.nonzero(skeleton)
+        index = np.full((skeleton.shape[0] + 2, skeleton.shape[1] + 2), -1, np.int64)
+        index[self.rows + 1, self.cols + 1] = np.arange(len(self.rows))
+        off = np.array(_NEIGHBOURS)
+        self.nbr = index[self.rows[:, None] + 1 + off[:, 0], self.cols[:, None] + 1 + off[:, 1]]
+        self.lists = [[q for q in row if q >= 0] for row in self.nbr.tolist()]
 
-def _numbers(on, start) -> dict:
-    """Pass 1 of the paper's pruning: breadth-first numbers from ``start`` (1) over 8-neighbours, as
-    ``{(row, col): number}`` for the pixels of ``on`` (:func:`_pixels`) connected to ``start``. Python
-    ints in a set and a dict, not numpy scalars: indexing an array pixel by pixel took half of the
-    posture stage's time."""
-    num = {start: 1}
-    queue = deque([start])
-    while queue:
-        r, c = queue.popleft()
-        n = num[r, c] + 1
-        for dr, dc in _NEIGHBOURS:
-            q = (r + dr, c + dc)
-            if q in on and q not in num:
-                num[q] = n
-                queue.append(q)
-    return num
+    def index_of(self, pixel):
+        hit = np.flatnonzero((self.rows == pixel[0]) & (self.cols == pixel[1]))
+        return int(hit[0]) if len(hit) else -1
 
+    def numbers(self, start):
+        """Pass 1 of the paper's pruning: the breadth-first number of every pixel from pixel ``start``
+        (1 there; 0 where not connected to it)."""
+        num = [0] * len(self.lists)
+        num[start] = 1
+        queue = deque([start])
+        lists = self.lists
+        while queue:
+            p = queue.popleft()
+            n = num[p] + 1
+            for q in lists[p]:
+                if not num[q]:
+                    num[q] = n
+                    queue.append(q)
+        return np.array(num, np.int64)
 
-def _farthest(num) -> tuple:
-    """The pixel with the highest number; among ties the first in raster order."""
-    top = max(num.values())
-    return min(p for p, v in num.items() if v == top)
+    @staticmethod
+    def farthest(num):
+        """The pixel with the highest number; among ties the first in raster order."""
+        return int(np.argmax(num))
+
+    def trace(self, num):
+        """Pass 2: the path back from the highest number to 1, each step to the first neighbour in
+        ``_NEIGHBOURS`` order whose number is one less; ``(row, col)`` from the start."""
+        nb = self.nbr
+        below = np.where(nb >= 0, num[np.maximum(nb, 0)], -1) == (num - 1)[:, None]
+        step = nb[np.arange(len(nb)), np.argmax(below, axis=1)]  # first neighbour one number lower
+        p = self.farthest(num)
+        path = [p]
+        while num[p] > 1:
+            p = int(step[p])
+            path.append(p)
+        path = np.array(path[::-1], np.int64)
+        return np.stack([self.rows[path], self.cols[path]], axis=1)
 
 
 def prune_branches(skeleton, start):
@@ -123,25 +148,11 @@ def prune_branches(skeleton, start):
     to the first in raster order). Pass 2 traces back from it to ``start``, always stepping to a
     neighbour whose number is one less (4-neighbours before diagonals).
     """
-    skeleton = np.asarray(skeleton, bool)
-    start = (int(start[0]), int(start[1]))
-    if not skeleton[start]:
-        raise ValueError(f"start {start} is not a skeleton pixel")
-    return _trace(_numbers(_pixels(skeleton), start))
-
-
-def _trace(num):
-    """Pass 2 of :func:`prune_branches`, from pass 1's numbers: the path back from the highest number."""
-    r, c = _farthest(num)
-    path = [(r, c)]
-    while num[r, c] > 1:
-        want = num[r, c] - 1
-        for dr, dc in _NEIGHBOURS:
-            if num.get((r + dr, c + dc)) == want:
-                r, c = r + dr, c + dc
-                break
-        path.append((r, c))
-    return np.array(path[::-1], dtype=np.int64)
+    sk = _Skeleton(skeleton)
+    s = sk.index_of((int(start[0]), int(start[1])))
+    if s < 0:
+        raise ValueError(f"start {(int(start[0]), int(start[1]))} is not a skeleton pixel")
+    return sk.trace(sk.numbers(s))
 
 
 def _thin(mask, method):
@@ -204,19 +215,32 @@ def _cut_forks(skeleton, path, dist, ratio, zone):
     k = len(path) - 1
     lo, hi = 0, k
     thin = dist[path[:, 0], path[:, 1]] < 0.5 * dist[path[:, 0], path[:, 1]].max()
-    for label, sl in enumerate(ndi.find_objects(side), start=1):
-        size = int((side[sl] == label).sum())
-        touch = ndi.binary_dilation(side == label, structure=np.ones((3, 3))) & (on_path > 0)
-        for i in on_path[touch] - 1:
-            if not thin[i]:
-                continue
-            if i <= zone * k and size >= ratio * i:
-                lo = max(lo, int(i))
-            if i >= (1 - zone) * k and size >= ratio * (k - i):
-                hi = min(hi, int(i))
+    if n:
+        size = np.bincount(side.ravel(), minlength=n + 1)
+        # the path pixels each side branch touches (8-neighbours): its 3 x 3 dilation met with the path
+        padded = np.pad(side, 1)
+        off = np.array(_NEIGHBOURS)
+        touch = padded[path[:, 0, None] + 1 + off[:, 0], path[:, 1, None] + 1 + off[:, 1]]  # (k + 1, 8)
+        for label in range(1, n + 1):
+            for i in np.flatnonzero((touch == label).any(axis=1) & thin):
+                if i <= zone * k and size[label] >= ratio * i:
+                    lo = max(lo, int(i))
+                if i >= (1 - zone) * k and size[label] >= ratio * (k - i):
+                    hi = min(hi, int(i))
     if hi - lo < 2:
         return path, (False, False)
     return path[lo:hi + 1], (lo > 0, hi < k)
+
+
+def _fill_holes(mask):
+    """``scipy.ndimage.binary_fill_holes(mask)``: the background 4-connected to the border stays, the rest
+    is filled; by one flood fill of the padded background (a tenth of the time on a fish crop)."""
+    h, w = mask.shape
+    image = np.zeros((h + 2, w + 2), np.uint8)
+    image[1:-1, 1:-1] = mask
+    reached = np.zeros((h + 4, w + 4), np.uint8)
+    cv2.floodFill(image, reached, (0, 0), 0, flags=4 | cv2.FLOODFILL_MASK_ONLY | (1 << 8))
+    return reached[2:-2, 2:-2] == 0
 
 
 def _failed(n_points, reason):
@@ -281,10 +305,10 @@ def skeleton_backbone(mask, *, method="skimage", n_points=16, gray=None, min_are
     mask = np.asarray(mask, bool)
     if not mask.any():
         return _failed(n_points, "empty")
-    lab, n = ndi.label(mask, structure=np.ones((3, 3)))
-    if n > 1:
+    if cv2.connectedComponents(np.ascontiguousarray(mask, np.uint8), connectivity=8)[0] > 2:  # keep the largest blob
+        lab, n = ndi.label(mask, structure=np.ones((3, 3)))
         mask = lab == 1 + int(np.argmax(ndi.sum_labels(mask, lab, range(1, n + 1))))
-    mask = ndi.binary_fill_holes(mask)
+    mask = _fill_holes(mask)
     rows, cols = np.nonzero(mask)
     if rows.size < max(min_area, 3):
         return _failed(n_points, "too small")
@@ -297,9 +321,9 @@ def skeleton_backbone(mask, *, method="skimage", n_points=16, gray=None, min_are
     if skel.sum() < 2:
         return _failed(n_points, "too short")
     dist = ndi.distance_transform_edt(padded)
-    on = _pixels(skel)  # numbered twice: from any pixel to find an end, then from that end
-    start = _farthest(_numbers(on, min(on)))
-    path, cut = _cut_forks(skel, _trace(_numbers(on, start)), dist, fork_ratio, fork_zone)
+    sk = _Skeleton(skel)  # numbered twice: from its first pixel to find an end, then from that end
+    start = sk.farthest(sk.numbers(0))
+    path, cut = _cut_forks(skel, sk.trace(sk.numbers(start)), dist, fork_ratio, fork_zone)
     xy = _extend(path[:, ::-1].astype(float), padded, dist, cut)
     length = float(_arclength(xy)[-1])
     if length < min_length:
@@ -320,7 +344,7 @@ def skeleton_backbone(mask, *, method="skimage", n_points=16, gray=None, min_are
                 length=length, ok=True, reason="")
 
 
-def crop_backbones(mask, x0, y0, x1, y1, valid, *, gray=None, pad=2, label=None, index=None, **kwargs):
+def crop_backbones(mask, x0, y0, x1, y1, valid, *, gray=None, bgr=None, pad=2, label=None, index=None, **kwargs):
     """:func:`skeleton_backbone` on the fish box of every fish of a block of frames, in world coordinates.
 
     Parameters
@@ -333,6 +357,8 @@ def crop_backbones(mask, x0, y0, x1, y1, valid, *, gray=None, pad=2, label=None,
         Fish to measure; others are returned as failed (reason index 1, "empty").
     gray : ndarray of shape (t, row, col), optional
         Grey frames, for the darkness of each end.
+    bgr : ndarray of shape (t, row, col, 3), uint8, optional
+        Colour frames instead of ``gray``: only each fish's box is turned grey.
     pad : int
         Margin in pixels added around each box.
     label : ndarray of shape (k,), int, optional
@@ -359,6 +385,8 @@ def crop_backbones(mask, x0, y0, x1, y1, valid, *, gray=None, pad=2, label=None,
         r0, c0 = max(int(y0[i]) - pad, 0), max(int(x0[i]) - pad, 0)
         r1, c1 = min(int(y1[i]) + pad, rows), min(int(x1[i]) + pad, cols)
         g = None if gray is None else gray[f, r0:r1, c0:c1]
+        if bgr is not None:
+            g = cv2.cvtColor(np.ascontiguousarray(bgr[f, r0:r1, c0:c1]), cv2.COLOR_BGR2GRAY)
         m = mask[f, r0:r1, c0:c1]
         m = m == label[i] if label is not None else m.astype(bool)
         res = skeleton_backbone(m, gray=g, **kwargs)

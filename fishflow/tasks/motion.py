@@ -14,11 +14,11 @@ _BOX_COLUMNS = ("source_frame", "label", "x0", "y0", "x1", "y1")
 
 
 def _backbone_chunk(start, stop, labels_loc, frames_loc, rows, cols, method):
-    """Backbones of the library rows in video frames ``start:stop``."""
-    gray = np.stack([cv2.cvtColor(f, cv2.COLOR_BGR2GRAY) for f in read_block(frames_loc, start, stop)])
+    """Backbones of the library rows in video frames ``start:stop`` (each fish's box turned grey, not the
+    whole frame)."""
     res = posture.crop_backbones(read_block(labels_loc, start, stop), cols["x0"], cols["y0"], cols["x1"],
-                                 cols["y1"], np.ones(len(rows), bool), gray=gray, method=method,
-                                 label=cols["label"], index=cols["source_frame"] - start)
+                                 cols["y1"], np.ones(len(rows), bool), bgr=read_block(frames_loc, start, stop),
+                                 method=method, label=cols["label"], index=cols["source_frame"] - start)
     return rows, res
 
 
