@@ -204,3 +204,12 @@ def test_flow_dense_and_knn_give_the_same_loops(synthetic_store):
     key = lambda t: set(zip(t["start"].tolist(), t["end"].tolist()))
     assert len(key(dense)) >= 20 and key(knn) == key(dense)
     fishflow("run", "loops", store=synthetic_store, check=0)  # the store's newest loops are the dense ones again
+
+
+@settings(max_examples=40, deadline=None)
+@given(p=st.integers(1, 40), q=st.integers(1, 40), size=st.integers(1, 7), seed=st.integers(0, 2**16))
+def test_local_minima_of_a_map_are_scipys(p, q, size, seed):
+    rng = np.random.default_rng(seed)
+    D = rng.integers(0, 4, (p, q)).astype(np.float32)
+    D[rng.random(D.shape) < 0.2] = np.inf
+    assert np.array_equal(d.local_minima(D, size), D <= minimum_filter(D, size=size, mode="constant", cval=np.inf))

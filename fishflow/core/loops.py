@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .distance import local_minima
 from .geometry import angle_diff, quadrant
 
 __all__ = ["find_loops", "find_loops_knn", "future_costs", "knn_cells", "loop_motion", "position_table",
@@ -221,10 +222,7 @@ def find_loops(Dp, frames, *, min_length, threshold_factor, neighbourhood=5, typ
             raise ValueError("no finite consecutive-frame distance in Dp; pass typical=")
         typical = float(np.median(consecutive))
     threshold = threshold_factor * typical
-    from scipy.ndimage import minimum_filter  # here: scipy is slow to import, and every command imports this
-
-    local_min = minimum_filter(Dp, size=neighbourhood, mode="constant", cval=np.inf)
-    r, j = np.nonzero((Dp <= local_min) & (Dp < threshold))  # r = i + 1
+    r, j = np.nonzero(local_minima(Dp, neighbourhood) & (Dp < threshold))  # r = i + 1
     keep = _jumps(r, j, contiguous, min_length=min_length, heading=heading, max_rotation_deg=max_rotation_deg,
                   between_runs=between_runs)
     r, j = r[keep], j[keep]

@@ -51,10 +51,18 @@ def series_png(x, y, *, title, ylabel, xlabel="frame", step=False, yticks=None, 
     return to_png(fig)
 
 
-def map_png(D, *, title, marks=None, max_side=1000, extent=None) -> bytes:
-    """A distance map as an image, darker = more similar (Fig. 5); ``marks`` (k, 2) (row, col) cells;
-    ``extent``: the rows of the map ``D`` stands for, when it is a reduced picture of a bigger one (its
-    axes are then labelled in the big map's rows)."""
+def _some(k, most):
+    """Indices of at most ``most`` of ``k`` items, evenly spread, and the title's note of how many are
+    drawn (a figure of tens of thousands of marks took seconds to draw and shows no more)."""
+    if k <= most:
+        return np.arange(k), ""
+    return np.linspace(0, k - 1, most).astype(np.int64), f" ({most} of {k} drawn)"
+
+
+def map_png(D, *, title, marks=None, max_side=1000, extent=None, most=2000) -> bytes:
+    """A distance map as an image, darker = more similar (Fig. 5); ``marks`` (k, 2) (row, col) cells, at most
+    ``most`` of them drawn; ``extent``: the rows of the map ``D`` stands for, when it is a reduced picture
+    of a bigger one (its axes are then labelled in the big map's rows)."""
     D = np.asarray(D, np.float32)
     step = max(1, int(np.ceil(len(D) / max_side)))
     S = D[::step, ::step].copy()
@@ -65,16 +73,21 @@ def map_png(D, *, title, marks=None, max_side=1000, extent=None) -> bytes:
     side = len(D) if extent is None else extent
     ax.imshow(S, cmap="gray", vmin=0, vmax=hi, interpolation="nearest", extent=(0, side, side, 0))
     if marks is not None and len(marks):
-        m = np.asarray(marks) * (side / max(len(D), 1))
+        pick, note = _some(len(marks), most)
+        m = np.asarray(marks)[pick] * (side / max(len(D), 1))
         ax.scatter(m[:, 1], m[:, 0], s=14, facecolors="none", edgecolors="#e0301e", lw=0.9)
+        title += note
     ax.set(title=title, xlabel="frame j", ylabel="frame i")
     return to_png(fig)
 
 
-def arrows_png(dx, dy, *, title) -> bytes:
-    """Displacement vectors from one origin (Fig. 7a), drawn in screen orientation (y down)."""
+def arrows_png(dx, dy, *, title, most=2000) -> bytes:
+    """Displacement vectors from one origin (Fig. 7a), drawn in screen orientation (y down); at most
+    ``most`` of them, evenly spread."""
     fig, ax = plt.subplots(figsize=(5, 5))
     dx, dy = np.asarray(dx, float), np.asarray(dy, float)
+    pick, note = _some(len(dx), most)
+    dx, dy, title = dx[pick], dy[pick], title + note
     ax.quiver(np.zeros_like(dx), np.zeros_like(dy), dx, dy, angles="xy", scale_units="xy", scale=1,
               width=0.004, color="#1f5fa8", alpha=0.7)
     r = max(1.0, float(np.nanmax(np.abs(np.concatenate([dx, dy, [1.0]])))) * 1.1)
