@@ -11,6 +11,7 @@ controls).
 """
 from __future__ import annotations
 
+import functools
 from collections import deque
 
 import cv2
@@ -121,8 +122,35 @@ class _Skeleton:
         while num[p] > 1:
             p = int(step[p])
             path.append(p)
-        path = np.array(path[::-1], np.int64)
-        return np.stack([self.rows[path], self.cols[path]], axis=1)
+        return np.array(path[::-1], np.int64)
+
+    def pixels(self, nodes):
+        """``(row, col)`` of the pixels ``nodes``."""
+        return np.stack([self.rows[nodes], self.cols[nodes]], axis=1)
+
+    def branches(self, path):
+        """The skeleton less ``path`` (pixel indices) as 8-connected branches: the branch of each pixel
+        (0 on the path) and each branch's size (index 0 unused)."""
+        lab = [0] * len(self.lists)
+        for p in path:
+            lab[p] = -1
+        sizes = [0]
+        for s in range(len(lab)):
+            if lab[s]:
+                continue
+            label = len(sizes)
+            lab[s], queue, size = label, [s], 1
+            while queue:
+                p = queue.pop()
+                for q in self.lists[p]:
+                    if not lab[q]:
+                        lab[q] = label
+                        queue.append(q)
+                        size += 1
+            sizes.append(size)
+        lab = np.array(lab, np.int64)
+        lab[lab < 0] = 0
+        return lab, np.array(sizes, np.int64)
 
 
 def prune_branches(skeleton, start):
@@ -152,14 +180,19 @@ def prune_branches(skeleton, start):
     s = sk.index_of((int(start[0]), int(start[1])))
     if s < 0:
         raise ValueError(f"start {(int(start[0]), int(start[1]))} is not a skeleton pixel")
-    return sk.trace(sk.numbers(s))
+    return sk.pixels(sk.trace(sk.numbers(s)))
+
+
+@functools.cache
+def _skeletonize():
+    from skimage.morphology import skeletonize
+
+    return skeletonize
 
 
 def _thin(mask, method):
     if method == "skimage":
-        from skimage.morphology import skeletonize
-
-        return skeletonize(mask)
+        return _skeletonize()(mask)
     if method == "opencv":
         return cv2.ximgproc.thinning(mask.astype(np.uint8) * 255) > 0
     raise ValueError(f"unknown thinning method {method!r}; allowed: 'skimage', 'opencv'")
@@ -200,36 +233,47 @@ def _extend(xy, mask, dist, fixed=(False, False)):
     return np.vstack([ends[0], core, ends[1]])
 
 
-def _cut_forks(skeleton, path, dist, ratio, zone):
-    """Cut the path at a fork near either end whose side branch is at least ``ratio`` times as
-    long as the path beyond the fork and where the body is thin (less than half its largest
-    half-width): a forked caudal fin, whose longest path runs into one lobe. Pectoral fins leave
-    the body where it is widest and are kept off the path by the pruning alone."""
+def _cut_forks(sk, path, dist, ratio, zone):
+    """Cut the path (pixel indices of the :class:`_Skeleton` ``sk``) at a fork near either end whose side
+    branch is at least ``ratio`` times as long as the path beyond the fork and where the body is thin
+    (less than half its largest half-width): a forked caudal fin, whose longest path runs into one
+    lobe. Pectoral fins leave the body where it is widest and are kept off the path by the pruning
+    alone. Returns the kept path and whether each end was cut."""
     if ratio is None or len(path) < 4:
         return path, (False, False)
-    from scipy import ndimage as ndi
-
-    on_path = np.zeros(skeleton.shape, np.int64)
-    on_path[path[:, 0], path[:, 1]] = np.arange(1, len(path) + 1)
-    side, n = ndi.label(skeleton & (on_path == 0), structure=np.ones((3, 3)))
+    lab, size = sk.branches(path)
     k = len(path) - 1
     lo, hi = 0, k
-    thin = dist[path[:, 0], path[:, 1]] < 0.5 * dist[path[:, 0], path[:, 1]].max()
-    if n:
-        size = np.bincount(side.ravel(), minlength=n + 1)
-        # the path pixels each side branch touches (8-neighbours): its 3 x 3 dilation met with the path
-        padded = np.pad(side, 1)
-        off = np.array(_NEIGHBOURS)
-        touch = padded[path[:, 0, None] + 1 + off[:, 0], path[:, 1, None] + 1 + off[:, 1]]  # (k + 1, 8)
-        for label in range(1, n + 1):
-            for i in np.flatnonzero((touch == label).any(axis=1) & thin):
-                if i <= zone * k and size[label] >= ratio * i:
-                    lo = max(lo, int(i))
-                if i >= (1 - zone) * k and size[label] >= ratio * (k - i):
-                    hi = min(hi, int(i))
+    d = dist[sk.rows[path], sk.cols[path]]
+    thin = d < 0.5 * d.max()
+    nb = sk.nbr[path]
+    touch = np.where(nb >= 0, lab[np.maximum(nb, 0)], 0)  # the branch each path pixel's 8-neighbours are on
+    for label in range(1, len(size)):
+        for i in np.flatnonzero((touch == label).any(axis=1) & thin):
+            if i <= zone * k and size[label] >= ratio * i:
+                lo = max(lo, int(i))
+            if i >= (1 - zone) * k and size[label] >= ratio * (k - i):
+                hi = min(hi, int(i))
     if hi - lo < 2:
         return path, (False, False)
     return path[lo:hi + 1], (lo > 0, hi < k)
+
+
+@functools.cache
+def _ndimage():
+    """``scipy.ndimage``, imported on first use (scipy is slow to import; a ``from scipy import ndimage``
+    in each call went through scipy's lazy module attribute every time)."""
+    from scipy import ndimage
+
+    return ndimage
+
+
+def _edt(mask):
+    """``scipy.ndimage.distance_transform_edt(mask)`` for a mask with background, the same float64 values:
+    OpenCV's exact float32 transform (a sixth of the time), squared and rounded back to the integer
+    squared distance, its root taken in float64 as scipy takes it."""
+    d = cv2.distanceTransform(np.ascontiguousarray(mask, np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return np.sqrt(np.rint(np.square(d, dtype=np.float64)))
 
 
 def _fill_holes(mask):
@@ -300,8 +344,7 @@ def skeleton_backbone(mask, *, method="skimage", n_points=16, gray=None, min_are
     so each end is trimmed by the median half-width and extended along its direction to the mask
     boundary. Which end is the head is decided over time by :func:`orient_sequence`.
     """
-    from scipy import ndimage as ndi
-
+    ndi = _ndimage()
     mask = np.asarray(mask, bool)
     if not mask.any():
         return _failed(n_points, "empty")
@@ -312,7 +355,9 @@ def skeleton_backbone(mask, *, method="skimage", n_points=16, gray=None, min_are
     rows, cols = np.nonzero(mask)
     if rows.size < max(min_area, 3):
         return _failed(n_points, "too small")
-    ev = np.linalg.eigvalsh(np.cov(np.stack([cols, rows]).astype(float)))
+    pts = np.stack([cols, rows]).astype(float)
+    pts -= pts.mean(axis=1)[:, None]  # np.cov's own steps, without its argument checks
+    ev = np.linalg.eigvalsh(np.dot(pts, pts.T) * np.true_divide(1, rows.size - 1))
     if ev[1] < min_elongation**2 * max(ev[0], 1e-12):
         return _failed(n_points, "too round")
 
@@ -320,11 +365,11 @@ def skeleton_backbone(mask, *, method="skimage", n_points=16, gray=None, min_are
     skel = _thin(padded, method)
     if skel.sum() < 2:
         return _failed(n_points, "too short")
-    dist = ndi.distance_transform_edt(padded)
+    dist = _edt(padded)
     sk = _Skeleton(skel)  # numbered twice: from its first pixel to find an end, then from that end
     start = sk.farthest(sk.numbers(0))
-    path, cut = _cut_forks(skel, sk.trace(sk.numbers(start)), dist, fork_ratio, fork_zone)
-    xy = _extend(path[:, ::-1].astype(float), padded, dist, cut)
+    path, cut = _cut_forks(sk, sk.trace(sk.numbers(start)), dist, fork_ratio, fork_zone)
+    xy = _extend(sk.pixels(path)[:, ::-1].astype(float), padded, dist, cut)
     length = float(_arclength(xy)[-1])
     if length < min_length:
         return _failed(n_points, "too short")
