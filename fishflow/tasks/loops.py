@@ -184,10 +184,11 @@ def loops_task(ctx):
         return Dp_full[rows, cols]
 
     from_gated = lp.find_loops(Dp_gated, frames, fill=fill, **kw)
-    row = {f: k for k, f in enumerate(frames)}
-    passing = {(s, e) for s, e in zip(from_full["start"], from_full["end"])
-               if np.isfinite(Dp_gated[row[e] + 1, row[s]])}
-    found = set(zip(from_gated["start"], from_gated["end"]))
+    at = lambda t: np.searchsorted(frames, np.asarray(t, np.int64))  # feature row of library rows
+    fs, fe = np.asarray(from_full["start"]), np.asarray(from_full["end"])
+    ok = np.isfinite(Dp_gated[at(fe) + 1, at(fs)])
+    passing = set(zip(fs[ok].tolist(), fe[ok].tolist()))
+    found = set(zip(from_gated["start"].tolist(), from_gated["end"].tolist()))
     ctx.metric("loops_full", len(from_full["id"]))
     ctx.metric("loops_full_passing_gate", len(passing))
     ctx.metric("gated_recall_of_full_passing", len(passing & found) / len(passing) if passing else 1.0)
@@ -197,7 +198,7 @@ def loops_task(ctx):
     Dp = Dp_gated if p.use_gate else Dp_full
     table, dx, dy, loop = _write_transitions(ctx, table, motion, typical, cons)
     n = len(table["id"])
-    marks = np.array([[row[e] + 1, row[s]] for s, e in zip(table["start"], table["end"])]).reshape(-1, 2)
+    marks = np.stack([at(table["end"]) + 1, at(table["start"])], axis=1)
     ctx.out.write_bytes("plot_map", plots.map_png(Dp, title=f"Filtered map with the {n} loops kept (Fig. 5c)",
                                                   marks=marks))
     ctx.out.write_bytes("plot_full", plots.map_png(D, title=f"Distance map, Eq. 5, with {n} loops (Fig. 5a)",
@@ -287,8 +288,8 @@ def _knn_loops(ctx, p, dp, knn, frames):
                  "threshold: they may have more transitions than the table holds (a larger distance.knn_k "
                  "finds them)")
     table, dx, dy, loop = _write_transitions(ctx, table, motion, typical, cons)
-    row = {f: k for k, f in enumerate(frames)}
-    marks = np.array([[row[e] + 1, row[s]] for s, e in zip(table["start"], table["end"])]).reshape(-1, 2)
+    at = lambda t: np.searchsorted(frames, np.asarray(t, np.int64))  # feature row of library rows
+    marks = np.stack([at(table["end"]) + 1, at(table["start"])], axis=1)
     img, step = _table_image(knn["index"], knn["cost"])
     what = "gated, filtered" if p.use_gate else "filtered"
     title = f"kNN table ({what}) with {len(table['id'])} transitions (Fig. 5): cheapest per {step} x {step} cells"
