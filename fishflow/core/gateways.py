@@ -74,18 +74,20 @@ def find_gateways(db_features, db_table, frame_features, frame_rows_motion, fram
     if not (len(fr_bin) == len(fr_mode) == len(frames) == len(b)):
         raise ValueError(f"frame_rows_motion/frames have {len(frames)} rows but frame_features has {len(b)}")
 
-    if len(b):
-        centre = b.mean(axis=0)
-        a, b = a - centre, b - centre
+    # centred on the frames' mean, each group's rows as they are gathered: no centred copy of all frames
+    centre = b.mean(axis=0) if len(b) else np.zeros(b.shape[1], np.float32)
+    a = a - centre
     a2 = np.einsum("ij,ij->i", a, a)
-    b2 = np.einsum("ij,ij->i", b, b)
     out_image, out_frame, out_dist = [], [], []
     for key in sorted(set(zip(db_bin.tolist(), db_mode.tolist()))):
         ia = np.flatnonzero((db_bin == key[0]) & (db_mode == key[1]))
         ib = np.flatnonzero((fr_bin == key[0]) & (fr_mode == key[1]) & (fr_bin >= 0))
         if len(ib) == 0:
             continue
-        d2 = a2[ia, None] + b2[None, ib] - 2.0 * (a[ia] @ b[ib].T)
+        bg = b[ib]
+        bg -= centre
+        d2 = a2[ia, None] + np.einsum("ij,ij->i", bg, bg)[None, :] - 2.0 * (a[ia] @ bg.T)
+        bg = None
         d = np.sqrt(np.maximum(d2, 0.0))
         if max_per_image and d.shape[1] > max_per_image:
             kth = np.partition(d, max_per_image - 1, axis=1)[:, max_per_image - 1:max_per_image]

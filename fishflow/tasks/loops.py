@@ -41,7 +41,13 @@ def features_task(ctx):
     parts = ctx.map_chunks(_features_chunk, len(valid), rgba.chunks[0], ctx.input_location("rgba"),
                            ctx.share(valid, "valid"), ctx.share(heading, "heading"), p.size, p.channels)
     frames = np.concatenate([r[0] for r in parts])
-    X = np.concatenate([r[1] for r in parts if r[1] is not None])
+    X = np.empty((len(frames), next((r[1].shape[1] for r in parts if r[1] is not None), 0)), np.float32)
+    at = 0
+    for k, (_, x) in enumerate(parts):  # into one array, each chunk's rows let go as they are copied
+        parts[k] = None
+        if x is not None:
+            X[at:at + len(x)] = x
+            at += len(x)
     # uncompressed: every distance tile reads its rows straight from the chunk files (store.row_pieces),
     # with no decompression of noisy floats, which would cost more than reading them
     ctx.out.write_array("x", X, chunks=(min(len(X), 512), X.shape[1]), compress=False)

@@ -13,7 +13,7 @@ from ..errors import FishflowError
 from ..core.planner import HybridPlanner
 from ..core.realism import realism
 from ..engine.registry import task
-from ..store import local_output, open_array
+from ..store import local_output, open_array, read_rows
 from ..io.video import VideoWriter, write_gif
 from .model import world_of
 
@@ -42,8 +42,9 @@ def gateways(ctx):
     rng = np.random.default_rng(0)
     a, b = rng.integers(0, len(X), 2000), rng.integers(0, len(X), 2000)
     spread = float(np.median(np.linalg.norm(X[a] - X[b], axis=1))) if len(X) else float("nan")
-    typical, how = lp.threshold_scale(np.linalg.norm(X[r + 1] - X[r], axis=1), moving_steps(motion, frames[r]),
-                                      spread)
+    # the consecutive steps' distances a block of rows at a time (no difference array of all the features)
+    steps = np.concatenate([np.linalg.norm(X[q + 1] - X[q], axis=1) for q in np.array_split(r, max(1, len(r) // 4096))])
+    typical, how = lp.threshold_scale(steps, moving_steps(motion, frames[r]), spread)
     ctx.note(f"gateway threshold scale {typical:.4g}: {how}")
     bins = np.asarray(motion["orientation_bin"])[frames]
     rows = {"orientation_bin": np.zeros_like(bins) if rotation else bins, "mode": np.asarray(motion["mode"])[frames]}
@@ -174,7 +175,13 @@ def sprite_lookup(sprites, db):
 
 
 def _render(play, plate, rgba_loc, db_loc, fps, mp4_path, gif_path, crossfade, stride, scale, max_gif, source):
-    rgba = np.asarray(open_array(rgba_loc, "r")[...])
+    x, y, rows = source
+    # only the sprites the play list and the seam scale show: a library's are 0.45 GB at 36,000 rows
+    shown = {int(n[2:]) for n in play["node"] if n.startswith("v:")}
+    need = np.array(sorted(shown | set(np.asarray(rows).tolist()) | set((np.asarray(rows) + 1).tolist())), np.int64)
+    have = {r: k for k, r in enumerate(need.tolist())}
+    picked = read_rows(rgba_loc, need)
+    rgba = _Rows(picked, have)
     get_sprite = sprite_lookup(rgba, np.asarray(open_array(db_loc, "r")[...]))
 
     seams = np.asarray(play["seam"], bool)
@@ -193,9 +200,18 @@ def _render(play, plate, rgba_loc, db_loc, fps, mp4_path, gif_path, crossfade, s
     with local_output(gif_path) as gif_file:
         write_gif(gif_file, gif, 1.0 / fps * stride * 1000)
     diffs = np.array(diffs)
-    x, y, rows = source
     base = rd.consecutive_differences(plate, lambda r: rgba[r], x, y, rows)
     return diffs, base, seams[1:]
+
+
+class _Rows:
+    """Rows of an array read by row number: ``rows[r]`` is row ``r`` of the rows ``index`` holds."""
+
+    def __init__(self, data, index):
+        self.data, self.index = data, index
+
+    def __getitem__(self, r):
+        return self.data[self.index[int(r)]]
 
 
 def consecutive_rows(motion, most=300):
