@@ -818,6 +818,30 @@ def run_spans(run):
     return list(zip(edges[:-1].tolist(), edges[1:].tolist()))
 
 
+def run_blocks(run, blocks):
+    """Spans ``(start, stop)`` of about ``len(run) / blocks`` rows each that cut between runs only: the
+    library measured block by block (:func:`measure_library` on each, joined) is measured whole."""
+    spans = run_spans(run)
+    if not spans:
+        return []
+    size = max(1, -(-len(run) // max(1, int(blocks))))
+    out, a = [], spans[0][0]
+    for _, b in spans:
+        if b - a >= size:
+            out.append((a, b))
+            a = b
+    if a < spans[-1][1]:
+        out.append((a, spans[-1][1]))
+    return out
+
+
+def join_library(parts):
+    """The results of :func:`measure_library` on consecutive blocks of rows (:func:`run_blocks`), as one."""
+    motion = {k: np.concatenate([p["motion"][k] for p in parts]) for k in parts[0]["motion"]}
+    return dict(motion=motion, backbone=np.concatenate([p["backbone"] for p in parts]),
+                ctrl=np.concatenate([p["ctrl"] for p in parts]))
+
+
 def measure_library(points, thickness, centroid, valid, run, *, darkness=None, frame=None, **kwargs):
     """:func:`measure_sequence` on each run of a library (``track.fish``), one fish's frames at a time.
 
@@ -847,6 +871,4 @@ def measure_library(points, thickness, centroid, valid, run, *, darkness=None, f
                                       frame=frame[a:b], **kwargs))
     if not parts:
         return measure_sequence(points, thickness, centroid, valid, darkness=darkness, frame=frame, **kwargs)
-    motion = {k: np.concatenate([p["motion"][k] for p in parts]) for k in parts[0]["motion"]}
-    return dict(motion=motion, backbone=np.concatenate([p["backbone"] for p in parts]),
-                ctrl=np.concatenate([p["ctrl"] for p in parts]))
+    return join_library(parts)

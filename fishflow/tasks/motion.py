@@ -126,10 +126,14 @@ def posture_task(ctx):
                          for s, e, rows in source_chunks(fish, frames.shape[0], frames.chunks[0])])
     bb = _library_backbones(parts, n)
     valid = np.asarray(fish["valid"], bool) & bb["ok"]
-    res = posture.measure_library(bb["points"], bb["thickness"], np.stack([fish["x"], fish["y"]], 1), valid,
-                                  fish["run"], darkness=bb["darkness"], frame=np.asarray(fish["frame"]),
-                                  delta=p.delta, threshold_deg=p.threshold_deg, centred=p.centred,
-                                  fps_motion_px=p.fps_motion_px, max_jump_deg=p.max_jump_deg)
+    centroid, run, frame = np.stack([fish["x"], fish["y"]], 1), np.asarray(fish["run"]), np.asarray(fish["frame"])
+    kw = dict(delta=p.delta, threshold_deg=p.threshold_deg, centred=p.centred, fps_motion_px=p.fps_motion_px,
+              max_jump_deg=p.max_jump_deg)
+    # blocks of whole runs measured side by side (a run's measures never reach into another run)
+    res = posture.join_library(ctx.compute([
+        ctx.delayed(posture.measure_library, bb["points"][a:b], bb["thickness"][a:b], centroid[a:b], valid[a:b],
+                    run[a:b], darkness=bb["darkness"][a:b], frame=frame[a:b], part="measure", **kw)
+        for a, b in posture.run_blocks(run, 2 * ctx.runner.parallelism) or [(0, n)]], progress=False))
     motion = res["motion"]
     for k in ("track", "source_frame", "run"):
         motion[k] = np.asarray(fish[k])
