@@ -114,7 +114,7 @@ def test_window_minimum_is_scipys(p, q, size, seed):
     rng = np.random.default_rng(seed)
     W = rng.integers(0, 4, (p + size - 1, q + size - 1)).astype(np.float32)  # ties on purpose
     W[rng.random(W.shape) < 0.2] = np.inf
-    lo, hi = size // 2, size - size // 2 - 1
+    lo = size // 2
     want = (W <= minimum_filter(W, size=size, mode="constant", cval=np.inf))[lo:lo + p, lo:lo + q]
     assert np.array_equal(d._window_min(W, size), want)
 
