@@ -27,6 +27,7 @@ from scipy.spatial.distance import cdist
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from fishflow.core import distance as d  # noqa: E402
+from fishflow.core import tileplan as tp  # noqa: E402
 from fishflow.core.geometry import angle_diff, orientation_bin  # noqa: E402
 from fishflow.engine.params import DistanceParams  # noqa: E402
 from fishflow.store import read_symmetric  # noqa: E402
@@ -123,8 +124,8 @@ def in_memory_tiles(X, tile, centre, norms):
     """The flow's tiles computed from arrays in memory, one after another, results dropped: the map's
     compute (centring, GEMM, clamp, sqrt; the norms given) without zarr I/O and without assembling it."""
     n = len(X)
-    _, tiles, _ = d.tile_plan(n, tile=tile)
-    spans = d.tile_spans(n, tile)
+    _, tiles, _ = tp.tile_plan(n, tile=tile)
+    spans = tp.tile_spans(n, tile)
     for I, J in tiles:
         (i0, i1), (j0, j1) = spans[I], spans[J]
         A = X[i0:i1] - centre
@@ -135,8 +136,8 @@ def in_memory_tiles(X, tile, centre, norms):
 def write_upper(path, M, tile):
     """Bare zarr write of the tiles the flow stores (on or above the diagonal), from memory."""
     Z = zarr.open_array(create_distance_array(path, len(M), tile=tile), mode="r+")
-    spans = d.tile_spans(len(M), tile)
-    for I, J in d.tile_plan(len(M), tile=tile)[1]:
+    spans = tp.tile_spans(len(M), tile)
+    for I, J in tp.tile_plan(len(M), tile=tile)[1]:
         (i0, i1), (j0, j1) = spans[I], spans[J]
         Z[i0:i1, j0:j1] = M[i0:i1, j0:j1]
 
@@ -186,7 +187,7 @@ def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sizes", type=int, nargs="+", default=[1000, 2000, 4480, 9000])
     p.add_argument("--features", type=int, default=2304, help="feature size (48 x 48 grey = 2304)")
-    p.add_argument("--tile", type=int, default=0, help="tile side; 0 = distance.auto_tile(n, 2), as the flow does")
+    p.add_argument("--tile", type=int, default=0, help="tile side; 0 = tileplan.auto_tile(n, 2), as the flow does")
     p.add_argument("--gated-tile", type=int, default=DistanceParams().gated_tile,
                    help="tile side of the gated map (default: the flow's, distance.gated_tile)")
     p.add_argument("--repeat", type=int, default=3)
@@ -220,7 +221,7 @@ def main():
         z = zarr.create_array(store=feats, shape=X.shape, chunks=(256, a.features), dtype="float32",
                               compressors=None, overwrite=True)
         z[:] = X
-        tile = a.tile or d.auto_tile(n, 2)
+        tile = a.tile or tp.auto_tile(n, 2)
         gate = fish_gate(n)
         gout = f"{tmp}/g{n}.zarr"
         # what the features task stores beside the features (features.mean, features.sq_norms)
@@ -274,7 +275,7 @@ def main():
         err = np.abs(sample - cdist(X[rows].astype(float), X[rows].astype(float))) / sample.max()
         m = min(n, a.cdist_rows)
         t_cd = best({"cdist": lambda: cdist(X[:m], X[:m])}, 1)["cdist"] * (n / m) ** 2
-        _, _, saved = d.tile_plan(n, tile=a.gated_tile, gate=gate)
+        _, _, saved = tp.tile_plan(n, tile=a.gated_tile, gate=gate)
         P = gate.take(slice(None))
         pair_pass = float(d.gate_pass(*P, *P, area_threshold=gate.area_threshold).mean())
         print(f"\nN={n}  map {n * n * 4 / 1e6:.0f} MB, features {X.nbytes / 1e6:.0f} MB, tile {tile}, best of {repeat}")

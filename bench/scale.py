@@ -32,6 +32,9 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from fishflow.core import distance as d  # noqa: E402
+from fishflow.core import dynfilter as dyn  # noqa: E402
+from fishflow.core import knn as kn  # noqa: E402
+from fishflow.core import tileplan as tp  # noqa: E402
 from fishflow.core import loops as lp  # noqa: E402
 from fishflow.engine.params import DistanceParams, LoopParams  # noqa: E402
 
@@ -120,8 +123,8 @@ def gemm_run(Xc, tile):
     """A bare BLAS call per tile of the same plan, on 2 threads of 1 BLAS thread: the rate to reach."""
     from scipy.linalg import blas
     from threadpoolctl import threadpool_limits
-    spans = d.tile_spans(len(Xc), tile)
-    diag, off = d.knn_plan(len(Xc), tile)
+    spans = tp.tile_spans(len(Xc), tile)
+    diag, off = kn.knn_plan(len(Xc), tile)
     jobs = [(I, I) for g in diag for I, _ in g] + off
 
     def one(job):
@@ -143,9 +146,9 @@ def dense_reference(X, frames, gate, k, band=256):
     lpar, dpar = LoopParams(), DistanceParams()
     n, m, size = len(X), dpar.filter_m, lpar.neighbourhood
     contiguous = np.diff(frames) == 1
-    Dp = d.filter_dynamics(d.distance_matrix(X, tile=d.auto_tile(n, 2)), m=m, contiguous=contiguous)
+    Dp = dyn.filter_dynamics(tp.distance_matrix(X, tile=tp.auto_tile(n, 2)), m=m, contiguous=contiguous)
     lo, hi = size // 2, size - size // 2 - 1
-    run = d.run_ids(contiguous, n)
+    run = dyn.run_ids(contiguous, n)
     b, md, a = gate.take(slice(None))
     idx, cost = np.full((n, k), -1, np.int64), np.full((n, k), np.inf, np.float32)
     cols = np.arange(n)
@@ -159,7 +162,7 @@ def dense_reference(X, frames, gate, k, band=256):
             ri, ci = np.clip(rows + kk, 0, n - 1), np.clip(cols + kk, 0, n - 1)
             ok = np.equal.outer(md[ri], md[ci]) & (np.abs(np.subtract.outer(a[ri], a[ci])) <= gate.area_threshold)
             C[~ok] = np.inf
-        C[~d.knn_eligible(rows[:, None], cols[None, :], run, lpar.min_length)] = np.inf
+        C[~kn.knn_eligible(rows[:, None], cols[None, :], run, lpar.min_length)] = np.inf
         order = np.lexsort((np.broadcast_to(cols, C.shape), C), axis=1)[:, :k]
         c = np.take_along_axis(C, order, 1)
         idx[r0:r1] = np.where(np.isfinite(c), order, -1)
@@ -203,7 +206,7 @@ def child(args):
     _, frames, gate = got
     path = os.path.join(args.tmp, f"{args.source}{args.n}.zarr")
     centre, norms = np.load(path + ".centre.npy"), np.load(path + ".norms.npy")
-    n, tile, k = args.n, args.tile or d.auto_tile(args.n, 2), args.k
+    n, tile, k = args.n, args.tile or tp.auto_tile(args.n, 2), args.k
     out = {"source": args.source, "n": n, "tile": tile, "k": k}
     if args.child == "rss":
         base = vm_hwm_mb()
@@ -212,7 +215,7 @@ def child(args):
         print(json.dumps(out))
         return
     Xc = np.asarray(zarr.open_array(path, mode="r")[...]) - centre
-    d.knn_table(Xc[:300], k=k, size=5)  # imports and first calls outside the timings
+    kn.knn_table(Xc[:300], k=k, size=5)  # imports and first calls outside the timings
     gemm_run(Xc[:300], 100)
     t_knn, t_gemm = [], []
     for _ in range(args.repeat):
@@ -263,7 +266,7 @@ def main():
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--rss-runs", type=int, default=3)
     p.add_argument("--k", type=int, default=DistanceParams().knn_k)
-    p.add_argument("--tile", type=int, default=0, help="0 = distance.auto_tile(n, 2), as the flow does")
+    p.add_argument("--tile", type=int, default=0, help="0 = tileplan.auto_tile(n, 2), as the flow does")
     p.add_argument("--recall-max", type=int, default=9000, help="largest n whose dense answer is computed")
     p.add_argument("-f", type=int, default=2304, help="feature size of the synthetic source")
     p.add_argument("--child", choices=("time", "rss"), help=argparse.SUPPRESS)

@@ -8,6 +8,8 @@ from hypothesis import given, settings, strategies as st
 from scipy.spatial.distance import cdist
 
 from fishflow.core import distance as d
+from fishflow.core import dynfilter as dyn
+from fishflow.core import tileplan as tp
 from fishflow.core.features import sprite_features
 from fishflow.store import read_symmetric
 from fishflow.runtime.tiling import create_distance_array, tiled_distance
@@ -40,7 +42,7 @@ def assert_close(D, ref, rtol=1e-4):
 @pytest.mark.parametrize("n, f, seed, tile", [(50, 30, 0, 16), (37, 7, 1, 50), (64, 200, 2, 64), (5, 3, 3, 2)])
 def test_distance_matrix_matches_cdist(n, f, seed, tile):
     X = features(n, f, seed)
-    D = d.distance_matrix(X, tile=tile)
+    D = tp.distance_matrix(X, tile=tile)
     assert D.dtype == np.float32 and D.shape == (n, n)
     assert_close(D, reference(X))
     assert np.array_equal(D, D.T)
@@ -127,7 +129,7 @@ def test_center_keeps_distances():
 def test_result_does_not_depend_on_tile_size(n, f, t1, t2, seed, gated):
     X = features(n, f, seed)
     gate = random_gate(n, seed) if gated else None
-    D1, D2 = d.distance_matrix(X, tile=t1, gate=gate), d.distance_matrix(X, tile=t2, gate=gate)
+    D1, D2 = tp.distance_matrix(X, tile=t1, gate=gate), tp.distance_matrix(X, tile=t2, gate=gate)
     assert np.array_equal(np.isinf(D1), np.isinf(D2))
     fin = np.isfinite(D1)
     np.testing.assert_allclose(D1[fin], D2[fin], rtol=1e-5, atol=1e-5 * max(D1[fin].max(initial=0), 1))
@@ -143,7 +145,7 @@ def test_gate_pass_hand_worked():
 def test_gated_map_is_full_map_where_gate_passes(seed, tile):
     n = 60
     X, gate = features(n, 12, seed), random_gate(n, seed)
-    full, gated = d.distance_matrix(X, tile=tile), d.distance_matrix(X, tile=tile, gate=gate)
+    full, gated = tp.distance_matrix(X, tile=tile), tp.distance_matrix(X, tile=tile, gate=gate)
     P = passing(gate)
     assert P.any() and (~P).any()
     assert_close(gated[P], full[P])
@@ -156,12 +158,12 @@ def test_gated_tiles_never_drop_a_passing_pair_and_save_work():
     gate = d.Gate(rng.integers(0, 24, n), rng.integers(-1, 2, n), rng.uniform(0, 50, n), 5.0)
     order = gate.order()
     g = gate.take(order)
-    tiles, saved = d.gated_tiles(*g, tile=tile, area_threshold=gate.area_threshold)
+    tiles, saved = tp.gated_tiles(*g, tile=tile, area_threshold=gate.area_threshold)
     P = d.gate_pass(*g, *g, area_threshold=gate.area_threshold)
     r, c = np.nonzero(P)
     needed = {(min(a, b), max(a, b)) for a, b in zip(r // tile, c // tile)}
     assert needed == {tuple(t) for t in tiles}
-    _, saved_unsorted = d.gated_tiles(*gate.take(slice(None)), tile=tile, area_threshold=5.0)
+    _, saved_unsorted = tp.gated_tiles(*gate.take(slice(None)), tile=tile, area_threshold=5.0)
     assert saved > 0.7 > saved_unsorted  # sorting is what makes whole tiles fail
 
 
@@ -188,11 +190,11 @@ def slow_filter(D, m, contiguous):
 @pytest.mark.parametrize("gap", [None, 9])
 def test_filter_dynamics(m, gap):
     n = 20
-    D = d.distance_matrix(features(n, 6, m))
+    D = tp.distance_matrix(features(n, 6, m))
     contiguous = np.ones(n - 1, bool)
     if gap is not None:
         contiguous[gap] = False
-    Dp = d.filter_dynamics(D, m=m, contiguous=None if gap is None else contiguous, chunk=7)
+    Dp = dyn.filter_dynamics(D, m=m, contiguous=None if gap is None else contiguous, chunk=7)
     expected = slow_filter(D, m, contiguous)
     assert np.array_equal(np.isinf(Dp), np.isinf(expected))
     fin = np.isfinite(expected)
@@ -206,9 +208,9 @@ def test_filter_dynamics(m, gap):
 
 
 def test_filter_keeps_gated_cells_infinite():
-    D = d.distance_matrix(features(12, 4, 0))
+    D = tp.distance_matrix(features(12, 4, 0))
     D[6, 3] = D[3, 6] = d.MAX
-    Dp = d.filter_dynamics(D, m=2)
+    Dp = dyn.filter_dynamics(D, m=2)
     assert np.isinf(Dp[6, 3]) and np.isinf(Dp[7, 4]) and np.isfinite(Dp[8, 3])
 
 
@@ -245,7 +247,7 @@ def test_tiled_through_zarr_equals_reference(tmp_path, n, tile, compress):
         assert_close(np.where(upper, want, blk), want)
     D = read_symmetric(Z)
     assert_close(D, R)
-    np.testing.assert_allclose(D, d.distance_matrix(X, tile=tile), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(D, tp.distance_matrix(X, tile=tile), rtol=1e-6, atol=1e-6)
     assert np.array_equal(D, D.T) and np.all(np.diag(D) == 0)
 
 
@@ -262,15 +264,15 @@ def test_tiled_gated_through_zarr(tmp_path):
         tiled_distance(feats, out, tile=tile, gate=gate)
     tasks = tiled_distance(feats, out, tile=tile, gate=gate, name="gated",
                            gate_features=(out[0], "distance_map/gate_features"), permute_rows=20)
-    _, tiles, saved = d.tile_plan(n, tile=tile, gate=gate)
-    groups = d.gated_tasks(tiles, d.tile_spans(n, tile), workers=2)
+    _, tiles, saved = tp.tile_plan(n, tile=tile, gate=gate)
+    groups = tp.gated_tasks(tiles, tp.tile_spans(n, tile), workers=2)
     assert len(tasks) == len(groups) < len(tiles) < (n // tile) * (n // tile + 1) // 2 and saved > 0
     graph = {k: v for t in tasks for k, v in dict(t.__dask_graph__()).items()}
     assert all(str(k).startswith("gated-") for k in graph)
     assert sum("_permute_task" in str(v) for v in graph.values()) == 5  # 80 rows, 16 per task
     dask.compute(*tasks, scheduler="synchronous")
     Dg = d.from_gate_order(read_symmetric(zarr.open_array(out[0], path=out[1], mode="r")), gate.order())
-    expected = d.distance_matrix(X, tile=tile, gate=gate)
+    expected = tp.distance_matrix(X, tile=tile, gate=gate)
     assert np.array_equal(np.isinf(Dg), np.isinf(expected))
     P = passing(gate)
     assert np.all(np.isinf(Dg[~P]))
@@ -309,13 +311,13 @@ def test_sprite_features_ignore_background_and_have_the_documented_size():
 @pytest.mark.parametrize("n, workers", [(300, 2), (1000, 2), (2000, 2), (4480, 2), (9000, 2), (9000, 8),
                                         (50000, 2), (5000, 3), (1100, 1), (3000, 1)])
 def test_auto_tile_takes_the_fewest_blocks_that_balance_the_workers(n, workers):
-    side = d.auto_tile(n, workers)
+    side = tp.auto_tile(n, workers)
     nb = -(-n // side)
     assert (nb - 1) * side < n <= nb * side
     if n <= 1024 or (workers == 1 and n <= 2240):
         assert side == n  # one tile: splitting a small map (or one for one worker) only adds fixed costs
         return
-    tasks = d.tile_tasks(d.tile_plan(n, tile=side)[1])
+    tasks = tp.tile_tasks(tp.tile_plan(n, tile=side)[1])
     work = sorted((sum(0.5 if I == J else 1.0 for I, J in t) for t in tasks), reverse=True)
     assert max(work) == 1.0 and len(tasks) >= workers  # equal tasks, enough for every worker
     loads = [0.0] * workers
@@ -324,11 +326,11 @@ def test_auto_tile_takes_the_fewest_blocks_that_balance_the_workers(n, workers):
     balanced = max(loads) <= 1.05 * sum(work) / workers
     assert side <= 2240 and (balanced or -(-n // (nb + 1)) < 1024)
     fewer = nb - 1  # one block fewer: the side would exceed 2240, or the workers would not balance
-    assert fewer < 2 or -(-n // fewer) > 2240 or d._balance(fewer, workers) > 1.05
+    assert fewer < 2 or -(-n // fewer) > 2240 or tp._balance(fewer, workers) > 1.05
 
 
 def test_auto_tile_for_the_benchmark_sizes_on_two_workers():
-    assert [d.auto_tile(n, 2) for n in (1000, 2000, 4480, 9000)] == [1000, 1000, 2240, 1800]
+    assert [tp.auto_tile(n, 2) for n in (1000, 2000, 4480, 9000)] == [1000, 1000, 2240, 1800]
 
 
 def test_tile_writers_skip_zarrs_emptiness_check(tmp_path):
@@ -407,9 +409,9 @@ def test_gated_tasks_group_tiles_that_share_rows_within_bounds(n, tile, workers)
     heading = np.cumsum(rng.normal(0, 4.0, n)) % 360
     gate = d.Gate((((heading + 7.5) % 360) // 15).astype(int), rng.integers(-1, 2, n) * 0,
                   600 + np.cumsum(rng.normal(0, 5.0, n)), 30.0)
-    _, tiles, _ = d.tile_plan(n, tile=tile, gate=gate)
-    spans = d.tile_spans(n, tile)
-    groups = d.gated_tasks(tiles, spans, workers=workers)
+    _, tiles, _ = tp.tile_plan(n, tile=tile, gate=gate)
+    spans = tp.tile_spans(n, tile)
+    groups = tp.gated_tasks(tiles, spans, workers=workers)
     flat = [t for g in groups for t in g]
     assert sorted(flat) == sorted(map(tuple, tiles.tolist()))  # every tile once
     rows = [sum(spans[b][1] - spans[b][0] for b in {x for t in g for x in t}) for g in groups]
@@ -455,7 +457,7 @@ def test_a_map_of_fewer_tasks_than_workers_uses_their_cores_for_blas(tmp_path, m
 
 
 def _gated_tiles_brute(b, m, a, tile, area_threshold):
-    spans = d.tile_spans(len(b), tile)
+    spans = tp.tile_spans(len(b), tile)
     keep = [(I, J) for I, (i0, i1) in enumerate(spans) for J, (j0, j1) in enumerate(spans) if J >= I
             and d.gate_pass(b[i0:i1], m[i0:i1], a[i0:i1], b[j0:j1], m[j0:j1], a[j0:j1],
                             area_threshold=area_threshold).any()]
@@ -476,10 +478,10 @@ def test_gated_tiles_equal_a_check_of_every_tile(n, tile, seed, sort, bins, thre
     if sort:
         o = d.gate_order(b, m, a)
         b, m, a = b[o], m[o], a[o]
-    tiles, saved = d.gated_tiles(b, m, a, tile=tile, area_threshold=threshold)
+    tiles, saved = tp.gated_tiles(b, m, a, tile=tile, area_threshold=threshold)
     want = _gated_tiles_brute(b, m, a, tile, threshold)
     assert np.array_equal(tiles, want)
-    spans = d.tile_spans(n, tile)
+    spans = tp.tile_spans(n, tile)
     work = sum((spans[I][1] - spans[I][0]) * (spans[J][1] - spans[J][0]) * (1 if I == J else 2) for I, J in want)
     assert saved == pytest.approx(1 - work / n ** 2)
 
@@ -488,10 +490,10 @@ def test_gated_tiles_take_the_group_path_in_gate_order_and_fall_back_otherwise()
     rng = np.random.default_rng(5)
     n, tile = 2000, 64
     b, m, a = rng.integers(0, 24, n), rng.integers(-1, 2, n), rng.uniform(0, 10, n)
-    nb = len(d.tile_spans(n, tile))
-    assert d._passing_blocks(b, m, a, tile, nb, 0.5) is None  # rows in clip order: groups span every block
+    nb = len(tp.tile_spans(n, tile))
+    assert tp._passing_blocks(b, m, a, tile, nb, 0.5) is None  # rows in clip order: groups span every block
     o = d.gate_order(b, m, a)
-    fast = d._passing_blocks(b[o], m[o], a[o], tile, nb, 0.5)
+    fast = tp._passing_blocks(b[o], m[o], a[o], tile, nb, 0.5)
     assert fast is not None
     assert np.array_equal(np.argwhere(np.triu(fast)), _gated_tiles_brute(b[o], m[o], a[o], tile, 0.5))
 

@@ -1,4 +1,4 @@
-"""Transitions by tiled k-nearest-neighbour search (distance.knn_table, tiling.tiled_knn, loops.find_loops_knn)
+"""Transitions by tiled k-nearest-neighbour search (knn.knn_table, tiling.tiled_knn, loops.find_loops_knn)
 against brute force over the dense map, and the dense and kNN paths of the flow against each other."""
 import dask
 import numpy as np
@@ -8,6 +8,9 @@ from hypothesis import given, settings, strategies as st
 from scipy.ndimage import minimum_filter
 
 from fishflow.core import distance as d
+from fishflow.core import dynfilter as dyn
+from fishflow.core import knn as kn
+from fishflow.core import tileplan as tp
 from fishflow.core import loops as lp
 from fishflow.runtime.tiling import tiled_knn
 
@@ -33,15 +36,15 @@ def brute(X, *, k, m, contiguous, min_length, size, gate):
     """The dense map, filtered, its local minima (the loops' window), the gate and the eligible cells:
     each row's k cheapest by (cost, index), the slow obvious way."""
     n = len(X)
-    full = d.distance_matrix(X, tile=max(n, 1))
-    Dp = d.filter_dynamics(full, m=m, contiguous=contiguous) if m else full
+    full = tp.distance_matrix(X, tile=max(n, 1))
+    Dp = dyn.filter_dynamics(full, m=m, contiguous=contiguous) if m else full
     gated = None
     if gate is not None:
-        G = d.distance_matrix(X, tile=max(n, 1), gate=gate)
-        gated = d.filter_dynamics(G, m=m, contiguous=contiguous) if m else G
+        G = tp.distance_matrix(X, tile=max(n, 1), gate=gate)
+        gated = dyn.filter_dynamics(G, m=m, contiguous=contiguous) if m else G
     r, c = np.mgrid[0:n, 0:n]
-    eligible = d.knn_eligible(r, c, d.run_ids(contiguous, n), min_length)
-    return d.knn_reference(Dp, k, eligible=eligible, size=size, gated=gated), Dp
+    eligible = kn.knn_eligible(r, c, dyn.run_ids(contiguous, n), min_length)
+    return kn.knn_reference(Dp, k, eligible=eligible, size=size, gated=gated), Dp
 
 
 def breaks(n, seed, count):
@@ -64,7 +67,7 @@ def test_knn_table_is_the_brute_force_answer_for_any_tile(n, f, k, m, size, tile
                                       gate=gate)
     r = np.arange(1, n)
     probes = (np.concatenate([r, r[::-1]]), np.concatenate([r - 1, r[::3].repeat(3)[:len(r)]]))
-    idx, cost, (D, Dprobe) = d.knn_table(X, k=k, m=m, contiguous=contiguous, min_length=min_length, size=size,
+    idx, cost, (D, Dprobe) = kn.knn_table(X, k=k, m=m, contiguous=contiguous, min_length=min_length, size=size,
                                          gate=gate, tile=tile, probes=probes)
     assert np.array_equal(cost, want_cost)
     assert np.array_equal(idx, want_idx)
@@ -87,7 +90,7 @@ def test_tiled_knn_through_zarr_is_the_in_memory_table(tmp_path, gated, tile, ch
         blocks, probed = tiled_knn(loc, tile=tile, probes=probes, centre=centre, norms=norms, name="distance_map", **kw)
         assert all(b.key.startswith("distance_map-") for b in blocks) and probed.key.startswith("distance_map-")
         *parts, (D, Dp) = dask.compute(*blocks, probed, scheduler="threads")
-        idx, cost, (D0, Dp0) = d.knn_table(X, tile=64, probes=probes, **kw)
+        idx, cost, (D0, Dp0) = kn.knn_table(X, tile=64, probes=probes, **kw)
         assert np.array_equal(np.concatenate([p[0] for p in parts]), idx)
         assert np.array_equal(np.concatenate([p[1] for p in parts]), cost)
         assert np.array_equal(D, D0) and np.array_equal(Dp, Dp0)
@@ -101,7 +104,7 @@ def test_knn_table_costs_match_float_features_to_rounding():
     X = np.cumsum(rng.normal(size=(n, 30)), axis=0).astype(np.float32)
     contiguous = breaks(n, 5, 2)
     (want_idx, want_cost), _ = brute(X, k=k, m=2, contiguous=contiguous, min_length=8, size=5, gate=None)
-    idx, cost, _ = d.knn_table(X, k=k, m=2, contiguous=contiguous, min_length=8, size=5, tile=64)
+    idx, cost, _ = kn.knn_table(X, k=k, m=2, contiguous=contiguous, min_length=8, size=5, tile=64)
     assert np.array_equal(np.isinf(cost), np.isinf(want_cost))
     fin = np.isfinite(want_cost)
     np.testing.assert_allclose(cost[fin], want_cost[fin], rtol=1e-5)
@@ -116,7 +119,7 @@ def test_window_minimum_is_scipys(p, q, size, seed):
     W[rng.random(W.shape) < 0.2] = np.inf
     lo = size // 2
     want = (W <= minimum_filter(W, size=size, mode="constant", cval=np.inf))[lo:lo + p, lo:lo + q]
-    assert np.array_equal(d._window_min(W, size), want)
+    assert np.array_equal(dyn.window_min(W, size), want)
 
 
 def test_merge_does_not_depend_on_the_order_of_the_parts():
@@ -124,8 +127,8 @@ def test_merge_does_not_depend_on_the_order_of_the_parts():
     parts = [(rng.integers(0, 50, (4, 3)), rng.integers(0, 5, (4, 3)).astype(np.float32)) for _ in range(4)]
     parts[1][0][0, :] = -1
     parts[1][1][0, :] = np.inf
-    a = d.merge_knn(parts, 5)
-    b = d.merge_knn(parts[::-1], 5)
+    a = kn.merge_knn(parts, 5)
+    b = kn.merge_knn(parts[::-1], 5)
     assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
     cat_idx, cat_cost = np.concatenate([p[0] for p in parts], 1), np.concatenate([p[1] for p in parts], 1)
     for r in range(4):  # the 5 smallest by (cost, index)
@@ -162,15 +165,15 @@ def test_knn_loops_are_the_dense_loops(seed, gated, m):
     rng = np.random.default_rng(seed)
     mode = np.where(rng.random(n) < 0.05, rng.integers(-1, 2, n), 0)
     gate = d.Gate(np.zeros(n, int), mode, rng.uniform(0, 3, n), 2.0) if gated else None
-    full = d.distance_matrix(X, tile=64)
-    Dp = d.filter_dynamics(full, m=m, contiguous=contiguous) if m else full
+    full = tp.distance_matrix(X, tile=64)
+    Dp = dyn.filter_dynamics(full, m=m, contiguous=contiguous) if m else full
     r = np.flatnonzero(contiguous) + 1
     typical = float(np.median(Dp[r, r - 1][np.isfinite(Dp[r, r - 1])]))
     factor = 1.0 if m else 1.5
     kw = dict(min_length=min_length, threshold_factor=factor, neighbourhood=size, typical=typical)
     if gated:
-        G = d.distance_matrix(X, tile=64, gate=gate)
-        Dg = d.filter_dynamics(G, m=m, contiguous=contiguous) if m else G
+        G = tp.distance_matrix(X, tile=64, gate=gate)
+        Dg = dyn.filter_dynamics(G, m=m, contiguous=contiguous) if m else G
         dense = lp.find_loops(Dg, frames, fill=lambda a, b: Dp[a, b], **kw)
     else:
         dense = lp.find_loops(Dp, frames, **kw)
@@ -178,7 +181,7 @@ def test_knn_loops_are_the_dense_loops(seed, gated, m):
     assert len(dense["id"]) > 20
     found = {}
     for k in (3, 64):
-        idx, cost, _ = d.knn_table(X, k=k, m=m, contiguous=contiguous, min_length=min_length, size=size, gate=gate,
+        idx, cost, _ = kn.knn_table(X, k=k, m=m, contiguous=contiguous, min_length=min_length, size=size, gate=gate,
                                    tile=50)
         stats = {}
         found[k] = lp.find_loops_knn(idx, cost, frames, min_length=min_length, threshold=factor * typical,
@@ -212,4 +215,4 @@ def test_local_minima_of_a_map_are_scipys(p, q, size, seed):
     rng = np.random.default_rng(seed)
     D = rng.integers(0, 4, (p, q)).astype(np.float32)
     D[rng.random(D.shape) < 0.2] = np.inf
-    assert np.array_equal(d.local_minima(D, size), D <= minimum_filter(D, size=size, mode="constant", cval=np.inf))
+    assert np.array_equal(dyn.local_minima(D, size), D <= minimum_filter(D, size=size, mode="constant", cval=np.inf))

@@ -2,6 +2,8 @@ import numpy as np
 import pytest
 
 from fishflow.core import distance as d
+from fishflow.core import dynfilter as dyn
+from fishflow.core import tileplan as tp
 from fishflow.core.loops import find_loops, future_costs, loop_motion, position_table
 
 
@@ -15,7 +17,7 @@ def periodic(n, period, f=30, noise=0.05, seed=0):
 @pytest.mark.parametrize("period, seed", [(17, 0), (23, 1), (40, 2)])
 def test_find_loops_finds_the_period(period, seed):
     n = 6 * period
-    Dp = d.filter_dynamics(d.distance_matrix(periodic(n, period, seed=seed)), m=2)
+    Dp = dyn.filter_dynamics(tp.distance_matrix(periodic(n, period, seed=seed)), m=2)
     loops = find_loops(Dp, np.arange(n), min_length=5, threshold_factor=0.3)
     assert len(loops["id"]) > 0
     assert np.all(loops["length"] % period == 0)
@@ -27,8 +29,8 @@ def test_find_loops_finds_the_period(period, seed):
 def test_threshold_is_relative_so_it_transfers_between_clips():
     n, period = 120, 20
     X = periodic(n, period)
-    a = find_loops(d.filter_dynamics(d.distance_matrix(X)), np.arange(n), min_length=5, threshold_factor=0.3)
-    b = find_loops(d.filter_dynamics(d.distance_matrix(7.0 * X)), np.arange(n), min_length=5, threshold_factor=0.3)
+    a = find_loops(dyn.filter_dynamics(tp.distance_matrix(X)), np.arange(n), min_length=5, threshold_factor=0.3)
+    b = find_loops(dyn.filter_dynamics(tp.distance_matrix(7.0 * X)), np.arange(n), min_length=5, threshold_factor=0.3)
     assert len(a["id"]) > 0
     assert np.array_equal(a["start"], b["start"]) and np.array_equal(a["end"], b["end"])
 
@@ -38,7 +40,7 @@ def test_min_length_and_frame_numbers():
     frames = np.arange(n) + 1000
     frames[50:] += 3  # three missing frames between rows 49 and 50
     contiguous = np.diff(frames) == 1
-    Dp = d.filter_dynamics(d.distance_matrix(periodic(n, period)), m=2, contiguous=contiguous)
+    Dp = dyn.filter_dynamics(tp.distance_matrix(periodic(n, period)), m=2, contiguous=contiguous)
     loops = find_loops(Dp, frames, min_length=30, threshold_factor=0.3, between_runs=False)
     assert len(loops["id"]) > 0 and np.all(loops["length"] >= 30)
     # no loop plays across the missing frames: start and end (and end + 1) in one run
@@ -79,16 +81,16 @@ def test_gated_loops_are_the_full_loops_that_pass_the_gate(seed, m, size):
     X = periodic(n, period, seed=seed)
     gate = gate_for(n, period, seed)
     frames = np.arange(n)
-    filt = (lambda D: d.filter_dynamics(D, m=m)) if m else (lambda D: D)
-    full = filt(d.distance_matrix(X, tile=32))
-    gated = filt(d.distance_matrix(X, tile=32, gate=gate))
+    filt = (lambda D: dyn.filter_dynamics(D, m=m)) if m else (lambda D: D)
+    full = filt(tp.distance_matrix(X, tile=32))
+    gated = filt(tp.distance_matrix(X, tile=32, gate=gate))
     typical = float(np.median(np.diagonal(full, -1)[np.isfinite(np.diagonal(full, -1))]))
     kw = dict(min_length=5, threshold_factor=0.3 if m else 0.6, neighbourhood=size, typical=typical)
     asked = []
 
     def fill(rows, cols):  # the ungated filtered cost of cells, from the features alone
         asked.extend(zip(rows.tolist(), cols.tolist()))
-        return d.filtered_cells(X, rows, cols, m=m)
+        return dyn.filtered_cells(X, rows, cols, m=m)
 
     lf, lg = find_loops(full, frames, **kw), find_loops(gated, frames, fill=fill, **kw)
     cell = lambda t: set(zip(t["end"] + 1, t["start"]))  # (row i + 1, column j) of D'
@@ -116,13 +118,13 @@ def test_filtered_cells_equal_the_filtered_map():
     X = periodic(90, 20, seed=3)
     contiguous = np.ones(89, bool)
     contiguous[40] = False
-    D = d.distance_matrix(X, tile=32)
+    D = tp.distance_matrix(X, tile=32)
     r, c = (a.ravel() for a in np.mgrid[0:90, 0:90])
     for m in range(4):
-        want = d.filter_dynamics(D, m=m, contiguous=contiguous)
+        want = dyn.filter_dynamics(D, m=m, contiguous=contiguous)
         if m == 0:
             assert np.array_equal(want, D)
-        got = d.filtered_cells(X, r, c, m=m, contiguous=contiguous).reshape(90, 90)
+        got = dyn.filtered_cells(X, r, c, m=m, contiguous=contiguous).reshape(90, 90)
         assert np.array_equal(np.isinf(got), np.isinf(want)), m
         fin = np.isfinite(want)
         np.testing.assert_allclose(got[fin], want[fin], rtol=1e-5, atol=1e-5 * want[fin].max())

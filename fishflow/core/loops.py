@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .distance import local_minima
+from .dynfilter import local_minima
 from .geometry import angle_diff, quadrant
 
 __all__ = ["find_loops", "find_loops_knn", "future_costs", "knn_cells", "loop_motion", "position_table",
@@ -178,7 +178,7 @@ def find_loops(Dp, frames, *, min_length, threshold_factor, neighbourhood=5, typ
         Discount and cost exponent of the future cost (``future_costs``).
     fill : callable, optional
         For a gated ``Dp``: ``fill(rows, cols)`` returns the ungated filtered cost of cells
-        (``distance.filtered_cells``). A kept cost must then also be the minimum of its
+        (``dynfilter.filtered_cells``). A kept cost must then also be the minimum of its
         window once the window's +inf cells are filled with those values, so the loops of
         the gated map are exactly the loops of the full map whose cost passes the gate (up to
         float32 rounding of near-ties: the two maps' tiles and the filled cells round apart),
@@ -263,7 +263,7 @@ def _transitions(i, j, cost, frames, contiguous, *, heading, max_rotation_deg, a
 
 
 def knn_cells(index, cost):
-    """The cells of a kNN table (``distance.knn_table``) in both orientations, the map being symmetric.
+    """The cells of a kNN table (``knn.knn_table``) in both orientations, the map being symmetric.
 
     Returns
     -------
@@ -286,7 +286,7 @@ def find_loops_knn(index, cost, frames, *, min_length, threshold, alpha=0.99, p=
                    max_rotation_deg=0.0, between_runs=True, future=True, stats=None):
     """:func:`find_loops` on a kNN table of transition candidates instead of the map.
 
-    The table's cells (``distance.knn_table`` with ``size = neighbourhood``) are already the local minima
+    The table's cells (``knn.knn_table`` with ``size = neighbourhood``) are already the local minima
     of the filtered map (gated where the table is), so the transitions are its cells, in either
     orientation (:func:`knn_cells`), under ``threshold`` that :func:`find_loops`' rules make jumps
     (backward loops of ``min_length`` frames inside a run, jumps between runs, the rotation limit).

@@ -265,7 +265,7 @@ class FeatureParams:
 
 @section("distance")
 class DistanceParams:
-    tile: int = _p(0, 0, 8192, "tile side of the parallel full distance map, rows; 0 = auto (distance.auto_tile)")
+    tile: int = _p(0, 0, 8192, "tile side of the parallel full distance map, rows; 0 = auto (tileplan.auto_tile)")
     gated_tile: int = _p(64, 8, 8192, "tile side of the gated map (smaller tiles skip more failing pairs)")
     area_threshold: float = _p(0.02, 0, None, "Eq. 6-c: largest motion-area difference of a compared pair "
                                               "(area / length^2)")

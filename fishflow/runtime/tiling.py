@@ -27,9 +27,10 @@ import numpy as np
 import zarr
 from dask.base import tokenize
 
-from ..core.distance import (MAX, _blas, column_mean, distance_tile, gate_pass, gated_tasks, halo, knn_plan,
-                             knn_tile, merge_knn, probe_plan, run_ids, sq_norms, tile_plan, tile_spans, tile_tasks,
-                             window_ok)
+from ..core.distance import MAX, _blas, column_mean, distance_tile, gate_pass, sq_norms
+from ..core.dynfilter import halo, run_ids, window_ok
+from ..core.knn import knn_plan, knn_tile, merge_knn, probe_plan
+from ..core.tileplan import gated_tasks, tile_plan, tile_spans, tile_tasks
 from ..store import chunk_views, create_raw_array, open_array as _open, raw_rows, row_pieces, write_chunk
 
 __all__ = ["create_distance_array", "tiled_distance", "tiled_knn"]
@@ -231,14 +232,14 @@ def tiled_distance(features_zarr, out_zarr, *, tile, name="distance_map", gate=N
         norms of its own rows: the same values, row by row.
     workers : int
         Parallel workers the tasks will run on: a gated map's small tiles are grouped into
-        about 4 tasks per worker (``distance.gated_tasks``), and a map of fewer tasks than
+        about 4 tasks per worker (``tileplan.gated_tasks``), and a map of fewer tasks than
         workers runs each task's BLAS on ``workers // tasks`` threads (at most the cores).
 
     Returns
     -------
     list of dask.delayed.Delayed
-        One task per group of ``distance.tile_tasks`` (an off-diagonal tile, or two
-        diagonal tiles, half the work each) or, with a gate, of ``distance.gated_tasks``
+        One task per group of ``tileplan.tile_tasks`` (an off-diagonal tile, or two
+        diagonal tiles, half the work each) or, with a gate, of ``tileplan.gated_tasks``
         (tiles sharing row blocks), all on or above the diagonal; each writes only its
         tiles and returns their ``((i0, i1), (j0, j1))`` row spans. Their
         dependencies (also keyed ``<name>-<token>``): with a gate and ``gate_features``,
@@ -382,7 +383,7 @@ def _knn_probes(size, *results):
 def tiled_knn(features_zarr, *, tile, k, m=2, contiguous=None, min_length=1, size=1, gate=None, probes=None,
               centre=None, norms=None, name="distance_map", workers=2):
     """Delayed tasks that compute the kNN table of the filtered map of ``features_zarr`` (as
-    ``distance.knn_table`` does in memory), holding no more than a tile of the map at a time.
+    ``knn.knn_table`` does in memory), holding no more than a tile of the map at a time.
 
     Parameters
     ----------
@@ -391,7 +392,7 @@ def tiled_knn(features_zarr, *, tile, k, m=2, contiguous=None, min_length=1, siz
     tile : int
         Block side (at most 8192).
     k, m, contiguous, min_length, size, gate
-        As for ``distance.knn_table``.
+        As for ``knn.knn_table``.
     probes : (ndarray, ndarray), optional
         Cells whose distance and ungated filtered cost are wanted.
     centre, norms : ndarray, optional
@@ -412,7 +413,7 @@ def tiled_knn(features_zarr, *, tile, k, m=2, contiguous=None, min_length=1, siz
     -----
     The diagonal tiles run first (two to a task); each off-diagonal tile then takes, as the bound of
     each row's and column's k-th cost, its k-th within its own diagonal block, so that it looks at a
-    handful of cells per row (``distance.knn_tile``). Per row block, one task merges the candidates
+    handful of cells per row (``knn.knn_tile``). Per row block, one task merges the candidates
     of every tile that holds its rows; dask frees a tile's candidates once both its blocks merged.
     """
     X = _open(features_zarr, "r")

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..core import distance, features, loops as lp, plots
+from ..core import distance, dynfilter, features, loops as lp, plots, tileplan
 from ..runtime import tiling
 from ..errors import FishflowError
 from ..engine.registry import task
@@ -120,7 +120,7 @@ def distance_map(ctx):
     n = X.shape[0]
     if 0 < p.tile < 16:
         raise FishflowError(f"distance.tile = {p.tile}: use 0 (auto) or a tile side of at least 16 rows")
-    tile = min(p.tile, n) if p.tile else distance.auto_tile(n, ctx.runner.parallelism)
+    tile = min(p.tile, n) if p.tile else tileplan.auto_tile(n, ctx.runner.parallelism)
     ctx.metric("tile", tile)
     frames = np.asarray(ctx.input("frames")[...])
     method = distance.choose_method(n, p.method, p.dense_max_rows)
@@ -135,7 +135,7 @@ def distance_map(ctx):
                                      norms=norms, workers=ctx.runner.parallelism))
     gate = _gate(ctx.input("motion"), frames, p.area_threshold, rotation_invariant(ctx))
     gtile = min(p.gated_tile, n)
-    order, tiles, saved = distance.tile_plan(n, tile=gtile, gate=gate)
+    order, tiles, saved = tileplan.tile_plan(n, tile=gtile, gate=gate)
     gated = ctx.out.create_array("gated", (n, n), "float32", (gtile, gtile), fill_value=np.inf, compress=False,
                                  kind="symmetric")
     # the tiles gather their rows in gate order from the features' chunk files; only compressed or remote
@@ -168,7 +168,7 @@ def loops_task(ctx):
     if len(knn["index"]):
         return _knn_loops(ctx, p, dp, knn, frames)
     D = ctx.input("full")
-    Dp_full = distance.filter_dynamics(D, m=dp.filter_m, contiguous=contiguous) if dp.filter_m else D
+    Dp_full = dynfilter.filter_dynamics(D, m=dp.filter_m, contiguous=contiguous) if dp.filter_m else D
     motion = ctx.input("motion")
     typical, cons = consecutive_scale(Dp_full, frames, motion, log=ctx.note, what="loop threshold")
     cons = cons[np.isfinite(cons)]
@@ -178,7 +178,7 @@ def loops_task(ctx):
     kw = dict(min_length=p.min_length, threshold_factor=p.threshold_factor, neighbourhood=p.neighbourhood,
               typical=typical, alpha=p.alpha, p=p.p, heading=heading, max_rotation_deg=p.max_rotation_deg)
     G = distance.from_gate_order(ctx.input("gated"), np.asarray(ctx.input("gate_order")[...]))
-    Dp_gated = distance.filter_dynamics(G, m=dp.filter_m, contiguous=contiguous) if dp.filter_m else G
+    Dp_gated = dynfilter.filter_dynamics(G, m=dp.filter_m, contiguous=contiguous) if dp.filter_m else G
     from_full = lp.find_loops(Dp_full, frames, future=not p.use_gate, **kw)
     # a candidate of the gated map whose window holds gated-out cells is compared with their ungated
     # costs, read from the full map for those cells alone: the gated map's loops are then exactly the
@@ -266,11 +266,11 @@ def _knn_map(ctx, p, n, tile, frames):
     # the figures: the maps of every s-th row, as small as the dense ones at 1000 rows
     step = -(-n // 1000)
     rows = np.arange(0, n, step)
-    Xs = distance.take_rows(ctx.input("x"), rows)
+    Xs = dynfilter.take_rows(ctx.input("x"), rows)
     sub = distance.Gate(*gate.take(rows), gate.area_threshold)
-    ctx.out.write_bytes("png_full", plots.map_png(distance.distance_matrix(Xs), extent=n,
+    ctx.out.write_bytes("png_full", plots.map_png(tileplan.distance_matrix(Xs), extent=n,
                                                   title=f"Distance map, Eq. 5 (Fig. 5a), every {step}th row"))
-    ctx.out.write_bytes("png_gated", plots.map_png(distance.distance_matrix(Xs, gate=sub), extent=n,
+    ctx.out.write_bytes("png_gated", plots.map_png(tileplan.distance_matrix(Xs, gate=sub), extent=n,
                                                    title=f"Gated map, Eq. 6 (Fig. 5b), every {step}th row"))
 
 
