@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 from skimage.morphology import skeletonize
 
-from fishflow.core import posture, synthetic
+from fishflow.core import backbone, posture, synthetic
 
 REAL_CLIP = Path(__file__).resolve().parents[2] / "shared" / "data" / "idtracker_test_A.avi"
 
@@ -73,7 +73,7 @@ def bench(name, crops):
             skeletonize(np.pad(m, 1))
 
     def full():
-        res = [posture.skeleton_backbone(m, gray=g) for m, g in crops]
+        res = [backbone.skeleton_backbone(m, gray=g) for m, g in crops]
         pts = np.stack([r["points"] for r in res])
         th = np.stack([r["thickness"] for r in res])
         dk = np.stack([r["darkness"] for r in res])

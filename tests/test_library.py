@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from conftest import committed, fishflow, run_record
-from fishflow.core import posture
+from fishflow.core import backbone
 from fishflow.core.sprites import crop_sprites
 from fishflow.tasks.segment import source_chunks
 from fishflow.core.tracking import REASON_EDGE, REASON_NO_FISH, library, track_blobs
@@ -75,7 +75,7 @@ def test_two_fish_in_one_frame_get_their_own_sprite_and_backbone():
         # the alpha is this fish's blob only, though the other one lies inside the crop
         np.testing.assert_array_equal(rgba[k, ..., 3] > 0, labels[0, int(y[k]) - 24:int(y[k]) + 24,
                                                                       int(x[k]) - 24:int(x[k]) + 24] == lab)
-    bb = posture.crop_backbones(labels, np.array([14, 64]), np.array([24, 14]), np.array([46, 76]),
+    bb = backbone.crop_backbones(labels, np.array([14, 64]), np.array([24, 14]), np.array([46, 76]),
                                 np.array([36, 46]), np.ones(2, bool), label=np.array([1, 2]), index=np.array([0, 0]))
     assert bb["ok"].all()
     along = np.abs(bb["points"][:, -1] - bb["points"][:, 0])  # end-to-end extent of each backbone

@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 from scipy.stats import spearmanr
 
+from fishflow.core import backbone as B
 from fishflow.core import posture as P
 from fishflow.core.geometry import angle_diff, screen_angle
 
@@ -49,7 +50,7 @@ def test_prune_branches_keeps_the_longer_end():
                 ".....x....",
                 ".....x....",
                 ".........."])
-    path = P.prune_branches(sk, (1, 1))
+    path = B.prune_branches(sk, (1, 1))
     # numbering: (1, c) = c; the spur (2, 5) is a diagonal neighbour of (1, 4) so it gets 5,
     # (3, 5) gets 6, the row end (1, 8) gets 8: the row wins.
     np.testing.assert_array_equal(path, [(1, c) for c in range(1, 9)])
@@ -63,7 +64,7 @@ def test_prune_branches_follows_the_branch_with_the_highest_number():
                 ".....x...",
                 ".....x...",
                 ".........."[:9]])
-    path = P.prune_branches(sk, (1, 1))
+    path = B.prune_branches(sk, (1, 1))
     # (5, 5) gets 8 > 7 at (1, 7); tracing back from it cuts the corner diagonally at (1, 4).
     expected = [(1, 1), (1, 2), (1, 3), (1, 4), (2, 5), (3, 5), (4, 5), (5, 5)]
     np.testing.assert_array_equal(path, expected)
@@ -71,7 +72,7 @@ def test_prune_branches_follows_the_branch_with_the_highest_number():
 
 def test_prune_branches_rejects_start_off_skeleton():
     with pytest.raises(ValueError, match="not a skeleton pixel"):
-        P.prune_branches(np.eye(5, dtype=bool), (0, 1))
+        B.prune_branches(np.eye(5, dtype=bool), (0, 1))
 
 
 # ----------------------------------------------------------------------------- backbone
@@ -80,7 +81,7 @@ def test_prune_branches_rejects_start_off_skeleton():
 @pytest.mark.parametrize("method", ["skimage", "opencv"])
 def test_straight_bar(method):
     m = bar()  # 9 rows x 50 columns, centre row 14
-    r = P.skeleton_backbone(m, method=method)
+    r = B.skeleton_backbone(m, method=method)
     assert r["ok"] and r["reason"] == ""
     assert r["points"].shape == (16, 2)
     assert abs(r["length"] - 50.0) < 1.0  # extended to the mask boundary, not ~41 px of skeleton
@@ -95,7 +96,7 @@ def test_straight_bar(method):
 def test_y_shaped_mask_short_branch_pruned():
     m = bar(rows=(20, 27), cols=(5, 65), shape=(40, 70))
     m[5:20, 30:33] = True  # a fin-like spur, 15 px, off the middle of the body
-    r = P.skeleton_backbone(m)
+    r = B.skeleton_backbone(m)
     assert r["ok"]
     np.testing.assert_allclose(r["points"][:, 1], 23.0, atol=1.0)
     assert abs(r["length"] - 60.0) < 1.5
@@ -108,7 +109,7 @@ def test_forked_tail_is_cut_at_the_fork():
     for k in range(12):                 # two lobes diverging from the peduncle end
         m[18 - k:20 - k, 59 + k] = True
         m[21 + k:23 + k, 59 + k] = True
-    r = P.skeleton_backbone(m)
+    r = B.skeleton_backbone(m)
     assert r["ok"]
     tail = r["points"][np.argmax(r["points"][:, 0])]
     assert 55 <= tail[0] <= 63 and abs(tail[1] - 20.0) <= 2.0  # near the fork, on the axis
@@ -119,7 +120,7 @@ def test_forked_tail_is_cut_at_the_fork():
 @pytest.mark.parametrize("mirror, sign", [(False, 1.0), (True, -1.0)])
 def test_bent_bar_motion_area_sign_and_magnitude(mirror, sign):
     theta = np.pi / 2
-    r = P.skeleton_backbone(arc_mask(theta=theta, mirror=mirror))
+    r = B.skeleton_backbone(arc_mask(theta=theta, mirror=mirror))
     assert r["ok"]
     assert abs(r["length"] - 40 * theta) < 0.08 * 40 * theta
     p = head_right(r["points"])
@@ -150,7 +151,7 @@ def test_motion_area_exact_arc(theta_deg):
     (np.pad(np.ones((12, 12), bool), 2), "too round"),
 ])
 def test_rejected_masks(mask, reason):
-    r = P.skeleton_backbone(mask)
+    r = B.skeleton_backbone(mask)
     assert not r["ok"] and r["reason"] == reason and np.isnan(r["points"]).all()
 
 
@@ -158,7 +159,7 @@ def test_darkness_of_each_end():
     m = bar()
     gray = np.full(m.shape, 120.0)
     gray[:, 50:] = 40.0  # dark eyes at the right end
-    r = P.skeleton_backbone(m, gray=gray)
+    r = B.skeleton_backbone(m, gray=gray)
     right = int(np.argmax(r["points"][[0, -1], 0]))
     assert r["darkness"][right] < 60 and r["darkness"][1 - right] == pytest.approx(120.0)
 
@@ -166,7 +167,7 @@ def test_darkness_of_each_end():
 def test_crop_backbones_world_coordinates():
     mask = np.zeros((2, 40, 80), bool)
     mask[0, 20:29, 15:65] = True
-    r = P.crop_backbones(mask, np.array([15, 0]), np.array([20, 0]), np.array([65, 0]),
+    r = B.crop_backbones(mask, np.array([15, 0]), np.array([20, 0]), np.array([65, 0]),
                          np.array([29, 0]), np.array([True, False]))
     assert r["ok"].tolist() == [True, False] and r["reason"].tolist() == [0, 1]
     np.testing.assert_allclose(np.sort(r["points"][0, [0, -1], 0]), [15 - 0.5, 64 + 0.5], atol=0.6)
@@ -300,7 +301,7 @@ def test_synthetic_ground_truth():
     boxes = [np.nonzero(m) for m in masks]
     x0 = np.array([c.min() for r, c in boxes]); x1 = np.array([c.max() + 1 for r, c in boxes])
     y0 = np.array([r.min() for r, c in boxes]); y1 = np.array([r.max() + 1 for r, c in boxes])
-    b = P.crop_backbones(masks, x0, y0, x1, y1, np.ones(n, bool), gray=gray)
+    b = B.crop_backbones(masks, x0, y0, x1, y1, np.ones(n, bool), gray=gray)
     centre = np.stack([truth["x"], truth["y"]], 1)
     m = P.measure_sequence(b["points"], b["thickness"], centre, b["ok"], darkness=b["darkness"])["motion"]
     v = m["valid"]
@@ -354,7 +355,7 @@ def test_real_clip_chosen_fish(real_clip):
     pts = np.full((n, 16, 2), np.nan)
     th = np.full((n, 2), np.nan)
     for t in np.flatnonzero(fish["valid"]):
-        r = P.skeleton_backbone(masks[t, fish["label"][t]])
+        r = B.skeleton_backbone(masks[t, fish["label"][t]])
         if r["ok"]:
             pts[t], th[t] = r["points"] + [fish["x0"][t], fish["y0"][t]], r["thickness"]
     centre = np.stack([fish["x"], fish["y"]], 1)

@@ -3,7 +3,7 @@ import cv2
 import numpy as np
 import pytest
 
-from fishflow.core import posture, segment as seg, synthetic
+from fishflow.core import backbone, posture, segment as seg, synthetic
 from fishflow.tasks.motion import truth_metrics
 from fishflow.core.tracking import choose_fish, track_blobs
 
@@ -22,7 +22,7 @@ def _measure(size, seed, color):
     lab = np.asarray(fish["label"])
     masks = (labels == lab[:, None, None]) & (lab[:, None, None] > 0)
     gray = np.stack([cv2.cvtColor(f, cv2.COLOR_BGR2GRAY) for f in frames])  # as the posture task does
-    bb = posture.crop_backbones(masks, fish["x0"], fish["y0"], fish["x1"], fish["y1"], fish["valid"], gray=gray)
+    bb = backbone.crop_backbones(masks, fish["x0"], fish["y0"], fish["x1"], fish["y1"], fish["valid"], gray=gray)
     res = posture.measure_sequence(bb["points"], bb["thickness"], np.stack([fish["x"], fish["y"]], 1),
                                    np.asarray(fish["valid"], bool) & bb["ok"], darkness=bb["darkness"])
     return truth_metrics(res["motion"], synthetic.truth_table(traj)), res["motion"]

@@ -5,6 +5,7 @@ from hypothesis import given, settings, strategies as st
 from scipy import ndimage as ndi
 
 from fishflow.core import gateways as gw
+from fishflow.core import backbone as B
 from fishflow.core import posture as P
 
 
@@ -12,9 +13,9 @@ from fishflow.core import posture as P
 @given(h=st.integers(1, 40), w=st.integers(1, 40), fill=st.floats(0.2, 0.95), seed=st.integers(0, 2**16))
 def test_fill_holes_and_distance_transform_are_scipys(h, w, fill, seed):
     mask = np.random.default_rng(seed).random((h, w)) < fill
-    assert np.array_equal(P._fill_holes(mask), ndi.binary_fill_holes(mask))
+    assert np.array_equal(B._fill_holes(mask), ndi.binary_fill_holes(mask))
     padded = np.pad(mask, 1)  # the backbone's mask: background all round
-    assert np.array_equal(P._edt(padded), ndi.distance_transform_edt(padded))
+    assert np.array_equal(B._edt(padded), ndi.distance_transform_edt(padded))
 
 
 @settings(max_examples=60, deadline=None)

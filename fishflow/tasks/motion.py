@@ -4,7 +4,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from ..core import plots, posture
+from ..core import backbone, plots, posture
 from ..core.geometry import angle_diff
 from ..engine.registry import task
 from ..store import read_block
@@ -16,7 +16,7 @@ _BOX_COLUMNS = ("source_frame", "label", "x0", "y0", "x1", "y1")
 def _backbone_chunk(start, stop, labels_loc, frames_loc, rows, cols, method):
     """Backbones of the library rows in video frames ``start:stop`` (each fish's box turned grey, not the
     whole frame)."""
-    res = posture.crop_backbones(read_block(labels_loc, start, stop), cols["x0"], cols["y0"], cols["x1"],
+    res = backbone.crop_backbones(read_block(labels_loc, start, stop), cols["x0"], cols["y0"], cols["x1"],
                                  cols["y1"], np.ones(len(rows), bool), bgr=read_block(frames_loc, start, stop),
                                  method=method, label=cols["label"], index=cols["source_frame"] - start)
     return rows, res
@@ -26,7 +26,7 @@ def _library_backbones(parts, n, n_points=16):
     """The chunk tasks' backbones as arrays over all ``n`` library rows (rows not measured: "empty")."""
     out = dict(points=np.full((n, n_points, 2), np.nan), thickness=np.full((n, 2), np.nan),
                darkness=np.full((n, 2), np.nan), length=np.full(n, np.nan), ok=np.zeros(n, bool),
-               reason=np.full(n, posture.REASONS.index("empty"), np.int64))
+               reason=np.full(n, backbone.REASONS.index("empty"), np.int64))
     for rows, res in parts:
         for k, v in out.items():
             v[rows] = res[k]
@@ -157,8 +157,8 @@ def posture_task(ctx):
     ctx.out.write_bytes("contact", sheet)
     ctx.metric("valid_fraction", float(np.mean(motion["valid"])))
     ctx.metric("heading_jump_frames", int(np.sum(valid & ~np.asarray(motion["valid"], bool))))
-    reasons = np.bincount(bb["reason"], minlength=len(posture.REASONS))
-    unmeasured = ", ".join(f"{posture.REASONS[i]} {c}" for i, c in enumerate(reasons) if c and i)
+    reasons = np.bincount(bb["reason"], minlength=len(backbone.REASONS))
+    unmeasured = ", ".join(f"{backbone.REASONS[i]} {c}" for i, c in enumerate(reasons) if c and i)
     ctx.note(f"unmeasured frames: {unmeasured or 'none'}")
     truth = ctx.input("truth")
     if len(truth.get("heading_deg", ())) == frames.shape[0] and len(np.unique(fish["track"][valid])) >= 1:
