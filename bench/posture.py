@@ -14,13 +14,13 @@ import cv2
 import numpy as np
 from skimage.morphology import skeletonize
 
-from fishflow.core import backbone, posture, synthetic
+from fishflow.core import backbone, posture, swimming, synthetic
 
 REAL_CLIP = Path(__file__).resolve().parents[2] / "shared" / "data" / "idtracker_test_A.avi"
 
 
 def synthetic_crops(n):
-    traj = synthetic.simulate(n, width=640, height=480, seed=0)
+    traj = swimming.simulate(n, width=640, height=480, seed=0)
     frames, masks = synthetic.render(traj, 0, n, seed=0)
     out = []
     for f, m in zip(frames, masks):

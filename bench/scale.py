@@ -239,9 +239,9 @@ def child(args):
 def write_clip(path, *, fish, frames, tank, cols, seed=0, fps=25.0):
     """A long clip of ``fish`` fish, each in its own ``tank`` (w, h) tank (``synthetic.mosaic``), as an AVI:
     the source of a pooled library of about ``fish * frames`` rows."""
-    from fishflow.core import synthetic
+    from fishflow.core import swimming, synthetic
     from fishflow.io.video import VideoWriter
-    trajs = [synthetic.simulate(frames, width=tank[0], height=tank[1], seed=seed + k, fps=fps) for k in range(fish)]
+    trajs = [swimming.simulate(frames, width=tank[0], height=tank[1], seed=seed + k, fps=fps) for k in range(fish)]
     rows = -(-fish // cols)
     with VideoWriter(path, fps, (cols * tank[0], rows * tank[1])) as out:
         for s in range(0, frames, 64):

@@ -30,12 +30,13 @@ import torch  # noqa: E402
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from fishflow.core import model, posture  # noqa: E402
+from fishflow.core import swimming  # noqa: E402
 from fishflow.core import synthetic as syn  # noqa: E402
 
 
 def synthetic_motion(n_frames, seed):
     """A ``posture.motion``-like table from the synthetic clip's ground truth."""
-    traj = syn.simulate(n_frames, seed=seed)
+    traj = swimming.simulate(n_frames, seed=seed)
     truth = syn.truth_table(traj)
     area = np.array([posture.motion_area(posture.control_points(m)) for m in traj.midline])
     return {"frame": truth["frame"], "valid": np.ones(n_frames, bool), "x": truth["x"],

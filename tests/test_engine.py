@@ -218,10 +218,10 @@ def test_cached_run_needs_no_cluster(tmp_path):
 
 
 def test_synthetic_settings_do_not_key_a_real_video(tmp_path):
-    from fishflow.core import synthetic
+    from fishflow.core import swimming, synthetic
     from fishflow.io import video
 
-    traj = synthetic.simulate(20, width=320, height=240, seed=1, fps=25)
+    traj = swimming.simulate(20, width=320, height=240, seed=1, fps=25)
     frames, _ = synthetic.render(traj, 0, 20, color="dark", seed=1)
     clip = tmp_path / "clip.avi"
     with video.VideoWriter(clip, 25, (320, 240)) as w:

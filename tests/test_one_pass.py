@@ -215,11 +215,11 @@ def test_read_frames_after_an_inexact_seek_decodes_forward(tmp_path, monkeypatch
     stream copy of an MJPG file's packets gives up on such a seek, and the plain decode takes over)."""
     import cv2
 
-    from fishflow.core import synthetic
+    from fishflow.core import swimming, synthetic
 
     from fishflow.io import video
 
-    traj = synthetic.simulate(40, width=160, height=120, seed=1, fps=25)
+    traj = swimming.simulate(40, width=160, height=120, seed=1, fps=25)
     frames, _ = synthetic.render(traj, 0, 40, color="dark", seed=1)
     w = video.VideoWriter(tmp_path / "c.avi", 25, (160, 120))
     for f in frames:

@@ -9,7 +9,7 @@ import pytest
 from conftest import committed
 from fishflow.core import segment as seg
 from fishflow.core import polarity as pol
-from fishflow.core import synthetic
+from fishflow.core import swimming, synthetic
 
 
 def test_the_stage_examples_hold():
@@ -52,7 +52,7 @@ def test_evidence_counts_are_the_plain_integer_counts(seed):
 def test_auto_polarity_of_the_synthetic_fish(color, size, want):
     """The frames a plate is made of, with the synthetic clip's flicker and noise: every frame votes for the
     fish's side."""
-    traj = synthetic.simulate(120, width=size[0], height=size[1], seed=5)
+    traj = swimming.simulate(120, width=size[0], height=size[1], seed=5)
     frames = np.concatenate([synthetic.render(traj, i, i + 1, color=color, seed=5)[0] for i in range(0, 120, 6)])
     choice = pol.auto_polarity(frames, seg.background_plate(frames))
     assert choice.polarity == want
@@ -64,7 +64,7 @@ def test_auto_polarity_of_the_synthetic_fish(color, size, want):
 def test_a_tank_lit_unevenly_from_frame_to_frame_still_gives_the_fish():
     """A dark fish whose frames are lit 40 grey levels brighter than the plate in three of five: the plain
     count would see the whole tank as lighter in those (three votes for ``light``)."""
-    traj = synthetic.simulate(50, width=320, height=240, seed=2)
+    traj = swimming.simulate(50, width=320, height=240, seed=2)
     frames = np.concatenate([synthetic.render(traj, i, i + 1, color="dark", seed=2)[0] for i in range(0, 50, 10)])
     plate = seg.background_plate(frames)
     frames[1:4] = np.minimum(frames[1:4].astype(int) + 40, 255).astype(np.uint8)

@@ -293,8 +293,9 @@ def test_measure_sequence_table():
 @pytest.mark.slow
 def test_synthetic_ground_truth():
     synthetic = pytest.importorskip("fishflow.core.synthetic")
+    swimming = pytest.importorskip("fishflow.core.swimming")
     n = 160
-    traj = synthetic.simulate(n, width=640, height=480, seed=4)
+    traj = swimming.simulate(n, width=640, height=480, seed=4)
     frames, masks = synthetic.render(traj, 0, n, seed=4)
     truth = synthetic.truth_table(traj, masks)
     gray = frames.mean(-1)

@@ -3,7 +3,7 @@ import cv2
 import numpy as np
 import pytest
 
-from fishflow.core import backbone, posture, segment as seg, synthetic
+from fishflow.core import backbone, posture, segment as seg, swimming, synthetic
 from fishflow.tasks.motion import truth_metrics
 from fishflow.core.tracking import choose_fish, track_blobs
 
@@ -14,7 +14,7 @@ CASES = [((640, 480), 0, "dark"), ((640, 480), 1, "koi"), ((640, 480), 4, "dark"
 def _measure(size, seed, color):
     n = 500 if size[0] <= 640 else 250
     w, h = size
-    traj = synthetic.simulate(n, width=w, height=h, seed=seed)
+    traj = swimming.simulate(n, width=w, height=h, seed=seed)
     frames, _ = synthetic.render(traj, 0, n, color=color, seed=seed)
     plate = seg.background_plate(frames[:: max(1, n // 50)])
     labels, blobs = seg.segment_frames(frames, plate, polarity="dark" if color == "dark" else "light")

@@ -5,7 +5,7 @@ import zarr
 
 from fishflow.core import segment as seg
 from fishflow.core import sprites as sp
-from fishflow.core import synthetic
+from fishflow.core import swimming, synthetic
 
 
 def _tank(h=60, w=80, value=200):
@@ -70,7 +70,7 @@ def test_blobs_are_numbered_by_area_and_frames_by_first_frame():
                                              ((1280, 720), 2, "dark"), ((1280, 720), 3, "koi")])
 def test_accuracy_against_ground_truth(size, seed, color):
     w, h = size
-    traj = synthetic.simulate(240, width=w, height=h, seed=seed)
+    traj = swimming.simulate(240, width=w, height=h, seed=seed)
     sample, _ = synthetic.render(traj, 0, 240, color=color, seed=seed)
     plate = seg.background_plate(sample[::5])
     frames, truth = sample[::4], _[::4]
@@ -268,7 +268,7 @@ def test_batched_segmentation_is_the_per_crop_reference_bit_for_bit(seed):
 @pytest.mark.parametrize("size,color", [((640, 480), "dark"), ((643, 477), "koi")])
 def test_batched_segmentation_of_synthetic_frames_is_the_reference(size, color):
     w, h = size
-    traj = synthetic.simulate(60, width=w, height=h, seed=4)
+    traj = swimming.simulate(60, width=w, height=h, seed=4)
     frames, _ = synthetic.render(traj, 0, 60, color=color, seed=4)
     plate = seg.background_plate(frames[::3])
     polarity = "dark" if color == "dark" else "light"

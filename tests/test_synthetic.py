@@ -5,6 +5,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 from matplotlib.path import Path
 
+from fishflow.core import swimming
 from fishflow.core import synthetic as S
 from fishflow.core.geometry import angle_diff, orientation_bin, quadrant, screen_angle
 
@@ -14,7 +15,7 @@ cv2.setNumThreads(1)
 @pytest.fixture(scope="module")
 def small():
     """A 200x160 clip of 120 frames, its truth and its rendering (dark)."""
-    traj = S.simulate(120, width=200, height=160, seed=3)
+    traj = swimming.simulate(120, width=200, height=160, seed=3)
     frames, masks = S.render(traj, 0, 120, seed=5)
     return traj, S.truth_table(traj), frames, masks
 
@@ -22,7 +23,7 @@ def small():
 @pytest.fixture(scope="module")
 def long_runs():
     """``simulate`` (cheap) over 2000 frames for several seeds, with their truth tables."""
-    runs = [S.simulate(2000, seed=seed) for seed in range(4)]
+    runs = [swimming.simulate(2000, seed=seed) for seed in range(4)]
     return runs, [S.truth_table(traj) for traj in runs]
 
 
@@ -31,7 +32,7 @@ def long_runs():
 @settings(max_examples=8, deadline=None)
 @given(split=st.integers(1, 9), color=st.sampled_from(S.COLORS))
 def test_render_does_not_depend_on_the_split(split, color):
-    traj = S.simulate(10, width=160, height=120, seed=1)
+    traj = swimming.simulate(10, width=160, height=120, seed=1)
     whole = S.render(traj, 0, 10, color=color, seed=2)
     parts = [S.render(traj, 0, split, color=color, seed=2), S.render(traj, split, 10, color=color, seed=2)]
     for got, want in zip((np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])), whole):
@@ -39,7 +40,7 @@ def test_render_does_not_depend_on_the_split(split, color):
 
 
 def test_render_seed_changes_noise_and_tank_only_through_the_seed():
-    traj = S.simulate(3, width=160, height=120, seed=1)
+    traj = swimming.simulate(3, width=160, height=120, seed=1)
     a, ma = S.render(traj, 0, 3, seed=0)
     b, mb = S.render(traj, 0, 3, seed=1)
     np.testing.assert_array_equal(ma, mb)
@@ -58,13 +59,13 @@ def test_render_shapes_and_types(small):
 
 
 def test_bad_arguments_are_refused():
-    traj = S.simulate(3, width=160, height=120)
+    traj = swimming.simulate(3, width=160, height=120)
     with pytest.raises(ValueError, match="unknown color 'pink'; allowed: dark, koi"):
         S.render(traj, 0, 1, color="pink")
     with pytest.raises(ValueError, match="outside 0..3"):
         S.render(traj, 2, 5)
     with pytest.raises(ValueError, match="too small"):
-        S.simulate(3, width=100, height=60, fish_length=40)
+        swimming.simulate(3, width=100, height=60, fish_length=40)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -106,7 +107,7 @@ def test_frame_and_mask_show_the_same_fish(small):
 
 @pytest.mark.parametrize("color,darker", [("dark", True), ("koi", False)])
 def test_fish_contrast(color, darker):
-    traj = S.simulate(20, width=200, height=160, seed=0)
+    traj = swimming.simulate(20, width=200, height=160, seed=0)
     frames, masks = S.render(traj, 0, 20, color=color)
     grey = frames.astype(float).mean(-1)
     fish, tank = grey[masks].mean(), grey[~masks].mean()
@@ -115,7 +116,7 @@ def test_fish_contrast(color, darker):
 
 @pytest.mark.parametrize("color", S.COLORS)
 def test_background_subtraction_recovers_the_mask(color):
-    traj = S.simulate(100, width=640, height=480, seed=4)
+    traj = swimming.simulate(100, width=640, height=480, seed=4)
     truth = S.truth_table(traj)
     frames, masks = S.render(traj, 0, 100, color=color, seed=4)
     plate = np.median(frames[::4], axis=0).astype(np.int16)
@@ -178,7 +179,7 @@ def test_midline_length_is_the_fish_length(small):
     np.testing.assert_allclose(fine, traj.fish_length, rtol=1e-9)
     coarse = np.linalg.norm(np.diff(traj.midline.astype(float), axis=1), axis=-1).sum(1)
     assert np.all(np.abs(coarse / traj.fish_length - 1) < 0.01)
-    assert S.simulate(2, width=640, height=480).fish_length == pytest.approx(0.18 * 480)
+    assert swimming.simulate(2, width=640, height=480).fish_length == pytest.approx(0.18 * 480)
 
 
 def test_heading_follows_motion_when_fast(long_runs):
@@ -201,8 +202,8 @@ def test_bend_follows_the_turn(long_runs):
 # -- behaviour -------------------------------------------------------------------------------
 
 def test_fish_stays_inside_by_turning(long_runs):
-    for traj in long_runs[0] + [S.simulate(2000, width=160, height=120, seed=9),
-                             S.simulate(2000, width=1280, height=720, seed=8)]:
+    for traj in long_runs[0] + [swimming.simulate(2000, width=160, height=120, seed=9),
+                             swimming.simulate(2000, width=1280, height=720, seed=8)]:
         pts = np.concatenate([traj.outline, traj.pectoral.reshape(len(traj), -1, 2)], axis=1)
         assert pts[..., 0].min() >= traj.margin and pts[..., 1].min() >= traj.margin
         assert pts[..., 0].max() <= traj.width - 1 - traj.margin
@@ -244,8 +245,8 @@ def test_speed_bursts_and_coasts(long_runs):
 
 
 def test_behaviour_is_defined_per_second():
-    slow = S.simulate(600, width=640, height=480, seed=2, fps=50.0)
-    fast = S.simulate(300, width=640, height=480, seed=2, fps=25.0)
+    slow = swimming.simulate(600, width=640, height=480, seed=2, fps=50.0)
+    fast = swimming.simulate(300, width=640, height=480, seed=2, fps=25.0)
     assert np.median(slow.speed) * 2 == pytest.approx(np.median(fast.speed), rel=0.35)
 
 
@@ -259,21 +260,21 @@ def _bouts(flag):
 
 @pytest.fixture(scope="module")
 def resting_runs():
-    return [(f, S.simulate(3000, seed=seed, rest_fraction=f)) for seed in range(3) for f in (0.2, 0.5)]
+    return [(f, swimming.simulate(3000, seed=seed, rest_fraction=f)) for seed in range(3) for f in (0.2, 0.5)]
 
 
 def test_no_rest_is_the_clip_without_rests():
     """rest_fraction 0 draws nothing for rests: the clip is the one without the option, and a clip with
     rests is that same clip up to its first rest (the rests have a generator of their own)."""
-    plain = S.simulate(600, seed=4)
+    plain = swimming.simulate(600, seed=4)
     assert not plain.resting.any()
-    rests = S.simulate(600, seed=4, rest_fraction=0.5)
+    rests = swimming.simulate(600, seed=4, rest_fraction=0.5)
     first = int(np.argmax(rests.resting))
     assert first > 0 and rests.resting.any()
     assert np.array_equal(rests.pivot[:first + 1], plain.pivot[:first + 1])
     assert np.array_equal(rests.spine[:first], plain.spine[:first])
     with pytest.raises(ValueError, match="rest_fraction"):
-        S.simulate(10, rest_fraction=1.0)
+        swimming.simulate(10, rest_fraction=1.0)
 
 
 def test_the_fish_rests_about_the_asked_share_in_bouts_of_a_few_seconds(resting_runs):
@@ -316,7 +317,7 @@ def test_a_clip_that_rests_half_the_time_renders_and_segments(color):
     from fishflow.core import polarity as pol
     from fishflow.core import segment as seg
 
-    traj = S.simulate(1200, width=320, height=240, seed=3, rest_fraction=0.5)
+    traj = swimming.simulate(1200, width=320, height=240, seed=3, rest_fraction=0.5)
     sampled = np.linspace(0, 1199, 50).round().astype(int)
     plate = seg.background_plate(np.concatenate([S.render(traj, i, i + 1, color=color, seed=3)[0] for i in sampled]))
     shown = np.arange(5, 1200, 30)
@@ -335,7 +336,7 @@ def test_mosaic_puts_each_fish_in_its_own_tank(small):
     traj, _, frames, masks = small
     one, one_masks = S.mosaic([traj], 0, 120, cols=1, seed=5)
     assert np.array_equal(one, frames) and np.array_equal(one_masks, masks)  # one tank: the clip itself
-    trajs = [S.simulate(40, width=200, height=160, seed=s) for s in range(3)]
+    trajs = [swimming.simulate(40, width=200, height=160, seed=s) for s in range(3)]
     big, big_masks = S.mosaic(trajs, 10, 40, cols=2, seed=7)
     assert big.shape == (30, 320, 400, 3) and big_masks.shape == (30, 320, 400)
     for k, t in enumerate(trajs):  # tank k is that fish's own clip, seeded seed + k
@@ -349,4 +350,4 @@ def test_mosaic_puts_each_fish_in_its_own_tank(small):
         assert tank.any() and not (tank[:, :g].any() or tank[:, -g:].any() or tank[:, :, :g].any()
                                    or tank[:, :, -g:].any())
     with pytest.raises(ValueError, match="same frame size and length"):
-        S.mosaic([trajs[0], S.simulate(40, width=160, height=160, seed=0)], 0, 5, cols=2)
+        S.mosaic([trajs[0], swimming.simulate(40, width=160, height=160, seed=0)], 0, 5, cols=2)

@@ -3,7 +3,7 @@ import cv2
 import numpy as np
 import pytest
 
-from fishflow.core import synthetic
+from fishflow.core import swimming, synthetic
 
 from fishflow.io import video
 from fishflow.errors import FishflowError
@@ -12,7 +12,7 @@ from fishflow.errors import FishflowError
 @pytest.fixture(scope="module")
 def clip(tmp_path_factory):
     d = tmp_path_factory.mktemp("clip")
-    traj = synthetic.simulate(40, width=320, height=240, seed=3, fps=25)
+    traj = swimming.simulate(40, width=320, height=240, seed=3, fps=25)
     frames, _ = synthetic.render(traj, 0, 40, color="dark", seed=3)
     folder = d / "images"
     folder.mkdir()

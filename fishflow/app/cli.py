@@ -67,11 +67,11 @@ def cmd_report(args):
 
 
 def cmd_synth(args):
-    from ..core import synthetic
+    from ..core import swimming, synthetic
     from ..io.video import VideoWriter
 
     try:
-        traj = synthetic.simulate(args.frames, width=args.width, height=args.height, seed=args.seed,
+        traj = swimming.simulate(args.frames, width=args.width, height=args.height, seed=args.seed,
                                   fish_length=args.fish_length, rest_fraction=args.rest_fraction)
     except ValueError as e:  # a tank too small for the fish, a rest fraction out of [0, 1)
         raise FishflowError(f"synth: {e}") from None

@@ -8,7 +8,7 @@ import numpy as np
 
 from ..core import polarity as pol
 from ..core import segment as seg
-from ..core import synthetic
+from ..core import swimming, synthetic
 from ..io import video
 from ..errors import FishflowError
 from ..engine.registry import fusion, task
@@ -129,7 +129,7 @@ class _Source:
             if n <= 0:
                 raise FishflowError(f"source.start/stop select no frames of the {total}-frame synthetic clip")
             self.info = None
-            self.traj = synthetic.simulate(total, width=s.width, height=s.height, fish_length=s.fish_length,
+            self.traj = swimming.simulate(total, width=s.width, height=s.height, fish_length=s.fish_length,
                                            seed=s.seed, fps=s.fps, rest_fraction=s.rest_fraction)
             self.loc = ctx.out.create_array("frames", (n, s.height, s.width, 3), "uint8",
                                             (chunk, s.height, s.width, 3), kind="frames", compress=p.compress,
