@@ -10,11 +10,11 @@ from scipy.ndimage import minimum_filter
 from fishflow.core import distance as d
 from fishflow.core import dynfilter as dyn
 from fishflow.core import knn as kn
-from fishflow.core import tileplan as tp
 from fishflow.core import loops as lp
+from fishflow.core import tileplan as tp
 from fishflow.runtime.tiling import tiled_knn
 
-from conftest import committed, fishflow, run_record
+from conftest import committed, dask_processes, fishflow, run_record
 
 
 def exact_features(n, f, seed, top=5):
@@ -207,6 +207,27 @@ def test_flow_dense_and_knn_give_the_same_loops(synthetic_store):
     key = lambda t: set(zip(t["start"].tolist(), t["end"].tolist()))
     assert len(key(dense)) >= 20 and key(knn) == key(dense)
     fishflow("run", "loops", store=synthetic_store, check=0)  # the store's newest loops are the dense ones again
+
+
+@pytest.mark.slow
+def test_knn_loops_on_separately_started_workers_are_the_local_ones(tmp_path):
+    """The kNN path on a cluster of a separately started ``dask scheduler`` and two ``dask worker``
+    processes (this checkout's fishflow) finds the transitions the synchronous scheduler finds: the
+    map's blocks of 64 rows make 15 tiles on and above the diagonal, spread over the workers, then
+    merged per row block."""
+    small = ["-S", "synthetic.frames=300", "-S", "synthetic.width=320", "-S", "synthetic.height=240",
+             "-S", "source.chunk=50", "-S", "distance.method=knn", "-S", "distance.tile=64"]
+    with dask_processes() as address:
+        fishflow("run", "loops", *small, "--scheduler", address, store=tmp_path / "a", check=0)
+    fishflow("run", "loops", *small, "--scheduler", "sync", store=tmp_path / "b", check=0)
+    assert run_record(tmp_path / "a")["by_id"]["distance_map"]["metrics"]["knn"] == 1.0
+    a, b = (committed(tmp_path / s, "loops").table("loops") for s in "ab")
+    order = [np.lexsort((t["end"], t["start"])) for t in (a, b)]
+    assert len(a["id"]) >= 20
+    for col in ("start", "end", "length"):
+        assert np.array_equal(a[col][order[0]], b[col][order[1]]), col
+    for col in ("cost", "future_cost"):  # BLAS threads may differ between the two: float32 rounding
+        np.testing.assert_allclose(a[col][order[0]], b[col][order[1]], rtol=1e-4, atol=1e-5)
 
 
 @settings(max_examples=40, deadline=None)
