@@ -199,14 +199,22 @@ def test_knn_loops_are_the_dense_loops(seed, gated, m):
 def test_flow_dense_and_knn_give_the_same_loops(synthetic_store):
     """The default flow's loops from the dense maps and, forced, from the kNN table: the same transitions."""
     dense = committed(synthetic_store, "loops").table("loops")
-    fishflow("run", "loops", "-S", "distance.method=knn", store=synthetic_store, check=0)
-    rec = run_record(synthetic_store)
-    assert rec["by_id"]["distance_map"]["metrics"]["knn"] == 1.0
-    assert rec["by_id"]["loops"]["metrics"]["knn_rows_at_k"] < 0.01 * len(np.unique(dense["end"]))
-    knn = committed(synthetic_store, "loops").table("loops")
-    key = lambda t: set(zip(t["start"].tolist(), t["end"].tolist()))
-    assert len(key(dense)) >= 20 and key(knn) == key(dense)
-    fishflow("run", "loops", store=synthetic_store, check=0)  # the store's newest loops are the dense ones again
+    runs = synthetic_store / "runs"
+    before = set(runs.iterdir())
+    try:
+        fishflow("run", "loops", "-S", "distance.method=knn", store=synthetic_store, check=0)
+        rec = run_record(synthetic_store)
+        assert rec["by_id"]["distance_map"]["metrics"]["knn"] == 1.0
+        assert rec["by_id"]["loops"]["metrics"]["knn_rows_at_k"] < 0.01 * len(np.unique(dense["end"]))
+        knn = committed(synthetic_store, "loops").table("loops")
+        key = lambda t: set(zip(t["start"].tolist(), t["end"].tolist()))
+        assert len(key(dense)) >= 20 and key(knn) == key(dense)
+    finally:
+        # the dense loops are the store's again, and the other tests of this store read its newest run
+        # record (metrics, dask report, figures): that of the whole flow, so this test's records go
+        fishflow("run", "loops", store=synthetic_store, check=0)
+        for p in set(runs.iterdir()) - before:
+            p.unlink()
 
 
 @pytest.mark.slow
