@@ -24,14 +24,13 @@ import threading
 
 import dask
 import numpy as np
-import zarr
 from dask.base import tokenize
 
 from ..core.distance import MAX, _blas, column_mean, distance_tile, gate_pass, sq_norms
 from ..core.dynfilter import halo, run_ids, window_ok
 from ..core.knn import knn_plan, knn_tile, merge_knn, probe_plan
 from ..core.tileplan import gated_tasks, tile_plan, tile_spans, tile_tasks
-from ..store import chunk_views, create_raw_array, open_array as _open, raw_rows, row_pieces, write_chunk
+from ..store import chunk_views, create_array, open_array as _open, raw_rows, row_pieces, write_chunk
 
 __all__ = ["create_distance_array", "tiled_distance", "tiled_knn"]
 
@@ -43,12 +42,7 @@ def create_distance_array(location, n, *, tile):
     Only the tiles on or above the diagonal get written; read the map back whole with
     :func:`fishflow.store.read_symmetric`.
     """
-    store, path = location if isinstance(location, tuple) else (location, "")
-    if "://" in str(store):
-        zarr.create_array(store=str(store), name=path or None, shape=(n, n), chunks=(tile, tile),
-                          dtype="float32", compressors=None, fill_value=MAX, overwrite=True)
-        return location
-    return create_raw_array(location, (n, n), np.float32, (tile, tile), fill_value=MAX, overwrite=True)
+    return create_array(location, (n, n), np.float32, (tile, tile), fill_value=MAX, overwrite=True)
 
 
 def _rows(X, i0, i1, centre=None):
@@ -98,7 +92,7 @@ def gathers_in_gate_order(features) -> bool:
     """True when a gated map's tiles can take their rows in gate order straight from the features'
     chunk files (uncompressed, on a local disk): no sorted copy of the features is written first.
     ``features``: their location, or the array already open."""
-    return raw_rows(features if isinstance(features, zarr.Array) else _open(features, "r")) is not None
+    return raw_rows(features if hasattr(features, "chunks") else _open(features, "r")) is not None
 
 
 def _read_centred(X, i0, i1, centre=None, norms=None):
@@ -283,9 +277,7 @@ def tiled_distance(features_zarr, out_zarr, *, tile, name="distance_map", gate=N
         centre = dask.delayed(_mean_task)(sums, n, dask_key_name=key("mean"))
     source, written = features_zarr, {}
     if gate is not None and not gather:
-        store, path = gate_features if isinstance(gate_features, tuple) else (gate_features, "")
-        zarr.create_array(store=str(store), name=path or None, shape=(n, n_features), chunks=(tile, n_features),
-                          dtype="float32", compressors=None, overwrite=True)
+        create_array(gate_features, (n, n_features), np.float32, (tile, n_features), overwrite=True)
         step = tile * max(1, permute_rows // tile)
         for r0 in range(0, n, step):
             task = dask.delayed(_permute_task)(features_zarr, gate_features, order[r0:r0 + step], r0,

@@ -38,6 +38,7 @@ from .arrays import (  # noqa: F401
     _open_local,
     aligned_empty,
     chunk_views,
+    create_array,
     create_raw_array,
     is_url,
     iter_row_blocks,
@@ -63,6 +64,6 @@ from .remote import RemoteStore, _RemoteCommitted, open_store  # noqa: F401
 
 __all__ = ['BaseStore', 'Collector', 'Committed', 'DIRECT_IO_ATTR', 'Damaged', 'FIRST', 'GC_HEARTBEAT', 'HEARTBEAT', 'MARKER',
            'OWNER', 'RUN_MAX_AGE', 'RawChunks', 'RemoteStore', 'RunRecords', 'STALE_AFTER', 'SUBFOLDERS',
-           'Staging', 'Store', 'aligned_empty', 'chunk_views', 'create_raw_array', 'is_url', 'iter_row_blocks',
+           'Staging', 'Store', 'aligned_empty', 'chunk_views', 'create_array', 'create_raw_array', 'is_url', 'iter_row_blocks',
            'local_output', 'open_array', 'open_store', 'process_start', 'raw_rows', 'read_block', 'read_rows',
            'read_symmetric', 'row_pieces', 'write_behind', 'write_block', 'write_chunk']

@@ -100,6 +100,18 @@ def _spec_fill(dtype, fill):
     return "Infinity" if fill == np.inf else "-Infinity" if fill == -np.inf else fill
 
 
+def create_array(location, shape, dtype, chunks, *, fill_value=0, overwrite=False) -> str:
+    """Create an empty uncompressed array at a store location, local or at a URL, for tasks that fill
+    it chunk by chunk; returns ``location``. Locally it is :func:`create_raw_array`'s; at a URL zarr
+    writes the same metadata."""
+    store, path = location if isinstance(location, tuple) else (location, "")
+    if "://" not in str(store):
+        return create_raw_array(location, shape, dtype, chunks, fill_value=fill_value, overwrite=overwrite)
+    zarr.create_array(store=str(store), name=path or None, shape=tuple(shape), chunks=tuple(chunks),
+                      dtype=np.dtype(dtype), compressors=None, fill_value=fill_value, overwrite=overwrite)
+    return location
+
+
 def create_raw_array(location, shape, dtype, chunks, *, fill_value=0, attributes=None, overwrite=False) -> str:
     """Create an empty uncompressed zarr v3 array on a local disk by writing its ``zarr.json`` (the
     layout :class:`RawChunks` reads and writes); returns ``location``.
