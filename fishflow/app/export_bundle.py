@@ -179,6 +179,7 @@ def export_bundle(store, flow, params, out, *, force=False, directions=16, keys=
     from ..engine.run import plan as engine_plan
     from ..tasks.model import world_of
     from ..tasks.play import start_of
+    from .world import committed_outputs
 
     out = Path(out)
     if out.exists() and not out.is_dir():
@@ -188,13 +189,7 @@ def export_bundle(store, flow, params, out, *, force=False, directions=16, keys=
     if keys is None:
         keys = {t: i.key for t, i in engine_plan(flow, params, ["plan"]).items()}
     with store.reading([(t, keys[t]) for t in NEED], "export"):
-        got = {}
-        for tid in NEED:
-            c = store.committed(tid, keys[tid])
-            if c is None:
-                raise FishflowError(f"'{tid}' is not up to date for these parameters: run 'fishflow run plan' "
-                                    "(with the same -S/--params) first")
-            got[tid] = c
+        got = committed_outputs(store, keys, NEED)
         pp = params["plan"]
         motion, info = got["posture"].table("motion"), got["source"].json("info")
         length, _, _, legal, _ = world_of(pp, motion, info, params["segment"].roi)

@@ -22,14 +22,21 @@ def load_world(store, flow, params):
         return _world(store, inst, need, params, World)
 
 
-def _world(store, inst, need, params, World):
+def committed_outputs(store, keys: dict, need) -> dict:
+    """The committed outputs of the tasks ``need`` at ``keys`` (task -> key), or one error naming the
+    first task that has not run with these parameters."""
     got = {}
     for tid in need:
-        c = store.committed(tid, inst[tid].key)
+        c = store.committed(tid, keys[tid])
         if c is None:
             raise FishflowError(f"task '{tid}' has not run with these parameters: run 'fishflow run plan' "
                                 "(with the same -S/--params) first")
         got[tid] = c
+    return got
+
+
+def _world(store, inst, need, params, World):
+    got = committed_outputs(store, {t: i.key for t, i in inst.items()}, need)
     pp = params["plan"]
     motion, info = got["posture"].table("motion"), got["source"].json("info")
     length, speeds, turn, legal, _ = world_of(pp, motion, info, params["segment"].roi)
