@@ -47,6 +47,11 @@ class Search:
         expected to arrive no later than the neural-network mode would.
     stride : int, optional
         Segment lengths are scored every ``stride`` frames (default about 40 lengths per horizon).
+
+    Attributes
+    ----------
+    avoid : callable or None
+        What :meth:`video_plan` keeps clear of when not given one (a tank sets it: the other fish).
     """
 
     def __init__(self, index, *, legal, body_length, cost_bound, min_progress=None, quadrant_slack_deg=15.0,
@@ -60,6 +65,7 @@ class Search:
         self.quadrant_slack_deg, self.min_rate = float(quadrant_slack_deg), float(min_rate)
         self._cache, self._cache_size = OrderedDict(), int(cache)
         self.stride = max(1, index.horizon // 40) if stride is None else max(1, int(stride))
+        self.avoid = None
 
     def centre(self):
         x0, y0, x1, y1 = self.legal
@@ -113,7 +119,7 @@ class Search:
         pts = xy + turn_vectors(R["off"], theta)
         return _climb(R["par"], pts, np.minimum), _climb(R["par"], pts, np.maximum)
 
-    def video_plan(self, s, xy, theta, goal, pace=None):
+    def video_plan(self, s, xy, theta, goal, pace=None, avoid=None):
         """Video node indices to play after ``s`` toward ``goal`` (None: anywhere legal), or (None, reason).
 
         Candidates are (entry, k): the way to a reached entry, then k frames played on, all turned into
@@ -121,7 +127,10 @@ class Search:
         the fish by at most ``max_turn_deg``, stay legal and approach the goal at ``min_rate`` of the
         source speed; the one with the least frames plus remaining distance / speed wins and is cut at
         the goal. With a ``pace`` (px/frame, drawn from the source's paces), only the candidates swimming
-        closest to that pace compete, so plans swim at the source's mix of speeds, not always its fastest."""
+        closest to that pace compete, so plans swim at the source's mix of speeds, not always its fastest.
+        With ``avoid`` (default ``self.avoid``), ``avoid(frames, pos, heading, node) -> clear`` (arrays over
+        the candidates' scored frames: frames from now, world position and heading, video node) keeps out the
+        candidates that come too close to something before (or at) any scored frame."""
         ix = self.ix
         R = self.reach(s)
         xy = np.asarray(xy, float)
@@ -176,6 +185,20 @@ class Search:
             ok &= (progress >= self.min_rate * ix.speed * frames) | (frames + rem / ix.speed <= nn_frames)
             if not ok.any():
                 return None, "no segment makes progress within the horizon"
+        avoid = self.avoid if avoid is None else avoid
+        if avoid is not None:
+            # the way to each entry (every node of the search tree, then its ancestors), then the segment
+            reached = np.isfinite(R["dist"])
+            way = np.ones(ix.n, bool)
+            way[reached] = avoid(R["steps"][reached], xy + turn_vectors(R["off"][reached], theta),
+                                 np.mod(ix.heading[reached] + theta + R["phi"][reached], 360.0),
+                                 np.flatnonzero(reached))
+            node = np.minimum(idx[:, None] + ks[None, :], ix.run_end[idx][:, None])
+            heading = np.mod(ix.heading[node] + theta + R["phi"][idx][:, None], 360.0)
+            ok &= _climb(R["par"], way, np.minimum)[idx][:, None]
+            ok &= np.minimum.accumulate(avoid(frames, xy + disp, heading, node), axis=1)
+            if not ok.any():
+                return None, "every segment meets another fish"
         if pace is not None and pace > 0:
             speed = (R["swum"][idx][:, None] + swum) / np.maximum(frames, 1)
             off_pace = np.where(ok, np.abs(np.log(np.maximum(speed, 1e-3) / pace)), np.inf)

@@ -188,17 +188,22 @@ class HybridPlanner:
                 "y": float(self._xy[1]), "heading_deg": float(heading), "rotation_deg": float(rotation),
                 "goal": self._goal_idx if self._goal_idx < len(self._goals) else -1, "seam": bool(seam)}
 
+    def _plan_ahead(self, s):
+        """Fill the empty queue from video node ``s``: a segment toward the goal, else the way to the
+        network."""
+        self.decisions += 1
+        nodes, reason = self.search.video_plan(s, self._xy, self._theta, self._goal(), pace=self._pace())
+        if nodes is None:
+            names, how = self.search.nn_entry(s, self._xy, self._theta, self._goal())
+            self._why_nn = f"{reason}; {how}"
+            self._queue.extend(names)
+        else:
+            self._queue.extend(self.ix.names[i] for i in nodes)
+
     def _video_frame(self):
         s = self.ix.vid[self._node]
         if not self._queue:
-            self.decisions += 1
-            nodes, reason = self.search.video_plan(s, self._xy, self._theta, self._goal(), pace=self._pace())
-            if nodes is None:
-                names, how = self.search.nn_entry(s, self._xy, self._theta, self._goal())
-                self._why_nn = f"{reason}; {how}"
-                self._queue.extend(names)
-            else:
-                self._queue.extend(self.ix.names[i] for i in nodes)
+            self._plan_ahead(s)
         node = self._queue.popleft()
         v = self.ix.vid.get(node)
         if v is None:  # onto a database image: the network takes over at the fish's heading
