@@ -17,12 +17,17 @@ __all__ = ["FlowTask", "Flow", "load_flow"]
 class FlowTask:
     id: str
     run: str
-    inputs: dict  # input name -> "task_id.output"
+    inputs: dict  # input name -> "task_id.output", or a tuple of them (an input that takes many)
     params: tuple  # params sections (or section.key) it reads
     outputs: tuple
+    with_: dict = dataclasses.field(default_factory=dict)  # "section.key" -> value, for this task only
+
+    def refs(self):
+        """``(input name, "task_id.output")`` for every reference, one per element of a list input."""
+        return [(name, r) for name, ref in self.inputs.items() for r in ((ref,) if isinstance(ref, str) else ref)]
 
     def upstream(self) -> list[str]:
-        return sorted({ref.partition(".")[0] for ref in self.inputs.values()})
+        return sorted({ref.partition(".")[0] for _, ref in self.refs()})
 
 
 @dataclass(frozen=True)
@@ -141,10 +146,9 @@ def load_flow(path) -> Flow:
             continue
         tid = str(raw["id"])
         run = str(raw.get("run", tid))
-        unknown = set(raw) - {"id", "run", "inputs", "params", "outputs"}
-        for k in sorted(unknown):
-            problems.append(f"task '{tid}': unknown field '{k}'"
-                            f"{did_you_mean(k, ['id', 'run', 'inputs', 'params', 'outputs'])}")
+        fields = ["id", "run", "inputs", "params", "outputs", "with"]
+        for k in sorted(set(raw) - set(fields)):
+            problems.append(f"task '{tid}': unknown field '{k}'{did_you_mean(k, fields)}")
         if tid in tasks:
             problems.append(f"task id '{tid}' is used twice")
         if not tid.isidentifier():
@@ -162,6 +166,17 @@ def load_flow(path) -> Flow:
             problems.append(f"task '{tid}': params must be a list of section or section.key names")
             params = ()
         params = tuple(params)
+        with_ = _with(raw.get("with"), tid, params, path, problems)
+        for name, ref in list(inputs.items()):
+            if isinstance(ref, list) and spec is not None and name not in spec.many:
+                problems.append(f"task '{tid}': input '{name}' takes one 'task.output', not a list"
+                                + (f" (task '{run}' takes lists for {', '.join(spec.many)})" if spec.many else ""))
+            if isinstance(ref, list):
+                if not ref:
+                    problems.append(f"task '{tid}': input '{name}' is an empty list: name at least one 'task.output'")
+                inputs[name] = tuple(str(r) for r in ref)
+            else:
+                inputs[name] = str(ref)
         outputs = tuple(raw.get("outputs") or (spec.outputs if spec else ()))
         if spec is not None:
             for name in spec.inputs:
@@ -190,9 +205,9 @@ def load_flow(path) -> Flow:
                 if sec not in declared and not typo:
                     problems.append(f"task '{tid}': task '{run}' reads params section '{sec}', which its params "
                                     f"do not list: add '{sec}' (or the '{sec}.<key>' names it uses)")
-        tasks[tid] = FlowTask(tid, run, {str(k): str(v) for k, v in inputs.items()}, params, outputs)
+        tasks[tid] = FlowTask(tid, run, {str(k): v for k, v in inputs.items()}, params, outputs, with_)
     for t in tasks.values():
-        for name, ref in t.inputs.items():
+        for name, ref in t.refs():
             up, dot, out = ref.partition(".")
             if up not in tasks:
                 problems.append(f"task '{t.id}': input '{name}' names unknown task '{up}'"
@@ -207,3 +222,31 @@ def load_flow(path) -> Flow:
     if problems:
         raise ProblemList(where, problems)
     return flow
+
+
+def _with(raw, tid, params, path, problems) -> dict:
+    """A task's ``with``: parameter values for this task only (``section.key: value``), each one it declares
+    in its params (their values are checked when the flow is planned). A relative path is relative to the
+    flow file."""
+    if raw is None:
+        return {}
+    if not isinstance(raw, dict):
+        problems.append(f"task '{tid}': with must map 'section.key' names to values")
+        return {}
+    out = {}
+    for key, value in raw.items():
+        key = str(key)
+        sec, _, name = key.partition(".")
+        fields = {f.name: f for f in dataclasses.fields(SECTIONS[sec])} if sec in SECTIONS else {}
+        if name not in fields:
+            names = [f"{s}.{f.name}" for s, c in SECTIONS.items() for f in dataclasses.fields(c)]
+            problems.append(f"task '{tid}': with: unknown parameter '{key}'{did_you_mean(key, names)}")
+            continue
+        if sec not in params and key not in params:
+            problems.append(f"task '{tid}': with: '{key}' is not among the params the task declares")
+            continue
+        if fields[name].metadata.get("path") and isinstance(value, str) and value and \
+                not Path(value).is_absolute() and "://" not in value:
+            value = str(Path(path).resolve().parent / value)
+        out[key] = value
+    return out

@@ -16,7 +16,7 @@ import yaml
 
 from ..errors import FishflowError, ProblemList, did_you_mean, short, yaml_problem
 
-__all__ = ["SECTIONS", "Params", "load_params", "parse_override", "split_sweep_values", "section", "frame_fields",
+__all__ = ["SECTIONS", "Params", "load_params", "overlay", "parse_override", "split_sweep_values", "section", "frame_fields",
            "frame_problems", "read_yaml_text", "LARGEST"]
 
 SECTIONS: dict[str, type] = {}
@@ -345,6 +345,46 @@ class PlanParams:
     max_frames: int = _p(20000, 1, None, "most output frames")
 
 
+def _fish_counts(value):
+    counts = [value] if isinstance(value, int) else value
+    if not counts or not all(isinstance(c, int) and not isinstance(c, bool) and c >= 1 for c in counts):
+        return "must be a number of fish >= 1, or a list of them (one per source)"
+    if sum(counts) > 64:
+        return f"{sum(counts)} fish: at most 64 in one tank"
+    return None
+
+
+def _timed_points(width):
+    def check(value):
+        if value is None:
+            return None
+        if not isinstance(value, list) or not all(isinstance(v, list) and len(v) == width and all(
+                isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in v) for v in value):
+            names = "[frame, x, y]" if width == 3 else "[frame, x, y, k]"
+            return f"must be a list of {names} entries"
+        if any(v[0] < 0 for v in value) or (width == 4 and any(v[3] < 1 for v in value)):
+            return "frames must be >= 0" + (" and k >= 1" if width == 4 else "")
+        return None
+    return check
+
+
+@section("aquarium")
+class AquariumParams:
+    fish: Union[int, list] = _p(16, help="fish in the tank: a number (dealt to the sources in turn) or one "
+                                         "number per source", check=_fish_counts)
+    frames: int = _p(3000, 1, 1_000_000, "frames to play")
+    seed: int = _p(0, 0, None, "seed of the starts, the wander targets, random goals and each fish's draws")
+    goals: Optional[list] = _p(None, help="goals handed to the nearest fish: [[frame, x, y], ...], px",
+                               check=_timed_points(3))
+    random_goals: int = _p(0, 0, 10_000, "instead of goals: this many random goals in the tank, handed to the "
+                                         "nearest fish at evenly spaced frames")
+    feeds: Optional[list] = _p(None, help="feeds: [[frame, x, y, k], ...]: the k fish nearest to (x, y) swim "
+                                          "to it", check=_timed_points(4))
+    lookahead: int = _p(25, 1, 1000, "frames of every fish's plan checked for collisions each frame")
+    margin: float = _p(2.0, 0, 1000, "clearance kept between two fish's body capsules, px")
+    legal_margin: float = _p(0.3, 0, 10, "margin of the tank's legal area, in body lengths of the largest fish")
+
+
 @section("render")
 class RenderParams:
     crossfade: int = _p(3, 0, 100, "frames of crossfade at jumps and mode switches")
@@ -550,3 +590,19 @@ def load_params(files, overrides=()) -> Params:
     if problems:
         raise ProblemList("the parameters", problems)
     return Params(sections)
+
+
+def overlay(params: Params, values: dict, where: str) -> Params:
+    """``params`` with ``values`` (``{"section.key": value}``, a flow task's ``with``) put over them, each
+    checked as a parameter file's value is; every problem raised at once as a :class:`ProblemList`."""
+    problems: list[str] = []
+    changed: dict[str, dict] = {}
+    for key, v in values.items():
+        sec, _, k = key.partition(".")
+        cls = SECTIONS[sec]  # names were checked with the flow file
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        changed.setdefault(sec, {})[k] = _check_value(sec, fields[k], v, typing.get_type_hints(cls), problems, where)
+    if problems:
+        raise ProblemList("the parameters", problems)
+    return Params({sec: dataclasses.replace(obj, **changed[sec]) if sec in changed else obj
+                   for sec, obj in params.sections.items()})

@@ -28,17 +28,19 @@ class TaskSpec:
     fingerprint: Callable | None = None
     doc: str = field(default="", compare=False)
     key_params: Callable | None = None
+    many: tuple = ()  # inputs a flow may give as a list of outputs (``Context.inputs``)
 
 
 TASKS: dict[str, TaskSpec] = {}
 
 
-def task(name, *, inputs=(), outputs, sections=(), fingerprint=None, key_params=None):
-    """Register ``fn(ctx, **inputs)`` as the task ``name``."""
+def task(name, *, inputs=(), outputs, sections=(), fingerprint=None, key_params=None, many=()):
+    """Register ``fn(ctx, **inputs)`` as the task ``name``; the inputs named in ``many`` may each be a list
+    of outputs in a flow (one per source of a fan-in)."""
 
     def deco(fn):
         TASKS[name] = TaskSpec(name, fn, tuple(inputs), dict(outputs), tuple(sections), fingerprint,
-                               (fn.__doc__ or "").strip().split("\n")[0], key_params)
+                               (fn.__doc__ or "").strip().split("\n")[0], key_params, tuple(many))
         return fn
 
     return deco

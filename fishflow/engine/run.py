@@ -22,7 +22,7 @@ import numpy as np
 
 from ..errors import FishflowError, ProblemList, io_cause, short
 from .flow import Flow
-from .params import Params, frame_fields, frame_problems
+from .params import Params, frame_fields, frame_problems, overlay
 from .keys import changed_functions, code_fingerprint
 from .registry import FUSIONS, TASKS, code_versions_of
 from ..store import Committed, Store
@@ -102,15 +102,20 @@ def plan(flow: Flow, params: Params, targets=None) -> dict[str, Instance]:
 
             raise FishflowError(f"unknown task '{t}'{did_you_mean(t, flow.tasks)}")
     out: dict[str, Instance] = {}
+    clip: dict[str, Params] = {}  # each task's clip: the params of the source it reads (its first input's)
     for tid in flow.order(targets):
         ft = flow.tasks[tid]
         spec = TASKS[ft.run]
-        values, views = _declared(params, ft.params)
+        own = overlay(params, ft.with_, f"{flow.path}: task '{tid}': with") if ft.with_ else params
+        values, views = _declared(own, ft.params)
         inputs = {}
         for name, ref in ft.inputs.items():
-            up, _, o = ref.partition(".")
-            o = o or flow.tasks[up].outputs[0]
-            inputs[name] = (up, out[up].key, o)
+            for k, r in enumerate((ref,) if isinstance(ref, str) else ref):
+                up, _, o = r.partition(".")
+                o = o or flow.tasks[up].outputs[0]
+                inputs[name if isinstance(ref, str) else f"{name}[{k}]"] = (up, out[up].key, o)
+        first = ft.refs()[0][1].partition(".")[0] if ft.inputs else None
+        clip[tid] = own if first is None else clip[first]
         functions = code_versions_of(spec)
         material = {
             "task": tid,
@@ -123,7 +128,8 @@ def plan(flow: Flow, params: Params, targets=None) -> dict[str, Instance]:
         }
         key = hashlib.sha256(_canon(material).encode()).hexdigest()[:24]
         out[tid] = Instance(tid, ft.run, key, material, inputs, views, values, functions)
-    check_frame(params, out)
+    for frame_params in {id(p): p for p in clip.values()}.values():
+        check_frame(frame_params, {t: out[t] for t in out if clip[t] is frame_params})
     return out
 
 
@@ -239,6 +245,20 @@ class Context:
 
     def input_location(self, name) -> str:
         return self.committed(name).location(self.inst.inputs[name][2])
+
+    def _many(self, name):
+        k = 0
+        while f"{name}[{k}]" in self.inst.inputs:
+            k += 1
+        return [f"{name}[{j}]" for j in range(k)] if k else [name]
+
+    def inputs(self, name) -> list:
+        """An input the flow may give as a list (``task(many=...)``), loaded: one object per element (one,
+        for a single output)."""
+        return [self.input(n) for n in self._many(name)]
+
+    def input_locations(self, name) -> list[str]:
+        return [self.input_location(n) for n in self._many(name)]
 
     def out_array(self, name):
         """An output already written in this task's staging folder, read back in full."""
