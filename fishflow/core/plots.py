@@ -139,3 +139,31 @@ def trajectory_png(x, y, *, goals, legal, mode=None, title, size=None, reach=Non
     ax.set_xlabel("x (px)", fontsize=11)
     ax.set_ylabel("y (px)", fontsize=11)
     return to_png(fig)
+
+
+def tank_png(x, y, fish, *, legal, size, goals=None, title="The tank: trajectories and occupancy") -> bytes:
+    """Each fish's path in its own colour beside the occupancy of the tank (the share of frames fish spent in
+    each cell of a 24 x 18 grid over the frame), with the goals handed out."""
+    fig, (ax, ay) = plt.subplots(1, 2, figsize=(13, 5))
+    x, y, fish = np.asarray(x, float), np.asarray(y, float), np.asarray(fish, np.int64)
+    cmap = plt.get_cmap("tab20")
+    for i in np.unique(fish):
+        sel = fish == i
+        ax.plot(x[sel], y[sel], lw=0.7, color=cmap(int(i) % 20))
+    x0, y0, x1, y1 = legal
+    for a in (ax, ay):
+        a.add_patch(plt.Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, ls="--", color="grey"))
+        a.set_xlim(0, size[0])
+        a.set_ylim(size[1], 0)
+        a.set_aspect("equal")
+    if goals is not None and len(goals):
+        g = np.asarray(goals, float).reshape(-1, 2)
+        ax.scatter(g[:, 0], g[:, 1], marker="x", color="k", s=30, label="goals handed out")
+        ax.legend(loc="upper right", fontsize=8)
+    h, _, _ = np.histogram2d(x, y, bins=(24, 18), range=((0, size[0]), (0, size[1])))
+    im = ay.imshow(h.T / max(h.sum(), 1), extent=(0, size[0], size[1], 0), cmap="viridis")
+    fig.colorbar(im, ax=ay, label="share of fish-frames")
+    ax.set_title(f"{len(np.unique(fish))} fish")
+    ay.set_title("occupancy")
+    fig.suptitle(title)
+    return to_png(fig)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["composite", "render_play", "seam_differences", "turn_sprite", "consecutive_differences"]
+__all__ = ["composite", "render_play", "render_tank", "seam_differences", "turn_sprite", "consecutive_differences"]
 
 
 def _windows(shape, sprite_shape, x, y):
@@ -75,6 +75,41 @@ def composite(plate, sprite, x, y):
     return frame
 
 
+class _Layer:
+    """One fish's sprite on the frames, crossfading into the new image for ``crossfade`` frames at a seam."""
+
+    def __init__(self, crossfade):
+        self.crossfade, self.shown, self.fading, self.t = crossfade, None, None, 0
+
+    def draw(self, frame, plate, sprite, x, y, seam):
+        if seam and self.shown is not None and self.crossfade > 0:
+            self.fading, self.t = self.shown, 0
+        if self.fading is None:
+            _blend_into(frame, sprite, x, y)
+        else:
+            wins = [w for w in (_windows(plate.shape, s.shape, x, y) for s in (self.fading, sprite)) if w]
+            if wins:
+                rows = slice(min(w[0][0].start for w in wins), max(w[0][0].stop for w in wins))
+                cols = slice(min(w[0][1].start for w in wins), max(w[0][1].stop for w in wins))
+                # both images over what is already drawn there (fish below this one), then mixed
+                a, b = frame[rows, cols].copy(), frame[rows, cols].copy()
+                _blend_into(a, self.fading, x - cols.start, y - rows.start)
+                _blend_into(b, sprite, x - cols.start, y - rows.start)
+                w = (self.t + 1) / (self.crossfade + 1)
+                frame[rows, cols] = np.rint((1 - w) * a + w * b).astype(np.uint8)
+            self.t += 1
+            if self.t >= self.crossfade:
+                self.fading = None
+        self.shown = sprite
+
+
+def _sprite(play, k, get_sprite):
+    sprite = np.asarray(get_sprite(str(play["node"][k])), np.uint8)
+    if "rotation_deg" in play:
+        sprite = turn_sprite(sprite, float(play["rotation_deg"][k]))
+    return sprite
+
+
 def render_play(plate, play, get_sprite, *, crossfade=3):
     """Frames of a play table, with a short crossfade at every seam.
 
@@ -100,31 +135,47 @@ def render_play(plate, play, get_sprite, *, crossfade=3):
     change of image (Video Textures) without smearing the position.
     """
     plate = np.asarray(plate, np.uint8)
-    shown, fading, t = None, None, 0
+    layer = _Layer(crossfade)
     for k in range(len(play["node"])):
-        sprite = np.asarray(get_sprite(str(play["node"][k])), np.uint8)
-        if "rotation_deg" in play:
-            sprite = turn_sprite(sprite, float(play["rotation_deg"][k]))
-        x, y = float(play["x"][k]), float(play["y"][k])
-        if play["seam"][k] and shown is not None and crossfade > 0:
-            fading, t = shown, 0
         frame = plate.copy()
-        if fading is None:
-            _blend_into(frame, sprite, x, y)
-        else:
-            wins = [w for w in (_windows(plate.shape, s.shape, x, y) for s in (fading, sprite)) if w]
-            if wins:
-                rows = slice(min(w[0][0].start for w in wins), max(w[0][0].stop for w in wins))
-                cols = slice(min(w[0][1].start for w in wins), max(w[0][1].stop for w in wins))
-                a, b = plate[rows, cols].copy(), plate[rows, cols].copy()
-                _blend_into(a, fading, x - cols.start, y - rows.start)
-                _blend_into(b, sprite, x - cols.start, y - rows.start)
-                w = (t + 1) / (crossfade + 1)
-                frame[rows, cols] = np.rint((1 - w) * a + w * b).astype(np.uint8)
-            t += 1
-            if t >= crossfade:
-                fading = None
-        shown = sprite
+        layer.draw(frame, plate, _sprite(play, k, get_sprite), float(play["x"][k]), float(play["y"][k]),
+                   bool(play["seam"][k]))
+        yield frame
+
+
+def render_tank(plate, play, get_sprite, *, crossfade=3):
+    """Frames of a tank's play table: every fish drawn on each frame, in a stable depth order (fish 0 at the
+    bottom, each later fish over the ones before it), each with its own crossfades at its own seams.
+
+    Parameters
+    ----------
+    plate : ndarray of shape (H, W, 3), uint8
+    play : table
+        ``aquarium.play``: the columns of ``plan.play`` plus ``fish``, frame by frame and, in each frame,
+        fish by fish.
+    get_sprite : callable
+        ``get_sprite(fish, node) -> (S, S, 4) uint8``.
+    crossfade : int
+        As for :func:`render_play`.
+
+    Yields
+    ------
+    ndarray of shape (H, W, 3), uint8
+    """
+    plate = np.asarray(plate, np.uint8)
+    fish = np.asarray(play["fish"], np.int64)
+    frames = np.asarray(play["frame"], np.int64)
+    layers = {}
+    starts = np.flatnonzero(np.r_[True, frames[1:] != frames[:-1]])
+    for a, b in zip(starts, np.r_[starts[1:], len(frames)]):
+        frame = plate.copy()
+        for k in sorted(range(a, b), key=lambda r: fish[r]):
+            i = int(fish[k])
+            layer = layers.setdefault(i, _Layer(crossfade))
+            sprite = np.asarray(get_sprite(i, str(play["node"][k])), np.uint8)
+            if "rotation_deg" in play:
+                sprite = turn_sprite(sprite, float(play["rotation_deg"][k]))
+            layer.draw(frame, plate, sprite, float(play["x"][k]), float(play["y"][k]), bool(play["seam"][k]))
         yield frame
 
 
