@@ -126,6 +126,17 @@ plan:                 # goals and the hybrid planner (sections 4.3, 5.2)
   min_nn_frames: 8    # frames in NN mode before switching back to video is considered
   max_frames: 20000   # most output frames
 
+aquarium:             # many fish in one tank (flows/aquarium.yaml): wandering, chasing, kept apart
+  fish: 16            # fish in the tank: a number (dealt to the sources in turn) or one number per source
+  frames: 3000        # frames to play
+  seed: 0             # seed of the starts, the wander targets, random goals and each fish's draws
+  goals: null         # goals handed to the nearest fish: [[frame, x, y], ...], px
+  random_goals: 0     # instead of goals: this many random goals, handed to the nearest fish at evenly spaced frames
+  feeds: null         # feeds: [[frame, x, y, k], ...]: the k fish nearest to (x, y) swim to it
+  lookahead: 25       # frames of every fish's plan checked for collisions each frame
+  margin: 2.0         # clearance kept between two fish's body capsules, px
+  legal_margin: 0.3   # margin of the tank's legal area, in body lengths of the largest fish
+
 render:
   crossfade: 3        # frames of crossfade at jumps and mode switches
   gif_stride: 2       # GIF preview: every n-th frame

@@ -349,22 +349,15 @@ def _fish_counts(value):
     counts = [value] if isinstance(value, int) else value
     if not counts or not all(isinstance(c, int) and not isinstance(c, bool) and c >= 1 for c in counts):
         return "must be a number of fish >= 1, or a list of them (one per source)"
-    if sum(counts) > 64:
-        return f"{sum(counts)} fish: at most 64 in one tank"
-    return None
+    return f"{sum(counts)} fish: at most 64 in one tank" if sum(counts) > 64 else None
 
 
-def _timed_points(width):
+def _timed_points(width):  # [[frame, x, y], ...] (width 3) or [[frame, x, y, k], ...] (width 4)
     def check(value):
-        if value is None:
-            return None
-        if not isinstance(value, list) or not all(isinstance(v, list) and len(v) == width and all(
-                isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in v) for v in value):
-            names = "[frame, x, y]" if width == 3 else "[frame, x, y, k]"
-            return f"must be a list of {names} entries"
-        if any(v[0] < 0 for v in value) or (width == 4 and any(v[3] < 1 for v in value)):
-            return "frames must be >= 0" + (" and k >= 1" if width == 4 else "")
-        return None
+        if value is not None and not (isinstance(value, list) and all(
+                isinstance(v, list) and len(v) == width and all(_number(c) for c in v) and v[0] >= 0
+                and (width == 3 or v[3] >= 1) for v in value)):
+            return f"must be a list of {'[frame, x, y]' if width == 3 else '[frame, x, y, k]'} entries, frames >= 0"
     return check
 
 
@@ -593,16 +586,14 @@ def load_params(files, overrides=()) -> Params:
 
 
 def overlay(params: Params, values: dict, where: str) -> Params:
-    """``params`` with ``values`` (``{"section.key": value}``, a flow task's ``with``) put over them, each
-    checked as a parameter file's value is; every problem raised at once as a :class:`ProblemList`."""
+    """``params`` with ``values`` (``{"section.key": value}``, a flow task's ``with``; names already checked)
+    put over them, each checked as a parameter file's value is; all problems raised at once."""
     problems: list[str] = []
     changed: dict[str, dict] = {}
     for key, v in values.items():
         sec, _, k = key.partition(".")
-        cls = SECTIONS[sec]  # names were checked with the flow file
-        fields = {f.name: f for f in dataclasses.fields(cls)}
-        changed.setdefault(sec, {})[k] = _check_value(sec, fields[k], v, typing.get_type_hints(cls), problems, where)
+        field_ = next(f for f in dataclasses.fields(SECTIONS[sec]) if f.name == k)
+        changed.setdefault(sec, {})[k] = _check_value(sec, field_, v, typing.get_type_hints(SECTIONS[sec]), problems, where)
     if problems:
         raise ProblemList("the parameters", problems)
-    return Params({sec: dataclasses.replace(obj, **changed[sec]) if sec in changed else obj
-                   for sec, obj in params.sections.items()})
+    return Params({sec: dataclasses.replace(obj, **changed.get(sec, {})) for sec, obj in params.sections.items()})

@@ -2,6 +2,6 @@
 
 Importing this package registers every task a flow file may name.
 """
-from . import ingest, loops, model, motion, play, segment  # noqa: F401  (registration side effects)
+from . import aquarium, ingest, loops, model, motion, play, segment  # noqa: F401  (registration side effects)
 
 __all__ = ["ingest", "loops", "model", "motion", "play", "segment"]

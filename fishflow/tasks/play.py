@@ -81,14 +81,15 @@ def graph(ctx):
 
 
 def make_planner(G, motion, loops, table, weights, db_table, *, legal, length, speeds, turn, delta, pp, seed,
-                 rotation, index=None):
-    """A hybrid planner over graph ``G`` with the neural-network mode stepped by the motion model."""
+                 rotation, index=None, cls=HybridPlanner, **extra):
+    """A hybrid planner (``cls``: HybridPlanner or a subclass, given ``extra`` too) over graph ``G`` with the
+    neural-network mode stepped by the motion model."""
     player = nnplay.NNPlayer(weights, db_table, motion, legal=legal, body_length=length, delta=delta,
                              rng=np.random.default_rng(seed))
-    return HybridPlanner(G, motion, loops, table, player.step, legal=legal, body_length=length,
-                         cost_bound=pp.cost_bound, horizon=pp.horizon, max_turn_deg=pp.max_turn_deg,
-                         min_nn_frames=pp.min_nn_frames, rotation=rotation, db_table=db_table, index=index,
-                         seed=seed)
+    return cls(G, motion, loops, table, player.step, legal=legal, body_length=length,
+               cost_bound=pp.cost_bound, horizon=pp.horizon, max_turn_deg=pp.max_turn_deg,
+               min_nn_frames=pp.min_nn_frames, rotation=rotation, db_table=db_table, index=index,
+               seed=seed, **extra)
 
 
 def start_of(G, motion, legal, db_table=None):

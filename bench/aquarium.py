@@ -1,0 +1,104 @@
+"""Aquarium benchmark: plan + render of N fish (16 by default) against real time and a bare alpha blend.
+
+Reads the inputs the ``aquarium`` task last ran on from a finished store (``fishflow run tank_render --flow
+flows/aquarium.yaml``, its refs name the committed inputs; only the first source is used, so the tank is the
+synthetic default's 640x480), plays N fish for F frames with the tank of ``fishflow.core.aquarium`` (starts,
+wandering, steering apart), and composites every frame. Printed: plan and render seconds, frames per second
+against the clip's frame rate (real time), and the ratio against the baseline timed in the same process on the
+same positions: copy the plate and alpha-blend N sprites, the least any renderer of N fish must do per frame.
+
+    python bench/aquarium.py --store /tmp/st1 --fish 16 --frames 200
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from types import SimpleNamespace
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+from fishflow.core import aquarium as aq  # noqa: E402
+from fishflow.core import render as rd  # noqa: E402
+from fishflow.store import Store, open_array  # noqa: E402
+from fishflow.tasks.aquarium import SOURCE_INPUTS, build_tank  # noqa: E402
+
+
+def load_source(store):
+    """The first source's committed inputs of the store's last ``aquarium`` run, the plate of its last
+    ``tank_render`` run, and the params the aquarium read."""
+    st = Store(store)
+    refs = {t: st.read_ref(t) for t in ("aquarium", "tank_render")}
+    if None in refs.values():
+        raise SystemExit(f"{store}: run `python -m fishflow run tank_render --flow flows/aquarium.yaml --store {store}` first")
+
+    def load(spec, array=False):
+        task, key, name = spec.split("/")
+        c = st.committed(task, key)
+        if c is None:
+            raise SystemExit(f"{store}: {task}/{key} is not committed")
+        return np.asarray(open_array(c.location(name), "r")[...]) if array else c.load(name)
+
+    inputs = refs["aquarium"]["material"]["inputs"]
+    source = {n: load(inputs[f"{n}[0]"], array=n in ("rgba", "db")) for n in SOURCE_INPUTS}
+    plate = np.asarray(load(refs["tank_render"]["material"]["inputs"]["plate"]))
+    return source, plate, refs["aquarium"]["material"]["params"]
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--store", required=True)
+    ap.add_argument("--fish", type=int, default=16)
+    ap.add_argument("--frames", type=int, default=200)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    source, plate, params = load_source(args.store)
+    section = lambda name: SimpleNamespace(**{k.split(".", 1)[1]: v for k, v in params.items()  # noqa: E731
+                                              if k.startswith(name + ".")})
+    aqp, pp = section("aquarium"), section("plan")
+    aqp.fish, aqp.seed = args.fish, args.seed
+    t0 = time.perf_counter()
+    fish, wanders, body, legal = build_tank([source], aqp, pp, delta=int(params["posture.delta"]),
+                                            rotation=params["loops.max_rotation_deg"] > 0, roi=params["segment.roi"])
+    aq.place(fish, wanders, np.random.default_rng(args.seed), clearance=2 * aqp.margin)
+    tank = aq.Tank(fish, wanders, body, lookahead=aqp.lookahead, margin=aqp.margin)
+    t_build = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    play = tank.run(args.frames)
+    t_plan = time.perf_counter() - t0
+    play["source"] = np.zeros(len(play["fish"]), np.int64)
+    rgba, db = source["rgba"], source["db"]
+
+    def get_sprite(_, node):
+        kind, idx = node.split(":")
+        return (rgba if kind == "v" else db)[int(idx)]
+
+    t0 = time.perf_counter()
+    for _ in rd.render_tank(plate, play, get_sprite):
+        pass
+    t_render = time.perf_counter() - t0
+    # baseline: the plate copied and N sprites blended at the same positions, nothing else
+    n = len(fish)
+    xy = np.column_stack([play["x"], play["y"]]).reshape(-1, n, 2)
+    sprite = rgba[np.flatnonzero(np.asarray(source["motion"]["valid"]))[0]]
+    t0 = time.perf_counter()
+    for t in range(len(xy)):
+        frame = plate.copy()
+        for i in range(n):
+            rd._blend_into(frame, sprite, float(xy[t, i, 0]), float(xy[t, i, 1]))
+    t_bare = time.perf_counter() - t0
+    fps = float(source["info"]["fps"])
+    T = len(xy)
+    total = t_plan + t_render
+    print(f"{n} fish x {T} frames at {plate.shape[1]}x{plate.shape[0]} (clip {fps:g} fps); setup {t_build:.2f} s")
+    print(f"plan {t_plan:.2f} s ({T / t_plan:.1f} frames/s), render {t_render:.2f} s ({T / t_render:.1f} frames/s)")
+    print(f"plan + render: {T / total:.1f} frames/s = {T / total / fps:.2f}x real time")
+    print(f"bare blend of {n} sprites: {t_bare:.3f} s ({T / t_bare:.0f} frames/s); plan + render takes "
+          f"{total / t_bare:.1f}x its time")
+    print(f"detours {tank.detours}, unresolved {tank.unresolved}")
+
+
+if __name__ == "__main__":
+    main()

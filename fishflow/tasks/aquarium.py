@@ -1,0 +1,211 @@
+"""Tasks ``aquarium`` and ``tank_render``: many fish in one tank, from one source or several (a fan-in)."""
+from __future__ import annotations
+
+import numpy as np
+
+from ..core import aquarium as aq
+from ..core import goals as gl
+from ..core import graph as gr
+from ..core import plots, render as rd
+from ..core.planner import PlayIndex
+from ..core.realism import realism
+from ..engine.registry import task
+from ..errors import FishflowError
+from ..io.video import VideoWriter, write_gif
+from ..store import local_output, open_array
+from .play import make_planner
+
+SOURCE_INPUTS = ("graph", "motion", "loops", "table", "weights", "db_table", "info", "rgba", "db")
+
+
+def fish_per_source(fish, n_sources):
+    """How many fish each source gives: the list as given (one number per source), or a number dealt to the
+    sources in turn.
+
+    >>> fish_per_source(5, 2), fish_per_source([3, 1], 2)
+    ([3, 2], [3, 1])
+    """
+    if isinstance(fish, int):
+        return [fish // n_sources + (k < fish % n_sources) for k in range(n_sources)]
+    if len(fish) != n_sources:
+        raise FishflowError(f"aquarium.fish: {len(fish)} numbers for {n_sources} sources; give one per source "
+                            "(or one number for the whole tank)")
+    return list(fish)
+
+
+def _events(ap, legal, frames):
+    """The goals and feeds handed out during the play: ``(frame, kind, (x, y), k)``."""
+    x0, y0, x1, y1 = legal
+    events = []
+    if ap.random_goals:
+        rng = np.random.default_rng(ap.seed + 1)
+        at = np.linspace(0.05 * frames, 0.75 * frames, ap.random_goals).astype(int)
+        events += [(int(t), "goal", (rng.uniform(x0, x1), rng.uniform(y0, y1)), 1) for t in at]
+    events += [(int(t), "goal", (float(x), float(y)), 1) for t, x, y in (ap.goals or [])]
+    events += [(int(t), "feed", (float(x), float(y)), int(k)) for t, x, y, k in (ap.feeds or [])]
+    for t, kind, (x, y), _ in events:
+        if not (x0 <= x <= x1 and y0 <= y <= y1):
+            raise FishflowError(f"aquarium.{'feeds' if kind == 'feed' else 'goals'}: ({x:.0f}, {y:.0f}) lies outside "
+                                f"the tank's legal area [{x0:.0f}, {y0:.0f}, {x1:.0f}, {y1:.0f}]")
+    return events
+
+
+def build_tank(sources, ap, pp, *, delta, rotation, roi=None):
+    """The tank's swimmers, wanders and body lengths from each source's loaded inputs (``SOURCE_INPUTS``;
+    ``rgba`` and ``db`` as arrays): one play index per source, shared by its fish. The tank is the first
+    source's frame (its ``roi``) less ``legal_margin`` body lengths of the largest fish.
+
+    Returns
+    -------
+    fish, wanders, body_lengths, legal, sprites
+        ``sprites[k]`` is source k's ``(rgba, db)``; each fish's source is ``fish[i].source``.
+    """
+    counts = fish_per_source(ap.fish, len(sources))
+    lengths = [gl.motion_limits(s["motion"])[0] for s in sources]
+    info = sources[0]["info"]
+    try:
+        legal = gl.legal_area(info["width"], info["height"], roi=roi, margin=ap.legal_margin * max(lengths))
+    except ValueError as e:
+        raise FishflowError(f"aquarium.legal_margin: {e}") from None
+    fish, wanders, body = [], [], []
+    for k, (s, n) in enumerate(zip(sources, counts)):
+        motion, db_table = s["motion"], s["db_table"]
+        G = gr.from_arrays(s["graph"])
+        length, speeds, turn = gl.motion_limits(motion)
+        index = PlayIndex(G, motion, s["loops"], s["table"], db_table=db_table, horizon=pp.horizon,
+                          max_turn_deg=pp.max_turn_deg, rotation=rotation)
+        caps_v = aq.body_capsules(s["rgba"], np.asarray(motion["heading_deg"], float))
+        caps_d = aq.body_capsules(s["db"], np.asarray(db_table["heading_deg"], float))
+        valid = np.asarray(motion["valid"], bool)
+        mx, my = np.asarray(motion["x"], float)[valid], np.asarray(motion["y"], float)[valid]
+        box = (float(mx.min()), float(my.min()), float(mx.max()), float(my.max()))
+        for _ in range(n):
+            i = len(fish)
+            f = make_planner(G, motion, s["loops"], s["table"], s["weights"], db_table, legal=legal, length=length,
+                             speeds=speeds, turn=turn, delta=delta, pp=pp, seed=ap.seed * 1000 + i,
+                             rotation=rotation, index=index, cls=aq.Swimmer, capsules_v=caps_v, capsules_d=caps_d)
+            f.source = k
+            fish.append(f)
+            wanders.append(aq.Wander(mx, my, box, legal, np.random.default_rng([ap.seed, i])))
+            body.append(length)
+    return fish, wanders, np.array(body), legal
+
+
+def _mask_of(play, sprites, n_fish):
+    """``masks(t, i)`` for :func:`fishflow.core.aquarium.overlap_frames`: fish i's turned sprite mask in frame t."""
+
+    def masks(t, i):
+        k = t * n_fish + i
+        kind, idx = str(play["node"][k]).split(":")
+        rgba, db = sprites[int(play["source"][k])]
+        sprite = rd.turn_sprite((rgba if kind == "v" else db)[int(idx)], float(play["rotation_deg"][k]))
+        s = sprite.shape[0]
+        return (sprite[..., 3] > 0, int(np.floor(play["y"][k] + 0.5)) - s // 2,
+                int(np.floor(play["x"][k] + 0.5)) - s // 2)
+
+    return masks
+
+
+@task("aquarium", inputs=SOURCE_INPUTS, many=SOURCE_INPUTS,
+      outputs={"play": "table", "goals": "table", "plot": "png"},
+      sections=("aquarium", "plan", "posture", "segment", "loops"))
+def aquarium(ctx):
+    """N fish in one tank over each source's play graph: wandering as the source fish did, chasing the goals
+    handed to the nearest, kept apart by steering."""
+    ap, pp = ctx.params["aquarium"], ctx.params["plan"]
+    lists = {name: ctx.inputs(name) for name in SOURCE_INPUTS if name not in ("rgba", "db")}
+    lists["rgba"] = [np.asarray(open_array(loc, "r")[...]) for loc in ctx.input_locations("rgba")]
+    lists["db"] = [np.asarray(open_array(loc, "r")[...]) for loc in ctx.input_locations("db")]
+    n = {len(v) for v in lists.values()}
+    if len(n) != 1:
+        raise FishflowError("aquarium: every input must list the same sources in the same order; got "
+                            + ", ".join(f"{k}: {len(v)}" for k, v in lists.items()))
+    sources = [{k: v[j] for k, v in lists.items()} for j in range(n.pop())]
+    fish, wanders, body, legal = build_tank(sources, ap, pp, delta=ctx.params["posture"].delta,
+                                            rotation=ctx.params["loops"].max_rotation_deg > 0,
+                                            roi=ctx.params["segment"].roi)
+    rng = np.random.default_rng(ap.seed)
+    try:
+        aq.place(fish, wanders, rng, clearance=2 * ap.margin)
+    except ValueError as e:
+        raise FishflowError(f"aquarium.fish: {e}") from None
+    tank = aq.Tank(fish, wanders, body, lookahead=ap.lookahead, margin=ap.margin)
+    play = tank.run(ap.frames, _events(ap, legal, ap.frames))
+    N = len(fish)
+    play["source"] = np.array([fish[i].source for i in play["fish"]], np.int64)
+    ctx.out.write_table("play", play)
+    goals = tank.goals
+    ctx.out.write_table("goals", {
+        "id": np.arange(len(goals)), "x": np.array([g["xy"][0] for g in goals], float),
+        "y": np.array([g["xy"][1] for g in goals], float), "fish": np.array([g["fish"] for g in goals], np.int64),
+        "given": np.array([g["given"] for g in goals], np.int64),
+        "reached": np.array([-1 if g["reached"] is None else g["reached"] for g in goals], np.int64)})
+    info = sources[0]["info"]
+    ctx.out.write_bytes("plot", plots.tank_png(play["x"], play["y"], play["fish"], legal=legal,
+                                               size=(info["width"], info["height"]),
+                                               goals=[g["xy"] for g in goals]))
+    T = len(play["x"]) // N
+    poses = np.column_stack([play["x"], play["y"]]).reshape(T, N, 2)
+    caps = [np.vstack([f.capsules_v, f.capsules_d]) for f in fish]
+    reach = np.array([np.nanmax(np.hypot(np.maximum(c[:, 0], c[:, 1]), c[:, 2])) for c in caps])
+    sprites = [(s["rgba"], s["db"]) for s in sources]
+    bad = aq.overlap_frames(poses, _mask_of(play, sprites, N), body / 2, reach)
+    per = [realism({k: np.asarray(play[k])[play["fish"] == i] for k in ("x", "y", "heading_deg", "mode")},
+                   sources[fish[i].source]["motion"]) for i in range(N)]
+    ctx.metric("fish", N)
+    ctx.metric("frames", T)
+    ctx.metric("overlap_frames", int(bad.sum()))
+    ctx.metric("goals", len(goals))
+    ctx.metric("goals_reached", np.mean([g["reached"] is not None for g in goals]) if goals else 1.0)
+    ctx.metric("ks_speed_max", max(r["ks_speed"] for r in per))
+    ctx.metric("ks_turn_max", max(r["ks_turn"] for r in per))
+    ctx.metric("ks_speed_median", float(np.median([r["ks_speed"] for r in per])))
+    ctx.metric("ks_turn_median", float(np.median([r["ks_turn"] for r in per])))
+    ctx.metric("video_share", float(np.mean(np.asarray(play["mode"]) == "video")))
+    ctx.metric("detours", tank.detours)
+    ctx.metric("unresolved", tank.unresolved)
+    x0, y0, x1, y1 = legal
+    x, y = np.asarray(play["x"]), np.asarray(play["y"])
+    ctx.metric("frames_outside_legal", int(np.sum((x < x0) | (x > x1) | (y < y0) | (y > y1))))
+
+
+def _render_tank(play, plate, rgba_locs, db_locs, fps, mp4_path, gif_path, crossfade, stride, scale, max_gif):
+    import cv2
+
+    sprites = [(np.asarray(open_array(a, "r")[...]), np.asarray(open_array(b, "r")[...]))
+               for a, b in zip(rgba_locs, db_locs)]
+    source_of = dict(zip(np.asarray(play["fish"]).tolist(), np.asarray(play["source"]).tolist()))
+
+    def get_sprite(fish, node):
+        kind, idx = node.split(":")
+        rgba, db = sprites[source_of[fish]]
+        return (rgba if kind == "v" else db)[int(idx)]
+
+    h, w = plate.shape[:2]
+    gif, n = [], 0
+    with local_output(mp4_path) as mp4_file, VideoWriter(mp4_file, fps, (w, h)) as out:
+        for k, frame in enumerate(rd.render_tank(plate, play, get_sprite, crossfade=crossfade)):
+            out.write(frame)
+            n += 1
+            if k % stride == 0 and len(gif) < max_gif:
+                small = cv2.resize(frame, (int(w * scale), int(h * scale)), interpolation=cv2.INTER_AREA)
+                gif.append(cv2.cvtColor(small, cv2.COLOR_BGR2RGB))
+    with local_output(gif_path) as gif_file:
+        write_gif(gif_file, gif, 1.0 / fps * stride * 1000)
+    return n
+
+
+@task("tank_render", inputs=("play", "plate", "rgba", "db", "info"), many=("rgba", "db"),
+      outputs={"mp4": "mp4", "gif": "gif"}, sections=("render",))
+def tank_render(ctx):
+    """Composite every fish of the tank on the clean plate of the first source, in a stable depth order."""
+    p = ctx.params["render"]
+    play, info = ctx.input("play"), ctx.input("info")
+    if not len(play["frame"]):
+        raise FishflowError("the tank's play list is empty: nothing to render")
+    mp4, gif = ctx.out.file("mp4", "mp4"), ctx.out.file("gif", "gif")
+    frames, = ctx.compute([ctx.delayed(
+        _render_tank, play, np.asarray(ctx.input("plate")), ctx.input_locations("rgba"), ctx.input_locations("db"),
+        float(info["fps"]), mp4, gif, p.crossfade, p.gif_stride, p.gif_scale, p.gif_max_frames,
+        part="frames")], progress=False)
+    ctx.metric("frames", frames)

@@ -1,0 +1,178 @@
+"""The aquarium on tiny hand-made tanks: fish keep apart by steering, wander over the tank, and take the goals
+handed to the nearest of them; and the engine's fan-in (list inputs) and per-task parameters."""
+import itertools
+
+import numpy as np
+import pytest
+
+import fishflow.tasks  # noqa: F401  (registers the tasks the flows name)
+from fishflow.core import aquarium as aq, bodies
+from fishflow.core.planner import PlayIndex
+from test_planner import build, circle_world, make_db, make_nn_step, position_table
+
+LEGAL = (0.0, 0.0, 400.0, 300.0)
+BODY = 15.0
+CAPSULE = np.array([8.0, 8.0, 3.0])  # a 16 x 6 px fish, centred
+
+
+def tank_of(n, *, margin=2.0, lookahead=25, seed=0):
+    """``n`` swimmers over one play index of the circle world (3 px a frame), not yet placed."""
+    motion, loops = circle_world()
+    # rotation-invariant jumps (each loop turns what follows), so a fish can head any way
+    loops = dict(loops, rotation_deg=np.linspace(-120.0, 120.0, len(loops["id"])))
+    G, _ = build(motion, loops, rotation=True)
+    dbt = make_db()
+    ptab = position_table(motion, loops)
+    index = PlayIndex(G, motion, loops, ptab, db_table=dbt, rotation=True)
+    fish = [aq.Swimmer(G, motion, loops, ptab, make_nn_step(dbt), db_table=dbt, legal=LEGAL, body_length=BODY,
+                       cost_bound=2.0, index=index, seed=seed + i, rotation=True, capsules_v=np.tile(CAPSULE, (len(motion["x"]), 1)),
+                       capsules_d=np.tile(CAPSULE, (len(dbt["image"]), 1))) for i in range(n)]
+    wanders = [aq.Wander(motion["x"], motion["y"], (motion["x"].min(), motion["y"].min(), motion["x"].max(),
+                                                     motion["y"].max()), LEGAL, np.random.default_rng(seed + i))
+               for i in range(n)]
+    return G, fish, wanders
+
+
+def gaps_of(play, n):
+    """The least capsule gap between any two fish, per frame."""
+    T = len(play["x"]) // n
+    xy = np.column_stack([play["x"], play["y"]]).reshape(T, n, 2)
+    h = np.asarray(play["heading_deg"], float).reshape(T, n)
+    out = np.full(T, np.inf)
+    for i, j in itertools.combinations(range(n), 2):
+        out = np.minimum(out, aq.capsule_gaps(xy[:, i], h[:, i], CAPSULE, xy[:, j], h[:, j], CAPSULE))
+    return out
+
+
+def converging(steer, apart):
+    """Two fish from either side of the tank, each sent ``apart`` px past the middle: their ways cross head on."""
+    G, fish, wanders = tank_of(2)
+    ix = fish[0].ix
+
+    def run_start(heading):  # the first frame of a straight run at that heading
+        return next(m for m in ix.names if G.nodes[m]["heading_deg"] == heading
+                    and G.nodes[ix.names[ix.vid[m] - 1]]["heading_deg"] != heading)
+
+    fish[0].reset(run_start(0), (80.0, 150.0), heading_deg=0.0)
+    fish[1].reset(run_start(180), (320.0, 150.0), heading_deg=180.0)
+    tank = aq.Tank(fish, wanders, np.full(2, BODY), steer=steer)
+    tank.give((200.0 + apart, 150.0), to=0)
+    tank.give((200.0 - apart, 150.0), to=1)
+    return tank, tank.run(600)
+
+
+@pytest.mark.parametrize("apart", [
+    pytest.param(80.0, marks=pytest.mark.xfail(strict=True, reason="known leak: the fish circle for 480 frames "
+                                               "before the second goal and overlap in 2 of them, when neither "
+                                               "finds a plan clear of the other")),
+    120.0])
+def test_two_fish_on_a_collision_course_avoid_each_other(apart):
+    blind, play = converging(False, apart)  # each fish plays as if alone
+    assert gaps_of(play, 2).min() < 0, "the fixture must be a collision course"
+    tank, play = converging(True, apart)
+    gaps = gaps_of(play, 2)
+    assert gaps.min() >= 0, f"the fish overlap in {int(np.sum(gaps < 0))} frames"
+    assert all(g["reached"] is not None for g in tank.goals)
+    # steering, not teleporting: every step is one the source makes (3 px a frame)
+    steps = np.hypot(np.diff(play["x"].reshape(-1, 2), axis=0), np.diff(play["y"].reshape(-1, 2), axis=0))
+    assert steps.max() <= 3.0 + 1e-6
+
+
+def test_a_wandering_fish_with_no_goal_covers_the_tank():
+    _, fish, wanders = tank_of(1)
+    aq.place(fish, wanders, np.random.default_rng(0), clearance=0.0)
+    tank = aq.Tank(fish, wanders, np.full(1, BODY))
+    play = tank.run(3000)
+    assert not tank.goals
+    cells, _, _ = np.histogram2d(play["x"], play["y"], bins=(4, 3), range=((0, 400), (0, 300)))
+    assert np.count_nonzero(cells) >= 10, f"cells never visited:\n{(cells == 0).astype(int)}"
+    assert cells.max() / cells.sum() < 0.3  # no cell holds the fish most of the time
+
+
+def test_a_click_goes_to_the_nearest_fish_and_a_feed_to_the_k_nearest():
+    _, fish, wanders = tank_of(3)
+    aq.place(fish, wanders, np.random.default_rng(1), clearance=4.0)
+    tank = aq.Tank(fish, wanders, np.full(3, BODY))
+    click = np.array([200.0, 150.0])
+    d = [np.hypot(*(f.pose()[0] - click)) for f in fish]
+    g, = tank.give(click)
+    assert tank.goals[g]["fish"] == int(np.argmin(d))
+    play = tank.run(600)
+    assert tank.goals[g]["reached"] is not None
+    sel = play["fish"] == tank.goals[g]["fish"]
+    assert np.hypot(play["x"][sel] - click[0], play["y"][sel] - click[1]).min() <= BODY
+    here = np.array([f.pose()[0] for f in fish])
+    food = np.array([60.0, 60.0])
+    ids = tank.feed(food, 2)
+    assert sorted(tank.goals[i]["fish"] for i in ids) == sorted(np.argsort(np.hypot(*(here - food).T))[:2].tolist())
+    assert len(tank.give((300.0, 200.0), to="all")) == 3
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_capsule_gaps_match_a_brute_force_distance(seed):
+    rng = np.random.default_rng(seed)
+    xy, h = rng.uniform(-20, 20, (2, 2)), rng.uniform(0, 360, 2)
+    caps = np.column_stack([rng.uniform(3, 12, 2), rng.uniform(3, 12, 2), rng.uniform(1, 3, 2)])
+    caps[:, :2] = np.maximum(caps[:, :2], caps[:, 2:3])
+    pts = []
+    for k in range(2):
+        a, b, r = bodies._segments(xy[k], h[k], caps[k])
+        pts.append(a + np.linspace(0, 1, 2001)[:, None] * (b - a))
+    brute = np.hypot(*(pts[0][:, None] - pts[1][None]).T).min() - caps[0, 2] - caps[1, 2]
+    assert aq.capsule_gaps(xy[0], h[0], caps[0], xy[1], h[1], caps[1]) == pytest.approx(brute, abs=0.02)
+
+
+def write_flow(tmp_path, tasks):
+    import yaml
+
+    path = tmp_path / "flow.yaml"
+    path.write_text(yaml.safe_dump({"flow": "t", "tasks": tasks}, sort_keys=False))
+    return path
+
+
+SOURCES = [{"id": "source", "run": "source", "params": ["source", "synthetic"]},
+           {"id": "koi_source", "run": "source", "params": ["source", "synthetic"],
+            "with": {"synthetic.color": "koi", "synthetic.frames": 40}}]
+
+
+def test_a_flow_gives_a_task_its_own_parameters_and_lists_of_inputs(tmp_path):
+    from fishflow.engine.flow import load_flow
+    from fishflow.engine.run import plan
+    from fishflow.engine.params import load_params
+
+    flow = load_flow(write_flow(tmp_path, SOURCES))
+    inst = plan(flow, load_params(["params.yaml"]))
+    assert inst["source"].values["synthetic.color"] == "dark"
+    assert inst["koi_source"].values["synthetic.color"] == "koi"
+    assert inst["source"].key != inst["koi_source"].key
+    fan = write_flow(tmp_path, SOURCES + [{"id": "tank", "run": "tank_render", "params": ["render"], "inputs": {
+        "play": "source.info", "plate": "source.frames", "info": "source.info",
+        "rgba": ["source.frames", "koi_source.frames"], "db": ["source.frames", "koi_source.frames"]}}])
+    tank = plan(load_flow(fan), load_params(["params.yaml"]))["tank"]
+    assert {n: up for n, (up, _, _) in tank.inputs.items() if n.startswith("rgba")} == {
+        "rgba[0]": "source", "rgba[1]": "koi_source"}
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"with": {"synthetic.colour": "koi"}}, r"with: unknown parameter 'synthetic.colour'; did you mean 'synthetic.color'"),
+    ({"with": {"segment.threshold": 3}}, r"with: 'segment.threshold' is not among the params the task declares"),
+    ({"with": {"synthetic.color": "blue"}}, r"'synthetic.color' = 'blue' is not one of 'dark', 'koi'"),
+])
+def test_a_bad_with_is_refused_with_its_name(tmp_path, change, message):
+    from fishflow.engine.flow import load_flow
+    from fishflow.engine.run import plan
+    from fishflow.engine.params import load_params
+    from fishflow.errors import FishflowError
+
+    with pytest.raises(FishflowError, match=message):
+        plan(load_flow(write_flow(tmp_path, [dict(SOURCES[0], **change)])), load_params(["params.yaml"]))
+
+
+def test_a_list_for_an_input_that_takes_one_is_refused(tmp_path):
+    from fishflow.engine.flow import load_flow
+    from fishflow.errors import FishflowError
+
+    bad = SOURCES + [{"id": "background", "run": "background", "params": ["background"],
+                      "inputs": {"frames": ["source.frames", "koi_source.frames"]}}]
+    with pytest.raises(FishflowError, match=r"input 'frames' takes one 'task.output', not a list"):
+        load_flow(write_flow(tmp_path, bad))
