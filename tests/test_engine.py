@@ -55,10 +55,12 @@ def test_flow_file_is_valid_and_every_task_declares_its_params():
 
     flow = load_flow(ROOT / "flows" / "fish.yaml")
     assert flow.order()[0] == "source"
-    assert len(flow.tasks) == len(TASKS)  # the default flow runs every registered task
-    for tid, t in flow.tasks.items():
-        declared = {p.partition(".")[0] for p in t.params}
-        assert declared == set(TASKS[t.run].sections), (tid, sorted(declared), TASKS[t.run].sections)
+    # the default flow runs every registered task but the tank's, which flows/aquarium.yaml runs
+    assert set(TASKS) - {t.run for t in flow.tasks.values()} == {"aquarium", "tank_render"}
+    for path in ("fish.yaml", "aquarium.yaml", "aquarium_real.yaml"):
+        for tid, t in load_flow(ROOT / "flows" / path).tasks.items():
+            declared = {p.partition(".")[0] for p in t.params}
+            assert declared == set(TASKS[t.run].sections), (path, tid, sorted(declared), TASKS[t.run].sections)
 
 
 def test_cycle_is_printed(tmp_path):
