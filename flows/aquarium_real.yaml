@@ -69,14 +69,15 @@ tasks:
       sq_norms: zebra_features.sq_norms
       frames: zebra_features.frames
       motion: zebra_posture.motion
-    params: [distance, loops.max_rotation_deg]
-    outputs: [full, gated, gate_order, png_full, png_gated]
+    params: [distance, loops.max_rotation_deg, loops.use_gate, loops.min_length, loops.neighbourhood]
+    outputs: [full, gated, gate_order, knn, png_full, png_gated]
   - id: zebra_loops
     run: loops
     inputs:
       full: zebra_distance_map.full
       gated: zebra_distance_map.gated
       gate_order: zebra_distance_map.gate_order
+      knn: zebra_distance_map.knn
       frames: zebra_features.frames
       motion: zebra_posture.motion
     params: [loops, distance.filter_m]
@@ -180,14 +181,15 @@ tasks:
       sq_norms: koi_features.sq_norms
       frames: koi_features.frames
       motion: koi_posture.motion
-    params: [distance, loops.max_rotation_deg]
-    outputs: [full, gated, gate_order, png_full, png_gated]
+    params: [distance, loops.max_rotation_deg, loops.use_gate, loops.min_length, loops.neighbourhood]
+    outputs: [full, gated, gate_order, knn, png_full, png_gated]
   - id: koi_loops
     run: loops
     inputs:
       full: koi_distance_map.full
       gated: koi_distance_map.gated
       gate_order: koi_distance_map.gate_order
+      knn: koi_distance_map.knn
       frames: koi_features.frames
       motion: koi_posture.motion
     params: [loops, distance.filter_m]
