@@ -16,7 +16,7 @@ import yaml
 
 from ..errors import FishflowError, ProblemList, did_you_mean, short, yaml_problem
 
-__all__ = ["SECTIONS", "Params", "load_params", "parse_override", "split_sweep_values", "section", "frame_fields",
+__all__ = ["SECTIONS", "Params", "load_params", "overlay", "parse_override", "split_sweep_values", "section", "frame_fields",
            "frame_problems", "read_yaml_text", "LARGEST"]
 
 SECTIONS: dict[str, type] = {}
@@ -345,6 +345,39 @@ class PlanParams:
     max_frames: int = _p(20000, 1, None, "most output frames")
 
 
+def _fish_counts(value):
+    counts = [value] if isinstance(value, int) else value
+    if not counts or not all(isinstance(c, int) and not isinstance(c, bool) and c >= 1 for c in counts):
+        return "must be a number of fish >= 1, or a list of them (one per source)"
+    return f"{sum(counts)} fish: at most 64 in one tank" if sum(counts) > 64 else None
+
+
+def _timed_points(width):  # [[frame, x, y], ...] (width 3) or [[frame, x, y, k], ...] (width 4)
+    def check(value):
+        if value is not None and not (isinstance(value, list) and all(
+                isinstance(v, list) and len(v) == width and all(_number(c) for c in v) and v[0] >= 0
+                and (width == 3 or v[3] >= 1) for v in value)):
+            return f"must be a list of {'[frame, x, y]' if width == 3 else '[frame, x, y, k]'} entries, frames >= 0"
+    return check
+
+
+@section("aquarium")
+class AquariumParams:
+    fish: Union[int, list] = _p(16, help="fish in the tank: a number (dealt to the sources in turn) or one "
+                                         "number per source", check=_fish_counts)
+    frames: int = _p(3000, 1, 1_000_000, "frames to play")
+    seed: int = _p(0, 0, None, "seed of the starts, the wander targets, random goals and each fish's draws")
+    goals: Optional[list] = _p(None, help="goals handed to the nearest fish: [[frame, x, y], ...], px",
+                               check=_timed_points(3))
+    random_goals: int = _p(0, 0, 10_000, "instead of goals: this many random goals in the tank, handed to the "
+                                         "nearest fish at evenly spaced frames")
+    feeds: Optional[list] = _p(None, help="feeds: [[frame, x, y, k], ...]: the k fish nearest to (x, y) swim "
+                                          "to it", check=_timed_points(4))
+    lookahead: int = _p(25, 1, 1000, "frames of every fish's plan checked for collisions each frame")
+    margin: float = _p(2.0, 0, 1000, "clearance kept between two fish's body capsules, px")
+    legal_margin: float = _p(0.3, 0, 10, "margin of the tank's legal area, in body lengths of the largest fish")
+
+
 @section("render")
 class RenderParams:
     crossfade: int = _p(3, 0, 100, "frames of crossfade at jumps and mode switches")
@@ -550,3 +583,17 @@ def load_params(files, overrides=()) -> Params:
     if problems:
         raise ProblemList("the parameters", problems)
     return Params(sections)
+
+
+def overlay(params: Params, values: dict, where: str) -> Params:
+    """``params`` with ``values`` (``{"section.key": value}``, a flow task's ``with``; names already checked)
+    put over them, each checked as a parameter file's value is; all problems raised at once."""
+    problems: list[str] = []
+    changed: dict[str, dict] = {}
+    for key, v in values.items():
+        sec, _, k = key.partition(".")
+        field_ = next(f for f in dataclasses.fields(SECTIONS[sec]) if f.name == k)
+        changed.setdefault(sec, {})[k] = _check_value(sec, field_, v, typing.get_type_hints(SECTIONS[sec]), problems, where)
+    if problems:
+        raise ProblemList("the parameters", problems)
+    return Params({sec: dataclasses.replace(obj, **changed.get(sec, {})) for sec, obj in params.sections.items()})
