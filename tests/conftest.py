@@ -1,4 +1,5 @@
 import contextlib
+import shutil
 import os
 import socket
 import subprocess
@@ -237,3 +238,31 @@ def pytest_collection_modifyitems(config, items):
     for item, keys in uses:
         if keys:
             item.add_marker(pytest.mark.xdist_group(root(keys[0])))
+
+
+CHROMIUM, CHROMEDRIVER = shutil.which("chromium") or "/usr/bin/chromium", "/usr/bin/chromedriver"
+
+
+@contextlib.contextmanager
+def headless_chromium(profile, size, logs=False):
+    """Headless Chromium driven by chromedriver (the flags the project's browser tests run with), its
+    profile in the folder ``profile``, the window ``size`` = (w, h); skips the test where either is absent."""
+    if not (Path(CHROMIUM).exists() and Path(CHROMEDRIVER).exists()):
+        pytest.skip("chromium / chromedriver not installed")
+    webdriver = pytest.importorskip("selenium.webdriver")
+    from selenium.webdriver.chrome.service import Service
+
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = CHROMIUM
+    for a in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+              "--disable-component-update", "--disable-sync", "--no-first-run", f"--user-data-dir={profile}",
+              f"--window-size={size[0]},{size[1]}"):
+        opts.add_argument(a)
+    if logs:
+        opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})
+    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
+    try:
+        yield driver
+    finally:
+        driver.quit()
+

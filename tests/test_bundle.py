@@ -1,6 +1,5 @@
 """The game-engine bundle: atlas, node-link graph, policy tables, ONNX model, and its static web player."""
 import json
-import shutil
 import statistics
 import time
 from pathlib import Path
@@ -10,13 +9,12 @@ import networkx as nx
 import numpy as np
 import pytest
 
-from conftest import committed, fishflow
+from conftest import committed, fishflow, headless_chromium
 from fishflow.core import bundle as bd
 from fishflow.core.graph import build_graph, from_arrays, largest_scc
 from fishflow.core.model import predict
 from test_planner import circle_world, make_db, make_gateways
 
-CHROMIUM, CHROMEDRIVER = shutil.which("chromium"), "/usr/bin/chromedriver"
 
 
 def toy_graph():
@@ -260,20 +258,8 @@ def test_export_bundle_replaces_a_folder_only_with_force(synthetic_store, bundle
 
 @pytest.fixture(scope="module")
 def browser(tmp_path_factory):
-    if not CHROMIUM or not Path(CHROMEDRIVER).exists():
-        pytest.skip("chromium / chromedriver not installed")
-    webdriver = pytest.importorskip("selenium.webdriver")
-    from selenium.webdriver.chrome.service import Service
-
-    opts = webdriver.ChromeOptions()
-    opts.binary_location = CHROMIUM
-    for a in ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-              "--disable-component-update", "--disable-sync", "--no-first-run", "--window-size=900,760",
-              f"--user-data-dir={tmp_path_factory.mktemp('chromium')}"]:
-        opts.add_argument(a)
-    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
-    yield driver
-    driver.quit()
+    with headless_chromium(tmp_path_factory.mktemp("chromium"), (900, 760)) as driver:
+        yield driver
 
 
 def bundle_state(driver):

@@ -4,7 +4,6 @@ import base64
 import json
 import math
 import re
-import shutil
 import statistics
 import threading
 import time
@@ -20,6 +19,7 @@ from tornado.netutil import bind_sockets
 from tornado.testing import bind_unused_port
 from tornado.websocket import websocket_connect
 
+from conftest import headless_chromium
 from fishflow.core.geometry import unit_vector
 from fishflow.core.graph import build_graph, largest_scc
 from fishflow.core.planner import HybridPlanner
@@ -27,7 +27,6 @@ from fishflow.app.player import World, make_app
 from fishflow.core.render import composite
 from test_planner import circle_world, make_db, make_gateways, make_nn_step, position_table
 
-CHROMIUM, CHROMEDRIVER = shutil.which("chromium"), "/usr/bin/chromedriver"
 SHOTS = Path(__import__("tempfile").gettempdir()) / "fishflow-player-shots"  # screenshots to look at
 SHOTS.mkdir(exist_ok=True)
 LEGAL, BODY, FPS, S = (20.0, 20.0, 380.0, 280.0), 15.0, 30.0, 31
@@ -335,20 +334,8 @@ def test_cross_origin_websocket_is_refused(port):
 
 @pytest.fixture(scope="module")
 def browser(tmp_path_factory):
-    if not CHROMIUM or not Path(CHROMEDRIVER).exists():
-        pytest.skip("chromium / chromedriver not installed")
-    webdriver = pytest.importorskip("selenium.webdriver")
-    from selenium.webdriver.chrome.service import Service
-
-    opts = webdriver.ChromeOptions()
-    opts.binary_location = CHROMIUM
-    for a in ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-              "--disable-component-update", "--disable-sync", "--no-first-run", "--window-size=900,700",
-              f"--user-data-dir={tmp_path_factory.mktemp('chromium')}"]:
-        opts.add_argument(a)
-    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
-    yield driver
-    driver.quit()
+    with headless_chromium(tmp_path_factory.mktemp("chromium"), (900, 700)) as driver:
+        yield driver
 
 
 def page_state(driver):

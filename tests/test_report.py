@@ -5,7 +5,6 @@ import io
 import json
 import re
 import shutil
-import tempfile
 from html.parser import HTMLParser
 from pathlib import Path
 
@@ -14,6 +13,7 @@ import pytest
 from matplotlib.figure import Figure
 from PIL import Image
 
+from conftest import headless_chromium
 from fishflow.errors import FishflowError
 from fishflow.engine.flow import Flow, FlowTask
 from fishflow.app import dagdraw
@@ -21,7 +21,6 @@ from fishflow.app.report import build_report, build_sweep_report
 from fishflow.store import Store
 
 RUN = "20260101-000000-1-abcd"
-CHROMIUM, CHROMEDRIVER = Path("/usr/bin/chromium"), Path("/usr/bin/chromedriver")
 
 
 def _png(kind: int) -> bytes:
@@ -354,26 +353,9 @@ def test_sweep_report_over_two_axes_one_categorical(tmp_path):
 
 # ------------------------------------------------------------------ in the browser
 @pytest.fixture(scope="module")
-def browser():
-    webdriver = pytest.importorskip("selenium.webdriver")
-    if not (CHROMIUM.exists() and CHROMEDRIVER.exists()):
-        pytest.skip("chromium / chromedriver not installed")
-    from selenium.webdriver.chrome.service import Service
-
-    profile = tempfile.mkdtemp(prefix="fishflow-chromium-")
-    opts = webdriver.ChromeOptions()
-    opts.binary_location = str(CHROMIUM)
-    for a in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-              "--disable-component-update", "--disable-sync", "--no-first-run", f"--user-data-dir={profile}",
-              "--window-size=1280,900"):
-        opts.add_argument(a)
-    opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})
-    driver = webdriver.Chrome(service=Service(str(CHROMEDRIVER)), options=opts)
-    try:
+def browser(tmp_path_factory):
+    with headless_chromium(tmp_path_factory.mktemp("chromium"), (1280, 900), logs=True) as driver:
         yield driver
-    finally:
-        driver.quit()
-        shutil.rmtree(profile, ignore_errors=True)
 
 
 def _open(driver, path):

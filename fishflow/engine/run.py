@@ -562,7 +562,7 @@ def execute(store: Store, groups: list[dict[str, Instance]], runner, log=print, 
     pending = set(order)
     running = {}
     # as many tasks at once as the cluster has threads: each task's own dask work keeps them busy
-    at_once = parallel if parallel is not True else max(2, int(getattr(runner, "parallelism", 2)))
+    at_once = parallel if parallel is not True else max(2, runner.parallelism)
     with ThreadPoolExecutor(max_workers=at_once) as pool:
         while pending or running:
             with lock:

@@ -102,10 +102,10 @@ def _spec_fill(dtype, fill):
 
 def create_array(location, shape, dtype, chunks, *, fill_value=0, overwrite=False) -> str:
     """Create an empty uncompressed array at a store location, local or at a URL, for tasks that fill
-    it chunk by chunk; returns ``location``. Locally it is :func:`create_raw_array`'s; at a URL zarr
-    writes the same metadata."""
+    it chunk by chunk; returns ``location``. Locally it is :func:`create_raw_array`'s; at a URL (or with
+    ``FISHFLOW_STORE_IO=zarr``) zarr writes the same metadata."""
     store, path = location if isinstance(location, tuple) else (location, "")
-    if "://" not in str(store):
+    if "://" not in str(store) and _OWN_IO:
         return create_raw_array(location, shape, dtype, chunks, fill_value=fill_value, overwrite=overwrite)
     zarr.create_array(store=str(store), name=path or None, shape=tuple(shape), chunks=tuple(chunks),
                       dtype=np.dtype(dtype), compressors=None, fill_value=fill_value, overwrite=overwrite)
@@ -123,11 +123,6 @@ def create_raw_array(location, shape, dtype, chunks, *, fill_value=0, attributes
     integers and floats only, in this machine's byte order (little-endian, as zarr writes them)."""
     store, path = location if isinstance(location, tuple) else (location, "")
     dtype = np.dtype(dtype)
-    if not _OWN_IO:
-        zarr.create_array(store=str(store), name=path or None, shape=shape, chunks=chunks, dtype=dtype,
-                          compressors=None, fill_value=fill_value, attributes=dict(attributes or {}),
-                          overwrite=overwrite)
-        return location
     if dtype.kind not in _SPEC_DTYPES or "://" in str(store) or sys.byteorder != "little":
         raise ValueError(f"create_raw_array: a local array of booleans, integers or floats; got {dtype} at {store}")
     shape = tuple(int(s) for s in shape)

@@ -14,7 +14,7 @@ import numpy as np
 import zarr
 
 from ..errors import FishflowError, short
-from .arrays import _SPEC_DTYPES, DIRECT_IO_ATTR, create_raw_array, open_array, read_symmetric
+from .arrays import _OWN_IO, _SPEC_DTYPES, DIRECT_IO_ATTR, create_raw_array, open_array, read_symmetric
 from .layout import _ARRAY_CONFIG, _NAME, MARKER, OWNER, _compressor, _dumps, _safe
 from .liveness import _Heartbeat, _owner_record, _removed_while_written
 
@@ -74,7 +74,7 @@ class Staging:
         shape = tuple(int(s) for s in shape)
         chunks = tuple(max(1, min(int(c), s if s else 1)) for c, s in zip(chunks, shape))
         loc = self.location(name)
-        if not compress and np.dtype(dtype).kind in _SPEC_DTYPES and "://" not in loc:
+        if not compress and np.dtype(dtype).kind in _SPEC_DTYPES and "://" not in loc and _OWN_IO:
             # on a local disk (the map's tiles, the frames): the metadata file written here, not by zarr
             create_raw_array(loc, shape, dtype, chunks, fill_value=fill_value,
                              attributes={DIRECT_IO_ATTR: True} if direct_io else None)
