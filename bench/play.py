@@ -27,7 +27,8 @@ from fishflow.core import goals as gl  # noqa: E402
 from fishflow.core import graph as gr  # noqa: E402
 from fishflow.core import render as rd  # noqa: E402
 from fishflow.store import Store, open_array  # noqa: E402
-from fishflow.tasks.play import goal_report, make_planner, start_of  # noqa: E402
+from fishflow.tasks.plan import goal_report  # noqa: E402
+from fishflow.tasks.world import make_planner, start_of  # noqa: E402
 
 BUDGET_K, BUDGET_C = 2.0, 25.0  # frames per goal <= K * distance / median speed + C
 

@@ -710,7 +710,7 @@ def test_code_fingerprint_follows_shared_helpers():
         fns = code_versions_of(TASKS[name])
         assert any(f.startswith("fishflow.core.geometry.") for f in fns), (name, fns)
     fns = code_versions_of(TASKS["plan"])
-    assert {"fishflow.core.graph.from_arrays", "fishflow.core.model.predict", "fishflow.tasks.model.world_of",
+    assert {"fishflow.core.graph.from_arrays", "fishflow.core.model.predict", "fishflow.tasks.world.world_of",
             "fishflow.core.planner.state.HybridPlanner"} <= set(fns)
 
 

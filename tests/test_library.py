@@ -6,7 +6,7 @@ import pytest
 from conftest import committed, fishflow, run_record
 from fishflow.core import backbone
 from fishflow.core.sprites import crop_sprites
-from fishflow.tasks.segment import source_chunks
+from fishflow.tasks.chunks import source_chunks
 from fishflow.core.tracking import REASON_EDGE, REASON_NO_FISH, library, track_blobs
 
 

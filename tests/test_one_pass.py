@@ -1,4 +1,4 @@
-"""The one-pass ingest (``tasks.ingest.ingest_one_pass``): where a run computes ``source``, ``background``
+"""The one-pass ingest (``tasks.one_pass.ingest_one_pass``): where a run computes ``source``, ``background``
 and ``segment``, they run as one pass over the frames, and give what the three tasks give run one by one."""
 from __future__ import annotations
 
@@ -107,21 +107,21 @@ def test_auto_polarity_is_decided_alike_by_the_one_pass_and_by_segment(tmp_path,
 def test_frames_sampled_otherwise_than_decoded_fall_back_to_the_tasks(tmp_path, monkeypatch):
     """Sampled frames that differ from those the chunk tasks decode: the plate and the labels are not
     kept; background and segment run on the stored frames, and give what they give on their own."""
-    from fishflow.tasks import ingest
+    from fishflow.tasks import source
 
-    real = ingest._sample_synthetic
+    real = source._sample_synthetic
 
     def off_by_one(*args):
         frames = real(*args).copy()
         frames[0, 0, 0, 0] ^= 1
         return frames
 
-    monkeypatch.setattr(ingest, "_sample_synthetic", off_by_one)
+    monkeypatch.setattr(source, "_sample_synthetic", off_by_one)
     st1, inst1, out, log = _run(tmp_path / "one", SMALL, fuse=True)
     assert "differ from those the chunk tasks decoded" in log
     assert "one pass: source" in out["source"].reason
     assert "one pass" not in out["background"].reason and "one pass" not in out["segment"].reason
-    monkeypatch.setattr(ingest, "_sample_synthetic", real)
+    monkeypatch.setattr(source, "_sample_synthetic", real)
     st2, inst2, _, _ = _run(tmp_path / "apart", SMALL, fuse=False)
     _assert_same(_outputs(st1, inst1), _outputs(st2, inst2))
 
@@ -167,12 +167,12 @@ def test_one_pass_only_where_the_run_computes_all_three_once(tmp_path):
 def test_an_io_error_in_the_pass_names_the_pass_and_commits_nothing(tmp_path, monkeypatch):
     import errno
 
-    from fishflow.tasks import ingest
+    from fishflow.tasks import source
 
     def lost(self):
         raise OSError(errno.EIO, "Input/output error")
 
-    monkeypatch.setattr(ingest._Source, "finish", lost)
+    monkeypatch.setattr(source._Source, "finish", lost)
     store = tmp_path / "store"
     with pytest.raises(FishflowError, match=r"^task 'source' \(one pass with background, segment\) stopped on an "
                                             r"I/O error \(OSError: \[Errno 5\] Input/output error\)"):

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from fishflow.core import backbone, posture, segment as seg, swimming, synthetic
-from fishflow.tasks.motion import truth_metrics
+from fishflow.tasks.posture import truth_metrics
 from fishflow.core.tracking import choose_fish, track_blobs
 
 CASES = [((640, 480), 0, "dark"), ((640, 480), 1, "koi"), ((640, 480), 4, "dark"),

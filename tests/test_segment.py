@@ -140,7 +140,7 @@ def test_background_plate_by_row_bands_equals_the_whole_median(tmp_path, direct)
     import zarr
 
     from fishflow.store import DIRECT_IO_ATTR, write_block
-    from fishflow.tasks.ingest import _plate_band
+    from fishflow.tasks.background import _plate_band
 
     rng = np.random.default_rng(0)
     frames = rng.integers(0, 256, (70, 37, 11, 3), dtype=np.uint8)
@@ -157,7 +157,7 @@ def test_background_plate_by_row_bands_equals_the_whole_median(tmp_path, direct)
 
 def test_background_median_of_sample_chunks_by_row_bands_equals_the_whole_median():
     """The path of compressed or remote frames: sample chunks read whole, the bands taken from them."""
-    from fishflow.tasks.ingest import _median_band
+    from fishflow.tasks.background import _median_band
 
     rng = np.random.default_rng(0)
     parts = [rng.integers(0, 256, (k, 37, 11, 3), dtype=np.uint8) for k in (3, 1, 4)]

@@ -177,8 +177,8 @@ def export_bundle(store, flow, params, out, *, force=False, directions=16, keys=
     and refused without.
     """
     from ..engine.run import plan as engine_plan
-    from ..tasks.model import world_of
-    from ..tasks.play import start_of
+    from ..tasks.world import world_of
+    from ..tasks.world import start_of
     from .world import committed_outputs
 
     out = Path(out)

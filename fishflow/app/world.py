@@ -6,8 +6,8 @@ import numpy as np
 from ..core import graph as gr
 from ..engine.run import plan as engine_plan
 from ..errors import FishflowError
-from ..tasks.model import world_of
-from ..tasks.play import make_planner, sprite_lookup, start_of
+from ..tasks.world import world_of
+from ..tasks.world import make_planner, sprite_lookup, start_of
 from .player import World
 
 __all__ = ["load_world"]

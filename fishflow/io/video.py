@@ -175,7 +175,7 @@ def _remuxed_frames(info: VideoInfo, frames, out) -> bool:
     asked frame's packet as it is stored, its seeks reading the packets before it without decoding them;
     the packets go unchanged into a temporary AVI (a stream copy), which is decoded in one pass: the same
     decoder on the same packets, so the same pixels as a seek and read (``tests/test_video.py``; the one
-    pass also checks every sampled frame against the chunk task that decodes it, ``tasks/ingest.py``).
+    pass also checks every sampled frame against the chunk task that decodes it, ``tasks/source.py``).
     """
     copy = getattr(cv2, "VIDEOWRITER_PROP_RAW_VIDEO", None)
     if info.fourcc not in _INTRA_ONLY or copy is None:

@@ -13,7 +13,7 @@ from ..engine.registry import task
 from ..errors import FishflowError
 from ..io.video import VideoWriter, write_gif
 from ..store import local_output, open_array
-from .play import make_planner
+from .world import make_planner
 
 SOURCE_INPUTS = ("graph", "motion", "loops", "table", "weights", "db_table", "info", "rgba", "db")
 

@@ -1,73 +1,11 @@
-"""Tasks ``features``, ``distance_map``, ``loops``, ``position_table`` (paper section 4.1-4.2)."""
+"""Task ``loops``: video loops and jumps between runs (paper section 4.1); the threshold's scale."""
 from __future__ import annotations
 
 import numpy as np
 
-from ..core import distance, dynfilter, features, loops as lp, plots, tileplan
-from ..runtime import tiling
-from ..errors import FishflowError
+from ..core import distance, dynfilter, loops as lp, plots
 from ..engine.registry import task
-from ..store import read_block
-
-
-def _features_chunk(start, stop, rgba_loc, valid, heading, size, channels):
-    rows = np.flatnonzero(valid[start:stop])
-    if not len(rows):
-        return rows, None
-    rgba = read_block(rgba_loc, start, stop)[rows]
-    turn = None if heading is None else heading[start:stop][rows]
-    return rows + start, features.sprite_features(rgba, size=size, channels=channels, heading_deg=turn)
-
-
-def rotation_invariant(ctx):
-    """Whether this run's transitions may turn the fish (``loops.max_rotation_deg`` > 0): features are
-    then taken with every fish turned to a canonical heading, and Eq. 6's orientation condition is off."""
-    return ctx.params["loops"].max_rotation_deg > 0
-
-
-@task("features", inputs=("rgba", "motion"),
-      outputs={"x": "array", "frames": "array", "mean": "array", "sq_norms": "array"},
-      sections=("features", "loops"))
-def features_task(ctx):
-    """One float32 vector per valid library row: the alpha-masked sprite, downsampled (section 4.1), with
-    the fish turned to face +x where transitions are rotation-invariant."""
-    p = ctx.params["features"]
-    motion = ctx.input("motion")
-    valid = np.asarray(motion["valid"], bool)
-    if valid.sum() < 2:
-        raise FishflowError(f"only {int(valid.sum())} measurable fish frames: too few for video loops")
-    rgba = ctx.input("rgba")
-    heading = np.asarray(motion["heading_deg"], float) if rotation_invariant(ctx) else None
-    parts = ctx.map_chunks(_features_chunk, len(valid), rgba.chunks[0], ctx.input_location("rgba"),
-                           ctx.share(valid, "valid"), ctx.share(heading, "heading"), p.size, p.channels)
-    frames = np.concatenate([r[0] for r in parts])
-    X = np.empty((len(frames), next((r[1].shape[1] for r in parts if r[1] is not None), 0)), np.float32)
-    at = 0
-    for k, (_, x) in enumerate(parts):  # into one array, each chunk's rows let go as they are copied
-        parts[k] = None
-        if x is not None:
-            X[at:at + len(x)] = x
-            at += len(x)
-    # uncompressed: every distance tile reads its rows straight from the chunk files (store.row_pieces),
-    # with no decompression of noisy floats, which would cost more than reading them
-    ctx.out.write_array("x", X, chunks=(min(len(X), 512), X.shape[1]), compress=False)
-    ctx.out.write_array("frames", frames.astype(np.int64))
-    # the vector every distance-map tile subtracts (precision of the GEMM form), taken here where X is
-    # in memory, so that no distance task has to read all the features before its tiles start
-    centre = distance.column_mean(X)
-    ctx.out.write_array("mean", centre)
-    # and the squared norms of the centred rows, which every tile of every map over these features uses
-    ctx.out.write_array("sq_norms", distance.centred_sq_norms(X, centre))
-    ctx.metric("n_rows", len(frames))
-    ctx.metric("feature_size", X.shape[1])
-
-
-def _gate(motion, frames, area_threshold, rotation):
-    """Eq. 6 per feature row; with rotation-invariant features the orientation condition is dropped (one bin
-    for all) and the rotation limit applies to each transition instead (``loops``)."""
-    bins = np.asarray(motion["orientation_bin"])[frames]
-    return distance.Gate(np.zeros_like(bins) if rotation else bins, np.asarray(motion["mode"])[frames],
-                         np.asarray(motion["motion_area"])[frames], float(area_threshold))
+from ..errors import FishflowError
 
 
 def consecutive_scale(D, frames, motion, *, log=None, what="thresholds"):
@@ -106,54 +44,6 @@ def moving_steps(motion, rows, *, body_fraction=0.02):
     nxt = np.minimum(rows + 1, len(x) - 1)
     speed = np.hypot(x[nxt] - x[rows], y[nxt] - y[rows])
     return np.nan_to_num(speed, nan=0.0) >= body_fraction * body
-
-
-@task("distance_map", inputs=("x", "mean", "sq_norms", "frames", "motion"),
-      outputs={"full": "symmetric", "gated": "symmetric", "gate_order": "array", "knn": "arrays", "png_full": "png",
-               "png_gated": "png"},
-      sections=("distance", "loops"))
-def distance_map(ctx):
-    """D_ij (Eq. 5) and the gated map (Eq. 6) as parallel GEMM tiles written straight into zarr; past
-    ``distance.dense_max_rows`` rows (``distance.method: auto``), the kNN table of the filtered map instead."""
-    p = ctx.params["distance"]
-    X = ctx.input("x")
-    n = X.shape[0]
-    if 0 < p.tile < 16:
-        raise FishflowError(f"distance.tile = {p.tile}: use 0 (auto) or a tile side of at least 16 rows")
-    tile = min(p.tile, n) if p.tile else tileplan.auto_tile(n, ctx.runner.parallelism)
-    ctx.metric("tile", tile)
-    frames = np.asarray(ctx.input("frames")[...])
-    method = distance.choose_method(n, p.method, p.dense_max_rows)
-    ctx.metric("knn", method == "knn")
-    if method == "knn":
-        return _knn_map(ctx, p, n, min(tile, 8192), frames)
-    ctx.out.write_arrays("knn", {"index": np.zeros((0, 0), np.int32), "cost": np.zeros((0, 0), np.float32)})
-    full = ctx.out.create_array("full", (n, n), "float32", (tile, tile), fill_value=np.inf, compress=False,
-                                kind="symmetric")
-    centre, norms = np.asarray(ctx.input("mean")[...]), np.asarray(ctx.input("sq_norms")[...])
-    ctx.compute(tiling.tiled_distance(ctx.input_location("x"), full, tile=tile, name=ctx.name, centre=centre,
-                                     norms=norms, workers=ctx.runner.parallelism))
-    gate = _gate(ctx.input("motion"), frames, p.area_threshold, rotation_invariant(ctx))
-    gtile = min(p.gated_tile, n)
-    order, tiles, saved = tileplan.tile_plan(n, tile=gtile, gate=gate)
-    gated = ctx.out.create_array("gated", (n, n), "float32", (gtile, gtile), fill_value=np.inf, compress=False,
-                                 kind="symmetric")
-    # the tiles gather their rows in gate order from the features' chunk files; only compressed or remote
-    # features get a sorted copy first (an extra output of this attempt, read by nothing downstream)
-    gf = None if tiling.gathers_in_gate_order(ctx.input_location("x")) else ctx.out.adopt("gate_features")
-    ctx.compute(tiling.tiled_distance(ctx.input_location("x"), gated, tile=gtile, name=f"{ctx.name}_gated",
-                                     gate=gate, gate_features=gf, centre=centre, norms=norms,
-                                     workers=ctx.runner.parallelism))
-    ctx.out.write_array("gate_order", order.astype(np.int64))
-    D = ctx.out_array("full")
-    G = distance.from_gate_order(ctx.out_array("gated"), order)
-    pair_pass = np.isfinite(G).mean()
-    ctx.metric("work_saved", saved)
-    ctx.metric("pairs_passing_gate", pair_pass)
-    scale, _ = consecutive_scale(D, frames, ctx.input("motion"))
-    ctx.metric("typical_consecutive", scale)
-    ctx.out.write_bytes("png_full", plots.map_png(D, title="Distance map D, Eq. 5 (Fig. 5a)"))
-    ctx.out.write_bytes("png_gated", plots.map_png(G, title=f"Gated map, Eq. 6 (Fig. 5b): {saved:.0%} work saved"))
 
 
 @task("loops", inputs=("full", "gated", "gate_order", "knn", "frames", "motion"),
@@ -234,46 +124,6 @@ def _write_transitions(ctx, table, motion, typical, cons):
     return table, dx, dy, loop
 
 
-def _knn_map(ctx, p, n, tile, frames):
-    """The distance_map task past ``distance.dense_max_rows`` rows: the kNN table of the filtered map
-    (gated where ``loops.use_gate``), and the cells the threshold's scale reads; no N x N array. The
-    full and gated maps are left empty; their figures show a map of every s-th row."""
-    lpar, motion = ctx.params["loops"], ctx.input("motion")
-    contiguous = np.diff(frames) == 1
-    gate = _gate(motion, frames, p.area_threshold, rotation_invariant(ctx))
-    a, b = lp.spread_pairs(n)
-    r = np.arange(1, n)
-    probes = (np.concatenate([r, a]), np.concatenate([r - 1, b]))
-    blocks, probed = tiling.tiled_knn(ctx.input_location("x"), tile=tile, k=p.knn_k, m=p.filter_m,
-                                     contiguous=contiguous, min_length=lpar.min_length, size=lpar.neighbourhood,
-                                     gate=gate if lpar.use_gate else None, probes=probes,
-                                     centre=np.asarray(ctx.input("mean")[...]),
-                                     norms=np.asarray(ctx.input("sq_norms")[...]), name=ctx.name,
-                                     workers=ctx.runner.parallelism)
-    *parts, (D, Dp) = ctx.compute(blocks + [probed])
-    index = np.concatenate([q[0] for q in parts]).astype(np.int32)
-    cost = np.concatenate([q[1] for q in parts])
-    ctx.out.write_arrays("knn", {"index": index, "cost": cost, "consecutive": Dp[:n - 1], "spread": Dp[n - 1:]})
-    for name in ("full", "gated"):
-        ctx.out.write_array(name, np.zeros((0, 0), np.float32), kind="symmetric")
-    ctx.out.write_array("gate_order", np.zeros(0, np.int64))
-    scale, _ = scale_of(D[:n - 1], D[n - 1:], frames, motion)
-    ctx.metric("typical_consecutive", scale)
-    ctx.metric("knn_k", p.knn_k)
-    ctx.metric("knn_rows_full", float(np.mean(np.isfinite(cost[:, -1]))) if p.knn_k else 0.0)
-    ctx.note(f"{n} rows (distance.method {p.method}, dense_max_rows {p.dense_max_rows}): the {p.knn_k} cheapest "
-             f"{'gated ' if lpar.use_gate else ''}transition candidates of each row (kNN), no dense map")
-    # the figures: the maps of every s-th row, as small as the dense ones at 1000 rows
-    step = -(-n // 1000)
-    rows = np.arange(0, n, step)
-    Xs = dynfilter.take_rows(ctx.input("x"), rows)
-    sub = distance.Gate(*gate.take(rows), gate.area_threshold)
-    ctx.out.write_bytes("png_full", plots.map_png(tileplan.distance_matrix(Xs), extent=n,
-                                                  title=f"Distance map, Eq. 5 (Fig. 5a), every {step}th row"))
-    ctx.out.write_bytes("png_gated", plots.map_png(tileplan.distance_matrix(Xs, gate=sub), extent=n,
-                                                   title=f"Gated map, Eq. 6 (Fig. 5b), every {step}th row"))
-
-
 def _knn_loops(ctx, p, dp, knn, frames):
     """The loops task on the kNN table of transition candidates (:func:`loops.find_loops_knn`)."""
     motion = ctx.input("motion")
@@ -319,20 +169,3 @@ def _table_image(index, cost, side=1000):
     np.minimum.at(img, (r, c), v)
     np.minimum.at(img, (c, r), v)
     return img, step
-
-
-@task("position_table", inputs=("loops", "motion"), outputs={"table": "table", "plot": "png"},
-      sections=("loops",))
-def position_table(ctx):
-    """The video loop position table (Fig. 7): quadrant of the later position relative to the earlier."""
-    p = ctx.params["loops"]
-    motion = ctx.input("motion")
-    table = lp.position_table(ctx.input("loops"), motion["x"], motion["y"], valid=np.asarray(motion["valid"]),
-                              max_frames=p.table_max_frames, heading=np.asarray(motion["heading_deg"], float))
-    ctx.out.write_table("table", table)
-    counts = np.bincount(np.asarray(table["quadrant"], np.int64), minlength=5)[1:]
-    for q in range(4):
-        ctx.metric(f"quadrant_{q + 1}", int(counts[q]))
-    ctx.metric("quadrants_covered", int((counts > 0).sum()))
-    ctx.out.write_bytes("plot", plots.arrows_png(table["dx"], table["dy"],
-                                                 title="Position table displacements (Fig. 7)"))

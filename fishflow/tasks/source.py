@@ -1,4 +1,4 @@
-"""Tasks ``source`` and ``background``: a video (or the synthetic clip) into the store, and the plate."""
+"""Task ``source``: a video (or the synthetic clip) into the store; and what its chunk tasks do in the one pass."""
 from __future__ import annotations
 
 import contextlib
@@ -6,15 +6,12 @@ import hashlib
 
 import numpy as np
 
-from ..core import polarity as pol
-from ..core import segment as seg
 from ..core import swimming, synthetic
-from ..io import video
+from ..engine.registry import task
 from ..errors import FishflowError
-from ..engine.registry import fusion, task
-from .segment import (BlockSegmenter, choose_polarity, concat_tables, create_labels, finish_segment, report_polarity,
-                      segment_options)
-from ..store import raw_rows, read_rows, write_behind
+from ..io import video
+from ..store import write_behind
+from .background import _join_bands
 
 
 def _source_fingerprint(p):
@@ -211,131 +208,3 @@ def source(ctx):
     src = _Source(ctx)
     ctx.compute(src.tasks())
     src.finish()
-
-
-def sample_index(n, samples):
-    """The frame numbers whose median is the plate: ``samples`` evenly spaced over ``n`` frames."""
-    return [int(i) for i in np.unique(np.linspace(0, n - 1, min(n, samples)).round())]
-
-
-def _plate_band(frames_loc, idx, r0, r1):
-    """The plate's image rows ``r0:r1``: those rows of each sampled frame (one read each), their median."""
-    return seg.background_plate(read_rows(frames_loc, idx, band=(r0, r1)))
-
-
-def _sample_chunk(start, stop, frames_loc, idx):
-    return read_rows(frames_loc, [i for i in idx if start <= i < stop])
-
-
-def _median_band(parts, r0, r1):
-    return _median_of([p[:, r0:r1] for p in parts])
-
-
-_BANDS = 4  # most bands the one pass's median is cut into (50 frames of 640x480: 0.11 s on one core in all)
-
-
-def _row_bands(h, parallelism, most=None):
-    """Image rows ``0:h`` in ``(r0, r1)`` bands, one per task that runs at once (at most ``most``)."""
-    k = min(h, max(1, parallelism), most or h)
-    edges = np.linspace(0, h, k + 1).round().astype(int)
-    return list(zip(edges[:-1].tolist(), edges[1:].tolist()))
-
-
-def _band_rows(frames, r0, r1):
-    """Image rows ``r0:r1`` of sampled frames (k, row, col, 3), as an array of their own."""
-    return np.ascontiguousarray(frames[:, r0:r1])
-
-
-def _median_of(pieces):
-    """The plate's rows from the same rows of every sample task's frames."""
-    return seg.background_plate(np.concatenate(pieces))
-
-
-def _join_bands(bands):
-    return np.concatenate(bands, axis=0)
-
-
-@task("background", inputs=("frames",), outputs={"plate": "array"}, sections=("background",))
-def background(ctx):
-    """The clean tank plate: the median of evenly sampled frames, one task per band of image rows (as
-    many as the workers).
-
-    Frames in plain chunk files on a local disk (uncompressed, as ``source`` stores them): each band
-    task reads its own band of every sample, one contiguous read each, so no frame moves between
-    workers. Other frames (compressed, or in a remote store) can only be read a chunk at a time: the
-    chunks holding a sample are read once each, by tasks of their own, and the band tasks take their
-    rows from those.
-    """
-    frames = ctx.input("frames")
-    n, h = frames.shape[:2]
-    idx = sample_index(n, ctx.params["background"].samples)
-    loc = ctx.input_location("frames")
-    bands = _row_bands(h, ctx.runner.parallelism)
-    if raw_rows(frames) is not None:
-        tasks = [ctx.delayed(_plate_band, loc, idx, a, b, part="median") for a, b in bands]
-    else:
-        chunk = frames.chunks[0]
-        parts = [ctx.delayed(_sample_chunk, s, min(n, s + chunk), loc, idx, part="sample")
-                 for s in sorted({i // chunk * chunk for i in idx})]
-        tasks = [ctx.delayed(_median_band, parts, a, b, part="median") for a, b in bands]
-    ctx.out.write_array("plate", _join_bands(ctx.compute(tasks)))
-
-
-@fusion("source", "background", "segment")
-def ingest_one_pass(contexts):
-    """``source``, ``background`` and ``segment`` in one pass over the frames, where a run computes all
-    three: the sampled frames are decoded first (video.read_frames, by stream copy for Motion JPEG) and
-    their median, a band of rows on each worker, is the plate; ``segment.polarity: auto`` is decided from
-    the same samples and the plate, counted where the samples were decoded, as ``segment`` decides it
-    from the stored frames; then each chunk task decodes its frames,
-    writes them and segments them while they are in memory, so ``segment`` never reads the stored frames
-    back (3.85 GiB for 4480 frames of 640x480, the most expensive part of an ingest on a slow disk).
-    Same outputs as the three tasks run one by one: each chunk task compares the sampled frames it
-    decodes with those the plate was made of (by digest); were they to differ (a decoder that gives
-    other pixels after a seek), the plate and the labels are dropped, and ``background`` and
-    ``segment`` run the usual way on the stored frames.
-
-    Returns how many of the three it finished (``registry.Fusion``): 0 where the segment params are
-    wrong (``segment`` reports them, after ``source`` and ``background`` ran, as it always does), 2
-    where no fish is found (``segment``, run on its own, says so), else 3.
-    """
-    src_ctx, bg_ctx, seg_ctx = contexts
-    src = _Source(src_ctx)
-    n, h, w = src.shape
-    try:
-        kw = segment_options(seg_ctx.params["segment"], w, h)
-    except FishflowError:
-        return 0
-    # one graph: the sample tasks, the plate's bands (their median, on the workers) and the chunk tasks,
-    # which take the bands, the polarity and the samples' digests; the driver waits for none of it and the
-    # samples never pass through it (44 MB for 50 frames of 640x480). Each sample task's frames are cut into
-    # the bands' rows where they lie, so a band's median fetches its own rows only, however many workers
-    # there are; the polarity's counts are taken where the samples lie too (a few numbers per frame).
-    idx = sample_index(n, bg_ctx.params["background"].samples)
-    parts = src.samples(idx)
-    bands = [src_ctx.delayed(_median_of, [src_ctx.delayed(_band_rows, p, a, b, part="rows") for p in parts],
-                             part="median") for a, b in _row_bands(h, src_ctx.runner.parallelism, _BANDS)]
-    digests = [src_ctx.delayed(_digests, p, part="digest") for p in parts]
-    plate = src_ctx.delayed(_join_bands, bands, part="plate")
-    choice = None
-    if kw["polarity"] == "auto":  # decided from the samples where they were decoded, as segment does
-        evidence = [seg_ctx.delayed(pol.polarity_evidence, p, plate, threshold=kw["threshold"], roi=kw["roi"],
-                                    part="polarity") for p in parts]
-        choice = seg_ctx.delayed(choose_polarity, evidence, kw["min_area"], part="polarity_vote")
-    labels = create_labels(seg_ctx, n, h, w, src.chunk)
-    chunks = src.tasks((BlockSegmenter, bands, labels, kw, choice, idx, digests))
-    done = src_ctx.compute([*chunks, plate] + ([choice] if choice is not None else []))
-    results, (plate, *decided) = done[:len(chunks)], done[len(chunks):]
-    choice = decided[0] if decided else None
-    src.finish()
-    if not all(same for _, same in results):
-        src_ctx.note("the frames sampled for the plate differ from those the chunk tasks decoded: the plate and "
-                     "the labels are made again from the stored frames")
-        return 1
-    bg_ctx.out.write_array("plate", plate)
-    blobs = concat_tables([table for table, _ in results])
-    if not len(blobs["frame"]):
-        return 2
-    polarity = kw["polarity"] if choice is None else report_polarity(seg_ctx, choice, plate)
-    finish_segment(seg_ctx, blobs, n, polarity)
-    return 3

@@ -8,6 +8,7 @@ from ..core import backbone, plots, posture
 from ..core.geometry import angle_diff
 from ..engine.registry import task
 from ..store import read_block
+from .chunks import row_columns, source_chunks
 
 
 _BOX_COLUMNS = ("source_frame", "label", "x0", "y0", "x1", "y1")
@@ -113,8 +114,6 @@ def truth_metrics(motion, truth, *, stable=3) -> dict:
       sections=("posture",))
 def posture_task(ctx):
     """Per-row backbone (two-pass pruning), motion area, heading, orientation bin, mode and controls."""
-    from .segment import row_columns, source_chunks
-
     p = ctx.params["posture"]
     fish = ctx.input("fish")
     n = len(fish["frame"])
