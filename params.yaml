@@ -5,9 +5,6 @@ source:
   path: null          # video file (avi, mp4, mov, ...) or folder of numbered images; null = synthetic clip
   chunk: 32           # frames per zarr chunk and per dask task
   compress: false     # compress the stored frames (smaller store, about 2x slower ingest)
-  direct_io: true     # store new frames for O_DIRECT writes and reads where the file system has it: skips
-                      # the page cache (faster ingest of long clips); false = through the page cache.
-                      # Frames already stored keep how they were stored (not part of the cache key)
   start: 0            # first frame to read
   stop: null          # frame after the last one to read; null = to the end
 

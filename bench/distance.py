@@ -31,7 +31,7 @@ from fishflow.core import tileplan as tp  # noqa: E402
 from fishflow.core.geometry import angle_diff, orientation_bin  # noqa: E402
 from fishflow.engine.params import DistanceParams  # noqa: E402
 from fishflow.store import read_symmetric  # noqa: E402
-from fishflow.runtime.tiling import create_distance_array, gathers_in_gate_order, tiled_distance  # noqa: E402
+from fishflow.runtime.tiling import create_distance_array, tiled_distance  # noqa: E402
 
 
 def blas_report():
@@ -114,8 +114,8 @@ def run_tiled(feats, out, n, tile, gate, scheduler, centre=None, norms=None, **k
     the centred rows, which the features task stores beside them (``features.mean``, ``features.sq_norms``);
     None sums the features first, in parallel tasks, and each tile takes its rows' norms."""
     create_distance_array(out, n, tile=tile)
-    # as the flow does: uncompressed local features need no sorted copy (the tiles gather their rows)
-    sorted_feats = None if gate is None or gathers_in_gate_order(feats) else out + ".gate_features"
+    # as the flow does: a gated map's tiles read a copy of the features in gate order
+    sorted_feats = None if gate is None else out + ".gate_features"
     dask.compute(*tiled_distance(feats, out, tile=tile, gate=gate, gate_features=sorted_feats, centre=centre,
                                  norms=norms), scheduler=scheduler, **kw)
 

@@ -58,42 +58,6 @@ def raw_write(work, frame_bytes, chunk, n) -> float:
     return seconds
 
 
-def raw_write_direct(work, frame_bytes, chunk, n):
-    """As :func:`raw_write`, with O_DIRECT from a 4 KiB-aligned buffer (how fishflow stores frames where
-    the file system allows it, ``source.direct_io``); None where it does not."""
-    import numpy as np
-
-    sys.path.insert(0, str(ROOT))
-    from fishflow.store import RawChunks, aligned_empty
-
-    block = aligned_empty(chunk * frame_bytes)
-    block[:] = np.random.default_rng(0).integers(0, 256, len(block), dtype=np.uint8)
-    folder = Path(work) / "rawwrite"
-    folder.mkdir(exist_ok=True)
-    t0 = time.perf_counter()
-    try:
-        for i in range(0, n, chunk):
-            size = min(chunk, n - i) * frame_bytes
-            if not RawChunks._write_direct(folder / f"{i}", block if size == len(block) else block[:size], size):
-                return None
-        written = time.perf_counter() - t0
-        # O_DIRECT data has left this machine's page cache but may sit in the disk's (on a VM, the
-        # host's) write cache: the file system's next journal commit flushes it, and whatever file
-        # operation waits for that commit pays for it. fdatasync flushes the same cache now.
-        fd = os.open(folder / "0", os.O_RDONLY)
-        try:
-            t1 = time.perf_counter()
-            os.fdatasync(fd)
-            flushed = time.perf_counter() - t1
-        finally:
-            os.close(fd)
-        return written, flushed
-    finally:
-        import shutil
-
-        shutil.rmtree(folder)
-
-
 def tree_rss(proc: psutil.Process) -> int:
     total = 0
     for p in [proc] + proc.children(recursive=True):
@@ -200,16 +164,6 @@ def main():
     write_s = raw_write(work, args.width * args.height * 3, 32, n)
     print(f"bare write of the raw frames to new files beside the store: {write_s:.2f} s = "
           f"{raw / write_s / 1e9:.2f} GB/s (what storing the frames costs this filesystem, one writer)")
-    direct = raw_write_direct(work, args.width * args.height * 3, 32, n)
-    flush_s = 0.0
-    if direct is None:
-        print("bare direct (O_DIRECT) write: not supported by this file system")
-    else:
-        direct_s, flush_s = direct
-        print(f"bare direct (O_DIRECT) write of the same frames: {direct_s:.2f} s = {raw / direct_s / 1e9:.2f} GB/s "
-              f"(how the store writes frames with source.direct_io), then {flush_s:.2f} s for the disk's write "
-              f"cache to take them (fdatasync; the file system's next journal commit waits for the same flush)")
-        write_s = min(write_s, direct_s)
     store = Path(args.store) if args.store else work / "store"
     cmd = [sys.executable, "-m", "fishflow", "run", "segment", "--store", str(store), "--scheduler", args.scheduler,
            "-S", f"source.path={clip}"] + [x for kv in args.overrides for x in ("-S", kv)]
@@ -232,14 +186,10 @@ def main():
     print(f"floor for decoding and storing the frames alone, split over {os.cpu_count()} cores: {floor:.2f} s; "
           f"source+background+segment take {work_s / floor:.2f} x that")
     one_pass = all("one pass" in (t.get("reason") or "") for t in ours)
-    disk = None if direct is None else direct_s + flush_s
-    if direct is not None and one_pass:
+    if one_pass:
         print(f"they ran as one pass (decode, store, segment each chunk): it cannot beat the decode split over the "
-              f"cores ({decode_m / (os.cpu_count() or 1):.2f} s) nor the disk taking the frames (direct write + "
-              f"flush, {disk:.2f} s); it took {work_s:.2f} s")
-    elif direct is not None:
-        print(f"source alone cannot beat the decode split over the cores ({decode_m / (os.cpu_count() or 1):.2f} s) "
-              f"nor the disk taking the frames (direct write + flush, {disk:.2f} s); it took {tasks['source']:.2f} s")
+              f"cores ({decode_m / (os.cpu_count() or 1):.2f} s) nor the disk taking the frames ({write_s:.2f} s); "
+              f"it took {work_s:.2f} s")
     print(f"ratio to bare decode (whole command): {decode_m / wall:.2f}")
     print(f"peak resident memory, driver + workers: {peak_rss / 2**30:.2f} GiB (target <= 1.5 GB; raw clip "
           f"{raw / 2**30:.2f} GiB)")

@@ -215,8 +215,7 @@ def test_filter_keeps_gated_cells_infinite():
 
 
 def write_features(path, X, rows_per_chunk=7, compress=True):
-    """Compressed features go through zarr; uncompressed ones (as the features task stores them) are read
-    from the chunk files (store.row_pieces)."""
+    """Features in zarr, compressed or (as the features task stores them) not."""
     z = zarr.create_array(store=str(path), shape=X.shape, chunks=(rows_per_chunk, X.shape[1]), dtype="float32",
                           compressors="auto" if compress else None)
     z[:] = X
@@ -359,8 +358,7 @@ def test_tiled_zarr_map_does_not_depend_on_tile_size(n, f, tile, seed, gated, co
     with tempfile.TemporaryDirectory() as tmp:
         feats, out = write_features(f"{tmp}/x.zarr", X, rows_per_chunk=5, compress=compress), f"{tmp}/d.zarr"
         create_distance_array(out, n, tile=tile)
-        # compressed features: the tiles read a sorted copy; uncompressed: they gather rows from the chunk files
-        sorted_copy = f"{tmp}/g.zarr" if compress else None
+        sorted_copy = f"{tmp}/g.zarr" if gated else None  # a gated map's tiles read a copy in gate order
         dask.compute(*tiled_distance(feats, out, tile=tile, gate=gate, gate_features=sorted_copy),
                      scheduler="synchronous")
         D = read_symmetric(zarr.open_array(out, mode="r"))
@@ -378,7 +376,7 @@ def test_tiled_zarr_map_does_not_depend_on_tile_size(n, f, tile, seed, gated, co
 def test_stored_norms_give_the_map_the_tiles_take_themselves(tmp_path, gated, compress):
     """Tiles handed the features' stored squared norms (features.sq_norms) write bit for bit the map of
     tiles that take the norms of their own rows: full maps at two tile sides, and gated maps whose tiles
-    gather rows (norms by row index) or read a sorted copy (norms in gate order)."""
+    read a copy in gate order (norms in gate order)."""
     n, f = 70, 40
     X = features(n, f, 3)
     gate = random_gate(n, 3) if gated else None
@@ -391,7 +389,7 @@ def test_stored_norms_give_the_map_the_tiles_take_themselves(tmp_path, gated, co
         for k, stored in enumerate((None, norms)):
             out = str(tmp_path / f"d{tile}-{k}.zarr")
             create_distance_array(out, n, tile=tile)
-            copy = str(tmp_path / f"g{tile}-{k}.zarr") if gated and compress else None
+            copy = str(tmp_path / f"g{tile}-{k}.zarr") if gated else None
             dask.compute(*tiled_distance(feats, out, tile=tile, gate=gate, gate_features=copy, centre=centre,
                                          norms=stored), scheduler="synchronous")
             maps.append(read_symmetric(zarr.open_array(out, mode="r")))

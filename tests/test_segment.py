@@ -135,28 +135,30 @@ def test_background_plate_of_more_samples_than_a_uint16_count_holds():
     assert np.array_equal(seg.background_plate(frames), np.median(frames, axis=0).round().astype(np.uint8))
 
 
-@pytest.mark.parametrize("direct", [False, True])
-def test_background_plate_by_row_bands_equals_the_whole_median(tmp_path, direct):
+def test_background_plate_from_stored_sample_chunks_by_row_bands_equals_the_whole_median(tmp_path):
+    """What ``background`` does: the chunks holding a sample read once each, the bands' medians taken
+    from them, joined."""
     import zarr
 
-    from fishflow.store import DIRECT_IO_ATTR, write_block
-    from fishflow.tasks.background import _plate_band
+    from fishflow.store import write_block
+    from fishflow.tasks.background import _join_bands, _median_band, _sample_chunk
 
     rng = np.random.default_rng(0)
     frames = rng.integers(0, 256, (70, 37, 11, 3), dtype=np.uint8)
     loc = str(tmp_path / "frames")
-    zarr.create_array(store=loc, shape=frames.shape, chunks=(32, 37, 11, 3), dtype="uint8", compressors=None,
-                      attributes={DIRECT_IO_ATTR: direct})
+    zarr.create_array(store=loc, shape=frames.shape, chunks=(32, 37, 11, 3), dtype="uint8", compressors=None)
     write_block(loc, 0, frames)
     idx = [0, 5, 31, 32, 33, 69]
     whole = seg.background_plate(frames[idx])
+    parts = [_sample_chunk(s, min(70, s + 32), loc, idx) for s in (0, 32, 64)]
+    assert [len(p) for p in parts] == [3, 2, 1]
     edges = [0, 5, 20, 37]
-    bands = np.concatenate([_plate_band(loc, idx, a, b) for a, b in zip(edges, edges[1:])])
+    bands = _join_bands([_median_band(parts, a, b) for a, b in zip(edges, edges[1:])])
     assert np.array_equal(bands, whole)
 
 
 def test_background_median_of_sample_chunks_by_row_bands_equals_the_whole_median():
-    """The path of compressed or remote frames: sample chunks read whole, the bands taken from them."""
+    """Sample chunks of any sizes, the bands taken from them."""
     from fishflow.tasks.background import _median_band
 
     rng = np.random.default_rng(0)

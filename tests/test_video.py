@@ -65,15 +65,14 @@ def test_two_buffers_take_turns(clip):
     assert not np.shares_memory(blocks[0], blocks[1]) and np.shares_memory(blocks[0], blocks[2])
 
 
-@pytest.mark.parametrize("direct", ["true", "false"])
-def test_source_stores_exactly_the_decoded_frames(clip, tmp_path, direct):
+def test_source_stores_exactly_the_decoded_frames(clip, tmp_path):
     """The source task decodes spans of chunks and writes each chunk on a second thread while the next
     one decodes: every stored frame is the frame a plain sequential decode gives."""
     from conftest import committed, fishflow
 
     frames, _, avi = clip
     store = tmp_path / "store"
-    fishflow("run", "source", "-S", f"source.path={avi}", "-S", "source.chunk=4", "-S", f"source.direct_io={direct}",
+    fishflow("run", "source", "-S", f"source.path={avi}", "-S", "source.chunk=4",
              "--scheduler", "threads", store=store, check=0)
     cap, decoded = cv2.VideoCapture(str(avi)), []
     while True:

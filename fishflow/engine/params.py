@@ -185,9 +185,6 @@ class SourceParams:
                 "file that names it, or on the command line to the current directory)", "path": True})
     chunk: int = _p(32, 1, 4096, "frames per zarr chunk and per dask task")
     compress: bool = _p(False, help="compress the stored frames (smaller store, about 2x slower ingest)")
-    direct_io: bool = _p(True, help="store new frames for O_DIRECT writes and reads where the file system "
-                                    "has it (skips the page cache); false = through the page cache. Frames "
-                                    "already stored keep how they were stored (not part of the cache key)")
     start: int = _p(0, 0, None, "first frame to read")
     stop: Optional[int] = _p(None, 0, None, "frame after the last one to read; null = to the end")
 

@@ -22,7 +22,6 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ..errors import FishflowError
-from ..store import aligned_empty
 
 __all__ = ["VideoInfo", "probe", "fingerprint", "frame_count", "read_range", "iter_blocks", "VideoWriter", "write_gif",
            "IMAGE_EXTS"]
@@ -301,9 +300,8 @@ def iter_blocks(info: VideoInfo, start: int, stop: int, block: int, *, buffers: 
     or copy a block before asking for the next; two: it can write a block out while the next one
     decodes). Seeking is verified; an inexact seek decodes forward instead.
     """
-    # aligned for direct I/O: a block written whole goes from its buffer to the disk without a copy
     rows = min(block, max(0, stop - start))
-    bufs = [aligned_empty((rows, info.height, info.width, 3), np.uint8) for _ in range(max(1, buffers))]
+    bufs = [np.empty((rows, info.height, info.width, 3), np.uint8) for _ in range(max(1, buffers))]
     turn = itertools.cycle(bufs)
     if info.kind == "images":
         for b0 in range(start, stop, block):

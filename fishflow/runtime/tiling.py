@@ -8,10 +8,9 @@ output kind). Memory per task is about ``2 * tile * F + 2 * tile**2``
 floats whatever n. Every tile subtracts one vector, the features' column mean (stored by
 the ``features`` task, or summed here by a few parallel tasks), and its rows' squared
 norms (stored by ``features`` too, or taken by the tile from its own rows), so with a
-stored mean no task reads the whole feature array before the tiles start. A gated map's tiles take their rows in gate order straight from
-the features' chunk files, mapped (``store.chunk_views``), where the features are uncompressed
-on a local disk, as the ``features`` task stores them; other features are first copied in
-gate order (a few tasks of ``permute_rows`` rows each), so that tiles read contiguous blocks.
+stored mean no task reads the whole feature array before the tiles start. A gated map's features are
+first copied in gate order (a few tasks of ``permute_rows`` rows each), so that its tiles read contiguous
+blocks of rows, whole chunks, rather than rows scattered over every chunk.
 Tasks receive store *locations*, never open handles: a location is a path to a zarr
 array, or a ``(store_path, array_path)`` pair for an array inside a group, opened with
 ``store.open_array``.
@@ -30,7 +29,7 @@ from ..core.distance import MAX, _blas, column_mean, distance_tile, gate_pass, s
 from ..core.dynfilter import halo, run_ids, window_ok
 from ..core.knn import knn_plan, knn_tile, merge_knn, probe_plan
 from ..core.tileplan import gated_tasks, tile_plan, tile_spans, tile_tasks
-from ..store import chunk_views, create_array, open_array as _open, raw_rows, row_pieces, write_chunk
+from ..store import create_array, open_array as _open, write_chunk
 
 __all__ = ["create_distance_array", "tiled_distance", "tiled_knn"]
 
@@ -46,18 +45,10 @@ def create_distance_array(location, n, *, tile):
 
 
 def _rows(X, i0, i1, centre=None):
-    """Feature rows ``i0:i1`` as a new float32 block, ``centre`` subtracted as they are copied out of
-    the store (one pass over the rows, none through zarr's buffers for an uncompressed array)."""
-    pieces = row_pieces(X, i0, i1)
-    if len(pieces) == 1 and centre is None:
-        return np.array(pieces[0], np.float32, order="C")
-    block, r = np.empty((sum(len(p) for p in pieces), X.shape[1]), np.float32), 0
-    for p in pieces:
-        if centre is None:
-            block[r:r + len(p)] = p
-        else:
-            np.subtract(p, centre, out=block[r:r + len(p)])
-        r += len(p)
+    """Feature rows ``i0:i1`` as a new float32 block, ``centre`` subtracted."""
+    block = np.array(X[i0:i1], np.float32, order="C")
+    if centre is not None:
+        block -= centre
     return block
 
 
@@ -68,31 +59,6 @@ def _block_sum(features, r0, r1):
 
 def _mean_task(sums, n):
     return (np.sum(np.stack(sums), axis=0) / n).astype(np.float32)
-
-
-def _gather_centred(X, views, index, centre=None, norms=None):
-    """Feature rows ``index`` (any order) as a new float32 block centred on ``centre`` (None: on their own
-    mean), and their squared norms (``norms[index]`` where the norms of all rows are given): taken from
-    the mapped chunks ``views`` (``store.chunk_views``), or through zarr where those are None."""
-    index = np.asarray(index, np.int64)
-    if views is None:
-        block = np.ascontiguousarray(X.get_orthogonal_selection((index, slice(None))), np.float32)
-    else:
-        c0 = len(views[0])
-        block = np.empty((len(index), X.shape[1]), np.float32)
-        chunk = index // c0
-        for k in np.unique(chunk):
-            sel = np.flatnonzero(chunk == k)
-            block[sel] = views[k][index[sel] - k * c0]
-    block -= column_mean(block) if centre is None else centre
-    return block, sq_norms(block) if norms is None else norms[index]
-
-
-def gathers_in_gate_order(features) -> bool:
-    """True when a gated map's tiles can take their rows in gate order straight from the features'
-    chunk files (uncompressed, on a local disk): no sorted copy of the features is written first.
-    ``features``: their location, or the array already open."""
-    return raw_rows(features if hasattr(features, "chunks") else _open(features, "r")) is not None
 
 
 def _read_centred(X, i0, i1, centre=None, norms=None):
@@ -127,7 +93,7 @@ _running_lock = threading.Lock()
 
 
 def _tile_task(features, out, centre, norms, work, blas_threads, *_after):
-    """Compute and write ``work.tiles`` (``_Work``), a list of ``(spans, passing_args, index)``; each row
+    """Compute and write ``work.tiles`` (``_Work``), a list of ``(spans, passing_args)``; each row
     block is read once."""
     return _with_blas(blas_threads, _tile_work, features, out, centre, norms, work.tiles)
 
@@ -158,33 +124,26 @@ def _tile_work(features, out, centre, norms, tiles):
     X = _open(features, "r")
     Z = _open(out, "r+")
     blocks = {}
-    views = []  # the features' mapped chunks, once a tile gathers rows in gate order
 
-    def rows(span, index, own_mean=False):
+    def rows(span, own_mean=False):
         if span not in blocks:
             c, sq = (None, None) if own_mean else (centre, norms)
-            if index is None:
-                blocks[span] = _read_centred(X, *span, c, sq)
-            else:
-                if not views:
-                    views.append(chunk_views(X))
-                blocks[span] = _gather_centred(X, views[0], index, c, sq)
+            blocks[span] = _read_centred(X, *span, c, sq)
         return blocks[span]
 
     if centre is None:  # the whole map is one diagonal tile: its own rows give the mean
-        spans, _, index = tiles[0]
-        rows(spans[0], None if index is None else index[0], own_mean=True)
+        rows(tiles[0][0][0], own_mean=True)
 
-    for spans, passing_args, index in tiles:
+    for spans, passing_args in tiles:
         diagonal = spans[0] == spans[1]
-        (A, a_sq), (B, b_sq) = (rows(spans[k], None if index is None else index[k]) for k in (0, 1))
+        (A, a_sq), (B, b_sq) = (rows(spans[k]) for k in (0, 1))
         D = distance_tile(A, B, a_sq, b_sq, diagonal=diagonal, mirror=False)  # readers mirror a diagonal tile
         A = B = None
         if passing_args is not None:
             D[~gate_pass(*passing_args[0], *passing_args[1], area_threshold=passing_args[2])] = MAX
         write_chunk(Z, (spans[0][0] // Z.chunks[0], spans[1][0] // Z.chunks[1]), D)
         D = None  # free before the next tile
-    return [spans for spans, _, _ in tiles]
+    return [spans for spans, _ in tiles]
 
 
 def tiled_distance(features_zarr, out_zarr, *, tile, name="distance_map", gate=None, gate_features=None,
@@ -209,9 +168,7 @@ def tiled_distance(features_zarr, out_zarr, *, tile, name="distance_map", gate=N
     gate_features : str or (str, str), optional
         With a gate: where to write a copy of the features in gate order (an (n, F)
         float32 array, created here with chunks ``(tile, F)``), which the tiles then read;
-        rows of one (bin, mode) group are spread over the whole clip. Required unless the
-        features are uncompressed on a local disk (``gathers_in_gate_order``); None there
-        lets every tile gather its rows from the features' chunk files instead.
+        rows of one (bin, mode) group are spread over the whole clip. Required with a gate.
     permute_rows : int
         Rows per task that writes the sorted copy (rounded to whole tiles).
     centre : ndarray of shape (F,), optional
@@ -242,8 +199,7 @@ def tiled_distance(features_zarr, out_zarr, *, tile, name="distance_map", gate=N
     Raises
     ------
     ValueError
-        If the output's shape or chunks do not match, or a gate over compressed or remote
-        features comes without ``gate_features``.
+        If the output's shape or chunks do not match, or a gate comes without ``gate_features``.
     """
     X = _open(features_zarr, "r")
     n, n_features = X.shape
@@ -251,10 +207,8 @@ def tiled_distance(features_zarr, out_zarr, *, tile, name="distance_map", gate=N
     if out.shape != (n, n) or out.chunks != (tile, tile):
         raise ValueError(f"output {out_zarr!r} must have shape {(n, n)} and chunks {(tile, tile)}; "
                          f"got shape {out.shape} and chunks {out.chunks}")
-    gather = gate is not None and gate_features is None
-    if gather and not gathers_in_gate_order(X):
-        raise ValueError("a gate over compressed or remote features needs gate_features=<location> for a "
-                         "copy of the features in gate order")
+    if gate is not None and gate_features is None:
+        raise ValueError("a gate needs gate_features=<location> for a copy of the features in gate order")
     order, tiles, _ = tile_plan(n, tile=tile, gate=gate)
     blocks = tile_spans(n, tile)
     token = tokenize(features_zarr, out_zarr, tile, centre, norms, None if gate is None else
@@ -276,7 +230,7 @@ def tiled_distance(features_zarr, out_zarr, *, tile, name="distance_map", gate=N
                 for r0 in range(0, n, step)]
         centre = dask.delayed(_mean_task)(sums, n, dask_key_name=key("mean"))
     source, written = features_zarr, {}
-    if gate is not None and not gather:
+    if gate is not None:
         create_array(gate_features, (n, n_features), np.float32, (tile, n_features), overwrite=True)
         step = tile * max(1, permute_rows // tile)
         for r0 in range(0, n, step):
@@ -297,8 +251,7 @@ def tiled_distance(features_zarr, out_zarr, *, tile, name="distance_map", gate=N
             if gate is not None:
                 passing_args = (gate.take(order[slice(*spans[0])]), gate.take(order[slice(*spans[1])]),
                                 gate.area_threshold)
-            index = None if not gather else (order[slice(*spans[0])], order[slice(*spans[1])])
-            work.append((spans, passing_args, index))
+            work.append((spans, passing_args))
             deps.update((t.key, t) for t in (written.get(I), written.get(J)) if t is not None)
         tasks.append(dask.delayed(_tile_task)(source, out_zarr, centre, norms, _Work(work), blas_threads,
                                               *deps.values(),

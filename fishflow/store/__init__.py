@@ -32,23 +32,14 @@ An attempt without the marker is never read; the earliest committed attempt of a
 from __future__ import annotations
 
 from .arrays import (  # noqa: F401
-    _O_DIRECT,
-    DIRECT_IO_ATTR,
-    RawChunks,
-    _open_local,
-    aligned_empty,
-    chunk_views,
     create_array,
-    create_raw_array,
     is_url,
     iter_row_blocks,
     local_output,
     open_array,
-    raw_rows,
     read_block,
     read_rows,
     read_symmetric,
-    row_pieces,
     write_behind,
     write_block,
     write_chunk,
@@ -62,8 +53,8 @@ from .objects import Committed, Damaged, Staging  # noqa: F401
 from .records import RunRecords  # noqa: F401
 from .remote import RemoteStore, _RemoteCommitted, open_store  # noqa: F401
 
-__all__ = ['BaseStore', 'Collector', 'Committed', 'DIRECT_IO_ATTR', 'Damaged', 'FIRST', 'GC_HEARTBEAT', 'HEARTBEAT', 'MARKER',
-           'OWNER', 'RUN_MAX_AGE', 'RawChunks', 'RemoteStore', 'RunRecords', 'STALE_AFTER', 'SUBFOLDERS',
-           'Staging', 'Store', 'aligned_empty', 'chunk_views', 'create_array', 'create_raw_array', 'is_url', 'iter_row_blocks',
-           'local_output', 'open_array', 'open_store', 'process_start', 'raw_rows', 'read_block', 'read_rows',
-           'read_symmetric', 'row_pieces', 'write_behind', 'write_block', 'write_chunk']
+__all__ = ['BaseStore', 'Collector', 'Committed', 'Damaged', 'FIRST', 'GC_HEARTBEAT', 'HEARTBEAT', 'MARKER',
+           'OWNER', 'RUN_MAX_AGE', 'RemoteStore', 'RunRecords', 'STALE_AFTER', 'SUBFOLDERS',
+           'Staging', 'Store', 'create_array', 'is_url', 'iter_row_blocks',
+           'local_output', 'open_array', 'open_store', 'process_start', 'read_block', 'read_rows',
+           'read_symmetric', 'write_behind', 'write_block', 'write_chunk']

@@ -14,7 +14,7 @@ import numpy as np
 import zarr
 
 from ..errors import FishflowError, short
-from .arrays import _OWN_IO, _SPEC_DTYPES, DIRECT_IO_ATTR, create_raw_array, open_array, read_symmetric
+from .arrays import open_array, read_symmetric
 from .layout import _ARRAY_CONFIG, _NAME, MARKER, OWNER, _compressor, _dumps, _safe
 from .liveness import _Heartbeat, _owner_record, _removed_while_written
 
@@ -63,27 +63,13 @@ class Staging:
     def location(self, name: str) -> str:
         return str(self.path / _safe(name, "output name"))
 
-    def create_array(self, name, shape, dtype, chunks, *, fill_value=0, compress=True, kind="array",
-                     direct_io=False):
-        """Create an empty chunked array and return its location for chunk writes.
-
-        ``direct_io`` (uncompressed arrays only): chunk writes and reads of whole chunks or rows
-        use ``O_DIRECT`` where the file system has it (:class:`RawChunks`), for big arrays that
-        are streamed once and read a chunk per task, such as the stored frames.
-        """
+    def create_array(self, name, shape, dtype, chunks, *, fill_value=0, compress=True, kind="array"):
+        """Create an empty chunked array and return its location for chunk writes."""
         shape = tuple(int(s) for s in shape)
         chunks = tuple(max(1, min(int(c), s if s else 1)) for c, s in zip(chunks, shape))
-        loc = self.location(name)
-        if not compress and np.dtype(dtype).kind in _SPEC_DTYPES and "://" not in loc and _OWN_IO:
-            # on a local disk (the map's tiles, the frames): the metadata file written here, not by zarr
-            create_raw_array(loc, shape, dtype, chunks, fill_value=fill_value,
-                             attributes={DIRECT_IO_ATTR: True} if direct_io else None)
-            self.kinds[name] = kind
-            return loc
         self.group.create_array(_safe(name, "output name"), shape=shape, dtype=dtype, chunks=chunks,
                                 fill_value=fill_value, compressors=_compressor(dtype) if compress else None,
-                                config=_ARRAY_CONFIG,
-                                attributes={DIRECT_IO_ATTR: True} if direct_io and not compress else None)
+                                config=_ARRAY_CONFIG)
         self.kinds[name] = kind
         return self.location(name)
 
@@ -180,7 +166,8 @@ class Staging:
 
 def _remove_partial_writes(folder):
     """Remove the temporary files of chunk writes that never finished (a worker killed mid-write, its
-    task then rerun elsewhere): ``RawChunks``' ``.<chunk>.<rand>.part`` and zarr's ``*.partial``."""
+    task then rerun elsewhere): zarr's ``*.partial`` and the ``.<name>.<rand>.part`` files of earlier
+    versions."""
     for root, _, files in os.walk(folder):
         for f in files:
             if (f.startswith(".") and f.endswith(".part")) or f.endswith(".partial"):

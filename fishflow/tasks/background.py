@@ -5,17 +5,12 @@ import numpy as np
 
 from ..core import segment as seg
 from ..engine.registry import task
-from ..store import raw_rows, read_rows
+from ..store import read_rows
 
 
 def sample_index(n, samples):
     """The frame numbers whose median is the plate: ``samples`` evenly spaced over ``n`` frames."""
     return [int(i) for i in np.unique(np.linspace(0, n - 1, min(n, samples)).round())]
-
-
-def _plate_band(frames_loc, idx, r0, r1):
-    """The plate's image rows ``r0:r1``: those rows of each sampled frame (one read each), their median."""
-    return seg.background_plate(read_rows(frames_loc, idx, band=(r0, r1)))
 
 
 def _sample_chunk(start, stop, frames_loc, idx):
@@ -55,22 +50,16 @@ def background(ctx):
     """The clean tank plate: the median of evenly sampled frames, one task per band of image rows (as
     many as the workers).
 
-    Frames in plain chunk files on a local disk (uncompressed, as ``source`` stores them): each band
-    task reads its own band of every sample, one contiguous read each, so no frame moves between
-    workers. Other frames (compressed, or in a remote store) can only be read a chunk at a time: the
-    chunks holding a sample are read once each, by tasks of their own, and the band tasks take their
-    rows from those.
+    The chunks holding a sample are read once each, by tasks of their own, and the band tasks take
+    their rows from those.
     """
     frames = ctx.input("frames")
     n, h = frames.shape[:2]
     idx = sample_index(n, ctx.params["background"].samples)
     loc = ctx.input_location("frames")
     bands = _row_bands(h, ctx.runner.parallelism)
-    if raw_rows(frames) is not None:
-        tasks = [ctx.delayed(_plate_band, loc, idx, a, b, part="median") for a, b in bands]
-    else:
-        chunk = frames.chunks[0]
-        parts = [ctx.delayed(_sample_chunk, s, min(n, s + chunk), loc, idx, part="sample")
-                 for s in sorted({i // chunk * chunk for i in idx})]
-        tasks = [ctx.delayed(_median_band, parts, a, b, part="median") for a, b in bands]
+    chunk = frames.chunks[0]
+    parts = [ctx.delayed(_sample_chunk, s, min(n, s + chunk), loc, idx, part="sample")
+             for s in sorted({i // chunk * chunk for i in idx})]
+    tasks = [ctx.delayed(_median_band, parts, a, b, part="median") for a, b in bands]
     ctx.out.write_array("plate", _join_bands(ctx.compute(tasks)))

@@ -49,9 +49,9 @@ def distance_map(ctx):
     order, tiles, saved = tileplan.tile_plan(n, tile=gtile, gate=gate)
     gated = ctx.out.create_array("gated", (n, n), "float32", (gtile, gtile), fill_value=np.inf, compress=False,
                                  kind="symmetric")
-    # the tiles gather their rows in gate order from the features' chunk files; only compressed or remote
-    # features get a sorted copy first (an extra output of this attempt, read by nothing downstream)
-    gf = None if tiling.gathers_in_gate_order(ctx.input_location("x")) else ctx.out.adopt("gate_features")
+    # the tiles read their rows from a copy of the features in gate order (an extra output of this attempt,
+    # read by nothing downstream), whole chunks of contiguous rows rather than rows scattered over every chunk
+    gf = ctx.out.adopt("gate_features")
     ctx.compute(tiling.tiled_distance(ctx.input_location("x"), gated, tile=gtile, name=f"{ctx.name}_gated",
                                      gate=gate, gate_features=gf, centre=centre, norms=norms,
                                      workers=ctx.runner.parallelism))

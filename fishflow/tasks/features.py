@@ -47,8 +47,8 @@ def features_task(ctx):
         if x is not None:
             X[at:at + len(x)] = x
             at += len(x)
-    # uncompressed: every distance tile reads its rows straight from the chunk files (store.row_pieces),
-    # with no decompression of noisy floats, which would cost more than reading them
+    # uncompressed: every distance tile reads its rows, and decompressing noisy floats would cost more
+    # than reading them
     ctx.out.write_array("x", X, chunks=(min(len(X), 512), X.shape[1]), compress=False)
     ctx.out.write_array("frames", frames.astype(np.int64))
     # the vector every distance-map tile subtracts (precision of the GEMM form), taken here where X is

@@ -26,7 +26,6 @@ def _source_key_params(values):
     """A real video's frames depend on its content, which the key holds (its fingerprint), not on where
     it lies nor on the synthetic clip's settings: drop those from the key, so a moved or renamed
     video (a params file's path resolved from another checkout) keeps its cached results."""
-    values = {k: v for k, v in values.items() if k != "source.direct_io"}  # how the frames are written, not what
     if values.get("source.path"):
         return {k: v for k, v in values.items() if not k.startswith("synthetic.") and k != "source.path"}
     return values
@@ -115,7 +114,7 @@ class _Source:
             self.info, self.traj = info, None
             self.loc = ctx.out.create_array("frames", (n, info.height, info.width, 3), "uint8",
                                             (chunk, info.height, info.width, 3), kind="frames",
-                                            compress=p.compress, direct_io=p.direct_io)
+                                            compress=p.compress)
             self.fps, self.size, self.name = info.fps, (info.width, info.height), p.path
         else:
             if s.color not in synthetic.COLORS:
@@ -129,8 +128,7 @@ class _Source:
             self.traj = swimming.simulate(total, width=s.width, height=s.height, fish_length=s.fish_length,
                                            seed=s.seed, fps=s.fps, rest_fraction=s.rest_fraction)
             self.loc = ctx.out.create_array("frames", (n, s.height, s.width, 3), "uint8",
-                                            (chunk, s.height, s.width, 3), kind="frames", compress=p.compress,
-                                            direct_io=p.direct_io)
+                                            (chunk, s.height, s.width, 3), kind="frames", compress=p.compress)
             self.mloc = ctx.out.create_array("truth_mask", (n, s.height, s.width), "bool", (chunk, s.height, s.width),
                                              kind="frames")
             self.color, self.seed = s.color, s.seed
