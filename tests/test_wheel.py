@@ -20,8 +20,13 @@ def venv(tmp_path_factory):
     wheels = tmp_path_factory.mktemp("wheels")
     # built from a copy: setuptools leaves build/ behind, and files deleted from the checkout linger there
     source = tmp_path_factory.mktemp("source") / "fishflow"
-    shutil.copytree(ROOT, source, symlinks=True, ignore=shutil.ignore_patterns(
-        ".git", "store", "build", "dist", "*.egg-info", "__pycache__", ".hypothesis"))
+    anywhere = shutil.ignore_patterns(".git", "*.egg-info", "__pycache__", ".hypothesis")
+
+    def ignore(folder, names):  # the checkout's own store/, build/ and dist/, not fishflow/store
+        top = {"store", "build", "dist"} if os.path.samefile(folder, ROOT) else set()
+        return anywhere(folder, names) | (top & set(names))
+
+    shutil.copytree(ROOT, source, symlinks=True, ignore=ignore)
     build = [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation",
              "--disable-pip-version-check", "-w", str(wheels), str(source)]
     r = subprocess.run(build, capture_output=True, text=True, cwd=wheels)
