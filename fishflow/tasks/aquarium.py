@@ -11,8 +11,8 @@ from ..core.planner import PlayIndex
 from ..core.realism import realism
 from ..engine.registry import task
 from ..errors import FishflowError
-from ..io.video import VideoWriter, write_gif
-from ..store import local_output, open_array
+from ..store import open_array
+from .render import encode, video_outputs
 from .world import make_planner
 
 SOURCE_INPUTS = ("graph", "motion", "loops", "table", "weights", "db_table", "info", "rgba", "db")
@@ -170,8 +170,6 @@ def aquarium(ctx):
 
 
 def _render_tank(play, plate, rgba_locs, db_locs, fps, mp4_path, gif_path, crossfade, stride, scale, max_gif):
-    import cv2
-
     sprites = [(np.asarray(open_array(a, "r")[...]), np.asarray(open_array(b, "r")[...]))
                for a, b in zip(rgba_locs, db_locs)]
     source_of = dict(zip(np.asarray(play["fish"]).tolist(), np.asarray(play["source"]).tolist()))
@@ -181,29 +179,15 @@ def _render_tank(play, plate, rgba_locs, db_locs, fps, mp4_path, gif_path, cross
         rgba, db = sprites[source_of[fish]]
         return (rgba if kind == "v" else db)[int(idx)]
 
-    h, w = plate.shape[:2]
-    gif, n = [], 0
-    with local_output(mp4_path) as mp4_file, VideoWriter(mp4_file, fps, (w, h)) as out:
-        for k, frame in enumerate(rd.render_tank(plate, play, get_sprite, crossfade=crossfade)):
-            out.write(frame)
-            n += 1
-            if k % stride == 0 and len(gif) < max_gif:
-                small = cv2.resize(frame, (int(w * scale), int(h * scale)), interpolation=cv2.INTER_AREA)
-                gif.append(cv2.cvtColor(small, cv2.COLOR_BGR2RGB))
-    with local_output(gif_path) as gif_file:
-        write_gif(gif_file, gif, 1.0 / fps * stride * 1000)
-    return n
+    return sum(1 for _ in encode(rd.render_tank(plate, play, get_sprite, crossfade=crossfade), plate.shape, fps,
+                                 mp4_path, gif_path, stride=stride, scale=scale, max_gif=max_gif))
 
 
 @task("tank_render", inputs=("play", "plate", "rgba", "db", "info"), many=("rgba", "db"),
       outputs={"mp4": "mp4", "gif": "gif"}, sections=("render",))
 def tank_render(ctx):
     """Composite every fish of the tank on the clean plate of the first source, in a stable depth order."""
-    p = ctx.params["render"]
-    play, info = ctx.input("play"), ctx.input("info")
-    if not len(play["frame"]):
-        raise FishflowError("the tank's play list is empty: nothing to render")
-    mp4, gif = ctx.out.file("mp4", "mp4"), ctx.out.file("gif", "gif")
+    p, play, info, mp4, gif = video_outputs(ctx, "tank's play list")
     frames, = ctx.compute([ctx.delayed(
         _render_tank, play, np.asarray(ctx.input("plate")), ctx.input_locations("rgba"), ctx.input_locations("db"),
         float(info["fps"]), mp4, gif, p.crossfade, p.gif_stride, p.gif_scale, p.gif_max_frames,

@@ -12,6 +12,31 @@ from ..store import local_output, open_array, read_rows
 from .world import sprite_lookup
 
 
+def encode(frames, shape, fps, mp4_path, gif_path, *, stride, scale, max_gif):
+    """Write the BGR ``frames`` (of ``shape``) to the mp4 and every ``stride``-th of them, at most
+    ``max_gif``, scaled by ``scale``, to the GIF; yields each frame once it is written."""
+    h, w = shape[:2]
+    gif = []
+    with local_output(mp4_path) as mp4_file, VideoWriter(mp4_file, fps, (w, h)) as out:
+        for k, frame in enumerate(frames):
+            out.write(frame)
+            if k % stride == 0 and len(gif) < max_gif:
+                small = cv2.resize(frame, (int(w * scale), int(h * scale)), interpolation=cv2.INTER_AREA)
+                gif.append(cv2.cvtColor(small, cv2.COLOR_BGR2RGB))
+            yield frame
+    with local_output(gif_path) as gif_file:
+        write_gif(gif_file, gif, 1.0 / fps * stride * 1000)
+
+
+def video_outputs(ctx, what="play list"):
+    """The ``render`` params, the play list, the source info and the locations of the mp4 and the GIF of a
+    render task; an empty play list is refused."""
+    play = ctx.input("play")
+    if not len(play["frame"]):
+        raise FishflowError(f"the {what} is empty: nothing to render")
+    return ctx.params["render"], play, ctx.input("info"), ctx.out.file("mp4", "mp4"), ctx.out.file("gif", "gif")
+
+
 def _render(play, plate, rgba_loc, db_loc, fps, mp4_path, gif_path, crossfade, stride, scale, max_gif, source):
     x, y, rows = source
     # only the sprites the play list and the seam scale show: a library's are 0.45 GB at 36,000 rows
@@ -23,20 +48,12 @@ def _render(play, plate, rgba_loc, db_loc, fps, mp4_path, gif_path, crossfade, s
     get_sprite = sprite_lookup(rgba, np.asarray(open_array(db_loc, "r")[...]))
 
     seams = np.asarray(play["seam"], bool)
-    diffs, gif = [], []
-    prev = None
-    h, w = plate.shape[:2]
-    with local_output(mp4_path) as mp4_file, VideoWriter(mp4_file, fps, (w, h)) as out:
-        for k, frame in enumerate(rd.render_play(plate, play, get_sprite, crossfade=crossfade)):
-            out.write(frame)
-            if prev is not None:
-                diffs.append(float(cv2.absdiff(frame, prev).mean()))
-            if k % stride == 0 and len(gif) < max_gif:
-                small = cv2.resize(frame, (int(w * scale), int(h * scale)), interpolation=cv2.INTER_AREA)
-                gif.append(cv2.cvtColor(small, cv2.COLOR_BGR2RGB))
-            prev = frame
-    with local_output(gif_path) as gif_file:
-        write_gif(gif_file, gif, 1.0 / fps * stride * 1000)
+    diffs, prev = [], None
+    for frame in encode(rd.render_play(plate, play, get_sprite, crossfade=crossfade), plate.shape, fps, mp4_path,
+                        gif_path, stride=stride, scale=scale, max_gif=max_gif):
+        if prev is not None:
+            diffs.append(float(cv2.absdiff(frame, prev).mean()))
+        prev = frame
     diffs = np.array(diffs)
     base = rd.consecutive_differences(plate, lambda r: rgba[r], x, y, rows)
     return diffs, base, seams[1:]
@@ -63,11 +80,7 @@ def consecutive_rows(motion, most=300):
       sections=("render",))
 def render(ctx):
     """Composite every frame's sprite on the clean tank, crossfading at seams; mp4 and a GIF preview."""
-    p = ctx.params["render"]
-    play, info = ctx.input("play"), ctx.input("info")
-    if not len(play["frame"]):
-        raise FishflowError("the play list is empty: nothing to render")
-    mp4, gif = ctx.out.file("mp4", "mp4"), ctx.out.file("gif", "gif")
+    p, play, info, mp4, gif = video_outputs(ctx)
     motion = ctx.input("motion")
     source = (np.asarray(motion["x"], float), np.asarray(motion["y"], float), consecutive_rows(motion))
     (diffs, cons, seams), = ctx.compute([ctx.delayed(
