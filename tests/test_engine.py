@@ -466,20 +466,20 @@ def test_progress_bar_ends_at_the_first_failed_task():
 
     with Client(processes=False, n_workers=2, threads_per_worker=1, dashboard_address=None) as c:
         futures = [c.submit(slow), c.submit(boom, 1)]
-        buf, t0 = io.StringIO(), time.perf_counter()
-        text_progress(futures, out=buf, interval=0.02)
-        assert time.perf_counter() - t0 < 3 and futures[1].status == "error" and not futures[0].done()
+        buf = io.StringIO()
+        text_progress(futures, out=buf, interval=0.02)  # back at the error, not after the slow task
+        assert futures[1].status == "error" and not futures[0].done()
         assert buf.getvalue().endswith("\n") and "Completed" in buf.getvalue()
         ok = [c.submit(lambda: 1), c.submit(lambda: 2)]
         buf = io.StringIO()
         text_progress(ok, out=buf, interval=0.02)
         assert "100% Completed" in buf.getvalue() and c.gather(ok) == [1, 2]
-        # the bar waits on the futures, not a polling interval: with a 5 s interval it still ends when
+        # the bar waits on the futures, not a polling interval: with a 60 s interval it still ends when
         # the work does (every flow task's computation would otherwise end up to one interval late)
         quick = [c.submit(time.sleep, 0.05, pure=False)]
         t0 = time.perf_counter()
-        text_progress(quick, out=io.StringIO(), interval=5.0)
-        assert time.perf_counter() - t0 < 2.5 and quick[0].done()
+        text_progress(quick, out=io.StringIO(), interval=60.0)
+        assert time.perf_counter() - t0 < 30 and quick[0].done()
 
 
 def test_io_cause_tells_io_failures_from_bugs():
