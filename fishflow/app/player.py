@@ -1,4 +1,4 @@
-"""Interactive real-time player: a fish in the browser that a person steers, as in computer games.
+"""Interactive real-time player: a fish (or a tank of them) in the browser that a person steers, as in games.
 
 The server keeps one :class:`fishflow.planner.HybridPlanner` per viewer and streams the
 *play list*, not pixels: each frame is a small row (node, mode, x, y, heading_deg, seam).
@@ -43,6 +43,14 @@ server -> page, answers:
     type or key, non-numeric or non-finite value, goal outside the legal area, too many
     goals, more than ``rate`` messages per second after a burst of ``burst``). The
     connection stays open and the next good message is answered.
+
+A tank (``World.fish`` > 0, :mod:`fishflow.app.tank_world`): each viewer gets its own tank of N fish.
+The hello also has ``"fish": N`` and ``"feed_k"``; a frame row is ``{"frame", "fish": [[node, mode, x, y,
+heading_deg, rotation_deg, seam], ...]}``, fish 0 first (drawn first, at the bottom: the depth order is
+fixed), with ``goals`` (list of [x, y, fish]) and ``gv`` on the frame where one is reached. Page messages:
+``{"type": "goal", "x", "y", "to": "nearest" | "all"}`` hands a goal to the fish nearest to it or to every
+fish (each fish chases its goals in the order given, then wanders again); ``{"type": "feed", "x", "y"}``
+draws the ``feed_k`` nearest fish toward the point; ``next`` as above. Goals cannot be withdrawn.
 
 The server binds 127.0.0.1 unless told otherwise, refuses cross-origin websockets
 (tornado's default origin check) and closes a connection that sends a message larger
@@ -107,6 +115,10 @@ class World:
         once; others are sent with the frames that first show them. Default: the video rows and
         database images of a planner's index (``planner.ix.names`` and ``planner.ix.db_names``, as
         :class:`fishflow.planner.PlayIndex` has them); ``[]``: no atlas.
+    fish : int
+        0: one fish, ``make_planner`` makes a planner. N > 0: a tank of N fish, ``make_planner`` makes a
+        :class:`fishflow.app.tank_play.TankShow` (``step``, ``give``, ``feed``, ``goals``, ``feed_k``);
+        ``start_node`` and ``start_xy`` are not used (the tank places its fish).
     """
 
     plate: np.ndarray
@@ -118,6 +130,7 @@ class World:
     start_node: str
     start_xy: tuple
     nodes: list | None = None
+    fish: int = 0
 
     def __post_init__(self):
         plate = np.asarray(self.plate)
@@ -146,9 +159,10 @@ def _number(msg, key):
 
 
 _KEYS = {"next": {"n"}, "goal": {"x", "y", "queue"}, "clear": set()}
+_TANK_KEYS = {"next": {"n"}, "goal": {"x", "y", "to"}, "feed": {"x", "y"}}
 
 
-def _parse(text):
+def _parse(text, keys=_KEYS):
     """Decode and check one page message; returns the dict or raises BadMessage."""
     if isinstance(text, bytes):
         raise BadMessage("binary messages are not accepted; send JSON text")
@@ -159,13 +173,13 @@ def _parse(text):
     if not isinstance(msg, dict):
         raise BadMessage(f"a message must be a JSON object with a 'type'; got {type(msg).__name__}")
     kind = msg.get("type")
-    if not isinstance(kind, str) or kind not in _KEYS:
-        near = difflib.get_close_matches(str(kind), list(_KEYS), n=1)
+    if not isinstance(kind, str) or kind not in keys:
+        near = difflib.get_close_matches(str(kind), list(keys), n=1)
         hint = f"; did you mean '{near[0]}'?" if near else ""
-        raise BadMessage(f"unknown message type {kind!r}; expected one of {', '.join(sorted(_KEYS))}{hint}")
-    extra = set(msg) - _KEYS[kind] - {"type"}
+        raise BadMessage(f"unknown message type {kind!r}; expected one of {', '.join(sorted(keys))}{hint}")
+    extra = set(msg) - keys[kind] - {"type"}
     if extra:
-        raise BadMessage(f"unknown key(s) {sorted(extra)} in a '{kind}' message; allowed: {sorted(_KEYS[kind])}")
+        raise BadMessage(f"unknown key(s) {sorted(extra)} in a '{kind}' message; allowed: {sorted(keys[kind])}")
     return msg
 
 
@@ -201,7 +215,8 @@ class _Fair:
             while self.ready:
                 v = min(self.ready, key=self._deadline)
                 job = v.job
-                k = min(self.slice, job["n"] - len(job["rows"]))
+                # a slice is slice_frames frames of one fish: a tank's frame costs one per fish
+                k = min(max(1, self.slice // max(1, v.world.fish)), job["n"] - len(job["rows"]))
                 try:
                     job["rows"] += await loop.run_in_executor(self.pool, v.step_rows, k)
                 except Exception as e:  # a planner bug is that viewer's error, not the others'
@@ -237,7 +252,8 @@ class _Viewer(tornado.websocket.WebSocketHandler):
         try:
             # A planner can take a while to build on real data; keep the loop serving the others.
             planner = await IOLoop.current().run_in_executor(None, w.make_planner)
-            planner.reset(w.start_node, w.start_xy)
+            if not w.fish:
+                planner.reset(w.start_node, w.start_xy)
         except Exception as e:
             log.exception("player: could not start a planner")
             self._send({"type": "error", "request": None, "message": f"could not start the fish: {e}"})
@@ -249,7 +265,8 @@ class _Viewer(tornado.websocket.WebSocketHandler):
         self._send({"type": "world", "width": W, "height": H, "fps": w.fps, "legal": list(w.legal),
                     "body_length": w.body_length, "max_goals": self.opts["max_goals"],
                     "max_frames": self.opts["max_frames"],
-                    "lead_frames": max(2, math.ceil(self.opts["lead_s"] * w.fps)), "atlas": self.atlas})
+                    "lead_frames": max(2, math.ceil(self.opts["lead_s"] * w.fps)), "atlas": self.atlas,
+                    **({"fish": w.fish, "feed_k": planner.feed_k} if w.fish else {})})
 
     def on_close(self):
         self.closed = True
@@ -274,13 +291,15 @@ class _Viewer(tornado.websocket.WebSocketHandler):
         kind = None
         try:
             self._take_token()
-            msg = _parse(text)
+            msg = _parse(text, _TANK_KEYS if self.world.fish else _KEYS)
             kind = msg["type"]
             if kind == "next":
                 n = msg.get("n")
                 if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= self.opts["max_frames"]:
                     raise BadMessage(f"'n' must be an integer in 1..{self.opts['max_frames']}; got {n!r}")
                 reply = await self._play(n)
+            elif kind in ("goal", "feed") and self.world.fish:
+                reply = self._tank_goal(kind, _number(msg, "x"), _number(msg, "y"), msg.get("to", "nearest"))
             elif kind == "goal":
                 reply = self._goal(_number(msg, "x"), _number(msg, "y"), msg.get("queue", False))
             else:
@@ -292,10 +311,29 @@ class _Viewer(tornado.websocket.WebSocketHandler):
             reply = {"type": "error", "request": kind, "message": f"internal error: {type(e).__name__}: {e}"}
         self._send(reply)
 
-    def _goal(self, x, y, queue):
+    def _inside(self, x, y, what="goal"):
         x0, y0, x1, y1 = self.world.legal
         if not (x0 <= x <= x1 and y0 <= y <= y1):
-            raise BadMessage(f"goal ({x:g}, {y:g}) is outside the legal area {self.world.legal}")
+            raise BadMessage(f"{what} ({x:g}, {y:g}) is outside the legal area {self.world.legal}")
+
+    def _tank_goal(self, kind, x, y, to):
+        """A goal for the nearest fish or all of them, or a feed; answered with the open goals."""
+        self._inside(x, y, kind)
+        if kind == "feed":
+            self.planner.feed((x, y))
+        elif to not in ("nearest", "all"):
+            raise BadMessage(f"'to' must be \"nearest\" or \"all\"; got {to!r}")
+        else:
+            if len(self.planner.goals()) + (self.world.fish if to == "all" else 1) > self.opts["max_goals"] * max(
+                    1, self.world.fish):
+                raise BadMessage(f"too many goals: at most {self.opts['max_goals']} per fish open")
+            self.planner.give((x, y), to)
+        self.goals = self.planner.goals()
+        self.gv += 1
+        return {"type": "goals", "goals": self.goals, "gv": self.gv}
+
+    def _goal(self, x, y, queue):
+        self._inside(x, y)
         if not isinstance(queue, bool):
             raise BadMessage(f"'queue' must be true or false; got {queue!r}")
         if queue and len(self.goals) >= self.opts["max_goals"]:
@@ -317,6 +355,8 @@ class _Viewer(tornado.websocket.WebSocketHandler):
             await asyncio.sleep(early)
         rows = await self.fair.play(self, n)
         self.served += len(rows)
+        if self.world.fish:
+            return self._tank_frames(rows)
         frames, sprites = [], {}
         body = self.world.body_length
         for r in rows:
@@ -336,8 +376,32 @@ class _Viewer(tornado.websocket.WebSocketHandler):
             frames.append(row)
         return {"type": "frames", "frames": frames, "sprites": sprites}
 
+    def _tank_frames(self, rows):
+        frames, sprites = [], {}
+        for (fish, changed), t in zip(rows, range(self.served - len(rows), self.served)):
+            row = {"frame": t, "fish": [[node, mode, round(x, 2), round(y, 2), round(h, 1), round(r, 2), int(seam)]
+                                        for node, mode, x, y, h, r, seam in fish]}
+            if changed is not None:
+                self.goals = row["goals"] = changed
+                self.gv += 1
+                row["gv"] = self.gv
+            for f in fish:
+                if f[0] not in self.sent:
+                    self.sent.add(f[0])
+                    if not self.encode.packed(f[0]):
+                        sprites[f[0]] = self.encode(f[0])
+            frames.append(row)
+        return {"type": "frames", "frames": frames, "sprites": sprites}
+
     def step_rows(self, k):
-        """``k`` planner frames (on the planner thread)."""
+        """``k`` planner frames (on the planner thread); of a tank, each with the open goals where one was
+        reached (else None)."""
+        if self.world.fish:
+            out = []
+            for _ in range(k):
+                fish, changed = self.planner.step()
+                out.append((fish, self.planner.goals() if changed else None))
+            return out
         return [self.planner.next_frame() for _ in range(k)]
 
 

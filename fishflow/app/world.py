@@ -14,7 +14,12 @@ __all__ = ["load_world"]
 
 
 def load_world(store, flow, params):
-    """The interactive player's :class:`World` from a finished run in the store."""
+    """The interactive player's :class:`World` from a finished run in the store: the tank's fish when the
+    flow has an ``aquarium`` task (flows/aquarium.yaml), else the one fish of ``plan``."""
+    if any(t.run == "aquarium" for t in flow.tasks.values()):
+        from .tank_world import load_tank_world
+
+        return load_tank_world(store, flow, params)
     inst = engine_plan(flow, params, ["plan"])
     need = ("background", "source", "sprites", "posture", "loops", "position_table", "train_model", "synth_db",
             "graph")

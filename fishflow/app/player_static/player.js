@@ -1,6 +1,7 @@
 // fishflow player: plays the server's play list (rows; sprites from the atlas, fetched once) on a
-// canvas at the source frame rate. Protocol and design: fishflow/player.py. World coordinates:
-// x right, y down, pixels; angles degrees counter-clockwise on screen.
+// canvas at the source frame rate: one fish, or a tank of N (world.fish > 0; fish 0 drawn first, at the
+// bottom). Protocol and design: fishflow/app/player.py. World coordinates: x right, y down, pixels;
+// angles degrees counter-clockwise on screen.
 "use strict";
 (() => {
   const canvas = document.getElementById("tank");
@@ -16,6 +17,7 @@
     errors: [], pulls: [], low: 0, reconnects: 0, note: "",
     steer: null, // the fish's position when an arrow key last set a goal, that goal and the turn off the arrow
     wsBytes: 0, replies: [], atlasBytes: 0, atlasReady: null, // [bytes, frames, when] of each frames message
+    tank: false, fish: [], reached: 0, feeds: 0, answered: null, // a tank: each fish's {x, y, node, mode, heading}; goals reached so far
   };
   const sprites = new Map(); // node -> decoded Image, for nodes sent with the frames (null if it failed)
   const frames = new Map();  // node -> [page index, atlas frame]
@@ -24,7 +26,7 @@
   const drawTimes = [];      // performance.now() of each drawn frame in the last second
   const plate = new Image();
   let plateReady = false, ws = null, inflight = false, t0 = null, current = null, lastSteer = 0, lastHud = 0;
-  let attempt = 0, noteUntil = 0;
+  let attempt = 0, noteUntil = 0, pointer = null; // pointer: the last mouse position on the canvas (world px)
   plate.onload = () => { plateReady = true; };
   plate.src = "/plate.png";
 
@@ -37,8 +39,9 @@
     noteUntil = performance.now() + NOTE_MS;
   }
 
-  function setGoals(goals, gv) {
+  function setGoals(goals, gv, reached) {
     if (gv < state.gv) return; // an older list, from frames buffered before the last click
+    if (reached) state.reached += Math.max(0, state.goals.length - goals.length);
     state.goals = goals; state.gv = gv; state.goal = goals.length ? goals[0] : null;
   }
 
@@ -85,17 +88,24 @@
     return f ? pageReady[f[0]] : sprites.has(node);
   }
 
+  function ready(row) { // every sprite the row shows is decoded
+    return row.fish ? row.fish.every((f) => hasSprite(f[0])) : hasSprite(row.node);
+  }
+
   function handle(msg, bytes) {
     if (msg.type === "world") {
       const again = state.world !== null;
       state.world = msg; state.connected = true; attempt = 0;
+      state.tank = msg.fish > 0; document.body.classList.toggle("tank", state.tank);
+      document.querySelectorAll(".feedk").forEach((el) => { el.textContent = String(msg.feed_k || ""); });
       canvas.width = msg.width; canvas.height = msg.height;
       buffer.length = 0; inflight = false; t0 = null; state.gv = 0; // a new server: its own play list and goal lists
       hud.status.textContent = "connected"; hud.status.className = "";
       loadAtlas(msg.atlas);
       if (again) { // the goals this page had are set again on the new server
         state.reconnects += 1;
-        state.goals.forEach(([x, y], k) => send({ type: "goal", x, y, queue: k > 0 }));
+        if (state.tank) state.goals.forEach(([x, y]) => send({ type: "goal", x, y, to: "nearest" }));
+        else state.goals.forEach(([x, y], k) => send({ type: "goal", x, y, queue: k > 0 }));
         note("reconnected: the server restarted, so the fish starts over");
       }
       pull();
@@ -110,6 +120,7 @@
       inflight = false;
       pull();
     } else if (msg.type === "goals") {
+      state.answered = [msg.gv, msg.goals]; // the server's answer to the last goal or feed
       setGoals(msg.goals, msg.gv);
     } else if (msg.type === "error") {
       if (msg.request === "next") inflight = false;
@@ -141,7 +152,7 @@
     let moved = false;
     while (state.played < due) {
       const row = buffer[0];
-      if (!row || !plateReady || !hasSprite(row.node)) {
+      if (!row || !plateReady || !ready(row)) {
         t0 = now - (state.played * 1000) / w.fps;
         state.stalls += 1;
         if (row) state.spriteStalls += 1;
@@ -149,9 +160,12 @@
       }
       buffer.shift();
       current = row; state.played += 1; moved = true;
-      if (row.goals) setGoals(row.goals, row.gv);
+      if (row.goals) setGoals(row.goals, row.gv, true);
     }
-    if (moved) {
+    if (moved && current.fish) {
+      state.fish = current.fish.map(([node, mode, x, y, heading]) => ({ node, mode, x, y, heading }));
+      state.frame = current.frame;
+    } else if (moved) {
       Object.assign(state, { x: current.x, y: current.y, heading: current.heading_deg, node: current.node,
         mode: current.mode, frame: current.frame });
     }
@@ -169,33 +183,54 @@
     ctx.setLineDash([]); ctx.lineDashOffset = 0;
   }
 
-  function drawGoals() { // each goal's reach circle, shrunk where it would leave the canvas
-    const w = state.world;
-    let prev = [current.x, current.y];
-    state.goals.forEach(([gx, gy], k) => {
-      ctx.strokeStyle = k === 0 ? "rgba(255,230,90,0.95)" : "rgba(255,230,90,0.55)"; ctx.lineWidth = 2;
-      ctx.beginPath(); ctx.moveTo(prev[0], prev[1]); ctx.lineTo(gx, gy); ctx.stroke();
-      const r = Math.max(4, Math.min(w.body_length, gx, gy, canvas.width - gx, canvas.height - gy));
-      ctx.beginPath(); ctx.arc(gx, gy, r, 0, 2 * Math.PI); ctx.stroke();
-      ctx.fillStyle = ctx.strokeStyle; ctx.font = "bold 13px sans-serif";
-      const lx = Math.min(canvas.width - 12, gx + 5), ly = Math.max(14, gy - 5);
-      ctx.fillText(String(k + 1), lx, ly);
-      prev = [gx, gy];
-    });
+  function goalMark(gx, gy, label, strong) { // a reach circle, shrunk where it would leave the canvas
+    const r = Math.max(4, Math.min(state.world.body_length, gx, gy, canvas.width - gx, canvas.height - gy));
+    ctx.strokeStyle = strong ? "rgba(255,230,90,0.95)" : "rgba(255,230,90,0.55)"; ctx.lineWidth = 2;
+    ctx.beginPath(); ctx.arc(gx, gy, r, 0, 2 * Math.PI); ctx.stroke();
+    ctx.fillStyle = ctx.strokeStyle; ctx.font = "bold 13px sans-serif";
+    const width = ctx.measureText(label).width;
+    ctx.fillText(label, Math.max(2, Math.min(canvas.width - width - 2, gx + 5)), Math.max(14, gy - 5));
   }
 
-  function drawFish() {
-    const cx = Math.floor(current.x + 0.5), cy = Math.floor(current.y + 0.5);
-    const turn = current.rotation_deg || 0;
+  function drawLine(a, b, strong) {
+    ctx.strokeStyle = strong ? "rgba(255,230,90,0.95)" : "rgba(255,230,90,0.55)"; ctx.lineWidth = 2;
+    ctx.beginPath(); ctx.moveTo(a[0], a[1]); ctx.lineTo(b[0], b[1]); ctx.stroke();
+  }
+
+  function drawGoals() {
+    if (!state.tank) { // the fish's goals in order, each numbered
+      let prev = [current.x, current.y];
+      state.goals.forEach(([gx, gy], k) => {
+        drawLine(prev, [gx, gy], k === 0); goalMark(gx, gy, String(k + 1), k === 0); prev = [gx, gy];
+      });
+      return;
+    }
+    // a tank: each fish's way through its own goals in turn; one mark per place, with the fish that go there
+    const prev = new Map(), at = new Map();
+    state.goals.forEach(([gx, gy, fish]) => {
+      const f = state.fish[fish], first = !prev.has(fish);
+      drawLine(prev.get(fish) || (f ? [f.x, f.y] : [gx, gy]), [gx, gy], first);
+      prev.set(fish, [gx, gy]);
+      const key = `${Math.round(gx)},${Math.round(gy)}`;
+      if (!at.has(key)) at.set(key, { x: gx, y: gy, fish: [], strong: false });
+      const m = at.get(key);
+      m.fish.push(fish + 1); m.strong = m.strong || first;
+    });
+    const n = state.fish.length;
+    at.forEach((m) => goalMark(m.x, m.y, m.fish.length === n && n > 1 ? "all fish" : `fish ${m.fish.join(", ")}`, m.strong));
+  }
+
+  function drawFish(x, y, turn, node) {
+    const cx = Math.floor(x + 0.5), cy = Math.floor(y + 0.5);
     ctx.save(); ctx.translate(cx, cy);
     if (Math.abs(turn) >= 1e-3) ctx.rotate(-turn * Math.PI / 180); // counter-clockwise on screen: y points down
-    const f = frames.get(current.node);
+    const f = frames.get(node);
     if (f) { // the pivot is the fish position: the sprite's centre pixel lands on (cx, cy)
       const [p, a] = f, s = a.spriteSourceSize, src = a.sourceSize;
       ctx.drawImage(pages[p], a.frame.x, a.frame.y, a.frame.w, a.frame.h,
         s.x - (src.w >> 1), s.y - (src.h >> 1), a.frame.w, a.frame.h);
     } else {
-      const img = sprites.get(current.node);
+      const img = sprites.get(node);
       if (img) ctx.drawImage(img, -(img.width >> 1), -(img.height >> 1));
     }
     ctx.restore();
@@ -205,17 +240,25 @@
     ctx.drawImage(plate, 0, 0);
     drawLegal();
     drawGoals();
-    drawFish();
+    if (current.fish) current.fish.forEach(([node, , x, y, , turn]) => drawFish(x, y, turn, node)); // fish 0 at the bottom
+    else drawFish(current.x, current.y, current.rotation_deg || 0, current.node);
   }
 
   function updateHud(now) {
     if (now - lastHud < 250) return;
     lastHud = now;
-    hud.mode.textContent = state.mode === "nn" ? "neural network" : state.mode === "video" ? "video loop" : "-";
-    hud.mode.className = state.mode || "";
+    if (state.tank) {
+      const nn = state.fish.filter((f) => f.mode === "nn").length;
+      hud.mode.textContent = `video ${state.fish.length - nn} · nn ${nn}`;
+      hud.mode.className = nn ? "nn" : "video";
+    } else {
+      hud.mode.textContent = state.mode === "nn" ? "neural network" : state.mode === "video" ? "video loop" : "-";
+      hud.mode.className = state.mode || "";
+    }
     hud.fps.textContent = state.fps.toFixed(0);
-    hud.goals.textContent = state.goals.length
-      ? state.goals.map(([x, y]) => `(${x.toFixed(0)}, ${y.toFixed(0)})`).join(" ") : "none";
+    hud.goals.textContent = !state.goals.length ? "none" : state.tank
+      ? `${state.goals.length} open: ` + state.goals.map(([x, y, f]) => `fish ${f + 1} (${x.toFixed(0)}, ${y.toFixed(0)})`).join(" ")
+      : state.goals.map(([x, y]) => `(${x.toFixed(0)}, ${y.toFixed(0)})`).join(" ");
     if (now > noteUntil && state.note) { state.note = ""; hud.note.textContent = ""; }
   }
 
@@ -244,15 +287,37 @@
     return [Math.min(x1, Math.max(x0, x)), Math.min(y1, Math.max(y0, y))];
   }
 
-  canvas.addEventListener("click", (e) => {
-    if (!state.world) return;
+  function toWorld(e) {
     const r = canvas.getBoundingClientRect();
-    const cx = ((e.clientX - r.left) * canvas.width) / r.width, cy = ((e.clientY - r.top) * canvas.height) / r.height;
+    return [((e.clientX - r.left) * canvas.width) / r.width, ((e.clientY - r.top) * canvas.height) / r.height];
+  }
+
+  function legalPoint(cx, cy, what) { // a point inside the legal area; the page says where it moved one
     const [x, y] = clampToLegal(cx, cy);
     if (Math.hypot(x - cx, y - cy) > 0.5) {
-      note(`(${cx.toFixed(0)}, ${cy.toFixed(0)}) is outside the legal area: goal moved to its edge at (${x.toFixed(0)}, ${y.toFixed(0)})`);
+      note(`(${cx.toFixed(0)}, ${cy.toFixed(0)}) is outside the legal area: ${what} moved to its edge at (${x.toFixed(0)}, ${y.toFixed(0)})`);
     }
-    send({ type: "goal", x, y, queue: e.shiftKey });
+    return [x, y];
+  }
+
+  function feed(cx, cy) { // a tank: the k nearest fish swim to the food
+    const [x, y] = legalPoint(cx, cy, "food");
+    state.feeds += 1;
+    send({ type: "feed", x, y });
+  }
+
+  canvas.addEventListener("click", (e) => {
+    if (!state.world) return;
+    const [x, y] = legalPoint(...toWorld(e), "goal");
+    if (state.tank) send({ type: "goal", x, y, to: e.shiftKey ? "all" : "nearest" });
+    else send({ type: "goal", x, y, queue: e.shiftKey });
+    canvas.focus();
+  });
+  canvas.addEventListener("mousemove", (e) => { pointer = toWorld(e); });
+  canvas.addEventListener("contextmenu", (e) => { // right-click feeds a tank
+    if (!state.world || !state.tank) return;
+    e.preventDefault();
+    feed(...toWorld(e));
     canvas.focus();
   });
 
@@ -273,6 +338,11 @@
   }
 
   document.addEventListener("keydown", (e) => {
+    if (state.world && state.tank) {
+      if ((e.key === "f" || e.key === "F") && pointer) feed(...pointer);
+      else if (e.key === "Escape") note("in a tank a goal stays until a fish reaches it");
+      return;
+    }
     if (!state.world || state.x === null) return;
     if (e.key === "Escape") { send({ type: "clear" }); return; }
     const dir = ARROWS[e.key];
