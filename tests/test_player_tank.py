@@ -1,8 +1,6 @@
 """The player on a tank: N fish per viewer, a click to the nearest fish, shift-click to all, a feed to the k
 nearest; over the websocket and in headless Chromium (the page's own state polled, never a fixed sleep)."""
 import asyncio
-import json
-
 import cv2
 import numpy as np
 import pytest
@@ -13,7 +11,7 @@ from fishflow.app.tank_play import TankShow
 from fishflow.core import aquarium as aq
 from fishflow.core.geometry import unit_vector
 from test_aquarium import BODY, LEGAL, tank_of
-from test_player import Server, ask, click_at, connect, page_state
+from test_player import Server, ask, click_at, connect, page_state, played_for, wait_for
 
 FISH, S, FPS = 4, 31, 25.0
 COLOURS = [(40, 140, 255, 255), (60, 200, 60, 255), (200, 80, 200, 255), (30, 30, 220, 255)]
@@ -122,20 +120,6 @@ def browser(tmp_path_factory):
         yield driver
 
 
-def wait_for(driver, test, timeout=60.0):
-    """The page's state once ``test(state)`` holds (polled), or a failure naming the state after ``timeout``."""
-    from selenium.common.exceptions import TimeoutException
-    from selenium.webdriver.support.ui import WebDriverWait
-
-    try:
-        WebDriverWait(driver, timeout, 0.05).until(lambda d: test(page_state(d) or {}))
-    except TimeoutException:
-        st = page_state(driver) or {}
-        pytest.fail(f"the page did not get there in {timeout:.0f} s: " + json.dumps(
-            {k: st.get(k) for k in ("drawn", "played", "stalls", "goals", "reached", "errors", "fish")})[:1500])
-    return page_state(driver)
-
-
 @pytest.mark.browser
 def test_the_page_shows_every_fish_and_sends_clicks_and_feeds(tank_port, browser, tmp_path):
     from selenium.webdriver.common.action_chains import ActionChains
@@ -178,9 +162,6 @@ def test_the_page_shows_every_fish_and_sends_clicks_and_feeds(tank_port, browser
     assert not st["errors"] and st["mode"] is None
     browser.save_screenshot(str(tmp_path / "player_tank.png"))
     # a loose sanity bound only: the frame rate is measured by bench/player.py
-    t0 = page_state(browser)
-    st = wait_for(browser, lambda s: s["now"] - t0["now"] >= 2000)
-    rate = 1000 * (st["drawn"] - t0["drawn"]) / (st["now"] - t0["now"])
-    print(f"\ntank of {FISH} in Chromium: drawn {rate:.1f} fps over {(st['now'] - t0['now']) / 1000:.1f} s, "
-          f"stalls {st['stalls'] - t0['stalls']}; screenshot {tmp_path / 'player_tank.png'}")
+    st, rate = played_for(browser, 2.0)
+    print(f"\ntank of {FISH} in Chromium: drawn {rate:.1f} fps over 2 s; screenshot {tmp_path / 'player_tank.png'}")
     assert rate >= 2

@@ -14,11 +14,15 @@ are buffered, so it never falls behind and the server is never flooded. A goal t
 takes effect after the frames already buffered (at most ``lead_s`` seconds) have played.
 
 Fairness: the planners of all viewers run on one worker thread, a slice of at most
-``slice_frames`` frames at a time, the viewer whose served frames run out first (if played in
-real time) first, so a page playing along waits for at most one slice of another viewer,
-never for a long request of a fast one. And no viewer is served more than ``ahead_s`` seconds of frames ahead of
-real time (at the source rate, counted from its connection): a client pulling as fast as it
-can is answered at the pace of a page playing in real time, and cannot starve the others.
+``slice_frames`` frames of one fish at a time, the viewer whose served frames run out first (played in
+real time, the clock waiting where they ran out, as the page's does) first, so a page playing along waits
+for at most one slice of another viewer, never for a long request of a fast one, and a page that fell
+behind once is not then served before everyone else. A page that says how many frames it holds
+(``buffered``, as player.js does) is due when those run out, and is served before the viewers that do not
+say: when the server cannot keep up with everyone (a loaded machine), the pages being watched keep their
+frame rate and the clients that pull without playing take what is left. And no viewer holds more than
+``ahead_s`` seconds of frames not yet played: a client pulling as fast as it can is answered at the pace of
+a page playing in real time.
 
 Protocol (JSON text messages on ``/ws``)
 ---------------------------------------
@@ -28,7 +32,8 @@ server -> page, on connect:
     (``/atlas.json?v=<hash>``, Phaser 3 multi-page layout: frames named by node, on pages
     ``/atlas/<k>.png?v=<hash>``), or null when no node is packed
 page -> server:
-    ``{"type": "next", "n": int}``: the next ``n`` (1..max_frames) frames;
+    ``{"type": "next", "n": int, "buffered": int}``: the next ``n`` (1..max_frames) frames; ``buffered``
+    (optional) says how many frames the page holds not yet played (see Fairness);
     ``{"type": "goal", "x", "y", "queue": bool}``: replace the goals by (x, y), or append it
     when ``queue`` is true; ``{"type": "clear"}``: drop every goal.
 server -> page, answers:
@@ -158,8 +163,8 @@ def _number(msg, key):
     return float(v)
 
 
-_KEYS = {"next": {"n"}, "goal": {"x", "y", "queue"}, "clear": set()}
-_TANK_KEYS = {"next": {"n"}, "goal": {"x", "y", "to"}, "feed": {"x", "y"}}
+_KEYS = {"next": {"n", "buffered"}, "goal": {"x", "y", "queue"}, "clear": set()}
+_TANK_KEYS = {"next": {"n", "buffered"}, "goal": {"x", "y", "to"}, "feed": {"x", "y"}}
 
 
 def _parse(text, keys=_KEYS):
@@ -186,9 +191,11 @@ def _parse(text, keys=_KEYS):
 class _Fair:
     """The viewers' planner work on one thread, a slice at a time, earliest deadline first.
 
-    A viewer's deadline is when the frames it has been served would run out if it played them in real
-    time since it connected: a page playing along is due soon, a client that pulled ahead is not, so a
-    page asking for a few frames waits for at most one slice of another viewer's work.
+    A viewer's deadline is when the frames it has been served run out if it plays them in real time, its
+    clock waiting whenever it ran out (as the page's frame clock does): a page playing along is due soon,
+    a client that pulled ahead is not, so a page asking for a few frames waits for at most one slice of
+    another viewer's work. A viewer that ran out is due when it asked: a page that stalled once does not
+    then take every slice from the viewers that joined after it (its lag is not a debt the others pay).
     """
 
     def __init__(self, slice_frames, fps):
@@ -198,11 +205,16 @@ class _Fair:
         self.busy = False
 
     def _deadline(self, v):
-        return v.since + (v.served + len(v.job["rows"])) / self.fps
+        job = v.job
+        if job["buffered"] is not None:  # a page that says what it holds: due when that runs out
+            return 0, job["asked"] + (job["buffered"] + len(job["rows"])) / self.fps
+        return 1, max(v.runout, job["asked"]) + len(job["rows"]) / self.fps
 
-    async def play(self, viewer, n):
-        """The next ``n`` rows of ``viewer``'s planner, played in slices between the other viewers'."""
-        job = viewer.job = {"n": n, "rows": [], "done": asyncio.get_running_loop().create_future()}
+    async def play(self, viewer, n, buffered=None):
+        """The next ``n`` rows of ``viewer``'s planner, played in slices between the other viewers'; ``buffered``:
+        the frames the viewer says it holds (None: it does not say)."""
+        job = viewer.job = {"n": n, "rows": [], "asked": time.monotonic(), "buffered": buffered,
+                            "done": asyncio.get_running_loop().create_future()}
         self.ready.append(viewer)
         if not self.busy:
             self.busy = True
@@ -260,7 +272,7 @@ class _Viewer(tornado.websocket.WebSocketHandler):
             self.close(1011, "planner failed")
             return
         self.planner = planner
-        self.served, self.since = 0, time.monotonic()
+        self.served, self.runout = 0, time.monotonic()  # runout: when the frames served run out, played along
         H, W = np.asarray(w.plate).shape[:2]
         self._send({"type": "world", "width": W, "height": H, "fps": w.fps, "legal": list(w.legal),
                     "body_length": w.body_length, "max_goals": self.opts["max_goals"],
@@ -297,7 +309,10 @@ class _Viewer(tornado.websocket.WebSocketHandler):
                 n = msg.get("n")
                 if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= self.opts["max_frames"]:
                     raise BadMessage(f"'n' must be an integer in 1..{self.opts['max_frames']}; got {n!r}")
-                reply = await self._play(n)
+                b = msg.get("buffered")
+                if b is not None and (isinstance(b, bool) or not isinstance(b, int) or not 0 <= b <= 100_000):
+                    raise BadMessage(f"'buffered' must be an integer in 0..100000 (frames held); got {b!r}")
+                reply = await self._play(n, b)
             elif kind in ("goal", "feed") and self.world.fish:
                 reply = self._tank_goal(kind, _number(msg, "x"), _number(msg, "y"), msg.get("to", "nearest"))
             elif kind == "goal":
@@ -346,15 +361,15 @@ class _Viewer(tornado.websocket.WebSocketHandler):
         self.planner.set_goals([tuple(g) for g in goals])
         return {"type": "goals", "goals": self.goals, "gv": self.gv}
 
-    async def _play(self, n):
+    async def _play(self, n, buffered=None):
         """The next ``n`` frames, no sooner than real time allows, and the sprites this viewer lacks."""
-        # a viewer is served at most ahead_s seconds of frames ahead of the clock since it connected
-        early = (self.served + n - self.opts["ahead_s"] * self.world.fps) / self.world.fps \
-            - (time.monotonic() - self.since)
+        # a viewer holds at most ahead_s seconds of frames not yet played (played along, from its connection)
+        early = max(self.runout - time.monotonic(), 0.0) + n / self.world.fps - self.opts["ahead_s"]
         if early > 0:
             await asyncio.sleep(early)
-        rows = await self.fair.play(self, n)
+        rows = await self.fair.play(self, n, buffered)
         self.served += len(rows)
+        self.runout = max(self.runout, time.monotonic()) + len(rows) / self.world.fps
         if self.world.fish:
             return self._tank_frames(rows)
         frames, sprites = [], {}

@@ -17,7 +17,9 @@
     errors: [], pulls: [], low: 0, reconnects: 0, note: "",
     steer: null, // the fish's position when an arrow key last set a goal, that goal and the turn off the arrow
     wsBytes: 0, replies: [], atlasBytes: 0, atlasReady: null, // [bytes, frames, when] of each frames message
-    tank: false, fish: [], reached: 0, feeds: 0, answered: null, // a tank: each fish's {x, y, node, mode, heading}; goals reached so far
+    reachedAt: null, // the fish's position on the frame that last reached a goal, and frames played then
+    answered: null, // [gv, goals, frames played] of the server's last answer to a goal or a feed
+    tank: false, fish: [], reached: 0, feeds: 0, // a tank: each fish's {x, y, node, mode, heading}; goals reached; feeds sent
   };
   const sprites = new Map(); // node -> decoded Image, for nodes sent with the frames (null if it failed)
   const frames = new Map();  // node -> [page index, atlas frame]
@@ -41,7 +43,10 @@
 
   function setGoals(goals, gv, reached) {
     if (gv < state.gv) return; // an older list, from frames buffered before the last click
-    if (reached) state.reached += Math.max(0, state.goals.length - goals.length);
+    if (reached) { // the frame that reached it is the one playing now
+      state.reached += Math.max(0, state.goals.length - goals.length);
+      if (!current.fish) state.reachedAt = [current.x, current.y, state.played];
+    }
     state.goals = goals; state.gv = gv; state.goal = goals.length ? goals[0] : null;
   }
 
@@ -57,7 +62,8 @@
     state.low = Math.min(w.max_frames - step, Math.max(w.lead_frames - step, Math.ceil((1.5 * worst * w.fps) / 1000)));
     if (buffer.length > state.low) return;
     inflight = performance.now();
-    send({ type: "next", n: Math.min(w.max_frames, state.low + step - buffer.length) });
+    // the frames held go with it: the server serves the page before clients that pull without playing
+    send({ type: "next", n: Math.min(w.max_frames, state.low + step - buffer.length), buffered: buffer.length });
   }
 
   function addSprite(node, b64) {
@@ -120,7 +126,7 @@
       inflight = false;
       pull();
     } else if (msg.type === "goals") {
-      state.answered = [msg.gv, msg.goals]; // the server's answer to the last goal or feed
+      state.answered = [msg.gv, msg.goals, state.played]; // the server's answer to the last goal or feed, and when
       setGoals(msg.goals, msg.gv);
     } else if (msg.type === "error") {
       if (msg.request === "next") inflight = false;
