@@ -75,7 +75,7 @@ tasks:
       frames: features.frames
       motion: posture.motion
     params: [loops, distance.filter_m]
-    outputs: [loops, plot_map, plot_full, plot_gated, plot_arrows]
+    outputs: [loops, plot_map, plot_arrows]
   - id: position_table
     run: position_table
     inputs:
@@ -187,7 +187,7 @@ tasks:
       frames: koi_features.frames
       motion: koi_posture.motion
     params: [loops, distance.filter_m]
-    outputs: [loops, plot_map, plot_full, plot_gated, plot_arrows]
+    outputs: [loops, plot_map, plot_arrows]
   - id: koi_position_table
     run: position_table
     inputs:

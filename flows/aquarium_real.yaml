@@ -81,7 +81,7 @@ tasks:
       frames: zebra_features.frames
       motion: zebra_posture.motion
     params: [loops, distance.filter_m]
-    outputs: [loops, plot_map, plot_full, plot_gated, plot_arrows]
+    outputs: [loops, plot_map, plot_arrows]
   - id: zebra_position_table
     run: position_table
     inputs:
@@ -193,7 +193,7 @@ tasks:
       frames: koi_features.frames
       motion: koi_posture.motion
     params: [loops, distance.filter_m]
-    outputs: [loops, plot_map, plot_full, plot_gated, plot_arrows]
+    outputs: [loops, plot_map, plot_arrows]
   - id: koi_position_table
     run: position_table
     inputs:

@@ -47,7 +47,7 @@ tasks:
     inputs: {full: distance_map.full, gated: distance_map.gated, gate_order: distance_map.gate_order,
              knn: distance_map.knn, frames: features.frames, motion: posture.motion}
     params: [loops, distance.filter_m]
-    outputs: [loops, plot_map, plot_full, plot_gated, plot_arrows]
+    outputs: [loops, plot_map, plot_arrows]
   - id: position_table
     run: position_table
     inputs: {loops: loops.loops, motion: posture.motion}

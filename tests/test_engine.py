@@ -677,8 +677,19 @@ def test_dashboard_link_and_dask_keys_named_after_tasks(tmp_path):
     r = fishflow("run", "background", *SMALL, "--dashboard", store=store, check=0)
     assert "dask dashboard: http://127.0.0.1:" in r.stdout, r.stdout
     rec = json.loads(sorted((store / "runs").glob("*.json"))[-1].read_text())
-    report = Path(rec["dask_report"]).read_text()
+    assert rec["dask_report"] == f"runs/{rec['run']}-dask-report.html"  # relative to the store
+    report = (store / rec["dask_report"]).read_text()
     assert "source" in report and "background" in report
+    # a copy of the store (the original gone) links its own copy of the report
+    import re
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(store, copy)
+    shutil.rmtree(store)
+    page = Path(fishflow("report", store=copy, check=0).stdout.strip().rpartition("report: ")[2])
+    href = re.search(r'href="([^"]*-dask-report\.html)"', page.read_text()).group(1)
+    assert not Path(href).is_absolute() and (page.parent / href).resolve() == (copy / rec["dask_report"]).resolve()
 
 
 def test_flow_params_keys_are_checked(tmp_path):

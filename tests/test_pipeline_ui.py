@@ -38,7 +38,7 @@ def test_report_of_the_default_run_renders(synthetic_store, browser, tmp_path): 
     for fig in ("posture_plot_area.png", "posture_plot_mode.png", "distance_map_full.png", "loops_plot_map.png",
                 "position_table_plot.png", "train_model_plot_loss.png", "plan_plot.png", "render.gif"):
         assert fig in names.split(), (fig, names)
-    assert "loops_plot_full.png" not in names  # the same map as distance_map_full.png
+    assert not any(n.startswith("loops_plot_full") for n in names.split())  # Fig. 5a is distance_map_full.png
     height = browser.execute_script("return document.documentElement.scrollHeight")
     browser.set_window_size(1280, min(int(height) + 200, 8000))
     browser.save_screenshot(str(tmp_path / "report_default_run.png"))

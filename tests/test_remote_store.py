@@ -80,8 +80,8 @@ def test_flow_on_s3_store_with_separate_workers(s3, tmp_path):
         assert_same_outputs(ca, local.committed(tid, key))
     # the run record and the dask performance report are in the bucket
     rec = remote.runs()[-1]
-    assert rec["status"] == "ok" and rec["dask_report"].startswith("s3://fish/run1/runs/")
-    assert remote.fs.exists(rec["dask_report"])
+    assert rec["status"] == "ok" and rec["dask_report"] == f"runs/{rec['run']}-dask-report.html"  # in the store
+    assert remote.has_file(rec["dask_report"]) and remote.fs.exists(remote.file_location(rec["dask_report"]))
     # nothing changed: every task cached, no cluster needed; status reads the refs from the bucket
     again = fishflow("run", "sprites", *SMALL, "--scheduler", "tcp://127.0.0.1:9", store=url, env=s3, check=0)
     assert "none needed" in again.stdout and " ran" not in again.stdout.replace("0 ran", ""), again.stdout

@@ -91,7 +91,7 @@ def run(tmp_path):
               "tasks": [{"id": i, "key": k * 24, "status": s, "seconds": sec, "reason": why,
                          "metrics": store.committed(i, k * 24).meta["metrics"] if s != "not run" else {}}
                         for i, k, s, sec, why in tasks],
-              "dask_report": str(dask)}
+              "dask_report": f"runs/{RUN}-dask-report.html"}  # relative to the store, as the run writes it
     store.write_run(RUN, record)
     return store, record
 
@@ -180,7 +180,7 @@ def test_report_holds_every_figure_table_and_missing_piece(run):
     assert ["segment.threshold", "25", "yes"] in params and ["track.gate_px", "30.0", ""] in params
 
     dask = next(h for h in page.links if h.endswith("-dask-report.html"))
-    assert (path.parent / dask).resolve() == Path(record["dask_report"]).resolve()
+    assert (path.parent / dask).resolve() == Path(store.run_path(RUN, "-dask-report.html")).resolve()
     # data is escaped: the reason and the parameter value appear as text, never as markup
     assert "<script>" not in text and "<b>dark" not in text
     assert "&lt;script&gt;alert(1)&lt;/script&gt;" in text and "&lt;b&gt;dark&lt;/b&gt;" in text
@@ -203,6 +203,14 @@ def test_a_copied_store_keeps_its_dask_link(run, tmp_path):
     assert "not in this store" not in page.read_text()
 
 
+def test_an_older_record_naming_the_dask_report_by_its_full_path_still_links_it(run):
+    store, record = run
+    record = dict(record, dask_report=str(store.run_path(RUN, "-dask-report.html")))
+    page = build_report(store, record, _flow())
+    dask = next(h for h in _parse(page).links if h.endswith("-dask-report.html"))
+    assert not Path(dask).is_absolute() and (page.parent / dask).resolve() == store.run_path(RUN, "-dask-report.html")
+
+
 @pytest.mark.parametrize("value, shown", [(1.042e4, "10,420"), (float("nan"), "none"),
                                           (0.9, "0.9"), (1.25, "1.25"), (3.7376496, "3.738"), (0.0123456, "0.01235"),
                                           (2844, "2,844"), (0.0, "0"), (1e-5, "1.000e-05"), (-0.0663, "-0.0663"),
@@ -214,23 +222,23 @@ def test_numbers_are_shown_for_people(value, shown):
 
 
 def test_the_same_map_is_shown_once(run):
-    """The loops task's full and gated maps with loops marked repeat distance_map's figures: the page shows
-    each map once (Fig. 5a, 5b, and 5c the filtered map), and the captions carry the figures' numbers."""
+    """Each map once (Fig. 5a, 5b, and 5c the filtered map with the loops), the captions carrying the figures'
+    numbers."""
     store, record = run
     for key, tid, names in (("1" * 24, "distance_map", ("png_full", "png_gated")),
-                            ("2" * 24, "loops", ("plot_map", "plot_full", "plot_gated"))):
+                            ("2" * 24, "loops", ("plot_map",))):
         _commit(store, tid, key, lambda s, names=names: [s.write_bytes(n, _png(k), kind="png")
                                                           for k, n in enumerate(names)], {})
         record["tasks"].append({"id": tid, "key": key, "status": "ran", "seconds": 1.0, "metrics": {}})
     flow = _flow()
     flow.tasks["distance_map"] = FlowTask("distance_map", "distance_map", {}, (), ("png_full", "png_gated"))
-    flow.tasks["loops"] = FlowTask("loops", "loops", {}, (), ("plot_map", "plot_full", "plot_gated"))
+    flow.tasks["loops"] = FlowTask("loops", "loops", {}, (), ("plot_map",))
     page = _parse(build_report(store, record, flow))
     maps = [c for c in page.captions if "map" in c]
     assert maps == ["Fig. 5a distance map D, Eq. 5 (darker: more alike) distance_map.png_full",
                     "Fig. 5b gated map, Eq. 6 (white: pairs the gate skips) distance_map.png_gated",
                     "Fig. 5c filtered map with the loops kept (red circles) loops.plot_map"], maps
-    assert "loops_plot_full.png" not in page.imgs and "distance_map_full.png" in page.imgs
+    assert page.imgs.count("distance_map_full.png") == 1 and "loops_plot_map.png" in page.imgs
 
 
 def test_every_metric_of_a_run_has_a_meaning_and_a_unit(synthetic_store):

@@ -41,8 +41,6 @@ CAPTIONS = {
     "distance_map.png_full": "Fig. 5a distance map D, Eq. 5 (darker: more alike)",
     "distance_map.png_gated": "Fig. 5b gated map, Eq. 6 (white: pairs the gate skips)",
     "loops.plot_map": "Fig. 5c filtered map with the loops kept (red circles)",
-    "loops.plot_full": "Fig. 5a distance map D with the loops kept",
-    "loops.plot_gated": "Fig. 5b gated map with the loops kept",
     "loops.plot_arrows": "Fig. 7a loop displacements",
     "position_table.plot": "Fig. 7 position table displacements",
     "train_model.plot_loss": "Fig. 10 training error",
@@ -52,10 +50,6 @@ CAPTIONS = {
     "render.gif": "Its GIF preview",
     "synth_db.sheet": "Synthetic fish database: the median-area image of each swimming mode and heading",
 }
-# Figures left out of the page because another one shows the same thing: the full and gated maps with the
-# loops marked repeat Fig. 5a and 5b, and the loops are drawn on Fig. 5c. They stay in the store
-# (``fishflow export loops.plot_full --out FILE.png``).
-REPEATS = {"loops.plot_full": "distance_map.png_full", "loops.plot_gated": "distance_map.png_gated"}
 # Table outputs shown as a preview of their first rows.
 TABLES = {"position_table.table": "Position table (loops by quadrant of displacement)"}
 TABLE_HELP = {"position_table.table": "Each transition endpoint and the next one that playing on reaches (every "
@@ -380,12 +374,8 @@ def _run_page(store, record, flow, out: Path) -> None:
 
     body.append("<h2 id=\"figures\">Figures</h2>")
     figures, media = [], []
-    shown = {f"{_run_name(flow, tid) or tid}.{name}" for tid, obj in committed.items()
-             for name in obj.meta.get("outputs", {})}
     for tid, obj in committed.items():
         for name, kind in obj.meta.get("outputs", {}).items():
-            if REPEATS.get(f"{_run_name(flow, tid) or tid}.{name}") in shown:
-                continue
             if kind == "png":
                 src = _copy_output(obj, tid, name, kind, out)
                 figures.append(f"<figure><a href=\"{_e(src)}\" title=\"full size\"><img src=\"{_e(src)}\" "

@@ -20,7 +20,8 @@ from .setup import _runner_for, _setup, _store
 @contextlib.contextmanager
 def _dask_report(runner, store, run_id):
     """Record a dask performance report of the run into ``runs/<run>-dask-report.html``; yields a list
-    that holds the report's location once it is stored (written locally, then put in the store)."""
+    that holds the report's path in the store (relative to it, so a copied or moved store still finds it)
+    once it is stored (written locally, then put in the store)."""
     stored: list[str] = []
     if runner.client is None:
         yield stored
@@ -55,7 +56,9 @@ def _dask_report(runner, store, run_id):
         finally:
             if os.path.exists(local):
                 try:
-                    stored.append(store.put_file(local, f"runs/{run_id}-dask-report.html"))
+                    rel = f"runs/{run_id}-dask-report.html"
+                    store.put_file(local, rel)
+                    stored.append(rel)
                 except Exception as e:
                     if not failed or io_cause(e) is None:
                         raise  # a failed run's own error (most likely the same store) is the one to report

@@ -157,7 +157,7 @@ def distance_map(ctx):
 
 
 @task("loops", inputs=("full", "gated", "gate_order", "knn", "frames", "motion"),
-      outputs={"loops": "table", "plot_map": "png", "plot_full": "png", "plot_gated": "png", "plot_arrows": "png"},
+      outputs={"loops": "table", "plot_map": "png", "plot_arrows": "png"},
       sections=("loops", "distance"))
 def loops_task(ctx):
     """Video loops: local minima of the filtered jump cost under a threshold, with the future cost."""
@@ -207,10 +207,6 @@ def loops_task(ctx):
     marks = np.stack([at(table["end"]) + 1, at(table["start"])], axis=1)
     ctx.out.write_bytes("plot_map", plots.map_png(Dp, title=f"Filtered map with the {n} loops kept (Fig. 5c)",
                                                   marks=marks))
-    ctx.out.write_bytes("plot_full", plots.map_png(D, title=f"Distance map, Eq. 5, with {n} loops (Fig. 5a)",
-                                                   marks=marks))
-    ctx.out.write_bytes("plot_gated", plots.map_png(G, title=f"Gated map, Eq. 6, with {n} loops (Fig. 5b)",
-                                                    marks=marks))
     ctx.out.write_bytes("plot_arrows", plots.arrows_png(dx[loop], dy[loop], title="Loop displacements (Fig. 7a)"))
 
 
@@ -299,8 +295,7 @@ def _knn_loops(ctx, p, dp, knn, frames):
     img, step = _table_image(knn["index"], knn["cost"])
     what = "gated, filtered" if p.use_gate else "filtered"
     title = f"kNN table ({what}) with {len(table['id'])} transitions (Fig. 5): cheapest per {step} x {step} cells"
-    for name in ("plot_map", "plot_full", "plot_gated"):
-        ctx.out.write_bytes(name, plots.map_png(img, extent=n, marks=marks / step, title=title))
+    ctx.out.write_bytes("plot_map", plots.map_png(img, extent=n, marks=marks / step, title=title))
     ctx.out.write_bytes("plot_arrows", plots.arrows_png(dx[loop], dy[loop], title="Loop displacements (Fig. 7a)"))
 
 
