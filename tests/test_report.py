@@ -359,6 +359,76 @@ def test_sweep_report_over_two_axes_one_categorical(tmp_path):
     assert Image.open(path.parent / "metric-0.png").size == (840, 320)  # one panel per swept parameter
 
 
+def _tank_store(tmp_path):
+    """A tank of two sources, as the aquarium flow stores it: source 0's two fish swim where its source fish
+    swam (its positions, mapped onto the tank), source 1's two stay in the top-left corner although its
+    source fish went everywhere."""
+    store = Store(tmp_path / "store")
+    rng = np.random.default_rng(0)
+    W, H, T = 640, 480, 400
+
+    def motion(x, y):
+        n = len(x)
+        return {"frame": np.arange(n), "x": x, "y": y, "valid": np.ones(n, bool), "length": np.full(n, 40.0),
+                "displacement": np.full(n, 3.0), "turn_deg": np.zeros(n), "heading_deg": np.zeros(n)}
+
+    a = motion(rng.uniform(100, 300, T), rng.uniform(100, 250, T))  # a fish that kept to one part of its clip
+    b = motion(rng.uniform(0, W, T), rng.uniform(0, H, T))
+    legal = (12.0, 12.0, W - 12.0, H - 12.0)  # aquarium.legal_margin 0.3 of a 40 px fish
+    u, v = (a["x"] - a["x"].min()) / np.ptp(a["x"]), (a["y"] - a["y"].min()) / np.ptp(a["y"])
+    ax, ay = legal[0] + u * (legal[2] - legal[0]), legal[1] + v * (legal[3] - legal[1])
+    play = {"frame": np.repeat(np.arange(T), 4), "fish": np.tile(np.arange(4), T), "source": np.tile([0, 0, 1, 1], T)}
+    xs, ys = np.empty((T, 4)), np.empty((T, 4))
+    xs[:, 0], ys[:, 0], xs[:, 1], ys[:, 1] = ax, ay, ax[::-1], ay[::-1]
+    xs[:, 2:], ys[:, 2:] = rng.uniform(20, 120, (T, 2)), rng.uniform(20, 100, (T, 2))
+    play["x"], play["y"] = xs.ravel(), ys.ravel()
+    goals = {"id": np.arange(2), "x": np.array([200.0, 400.0]), "y": np.array([150.0, 300.0]),
+             "fish": np.array([0, 2]), "given": np.array([10, 50]), "reached": np.array([40, -1])}
+    plate = np.full((H, W, 3), 200, np.uint8)
+    commits = [("source", "a", lambda s: s.write_json("info", {"width": W, "height": H, "fps": 25.0})),
+               ("koi_source", "b", lambda s: s.write_json("info", {"width": W, "height": H, "fps": 25.0})),
+               ("background", "c", lambda s: s.write_array("plate", plate)),
+               ("posture", "d", lambda s: s.write_table("motion", a)),
+               ("koi_posture", "e", lambda s: s.write_table("motion", b)),
+               ("aquarium", "f", lambda s: (s.write_table("play", play), s.write_table("goals", goals)))]
+    for tid, k, write in commits:
+        _commit(store, tid, k * 24, write, {})
+    t = lambda tid, run, ins, outs: FlowTask(tid, run, ins, (), tuple(outs))  # noqa: E731
+    flow = Flow("flows/aquarium.yaml", {
+        "source": t("source", "source", {}, ["info"]), "koi_source": t("koi_source", "source", {}, ["info"]),
+        "background": t("background", "background", {}, ["plate"]),
+        "posture": t("posture", "posture", {}, ["motion"]), "koi_posture": t("koi_posture", "posture", {}, ["motion"]),
+        "aquarium": t("aquarium", "aquarium", {"motion": ("posture.motion", "koi_posture.motion"),
+                                                "info": ("source.info", "koi_source.info")}, ["play", "goals"]),
+        "tank_render": t("tank_render", "tank_render", {"plate": "background.plate"}, ["mp4"])})
+    record = {"run": RUN, "command": "run", "status": "ok", "started": 1767225600.0, "seconds": 1.0,
+              "params": {"aquarium": {"legal_margin": 0.3}, "segment": {"roi": None}},
+              "tasks": [{"id": tid, "key": k * 24, "status": "ran", "seconds": 1.0} for tid, k, _ in commits]}
+    return store, record, flow
+
+
+def test_a_run_with_a_tank_shows_its_paths_and_occupancy_against_the_sources(tmp_path):
+    store, record, flow = _tank_store(tmp_path)
+    path = build_report(store, record, flow)
+    page = _parse(path)
+    assert "tank_paths.png" in page.imgs and "tank_occupancy.png" in page.imgs
+    for name in ("tank_paths.png", "tank_occupancy.png"):
+        assert Image.open(path.parent / name).size[0] >= 1000  # drawn for the page's width, not shrunk into it
+    paths = next(c for c in page.captions if "path in its own colour" in c)
+    assert "4 fish; goals handed out: 2, reached: 1" in paths and "legal area." in paths
+    occ = next(c for c in page.captions if "Where the fish spend their time" in c)
+    shares = dict(re.findall(r"\((\w+)\): (\d\.\d\d)", occ.partition("Overlap")[2]))
+    print(f"\noccupancy overlap with the source: {shares}")
+    assert float(shares["posture"]) >= 0.8 > 0.3 >= float(shares["koi_posture"])
+
+
+def test_a_tank_whose_sources_are_gone_says_so(tmp_path):
+    store, record, flow = _tank_store(tmp_path)
+    record["tasks"] = [t for t in record["tasks"] if t["id"] != "koi_posture"]
+    text = build_report(store, record, flow).read_text()
+    assert "The run has a tank, but its sources&#x27; motion tables" in text and "tank_paths.png" not in text
+
+
 # ------------------------------------------------------------------ in the browser
 @pytest.fixture(scope="module")
 def browser(tmp_path_factory):

@@ -29,6 +29,7 @@ from matplotlib.patches import Patch
 
 from ..errors import FishflowError
 from . import dagdraw
+from .report_tank import tank_section
 
 __all__ = ["CAPTIONS", "TABLES", "build_report", "build_sweep_report"]
 
@@ -46,6 +47,10 @@ CAPTIONS = {
     "train_model.plot_loss": "Fig. 10 training error",
     "nn_play.plot": "Fig. 11 NN play",
     "plan.plot": "Fig. 12 hybrid play",
+    "aquarium.plot": "The tank as the aquarium task drew it: each fish's path and the occupancy (the tank section "
+                     "below sets them against the sources)",
+    "tank_render.mp4": "The tank rendered on the clean plate, every fish in a fixed depth order (H.264)",
+    "tank_render.gif": "Its GIF preview",
     "render.mp4": "The hybrid play rendered on the clean tank (H.264)",
     "render.gif": "Its GIF preview",
     "synth_db.sheet": "Synthetic fish database: the median-area image of each swimming mode and heading",
@@ -68,6 +73,7 @@ td,th{border:1px solid #ccc;padding:2px 8px;text-align:left;vertical-align:top}
 th{background:#f2f2f2} td.num{text-align:right;font-family:monospace}
 figure{display:inline-block;margin:.5em 1em .5em 0;vertical-align:top}
 figure img,figure video{max-width:560px;max-height:480px;border:1px solid #ddd}
+figure.wide{display:block} figure.wide img{max-width:100%;max-height:none}
 figcaption{font-size:.9em;margin-top:.3em} .src{color:#777;font-family:monospace}
 .missing{color:#8a5a00;background:#fff6e0;padding:.3em .6em;border-left:3px solid #e0a800}
 .dag img{max-width:100%} pre{background:#f7f7f7;padding:.5em;overflow:auto}
@@ -392,6 +398,7 @@ def _run_page(store, record, flow, out: Path) -> None:
                 media.append(f"<figure>{tag}<figcaption>{_e(_caption(flow, tid, name))} "
                              f"<span class=\"src\">{_e(tid)}.{_e(name)}</span></figcaption></figure>")
     body += figures or [_missing("No task of this run produced a figure.")]
+    body += tank_section(record, flow, committed, out, _e)
     absent = [t for tid, t in tasks.items() if tid not in committed]
     for t in absent:
         expected = [c for k, c in CAPTIONS.items()
