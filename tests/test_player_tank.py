@@ -165,3 +165,58 @@ def test_the_page_shows_every_fish_and_sends_clicks_and_feeds(tank_port, browser
     st, rate = played_for(browser, 2.0)
     print(f"\ntank of {FISH} in Chromium: drawn {rate:.1f} fps over 2 s; screenshot {tmp_path / 'player_tank.png'}")
     assert rate >= 2
+
+
+# ---- a tank from a finished run of flows/aquarium.yaml ----------------------------------------------------
+
+def test_play_on_an_aquarium_flow_that_has_not_run_says_what_to_run(tmp_path):
+    from conftest import fishflow
+    from fishflow.store import Store
+
+    Store(tmp_path / "store")  # a store where nothing ran
+    p = fishflow("play", "--flow", "flows/aquarium.yaml", "--port", "0", store=tmp_path / "store")
+    assert p.returncode == 2, p.stdout + p.stderr
+    assert "has not run with these parameters: run 'fishflow run aquarium --flow flows/aquarium.yaml'" in p.stderr
+
+
+@pytest.fixture(scope="module")
+def aquarium_store(tmp_path_factory):
+    """flows/aquarium.yaml (the dark fish and the koi) on 400-frame clips, through ``aquarium``."""
+    from conftest import fishflow
+
+    store = tmp_path_factory.mktemp("aquarium") / "store"
+    fishflow("run", "aquarium", "--flow", "flows/aquarium.yaml", "-S", "synthetic.frames=400",
+             "-S", "aquarium.fish=2", "-S", "aquarium.frames=20", store=store, check=0, timeout=900)
+    return store
+
+
+@pytest.mark.slow
+def test_the_player_of_an_aquarium_run_shows_each_sources_fish_with_its_own_sprites(aquarium_store):
+    from fishflow.app.cli import build_parser
+    from fishflow.app.setup import _setup
+    from fishflow.app.world import load_world
+
+    args = build_parser().parse_args(["play", "--flow", "flows/aquarium.yaml", "-S", "synthetic.frames=400",
+                                      "-S", "aquarium.fish=4", "--store", str(aquarium_store)])
+    world = load_world(*(_setup(args, store="e")[i] for i in (3, 0, 2)))  # four fish over a run of two
+    assert world.fish == 4 and world.plate.shape == (480, 640, 3)
+    assert {n.partition("/")[0] for n in world.nodes} == {"0", "1"}  # both sources' sprites, told apart
+    dark, koi = (world.sprite(next(n for n in world.nodes if n.startswith(f"{k}/v:"))) for k in (0, 1))
+    server = Server(world)
+    try:
+        async def run():
+            conn, hello = await connect(server.port)
+            frames = (await ask(conn, {"type": "next", "n": 8}))["frames"]
+            conn.close()
+            return hello, frames
+
+        hello, frames = asyncio.run(run())
+    finally:
+        server.stop()
+    assert hello["fish"] == 4 and hello["atlas"]
+    names = [f[0] for f in frames[0]["fish"]]
+    assert [n.partition("/")[0] for n in names] == ["0", "0", "1", "1"]  # dealt to the sources in turn
+    assert all(n in set(world.nodes) for fr in frames for n in (f[0] for f in fr["fish"]))
+    # the dark fish and the koi look different: their sprites are their own
+    mean = lambda s: s[..., :3][s[..., 3] > 0].mean()  # noqa: E731
+    assert abs(mean(dark) - mean(koi)) > 20
