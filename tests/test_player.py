@@ -742,3 +742,44 @@ def test_a_new_viewer_of_the_real_clip_gets_about_a_row_per_frame(real_store):
         for k, (m, mean, a) in figures.items()))
     assert figures["atlas"][0] <= 1000 and figures["atlas"][1] <= 1000
     assert figures["sprites with the frames"][0] > 1000  # what the atlas saves: the measure sees the difference
+
+
+class _FakeViewer:
+    """A viewer for the planner scheduler alone: its slices are logged, its frames are numbers."""
+
+    def __init__(self, name, log, runout):
+        from types import SimpleNamespace
+
+        self.name, self.log, self.runout, self.closed = name, log, runout, False
+        self.world = SimpleNamespace(fish=0)
+
+    def step_rows(self, k):
+        self.log.append(self.name)
+        return list(range(k))
+
+
+def _slices(*asks):
+    """The order in which ``_Fair`` (2 frames a slice at 25 fps) plays the slices of ``asks``: (viewer, n,
+    buffered), asked in that order."""
+    from fishflow.app.player import _Fair
+
+    async def run():
+        fair = _Fair(2, 25.0)
+        await asyncio.gather(*(fair.play(v, n, b) for v, n, b in asks))
+        fair.pool.shutdown()
+
+    asyncio.run(run())
+    return asks[0][0].log
+
+
+def test_a_page_that_says_what_it_holds_goes_before_a_client_that_pulls_without_playing():
+    log, now = [], time.monotonic()
+    bulk, page = _FakeViewer("bulk", log, now - 5.0), _FakeViewer("page", log, now)  # the client fell behind
+    assert _slices((bulk, 8, None), (page, 4, 0)) == ["page", "page", "bulk", "bulk", "bulk", "bulk"]
+
+
+def test_a_viewer_that_fell_behind_once_takes_turns_with_the_others():
+    """Its lag is not a debt the viewers after it pay: the two interleave, slice by slice."""
+    log, now = [], time.monotonic()
+    old, new = _FakeViewer("old", log, now - 30.0), _FakeViewer("new", log, now)
+    assert _slices((old, 8, None), (new, 8, None)) == ["old", "new"] * 4
