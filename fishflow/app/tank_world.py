@@ -93,11 +93,11 @@ def tank_world(sources, plate, ap, pp, *, delta, rotation, roi=None, feed_k=3):
         Fish a feed draws.
     """
     seeds = itertools.count(int(ap.seed))
-    first = {}
+    first, shared = {}, {}  # shared: each source's graph, index and body capsules, for every viewer's tank
 
     def build(seed):
         fish, wanders, body, legal = build_tank(sources, _Seeded(ap, seed), pp, delta=delta, rotation=rotation,
-                                                roi=roi)
+                                                roi=roi, shared=shared)
         try:
             aq.place(fish, wanders, np.random.default_rng(seed), clearance=2 * ap.margin)
         except ValueError as e:

@@ -50,10 +50,12 @@ def _events(ap, legal, frames):
     return events
 
 
-def build_tank(sources, ap, pp, *, delta, rotation, roi=None):
+def build_tank(sources, ap, pp, *, delta, rotation, roi=None, shared=None):
     """The tank's swimmers, wanders and body lengths from each source's loaded inputs (``SOURCE_INPUTS``;
     ``rgba`` and ``db`` as arrays): one play index per source, shared by its fish. The tank is the first
-    source's frame (its ``roi``) less ``legal_margin`` body lengths of the largest fish.
+    source's frame (its ``roi``) less ``legal_margin`` body lengths of the largest fish. ``shared``: a dict
+    that keeps each source's graph, index and body capsules for the next tank built from the same sources
+    (the player builds one per viewer).
 
     Returns
     -------
@@ -70,12 +72,16 @@ def build_tank(sources, ap, pp, *, delta, rotation, roi=None):
     fish, wanders, body = [], [], []
     for k, (s, n) in enumerate(zip(sources, counts)):
         motion, db_table = s["motion"], s["db_table"]
-        G = gr.from_arrays(s["graph"])
         length, speeds, turn = gl.motion_limits(motion)
-        index = PlayIndex(G, motion, s["loops"], s["table"], db_table=db_table, horizon=pp.horizon,
-                          max_turn_deg=pp.max_turn_deg, rotation=rotation)
-        caps_v = aq.body_capsules(s["rgba"], np.asarray(motion["heading_deg"], float))
-        caps_d = aq.body_capsules(s["db"], np.asarray(db_table["heading_deg"], float))
+        if shared is None or k not in shared:
+            G = gr.from_arrays(s["graph"])
+            index = PlayIndex(G, motion, s["loops"], s["table"], db_table=db_table, horizon=pp.horizon,
+                              max_turn_deg=pp.max_turn_deg, rotation=rotation)
+            caps = (G, index, aq.body_capsules(s["rgba"], np.asarray(motion["heading_deg"], float)),
+                    aq.body_capsules(s["db"], np.asarray(db_table["heading_deg"], float)))
+            if shared is not None:
+                shared[k] = caps
+        G, index, caps_v, caps_d = shared[k] if shared is not None else caps
         valid = np.asarray(motion["valid"], bool)
         mx, my = np.asarray(motion["x"], float)[valid], np.asarray(motion["y"], float)[valid]
         box = (float(mx.min()), float(my.min()), float(mx.max()), float(my.max()))
