@@ -211,19 +211,23 @@
       });
       return;
     }
-    // a tank: each fish's way through its own goals in turn; one mark per place, with the fish that go there
-    const prev = new Map(), at = new Map();
+    // a tank: each fish's way through its own goals in turn; one label per place (goals within two body
+    // lengths of its first, as a feed's ring is), naming the fish that go there
+    const prev = new Map(), marks = [], reach = 2 * state.world.body_length;
     state.goals.forEach(([gx, gy, fish]) => {
       const f = state.fish[fish], first = !prev.has(fish);
       drawLine(prev.get(fish) || (f ? [f.x, f.y] : [gx, gy]), [gx, gy], first);
       prev.set(fish, [gx, gy]);
-      const key = `${Math.round(gx)},${Math.round(gy)}`;
-      if (!at.has(key)) at.set(key, { x: gx, y: gy, fish: [], strong: false });
-      const m = at.get(key);
-      m.fish.push(fish + 1); m.strong = m.strong || first;
+      let m = marks.find((q) => Math.hypot(q.x - gx, q.y - gy) <= reach);
+      if (!m) marks.push(m = { x: gx, y: gy, fish: [], strong: false, at: [] });
+      if (!m.fish.includes(fish + 1)) m.fish.push(fish + 1);
+      m.strong = m.strong || first; m.at.push([gx, gy]);
     });
     const n = state.fish.length;
-    at.forEach((m) => goalMark(m.x, m.y, m.fish.length === n && n > 1 ? "all fish" : `fish ${m.fish.join(", ")}`, m.strong));
+    marks.forEach((m) => {
+      m.at.slice(1).forEach(([gx, gy]) => goalMark(gx, gy, "", m.strong));
+      goalMark(m.x, m.y, m.fish.length === n && n > 1 ? "all fish" : `fish ${m.fish.sort((a, b) => a - b).join(", ")}`, m.strong);
+    });
   }
 
   function drawFish(x, y, turn, node) {
