@@ -23,6 +23,7 @@ import argparse
 import asyncio
 import json
 import os
+import signal
 import statistics
 import subprocess
 import sys
@@ -75,8 +76,9 @@ async def realtime_puller(port, seconds, opened):
     opened.append(time.monotonic())
     fps, lead, most = hello["fps"], hello["lead_frames"], hello["max_frames"]
     got, under, t0 = 0, 0, time.perf_counter()
-    while (el := time.perf_counter() - t0) < seconds:
-        if got < int(el * fps):
+    start = t0  # t0 is its play clock, which waits where it ran out; start is the wall clock
+    while time.perf_counter() - start < seconds:
+        if got < int((time.perf_counter() - t0) * fps):
             under += 1
             t0 = time.perf_counter() - got / fps
         need = int((time.perf_counter() - t0) * fps) + lead - got
@@ -88,7 +90,7 @@ async def realtime_puller(port, seconds, opened):
         msg = json.loads(await conn.read_message())
         got += len(msg.get("frames", []))
     conn.close()
-    return got / seconds, under
+    return got / (time.perf_counter() - start), under
 
 
 def fast_clients(driver, port, fps, seconds):
@@ -146,7 +148,10 @@ def main(argv=None):
     ap.add_argument("--store", help="a store where flows/aquarium.yaml ran (default: the hand-made tank)")
     ap.add_argument("--flow", default="flows/aquarium.yaml")
     ap.add_argument("--only", choices=("fish", "fair", "tank"), action="append")
+    ap.add_argument("--one-viewer", action="store_true", help="a tank with one viewer only (not also with four)")
     args = ap.parse_args(argv)
+    # a kill runs the clean-up (browser and server stop) instead of leaving Chromium behind
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(1))
     only = set(args.only or ("fish", "fair", "tank"))
     print(load(), flush=True)
     with tempfile.TemporaryDirectory() as tmp, headless_chromium(tmp, (900, 700)) as driver:
@@ -169,7 +174,8 @@ def main(argv=None):
                 open_page(driver, server.port)
                 print(f"{label}: world and atlas ready in {time.perf_counter() - t0:.1f} s", flush=True)
                 show(f"{label}, 1 viewer", world.fps, *watch(driver, args.seconds))
-                four_viewers(driver, server.port, world.fps, args.seconds, label)
+                if not args.one_viewer:
+                    four_viewers(driver, server.port, world.fps, args.seconds, label)
             finally:
                 server.stop()
     print(load(), flush=True)

@@ -606,9 +606,9 @@ async def realtime_viewer(port, goal, seconds):
     lead, fps, most = hello["lead_frames"], hello["fps"], hello["max_frames"]
     step = -(-lead // 3)
     received, rtts, underruns, last, best = 0, [], 0, None, math.inf
-    t0 = time.perf_counter()
-    while (el := time.perf_counter() - t0) < seconds:
-        played = int(el * fps)
+    t0 = start = time.perf_counter()  # t0: its frame clock, which waits where it ran out; start: the wall clock
+    while time.perf_counter() - start < seconds:
+        played = int((time.perf_counter() - t0) * fps)
         if received < played:  # the frame clock waits, as the page's does
             underruns += 1
             t0 = time.perf_counter() - received / fps
@@ -616,7 +616,8 @@ async def realtime_viewer(port, goal, seconds):
         low = min(most - step, max(lead - step, math.ceil(1.5 * max(rtts[-20:], default=0) * fps / 1000)))
         if received - played <= low:
             t = time.perf_counter()
-            rep = await ask(conn, {"type": "next", "n": min(most, low + step - (received - played))})
+            rep = await ask(conn, {"type": "next", "n": min(most, low + step - (received - played)),
+                                   "buffered": received - played})  # what it holds, as the page says
             rtts.append(1000 * (time.perf_counter() - t))
             received += len(rep["frames"])
             last = rep["frames"][-1]
@@ -624,7 +625,8 @@ async def realtime_viewer(port, goal, seconds):
         else:
             await asyncio.sleep(0.5 / fps)
     conn.close()
-    return {"fps": received / seconds, "frames": received, "rtt": rtts, "underruns": underruns, "last": last,
+    return {"fps": received / (time.perf_counter() - start), "frames": received, "rtt": rtts, "underruns": underruns,
+            "last": last,
             "best": best}
 
 
