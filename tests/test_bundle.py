@@ -307,7 +307,7 @@ def test_static_player_reaches_a_click_from_file_url(bundle_dir, browser, tmp_pa
     # loose bounds only (a loaded machine draws fewer): the page plays, and never faster than the source
     assert drawn >= 5 and played <= 1.08 * m["source"]["fps"]
     x0, y0 = m["legal"][:2]
-    assert after["goal"] == pytest.approx([x0, y0], abs=1.0)
+    assert after["goal"] == pytest.approx([x0, y0], abs=1.0) and "moved to its edge" in note
 
 
 def test_without_database_images_the_client_holds_the_fish_inside():

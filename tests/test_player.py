@@ -8,7 +8,6 @@ import statistics
 import threading
 import time
 import urllib.request
-from pathlib import Path
 
 import cv2
 import numpy as np

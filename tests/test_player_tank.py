@@ -11,7 +11,7 @@ from fishflow.app.tank_play import TankShow
 from fishflow.core import aquarium as aq
 from fishflow.core.geometry import unit_vector
 from test_aquarium import BODY, LEGAL, tank_of
-from test_player import Server, ask, click_at, connect, page_state, played_for, wait_for
+from test_player import Server, ask, click_at, connect, played_for, wait_for
 
 FISH, S, FPS = 4, 31, 25.0
 COLOURS = [(40, 140, 255, 255), (60, 200, 60, 255), (200, 80, 200, 255), (30, 30, 220, 255)]
