@@ -137,6 +137,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run every task on its own: by default, where a run computes source, background and "
                         "segment, they take one pass over the frames (segmented as they are decoded; the same "
                         "outputs)")
+    p.add_argument("--one-at-a-time", dest="side_by_side", action="store_false",
+                   help="run the tasks one after another (each task's logged CPU seconds are then its own): by "
+                        "default, tasks that do not depend on each other run side by side on the cluster")
     p.set_defaults(fn=cmd_run)
     p = sub.add_parser("status", help="each task up to date or stale, and why")
     p.add_argument("tasks", nargs="*", metavar="TASK")

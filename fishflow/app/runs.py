@@ -84,8 +84,10 @@ def cmd_run(args):
             report: list[str] = []
             try:
                 with _dask_report(runner, store, record["run"]) as report:
+                    # side by side: a task off the longest chain (train_model, synth_db ...) runs while the
+                    # tasks on it leave a core idle (loops, graph, plan run mostly in this process)
                     engine.execute(store, [instances], runner, log=_say, done=done, need=need,
-                                   fuse=args.one_pass)
+                                   fuse=args.one_pass, parallel=args.side_by_side)
             finally:
                 if report:
                     record["dask_report"] = report[0]

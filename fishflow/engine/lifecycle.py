@@ -24,7 +24,7 @@ def task_records(planned: dict, done: dict) -> list[dict]:
         out.append({"id": i.id, "key": k, "status": o.status if o else "not run",
                     "seconds": o.seconds if o else 0.0, "reason": o.reason if o else None,
                     "metrics": o.metrics if o else {}, "started": o.started if o else None,
-                    "finished": o.finished if o else None})
+                    "finished": o.finished if o else None, "cpu_seconds": o.cpu if o else None})
     return out
 
 

@@ -25,7 +25,7 @@ from .flow import Flow
 from .params import Params, frame_fields, frame_problems, overlay
 from .keys import changed_functions, code_fingerprint
 from .registry import FUSIONS, TASKS, code_versions_of
-from ..store import Committed, Store
+from ..store import Committed, Store, cpu_seconds
 
 __all__ = ["SCHEMA_VERSION", "Instance", "plan", "status", "execute", "Context"]
 
@@ -321,6 +321,7 @@ class Outcome:
     error: str | None = None
     started: float | None = None  # time.time() when the task began and when it was committed (ran only):
     finished: float | None = None  # with tasks run side by side, their seconds overlap
+    cpu: float | None = None  # CPU seconds of this process and its children (cpu_seconds) while it ran
 
 
 def run_instance(store: Store, inst: Instance, runner, log) -> Outcome:
@@ -373,7 +374,7 @@ def _run_instance(store: Store, inst: Instance, runner, log) -> Outcome:
         if store.read_ref(inst.id) is None and store.ref_damaged(inst.id):  # a torn ref, mended
             _write_ref(store, inst)
         return Outcome(inst.id, inst.key, "cached", 0.0, None, meta.get("metrics", {}))
-    t0, started = time.perf_counter(), time.time()
+    t0, started, c0 = time.perf_counter(), time.time(), cpu_seconds()
     staging = store.staging(inst.id, inst.key)
     ctx = Context(inst, store, staging, runner, log)
     try:
@@ -386,7 +387,8 @@ def _run_instance(store: Store, inst: Instance, runner, log) -> Outcome:
     except BaseException:
         _abort(staging)
         raise
-    return Outcome(inst.id, inst.key, "ran", secs, reason, ctx.metrics, started=started, finished=time.time())
+    return Outcome(inst.id, inst.key, "ran", secs, reason, ctx.metrics, started=started, finished=time.time(),
+                   cpu=cpu_seconds() - c0)
 
 
 def to_run(store: Store, instances: dict[str, Instance], targets=None) -> set[str]:
@@ -443,7 +445,7 @@ def run_fused(store: Store, fu, chain: list[Instance], runner, log, on_commit=No
 
 def _run_fused(store, fu, chain, runner, log, on_commit):
     reasons = [why_stale(store, i) or "output missing" for i in chain]
-    t0, started = time.perf_counter(), time.time()
+    t0, started, c0 = time.perf_counter(), time.time(), cpu_seconds()
     stagings, outcomes = [], []
     try:
         for inst in chain:
@@ -460,8 +462,10 @@ def _run_fused(store, fu, chain, runner, log, on_commit):
             _commit(store, inst, st, ctx, seconds=time.perf_counter() - t0,
                     one_pass=[i.id for i in chain[:finished]], one_pass_seconds=t_pass)
             secs = time.perf_counter() - (t0 if not outcomes else t1)  # the pass is counted once, in the first
+            c1 = cpu_seconds()
             outcomes.append(Outcome(inst.id, inst.key, "ran", secs, f"{reason}; one pass: {names}", ctx.metrics,
-                                    started=started, finished=time.time()))
+                                    started=started, finished=time.time(), cpu=c1 - c0))
+            c0 = c1
             if on_commit is not None:
                 on_commit(outcomes[-1])
     finally:
@@ -525,7 +529,8 @@ def execute(store: Store, groups: list[dict[str, Instance]], runner, log=print, 
             pts = points[key]
             tail += "  [all points]" if len(pts) == len(groups) else \
                 f"  [point{'s' if len(pts) > 1 else ''} {', '.join(map(str, pts))}]"
-        log(f"{inst.id:<16} {out.status:<7} {out.seconds:7.2f}s  {inst.key[:10]}{tail}")
+        cpu = f"  cpu {out.cpu:6.2f}s" if out.cpu is not None else ""
+        log(f"{inst.id:<16} {out.status:<7} {out.seconds:7.2f}s{cpu}  {inst.key[:10]}{tail}")
 
     def one(key):
         """Run ``key``, with the tasks after it where a registered fusion runs them in one pass: their

@@ -56,7 +56,7 @@ from .arrays import (  # noqa: F401
 from .base import BaseStore  # noqa: F401
 from .gc import Collector  # noqa: F401
 from .layout import FIRST, MARKER, OWNER, SUBFOLDERS  # noqa: F401
-from .liveness import GC_HEARTBEAT, HEARTBEAT, RUN_MAX_AGE, STALE_AFTER, process_start  # noqa: F401
+from .liveness import GC_HEARTBEAT, HEARTBEAT, RUN_MAX_AGE, STALE_AFTER, cpu_seconds, process_start  # noqa: F401
 from .local import Store  # noqa: F401
 from .objects import Committed, Damaged, Staging  # noqa: F401
 from .records import RunRecords  # noqa: F401
@@ -65,5 +65,5 @@ from .remote import RemoteStore, _RemoteCommitted, open_store  # noqa: F401
 __all__ = ['BaseStore', 'Collector', 'Committed', 'DIRECT_IO_ATTR', 'Damaged', 'FIRST', 'GC_HEARTBEAT', 'HEARTBEAT', 'MARKER',
            'OWNER', 'RUN_MAX_AGE', 'RawChunks', 'RemoteStore', 'RunRecords', 'STALE_AFTER', 'SUBFOLDERS',
            'Staging', 'Store', 'aligned_empty', 'chunk_views', 'create_array', 'create_raw_array', 'is_url', 'iter_row_blocks',
-           'local_output', 'open_array', 'open_store', 'process_start', 'raw_rows', 'read_block', 'read_rows',
+           'local_output', 'open_array', 'open_store', 'cpu_seconds', 'process_start', 'raw_rows', 'read_block', 'read_rows',
            'read_symmetric', 'row_pieces', 'write_behind', 'write_block', 'write_chunk']

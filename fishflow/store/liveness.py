@@ -1,6 +1,7 @@
 """Who is alive: processes by pid and start, owner records, heartbeats of runs and gc."""
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import socket
@@ -41,6 +42,18 @@ def process_start() -> int | None:
     """This process's start (see :func:`_start_ticks`), for records that say which process they are
     of: with the pid, it tells a dead process from a later one given its pid."""
     return _start_ticks(os.getpid())
+
+
+def cpu_seconds() -> float:
+    """User + system CPU seconds of this process and its live children (a LocalCluster's workers) so far:
+    on a shared machine a task's wall time says little on its own (tasks run side by side share it)."""
+    import psutil
+
+    total, me = 0.0, psutil.Process()
+    for p in [me, *me.children(recursive=True)]:
+        with contextlib.suppress(psutil.Error):  # a child that ended while it was read
+            total += sum(p.cpu_times()[:2])
+    return total
 
 
 # A running attempt rewrites its owner file every HEARTBEAT seconds. An uncommitted attempt whose owner
