@@ -10,6 +10,8 @@ over a library, and :func:`run_blocks` cuts it into blocks of whole runs measure
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from fishflow.core.backbone import along, arclength
@@ -136,14 +138,66 @@ def control_points(points):
 
     Parameters
     ----------
-    points : ndarray of shape (n, 2)
-        Backbone head -> tail.
+    points : ndarray of shape (n, 2) or (T, n, 2)
+        Backbone(s) head -> tail.
 
     Returns
     -------
-    ctrl : ndarray of shape (6, 2)
+    ctrl : ndarray of shape (6, 2) or (T, 6, 2)
     """
-    return along(np.asarray(points, float), CTRL_FRACTIONS)
+    points = np.asarray(points, float)
+    return along(points, CTRL_FRACTIONS) if points.ndim == 2 else _along_rows(points, CTRL_FRACTIONS)
+
+
+def _along_rows(points, fractions):
+    """``backbone.along`` of each polyline of ``points`` (T, n, 2), the same values, in array passes."""
+    seg = np.linalg.norm(np.diff(points, axis=1), axis=2)
+    s = np.concatenate([np.zeros((len(points), 1)), np.cumsum(seg, axis=1)], axis=1)
+    target = np.asarray(fractions, float)[None, :] * s[:, -1:]
+    return np.stack([_interp_rows(target, s, points[..., 0]), _interp_rows(target, s, points[..., 1])], -1)
+
+
+def _interp_rows(x, xp, fp):
+    """``np.interp(x[r], xp[r], fp[r])`` for every row r, bit for bit (numpy's rules: a point on a knot
+    takes its value, a NaN from a zero-length step falls back on the step's other end)."""
+    n = xp.shape[1]
+    j = np.stack([np.searchsorted(a, b, side="right") for a, b in zip(xp, x)]).reshape(x.shape) - 1
+    j = np.clip(j, 0, n - 1)
+    jn = np.minimum(j + 1, n - 1)
+    xj, xjn = np.take_along_axis(xp, j, 1), np.take_along_axis(xp, jn, 1)
+    yj, yjn = np.take_along_axis(fp, j, 1), np.take_along_axis(fp, jn, 1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        slope = (yjn - yj) / (xjn - xj)
+        res = slope * (x - xj) + yj
+        alt = slope * (x - xjn) + yjn
+    res = np.where(np.isnan(res), np.where(np.isnan(alt) & (yj == yjn), yj, alt), res)
+    res = np.where((j == n - 1) | (xj == x), yj, res)
+    return np.where(x < xp[:, :1], fp[:, :1], np.where(x > xp[:, -1:], fp[:, -1:], res))
+
+
+def _bspline_basis(t, x, k=3):
+    """The degree-``k`` B-spline basis on the knots ``t`` (T, m) at ``x`` (T, P): (T, P, m - k - 1), by
+    de Boor's triangle; a point at the last knot counts in the last non-empty interval."""
+    n_coef = t.shape[1] - k - 1
+    mu = np.full(x.shape, k, np.int64)  # t[mu] <= x < t[mu + 1]
+    for j in range(k + 1, n_coef):
+        mu = np.where(x >= t[:, j, None], j, mu)
+    knot = functools.partial(np.take_along_axis, t, axis=1)
+    N = np.zeros((*x.shape, k + 1))
+    N[..., 0] = 1.0
+    left, right = np.zeros_like(N), np.zeros_like(N)
+    for j in range(1, k + 1):
+        left[..., j], right[..., j] = x - knot(mu + 1 - j), knot(mu + j) - x
+        saved = np.zeros(x.shape)
+        for r in range(j):
+            temp = N[..., r] / (right[..., r + 1] + left[..., j - r])
+            N[..., r] = saved + right[..., r + 1] * temp
+            saved = left[..., j - r] * temp
+        N[..., j] = saved
+    out = np.zeros((*x.shape, n_coef))
+    for r in range(k + 1):
+        np.put_along_axis(out, (mu - k + r)[..., None], N[..., r, None], 2)
+    return out
 
 
 def bspline(ctrl, n=64):
@@ -151,22 +205,31 @@ def bspline(ctrl, n=64):
 
     Parameters
     ----------
-    ctrl : ndarray of shape (m, 2)
+    ctrl : ndarray of shape (m, 2) or (T, m, 2)
         Control points head -> tail (m >= 4).
     n : int
         Number of samples, evenly spaced in the chord-length parameter.
 
     Returns
     -------
-    curve : ndarray of shape (n, 2)
+    curve : ndarray of shape (n, 2) or (T, n, 2)
         From the head (``curve[0] == ctrl[0]``) to the tail.
+
+    Notes
+    -----
+    The not-a-knot interpolating spline of ``scipy.interpolate.make_interp_spline(u, ctrl, k=3)`` at the
+    chord-length parameters ``u`` (the same curve to float rounding, 1e-13 px), solved for every
+    backbone of a sequence at once rather than one scipy object per frame.
     """
     ctrl = np.asarray(ctrl, float)
-    u = arclength(ctrl)
-    from scipy.interpolate import make_interp_spline
-
-    spline = make_interp_spline(u / u[-1], ctrl, k=3)
-    return spline(np.linspace(0.0, 1.0, n))
+    if ctrl.ndim == 2:
+        return bspline(ctrl[None], n)[0]
+    seg = np.linalg.norm(np.diff(ctrl, axis=1), axis=2)
+    u = np.concatenate([np.zeros((len(ctrl), 1)), np.cumsum(seg, axis=1)], axis=1)
+    u = u / u[:, -1:]
+    t = np.concatenate([np.repeat(u[:, :1], 4, 1), u[:, 2:-2], np.repeat(u[:, -1:], 4, 1)], axis=1)  # not-a-knot
+    coef = np.linalg.solve(_bspline_basis(t, u), ctrl)
+    return _bspline_basis(t, np.broadcast_to(np.linspace(0.0, 1.0, n), (len(ctrl), n))) @ coef
 
 
 def motion_area(ctrl, n=64):
@@ -174,14 +237,14 @@ def motion_area(ctrl, n=64):
 
     Parameters
     ----------
-    ctrl : ndarray of shape (6, 2)
+    ctrl : ndarray of shape (6, 2) or (T, 6, 2)
         Control points head -> tail, pixel coordinates (x right, y down).
     n : int
         Spline samples.
 
     Returns
     -------
-    area : float
+    area : float or ndarray of shape (T,)
         Area divided by the squared spline length. Positive when the body is bent like a left
         turn: the head direction is rotated counter-clockwise on screen relative to the tail.
 
@@ -192,11 +255,15 @@ def motion_area(ctrl, n=64):
     positive in pixel coordinates (y down): no sign change is needed. For a circular arc of turning
     angle theta the value is ``(theta - sin theta) / (2 theta**2)``.
     """
+    ctrl = np.asarray(ctrl, float)
+    if ctrl.ndim == 2:
+        return float(motion_area(ctrl[None], n)[0])
     curve = bspline(ctrl, n)
-    x, y = curve[:, 0], curve[:, 1]
-    area = 0.5 * np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y)
-    length = arclength(curve)[-1]
-    return float(area / length**2) if length > 0 else float("nan")
+    x, y = curve[..., 0], curve[..., 1]
+    area = 0.5 * np.sum(x * np.roll(y, -1, axis=1) - np.roll(x, -1, axis=1) * y, axis=1)
+    length = np.linalg.norm(np.diff(curve, axis=1), axis=2).cumsum(axis=1)[:, -1]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(length > 0, area / length**2, np.nan)
 
 
 def heading(points):
@@ -216,10 +283,11 @@ def heading(points):
     if points.ndim == 2:
         return float(heading(points[None])[0])
     out = np.full(len(points), np.nan)
-    for i, p in enumerate(points):
-        if np.isfinite(p).all():
-            q = along(p, [1 / 6])[0]
-            out[i] = screen_angle(p[0, 0] - q[0], p[0, 1] - q[1])
+    good = np.flatnonzero(np.isfinite(points).all(axis=(1, 2)))
+    if len(good):
+        p = points[good]
+        q = _along_rows(p, [1 / 6])[:, 0]
+        out[good] = screen_angle(p[:, 0, 0] - q[:, 0], p[:, 0, 1] - q[:, 1])
     return out
 
 
@@ -359,10 +427,11 @@ def measure_sequence(points, thickness, centroid, valid, *, darkness=None, frame
     ctrl = np.full((t, 6, 2), np.nan)
     area = np.full(t, np.nan)
     length = np.full(t, np.nan)
-    for i in np.flatnonzero(valid):
-        ctrl[i] = control_points(backbone[i])
-        area[i] = motion_area(ctrl[i])
-        length[i] = arclength(backbone[i])[-1]
+    good = np.flatnonzero(valid)
+    if len(good):
+        ctrl[good] = control_points(backbone[good])
+        area[good] = motion_area(ctrl[good])
+        length[good] = np.linalg.norm(np.diff(backbone[good], axis=1), axis=2).cumsum(axis=1)[:, -1]
     head = heading(backbone)
     jumped = heading_gate(head, valid, max_jump_deg=max_jump_deg)
     if jumped.any():
