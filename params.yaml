@@ -78,6 +78,8 @@ loops:
   min_length: 10      # shortest loop, frames
   threshold_factor: 1.5   # jump cost threshold, in typical consecutive-frame distances
   neighbourhood: 5    # a kept jump is the cost minimum in this square window, cells
+  knn_k_max: 256      # distance.method knn: a row whose distance.knn_k candidates all pass the jump
+                      # threshold is searched again for all that pass, up to this many (0 = not)
   alpha: 0.99         # future-cost discount (Video Textures)
   p: 2.0              # future-cost exponent
   use_gate: true      # find loops on the Eq. 6 gated map (false: on the full map)

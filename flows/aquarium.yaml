@@ -73,8 +73,11 @@ tasks:
       gate_order: distance_map.gate_order
       knn: distance_map.knn
       frames: features.frames
+      x: features.x
+      mean: features.mean
+      sq_norms: features.sq_norms
       motion: posture.motion
-    params: [loops, distance.filter_m]
+    params: [loops, distance.filter_m, distance.area_threshold]
     outputs: [loops, plot_map, plot_full, plot_gated, plot_arrows]
   - id: position_table
     run: position_table
@@ -185,8 +188,11 @@ tasks:
       gate_order: koi_distance_map.gate_order
       knn: koi_distance_map.knn
       frames: koi_features.frames
+      x: koi_features.x
+      mean: koi_features.mean
+      sq_norms: koi_features.sq_norms
       motion: koi_posture.motion
-    params: [loops, distance.filter_m]
+    params: [loops, distance.filter_m, distance.area_threshold]
     outputs: [loops, plot_map, plot_full, plot_gated, plot_arrows]
   - id: koi_position_table
     run: position_table

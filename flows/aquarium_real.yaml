@@ -79,8 +79,11 @@ tasks:
       gate_order: zebra_distance_map.gate_order
       knn: zebra_distance_map.knn
       frames: zebra_features.frames
+      x: zebra_features.x
+      mean: zebra_features.mean
+      sq_norms: zebra_features.sq_norms
       motion: zebra_posture.motion
-    params: [loops, distance.filter_m]
+    params: [loops, distance.filter_m, distance.area_threshold]
     outputs: [loops, plot_map, plot_full, plot_gated, plot_arrows]
   - id: zebra_position_table
     run: position_table
@@ -191,8 +194,11 @@ tasks:
       gate_order: koi_distance_map.gate_order
       knn: koi_distance_map.knn
       frames: koi_features.frames
+      x: koi_features.x
+      mean: koi_features.mean
+      sq_norms: koi_features.sq_norms
       motion: koi_posture.motion
-    params: [loops, distance.filter_m]
+    params: [loops, distance.filter_m, distance.area_threshold]
     outputs: [loops, plot_map, plot_full, plot_gated, plot_arrows]
   - id: koi_position_table
     run: position_table

@@ -45,8 +45,9 @@ tasks:
   - id: loops
     run: loops
     inputs: {full: distance_map.full, gated: distance_map.gated, gate_order: distance_map.gate_order,
-             knn: distance_map.knn, frames: features.frames, motion: posture.motion}
-    params: [loops, distance.filter_m]
+             knn: distance_map.knn, frames: features.frames, motion: posture.motion, x: features.x,
+             mean: features.mean, sq_norms: features.sq_norms}
+    params: [loops, distance.filter_m, distance.area_threshold]
     outputs: [loops, plot_map, plot_full, plot_gated, plot_arrows]
   - id: position_table
     run: position_table

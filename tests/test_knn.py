@@ -74,6 +74,42 @@ def test_knn_table_is_the_brute_force_answer_for_any_tile(n, f, k, m, size, tile
     assert np.array_equal(Dprobe, Dp[probes])
 
 
+@settings(max_examples=60, deadline=None)
+@given(n=st.integers(2, 70), f=st.integers(1, 12), k=st.integers(1, 4), extra=st.integers(1, 40), m=st.integers(0, 2),
+       size=st.integers(1, 6), tile=st.integers(1, 80), gated=st.booleans(), min_length=st.integers(1, 12),
+       quantile=st.floats(0.05, 1.0), seed=st.integers(0, 2**16))
+def test_rows_at_k_searched_again_hold_every_candidate_under_the_threshold(n, f, k, extra, m, size, tile, gated,
+                                                                          min_length, quantile, seed):
+    """A row whose k candidates all cost less than the threshold is searched again: it then holds every
+    candidate of the brute force under the threshold (by cost, then index), up to k_max; the other rows
+    keep their k cheapest."""
+    X = exact_features(n, f, seed)
+    contiguous = breaks(n, seed, 2)
+    gate = gate_of(n, seed) if gated else None
+    k_max = k + extra
+    (want_idx, want_cost), _ = brute(X, k=k_max, m=m, contiguous=contiguous, min_length=min_length, size=size,
+                                     gate=gate)
+    finite = want_cost[np.isfinite(want_cost)]
+    threshold = float(np.quantile(finite, quantile)) if finite.size else 1.0
+    kw = dict(m=m, contiguous=contiguous, min_length=min_length, size=size, gate=gate, tile=tile)
+    first, first_cost, _ = kn.knn_table(X, k=k, **kw)
+    idx, cost, _ = kn.knn_table(X, k=k, threshold=threshold, k_max=k_max, **kw)
+    full = kn.rows_at_k(first_cost, threshold)
+    assert idx.shape[1] >= k and idx.shape[1] <= k_max
+    for r in range(n):
+        if full[r]:
+            under = want_cost[r] <= threshold
+            got = np.isfinite(cost[r])
+            assert np.array_equal(cost[r][got], want_cost[r][under]), r
+            assert np.array_equal(idx[r][got], want_idx[r][under]), r
+        else:
+            assert np.array_equal(cost[r, :k], first_cost[r]) and np.array_equal(idx[r, :k], first[r])
+            assert not np.isfinite(cost[r, k:]).any()
+    # rows that still fill the wider table have more than k_max candidates under the threshold
+    still = kn.rows_at_k(cost, threshold) & full
+    assert np.all(np.sum(want_cost[still] < threshold, axis=1) >= min(k_max, cost.shape[1]))
+
+
 @pytest.mark.parametrize("gated", [False, True])
 @pytest.mark.parametrize("tile, chunk", [(16, 7), (50, 50), (200, 33)])
 def test_tiled_knn_through_zarr_is_the_in_memory_table(tmp_path, gated, tile, chunk):
@@ -180,15 +216,17 @@ def test_knn_loops_are_the_dense_loops(seed, gated, m):
     cells = lambda t: set(zip(t["start"].tolist(), t["end"].tolist()))
     assert len(dense["id"]) > 20
     found = {}
-    for k in (3, 64):
+    for k, k_max in ((3, 0), (64, 0), (3, 64)):  # (3, 64): the rows at 3 searched again, up to 64 each
         idx, cost, _ = kn.knn_table(X, k=k, m=m, contiguous=contiguous, min_length=min_length, size=size, gate=gate,
-                                   tile=50)
+                                   tile=50, threshold=factor * typical, k_max=k_max)
         stats = {}
-        found[k] = lp.find_loops_knn(idx, cost, frames, min_length=min_length, threshold=factor * typical,
-                                     stats=stats)
-        if k == 64:
+        found[k, k_max] = lp.find_loops_knn(idx, cost, frames, min_length=min_length, threshold=factor * typical,
+                                            stats=stats)
+        if k_max or k == 64:
             assert stats["rows_at_k"] == 0
-    assert cells(found[64]) == cells(dense)
+    found[64] = found[64, 0]
+    found[3] = found[3, 0]
+    assert cells(found[64]) == cells(dense) == cells(found[3, 64])
     by = {c: v for c, v in zip(zip(dense["start"].tolist(), dense["end"].tolist()), dense["cost"])}
     np.testing.assert_allclose([by[c] for c in zip(found[64]["start"].tolist(), found[64]["end"].tolist())],
                                found[64]["cost"], rtol=1e-4, atol=1e-5)  # the GEMM form's float32 rounding

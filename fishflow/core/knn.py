@@ -17,7 +17,8 @@ from .distance import BAND, MAX, column_mean, distance_tile, sq_norms
 from .dynfilter import binomial, halo, run_ids, window_min, window_ok
 from .tileplan import tile_spans
 
-__all__ = ["filter_block", "gather_probes", "knn_eligible", "knn_plan", "knn_reference", "knn_table", "knn_tile",
+__all__ = ["again_tiles", "filter_block", "gather_probes", "knn_eligible", "knn_plan", "knn_reference", "knn_table",
+           "knn_tile", "rows_at_k", "widen",
            "merge_knn", "probe_plan"]
 
 def knn_eligible(rows, cols, run, min_length):
@@ -253,7 +254,8 @@ def knn_plan(n, tile):
     return [[(I, I)] for I in range(nb)], [(I, J) for I in range(nb) for J in range(I + 1, nb)]
 
 
-def knn_table(X, *, k, m=2, contiguous=None, min_length=1, size=1, gate=None, tile=1024, centre=None, probes=None):
+def knn_table(X, *, k, m=2, contiguous=None, min_length=1, size=1, gate=None, tile=1024, centre=None, probes=None,
+              threshold=None, k_max=0):
     """The kNN table of the filtered map of features ``X``, in memory, tile by tile as the flow's tasks
     compute it (``fishflow.runtime.tiling.tiled_knn``).
 
@@ -278,12 +280,18 @@ def knn_table(X, *, k, m=2, contiguous=None, min_length=1, size=1, gate=None, ti
         What every tile subtracts (default the column mean).
     probes : (ndarray, ndarray), optional
         Cells whose distance and ungated filtered cost are returned too.
+    threshold, k_max : float, int
+        With ``k_max > k``: the rows whose k candidates all cost less than ``threshold``
+        (:func:`rows_at_k`) are searched again (:func:`again_tiles`) for every candidate under it, up to
+        ``k_max`` of them, so the table holds all of each row's candidates under the threshold unless
+        a row has more than ``k_max``.
 
     Returns
     -------
-    index : ndarray of shape (n, k), int64
-        Each row's k cheapest eligible columns by (cost, index), -1 where it has fewer finite ones.
-    cost : ndarray of shape (n, k), float32
+    index : ndarray of shape (n, K), int64
+        Each row's k cheapest eligible columns by (cost, index), -1 where it has fewer finite ones;
+        K = k, or the most candidates of a row searched again (:func:`widen`).
+    cost : ndarray of shape (n, K), float32
         Their filtered costs, +inf where ``index`` is -1.
     probed : (D, D') ndarrays, or None
         At ``probes``.
@@ -333,7 +341,67 @@ def knn_table(X, *, k, m=2, contiguous=None, min_length=1, size=1, gate=None, ti
     parts = [merge_knn(rows[I], k) for I in range(len(spans))]
     index = np.concatenate([p[0] for p in parts]) if parts else np.zeros((0, k), np.int64)
     cost = np.concatenate([p[1] for p in parts]) if parts else np.zeros((0, k), np.float32)
+    full = rows_at_k(cost, threshold) if threshold is not None and k_max > k else np.zeros(n, bool)
+    if full.any():
+        halos = lambda span: (Xc[slice(*span)], sq[slice(*span)])
+        again = [again_tiles(halos, I, spans, n=n, k=k_max, m=m, ok=ok, run=run, min_length=min_length, size=size,
+                             gate=g, area_threshold=None if gate is None else gate.area_threshold, full=full,
+                             threshold=threshold) for I in range(len(spans)) if full[slice(*spans[I])].any()]
+        index, cost = widen(index, cost, again)
     return index, cost, gather_probes(probed, probes)
+
+
+def rows_at_k(cost, threshold):
+    """The rows (bool, (n,)) whose every candidate in the table (of shape (n, k), each row sorted) costs
+    less than ``threshold``: they may have more transitions than the table holds."""
+    cost = np.asarray(cost, np.float32)
+    if not cost.shape[1]:
+        return np.zeros(len(cost), bool)
+    return np.isfinite(cost[:, -1]) & (cost[:, -1] < threshold)
+
+
+def again_tiles(halos, I, spans, *, n, k, m, ok, run, min_length, size, gate, area_threshold, full, threshold):
+    """The second search of the rows ``full`` of row block ``I``: every candidate not above ``threshold``
+    (at most ``k``), over the tiles of that block with every column block, by :func:`knn_tile` with
+    the threshold as those rows' bound (and nothing kept for the other rows or the columns).
+    ``halos(span)``: the centred features and squared norms of a halo span. Returns ``(rows, index,
+    cost)``: the map rows searched and their lists, (len(rows), k)."""
+    i0, i1 = spans[I]
+    top = np.float32(threshold)
+    if top > threshold:  # the largest float32 cost not above the threshold
+        top = np.nextafter(top, np.float32(-np.inf))
+    bound = np.where(full[i0:i1], top, np.float32(-1))
+    hr = halo(spans[I], n, m, size)
+    A, a_sq = halos(hr)
+    parts = []
+    for J, span in enumerate(spans):
+        hc = halo(span, n, m, size)
+        B, b_sq = (A, a_sq) if J == I else halos(hc)
+        res = knn_tile(A, B, a_sq, b_sq, rows=spans[I], cols=span, halo_rows=hr, halo_cols=hc, n=n, k=k, m=m,
+                       ok=ok, run=run, min_length=min_length, size=size, gate=gate, area_threshold=area_threshold,
+                       bound_rows=bound, bound_cols=None if J == I else np.full(span[1] - span[0], -1, np.float32))
+        parts.append(res["rows"])
+    index, cost = merge_knn(parts, k)
+    sel = np.flatnonzero(full[i0:i1])
+    return sel + i0, index[sel], cost[sel]
+
+
+def widen(index, cost, again):
+    """The table ``(index, cost)`` with the rows of the second searches ``again`` (``(rows, index,
+    cost)`` each, :func:`again_tiles`) replaced by their lists, padded with -1 / +inf: one column wider
+    than the longest of those (at least the table's k, at most the searches' k), so that only a row
+    that filled the second search ends on a finite cost (:func:`rows_at_k`)."""
+    index, cost = np.asarray(index), np.asarray(cost, np.float32)
+    width = max([index.shape[1]] + [min(c.shape[1], int(np.isfinite(c).sum(axis=1).max(initial=0)) + 1)
+                                    for _, _, c in again])
+    out_i = np.full((len(index), width), -1, index.dtype)
+    out_c = np.full((len(index), width), np.inf, np.float32)
+    out_i[:, :index.shape[1]], out_c[:, :index.shape[1]] = index, cost
+    for rows, i, c in again:
+        w = min(width, i.shape[1])
+        out_i[rows], out_c[rows] = -1, np.inf
+        out_i[rows, :w], out_c[rows, :w] = i[:, :w], c[:, :w]
+    return out_i, out_c
 
 
 def probe_plan(n, tile, probes):

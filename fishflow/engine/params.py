@@ -282,6 +282,7 @@ class LoopParams:
     min_length: int = _p(10, 2, None, "shortest loop, frames")
     threshold_factor: float = _p(1.5, 0, None, "jump cost threshold, in typical consecutive-frame distances")
     neighbourhood: int = _p(5, 1, 51, "a kept jump is the cost minimum in this square window")
+    knn_k_max: int = _p(256, 0, 8192, "kNN rows with all distance.knn_k under the threshold: up to this many; 0 off")
     alpha: float = _p(0.99, 0, 1, "future-cost discount")
     p: float = _p(2.0, 0.5, 4, "future-cost exponent")
     use_gate: bool = _p(True, help="find loops on the Eq. 6 gated map (else on the full map)")

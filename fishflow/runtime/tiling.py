@@ -28,11 +28,11 @@ from dask.base import tokenize
 
 from ..core.distance import MAX, _blas, column_mean, distance_tile, gate_pass, sq_norms
 from ..core.dynfilter import halo, run_ids, window_ok
-from ..core.knn import knn_plan, knn_tile, merge_knn, probe_plan
+from ..core.knn import again_tiles, knn_plan, knn_tile, merge_knn, probe_plan
 from ..core.tileplan import gated_tasks, tile_plan, tile_spans, tile_tasks
 from ..store import chunk_views, create_array, open_array as _open, raw_rows, row_pieces, write_chunk
 
-__all__ = ["create_distance_array", "tiled_distance", "tiled_knn"]
+__all__ = ["create_distance_array", "tiled_distance", "tiled_knn", "tiled_knn_again"]
 
 
 def create_distance_array(location, n, *, tile):
@@ -457,3 +457,43 @@ def tiled_knn(features_zarr, *, tile, k, m=2, contiguous=None, min_length=1, siz
     if probes is not None:
         probed = dask.delayed(_knn_probes)(len(np.asarray(probes[0])), *with_probes, dask_key_name=key("probes"))
     return blocks, probed
+
+
+def _knn_again(features, centre, norms, rows, I, spans, k, m, full, threshold):
+    X = _open(features, "r")
+    return again_tiles(lambda span: _read_centred(X, *span, centre, norms), I, spans, n=X.shape[0], k=k, m=m,
+                       ok=rows.ok, run=rows.run, min_length=rows.min_length, size=rows.size, gate=rows.gate,
+                       area_threshold=rows.area_threshold, full=full, threshold=threshold)
+
+
+def _knn_again_task(blas_threads, *args):
+    return _with_blas(blas_threads, _knn_again, *args)
+
+
+def tiled_knn_again(features_zarr, full, threshold, *, tile, k, centre, norms=None, m=2, contiguous=None, min_length=1,
+                    size=1, gate=None, name="loops", workers=2):
+    """Delayed tasks of the second kNN search (``knn.again_tiles``, as ``knn.knn_table`` does with
+    ``threshold`` and ``k_max``): per row block holding rows of ``full`` (bool, (n,)), every candidate of
+    those rows not above ``threshold``, at most ``k``, from that block's tiles with every column block.
+    The other arguments are :func:`tiled_knn`'s (``centre`` given). Returns the tasks, each giving
+    ``(rows, index, cost)`` for ``knn.widen``."""
+    X = _open(features_zarr, "r")
+    n = X.shape[0]
+    if not 0 < tile <= 8192:
+        raise ValueError(f"a kNN tile side is 1 to 8192 rows; got {tile}")
+    full = np.asarray(full, bool)
+    token = tokenize(features_zarr, tile, k, m, contiguous, min_length, size, centre, norms, full, float(threshold),
+                     None if gate is None else (*gate.take(slice(None)), gate.area_threshold))
+    key = lambda *parts: f"{name}-{tokenize(token, *parts)}"
+    rows = dask.delayed(_Rows(window_ok(n, m, contiguous), run_ids(contiguous, n),
+                              None if gate is None else gate.take(slice(None)),
+                              None if gate is None else float(gate.area_threshold), int(min_length), int(size)),
+                        name=key("rows"))
+    spans = tile_spans(n, tile)
+    blocks = [I for I, (a, b) in enumerate(spans) if full[a:b].any()]
+    blas_threads = max(1, int(workers) // max(1, len(blocks)))
+    centre = np.asarray(centre, np.float32)
+    norms = None if norms is None else np.asarray(norms, np.float32)
+    share = dask.delayed(full, name=key("full"))
+    return [dask.delayed(_knn_again_task)(blas_threads, features_zarr, centre, norms, rows, I, spans, k, m, share,
+                                          float(threshold), dask_key_name=key("again", I)) for I in blocks]

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..core import distance, dynfilter, features, loops as lp, plots, tileplan
+from ..core import distance, dynfilter, features, knn as kn, loops as lp, plots, tileplan
 from ..runtime import tiling
 from ..errors import FishflowError
 from ..engine.registry import task
@@ -156,7 +156,7 @@ def distance_map(ctx):
     ctx.out.write_bytes("png_gated", plots.map_png(G, title=f"Gated map, Eq. 6 (Fig. 5b): {saved:.0%} work saved"))
 
 
-@task("loops", inputs=("full", "gated", "gate_order", "knn", "frames", "motion"),
+@task("loops", inputs=("full", "gated", "gate_order", "knn", "frames", "motion", "x", "mean", "sq_norms"),
       outputs={"loops": "table", "plot_map": "png", "plot_full": "png", "plot_gated": "png", "plot_arrows": "png"},
       sections=("loops", "distance"))
 def loops_task(ctx):
@@ -285,13 +285,19 @@ def _knn_loops(ctx, p, dp, knn, frames):
         raise FishflowError("no two consecutive measurable frames: cannot find video loops")
     stats = {}
     heading = np.asarray(motion["heading_deg"], float)[frames]
-    table = lp.find_loops_knn(knn["index"], knn["cost"], frames, min_length=p.min_length,
+    index, cost = knn["index"], knn["cost"]
+    full = kn.rows_at_k(cost, p.threshold_factor * typical)
+    ctx.metric("knn_rows_searched_again", int(full.sum()) if p.knn_k_max > index.shape[1] else 0)
+    if full.any() and p.knn_k_max > index.shape[1]:
+        index, cost = _search_again(ctx, p, dp, index, cost, full, p.threshold_factor * typical, frames, motion)
+    table = lp.find_loops_knn(index, cost, frames, min_length=p.min_length,
                               threshold=p.threshold_factor * typical, alpha=p.alpha, p=p.p, heading=heading,
                               max_rotation_deg=p.max_rotation_deg, stats=stats)
     ctx.metric("knn_rows_at_k", stats["rows_at_k"])
+    ctx.metric("knn_width", index.shape[1])
     if stats["rows_at_k"]:
-        ctx.note(f"{stats['rows_at_k']} of {n} rows have all {knn['index'].shape[1]} kNN candidates under the "
-                 "threshold: they may have more transitions than the table holds (a larger distance.knn_k "
+        ctx.note(f"{stats['rows_at_k']} of {n} rows have all {index.shape[1]} kNN candidates under the "
+                 "threshold: they may have more transitions than the table holds (a larger loops.knn_k_max "
                  "finds them)")
     table, dx, dy, loop = _write_transitions(ctx, table, motion, typical, cons)
     at = lambda t: np.searchsorted(frames, np.asarray(t, np.int64))  # feature row of library rows
@@ -302,6 +308,25 @@ def _knn_loops(ctx, p, dp, knn, frames):
     for name in ("plot_map", "plot_full", "plot_gated"):
         ctx.out.write_bytes(name, plots.map_png(img, extent=n, marks=marks / step, title=title))
     ctx.out.write_bytes("plot_arrows", plots.arrows_png(dx[loop], dy[loop], title="Loop displacements (Fig. 7a)"))
+
+
+def _search_again(ctx, p, dp, index, cost, full, threshold, frames, motion):
+    """The table with the rows ``full`` (all their candidates under the loop threshold) searched again
+    for every candidate under it, up to ``loops.knn_k_max`` each (``tiling.tiled_knn_again``): their
+    row blocks' tiles only, with the first pass's filter, window, eligibility and gate."""
+    n = len(frames)
+    gate = _gate(motion, frames, dp.area_threshold, rotation_invariant(ctx))
+    tasks = tiling.tiled_knn_again(ctx.input_location("x"), full, threshold, k=p.knn_k_max, m=dp.filter_m,
+                                   tile=min(tileplan.auto_tile(n, ctx.runner.parallelism), 8192),
+                                   contiguous=np.diff(frames) == 1, min_length=p.min_length, size=p.neighbourhood,
+                                   gate=gate if p.use_gate else None, centre=np.asarray(ctx.input("mean")[...]),
+                                   norms=np.asarray(ctx.input("sq_norms")[...]), name=f"{ctx.name}_again",
+                                   workers=ctx.runner.parallelism)
+    wide = kn.widen(index, cost, ctx.compute(tasks))
+    ctx.note(f"{int(full.sum())} of {n} rows had all {index.shape[1]} kNN candidates under the loop threshold: "
+             f"searched again for up to {p.knn_k_max} each ({len(tasks)} row blocks; the table is now "
+             f"{wide[0].shape[1]} wide)")
+    return wide
 
 
 def _table_image(index, cost, side=1000):
