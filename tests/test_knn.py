@@ -12,6 +12,7 @@ from fishflow.core import dynfilter as dyn
 from fishflow.core import knn as kn
 from fishflow.core import loops as lp
 from fishflow.core import tileplan as tp
+from fishflow.runtime import tiling
 from fishflow.runtime.tiling import tiled_knn
 
 from conftest import committed, dask_processes, fishflow, run_record
@@ -130,6 +131,31 @@ def test_tiled_knn_through_zarr_is_the_in_memory_table(tmp_path, gated, tile, ch
         assert np.array_equal(np.concatenate([p[0] for p in parts]), idx)
         assert np.array_equal(np.concatenate([p[1] for p in parts]), cost)
         assert np.array_equal(D, D0) and np.array_equal(Dp, Dp0)
+
+
+@pytest.mark.parametrize("gated", [False, True])
+def test_tiled_second_search_through_zarr_is_the_in_memory_one(tmp_path, gated):
+    n, k, k_max = 200, 3, 40
+    X = exact_features(n, 9, 4)
+    contiguous = breaks(n, 4, 3)
+    area = np.repeat(np.random.default_rng(4).integers(0, 4, n // 10), 10).astype(float)  # slow, as a fish's
+    gate = d.Gate(np.zeros(n, int), np.zeros(n, int), area, 1.0) if gated else None
+    loc = str(tmp_path / "x.zarr")
+    z = zarr.create_array(store=loc, shape=X.shape, chunks=(33, X.shape[1]), dtype="float32")
+    z[...] = X
+    kw = dict(m=2, contiguous=contiguous, min_length=6, size=5, gate=gate)
+    first, first_cost, _ = kn.knn_table(X, k=k, tile=64, **kw)
+    threshold = float(np.quantile(first_cost[np.isfinite(first_cost)], 0.8))
+    full = kn.rows_at_k(first_cost, threshold)
+    assert full.any()
+    idx, cost, _ = kn.knn_table(X, k=k, tile=64, threshold=threshold, k_max=k_max, **kw)
+    centre = d.column_mean(X)
+    tasks = tiling.tiled_knn_again(loc, full, threshold, tile=50, k=k_max, centre=centre,
+                                   norms=d.centred_sq_norms(X, centre), **kw)
+    assert len(tasks) == len({r // 50 for r in np.flatnonzero(full)})
+    got = kn.widen(first, first_cost, dask.compute(*tasks, scheduler="threads"))
+    assert np.array_equal(got[0], idx) and np.array_equal(got[1], cost)
+    assert idx.shape[1] > k
 
 
 def test_knn_table_costs_match_float_features_to_rounding():
