@@ -362,28 +362,36 @@ def rows_at_k(cost, threshold):
 
 def again_tiles(halos, I, spans, *, n, k, m, ok, run, min_length, size, gate, area_threshold, full, threshold):
     """The second search of the rows ``full`` of row block ``I``: every candidate not above ``threshold``
-    (at most ``k``), over the tiles of that block with every column block, by :func:`knn_tile` with
-    the threshold as those rows' bound (and nothing kept for the other rows or the columns).
+    (at most ``k``), by :func:`knn_tile` with the threshold as those rows' bound (nothing kept for the
+    other rows or the columns), over the spans of consecutive ``full`` rows of the block (gaps shorter
+    than a halo joined) against every column block: the GEMM covers those rows, not the whole block.
     ``halos(span)``: the centred features and squared norms of a halo span. Returns ``(rows, index,
     cost)``: the map rows searched and their lists, (len(rows), k)."""
     i0, i1 = spans[I]
+    sel = np.flatnonzero(full[i0:i1]) + i0
+    if not len(sel):
+        return sel, np.zeros((0, k), np.int64), np.zeros((0, k), np.float32)
     top = np.float32(threshold)
     if top > threshold:  # the largest float32 cost not above the threshold
         top = np.nextafter(top, np.float32(-np.inf))
-    bound = np.where(full[i0:i1], top, np.float32(-1))
-    hr = halo(spans[I], n, m, size)
-    A, a_sq = halos(hr)
-    parts = []
-    for J, span in enumerate(spans):
+    cut = np.flatnonzero(np.diff(sel) > 2 * m + size) + 1
+    pieces = [(int(a[0]), int(a[-1]) + 1) for a in np.split(sel, cut)]
+    rows = [halos(halo(piece, n, m, size)) for piece in pieces]
+    parts = [[] for _ in pieces]
+    for span in spans:
         hc = halo(span, n, m, size)
-        B, b_sq = (A, a_sq) if J == I else halos(hc)
-        res = knn_tile(A, B, a_sq, b_sq, rows=spans[I], cols=span, halo_rows=hr, halo_cols=hc, n=n, k=k, m=m,
-                       ok=ok, run=run, min_length=min_length, size=size, gate=gate, area_threshold=area_threshold,
-                       bound_rows=bound, bound_cols=None if J == I else np.full(span[1] - span[0], -1, np.float32))
-        parts.append(res["rows"])
-    index, cost = merge_knn(parts, k)
-    sel = np.flatnonzero(full[i0:i1])
-    return sel + i0, index[sel], cost[sel]
+        B, b_sq = halos(hc)
+        none = np.full(span[1] - span[0], -1, np.float32)
+        for piece, (A, a_sq), out in zip(pieces, rows, parts):
+            bound = np.where(full[piece[0]:piece[1]], top, np.float32(-1))
+            res = knn_tile(A, B, a_sq, b_sq, rows=piece, cols=span, halo_rows=halo(piece, n, m, size), halo_cols=hc,
+                           n=n, k=k, m=m, ok=ok, run=run, min_length=min_length, size=size, gate=gate,
+                           area_threshold=area_threshold, bound_rows=bound, bound_cols=none)
+            out.append(res["rows"])
+    index, cost = (np.concatenate(v) for v in zip(*(merge_knn(out, k) for out in parts)))
+    mine = np.concatenate([np.arange(*piece) for piece in pieces])
+    keep = full[mine]
+    return mine[keep], index[keep], cost[keep]
 
 
 def widen(index, cost, again):
