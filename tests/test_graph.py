@@ -139,3 +139,20 @@ def test_find_gateways_matches_brute_force(seed):
     for key in set(ref_d) & set(got_d):
         assert got_d[key] == pytest.approx(ref_d[key], abs=1e-3)
     assert np.all(np.diff(got["image"]) >= 0)
+
+
+def test_video_components_are_networkxs_on_random_graphs():
+    from fishflow.core.graph import _video_components
+
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        n = int(rng.integers(0, 30))
+        G = nx.DiGraph()
+        G.add_nodes_from((f"v:{i}", {"kind": "video", "index": i}) for i in range(n))
+        G.add_nodes_from((f"d:{i}", {"kind": "db", "index": i}) for i in range(int(rng.integers(0, 5))))
+        names = list(G.nodes)
+        for _ in range(int(rng.integers(0, 3 * n + 2)) if names else 0):
+            G.add_edge(*rng.choice(names, 2))
+        video = [m for m, k in G.nodes(data="kind") if k == "video"]
+        want = sorted(map(sorted, nx.strongly_connected_components(G.subgraph(video))))
+        assert sorted(map(sorted, _video_components(G, video))) == want

@@ -144,7 +144,7 @@ def largest_scc(G):
     one with the earliest frame.
     """
     video = [n for n, k in G.nodes(data="kind") if k == "video"]
-    comps = list(nx.strongly_connected_components(G.subgraph(video)))
+    comps = _video_components(G, video)
     keep = max(comps, key=lambda c: (len(c), -min(G.nodes[n]["index"] for n in c))) if comps else set()
     db_keep = {n for n, k in G.nodes(data="kind")
                if k == "db" and any(v in keep for v in G.successors(n))}
@@ -161,6 +161,22 @@ def largest_scc(G):
                                       if k == "db" and n not in db_keep), np.int64),
     }
     return kept, report
+
+
+def _video_components(G, video):
+    """The strongly connected components (sets of node names) of the subgraph of ``G`` on ``video``, by
+    scipy's csgraph on the edge arrays (networkx's walk of a subgraph view costs seconds at 36,000
+    frames); the components are unique, so the sets are networkx's."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    at = {n: i for i, n in enumerate(video)}
+    pairs = np.array([(at[u], at[v]) for u, v in G.edges if u in at and v in at], np.int64).reshape(-1, 2)
+    adjacency = coo_matrix((np.ones(len(pairs), np.int8), (pairs[:, 0], pairs[:, 1])), shape=(len(video),) * 2)
+    count, label = connected_components(adjacency.tocsr(), directed=True, connection="strong")
+    order = np.argsort(label, kind="stable")
+    names = np.array(video, dtype=object)[order]
+    return [set(c) for c in np.split(names, np.flatnonzero(np.diff(label[order])) + 1)] if len(video) else []
 
 
 def to_arrays(G):
