@@ -113,7 +113,7 @@ def _window_pass(gate, rows, cols, area_threshold, m):
 
 
 def knn_tile(A, B, a_sq, b_sq, *, rows, cols, halo_rows, halo_cols, n, k, m, ok, run, min_length, size=1,
-             gate=None, area_threshold=None, bound_rows=None, bound_cols=None, probes=None):
+             gate=None, area_threshold=None, bound_rows=None, bound_cols=None, probes=None, T=None):
     """The k cheapest transition candidates of each row and column of one block of the filtered map.
 
     A candidate is a cell of the block that is :func:`knn_eligible`, the minimum of its ``size`` x
@@ -147,6 +147,8 @@ def knn_tile(A, B, a_sq, b_sq, *, rows, cols, halo_rows, halo_cols, n, k, m, ok,
     probes : (ndarray, ndarray), optional
         Map cells ``(r, c)`` inside the block whose distance and ungated filtered cost are wanted
         (the threshold's scale: consecutive frames, random pairs).
+    T : ndarray, optional
+        The distances of the halo spans, computed already (``A`` and ``B`` are then not read).
 
     Returns
     -------
@@ -164,7 +166,8 @@ def knn_tile(A, B, a_sq, b_sq, *, rows, cols, halo_rows, halo_cols, n, k, m, ok,
     diagonal = rows == cols
     if max(rows[1] - rows[0], cols[1] - cols[0]) > 1 << _IDX_BITS:
         raise ValueError(f"a kNN tile has at most {1 << _IDX_BITS} rows and columns; got {rows}, {cols}")
-    T = distance_tile(A, B, a_sq, b_sq, diagonal=diagonal)  # a diagonal tile mirrored: every cell
+    if T is None:
+        T = distance_tile(A, B, a_sq, b_sq, diagonal=diagonal)  # a diagonal tile mirrored: every cell
     (a0, _), (b0, _) = halo_rows, halo_cols
     out = {"probes": None, "cols": None}
     if probes is not None:
@@ -364,9 +367,9 @@ def again_tiles(halos, I, spans, *, n, k, m, ok, run, min_length, size, gate, ar
     """The second search of the rows ``full`` of row block ``I``: every candidate not above ``threshold``
     (at most ``k``), by :func:`knn_tile` with the threshold as those rows' bound (nothing kept for the
     other rows or the columns), over the spans of consecutive ``full`` rows of the block (gaps shorter
-    than a halo joined) against every column block: the GEMM covers those rows, not the whole block.
-    ``halos(span)``: the centred features and squared norms of a halo span. Returns ``(rows, index,
-    cost)``: the map rows searched and their lists, (len(rows), k)."""
+    than a halo joined) against every column block: one GEMM per column block covers those spans' rows
+    (with their halos), not the whole block. ``halos(span)``: the centred features and squared norms
+    of a halo span. Returns ``(rows, index, cost)``: the map rows searched and their lists, (len(rows), k)."""
     i0, i1 = spans[I]
     sel = np.flatnonzero(full[i0:i1]) + i0
     if not len(sel):
@@ -376,17 +379,20 @@ def again_tiles(halos, I, spans, *, n, k, m, ok, run, min_length, size, gate, ar
         top = np.nextafter(top, np.float32(-np.inf))
     cut = np.flatnonzero(np.diff(sel) > 2 * m + size) + 1
     pieces = [(int(a[0]), int(a[-1]) + 1) for a in np.split(sel, cut)]
-    rows = [halos(halo(piece, n, m, size)) for piece in pieces]
+    hr = [halo(piece, n, m, size) for piece in pieces]
+    A, a_sq = (np.concatenate(v) for v in zip(*(halos(h) for h in hr)))
+    at = np.concatenate([[0], np.cumsum([b - a for a, b in hr])])
     parts = [[] for _ in pieces]
     for span in spans:
         hc = halo(span, n, m, size)
         B, b_sq = halos(hc)
+        T = distance_tile(A, B, a_sq, b_sq)
         none = np.full(span[1] - span[0], -1, np.float32)
-        for piece, (A, a_sq), out in zip(pieces, rows, parts):
+        for x, (piece, out) in enumerate(zip(pieces, parts)):
             bound = np.where(full[piece[0]:piece[1]], top, np.float32(-1))
-            res = knn_tile(A, B, a_sq, b_sq, rows=piece, cols=span, halo_rows=halo(piece, n, m, size), halo_cols=hc,
-                           n=n, k=k, m=m, ok=ok, run=run, min_length=min_length, size=size, gate=gate,
-                           area_threshold=area_threshold, bound_rows=bound, bound_cols=none)
+            res = knn_tile(None, None, None, None, rows=piece, cols=span, halo_rows=hr[x], halo_cols=hc, n=n, k=k,
+                           m=m, ok=ok, run=run, min_length=min_length, size=size, gate=gate,
+                           area_threshold=area_threshold, bound_rows=bound, bound_cols=none, T=T[at[x]:at[x + 1]])
             out.append(res["rows"])
     index, cost = (np.concatenate(v) for v in zip(*(merge_knn(out, k) for out in parts)))
     mine = np.concatenate([np.arange(*piece) for piece in pieces])
