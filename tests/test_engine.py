@@ -205,6 +205,10 @@ def test_rerun_is_cached_and_param_change_reruns_only_downstream(tmp_path):
     assert all(t["started"] <= t["finished"] and t["finished"] - t["started"] >= t["seconds"] - 0.01 for t in ran)
     assert all(a["finished"] <= b["started"] for a, b in zip(ran, ran[1:]))
     assert all(t["started"] is None for t in rec["tasks"] if t["status"] == "cached")
+    # and the CPU seconds of this process and its children while it ran (also in the log line)
+    assert all(t["cpu_seconds"] > 0 for t in ran) and all(t["cpu_seconds"] is None for t in rec["tasks"]
+                                                          if t["status"] == "cached")
+    assert all(" cpu " in line for line in r3.stdout.splitlines() if line.split()[1:2] == ["ran"])
 
 
 @pytest.mark.slow
