@@ -12,6 +12,7 @@ from fishflow.core import dynfilter as dyn
 from fishflow.core import knn as kn
 from fishflow.core import loops as lp
 from fishflow.core import tileplan as tp
+from fishflow.runtime import tiling
 from fishflow.runtime.tiling import tiled_knn
 
 from conftest import committed, dask_processes, fishflow, run_record
@@ -74,6 +75,42 @@ def test_knn_table_is_the_brute_force_answer_for_any_tile(n, f, k, m, size, tile
     assert np.array_equal(Dprobe, Dp[probes])
 
 
+@settings(max_examples=60, deadline=None)
+@given(n=st.integers(2, 70), f=st.integers(1, 12), k=st.integers(1, 4), extra=st.integers(1, 40), m=st.integers(0, 2),
+       size=st.integers(1, 6), tile=st.integers(1, 80), gated=st.booleans(), min_length=st.integers(1, 12),
+       quantile=st.floats(0.05, 1.0), seed=st.integers(0, 2**16))
+def test_rows_at_k_searched_again_hold_every_candidate_under_the_threshold(n, f, k, extra, m, size, tile, gated,
+                                                                          min_length, quantile, seed):
+    """A row whose k candidates all cost less than the threshold is searched again: it then holds every
+    candidate of the brute force under the threshold (by cost, then index), up to k_max; the other rows
+    keep their k cheapest."""
+    X = exact_features(n, f, seed)
+    contiguous = breaks(n, seed, 2)
+    gate = gate_of(n, seed) if gated else None
+    k_max = k + extra
+    (want_idx, want_cost), _ = brute(X, k=k_max, m=m, contiguous=contiguous, min_length=min_length, size=size,
+                                     gate=gate)
+    finite = want_cost[np.isfinite(want_cost)]
+    threshold = float(np.quantile(finite, quantile)) if finite.size else 1.0
+    kw = dict(m=m, contiguous=contiguous, min_length=min_length, size=size, gate=gate, tile=tile)
+    first, first_cost, _ = kn.knn_table(X, k=k, **kw)
+    idx, cost, _ = kn.knn_table(X, k=k, threshold=threshold, k_max=k_max, **kw)
+    full = kn.rows_at_k(first_cost, threshold)
+    assert idx.shape[1] >= k and idx.shape[1] <= k_max
+    for r in range(n):
+        if full[r]:
+            under = want_cost[r] <= threshold
+            got = np.isfinite(cost[r])
+            assert np.array_equal(cost[r][got], want_cost[r][under]), r
+            assert np.array_equal(idx[r][got], want_idx[r][under]), r
+        else:
+            assert np.array_equal(cost[r, :k], first_cost[r]) and np.array_equal(idx[r, :k], first[r])
+            assert not np.isfinite(cost[r, k:]).any()
+    # rows that still fill the wider table have more than k_max candidates under the threshold
+    still = kn.rows_at_k(cost, threshold) & full
+    assert np.all(np.sum(want_cost[still] < threshold, axis=1) >= min(k_max, cost.shape[1]))
+
+
 @pytest.mark.parametrize("gated", [False, True])
 @pytest.mark.parametrize("tile, chunk", [(16, 7), (50, 50), (200, 33)])
 def test_tiled_knn_through_zarr_is_the_in_memory_table(tmp_path, gated, tile, chunk):
@@ -94,6 +131,31 @@ def test_tiled_knn_through_zarr_is_the_in_memory_table(tmp_path, gated, tile, ch
         assert np.array_equal(np.concatenate([p[0] for p in parts]), idx)
         assert np.array_equal(np.concatenate([p[1] for p in parts]), cost)
         assert np.array_equal(D, D0) and np.array_equal(Dp, Dp0)
+
+
+@pytest.mark.parametrize("gated", [False, True])
+def test_tiled_second_search_through_zarr_is_the_in_memory_one(tmp_path, gated):
+    n, k, k_max = 200, 3, 40
+    X = exact_features(n, 9, 4)
+    contiguous = breaks(n, 4, 3)
+    area = np.repeat(np.random.default_rng(4).integers(0, 4, n // 10), 10).astype(float)  # slow, as a fish's
+    gate = d.Gate(np.zeros(n, int), np.zeros(n, int), area, 1.0) if gated else None
+    loc = str(tmp_path / "x.zarr")
+    z = zarr.create_array(store=loc, shape=X.shape, chunks=(33, X.shape[1]), dtype="float32")
+    z[...] = X
+    kw = dict(m=2, contiguous=contiguous, min_length=6, size=5, gate=gate)
+    first, first_cost, _ = kn.knn_table(X, k=k, tile=64, **kw)
+    threshold = float(np.quantile(first_cost[np.isfinite(first_cost)], 0.8))
+    full = kn.rows_at_k(first_cost, threshold)
+    assert full.any()
+    idx, cost, _ = kn.knn_table(X, k=k, tile=64, threshold=threshold, k_max=k_max, **kw)
+    centre = d.column_mean(X)
+    tasks = tiling.tiled_knn_again(loc, full, threshold, tile=50, k=k_max, centre=centre,
+                                   norms=d.centred_sq_norms(X, centre), **kw)
+    assert len(tasks) == len({r // 50 for r in np.flatnonzero(full)})
+    got = kn.widen(first, first_cost, dask.compute(*tasks, scheduler="threads"))
+    assert np.array_equal(got[0], idx) and np.array_equal(got[1], cost)
+    assert idx.shape[1] > k
 
 
 def test_knn_table_costs_match_float_features_to_rounding():
@@ -180,15 +242,17 @@ def test_knn_loops_are_the_dense_loops(seed, gated, m):
     cells = lambda t: set(zip(t["start"].tolist(), t["end"].tolist()))
     assert len(dense["id"]) > 20
     found = {}
-    for k in (3, 64):
+    for k, k_max in ((3, 0), (64, 0), (3, 64)):  # (3, 64): the rows at 3 searched again, up to 64 each
         idx, cost, _ = kn.knn_table(X, k=k, m=m, contiguous=contiguous, min_length=min_length, size=size, gate=gate,
-                                   tile=50)
+                                   tile=50, threshold=factor * typical, k_max=k_max)
         stats = {}
-        found[k] = lp.find_loops_knn(idx, cost, frames, min_length=min_length, threshold=factor * typical,
-                                     stats=stats)
-        if k == 64:
+        found[k, k_max] = lp.find_loops_knn(idx, cost, frames, min_length=min_length, threshold=factor * typical,
+                                            stats=stats)
+        if k_max or k == 64:
             assert stats["rows_at_k"] == 0
-    assert cells(found[64]) == cells(dense)
+    found[64] = found[64, 0]
+    found[3] = found[3, 0]
+    assert cells(found[64]) == cells(dense) == cells(found[3, 64])
     by = {c: v for c, v in zip(zip(dense["start"].tolist(), dense["end"].tolist()), dense["cost"])}
     np.testing.assert_allclose([by[c] for c in zip(found[64]["start"].tolist(), found[64]["end"].tolist())],
                                found[64]["cost"], rtol=1e-4, atol=1e-5)  # the GEMM form's float32 rounding

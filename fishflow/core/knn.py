@@ -17,7 +17,8 @@ from .distance import BAND, MAX, column_mean, distance_tile, sq_norms
 from .dynfilter import binomial, halo, run_ids, window_min, window_ok
 from .tileplan import tile_spans
 
-__all__ = ["filter_block", "gather_probes", "knn_eligible", "knn_plan", "knn_reference", "knn_table", "knn_tile",
+__all__ = ["again_tiles", "filter_block", "gather_probes", "knn_eligible", "knn_plan", "knn_reference", "knn_table",
+           "knn_tile", "rows_at_k", "widen",
            "merge_knn", "probe_plan"]
 
 def knn_eligible(rows, cols, run, min_length):
@@ -112,7 +113,7 @@ def _window_pass(gate, rows, cols, area_threshold, m):
 
 
 def knn_tile(A, B, a_sq, b_sq, *, rows, cols, halo_rows, halo_cols, n, k, m, ok, run, min_length, size=1,
-             gate=None, area_threshold=None, bound_rows=None, bound_cols=None, probes=None):
+             gate=None, area_threshold=None, bound_rows=None, bound_cols=None, probes=None, T=None):
     """The k cheapest transition candidates of each row and column of one block of the filtered map.
 
     A candidate is a cell of the block that is :func:`knn_eligible`, the minimum of its ``size`` x
@@ -146,6 +147,8 @@ def knn_tile(A, B, a_sq, b_sq, *, rows, cols, halo_rows, halo_cols, n, k, m, ok,
     probes : (ndarray, ndarray), optional
         Map cells ``(r, c)`` inside the block whose distance and ungated filtered cost are wanted
         (the threshold's scale: consecutive frames, random pairs).
+    T : ndarray, optional
+        The distances of the halo spans, computed already (``A`` and ``B`` are then not read).
 
     Returns
     -------
@@ -163,7 +166,8 @@ def knn_tile(A, B, a_sq, b_sq, *, rows, cols, halo_rows, halo_cols, n, k, m, ok,
     diagonal = rows == cols
     if max(rows[1] - rows[0], cols[1] - cols[0]) > 1 << _IDX_BITS:
         raise ValueError(f"a kNN tile has at most {1 << _IDX_BITS} rows and columns; got {rows}, {cols}")
-    T = distance_tile(A, B, a_sq, b_sq, diagonal=diagonal)  # a diagonal tile mirrored: every cell
+    if T is None:
+        T = distance_tile(A, B, a_sq, b_sq, diagonal=diagonal)  # a diagonal tile mirrored: every cell
     (a0, _), (b0, _) = halo_rows, halo_cols
     out = {"probes": None, "cols": None}
     if probes is not None:
@@ -253,7 +257,8 @@ def knn_plan(n, tile):
     return [[(I, I)] for I in range(nb)], [(I, J) for I in range(nb) for J in range(I + 1, nb)]
 
 
-def knn_table(X, *, k, m=2, contiguous=None, min_length=1, size=1, gate=None, tile=1024, centre=None, probes=None):
+def knn_table(X, *, k, m=2, contiguous=None, min_length=1, size=1, gate=None, tile=1024, centre=None, probes=None,
+              threshold=None, k_max=0):
     """The kNN table of the filtered map of features ``X``, in memory, tile by tile as the flow's tasks
     compute it (``fishflow.runtime.tiling.tiled_knn``).
 
@@ -278,12 +283,18 @@ def knn_table(X, *, k, m=2, contiguous=None, min_length=1, size=1, gate=None, ti
         What every tile subtracts (default the column mean).
     probes : (ndarray, ndarray), optional
         Cells whose distance and ungated filtered cost are returned too.
+    threshold, k_max : float, int
+        With ``k_max > k``: the rows whose k candidates all cost less than ``threshold``
+        (:func:`rows_at_k`) are searched again (:func:`again_tiles`) for every candidate under it, up to
+        ``k_max`` of them, so the table holds all of each row's candidates under the threshold unless
+        a row has more than ``k_max``.
 
     Returns
     -------
-    index : ndarray of shape (n, k), int64
-        Each row's k cheapest eligible columns by (cost, index), -1 where it has fewer finite ones.
-    cost : ndarray of shape (n, k), float32
+    index : ndarray of shape (n, K), int64
+        Each row's k cheapest eligible columns by (cost, index), -1 where it has fewer finite ones;
+        K = k, or the most candidates of a row searched again (:func:`widen`).
+    cost : ndarray of shape (n, K), float32
         Their filtered costs, +inf where ``index`` is -1.
     probed : (D, D') ndarrays, or None
         At ``probes``.
@@ -333,7 +344,78 @@ def knn_table(X, *, k, m=2, contiguous=None, min_length=1, size=1, gate=None, ti
     parts = [merge_knn(rows[I], k) for I in range(len(spans))]
     index = np.concatenate([p[0] for p in parts]) if parts else np.zeros((0, k), np.int64)
     cost = np.concatenate([p[1] for p in parts]) if parts else np.zeros((0, k), np.float32)
+    full = rows_at_k(cost, threshold) if threshold is not None and k_max > k else np.zeros(n, bool)
+    if full.any():
+        halos = lambda span: (Xc[slice(*span)], sq[slice(*span)])
+        again = [again_tiles(halos, I, spans, n=n, k=k_max, m=m, ok=ok, run=run, min_length=min_length, size=size,
+                             gate=g, area_threshold=None if gate is None else gate.area_threshold, full=full,
+                             threshold=threshold) for I in range(len(spans)) if full[slice(*spans[I])].any()]
+        index, cost = widen(index, cost, again)
     return index, cost, gather_probes(probed, probes)
+
+
+def rows_at_k(cost, threshold):
+    """The rows (bool, (n,)) whose every candidate in the table (of shape (n, k), each row sorted) costs
+    less than ``threshold``: they may have more transitions than the table holds."""
+    cost = np.asarray(cost, np.float32)
+    if not cost.shape[1]:
+        return np.zeros(len(cost), bool)
+    return np.isfinite(cost[:, -1]) & (cost[:, -1] < threshold)
+
+
+def again_tiles(halos, I, spans, *, n, k, m, ok, run, min_length, size, gate, area_threshold, full, threshold):
+    """The second search of the rows ``full`` of row block ``I``: every candidate not above ``threshold``
+    (at most ``k``), by :func:`knn_tile` with the threshold as those rows' bound (nothing kept for the
+    other rows or the columns), over the spans of consecutive ``full`` rows of the block (gaps shorter
+    than a halo joined) against every column block: one GEMM per column block covers those spans' rows
+    (with their halos), not the whole block. ``halos(span)``: the centred features and squared norms
+    of a halo span. Returns ``(rows, index, cost)``: the map rows searched and their lists, (len(rows), k)."""
+    i0, i1 = spans[I]
+    sel = np.flatnonzero(full[i0:i1]) + i0
+    if not len(sel):
+        return sel, np.zeros((0, k), np.int64), np.zeros((0, k), np.float32)
+    top = np.float32(threshold)
+    if top > threshold:  # the largest float32 cost not above the threshold
+        top = np.nextafter(top, np.float32(-np.inf))
+    cut = np.flatnonzero(np.diff(sel) > 2 * m + size) + 1
+    pieces = [(int(a[0]), int(a[-1]) + 1) for a in np.split(sel, cut)]
+    hr = [halo(piece, n, m, size) for piece in pieces]
+    A, a_sq = (np.concatenate(v) for v in zip(*(halos(h) for h in hr)))
+    at = np.concatenate([[0], np.cumsum([b - a for a, b in hr])])
+    parts = [[] for _ in pieces]
+    for span in spans:
+        hc = halo(span, n, m, size)
+        B, b_sq = halos(hc)
+        T = distance_tile(A, B, a_sq, b_sq)
+        none = np.full(span[1] - span[0], -1, np.float32)
+        for x, (piece, out) in enumerate(zip(pieces, parts)):
+            bound = np.where(full[piece[0]:piece[1]], top, np.float32(-1))
+            res = knn_tile(None, None, None, None, rows=piece, cols=span, halo_rows=hr[x], halo_cols=hc, n=n, k=k,
+                           m=m, ok=ok, run=run, min_length=min_length, size=size, gate=gate,
+                           area_threshold=area_threshold, bound_rows=bound, bound_cols=none, T=T[at[x]:at[x + 1]])
+            out.append(res["rows"])
+    index, cost = (np.concatenate(v) for v in zip(*(merge_knn(out, k) for out in parts)))
+    mine = np.concatenate([np.arange(*piece) for piece in pieces])
+    keep = full[mine]
+    return mine[keep], index[keep], cost[keep]
+
+
+def widen(index, cost, again):
+    """The table ``(index, cost)`` with the rows of the second searches ``again`` (``(rows, index,
+    cost)`` each, :func:`again_tiles`) replaced by their lists, padded with -1 / +inf: one column wider
+    than the longest of those (at least the table's k, at most the searches' k), so that only a row
+    that filled the second search ends on a finite cost (:func:`rows_at_k`)."""
+    index, cost = np.asarray(index), np.asarray(cost, np.float32)
+    width = max([index.shape[1]] + [min(c.shape[1], int(np.isfinite(c).sum(axis=1).max(initial=0)) + 1)
+                                    for _, _, c in again])
+    out_i = np.full((len(index), width), -1, index.dtype)
+    out_c = np.full((len(index), width), np.inf, np.float32)
+    out_i[:, :index.shape[1]], out_c[:, :index.shape[1]] = index, cost
+    for rows, i, c in again:
+        w = min(width, i.shape[1])
+        out_i[rows], out_c[rows] = -1, np.inf
+        out_i[rows, :w], out_c[rows, :w] = i[:, :w], c[:, :w]
+    return out_i, out_c
 
 
 def probe_plan(n, tile, probes):

@@ -7,16 +7,8 @@ from ..core import distance, dynfilter, loops as lp, plots, tileplan
 from ..engine.registry import task
 from ..errors import FishflowError
 from ..runtime import tiling
-from .features import rotation_invariant
+from .features import gate_of, rotation_invariant
 from .loops import consecutive_scale, scale_of
-
-
-def _gate(motion, frames, area_threshold, rotation):
-    """Eq. 6 per feature row; with rotation-invariant features the orientation condition is dropped (one bin
-    for all) and the rotation limit applies to each transition instead (``loops``)."""
-    bins = np.asarray(motion["orientation_bin"])[frames]
-    return distance.Gate(np.zeros_like(bins) if rotation else bins, np.asarray(motion["mode"])[frames],
-                         np.asarray(motion["motion_area"])[frames], float(area_threshold))
 
 
 @task("distance_map", inputs=("x", "mean", "sq_norms", "frames", "motion"),
@@ -44,7 +36,7 @@ def distance_map(ctx):
     centre, norms = np.asarray(ctx.input("mean")[...]), np.asarray(ctx.input("sq_norms")[...])
     ctx.compute(tiling.tiled_distance(ctx.input_location("x"), full, tile=tile, name=ctx.name, centre=centre,
                                      norms=norms, workers=ctx.runner.parallelism))
-    gate = _gate(ctx.input("motion"), frames, p.area_threshold, rotation_invariant(ctx))
+    gate = gate_of(ctx.input("motion"), frames, p.area_threshold, rotation_invariant(ctx))
     gtile = min(p.gated_tile, n)
     order, tiles, saved = tileplan.tile_plan(n, tile=gtile, gate=gate)
     gated = ctx.out.create_array("gated", (n, n), "float32", (gtile, gtile), fill_value=np.inf, compress=False,
@@ -73,7 +65,7 @@ def _knn_map(ctx, p, n, tile, frames):
     full and gated maps are left empty; their figures show a map of every s-th row."""
     lpar, motion = ctx.params["loops"], ctx.input("motion")
     contiguous = np.diff(frames) == 1
-    gate = _gate(motion, frames, p.area_threshold, rotation_invariant(ctx))
+    gate = gate_of(motion, frames, p.area_threshold, rotation_invariant(ctx))
     a, b = lp.spread_pairs(n)
     r = np.arange(1, n)
     probes = (np.concatenate([r, a]), np.concatenate([r - 1, b]))

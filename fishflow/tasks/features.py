@@ -59,3 +59,11 @@ def features_task(ctx):
     ctx.out.write_array("sq_norms", distance.centred_sq_norms(X, centre))
     ctx.metric("n_rows", len(frames))
     ctx.metric("feature_size", X.shape[1])
+
+
+def gate_of(motion, frames, area_threshold, rotation):
+    """Eq. 6 per feature row; with rotation-invariant features the orientation condition is dropped (one bin
+    for all) and the rotation limit applies to each transition instead (``loops``)."""
+    bins = np.asarray(motion["orientation_bin"])[frames]
+    return distance.Gate(np.zeros_like(bins) if rotation else bins, np.asarray(motion["mode"])[frames],
+                         np.asarray(motion["motion_area"])[frames], float(area_threshold))
