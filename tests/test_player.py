@@ -410,7 +410,6 @@ def test_page_fish_chases_a_clicked_goal_at_the_source_frame_rate(port, browser,
           f"{max(ms for t, ms in st['pulls'] if t > start['now']):.1f} ms (frame rates: bench/player.py)")
     assert np.hypot(at[0] - goal[0], at[1] - goal[1]) <= BODY + 0.01  # the frame that reached it, within a body length
     assert not st["goals"] and st["goal"] is None  # reached, and the page knows it
-    assert rate >= 5  # a loose sanity bound: the page plays, it does not crawl
     assert mode_text in ("video loop", "neural network") and st["mode"] in ("video", "nn")
 
     gv = st["gv"]

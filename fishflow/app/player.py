@@ -314,7 +314,7 @@ class _Viewer(tornado.websocket.WebSocketHandler):
                     raise BadMessage(f"'buffered' must be an integer in 0..100000 (frames held); got {b!r}")
                 reply = await self._play(n, b)
             elif kind in ("goal", "feed") and self.world.fish:
-                reply = self._tank_goal(kind, _number(msg, "x"), _number(msg, "y"), msg.get("to", "nearest"))
+                reply = await self._tank_goal(kind, _number(msg, "x"), _number(msg, "y"), msg.get("to", "nearest"))
             elif kind == "goal":
                 reply = self._goal(_number(msg, "x"), _number(msg, "y"), msg.get("queue", False))
             else:
@@ -331,19 +331,23 @@ class _Viewer(tornado.websocket.WebSocketHandler):
         if not (x0 <= x <= x1 and y0 <= y <= y1):
             raise BadMessage(f"{what} ({x:g}, {y:g}) is outside the legal area {self.world.legal}")
 
-    def _tank_goal(self, kind, x, y, to):
+    async def _tank_goal(self, kind, x, y, to):
         """A goal for the nearest fish or all of them, or a feed; answered with the open goals."""
         self._inside(x, y, kind)
-        if kind == "feed":
-            self.planner.feed((x, y))
-        elif to not in ("nearest", "all"):
+        if kind == "goal" and to not in ("nearest", "all"):
             raise BadMessage(f"'to' must be \"nearest\" or \"all\"; got {to!r}")
-        else:
-            if len(self.planner.goals()) + (self.world.fish if to == "all" else 1) > self.opts["max_goals"] * max(
-                    1, self.world.fish):
+        most = self.opts["max_goals"] * self.world.fish
+
+        def hand():  # on the planner thread, between two slices: the tank is not mid-step
+            if kind == "goal" and len(self.planner.goals()) + (self.world.fish if to == "all" else 1) > most:
                 raise BadMessage(f"too many goals: at most {self.opts['max_goals']} per fish open")
-            self.planner.give((x, y), to)
-        self.goals = self.planner.goals()
+            if kind == "feed":
+                self.planner.feed((x, y))
+            else:
+                self.planner.give((x, y), to)
+            return self.planner.goals()
+
+        self.goals = await IOLoop.current().run_in_executor(self.fair.pool, hand)
         self.gv += 1
         return {"type": "goals", "goals": self.goals, "gv": self.gv}
 
