@@ -173,7 +173,7 @@ def _video_components(G, video):
     at = {n: i for i, n in enumerate(video)}
     pairs = np.array([(at[u], at[v]) for u, v in G.edges if u in at and v in at], np.int64).reshape(-1, 2)
     adjacency = coo_matrix((np.ones(len(pairs), np.int8), (pairs[:, 0], pairs[:, 1])), shape=(len(video),) * 2)
-    count, label = connected_components(adjacency.tocsr(), directed=True, connection="strong")
+    _, label = connected_components(adjacency.tocsr(), directed=True, connection="strong")
     order = np.argsort(label, kind="stable")
     names = np.array(video, dtype=object)[order]
     return [set(c) for c in np.split(names, np.flatnonzero(np.diff(label[order])) + 1)] if len(video) else []

@@ -14,7 +14,7 @@ import functools
 
 import numpy as np
 
-from fishflow.core.backbone import along, arclength
+from fishflow.core.backbone import along
 from fishflow.core.geometry import angle_diff, orientation_bin, screen_angle
 
 __all__ = ["CTRL_FRACTIONS", "bspline", "control_points", "controls", "heading", "heading_gate", "join_library",
