@@ -8,11 +8,36 @@ import pytest
 import fishflow.tasks  # noqa: F401  (registers the tasks the flows name)
 from fishflow.core import aquarium as aq, bodies
 from fishflow.core.planner import PlayIndex
-from test_planner import build, circle_world, make_db, make_nn_step, position_table
+from fishflow.core.geometry import angle_diff, orientation_bin, screen_angle, unit_vector
+from test_planner import SPEED, build, circle_world, make_db, position_table
 
 LEGAL = (0.0, 0.0, 400.0, 300.0)
 BODY = 15.0
-CAPSULE = np.array([8.0, 8.0, 3.0])  # a 16 x 6 px fish, centred
+SPRITE = np.zeros((1, 21, 21, 4), np.uint8)
+SPRITE[0, 7:13, 2:18, 3] = 255  # a 16 x 6 px fish, centred, heading +x
+DISCS = bodies.body_discs(SPRITE, np.array([0.0]))[0]
+
+
+def make_nn_step(dbt, max_turn=15.0):
+    """A deterministic stand-in for NNPlayer.step: of the turns it can make, the one nearest the goal's way whose
+    move is clear (no move, only the turn, when none is), then swim; the bin's image."""
+    lookup = {(int(b), int(m)): int(i) for i, b, m in zip(dbt["image"], dbt["orientation_bin"], dbt["mode"])}
+
+    def step(state, goal, clear=None):
+        want = float(np.clip(angle_diff(screen_angle(goal[0] - state["x"], goal[1] - state["y"]),
+                                        state["heading_deg"]), -max_turn, max_turn))
+        turns = np.r_[want, np.linspace(-max_turn, max_turn, 7)]
+        turns = turns[np.argsort(np.abs(turns - want), kind="stable")]
+        h = np.mod(state["heading_deg"] + turns, 360.0)
+        xy = np.array([state["x"], state["y"]]) + SPEED * unit_vector(h)
+        ok = np.ones(len(turns), bool) if clear is None else np.asarray(clear(xy[:, 0], xy[:, 1], h, 1), bool)
+        c = int(np.argmax(ok))
+        x, y = xy[c] if ok[c] else (state["x"], state["y"])
+        mode = 0 if abs(turns[c]) < 1.0 else int(np.sign(turns[c]))
+        return {"x": float(x), "y": float(y), "heading_deg": float(h[c]), "motion_area": 1.0 + abs(mode),
+                "mode": mode, "image": lookup[(int(orientation_bin(h[c])), mode)]}
+
+    return step
 
 
 def tank_of(n, *, margin=2.0, lookahead=25, seed=0):
@@ -25,8 +50,9 @@ def tank_of(n, *, margin=2.0, lookahead=25, seed=0):
     ptab = position_table(motion, loops)
     index = PlayIndex(G, motion, loops, ptab, db_table=dbt, rotation=True)
     fish = [aq.Swimmer(G, motion, loops, ptab, make_nn_step(dbt), db_table=dbt, legal=LEGAL, body_length=BODY,
-                       cost_bound=2.0, index=index, seed=seed + i, rotation=True, capsules_v=np.tile(CAPSULE, (len(motion["x"]), 1)),
-                       capsules_d=np.tile(CAPSULE, (len(dbt["image"]), 1))) for i in range(n)]
+                       cost_bound=2.0, index=index, seed=seed + i, rotation=True,
+                       bodies_v=np.repeat(DISCS[None], len(motion["x"]), 0),
+                       bodies_d=np.repeat(DISCS[None], len(dbt["image"]), 0)) for i in range(n)]
     wanders = [aq.Wander(motion["x"], motion["y"], (motion["x"].min(), motion["y"].min(), motion["x"].max(),
                                                      motion["y"].max()), LEGAL, np.random.default_rng(seed + i))
                for i in range(n)]
@@ -34,13 +60,14 @@ def tank_of(n, *, margin=2.0, lookahead=25, seed=0):
 
 
 def gaps_of(play, n):
-    """The least capsule gap between any two fish, per frame."""
+    """The least room between any two fish, per frame: their bodies' clearance, or their centroids' distance
+    beyond half a body length, whichever is less (negative: they overlap)."""
     T = len(play["x"]) // n
     xy = np.column_stack([play["x"], play["y"]]).reshape(T, n, 2)
     h = np.asarray(play["heading_deg"], float).reshape(T, n)
     out = np.full(T, np.inf)
     for i, j in itertools.combinations(range(n), 2):
-        out = np.minimum(out, aq.capsule_gaps(xy[:, i], h[:, i], CAPSULE, xy[:, j], h[:, j], CAPSULE))
+        out = np.minimum(out, aq.slack(xy[:, i], h[:, i], DISCS, xy[:, j], h[:, j], DISCS, BODY / 2, 0.0))
     return out
 
 
@@ -61,11 +88,7 @@ def converging(steer, apart):
     return tank, tank.run(600)
 
 
-@pytest.mark.parametrize("apart", [
-    pytest.param(80.0, marks=pytest.mark.xfail(strict=True, reason="known leak: the fish circle for 480 frames "
-                                               "before the second goal and overlap in 2 of them, when neither "
-                                               "finds a plan clear of the other")),
-    120.0])
+@pytest.mark.parametrize("apart", [80.0, 120.0])
 def test_two_fish_on_a_collision_course_avoid_each_other(apart):
     blind, play = converging(False, apart)  # each fish plays as if alone
     assert gaps_of(play, 2).min() < 0, "the fixture must be a collision course"
@@ -109,17 +132,30 @@ def test_a_click_goes_to_the_nearest_fish_and_a_feed_to_the_k_nearest():
 
 
 @pytest.mark.parametrize("seed", range(5))
-def test_capsule_gaps_match_a_brute_force_distance(seed):
+def test_body_discs_cover_the_mask_and_their_gaps_match_a_brute_force_distance(seed):
     rng = np.random.default_rng(seed)
-    xy, h = rng.uniform(-20, 20, (2, 2)), rng.uniform(0, 360, 2)
-    caps = np.column_stack([rng.uniform(3, 12, 2), rng.uniform(3, 12, 2), rng.uniform(1, 3, 2)])
-    caps[:, :2] = np.maximum(caps[:, :2], caps[:, 2:3])
+    sprites = np.zeros((2, 41, 41, 4), np.uint8)
+    for s in sprites:  # a bent blob with a fin: random discs drawn into the mask
+        yy, xx = np.mgrid[:41, :41]
+        for cx, cy, r in zip(rng.uniform(8, 32, 5), rng.uniform(14, 26, 5), rng.uniform(2, 6, 5)):
+            s[..., 3] |= (((xx - cx) ** 2 + (yy - cy) ** 2) <= r * r).astype(np.uint8) * 255
+    heading = rng.uniform(0, 360, 2)
+    discs = bodies.body_discs(sprites, heading)
+    xy, turn = rng.uniform(-20, 20, (2, 2)), rng.uniform(-90, 90, 2)
     pts = []
     for k in range(2):
-        a, b, r = bodies._segments(xy[k], h[k], caps[k])
-        pts.append(a + np.linspace(0, 1, 2001)[:, None] * (b - a))
-    brute = np.hypot(*(pts[0][:, None] - pts[1][None]).T).min() - caps[0, 2] - caps[1, 2]
-    assert aq.capsule_gaps(xy[0], h[0], caps[0], xy[1], h[1], caps[1]) == pytest.approx(brute, abs=0.02)
+        rows, cols = np.nonzero(sprites[k, ..., 3])
+        local = np.column_stack([cols - 20, rows - 20]).astype(float)
+        c = bodies.disc_centres(np.zeros(2), heading[k], discs[k])
+        inside = np.hypot(*(local[:, None] - c[None]).T).T <= discs[k, :, 2][None] - np.sqrt(0.5) + 1e-9
+        assert inside.any(axis=1).all(), "a mask pixel lies outside the discs"
+        # the fish placed at xy[k], turned by turn[k]: its discs and its heading turn with it
+        cw = bodies.disc_centres(xy[k], heading[k] + turn[k], discs[k])
+        pts.append((cw, discs[k, :, 2]))
+    (ca, ra), (cb, rb) = pts
+    brute = min(np.hypot(*(ca[a] - cb[b])) - ra[a] - rb[b] for a in range(len(ra)) for b in range(len(rb)))
+    got = aq.body_gaps(xy[0], heading[0] + turn[0], discs[0], xy[1], heading[1] + turn[1], discs[1])
+    assert got == pytest.approx(brute, abs=1e-9)
 
 
 def write_flow(tmp_path, tasks):

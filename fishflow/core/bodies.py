@@ -1,8 +1,10 @@
-"""Fish bodies as capsules, and whether two fish overlap (pure functions).
+"""Fish bodies as chains of discs, the clearance between two fish, and whether two fish overlap (pure functions).
 
-A capsule is the set of points within a radius of a segment; one around each sprite's mask, along the
-heading it shows, is what the tank keeps apart (:mod:`fishflow.core.aquarium`). Coordinates follow
-:mod:`fishflow.core.geometry`: x right, y down, px; headings in degrees counter-clockwise on screen.
+A body is ``k`` discs along the fish, fitted to each sprite's mask in the heading frame it shows: every mask
+pixel lies inside one of them, and a bent or finned fish keeps a tight outline (one capsule around a bent fish
+is as wide as the bend). The tank (:mod:`fishflow.core.aquarium`) keeps the discs of two fish apart, and their
+centroids at least half a body length apart. Coordinates follow :mod:`fishflow.core.geometry`: x right, y down,
+px; headings in degrees counter-clockwise on screen.
 """
 from __future__ import annotations
 
@@ -10,35 +12,41 @@ import numpy as np
 
 from .geometry import unit_vector
 
-__all__ = ["body_capsules", "capsule_gaps", "overlap_frames"]
+__all__ = ["body_discs", "disc_centres", "disc_gaps", "body_gaps", "body_reach", "overlap_frames"]
+
+_HALF_PIXEL = np.sqrt(0.5)  # a mask pixel counts as the disc of this radius around its centre
 
 
-def body_capsules(rgba, heading_deg):
-    """The capsule around each sprite's mask, in the sprite's own heading frame.
+def body_discs(rgba, heading_deg, k=6):
+    """The ``k`` discs covering each sprite's mask, in the sprite's own heading frame.
+
+    The mask's extent along the heading is cut into ``k`` equal slices; each slice's disc is centred on the
+    middle of the slice's bounding box and reaches its farthest pixel.
 
     Parameters
     ----------
     rgba : ndarray of shape (n, S, S, 4), uint8
         Sprites centred on the fish (``sprites.rgba`` or ``synth_db.rgba``); the mask is alpha > 0.
     heading_deg : ndarray of shape (n,)
-        Heading each sprite shows (NaN: not a fish; its capsule is NaN).
+        Heading each sprite shows (NaN: not a fish; its discs are NaN).
+    k : int
+        Discs per body.
 
     Returns
     -------
-    ndarray of shape (n, 3), float
-        ``front, back, radius`` (px): the capsule is the set of points within ``radius`` of the segment from
-        ``back - radius`` behind the centre to ``front - radius`` ahead of it along the heading, and holds
-        every mask pixel (each pixel counted as the disc of radius 1/sqrt(2) around its centre).
+    ndarray of shape (n, k, 3), float
+        ``along, across, radius`` (px): disc centres ahead of the sprite's centre along the heading and to its
+        left (counter-clockwise on screen), and radii. Every mask pixel lies within the discs.
 
     Examples
     --------
-    >>> s = np.zeros((1, 9, 9, 4), np.uint8); s[0, 4, 1:8, 3] = 255    # a bar along x, 7 px long
-    >>> body_capsules(s, np.array([0.0])).round(2).tolist()
-    [[3.71, 3.71, 0.71]]
+    >>> s = np.zeros((1, 9, 9, 4), np.uint8); s[0, 4, 1:7, 3] = 255    # a bar along x, 6 px long
+    >>> body_discs(s, np.array([0.0]), k=2).round(2).tolist()
+    [[[-2.0, 0.0, 1.71], [1.0, -0.0, 1.71]]]
     """
     rgba = np.asarray(rgba)
     n, size = rgba.shape[0], rgba.shape[1]
-    out = np.full((n, 3), np.nan)
+    out = np.full((n, int(k), 3), np.nan)
     heading = np.asarray(heading_deg, float)
     for r in range(n):
         if not np.isfinite(heading[r]):
@@ -48,47 +56,57 @@ def body_capsules(rgba, heading_deg):
             continue
         u = unit_vector(heading[r])
         dx, dy = cols - size // 2, rows - size // 2
-        along, across = dx * u[0] + dy * u[1], np.abs(dy * u[0] - dx * u[1])
-        half = np.sqrt(0.5)
-        out[r] = along.max() + half, -along.min() + half, across.max() + half
+        along, across = dx * u[0] + dy * u[1], dx * u[1] - dy * u[0]
+        lo, hi = along.min(), along.max()
+        cut = np.minimum(((along - lo) / max(hi - lo, 1e-9) * k).astype(np.int64), k - 1)
+        for b in range(k):
+            sel = cut == b
+            if not sel.any():  # a slice with no pixel (a gap in the mask): the slice before covers nothing more
+                out[r, b] = out[r, b - 1] if b else (lo, 0.0, 0.0)
+                continue
+            a, c = along[sel], across[sel]
+            ca, cc = (a.min() + a.max()) / 2, (c.min() + c.max()) / 2
+            out[r, b] = ca, cc, np.sqrt(np.max((a - ca) ** 2 + (c - cc) ** 2)) + _HALF_PIXEL
     return out
 
 
-def _segments(xy, heading, caps):
-    """End points (..., 2) of each capsule's core segment and its radius."""
-    u = unit_vector(heading)
-    front = np.maximum(caps[..., 0] - caps[..., 2], 0.0)[..., None]
-    back = np.maximum(caps[..., 1] - caps[..., 2], 0.0)[..., None]
-    return xy + front * u, xy - back * u, caps[..., 2]
+def disc_centres(xy, heading, discs):
+    """World centres (..., k, 2) of bodies ``discs`` (..., k, 3) at positions ``xy`` (..., 2) and headings
+    ``heading`` (...), deg."""
+    u = unit_vector(np.asarray(heading, float))[..., None, :]
+    left = np.stack([u[..., 1], -u[..., 0]], axis=-1)  # the heading turned 90 deg counter-clockwise on screen
+    discs = np.asarray(discs, float)
+    return np.asarray(xy, float)[..., None, :] + discs[..., 0:1] * u + discs[..., 1:2] * left
 
 
-def capsule_gaps(xy_a, heading_a, caps_a, xy_b, heading_b, caps_b):
-    """Clearance (px) between capsules a and b: the distance of their core segments less both radii
-    (negative where they overlap). All arguments broadcast: positions (..., 2), headings (...),
-    capsules (..., 3) as from :func:`body_capsules`.
+def disc_gaps(ca, ra, cb, rb):
+    """Clearance (px) between two bodies given as world disc centres ``ca`` (..., k, 2), ``cb`` (..., m, 2) and
+    radii ``ra`` (..., k), ``rb`` (..., m): the least distance of two discs less their radii (negative where they
+    overlap)."""
+    d = ca[..., :, None, :] - cb[..., None, :, :]
+    g = np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2) - ra[..., :, None] - rb[..., None, :]
+    return g.min(axis=(-1, -2))
 
-    >>> caps = np.array([10.0, 10.0, 2.0])
-    >>> float(capsule_gaps(np.zeros(2), 0.0, caps, np.array([30.0, 0.0]), 0.0, caps))   # nose to tail
-    10.0
-    >>> float(capsule_gaps(np.zeros(2), 0.0, caps, np.array([0.0, 10.0]), 0.0, caps))   # side by side
-    6.0
+
+def body_gaps(xy_a, heading_a, discs_a, xy_b, heading_b, discs_b):
+    """Clearance (px) between bodies a and b placed at positions (..., 2) and headings (...): see
+    :func:`disc_gaps`. Everything broadcasts.
+
+    >>> body = np.array([[-5.0, 0.0, 2.0], [5.0, 0.0, 2.0]])
+    >>> float(body_gaps(np.zeros(2), 0.0, body, np.array([30.0, 0.0]), 0.0, body))   # nose to tail
+    16.0
+    >>> float(body_gaps(np.zeros(2), 0.0, body, np.array([5.0, 10.0]), 90.0, body))  # a T
+    1.0
     """
-    p1, q1, r1 = _segments(np.asarray(xy_a, float), np.asarray(heading_a, float), np.asarray(caps_a, float))
-    p2, q2, r2 = _segments(np.asarray(xy_b, float), np.asarray(heading_b, float), np.asarray(caps_b, float))
-    d1, d2, r = q1 - p1, q2 - p2, p1 - p2
-    a, e = np.sum(d1 * d1, -1), np.sum(d2 * d2, -1)
-    b, c, f = np.sum(d1 * d2, -1), np.sum(d1 * r, -1), np.sum(d2 * r, -1)
-    tiny = 1e-12
-    denom = a * e - b * b
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s = np.where(denom > tiny, np.clip((b * f - c * e) / np.where(denom > tiny, denom, 1.0), 0, 1), 0.0)
-        t = np.where(e > tiny, (b * s + f) / np.where(e > tiny, e, 1.0), 0.0)
-        safe_a = np.where(a > tiny, a, 1.0)
-        s = np.where(t < 0, np.where(a > tiny, np.clip(-c / safe_a, 0, 1), 0.0),
-                     np.where(t > 1, np.where(a > tiny, np.clip((b - c) / safe_a, 0, 1), 0.0), s))
-    t = np.clip(t, 0, 1)
-    gap = (p1 + s[..., None] * d1) - (p2 + t[..., None] * d2)
-    return np.hypot(gap[..., 0], gap[..., 1]) - r1 - r2
+    discs_a, discs_b = np.asarray(discs_a, float), np.asarray(discs_b, float)
+    return disc_gaps(disc_centres(xy_a, heading_a, discs_a), discs_a[..., 2],
+                     disc_centres(xy_b, heading_b, discs_b), discs_b[..., 2])
+
+
+def body_reach(discs):
+    """How far each body (..., k, 3) reaches from its centroid at most (...), px."""
+    discs = np.asarray(discs, float)
+    return np.max(np.hypot(discs[..., 0], discs[..., 1]) + discs[..., 2], axis=-1)
 
 
 def overlap_frames(poses, masks, half_lengths, reach):

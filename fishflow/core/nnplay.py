@@ -265,9 +265,9 @@ class NNPlayer:
         areas, images = self._cell(int(orientation_bin(heading_deg)), int(mode))
         return int(images[np.argmin(np.abs(areas - motion_area))])
 
-    def _choose(self, state, goal, going=None):
+    def _choose(self, state, goal, going=None, clear=None):
         """``(step, mirror)`` of the snippet to play from ``state`` toward ``goal``; ``going`` is
-        the playing snippet's, if it may go on (see the class notes)."""
+        the playing snippet's, if it may go on (see the class notes); ``clear`` as for :meth:`step`."""
         st, H = self.steps, self.horizon
         ks = self.rng.choice(self.starts, size=self.n_candidates)
         k = np.concatenate([ks, ks])
@@ -283,7 +283,10 @@ class NNPlayer:
         u = unit_vector(heading)
         px = state["x"] + np.cumsum(speed * u[..., 0], axis=1)
         py = state["y"] + np.cumsum(speed * u[..., 1], axis=1)
-        inside = self.legal_points(px, py) | ~live
+        inside = self.legal_points(px, py)
+        if clear is not None:
+            inside &= clear(px, py, heading, j + 1)
+        inside |= ~live
         legal_for = np.where(inside.all(axis=1), H, np.argmin(inside, axis=1))
         gx, gy = float(goal[0]), float(goal[1])
         aim = float(screen_angle(gx - state["x"], gy - state["y"]))
@@ -313,25 +316,35 @@ class NNPlayer:
         pick = cand[np.argmin(cost / np.maximum(near.sum(axis=1), 1))]
         return int(k[pick]), int(sign[pick])
 
-    def step(self, state, goal):
+    def _clear_move(self, s, k, sign, clear):
+        """Whether the next move of snippet ``k`` (mirrored by ``sign``) keeps clear."""
+        heading = float(np.mod(s["heading_deg"] + sign * self.steps["turn_deg"][k], 360.0))
+        ux, uy = unit_vector(heading)
+        v = self.steps["speed"][k]
+        return bool(clear(s["x"] + v * ux, s["y"] + v * uy, heading, 1))
+
+    def step(self, state, goal, clear=None):
         """Advance one output frame toward ``goal`` (x, y).
 
         ``state`` is a mapping with ``x, y, heading_deg, motion_area, mode`` (``image`` and
         the snippet cursor ``snippet, mirror, age`` optional: without them a new snippet is
-        chosen); returns a new dict with all these keys.
+        chosen); returns a new dict with all these keys. ``clear(x, y, heading, frames) -> bool``
+        (arrays that broadcast; ``frames`` from now, 1 = the next) says where the fish keeps clear of
+        what else moves (the other fish of a tank): a snippet is chosen as for the legal area, and a move
+        that is not clear is not made (the fish turns on the spot).
         """
         s = _as_state(state)
         st = self.steps
         k, sign, age = s["snippet"], s["mirror"], s["age"]
         if not 0 <= k < len(st["speed"]):
-            (k, sign), age = self._choose(s, goal), 0
-        elif age >= self.replan:
-            (k, sign), age = self._choose(s, goal, going=(k, sign)), 0
+            (k, sign), age = self._choose(s, goal, clear=clear), 0
+        elif age >= self.replan or (clear is not None and not self._clear_move(s, k, sign, clear)):
+            (k, sign), age = self._choose(s, goal, going=(k, sign), clear=clear), 0
         heading = float(np.mod(s["heading_deg"] + sign * st["turn_deg"][k], 360.0))
         ux, uy = unit_vector(heading)
         x, y = s["x"] + st["speed"][k] * ux, s["y"] + st["speed"][k] * uy
         nxt = k + 1 if st["left"][k] > 1 else -1
-        if not self.is_legal(x, y):
+        if not self.is_legal(x, y) or (clear is not None and not bool(clear(x, y, heading, 1))):
             x, y, nxt = s["x"], s["y"], -1
         self._shown[0, np.searchsorted(self._edges[0], math.hypot(x - s["x"], y - s["y"]), side="right")] += 1
         self._shown[1, np.searchsorted(self._edges[1], abs(st["turn_deg"][k]), side="right")] += 1

@@ -74,8 +74,8 @@ def build_tank(sources, ap, pp, *, delta, rotation, roi=None):
         length, speeds, turn = gl.motion_limits(motion)
         index = PlayIndex(G, motion, s["loops"], s["table"], db_table=db_table, horizon=pp.horizon,
                           max_turn_deg=pp.max_turn_deg, rotation=rotation)
-        caps_v = aq.body_capsules(s["rgba"], np.asarray(motion["heading_deg"], float))
-        caps_d = aq.body_capsules(s["db"], np.asarray(db_table["heading_deg"], float))
+        bodies_v = aq.body_discs(s["rgba"], np.asarray(motion["heading_deg"], float))
+        bodies_d = aq.body_discs(s["db"], np.asarray(db_table["heading_deg"], float))
         valid = np.asarray(motion["valid"], bool)
         mx, my = np.asarray(motion["x"], float)[valid], np.asarray(motion["y"], float)[valid]
         box = (float(mx.min()), float(my.min()), float(mx.max()), float(my.max()))
@@ -83,7 +83,7 @@ def build_tank(sources, ap, pp, *, delta, rotation, roi=None):
             i = len(fish)
             f = make_planner(G, motion, s["loops"], s["table"], s["weights"], db_table, legal=legal, length=length,
                              speeds=speeds, turn=turn, delta=delta, pp=pp, seed=ap.seed * 1000 + i,
-                             rotation=rotation, index=index, cls=aq.Swimmer, capsules_v=caps_v, capsules_d=caps_d)
+                             rotation=rotation, index=index, cls=aq.Swimmer, bodies_v=bodies_v, bodies_d=bodies_d)
             f.source = k
             fish.append(f)
             wanders.append(aq.Wander(mx, my, box, legal, np.random.default_rng([ap.seed, i])))
@@ -146,8 +146,7 @@ def aquarium(ctx):
                                                goals=[g["xy"] for g in goals]))
     T = len(play["x"]) // N
     poses = np.column_stack([play["x"], play["y"]]).reshape(T, N, 2)
-    caps = [np.vstack([f.capsules_v, f.capsules_d]) for f in fish]
-    reach = np.array([np.nanmax(np.hypot(np.maximum(c[:, 0], c[:, 1]), c[:, 2])) for c in caps])
+    reach = np.array([f.reach for f in fish])
     sprites = [(s["rgba"], s["db"]) for s in sources]
     bad = aq.overlap_frames(poses, _mask_of(play, sprites, N), body / 2, reach)
     per = [realism({k: np.asarray(play[k])[play["fish"] == i] for k in ("x", "y", "heading_deg", "mode")},

@@ -17,7 +17,7 @@ segment heading the right way (section 4.3, Fig. 12).
 - :mod:`.state`: :class:`HybridPlanner`, one fish's play, frame by frame.
 """
 from .index import PlayIndex, turn_vectors
-from .search import Search
+from .search import MEETS, Search
 from .state import PLAY_COLUMNS, HybridPlanner
 
-__all__ = ["HybridPlanner", "PlayIndex", "Search", "PLAY_COLUMNS", "turn_vectors"]
+__all__ = ["HybridPlanner", "PlayIndex", "Search", "MEETS", "PLAY_COLUMNS", "turn_vectors"]

@@ -8,10 +8,11 @@ import numpy as np
 from ..geometry import angle_diff, orientation_bin, screen_angle
 from .index import turn_vectors
 
-__all__ = ["Search"]
+__all__ = ["Search", "MEETS"]
 
 _EPS = 1e-6  # plans keep this far inside the legal area, against rounding of summed steps
 PACE_BAND = 1.15  # a plan's mean speed within this factor of the drawn pace counts as that pace
+MEETS = "every segment meets another fish"  # why video_plan found nothing, when avoid kept every candidate out
 
 
 def _climb(par, values, fold):
@@ -47,15 +48,23 @@ class Search:
         expected to arrive no later than the neural-network mode would.
     stride : int, optional
         Segment lengths are scored every ``stride`` frames (default about 40 lengths per horizon).
+    cache : int
+        Searches (:meth:`reach`) kept. They depend on the index and the cost bound alone, so every ``Search``
+        of one index with one cost bound shares them (the fish of a tank, the viewers of a player).
 
     Attributes
     ----------
     avoid : callable or None
         What :meth:`video_plan` keeps clear of when not given one (a tank sets it: the other fish).
+    dense : int
+        Every frame of a candidate up to this many frames from now is checked by ``avoid`` (the frames
+        beyond are scored every ``stride``): the look-ahead over which another fish's way is known.
+    clear_for : float
+        Frames the last plan of :meth:`video_plan` stays clear of what it avoided (inf: every frame checked).
     """
 
     def __init__(self, index, *, legal, body_length, cost_bound, min_progress=None, quadrant_slack_deg=15.0,
-                 min_rate=0.5, cache=256, stride=None):
+                 min_rate=0.5, cache=2048, stride=None):
         self.ix = index
         x0, y0, x1, y1 = (float(v) for v in legal)
         self.legal = (x0, y0, x1, y1)
@@ -63,9 +72,10 @@ class Search:
         self.body_length, self.cost_bound = float(body_length), float(cost_bound)
         self.min_progress = 0.25 * self.body_length if min_progress is None else float(min_progress)
         self.quadrant_slack_deg, self.min_rate = float(quadrant_slack_deg), float(min_rate)
-        self._cache, self._cache_size = OrderedDict(), int(cache)
+        shared = index.__dict__.setdefault("_reach_caches", {})
+        self._cache, self._cache_size = shared.setdefault(self.cost_bound, OrderedDict()), int(cache)
         self.stride = max(1, index.horizon // 40) if stride is None else max(1, int(stride))
-        self.avoid = None
+        self.avoid, self.dense, self.clear_for = None, 0, np.inf
 
     def centre(self):
         x0, y0, x1, y1 = self.legal
@@ -119,7 +129,7 @@ class Search:
         pts = xy + turn_vectors(R["off"], theta)
         return _climb(R["par"], pts, np.minimum), _climb(R["par"], pts, np.maximum)
 
-    def video_plan(self, s, xy, theta, goal, pace=None, avoid=None):
+    def video_plan(self, s, xy, theta, goal, pace=None, avoid=None, soft=False):
         """Video node indices to play after ``s`` toward ``goal`` (None: anywhere legal), or (None, reason).
 
         Candidates are (entry, k): the way to a reached entry, then k frames played on, all turned into
@@ -130,7 +140,8 @@ class Search:
         closest to that pace compete, so plans swim at the source's mix of speeds, not always its fastest.
         With ``avoid`` (default ``self.avoid``), ``avoid(frames, pos, heading, node) -> clear`` (arrays over
         the candidates' scored frames: frames from now, world position and heading, video node) keeps out the
-        candidates that come too close to something before (or at) any scored frame."""
+        candidates that come too close to something before (or at) any scored frame; with ``soft``, when
+        none keeps clear, the ones that keep clear longest compete (``clear_for`` says how long)."""
         ix = self.ix
         R = self.reach(s)
         xy = np.asarray(xy, float)
@@ -147,7 +158,8 @@ class Search:
         path_ok = self.inside(lo[idx]) & self.inside(hi[idx])
         legal = path_ok[:, None] & np.minimum.accumulate(self.inside(base[:, None, :] + seg), axis=1)
         # lengths are scored every few frames (the plan is cut at the goal anyway), legality at every frame
-        ks = np.unique(np.append(np.arange(0, ix.horizon + 1, self.stride), ix.horizon))
+        ks = np.unique(np.concatenate([np.arange(0, ix.horizon + 1, self.stride), [ix.horizon],
+                                       np.arange(min(self.dense, ix.horizon) + 1)]))
         seg, valid, calm, legal, swum = seg[:, ks], valid[:, ks], calm[:, ks], legal[:, ks], swum[:, ks]
         frames = R["steps"][idx][:, None] + ks[None, :]
         ok = valid & (frames <= ix.horizon) & (ks > 0)[None, :]
@@ -186,19 +198,27 @@ class Search:
             if not ok.any():
                 return None, "no segment makes progress within the horizon"
         avoid = self.avoid if avoid is None else avoid
+        self.clear_for = np.inf
         if avoid is not None:
-            # the way to each entry (every node of the search tree, then its ancestors), then the segment
-            reached = np.isfinite(R["dist"])
-            way = np.ones(ix.n, bool)
-            way[reached] = avoid(R["steps"][reached], xy + turn_vectors(R["off"][reached], theta),
-                                 np.mod(ix.heading[reached] + theta + R["phi"][reached], 360.0),
-                                 np.flatnonzero(reached))
+            # the first frame that meets something: on the way to each entry (every node of the search tree,
+            # then its ancestors), then along the segment
+            reached = np.flatnonzero(np.isfinite(R["dist"]))
+            met = np.full(ix.n, np.inf)
+            met[reached] = np.where(avoid(R["steps"][reached], xy + turn_vectors(R["off"][reached], theta),
+                                          np.mod(ix.heading[reached] + theta + R["phi"][reached], 360.0),
+                                          reached), np.inf, R["steps"][reached])
             node = np.minimum(idx[:, None] + ks[None, :], ix.run_end[idx][:, None])
             heading = np.mod(ix.heading[node] + theta + R["phi"][idx][:, None], 360.0)
-            ok &= _climb(R["par"], way, np.minimum)[idx][:, None]
-            ok &= np.minimum.accumulate(avoid(frames, xy + disp, heading, node), axis=1)
-            if not ok.any():
-                return None, "every segment meets another fish"
+            met_seg = np.where(avoid(frames, xy + disp, heading, node), np.inf, frames)
+            first = np.minimum(_climb(R["par"], met, np.minimum)[idx][:, None], np.minimum.accumulate(met_seg, axis=1))
+            clear = ok & np.isinf(first)
+            if clear.any():
+                ok = clear
+            elif soft and ok.any():
+                self.clear_for = float(first[ok].max()) - 1
+                ok &= first > self.clear_for
+            else:
+                return None, MEETS
         if pace is not None and pace > 0:
             speed = (R["swum"][idx][:, None] + swum) / np.maximum(frames, 1)
             off_pace = np.where(ok, np.abs(np.log(np.maximum(speed, 1e-3) / pace)), np.inf)

@@ -230,6 +230,10 @@ class HybridPlanner:
                 return iv, theta, nodes
         return None, 0.0, None
 
+    def _nn_step(self, state, target):
+        """The network's next state from ``state`` toward ``target`` (a subclass may tell it more)."""
+        return self.nn_step(state, target)
+
     def _nn_frame(self):
         goal = self._goal()
         if self._nn_frames >= self.min_nn_frames and (self._nn_frames - self.min_nn_frames) % self.check_every == 0:
@@ -248,7 +252,7 @@ class HybridPlanner:
         dist = float(np.hypot(*ahead))
         if dist > self.nn_lookahead > 0:
             target = self._xy + ahead * (self.nn_lookahead / dist)
-        state = dict(self.nn_step(dict(self._state), target))
+        state = dict(self._nn_step(dict(self._state), target))
         # the network steers toward the goal but does not know the tank walls
         inside = (x0 <= state["x"] <= x1) and (y0 <= state["y"] <= y1)
         self.clamped_frames += not inside
