@@ -8,6 +8,13 @@ against the clip's frame rate (real time), and the ratio against the baseline ti
 same positions: copy the plate and alpha-blend N sprites, the least any renderer of N fish must do per frame.
 
     python bench/aquarium.py --store /tmp/st1 --fish 16 --frames 200
+
+With ``--goals G --feeds K``, G random goals (handed to the nearest fish) and K feeds (of 3 fish each) are given
+at evenly spaced frames, as ``aquarium.random_goals`` does; ``--quality`` then prints what the play is worth:
+frames in which two fish overlap (their body discs meet or their centroids are nearer than half a body length,
+and their sprite masks meet or their centroids are that near), goals reached, each fish's KS of per-frame
+speed and |turn rate| against the source's, video share, and how far the tank's occupancy lies from the source
+fish's (total variation distance of 8 x 6 cell histograms over the tank, the source's mapped onto it).
 """
 from __future__ import annotations
 
@@ -53,20 +60,25 @@ def main(argv=None):
     ap.add_argument("--fish", type=int, default=16)
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--goals", type=int, default=0)
+    ap.add_argument("--feeds", type=int, default=0)
+    ap.add_argument("--quality", action="store_true")
+    ap.add_argument("--margin", type=float, help="aquarium.margin (default: the one the aquarium ran with)")
     args = ap.parse_args(argv)
     source, plate, params = load_source(args.store)
     section = lambda name: SimpleNamespace(**{k.split(".", 1)[1]: v for k, v in params.items()  # noqa: E731
                                               if k.startswith(name + ".")})
     aqp, pp = section("aquarium"), section("plan")
     aqp.fish, aqp.seed = args.fish, args.seed
+    aqp.margin = aqp.margin if args.margin is None else args.margin
     t0 = time.perf_counter()
     fish, wanders, body, legal = build_tank([source], aqp, pp, delta=int(params["posture.delta"]),
                                             rotation=params["loops.max_rotation_deg"] > 0, roi=params["segment.roi"])
-    aq.place(fish, wanders, np.random.default_rng(args.seed), clearance=2 * aqp.margin)
+    aq.place(fish, wanders, np.random.default_rng(args.seed), clearance=0.0)
     tank = aq.Tank(fish, wanders, body, lookahead=aqp.lookahead, margin=aqp.margin)
     t_build = time.perf_counter() - t0
     t0 = time.perf_counter()
-    play = tank.run(args.frames)
+    play = tank.run(args.frames, events(args, legal))
     t_plan = time.perf_counter() - t0
     play["source"] = np.zeros(len(play["fish"]), np.int64)
     rgba, db = source["rgba"], source["db"]
@@ -98,6 +110,53 @@ def main(argv=None):
     print(f"bare blend of {n} sprites: {t_bare:.3f} s ({T / t_bare:.0f} frames/s); plan + render takes "
           f"{total / t_bare:.1f}x its time")
     print(f"detours {tank.detours}, unresolved {tank.unresolved}")
+    if args.quality:
+        quality(tank, play, source, legal)
+
+
+def events(args, legal):
+    """``--goals`` random goals and ``--feeds`` feeds of 3 fish, at evenly spaced frames of the first 75%."""
+    x0, y0, x1, y1 = legal
+    rng = np.random.default_rng(args.seed + 1)
+    at = np.linspace(0.05 * args.frames, 0.75 * args.frames, args.goals + args.feeds).astype(int)
+    kinds = np.array(["goal"] * args.goals + ["feed"] * args.feeds)[rng.permutation(args.goals + args.feeds)]
+    return [(int(t), str(k), (rng.uniform(x0, x1), rng.uniform(y0, y1)), 3) for t, k in zip(at, kinds)]
+
+
+def quality(tank, play, source, legal):
+    from fishflow.core.realism import realism
+    from fishflow.tasks.aquarium import _mask_of
+
+    fish = tank.fish
+    n = len(fish)
+    T = len(play["x"]) // n
+    xy = np.column_stack([play["x"], play["y"]]).reshape(T, n, 2)
+    h = np.asarray(play["heading_deg"], float).reshape(T, n)
+    nodes = np.asarray(play["node"]).reshape(T, n)
+    body = np.stack([[fish[i].body(str(m)) for i, m in enumerate(row)] for row in nodes])  # (T, n, discs, 3)
+    a, b = np.triu_indices(n, 1)
+    room = aq.slack(xy[:, a], h[:, a], body[:, a], xy[:, b], h[:, b], body[:, b],
+                    np.maximum(tank.body[a], tank.body[b]) / 2, 0.0)
+    by_body = int(np.sum((room < 0).any(axis=1)))
+    sprites = [(source["rgba"], source["db"])]
+    by_mask = int(aq.overlap_frames(xy, _mask_of(play, sprites, n), tank.body / 2, np.array([f.reach for f in fish])).sum())
+    per = [realism({k: np.asarray(play[k])[play["fish"] == i] for k in ("x", "y", "heading_deg", "mode")},
+                   source["motion"]) for i in range(n)]
+    ks_s, ks_t = np.array([r["ks_speed"] for r in per]), np.array([r["ks_turn"] for r in per])
+    reached = sum(g["reached"] is not None for g in tank.goals)
+    x0, y0, x1, y1 = legal
+    grid = dict(bins=(8, 6), range=((x0, x1), (y0, y1)))
+    tank_h = np.histogram2d(play["x"], play["y"], **grid)[0]
+    src = tank.wanders[0].points
+    src_h = np.histogram2d(src[:, 0], src[:, 1], **grid)[0]
+    tv = 0.5 * np.abs(tank_h / tank_h.sum() - src_h / src_h.sum()).sum()
+    print(f"overlap frames: {by_body} by body discs / centroids, {by_mask} by sprite masks / centroids (of {T}); "
+          f"least room {room.min():.1f} px")
+    print(f"goals reached {reached} of {len(tank.goals)}")
+    print(f"KS speed max {ks_s.max():.3f} median {np.median(ks_s):.3f}; KS |turn rate| max {ks_t.max():.3f} "
+          f"median {np.median(ks_t):.3f}; fish over 0.2: {int(np.sum((ks_s > 0.2) | (ks_t > 0.2)))}")
+    print(f"video share {np.mean(np.asarray(play['mode']) == 'video'):.3f}; occupancy vs the source's: total "
+          f"variation {tv:.3f}")
 
 
 if __name__ == "__main__":

@@ -29,9 +29,9 @@ from collections import deque
 
 import numpy as np
 
-from .bodies import body_discs, body_gaps, disc_centres, disc_gaps, overlap_frames
-from .geometry import angle_diff, screen_angle, unit_vector
-from .planner import PLAY_COLUMNS
+from .bodies import body_discs, body_gaps, body_reach, disc_centres, disc_gaps, overlap_frames
+from .geometry import angle_diff, orientation_bin, screen_angle, unit_vector
+from .planner import PLAY_COLUMNS, turn_vectors
 from .swimmer import Swimmer, pad
 
 __all__ = ["Swimmer", "Tank", "Wander", "place", "body_discs", "body_gaps", "overlap_frames", "TANK_COLUMNS"]
@@ -49,11 +49,14 @@ class Wander:
     source_box, tank_box : (x0, y0, x1, y1)
         The source's legal area and the tank's: a source position is mapped from one onto the other.
     rng : numpy.random.Generator
+    frames : ndarray, optional
+        The source frame of each position (default: none known); :func:`place` starts a fish on one.
     """
 
-    def __init__(self, x, y, source_box, tank_box, rng):
+    def __init__(self, x, y, source_box, tank_box, rng, frames=None):
         x, y = np.asarray(x, float), np.asarray(y, float)
         keep = np.isfinite(x) & np.isfinite(y)
+        self.frames = None if frames is None else np.asarray(frames, np.int64)[keep]
         sx0, sy0, sx1, sy1 = source_box
         tx0, ty0, tx1, ty1 = tank_box
         u = np.clip((x[keep] - sx0) / max(sx1 - sx0, 1e-9), 0, 1)
@@ -63,14 +66,30 @@ class Wander:
             self.points = np.array([[(tx0 + tx1) / 2, (ty0 + ty1) / 2]])
         self.rng = rng
 
-    def target(self, xy, far):
-        """A source position (mapped into the tank) at least ``far`` px from ``xy`` where one is drawn
-        within a few tries: a fish wanders to places worth a swim."""
-        for _ in range(8):
+    def target(self, xy, far, crowd=None, around=None, tries=12):
+        """A source position (mapped into the tank) at least ``far`` px from ``xy`` (where one is drawn within a
+        few tries): a fish wanders to places worth a swim.
+
+        With ``crowd`` (k, 2), of ``tries`` such draws the one farthest from its nearest point of the crowd
+        (where the other fish are and are going), so the fish spread over the tank as the source fish did,
+        without all crossing one spot; with ``around`` (a point), the draws that lie 30 to 150 degrees on
+        counter-clockwise around it come first: fish that all go round one way meet side by side, seldom
+        head on."""
+        best, key = None, None
+        for _ in range(tries):
             p = self.points[self.rng.integers(len(self.points))]
-            if np.hypot(*(p - xy)) >= far:
+            if np.hypot(*(p - xy)) < far:
+                continue
+            on = True
+            if around is not None:
+                turn = float(angle_diff(screen_angle(*(p - around)), screen_angle(*(xy - around))))
+                on = 30.0 <= turn <= 150.0
+            r = np.inf if crowd is None or not len(crowd) else float(np.hypot(*(np.asarray(crowd) - p).T).min())
+            if key is None or (on, r) > key:
+                best, key = p, (on, r)
+            if crowd is None and around is None:
                 break
-        return p.copy()
+        return (p if best is None else best).copy()
 
 
 def slack(xy_a, heading_a, body_a, xy_b, heading_b, body_b, half, margin):
@@ -83,23 +102,32 @@ def slack(xy_a, heading_a, body_a, xy_b, heading_b, body_b, half, margin):
 
 def place(fish, wanders, rng, *, clearance, lookahead=8, draws=300):
     """Reset each fish at a start of its own, as far from the fish placed before it as a few hundred draws
-    find: a random row of its play graph (turned to a random heading where transitions may rotate) at a
-    position drawn from its source's occupancy, scored by its room (:func:`slack` beyond ``clearance``) from
-    the others over ``lookahead`` frames of swimming straight on. Raises ValueError when the best draw has no
-    room (the tank is too small for the fish)."""
+    find: a source frame where the fish was (its wander's), at its place mapped into the tank and its own
+    heading, so that its way on is one the source swam from there (with no frames known: a random row of
+    its play graph, turned to a random heading where transitions may rotate, at a position drawn from its
+    wander's), scored by its room (:func:`slack` beyond ``clearance``) from the others over ``lookahead``
+    frames of swimming straight on. Raises ValueError when the best draw has no room (the tank is too small
+    for the fish)."""
     placed = []
     for i, f in enumerate(fish):
         names = f.ix.names or f.ix.db_names
         x0, y0, x1, y1 = f.legal
+        w = wanders[i]
         best, best_room = None, -np.inf
         for _ in range(draws):
-            node = names[int(rng.integers(len(names)))]
-            xy = np.clip(wanders[i].points[int(rng.integers(len(wanders[i].points)))], [x0, y0], [x1, y1])
-            heading = float(rng.uniform(0, 360)) if f.ix.rotation else None
+            k = int(rng.integers(len(w.points)))
+            xy = np.clip(w.points[k], [x0, y0], [x1, y1])
+            node, heading = (f"v:{int(w.frames[k])}", None) if w.frames is not None else (None, None)
+            if node not in f.ix.vid:
+                node = names[int(rng.integers(len(names)))]
+                heading = float(rng.uniform(0, 360)) if f.ix.rotation else None
             f.reset(node, xy, heading_deg=heading)
             path = _straight(f.pose(), lookahead, f.speed)
-            room = min((slack(*path, *other, max(f.body_length, length) / 2, clearance).min()
-                        for other, length in placed), default=np.inf)
+            room = np.inf
+            if placed:  # against every fish placed before, at once
+                P, H, B = (np.stack([p[k] for p, _ in placed]) for k in range(3))
+                half = np.maximum(f.body_length, np.array([length for _, length in placed]))[:, None] / 2
+                room = float(slack(path[0][None], path[1][None], path[2][None], P, H, B, half, clearance).min())
             if room > best_room:
                 best, best_room = (node, xy, heading, path), room
             if not placed:
@@ -161,8 +189,11 @@ class Tank:
     (:meth:`give`, :meth:`feed`), as a live player does; :meth:`run` does both from a list of events.
     """
 
-    RETRY = 4  # frames before a fish that found no clear way searches again, unless the meeting is near
-    URGENT = 6  # a meeting this many frames ahead (or nearer) is worked on every frame
+    RETRY = 4  # frames before a fish that found no clear way searches again (a fish held clear meanwhile)
+    URGENT = 6  # frames ahead over which a fish in the network mode steers for the most room
+    HOLD = 2  # frames a fish in video mode holds its frame before it leaves for the network mode
+    STUCK = 3  # frames a wanderer stands held up before it picks another target
+    SEARCHES = 2  # most searches a frame spends on meetings: the nearest meetings first, the others wait
     UNSURE = 0.15  # widening of a body per frame ahead that no plan knows, in its speed
 
     def __init__(self, fish, wanders, body_lengths, *, lookahead=25, margin=2.0, detour_frames=None,
@@ -173,7 +204,7 @@ class Tank:
         self.detour_frames = 2 * self.lookahead if detour_frames is None else int(detour_frames)
         self.wander_budget = float(wander_budget)
         n = len(self.fish)
-        self.t, self.goals, self.detours, self.unresolved = 0, [], 0, 0
+        self.t, self.goals, self.detours, self.unresolved, self.holds = 0, [], 0, 0, 0
         self._user = [deque() for _ in range(n)]
         self._chasing = [None] * n
         self._deadline = np.zeros(n)
@@ -181,16 +212,19 @@ class Tank:
         self._reach = np.array([f.reach for f in self.fish])
         self._pairs = np.triu_indices(n, 1)
         self._others = [np.flatnonzero(np.arange(n) != i) for i in range(n)]
-        self._need = np.zeros((n, n))
-        self._P = None
+        self._need = self._need0 = np.zeros((n, n))
+        self._P, self._S = None, None
         self._steer_until = np.zeros(n)
         self._retry = np.zeros(n)
+        self._held = np.zeros(n, np.int64)
+        self._still = np.zeros(n, np.int64)  # frames each fish has not moved
         self.steer = bool(steer)
         for i, f in enumerate(self.fish):
             f.search.avoid = self._avoider(i) if self.steer else None
             f.nn_clear = self._nn_clearer(i) if self.steer else None
             f.search.dense = self.lookahead
-            f.detour = self.detour_frames
+            # a fish in the network mode looks for a way back to the video less often (each look is a search)
+            f.check_every, f.max_gateways = max(f.check_every, self.RETRY), min(f.max_gateways, 2)
             self._retarget(i)
 
     # ---- goals -------------------------------------------------------------------------
@@ -234,26 +268,41 @@ class Tank:
             return
         self._chasing[i] = None
         here = f.pose()[0]
-        target = self.wanders[i].target(here, far=2 * self.body[i])
+        crowd = [g for j, o in enumerate(self.fish) if j != i for g in (o.pose()[0], o.goal()) if g is not None]
+        target = self.wanders[i].target(here, far=2 * self.body[i], crowd=crowd, around=f.search.centre())
         f.set_goals([target])
         self._deadline[i] = self.t + 25 + self.wander_budget * np.hypot(*(target - here)) / max(f.speed, 1e-6)
 
     # ---- what every fish will do -------------------------------------------------------
-    def _blocked(self, i, k, p, h, body):
+    def _blocked(self, i, k, p, h, body, *, now=False):
         """Which of fish ``i``'s candidate frames (``k`` frames ahead less one, at positions ``p`` (M, 2),
         headings ``h`` (M,) with bodies ``body`` (M, discs, 3)) have less room from another fish's known frame
-        than they need: ``margin``, or, from a fish already nearer, no less than now."""
+        than they need: ``margin``, or, from a fish already nearer, no less than now. With ``now``, the others
+        are where they are this moment of the frame being played (``k`` is not read)."""
         others = self._others[i]
-        need = self._need[i, others][:, None]
-        d = np.hypot(*np.moveaxis(p[None] - self._P[others][:, k], -1, 0))  # (others, candidates)
-        bad = d - self._half[i, others][:, None] - self.margin < need
-        o, m = np.nonzero(~bad & (d < self.fish[i].reach + self._reach[others][:, None] + self.margin))
+        need = (self._need0 if now else self._need)[i, others][:, None]
+        margin = 0.0 if now else self.margin
+        if now:
+            P, W, R = self._S[0][others][:, None], self._S[1][others], self._S[2][others]
+            at = lambda A, o, m: A[o]  # noqa: E731
+        else:
+            P, W, R = self._P[others][:, k], self._W[others], self._R[others]
+            at = lambda A, o, m: A[o, k[m]]  # noqa: E731
+        d = np.hypot(*np.moveaxis(p[None] - P, -1, 0))  # (others, candidates)
+        bad = d - self._half[i, others][:, None] - margin < need
+        reach = body_reach(body)[None] + (self._S[3][others][:, None] if now else self._Q[others][:, k])
+        o, m = np.nonzero(~bad & (d < reach + margin))
         if len(o):  # only bodies within reach of each other are measured disc by disc
-            g = disc_gaps(disc_centres(p[m], h[m], body[m]), body[m][..., 2], self._W[others[o], k[m]],
-                          self._R[others[o], k[m]])
-            hit = g - self.margin < need[o, 0]
+            g = disc_gaps(disc_centres(p[m], h[m], body[m]), body[m][..., 2], at(W, o, m), at(R, o, m))
+            hit = g - margin < need[o, 0]
             bad[o[hit], m[hit]] = True
         return bad.any(axis=0)
+
+    def _blocked_now(self, i, xy, heading, body):
+        """Whether fish ``i`` shown at ``xy``, ``heading`` with ``body`` has too little room from where the
+        others are as this frame is played."""
+        return bool(self._blocked(i, None, np.asarray(xy, float)[None], np.array([heading], float), body[None],
+                                  now=True)[0])
 
     def _avoider(self, i):
         """What fish ``i``'s video searches keep clear of (:meth:`_blocked`) over the look-ahead."""
@@ -273,14 +322,22 @@ class Tank:
         now; beyond the look-ahead, the last known frames stand."""
         f = self.fish[i]
 
-        def clear(x, y, heading, frames):
+        def clear(x, y, heading, frames, image=None):
             x, y, heading, frames = np.broadcast_arrays(x, y, heading, frames)
             if not len(self._others[i]):
                 return np.ones(x.shape, bool)
             k = np.clip(frames.ravel().astype(np.int64) - 1, 0, self.lookahead - 1)
-            body = np.broadcast_to(f.pose()[2], (k.size, *f.pose()[2].shape))
-            p = np.column_stack([x.ravel(), y.ravel()])
-            return ~self._blocked(i, k, p, heading.ravel().astype(float), body).reshape(x.shape)
+            shown = f.pose()[2][None] if image is None else f.bodies_d[np.broadcast_to(image, x.shape).ravel()]
+            body = np.broadcast_to(shown, (k.size, *shown.shape[1:]))
+            p, h = np.column_stack([x.ravel(), y.ravel()]), heading.ravel().astype(float)
+            # the next frame against where the others are as this frame is played (the fish after it keep
+            # clear of it in turn), the later ones against the others' known frames
+            first = k == 0
+            out = np.ones(k.shape, bool)
+            for sel, now in ((first, True), (~first, False)):
+                if sel.any():
+                    out[sel] = ~self._blocked(i, k[sel], p[sel], h[sel], body[sel], now=now)
+            return out.reshape(x.shape)
 
         return clear
 
@@ -291,7 +348,10 @@ class Tank:
         f, L = self.fish[i], self.lookahead
         p, h, b = f.ahead(L)
         known = len(p)
-        if known < L and (f._mode == "nn" or f._pending is not None):
+        if self._still[i]:  # held up: the others plan round it where it is
+            p, h, b = (np.repeat(np.asarray(a)[None], L, axis=0) for a in f.pose())
+            known = L
+        elif known < L and (f._mode == "nn" or f._pending is not None):
             xy, hh = f.guess(L)
             p, h = xy, hh
             b = np.repeat(f.pose()[2][None], L, axis=0)
@@ -299,6 +359,7 @@ class Tank:
         p, h, b = pad(p, h, b, f.pose(), L, f.speed)
         r = b[..., 2] + np.maximum(np.arange(1, L + 1) - known, 0)[:, None] * self.UNSURE * f.speed
         self._P[i], self._H[i], self._W[i], self._R[i] = p, h, disc_centres(p, h, b), r
+        self._Q[i] = body_reach(b) + (r - b[..., 2]).max(axis=-1)
 
     def _predict(self):
         """Every fish's next ``lookahead`` frames (planning now where a plan ran out, clear of the others)."""
@@ -306,22 +367,23 @@ class Tank:
         k = self.fish[0].video_bodies.shape[1] if n else 1
         if self._P is None:
             self._P, self._H = np.zeros((n, L, 2)), np.zeros((n, L))
-            self._W, self._R = np.zeros((n, L, k, 2)), np.zeros((n, L, k))
+            self._W, self._R, self._Q = np.zeros((n, L, k, 2)), np.zeros((n, L, k)), np.zeros((n, L))
             for i, f in enumerate(self.fish):
                 xy, h, b = f.pose()
                 self._P[i], self._H[i], self._W[i], self._R[i] = xy, h, disc_centres(xy, h, b), b[:, 2]
+                self._Q[i] = body_reach(b)
         else:  # last frame's predictions, one frame on, until each fish's own is made
-            for a in (self._P, self._H, self._W, self._R):
+            for a in (self._P, self._H, self._W, self._R, self._Q):
                 a[:, :-1] = a[:, 1:]
         for i in range(n):
             self._predict_one(i)
 
     def _now(self):
-        """Room between every two fish now (N, N; inf on the diagonal)."""
+        """Room between every two fish now, beyond touching (N, N; inf on the diagonal)."""
         poses = [f.pose() for f in self.fish]
         xy, h = np.array([p[0] for p in poses]), np.array([p[1] for p in poses])
         body = np.array([p[2] for p in poses])
-        room = slack(xy[:, None], h[:, None], body[:, None], xy[None], h[None], body[None], self._half, self.margin)
+        room = slack(xy[:, None], h[:, None], body[:, None], xy[None], h[None], body[None], self._half, 0.0)
         room[np.diag_indices(len(self.fish))] = np.inf
         return room
 
@@ -343,54 +405,77 @@ class Tank:
         goal being chased, -1 while wandering)."""
         if not self.steer:
             return self._play()
-        self._need = np.minimum(self._now(), 0.0) - 1e-6
+        room = self._now()
+        # plans keep ``margin`` of room, or no less than now; a frame played keeps the fish from touching, or
+        # from coming nearer than now: between the two, a fish held at the margin may still turn and move
+        self._need, self._need0 = np.minimum(room - self.margin, 0.0) - 1e-6, np.minimum(room, 0.0) - 1e-6
         self._predict()
         a, b = self._pairs
         first = self._meetings(a, b)
+        budget = self.SEARCHES
         for p in np.argsort(np.where(first > 0, first, np.inf))[: int(np.count_nonzero(first))]:
             i, j = int(a[p]), int(b[p])
             when = int(self._meetings(np.array([i]), np.array([j]))[0])
             if not when:
                 continue  # a plan re-made for another meeting cleared this one
-            urgent = when <= self.URGENT
-            order = sorted((i, j), key=self._priority)
-            if not any(self._replan(y) for y in order if urgent or self.t >= self._retry[y]):
-                if not (urgent and any(self._give_way(y, when) for y in order)):
-                    self.unresolved += 1
+            done = False
+            for y in sorted((i, j), key=self._priority):
+                if done or self.t < self._retry[y]:
+                    continue
+                if self.fish[y]._mode == "nn" or self.fish[y]._pending is not None:
+                    done = self._steer_nn(y)
+                    self._retry[y] = self.t + self.RETRY
+                elif budget > 0:
+                    budget -= 1
+                    done = self._replan(y, when)
+            self.unresolved += not done
         return self._play()
 
-    def _replan(self, y):
-        """Adopt for fish ``y`` a plan clear of every other fish over the look-ahead: toward its target if one
-        serves, else a detour anywhere legal (in the network mode: steer at the clearest way); False when none
-        does."""
+    def _replan(self, y, when):
+        """Fish ``y`` (in video mode) takes the plan toward its target that keeps clear of the others longest, if
+        it keeps clear longer than its own (``when`` frames). Returns whether the new plan keeps clear over the
+        whole look-ahead."""
         f = self.fish[y]
-        if f._mode == "nn" or f._pending is not None:
-            return self._steer_nn(y)
         self._retry[y] = self.t + self.RETRY
-        avoid = self._avoider(y)
-        for goal, most in ((f.goal(), None), (None, self.detour_frames)):
-            prop = f.propose(goal, most, avoid)
-            if prop is not None:
-                self._adopt(y, prop[0])
-                return True
-        return False
-
-    def _give_way(self, y, when):
-        """No clear way for either fish of a meeting ``when`` frames ahead: fish ``y`` takes the way that
-        keeps clear longest, if that is longer than its own (the meeting is then worked on again as it
-        comes nearer); in the network mode it steers. Returns whether it changed course."""
-        f = self.fish[y]
-        if f._mode == "nn" or f._pending is not None:
-            return self._steer_nn(y)
-        best = None
-        for goal in (f.goal(), None):
-            prop = f.propose(goal, self.detour_frames if goal is None else None, self._avoider(y), soft=True)
-            if prop is not None and prop[-1] >= when and (best is None or prop[-1] > best[-1]):
-                best = prop
-        if best is None:  # the network steers it clear move by move
-            return f.to_network()
+        best = f.propose(f.goal(), None, self._avoider(y), soft=True)
+        if best is None or best[-1] < when:
+            return False
         self._adopt(y, best[0])
-        return True
+        return bool(np.isinf(best[-1]))
+
+    def _clear_entry(self, i):
+        """A database image fish ``i`` (in video mode) may leave for where it is, at its heading, clear of the
+        others now (of its heading's bin and the bins beside it, any mode), or None."""
+        f = self.fish[i]
+        node, xy, heading, _ = f.network_entry()
+        bins = np.abs((f.ix.db_bins - int(orientation_bin(heading)) + 12) % 24 - 12) <= 1
+        cand = [node] + [f.ix.db_names[k] for k in np.flatnonzero(bins)]
+        bodies = np.array([f.body(m) for m in cand])
+        ok = ~self._blocked(i, None, np.repeat(xy[None], len(cand), 0), np.full(len(cand), heading), bodies, now=True)
+        return cand[int(np.argmax(ok))] if ok.any() else None
+
+    def _unblock(self, i):
+        """Fish ``i`` (in video mode, held up) takes the plan toward its target, or else anywhere legal, that
+        keeps clear of the others longest, if its first frame is clear where they are now. Returns the next
+        frame (as :meth:`Swimmer.peek`)."""
+        f = self.fish[i]
+        # first the frames the graph leads to from here (each shows the fish a little otherwise), no search
+        s = f.ix.vid[f._node]
+        nxt = f.ix.csr.indices[f.ix.csr.indptr[s]:f.ix.csr.indptr[s + 1]]
+        if len(nxt):
+            xy = f._xy + turn_vectors(f.ix.step[s], f._theta)
+            heading = np.mod(f.ix.heading[nxt] + f._theta + f.ix.jump_rotation(np.full(len(nxt), s), nxt), 360.0)
+            ok = ~self._blocked(i, None, np.repeat(xy[None], len(nxt), 0), heading, f.video_bodies[nxt], now=True)
+            if ok.any():
+                f.adopt([int(nxt[np.argmax(ok)])])
+                return f.peek()
+        self._retry[i] = self.t + self.RETRY
+        for goal in (f.goal(), None):
+            prop = f.propose(goal, self.lookahead if goal is None else None, self._avoider(i), soft=True)
+            if prop is not None and not self._blocked_now(i, prop[1][0], prop[2][0], prop[3][0]):
+                self._adopt(i, prop[0])
+                break
+        return f.peek()
 
     def _adopt(self, y, nodes):
         self.fish[y].adopt(nodes)
@@ -430,22 +515,48 @@ class Tank:
         return np.minimum(g, d - self._half[y, others][None, :, None]) - self.margin
 
     def _play(self):
+        """Every fish's next frame, fish by fish: each keeps clear of where the fish before it moved to and of
+        where the fish after it are (they keep clear of it in turn). A fish in video mode whose next frame
+        would not holds still and leaves the video for the network mode, which then moves it clear."""
         rows = []
+        poses = [f.pose() for f in self.fish]
+        self._S = (np.array([p[0] for p in poses]), np.array([disc_centres(*p) for p in poses]),
+                   np.array([p[2][:, 2] for p in poses]), np.array([body_reach(p[2]) for p in poses]))
         for i, f in enumerate(self.fish):
             if f.steer is not None and (self.t >= self._steer_until[i] or f._mode != "nn"):
                 f.steer = None
+            if self.steer and f._mode == "nn" and self._still[i] >= 2 and self.t >= self._retry[i]:
+                self._steer_nn(i)  # held up in the network mode: it heads where there is room
+                self._retry[i] = self.t + self.RETRY
+            nxt = f.peek() if self.steer and len(self.fish) > 1 else None
+            blocked = nxt is not None and self._blocked_now(i, *nxt)
+            if blocked and self._held[i] and self.t >= self._retry[i]:
+                nxt = self._unblock(i)  # held up: a way on whose first frame is clear, if one is found
+                blocked = nxt is not None and self._blocked_now(i, *nxt)
+            if blocked:
+                # it holds its frame; held a while, it leaves the video where the network's first frame is clear
+                self._held[i] += 1
+                entry = self._clear_entry(i) if self._held[i] > self.HOLD else None
+                if entry is not None:
+                    f.to_network(entry)
+                else:
+                    f.hold()
+                self.holds += 1
+            else:
+                self._held[i] = 0
             row = f.next_frame()
             row["fish"], row["goal"] = i, -1 if self._chasing[i] is None else self._chasing[i]
-            if self._P is not None:  # the fish after it see where it is now
-                xy, h, body = f.pose()
-                self._P[i, 0], self._H[i, 0], self._W[i, 0], self._R[i, 0] = xy, h, disc_centres(xy, h, body), body[:, 2]
+            xy, h, body = f.pose()
+            self._still[i] = self._still[i] + 1 if np.array_equal(xy, self._S[0][i]) else 0
+            self._S[0][i], self._S[1][i], self._S[2][i], self._S[3][i] = (xy, disc_centres(xy, h, body), body[:, 2],
+                                                                          body_reach(body))
             rows.append(row)
             if f.done:
                 if self._chasing[i] is not None:
                     self.goals[self._chasing[i]]["reached"] = self.t
                 self._retarget(i)
-            elif self._chasing[i] is None and self.t >= self._deadline[i]:
-                self._retarget(i)
+            elif self._chasing[i] is None and (self.t >= self._deadline[i] or self._still[i] == self.STUCK):
+                self._retarget(i)  # a wanderer held up by the others goes somewhere else
         self.t += 1
         return rows
 

@@ -328,10 +328,11 @@ class NNPlayer:
 
         ``state`` is a mapping with ``x, y, heading_deg, motion_area, mode`` (``image`` and
         the snippet cursor ``snippet, mirror, age`` optional: without them a new snippet is
-        chosen); returns a new dict with all these keys. ``clear(x, y, heading, frames) -> bool``
-        (arrays that broadcast; ``frames`` from now, 1 = the next) says where the fish keeps clear of
-        what else moves (the other fish of a tank): a snippet is chosen as for the legal area, and a move
-        that is not clear is not made (the fish turns on the spot).
+        chosen); returns a new dict with all these keys. ``clear(x, y, heading, frames, image=None) ->
+        bool`` (arrays that broadcast; ``frames`` from now, 1 = the next; ``image``: the database images
+        shown, else the one shown now) says where the fish keeps clear of what else moves (the other fish
+        of a tank): a snippet is chosen as for the legal area, and a next frame that is not clear is not
+        played (the fish holds the frame it shows).
         """
         s = _as_state(state)
         st = self.steps
@@ -344,17 +345,38 @@ class NNPlayer:
         ux, uy = unit_vector(heading)
         x, y = s["x"] + st["speed"][k] * ux, s["y"] + st["speed"][k] * uy
         nxt = k + 1 if st["left"][k] > 1 else -1
-        if not self.is_legal(x, y) or (clear is not None and not bool(clear(x, y, heading, 1))):
+        if not self.is_legal(x, y):
             x, y, nxt = s["x"], s["y"], -1
-        self._shown[0, np.searchsorted(self._edges[0], math.hypot(x - s["x"], y - s["y"]), side="right")] += 1
-        self._shown[1, np.searchsorted(self._edges[1], abs(st["turn_deg"][k]), side="right")] += 1
         pred = predict(self.weights, np.array([s["motion_area"], s["mode"], st["disp_delta"][k],
                                                sign * st["turn_delta"][k]]))
         area = s["motion_area"] + (pred[0] - s["motion_area"]) / self.delta
         mode = int(np.clip(np.round(pred[1]), -1, 1))
+        image = self.pick_image(heading, mode, area)
+        if clear is not None and s["image"] >= 0 and not bool(clear(x, y, heading, 1, image=image)):
+            # the move showing the image shown now, else a turn on the spot, one way or the other (the fish
+            # turns away by and by), else the frame as it was: nothing it shows comes nearer to the others
+            turn = max(abs(float(angle_diff(heading, s["heading_deg"]))), self.turn_rate)
+            tries = [(x, y, heading)] + [(s["x"], s["y"], float(np.mod(s["heading_deg"] + a, 360.0)))
+                                         for a in (sign * turn, -sign * turn, sign * turn / 3, -sign * turn / 3)]
+            ok = None
+            for tx, ty, th in tries:  # any image of the heading's bin may show the fish there
+                images = np.unique(np.r_[image, s["image"], np.concatenate(
+                    [self._cell(int(orientation_bin(th)), m)[1] for m in (-1, 0, 1)])]).astype(np.int64)
+                fits = np.asarray(clear(np.full(len(images), tx), np.full(len(images), ty), np.full(len(images), th),
+                                        1, image=images), bool)
+                if fits.any():
+                    ok = (tx, ty, th, int(images[np.argmax(fits)]))
+                    break
+            if ok is None:
+                x, y, heading, area, mode, image = s["x"], s["y"], s["heading_deg"], s["motion_area"], s["mode"], s["image"]
+            else:
+                x, y, heading, image = ok
+            if (x, y) == (s["x"], s["y"]):
+                nxt = -1
+        self._shown[0, np.searchsorted(self._edges[0], math.hypot(x - s["x"], y - s["y"]), side="right")] += 1
+        self._shown[1, np.searchsorted(self._edges[1], abs(st["turn_deg"][k]), side="right")] += 1
         return {"x": float(x), "y": float(y), "heading_deg": heading, "motion_area": float(area),
-                "mode": mode, "image": self.pick_image(heading, mode, area),
-                "snippet": int(nxt), "mirror": int(sign), "age": age + 1}
+                "mode": mode, "image": image, "snippet": int(nxt), "mirror": int(sign), "age": age + 1}
 
 
 def play(weights, db_table, start, goals, *, motion, legal, body_length, delta=1, seed=0,

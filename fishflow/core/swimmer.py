@@ -12,7 +12,7 @@ import numpy as np
 
 from .bodies import body_reach
 from .geometry import angle_diff, screen_angle, unit_vector
-from .planner import MEETS, HybridPlanner
+from .planner import HybridPlanner, turn_vectors
 
 __all__ = ["Swimmer", "pad"]
 
@@ -95,20 +95,16 @@ class Swimmer(HybridPlanner):
 
     def _plan_from(self, s, xy, theta, later):
         """Queue a plan from video node ``s`` at ``xy``, rotation ``theta``, ``later`` frames from now: clear
-        of the other fish toward the goal; else a detour clear of them anywhere legal; else the way toward the
-        goal that stays clear longest (the tank settles who gives way); only when no video way serves the goal
-        at all, the way to the network mode. Returns whether anything was queued."""
+        of the other fish toward the goal, or where none is, the way toward the goal that keeps clear longest
+        (the tank settles who gives way); only when no video way serves the goal at all, the way to the
+        network mode. Returns whether anything was queued."""
         avoid, goal = self.search.avoid, self._goal()
         self.decisions += 1
         shifted = (lambda frames, *a: avoid(frames + later, *a)) if later and avoid else avoid
         self.search.avoid = None
         try:
-            nodes, reason = self.search.video_plan(s, xy, theta, goal, pace=self._pace(), avoid=shifted or _nothing)
-            if not nodes and reason == MEETS:
-                nodes, _ = self.search.video_plan(s, xy, theta, None, pace=self._pace(), avoid=shifted)
-                nodes = nodes and nodes[: self.detour]
-            if not nodes and reason == MEETS:
-                nodes, _ = self.search.video_plan(s, xy, theta, goal, pace=self._pace(), avoid=shifted, soft=True)
+            nodes, reason = self.search.video_plan(s, xy, theta, goal, pace=self._pace(), avoid=shifted or _nothing,
+                                                   soft=True)
             if nodes:
                 self._queue.extend(self.ix.names[i] for i in nodes)
                 return True
@@ -143,15 +139,39 @@ class Swimmer(HybridPlanner):
         """Play ``nodes`` (from :meth:`propose`) next, then plan toward the goals again."""
         self._queue = deque(self.ix.names[i] for i in nodes)
 
-    def to_network(self):
-        """Leave the video now, onto the database image of the fish's heading (the network then steers it
-        clear of the others, move by move); False in the network mode already."""
+    def peek(self):
+        """Position, world heading and body of the next frame as planned, in video mode (the first frame of the
+        network mode where the plan leaves for it); None in the network mode or with no frame planned yet."""
+        if self._pending is not None or self._mode != "video" or not self._queue:
+            return None
+        s, m = self.ix.vid[self._node], self._queue[0]
+        if not m.startswith("v:"):  # onto a database image, where the fish is, at its heading
+            return self._xy, float(np.mod(self.ix.heading[s] + self._theta, 360.0)), self.body(m)
+        v = self.ix.vid[m]
+        theta = self._theta + float(self.ix.jump_rotation(s, v))
+        return (self._xy + turn_vectors(self.ix.step[s], self._theta), float(np.mod(self.ix.heading[v] + theta, 360.0)),
+                self.video_bodies[v])
+
+    def hold(self):
+        """Show the frame now playing once more, where it is (video mode): the plan goes on after it."""
+        if self._pending is None and self._mode == "video":
+            self._pending = self._row(seam=False)
+
+    def network_entry(self):
+        """The database image the fish would leave the video for now, where it is, and its position, world
+        heading and body there; None in the network mode."""
         if self._pending is not None or self._mode != "video":
-            return False
+            return None
         s = self.ix.vid[self._node]
-        self._queue = deque([self.search.db_image(self.ix.heading[s] + self._theta, self.ix.G.nodes[self._node]["mode"])])
+        heading = float(np.mod(self.ix.heading[s] + self._theta, 360.0))
+        node = self.search.db_image(heading, self.ix.G.nodes[self._node]["mode"])
+        return node, self._xy, heading, self.body(node)
+
+    def to_network(self, node):
+        """Leave the video now, onto database image ``node`` (from :meth:`network_entry`): the network then
+        steers the fish clear of the others, move by move."""
+        self._queue = deque([node])
         self._why_nn = "no way clear of the other fish"
-        return True
 
     def _nn_step(self, state, target):
         if self.nn_clear is None:

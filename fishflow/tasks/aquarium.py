@@ -86,7 +86,8 @@ def build_tank(sources, ap, pp, *, delta, rotation, roi=None):
                              rotation=rotation, index=index, cls=aq.Swimmer, bodies_v=bodies_v, bodies_d=bodies_d)
             f.source = k
             fish.append(f)
-            wanders.append(aq.Wander(mx, my, box, legal, np.random.default_rng([ap.seed, i])))
+            wanders.append(aq.Wander(mx, my, box, legal, np.random.default_rng([ap.seed, i]),
+                                     frames=np.asarray(motion["frame"], np.int64)[valid]))
             body.append(length)
     return fish, wanders, np.array(body), legal
 
@@ -126,7 +127,7 @@ def aquarium(ctx):
                                             roi=ctx.params["segment"].roi)
     rng = np.random.default_rng(ap.seed)
     try:
-        aq.place(fish, wanders, rng, clearance=2 * ap.margin)
+        aq.place(fish, wanders, rng, clearance=0.0)
     except ValueError as e:
         raise FishflowError(f"aquarium.fish: {e}") from None
     tank = aq.Tank(fish, wanders, body, lookahead=ap.lookahead, margin=ap.margin)

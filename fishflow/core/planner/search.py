@@ -57,8 +57,9 @@ class Search:
     avoid : callable or None
         What :meth:`video_plan` keeps clear of when not given one (a tank sets it: the other fish).
     dense : int
-        Every frame of a candidate up to this many frames from now is checked by ``avoid`` (the frames
-        beyond are scored every ``stride``): the look-ahead over which another fish's way is known.
+        Every frame of a candidate up to this many frames from now is checked by ``avoid``, and no frame
+        beyond (scored every ``stride``): the look-ahead over which another fish's way is known (0: every
+        scored frame is checked).
     clear_for : float
         Frames the last plan of :meth:`video_plan` stays clear of what it avoided (inf: every frame checked).
     """
@@ -202,14 +203,18 @@ class Search:
         if avoid is not None:
             # the first frame that meets something: on the way to each entry (every node of the search tree,
             # then its ancestors), then along the segment
-            reached = np.flatnonzero(np.isfinite(R["dist"]))
+            # (only the frames that decide: up to ``dense`` when set, of the entries with a candidate left)
+            reached = np.flatnonzero(np.isfinite(R["dist"]) & ((R["steps"] <= self.dense) | (self.dense <= 0)))
             met = np.full(ix.n, np.inf)
             met[reached] = np.where(avoid(R["steps"][reached], xy + turn_vectors(R["off"][reached], theta),
                                           np.mod(ix.heading[reached] + theta + R["phi"][reached], 360.0),
                                           reached), np.inf, R["steps"][reached])
-            node = np.minimum(idx[:, None] + ks[None, :], ix.run_end[idx][:, None])
-            heading = np.mod(ix.heading[node] + theta + R["phi"][idx][:, None], 360.0)
-            met_seg = np.where(avoid(frames, xy + disp, heading, node), np.inf, frames)
+            met_seg = np.full(frames.shape, np.inf)
+            e, k = np.nonzero(ok.any(axis=1)[:, None] & ((frames <= self.dense) | (self.dense <= 0)))
+            if len(e):
+                node = np.minimum(idx[e] + ks[k], ix.run_end[idx[e]])
+                heading = np.mod(ix.heading[node] + theta + R["phi"][idx[e]], 360.0)
+                met_seg[e, k] = np.where(avoid(frames[e, k], xy + disp[e, k], heading, node), np.inf, frames[e, k])
             first = np.minimum(_climb(R["par"], met, np.minimum)[idx][:, None], np.minimum.accumulate(met_seg, axis=1))
             clear = ok & np.isinf(first)
             if clear.any():
