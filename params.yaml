@@ -134,7 +134,7 @@ aquarium:             # many fish in one tank (flows/aquarium.yaml): wandering, 
   random_goals: 0     # instead of goals: this many random goals, handed to the nearest fish at evenly spaced frames
   feeds: null         # feeds: [[frame, x, y, k], ...]: the k fish nearest to (x, y) swim to it
   lookahead: 25       # frames of every fish's plan checked for collisions each frame
-  margin: 2.0         # clearance kept between two fish's body capsules, px
+  margin: 20.0        # room (px) plans keep between two fish beyond touching (bodies, and centroids half a body apart)
   legal_margin: 0.3   # margin of the tank's legal area, in body lengths of the largest fish
 
 render:

@@ -29,12 +29,13 @@ from collections import deque
 
 import numpy as np
 
-from .bodies import body_discs, body_gaps, body_reach, disc_centres, disc_gaps, overlap_frames
-from .geometry import angle_diff, orientation_bin, screen_angle, unit_vector
+from .bodies import body_discs, body_gaps, overlap_frames, slack
+from .geometry import angle_diff, screen_angle, unit_vector
 from .planner import PLAY_COLUMNS, turn_vectors
+from .crowd import Crowd
 from .swimmer import Swimmer, pad
 
-__all__ = ["Swimmer", "Tank", "Wander", "place", "body_discs", "body_gaps", "overlap_frames", "TANK_COLUMNS"]
+__all__ = ["Swimmer", "Tank", "Wander", "place", "slack", "body_discs", "body_gaps", "overlap_frames", "TANK_COLUMNS"]
 
 TANK_COLUMNS = ("fish", *PLAY_COLUMNS)
 
@@ -90,14 +91,6 @@ class Wander:
             if crowd is None and around is None:
                 break
         return (p if best is None else best).copy()
-
-
-def slack(xy_a, heading_a, body_a, xy_b, heading_b, body_b, half, margin):
-    """How much room (px) two fish have beyond ``margin``: the least of their bodies' clearance and of their
-    centroids' distance beyond ``half`` (half the larger body length); negative where they are too close.
-    Everything broadcasts as for :func:`~fishflow.core.bodies.body_gaps`."""
-    d = np.hypot(*np.moveaxis(np.asarray(xy_a, float) - np.asarray(xy_b, float), -1, 0))
-    return np.minimum(body_gaps(xy_a, heading_a, body_a, xy_b, heading_b, body_b), d - half) - margin
 
 
 def place(fish, wanders, rng, *, clearance, lookahead=8, draws=300):
@@ -165,13 +158,11 @@ class Tank:
     margin : float
         Room (px) kept beyond touching: between the bodies of two fish, and beyond half a body length
         between their centroids.
-    detour_frames : int, optional
-        Most frames of a detour anywhere clear (default ``2 * lookahead``).
     wander_budget : float
         A wander target not reached after this many times its distance / speed frames (plus a second or so)
         is given up for another.
     steer : bool
-        Keep the fish apart (False: each plays as if alone; for comparison).
+        Keep the fish apart (False: each plays as if alone, for comparison).
 
     Attributes
     ----------
@@ -179,9 +170,9 @@ class Tank:
         Frames played.
     goals : list of dict
         Every goal handed out: ``xy``, ``fish``, ``given`` (frame), ``reached`` (frame, or None).
-    detours, unresolved : int
-        Plans re-made to keep clear, and frames on which a pair of fish whose ways meet found no clear way
-        (they try again on the next frames, as the meeting comes nearer).
+    detours, unresolved, holds : int
+        Plans re-made to keep clear; meetings of two fish's ways for which no clear way was found (they try
+        again later); frames a fish in video mode held its frame, as the next would have touched another.
 
     Notes
     -----
@@ -190,38 +181,28 @@ class Tank:
     """
 
     RETRY = 4  # frames before a fish that found no clear way searches again (a fish held clear meanwhile)
-    URGENT = 6  # frames ahead over which a fish in the network mode steers for the most room
     HOLD = 2  # frames a fish in video mode holds its frame before it leaves for the network mode
     STUCK = 3  # frames a wanderer stands held up before it picks another target
     SEARCHES = 2  # most searches a frame spends on meetings: the nearest meetings first, the others wait
-    UNSURE = 0.15  # widening of a body per frame ahead that no plan knows, in its speed
 
-    def __init__(self, fish, wanders, body_lengths, *, lookahead=25, margin=2.0, detour_frames=None,
-                 wander_budget=3.0, steer=True):
+    def __init__(self, fish, wanders, body_lengths, *, lookahead=25, margin=2.0, wander_budget=3.0,
+                 steer=True):
         self.fish, self.wanders = list(fish), list(wanders)
         self.body = np.asarray(body_lengths, float)
         self.lookahead, self.margin = int(lookahead), float(margin)
-        self.detour_frames = 2 * self.lookahead if detour_frames is None else int(detour_frames)
         self.wander_budget = float(wander_budget)
         n = len(self.fish)
         self.t, self.goals, self.detours, self.unresolved, self.holds = 0, [], 0, 0, 0
         self._user = [deque() for _ in range(n)]
         self._chasing = [None] * n
         self._deadline = np.zeros(n)
-        self._half = np.maximum.outer(self.body, self.body) / 2
-        self._reach = np.array([f.reach for f in self.fish])
+        self.crowd = Crowd(self.fish, self.body, self.lookahead, self.margin)
         self._pairs = np.triu_indices(n, 1)
-        self._others = [np.flatnonzero(np.arange(n) != i) for i in range(n)]
-        self._need = self._need0 = np.zeros((n, n))
-        self._P, self._S = None, None
-        self._steer_until = np.zeros(n)
-        self._retry = np.zeros(n)
-        self._held = np.zeros(n, np.int64)
-        self._still = np.zeros(n, np.int64)  # frames each fish has not moved
+        self._steer_until, self._retry, self._held = np.zeros(n), np.zeros(n), np.zeros(n, np.int64)
         self.steer = bool(steer)
         for i, f in enumerate(self.fish):
-            f.search.avoid = self._avoider(i) if self.steer else None
-            f.nn_clear = self._nn_clearer(i) if self.steer else None
+            f.search.avoid = self.crowd.avoider(i) if self.steer else None
+            f.nn_clear = self.crowd.nn_clearer(i) if self.steer else None
             f.search.dense = self.lookahead
             # a fish in the network mode looks for a way back to the video less often (each look is a search)
             f.check_every, f.max_gateways = max(f.check_every, self.RETRY), min(f.max_gateways, 2)
@@ -273,128 +254,6 @@ class Tank:
         f.set_goals([target])
         self._deadline[i] = self.t + 25 + self.wander_budget * np.hypot(*(target - here)) / max(f.speed, 1e-6)
 
-    # ---- what every fish will do -------------------------------------------------------
-    def _blocked(self, i, k, p, h, body, *, now=False):
-        """Which of fish ``i``'s candidate frames (``k`` frames ahead less one, at positions ``p`` (M, 2),
-        headings ``h`` (M,) with bodies ``body`` (M, discs, 3)) have less room from another fish's known frame
-        than they need: ``margin``, or, from a fish already nearer, no less than now. With ``now``, the others
-        are where they are this moment of the frame being played (``k`` is not read)."""
-        others = self._others[i]
-        need = (self._need0 if now else self._need)[i, others][:, None]
-        margin = 0.0 if now else self.margin
-        if now:
-            P, W, R = self._S[0][others][:, None], self._S[1][others], self._S[2][others]
-            at = lambda A, o, m: A[o]  # noqa: E731
-        else:
-            P, W, R = self._P[others][:, k], self._W[others], self._R[others]
-            at = lambda A, o, m: A[o, k[m]]  # noqa: E731
-        d = np.hypot(*np.moveaxis(p[None] - P, -1, 0))  # (others, candidates)
-        bad = d - self._half[i, others][:, None] - margin < need
-        reach = body_reach(body)[None] + (self._S[3][others][:, None] if now else self._Q[others][:, k])
-        o, m = np.nonzero(~bad & (d < reach + margin))
-        if len(o):  # only bodies within reach of each other are measured disc by disc
-            g = disc_gaps(disc_centres(p[m], h[m], body[m]), body[m][..., 2], at(W, o, m), at(R, o, m))
-            hit = g - margin < need[o, 0]
-            bad[o[hit], m[hit]] = True
-        return bad.any(axis=0)
-
-    def _blocked_now(self, i, xy, heading, body):
-        """Whether fish ``i`` shown at ``xy``, ``heading`` with ``body`` has too little room from where the
-        others are as this frame is played."""
-        return bool(self._blocked(i, None, np.asarray(xy, float)[None], np.array([heading], float), body[None],
-                                  now=True)[0])
-
-    def _avoider(self, i):
-        """What fish ``i``'s video searches keep clear of (:meth:`_blocked`) over the look-ahead."""
-        f = self.fish[i]
-
-        def clear(frames, pos, heading, node):
-            out = np.ones(frames.shape, bool)
-            sel = (frames >= 1) & (frames <= self.lookahead)
-            if sel.any() and len(self._others[i]):
-                out[sel] = ~self._blocked(i, frames[sel] - 1, pos[sel], heading[sel], f.video_bodies[node[sel]])
-            return out
-
-        return clear
-
-    def _nn_clearer(self, i):
-        """Where fish ``i``'s moves in the network mode keep clear (:meth:`_blocked`), with the body it shows
-        now; beyond the look-ahead, the last known frames stand."""
-        f = self.fish[i]
-
-        def clear(x, y, heading, frames, image=None):
-            x, y, heading, frames = np.broadcast_arrays(x, y, heading, frames)
-            if not len(self._others[i]):
-                return np.ones(x.shape, bool)
-            k = np.clip(frames.ravel().astype(np.int64) - 1, 0, self.lookahead - 1)
-            shown = f.pose()[2][None] if image is None else f.bodies_d[np.broadcast_to(image, x.shape).ravel()]
-            body = np.broadcast_to(shown, (k.size, *shown.shape[1:]))
-            p, h = np.column_stack([x.ravel(), y.ravel()]), heading.ravel().astype(float)
-            # the next frame against where the others are as this frame is played (the fish after it keep
-            # clear of it in turn), the later ones against the others' known frames
-            first = k == 0
-            out = np.ones(k.shape, bool)
-            for sel, now in ((first, True), (~first, False)):
-                if sel.any():
-                    out[sel] = ~self._blocked(i, k[sel], p[sel], h[sel], body[sel], now=now)
-            return out.reshape(x.shape)
-
-        return clear
-
-    def _predict_one(self, i):
-        """Fish ``i``'s known frames: its plan, carried on where it is short; in the network mode, its expected
-        way (:meth:`Swimmer.guess`), its body widened with every frame ahead by ``UNSURE`` of its speed, as the
-        network's way is not known."""
-        f, L = self.fish[i], self.lookahead
-        p, h, b = f.ahead(L)
-        known = len(p)
-        if self._still[i]:  # held up: the others plan round it where it is
-            p, h, b = (np.repeat(np.asarray(a)[None], L, axis=0) for a in f.pose())
-            known = L
-        elif known < L and (f._mode == "nn" or f._pending is not None):
-            xy, hh = f.guess(L)
-            p, h = xy, hh
-            b = np.repeat(f.pose()[2][None], L, axis=0)
-            known = 0
-        p, h, b = pad(p, h, b, f.pose(), L, f.speed)
-        r = b[..., 2] + np.maximum(np.arange(1, L + 1) - known, 0)[:, None] * self.UNSURE * f.speed
-        self._P[i], self._H[i], self._W[i], self._R[i] = p, h, disc_centres(p, h, b), r
-        self._Q[i] = body_reach(b) + (r - b[..., 2]).max(axis=-1)
-
-    def _predict(self):
-        """Every fish's next ``lookahead`` frames (planning now where a plan ran out, clear of the others)."""
-        n, L = len(self.fish), self.lookahead
-        k = self.fish[0].video_bodies.shape[1] if n else 1
-        if self._P is None:
-            self._P, self._H = np.zeros((n, L, 2)), np.zeros((n, L))
-            self._W, self._R, self._Q = np.zeros((n, L, k, 2)), np.zeros((n, L, k)), np.zeros((n, L))
-            for i, f in enumerate(self.fish):
-                xy, h, b = f.pose()
-                self._P[i], self._H[i], self._W[i], self._R[i] = xy, h, disc_centres(xy, h, b), b[:, 2]
-                self._Q[i] = body_reach(b)
-        else:  # last frame's predictions, one frame on, until each fish's own is made
-            for a in (self._P, self._H, self._W, self._R, self._Q):
-                a[:, :-1] = a[:, 1:]
-        for i in range(n):
-            self._predict_one(i)
-
-    def _now(self):
-        """Room between every two fish now, beyond touching (N, N; inf on the diagonal)."""
-        poses = [f.pose() for f in self.fish]
-        xy, h = np.array([p[0] for p in poses]), np.array([p[1] for p in poses])
-        body = np.array([p[2] for p in poses])
-        room = slack(xy[:, None], h[:, None], body[:, None], xy[None], h[None], body[None], self._half, 0.0)
-        room[np.diag_indices(len(self.fish))] = np.inf
-        return room
-
-    def _meetings(self, a, b):
-        """For pairs (a, b): the first frame ahead (1-based) in which they have less room than they need
-        (0: never)."""
-        d = np.hypot(*np.moveaxis(self._P[a] - self._P[b], -1, 0))
-        room = np.minimum(disc_gaps(self._W[a], self._R[a], self._W[b], self._R[b]), d - self._half[a, b][:, None])
-        bad = room - self.margin < self._need[a, b][:, None]
-        return np.where(bad.any(axis=1), np.argmax(bad, axis=1) + 1, 0)
-
     # ---- one frame ---------------------------------------------------------------------
     def _priority(self, i):
         """Who gives way first: the lowest of these."""
@@ -405,17 +264,14 @@ class Tank:
         goal being chased, -1 while wandering)."""
         if not self.steer:
             return self._play()
-        room = self._now()
-        # plans keep ``margin`` of room, or no less than now; a frame played keeps the fish from touching, or
-        # from coming nearer than now: between the two, a fish held at the margin may still turn and move
-        self._need, self._need0 = np.minimum(room - self.margin, 0.0) - 1e-6, np.minimum(room, 0.0) - 1e-6
-        self._predict()
+        self.crowd.set_needs()
+        self.crowd.predict()
         a, b = self._pairs
-        first = self._meetings(a, b)
+        first = self.crowd.meetings(a, b)
         budget = self.SEARCHES
         for p in np.argsort(np.where(first > 0, first, np.inf))[: int(np.count_nonzero(first))]:
             i, j = int(a[p]), int(b[p])
-            when = int(self._meetings(np.array([i]), np.array([j]))[0])
+            when = int(self.crowd.meetings(np.array([i]), np.array([j]))[0])
             if not when:
                 continue  # a plan re-made for another meeting cleared this one
             done = False
@@ -437,22 +293,11 @@ class Tank:
         whole look-ahead."""
         f = self.fish[y]
         self._retry[y] = self.t + self.RETRY
-        best = f.propose(f.goal(), None, self._avoider(y), soft=True)
+        best = f.propose(f.goal(), None, self.crowd.avoider(y), soft=True)
         if best is None or best[-1] < when:
             return False
         self._adopt(y, best[0])
         return bool(np.isinf(best[-1]))
-
-    def _clear_entry(self, i):
-        """A database image fish ``i`` (in video mode) may leave for where it is, at its heading, clear of the
-        others now (of its heading's bin and the bins beside it, any mode), or None."""
-        f = self.fish[i]
-        node, xy, heading, _ = f.network_entry()
-        bins = np.abs((f.ix.db_bins - int(orientation_bin(heading)) + 12) % 24 - 12) <= 1
-        cand = [node] + [f.ix.db_names[k] for k in np.flatnonzero(bins)]
-        bodies = np.array([f.body(m) for m in cand])
-        ok = ~self._blocked(i, None, np.repeat(xy[None], len(cand), 0), np.full(len(cand), heading), bodies, now=True)
-        return cand[int(np.argmax(ok))] if ok.any() else None
 
     def _unblock(self, i):
         """Fish ``i`` (in video mode, held up) takes the plan toward its target, or else anywhere legal, that
@@ -465,78 +310,54 @@ class Tank:
         if len(nxt):
             xy = f._xy + turn_vectors(f.ix.step[s], f._theta)
             heading = np.mod(f.ix.heading[nxt] + f._theta + f.ix.jump_rotation(np.full(len(nxt), s), nxt), 360.0)
-            ok = ~self._blocked(i, None, np.repeat(xy[None], len(nxt), 0), heading, f.video_bodies[nxt], now=True)
+            ok = ~self.crowd.blocked(i, None, np.repeat(xy[None], len(nxt), 0), heading, f.video_bodies[nxt], now=True)
             if ok.any():
                 f.adopt([int(nxt[np.argmax(ok)])])
                 return f.peek()
         self._retry[i] = self.t + self.RETRY
         for goal in (f.goal(), None):
-            prop = f.propose(goal, self.lookahead if goal is None else None, self._avoider(i), soft=True)
-            if prop is not None and not self._blocked_now(i, prop[1][0], prop[2][0], prop[3][0]):
+            prop = f.propose(goal, self.lookahead if goal is None else None, self.crowd.avoider(i), soft=True)
+            if prop is not None and not self.crowd.blocked_now(i, prop[1][0], prop[2][0], prop[3][0]):
                 self._adopt(i, prop[0])
                 break
         return f.peek()
 
     def _adopt(self, y, nodes):
         self.fish[y].adopt(nodes)
-        self._predict_one(y)
-        self._retry[y] = self.t
-        self.detours += 1
+        self.crowd.predict_one(y)
+        self._retry[y], self.detours = self.t, self.detours + 1
 
     def _steer_nn(self, y):
-        """Steer fish ``y`` (in the network mode) for half a look-ahead at the direction whose straight way keeps
-        clear of the others longest; among those, the one with the most room over the next few frames, then the
-        nearest to its goal's. Returns whether that way keeps clear over the whole look-ahead."""
-        f, L = self.fish[y], self.lookahead
-        xy, h, body = f.pose()
-        goal = f.goal()
-        toward = h if goal is None else float(screen_angle(*(goal - xy)))
-        dirs = toward + np.arange(0, 360, 22.5)
-        others = self._others[y]
-        p = xy + np.arange(1, L + 1)[None, :, None] * f.speed * unit_vector(dirs)[:, None, :]  # (dirs, L, 2)
+        """Steer fish ``y`` (in the network mode) for half a look-ahead where there is room
+        (:meth:`Crowd.clearest_way`); returns whether that way keeps clear over the whole look-ahead."""
+        f = self.fish[y]
+        direction, clear = self.crowd.clearest_way(y)
         x0, y0, x1, y1 = f.legal
-        inside = (p[..., 0] >= x0) & (p[..., 0] <= x1) & (p[..., 1] >= y0) & (p[..., 1] <= y1)
-        room = self._room_along(y, p, np.broadcast_to(dirs[:, None], p.shape[:2]), body, others)
-        room = room - self._need[y, others][None, :, None]
-        bad = (room < 0).any(axis=1) | ~inside
-        clear_for = np.where(bad.any(axis=1), np.argmax(bad, axis=1), L)
-        soon = np.where(inside[:, : self.URGENT], room[..., : self.URGENT].min(axis=1), -np.inf).min(axis=1)
-        best = np.lexsort((np.abs(angle_diff(dirs, toward)), -soon, -clear_for))[0]
-        f.steer = np.clip(xy + 2 * self.body[y] * unit_vector(dirs[best]), [x0, y0], [x1, y1])
-        self._steer_until[y] = self.t + L // 2
-        return bool(clear_for[best] == L)
-
-    def _room_along(self, y, p, heading, body, others):
-        """Room (dirs, others, L) between fish ``y`` swimming ways ``p`` (dirs, L, 2) at ``heading`` with its
-        ``body`` and the others' known frames."""
-        c = disc_centres(p, heading, body)  # (dirs, L, k, 2)
-        g = disc_gaps(c[:, None], body[..., 2], self._W[others][None], self._R[others][None])
-        d = np.hypot(*np.moveaxis(p[:, None] - self._P[others][None], -1, 0))
-        return np.minimum(g, d - self._half[y, others][None, :, None]) - self.margin
+        f.steer = np.clip(f.pose()[0] + 2 * self.body[y] * unit_vector(direction), [x0, y0], [x1, y1])
+        self._steer_until[y] = self.t + self.lookahead // 2
+        return clear
 
     def _play(self):
         """Every fish's next frame, fish by fish: each keeps clear of where the fish before it moved to and of
         where the fish after it are (they keep clear of it in turn). A fish in video mode whose next frame
         would not holds still and leaves the video for the network mode, which then moves it clear."""
         rows = []
-        poses = [f.pose() for f in self.fish]
-        self._S = (np.array([p[0] for p in poses]), np.array([disc_centres(*p) for p in poses]),
-                   np.array([p[2][:, 2] for p in poses]), np.array([body_reach(p[2]) for p in poses]))
+        self.crowd.snapshot()
         for i, f in enumerate(self.fish):
             if f.steer is not None and (self.t >= self._steer_until[i] or f._mode != "nn"):
                 f.steer = None
-            if self.steer and f._mode == "nn" and self._still[i] >= 2 and self.t >= self._retry[i]:
+            if self.steer and f._mode == "nn" and self.crowd.still[i] >= 2 and self.t >= self._retry[i]:
                 self._steer_nn(i)  # held up in the network mode: it heads where there is room
                 self._retry[i] = self.t + self.RETRY
             nxt = f.peek() if self.steer and len(self.fish) > 1 else None
-            blocked = nxt is not None and self._blocked_now(i, *nxt)
+            blocked = nxt is not None and self.crowd.blocked_now(i, *nxt)
             if blocked and self._held[i] and self.t >= self._retry[i]:
                 nxt = self._unblock(i)  # held up: a way on whose first frame is clear, if one is found
-                blocked = nxt is not None and self._blocked_now(i, *nxt)
+                blocked = nxt is not None and self.crowd.blocked_now(i, *nxt)
             if blocked:
                 # it holds its frame; held a while, it leaves the video where the network's first frame is clear
                 self._held[i] += 1
-                entry = self._clear_entry(i) if self._held[i] > self.HOLD else None
+                entry = self.crowd.clear_entry(i) if self._held[i] > self.HOLD else None
                 if entry is not None:
                     f.to_network(entry)
                 else:
@@ -546,16 +367,13 @@ class Tank:
                 self._held[i] = 0
             row = f.next_frame()
             row["fish"], row["goal"] = i, -1 if self._chasing[i] is None else self._chasing[i]
-            xy, h, body = f.pose()
-            self._still[i] = self._still[i] + 1 if np.array_equal(xy, self._S[0][i]) else 0
-            self._S[0][i], self._S[1][i], self._S[2][i], self._S[3][i] = (xy, disc_centres(xy, h, body), body[:, 2],
-                                                                          body_reach(body))
+            self.crowd.moved(i)
             rows.append(row)
             if f.done:
                 if self._chasing[i] is not None:
                     self.goals[self._chasing[i]]["reached"] = self.t
                 self._retarget(i)
-            elif self._chasing[i] is None and (self.t >= self._deadline[i] or self._still[i] == self.STUCK):
+            elif self._chasing[i] is None and (self.t >= self._deadline[i] or self.crowd.still[i] == self.STUCK):
                 self._retarget(i)  # a wanderer held up by the others goes somewhere else
         self.t += 1
         return rows

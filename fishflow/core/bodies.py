@@ -12,7 +12,7 @@ import numpy as np
 
 from .geometry import unit_vector
 
-__all__ = ["body_discs", "disc_centres", "disc_gaps", "body_gaps", "body_reach", "overlap_frames"]
+__all__ = ["body_discs", "disc_centres", "disc_gaps", "body_gaps", "slack", "body_reach", "overlap_frames"]
 
 _HALF_PIXEL = np.sqrt(0.5)  # a mask pixel counts as the disc of this radius around its centre
 
@@ -101,6 +101,14 @@ def body_gaps(xy_a, heading_a, discs_a, xy_b, heading_b, discs_b):
     discs_a, discs_b = np.asarray(discs_a, float), np.asarray(discs_b, float)
     return disc_gaps(disc_centres(xy_a, heading_a, discs_a), discs_a[..., 2],
                      disc_centres(xy_b, heading_b, discs_b), discs_b[..., 2])
+
+
+def slack(xy_a, heading_a, body_a, xy_b, heading_b, body_b, half, margin):
+    """How much room (px) two fish have beyond ``margin``: the least of their bodies' clearance and of their
+    centroids' distance beyond ``half`` (half the larger body length); negative where they are too close.
+    Everything broadcasts as for :func:`body_gaps`."""
+    d = np.hypot(*np.moveaxis(np.asarray(xy_a, float) - np.asarray(xy_b, float), -1, 0))
+    return np.minimum(body_gaps(xy_a, heading_a, body_a, xy_b, heading_b, body_b), d - half) - margin
 
 
 def body_reach(discs):

@@ -316,35 +316,25 @@ class NNPlayer:
         pick = cand[np.argmin(cost / np.maximum(near.sum(axis=1), 1))]
         return int(k[pick]), int(sign[pick])
 
-    def _clear_move(self, s, k, sign, clear):
-        """Whether the next move of snippet ``k`` (mirrored by ``sign``) keeps clear."""
-        heading = float(np.mod(s["heading_deg"] + sign * self.steps["turn_deg"][k], 360.0))
-        ux, uy = unit_vector(heading)
-        v = self.steps["speed"][k]
-        return bool(clear(s["x"] + v * ux, s["y"] + v * uy, heading, 1))
-
     def step(self, state, goal, clear=None):
         """Advance one output frame toward ``goal`` (x, y).
 
         ``state`` is a mapping with ``x, y, heading_deg, motion_area, mode`` (``image`` and
         the snippet cursor ``snippet, mirror, age`` optional: without them a new snippet is
-        chosen); returns a new dict with all these keys. ``clear(x, y, heading, frames, image=None) ->
-        bool`` (arrays that broadcast; ``frames`` from now, 1 = the next; ``image``: the database images
-        shown, else the one shown now) says where the fish keeps clear of what else moves (the other fish
-        of a tank): a snippet is chosen as for the legal area, and a next frame that is not clear is not
-        played (the fish holds the frame it shows).
-        """
+        chosen); returns a new dict with all these keys. ``clear(x, y, heading, frames, image=None)`` (arrays
+        that broadcast; ``frames`` from now; ``image``: database images shown, default the one shown now)
+        says where the fish keeps clear of the other fish of a tank: snippets are chosen as for the legal
+        area, and a next frame that is not clear is replaced (``_clear_frame``)."""
         s = _as_state(state)
         st = self.steps
         k, sign, age = s["snippet"], s["mirror"], s["age"]
         if not 0 <= k < len(st["speed"]):
             (k, sign), age = self._choose(s, goal, clear=clear), 0
-        elif age >= self.replan or (clear is not None and not self._clear_move(s, k, sign, clear)):
+        elif age >= self.replan or (clear is not None and not _clear_move(st, s, k, sign, clear)):
             (k, sign), age = self._choose(s, goal, going=(k, sign), clear=clear), 0
         heading = float(np.mod(s["heading_deg"] + sign * st["turn_deg"][k], 360.0))
         ux, uy = unit_vector(heading)
-        x, y = s["x"] + st["speed"][k] * ux, s["y"] + st["speed"][k] * uy
-        nxt = k + 1 if st["left"][k] > 1 else -1
+        x, y, nxt = s["x"] + st["speed"][k] * ux, s["y"] + st["speed"][k] * uy, k + 1 if st["left"][k] > 1 else -1
         if not self.is_legal(x, y):
             x, y, nxt = s["x"], s["y"], -1
         pred = predict(self.weights, np.array([s["motion_area"], s["mode"], st["disp_delta"][k],
@@ -353,30 +343,38 @@ class NNPlayer:
         mode = int(np.clip(np.round(pred[1]), -1, 1))
         image = self.pick_image(heading, mode, area)
         if clear is not None and s["image"] >= 0 and not bool(clear(x, y, heading, 1, image=image)):
-            # the move showing the image shown now, else a turn on the spot, one way or the other (the fish
-            # turns away by and by), else the frame as it was: nothing it shows comes nearer to the others
-            turn = max(abs(float(angle_diff(heading, s["heading_deg"]))), self.turn_rate)
-            tries = [(x, y, heading)] + [(s["x"], s["y"], float(np.mod(s["heading_deg"] + a, 360.0)))
-                                         for a in (sign * turn, -sign * turn, sign * turn / 3, -sign * turn / 3)]
-            ok = None
-            for tx, ty, th in tries:  # any image of the heading's bin may show the fish there
-                images = np.unique(np.r_[image, s["image"], np.concatenate(
-                    [self._cell(int(orientation_bin(th)), m)[1] for m in (-1, 0, 1)])]).astype(np.int64)
-                fits = np.asarray(clear(np.full(len(images), tx), np.full(len(images), ty), np.full(len(images), th),
-                                        1, image=images), bool)
-                if fits.any():
-                    ok = (tx, ty, th, int(images[np.argmax(fits)]))
-                    break
-            if ok is None:
-                x, y, heading, area, mode, image = s["x"], s["y"], s["heading_deg"], s["motion_area"], s["mode"], s["image"]
-            else:
-                x, y, heading, image = ok
-            if (x, y) == (s["x"], s["y"]):
-                nxt = -1
+            x, y, heading, area, mode, image = _clear_frame(self, s, (x, y, heading, area, mode, image), sign, clear)
+            nxt = -1 if (x, y) == (s["x"], s["y"]) else nxt
         self._shown[0, np.searchsorted(self._edges[0], math.hypot(x - s["x"], y - s["y"]), side="right")] += 1
         self._shown[1, np.searchsorted(self._edges[1], abs(st["turn_deg"][k]), side="right")] += 1
         return {"x": float(x), "y": float(y), "heading_deg": heading, "motion_area": float(area),
                 "mode": mode, "image": image, "snippet": int(nxt), "mirror": int(sign), "age": age + 1}
+
+
+def _clear_move(steps, s, k, sign, clear):
+    """Whether the next move of snippet ``k`` of ``steps`` (mirrored by ``sign``) from state ``s`` keeps clear."""
+    heading = float(np.mod(s["heading_deg"] + sign * steps["turn_deg"][k], 360.0))
+    ux, uy = unit_vector(heading)
+    v = steps["speed"][k]
+    return bool(clear(s["x"] + v * ux, s["y"] + v * uy, heading, 1))
+
+
+def _clear_frame(player, s, frame, sign, clear):
+    """The frame to show instead of ``frame`` (x, y, heading, area, mode, image), which is not clear of the
+    others: the move showing any image of its heading's bin, else a turn on the spot, one way or the other
+    (the fish turns away by and by), else the frame ``s`` as it was (nothing it shows comes nearer)."""
+    x, y, heading, area, mode, image = frame
+    turn = max(abs(float(angle_diff(heading, s["heading_deg"]))), player.turn_rate)
+    tries = [(x, y, heading)] + [(s["x"], s["y"], float(np.mod(s["heading_deg"] + a, 360.0)))
+                                 for a in (sign * turn, -sign * turn, sign * turn / 3, -sign * turn / 3)]
+    for tx, ty, th in tries:
+        images = np.unique(np.r_[image, s["image"], np.concatenate(
+            [player._cell(int(orientation_bin(th)), m)[1] for m in (-1, 0, 1)])]).astype(np.int64)
+        n = len(images)
+        fits = np.asarray(clear(np.full(n, tx), np.full(n, ty), np.full(n, th), 1, image=images), bool)
+        if fits.any():
+            return tx, ty, th, area, mode, int(images[np.argmax(fits)])
+    return s["x"], s["y"], s["heading_deg"], s["motion_area"], s["mode"], s["image"]
 
 
 def play(weights, db_table, start, goals, *, motion, legal, body_length, delta=1, seed=0,

@@ -21,7 +21,7 @@ class Swimmer(HybridPlanner):
     """One fish of a tank: a :class:`HybridPlanner` whose planned frames can be looked at, and replaced by a
     detour, before they play. ``bodies_v`` and ``bodies_d`` (rows of :func:`body_discs`) are its body for each
     library row and database image; the other arguments are the planner's. Its plans keep clear of what
-    ``search.avoid`` says (the tank sets it), and a detour anywhere clear lasts at most ``detour`` frames."""
+    ``search.avoid`` says, and its moves in the network mode of what ``nn_clear`` says (the tank sets both)."""
 
     def __init__(self, *args, bodies_v, bodies_d, **kwargs):
         super().__init__(*args, **kwargs)
@@ -36,7 +36,6 @@ class Swimmer(HybridPlanner):
         self.video_bodies = np.array([self.body(m) for m in self.ix.names]).reshape(-1, *widest.shape)
         self.steer = None  # a point the network mode steers at instead of the goal, while giving way
         self.nn_clear = None  # where the network mode's moves keep clear of the others (the tank sets it)
-        self.detour = 50
 
     @property
     def done(self):
