@@ -109,7 +109,7 @@ def main(argv=None):
     print(f"plan + render: {T / total:.1f} frames/s = {T / total / fps:.2f}x real time")
     print(f"bare blend of {n} sprites: {t_bare:.3f} s ({T / t_bare:.0f} frames/s); plan + render takes "
           f"{total / t_bare:.1f}x its time")
-    print(f"detours {tank.detours}, unresolved {tank.unresolved}")
+    print(f"detours {tank.detours}, unresolved {tank.unresolved}, holds {tank.holds}")
     if args.quality:
         quality(tank, play, source, legal)
 

@@ -374,7 +374,8 @@ class AquariumParams:
     feeds: Optional[list] = _p(None, help="feeds: [[frame, x, y, k], ...]: the k fish nearest to (x, y) swim "
                                           "to it", check=_timed_points(4))
     lookahead: int = _p(25, 1, 1000, "frames of every fish's plan checked for collisions each frame")
-    margin: float = _p(2.0, 0, 1000, "clearance kept between two fish's body capsules, px")
+    margin: float = _p(20.0, 0, 1000, "room (px) plans keep between two fish beyond touching (bodies, and "
+                                      "centroids half a body apart)")
     legal_margin: float = _p(0.3, 0, 10, "margin of the tank's legal area, in body lengths of the largest fish")
 
 

@@ -57,8 +57,8 @@ def build_tank(sources, ap, pp, *, delta, rotation, roi=None):
 
     Returns
     -------
-    fish, wanders, body_lengths, legal, sprites
-        ``sprites[k]`` is source k's ``(rgba, db)``; each fish's source is ``fish[i].source``.
+    fish, wanders, body_lengths, legal
+        Each fish's source is ``fish[i].source``.
     """
     counts = fish_per_source(ap.fish, len(sources))
     lengths = [gl.motion_limits(s["motion"])[0] for s in sources]
@@ -164,6 +164,7 @@ def aquarium(ctx):
     ctx.metric("video_share", float(np.mean(np.asarray(play["mode"]) == "video")))
     ctx.metric("detours", tank.detours)
     ctx.metric("unresolved", tank.unresolved)
+    ctx.metric("holds", tank.holds)
     x0, y0, x1, y1 = legal
     x, y = np.asarray(play["x"]), np.asarray(play["y"])
     ctx.metric("frames_outside_legal", int(np.sum((x < x0) | (x > x1) | (y < y0) | (y > y1))))
