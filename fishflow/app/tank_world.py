@@ -93,7 +93,7 @@ def tank_world(sources, plate, ap, pp, *, delta, rotation, roi=None, feed_k=3):
         Fish a feed draws.
     """
     seeds = itertools.count(int(ap.seed))
-    first, shared = {}, {}  # shared: each source's graph, index and body capsules, for every viewer's tank
+    first, shared = {}, {}  # shared: each source's graph, index and body discs, for every viewer's tank
 
     def build(seed):
         fish, wanders, body, legal = build_tank(sources, _Seeded(ap, seed), pp, delta=delta, rotation=rotation,

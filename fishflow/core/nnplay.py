@@ -265,9 +265,9 @@ class NNPlayer:
         areas, images = self._cell(int(orientation_bin(heading_deg)), int(mode))
         return int(images[np.argmin(np.abs(areas - motion_area))])
 
-    def _choose(self, state, goal, going=None):
+    def _choose(self, state, goal, going=None, clear=None):
         """``(step, mirror)`` of the snippet to play from ``state`` toward ``goal``; ``going`` is
-        the playing snippet's, if it may go on (see the class notes)."""
+        the playing snippet's, if it may go on (see the class notes); ``clear`` as for :meth:`step`."""
         st, H = self.steps, self.horizon
         ks = self.rng.choice(self.starts, size=self.n_candidates)
         k = np.concatenate([ks, ks])
@@ -283,7 +283,10 @@ class NNPlayer:
         u = unit_vector(heading)
         px = state["x"] + np.cumsum(speed * u[..., 0], axis=1)
         py = state["y"] + np.cumsum(speed * u[..., 1], axis=1)
-        inside = self.legal_points(px, py) | ~live
+        inside = self.legal_points(px, py)
+        if clear is not None:
+            inside &= clear(px, py, heading, j + 1)
+        inside |= ~live
         legal_for = np.where(inside.all(axis=1), H, np.argmin(inside, axis=1))
         gx, gy = float(goal[0]), float(goal[1])
         aim = float(screen_angle(gx - state["x"], gy - state["y"]))
@@ -313,35 +316,65 @@ class NNPlayer:
         pick = cand[np.argmin(cost / np.maximum(near.sum(axis=1), 1))]
         return int(k[pick]), int(sign[pick])
 
-    def step(self, state, goal):
+    def step(self, state, goal, clear=None):
         """Advance one output frame toward ``goal`` (x, y).
 
         ``state`` is a mapping with ``x, y, heading_deg, motion_area, mode`` (``image`` and
         the snippet cursor ``snippet, mirror, age`` optional: without them a new snippet is
-        chosen); returns a new dict with all these keys.
-        """
+        chosen); returns a new dict with all these keys. ``clear(x, y, heading, frames, image=None)`` (arrays
+        that broadcast; ``frames`` from now; ``image``: database images shown, default the one shown now)
+        says where the fish keeps clear of the other fish of a tank: snippets are chosen as for the legal
+        area, and a next frame that is not clear is replaced (``_clear_frame``)."""
         s = _as_state(state)
         st = self.steps
         k, sign, age = s["snippet"], s["mirror"], s["age"]
         if not 0 <= k < len(st["speed"]):
-            (k, sign), age = self._choose(s, goal), 0
-        elif age >= self.replan:
-            (k, sign), age = self._choose(s, goal, going=(k, sign)), 0
+            (k, sign), age = self._choose(s, goal, clear=clear), 0
+        elif age >= self.replan or (clear is not None and not _clear_move(st, s, k, sign, clear)):
+            (k, sign), age = self._choose(s, goal, going=(k, sign), clear=clear), 0
         heading = float(np.mod(s["heading_deg"] + sign * st["turn_deg"][k], 360.0))
         ux, uy = unit_vector(heading)
-        x, y = s["x"] + st["speed"][k] * ux, s["y"] + st["speed"][k] * uy
-        nxt = k + 1 if st["left"][k] > 1 else -1
+        x, y, nxt = s["x"] + st["speed"][k] * ux, s["y"] + st["speed"][k] * uy, k + 1 if st["left"][k] > 1 else -1
         if not self.is_legal(x, y):
             x, y, nxt = s["x"], s["y"], -1
-        self._shown[0, np.searchsorted(self._edges[0], math.hypot(x - s["x"], y - s["y"]), side="right")] += 1
-        self._shown[1, np.searchsorted(self._edges[1], abs(st["turn_deg"][k]), side="right")] += 1
         pred = predict(self.weights, np.array([s["motion_area"], s["mode"], st["disp_delta"][k],
                                                sign * st["turn_delta"][k]]))
         area = s["motion_area"] + (pred[0] - s["motion_area"]) / self.delta
         mode = int(np.clip(np.round(pred[1]), -1, 1))
+        image = self.pick_image(heading, mode, area)
+        if clear is not None and s["image"] >= 0 and not bool(clear(x, y, heading, 1, image=image)):
+            x, y, heading, area, mode, image = _clear_frame(self, s, (x, y, heading, area, mode, image), sign, clear)
+            nxt = -1 if (x, y) == (s["x"], s["y"]) else nxt
+        self._shown[0, np.searchsorted(self._edges[0], math.hypot(x - s["x"], y - s["y"]), side="right")] += 1
+        self._shown[1, np.searchsorted(self._edges[1], abs(st["turn_deg"][k]), side="right")] += 1
         return {"x": float(x), "y": float(y), "heading_deg": heading, "motion_area": float(area),
-                "mode": mode, "image": self.pick_image(heading, mode, area),
-                "snippet": int(nxt), "mirror": int(sign), "age": age + 1}
+                "mode": mode, "image": image, "snippet": int(nxt), "mirror": int(sign), "age": age + 1}
+
+
+def _clear_move(steps, s, k, sign, clear):
+    """Whether the next move of snippet ``k`` of ``steps`` (mirrored by ``sign``) from state ``s`` keeps clear."""
+    heading = float(np.mod(s["heading_deg"] + sign * steps["turn_deg"][k], 360.0))
+    ux, uy = unit_vector(heading)
+    v = steps["speed"][k]
+    return bool(clear(s["x"] + v * ux, s["y"] + v * uy, heading, 1))
+
+
+def _clear_frame(player, s, frame, sign, clear):
+    """The frame to show instead of ``frame`` (x, y, heading, area, mode, image), which is not clear of the
+    others: the move showing any image of its heading's bin, else a turn on the spot, one way or the other
+    (the fish turns away by and by), else the frame ``s`` as it was (nothing it shows comes nearer)."""
+    x, y, heading, area, mode, image = frame
+    turn = max(abs(float(angle_diff(heading, s["heading_deg"]))), player.turn_rate)
+    tries = [(x, y, heading)] + [(s["x"], s["y"], float(np.mod(s["heading_deg"] + a, 360.0)))
+                                 for a in (sign * turn, -sign * turn, sign * turn / 3, -sign * turn / 3)]
+    for tx, ty, th in tries:
+        images = np.unique(np.r_[image, s["image"], np.concatenate(
+            [player._cell(int(orientation_bin(th)), m)[1] for m in (-1, 0, 1)])]).astype(np.int64)
+        n = len(images)
+        fits = np.asarray(clear(np.full(n, tx), np.full(n, ty), np.full(n, th), 1, image=images), bool)
+        if fits.any():
+            return tx, ty, th, area, mode, int(images[np.argmax(fits)])
+    return s["x"], s["y"], s["heading_deg"], s["motion_area"], s["mode"], s["image"]
 
 
 def play(weights, db_table, start, goals, *, motion, legal, body_length, delta=1, seed=0,

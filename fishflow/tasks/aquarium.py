@@ -54,13 +54,13 @@ def build_tank(sources, ap, pp, *, delta, rotation, roi=None, shared=None):
     """The tank's swimmers, wanders and body lengths from each source's loaded inputs (``SOURCE_INPUTS``;
     ``rgba`` and ``db`` as arrays): one play index per source, shared by its fish. The tank is the first
     source's frame (its ``roi``) less ``legal_margin`` body lengths of the largest fish. ``shared``: a dict
-    that keeps each source's graph, index and body capsules for the next tank built from the same sources
+    that keeps each source's graph, index and body discs for the next tank built from the same sources
     (the player builds one per viewer).
 
     Returns
     -------
-    fish, wanders, body_lengths, legal, sprites
-        ``sprites[k]`` is source k's ``(rgba, db)``; each fish's source is ``fish[i].source``.
+    fish, wanders, body_lengths, legal
+        Each fish's source is ``fish[i].source``.
     """
     counts = fish_per_source(ap.fish, len(sources))
     lengths = [gl.motion_limits(s["motion"])[0] for s in sources]
@@ -77,11 +77,11 @@ def build_tank(sources, ap, pp, *, delta, rotation, roi=None, shared=None):
             G = gr.from_arrays(s["graph"])
             index = PlayIndex(G, motion, s["loops"], s["table"], db_table=db_table, horizon=pp.horizon,
                               max_turn_deg=pp.max_turn_deg, rotation=rotation)
-            caps = (G, index, aq.body_capsules(s["rgba"], np.asarray(motion["heading_deg"], float)),
-                    aq.body_capsules(s["db"], np.asarray(db_table["heading_deg"], float)))
+            made = (G, index, aq.body_discs(s["rgba"], np.asarray(motion["heading_deg"], float)),
+                    aq.body_discs(s["db"], np.asarray(db_table["heading_deg"], float)))
             if shared is not None:
-                shared[k] = caps
-        G, index, caps_v, caps_d = shared[k] if shared is not None else caps
+                shared[k] = made
+        G, index, bodies_v, bodies_d = shared[k] if shared is not None else made
         valid = np.asarray(motion["valid"], bool)
         mx, my = np.asarray(motion["x"], float)[valid], np.asarray(motion["y"], float)[valid]
         box = (float(mx.min()), float(my.min()), float(mx.max()), float(my.max()))
@@ -89,10 +89,11 @@ def build_tank(sources, ap, pp, *, delta, rotation, roi=None, shared=None):
             i = len(fish)
             f = make_planner(G, motion, s["loops"], s["table"], s["weights"], db_table, legal=legal, length=length,
                              speeds=speeds, turn=turn, delta=delta, pp=pp, seed=ap.seed * 1000 + i,
-                             rotation=rotation, index=index, cls=aq.Swimmer, capsules_v=caps_v, capsules_d=caps_d)
+                             rotation=rotation, index=index, cls=aq.Swimmer, bodies_v=bodies_v, bodies_d=bodies_d)
             f.source = k
             fish.append(f)
-            wanders.append(aq.Wander(mx, my, box, legal, np.random.default_rng([ap.seed, i])))
+            wanders.append(aq.Wander(mx, my, box, legal, np.random.default_rng([ap.seed, i]),
+                                     frames=np.asarray(motion["frame"], np.int64)[valid]))
             body.append(length)
     return fish, wanders, np.array(body), legal
 
@@ -132,7 +133,7 @@ def aquarium(ctx):
                                             roi=ctx.params["segment"].roi)
     rng = np.random.default_rng(ap.seed)
     try:
-        aq.place(fish, wanders, rng, clearance=2 * ap.margin)
+        aq.place(fish, wanders, rng, clearance=0.0)
     except ValueError as e:
         raise FishflowError(f"aquarium.fish: {e}") from None
     tank = aq.Tank(fish, wanders, body, lookahead=ap.lookahead, margin=ap.margin)
@@ -152,8 +153,7 @@ def aquarium(ctx):
                                                goals=[g["xy"] for g in goals]))
     T = len(play["x"]) // N
     poses = np.column_stack([play["x"], play["y"]]).reshape(T, N, 2)
-    caps = [np.vstack([f.capsules_v, f.capsules_d]) for f in fish]
-    reach = np.array([np.nanmax(np.hypot(np.maximum(c[:, 0], c[:, 1]), c[:, 2])) for c in caps])
+    reach = np.array([f.reach for f in fish])
     sprites = [(s["rgba"], s["db"]) for s in sources]
     bad = aq.overlap_frames(poses, _mask_of(play, sprites, N), body / 2, reach)
     per = [realism({k: np.asarray(play[k])[play["fish"] == i] for k in ("x", "y", "heading_deg", "mode")},
@@ -170,6 +170,7 @@ def aquarium(ctx):
     ctx.metric("video_share", float(np.mean(np.asarray(play["mode"]) == "video")))
     ctx.metric("detours", tank.detours)
     ctx.metric("unresolved", tank.unresolved)
+    ctx.metric("holds", tank.holds)
     x0, y0, x1, y1 = legal
     x, y = np.asarray(play["x"]), np.asarray(play["y"])
     ctx.metric("frames_outside_legal", int(np.sum((x < x0) | (x > x1) | (y < y0) | (y > y1))))
