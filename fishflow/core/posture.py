@@ -267,18 +267,9 @@ def motion_area(ctrl, n=64):
 
 
 def heading(points):
-    """Head direction in degrees: from the point 1/6 along the backbone to the head.
-
-    Parameters
-    ----------
-    points : ndarray of shape (n, 2) or (T, n, 2)
-        Backbone(s) head -> tail.
-
-    Returns
-    -------
-    angle : float or ndarray of shape (T,)
-        Screen angle in [0, 360) (NaN for NaN backbones).
-    """
+    """Head direction in degrees: from the point 1/6 along the backbone to the head, of one backbone
+    ``points`` (n, 2), head first, as a float, or of T of them (T, n, 2) as an array (T,); screen angles
+    in [0, 360), NaN for NaN backbones."""
     points = np.asarray(points, float)
     if points.ndim == 2:
         return float(heading(points[None])[0])
