@@ -1,4 +1,4 @@
-"""Worker-side block I/O (``store.arrays``): reads and writes of rows, bands and chunks, through zarr."""
+"""Worker-side block I/O (``store.arrays``): reads and writes of rows, blocks and chunks, through zarr."""
 import os
 from pathlib import Path
 
@@ -20,7 +20,7 @@ def _array(path, shape, chunks, dtype, compress=False):
 
 @pytest.mark.parametrize("compress", [False, True])
 @pytest.mark.parametrize("shape,chunks,dtype", CASES)
-def test_blocks_rows_and_bands_read_what_was_written(tmp_path, shape, chunks, dtype, compress):
+def test_blocks_and_rows_read_what_was_written(tmp_path, shape, chunks, dtype, compress):
     x = np.random.default_rng(0).integers(0, 250, shape).astype(dtype)
     loc = str(tmp_path / "a")
     _array(loc, shape, chunks, dtype, compress)
@@ -33,10 +33,7 @@ def test_blocks_rows_and_bands_read_what_was_written(tmp_path, shape, chunks, dt
         assert got.dtype == x.dtype and np.array_equal(got, x[a:b]), (a, b)
     pick = [1, 5, 40, n - 1]
     assert np.array_equal(read_rows(loc, pick), x[pick])
-    for band in [(1, 3), (0, shape[1]), (shape[1] - 1, shape[1]), (2, 2), (-3, shape[1]), (3, 1)]:
-        got = read_rows(loc, pick, band=band)
-        assert got.dtype == x.dtype and np.array_equal(got, x[pick, band[0]:band[1]]), band
-    assert read_rows(loc, [], band=(1, 3)).shape == (0, *x[:, 1:3].shape[1:])
+    assert read_rows(loc, []).shape == (0, *x.shape[1:])
     blocks = list(iter_row_blocks(loc, 3, n, chunks[0]))
     assert np.array_equal(np.concatenate(blocks), x[3:]) and len(blocks) == -(-(n - 3) // chunks[0])
     write_block(loc, 3, x[3:5] + 1)  # not chunk-aligned: zarr reads, changes and writes the chunk

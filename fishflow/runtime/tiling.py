@@ -44,14 +44,6 @@ def create_distance_array(location, n, *, tile):
     return create_array(location, (n, n), np.float32, (tile, tile), fill_value=MAX, overwrite=True)
 
 
-def _rows(X, i0, i1, centre=None):
-    """Feature rows ``i0:i1`` as a new float32 block, ``centre`` subtracted."""
-    block = np.array(X[i0:i1], np.float32, order="C")
-    if centre is not None:
-        block -= centre
-    return block
-
-
 def _block_sum(features, r0, r1):
     """Column sum of feature rows ``r0:r1``, accumulated in float64."""
     return _open(features, "r")[r0:r1].sum(axis=0, dtype=np.float64)
@@ -64,9 +56,8 @@ def _mean_task(sums, n):
 def _read_centred(X, i0, i1, centre=None, norms=None):
     """Feature rows ``i0:i1`` as float32, centred on ``centre`` (None: on their own mean), and their
     squared norms (``norms[i0:i1]`` where the norms of all rows are given)."""
-    block = _rows(X, i0, i1, centre)
-    if centre is None:
-        block -= column_mean(block)
+    block = np.asarray(X[i0:i1], np.float32)  # zarr's read is already a new array: centred in place
+    block -= column_mean(block) if centre is None else centre
     return block, sq_norms(block) if norms is None else norms[i0:i1]
 
 

@@ -92,19 +92,16 @@ def write_chunk(arr, coords, data) -> None:
     arr[sel] = data
 
 
-def read_rows(location: str, rows, band=None) -> np.ndarray:
+def read_rows(location: str, rows) -> np.ndarray:
     """The rows ``rows`` (sorted frame numbers) of the array at ``location``, one read per chunk that
-    holds any of them. ``band`` = (b0, b1): only ``[b0:b1]`` of each row's first axis (a band of a
-    frame's image rows)."""
+    holds any of them."""
     rows = [int(r) for r in rows]
     arr = open_array(location, "r")
-    sel = () if band is None else (slice(int(band[0]), int(band[1])),)
-    empty = np.empty((0, *arr.shape[1:]), arr.dtype)[(slice(None), *sel)]
     out, c = [], arr.chunks[0]
     for c0 in sorted({r // c * c for r in rows}):
         part = [r - c0 for r in rows if c0 <= r < c0 + c]
-        out.append(arr[(slice(c0, min(arr.shape[0], c0 + c)), *sel)][part])
-    return np.concatenate(out) if out else empty
+        out.append(arr[c0:min(arr.shape[0], c0 + c)][part])
+    return np.concatenate(out) if out else np.empty((0, *arr.shape[1:]), arr.dtype)
 
 
 def read_symmetric(arr) -> np.ndarray:
