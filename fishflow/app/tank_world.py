@@ -17,6 +17,7 @@ from ..engine.run import plan as engine_plan
 from ..errors import FishflowError
 from ..store import open_array
 from ..tasks.aquarium import SOURCE_INPUTS, build_tank
+from ..tasks.world import sprite_lookup
 from .player import World
 from .tank_play import TankShow
 
@@ -110,17 +111,15 @@ def tank_world(sources, plate, ap, pp, *, delta, rotation, roi=None, feed_k=3):
 
     show, body, legal = build(next(seeds))
     first["show"] = show  # the first viewer plays the tank built here
-    sprites = [(s["rgba"], s["db"]) for s in sources]
+    lookups = [sprite_lookup(s["rgba"], s["db"]) for s in sources]
 
     def sprite(name):
         k, _, node = name.partition("/")
-        kind, idx = node.split(":")
-        rgba, db = sprites[int(k)]
-        return (rgba if kind == "v" else db)[int(idx)]
+        return lookups[int(k)](node)
 
     nodes = []
     for k, s in enumerate(sources):
-        G = gr.from_arrays(s["graph"])
+        G = shared[k][0]  # built once per source with the first tank
         nodes += [f"{k}/{m}" for m, kind in G.nodes(data="kind") if kind == "video"]
         nodes += [f"{k}/{gr.db_node(i)}" for i in s["db_table"]["image"]]
     return World(plate=np.asarray(plate, np.uint8), fps=float(sources[0]["info"]["fps"]), legal=legal,

@@ -16,7 +16,7 @@ __all__ = ["Crowd"]
 
 class Crowd:
     """The fish of a tank seen together: every fish's known frames over ``lookahead`` (``P`` positions
-    (N, L, 2), ``H`` headings, ``W`` world disc centres (N, L, discs, 2), ``R`` radii, ``Q`` reach), where each
+    (N, L, 2), ``W`` world disc centres (N, L, discs, 2), ``R`` radii, ``Q`` reach), where each
     is as the frame is played (``S``), and the room each needs from each other (``need`` in plans: ``margin``,
     or no less than now; ``need0`` in a frame played: no touching, or no nearer than now).
 
@@ -38,7 +38,6 @@ class Crowd:
         body = np.asarray(body_lengths, float)
         self.lookahead, self.margin = int(lookahead), float(margin)
         self.half = np.maximum.outer(body, body) / 2
-        self.reach = np.array([f.reach for f in fish])
         self.others = [np.flatnonzero(np.arange(n) != i) for i in range(n)]
         self.need = self.need0 = np.zeros((n, n))
         self.still = np.zeros(n, np.int64)  # frames each fish has not moved
@@ -147,7 +146,7 @@ class Crowd:
             known = 0
         p, h, b = pad(p, h, b, f.pose(), L, f.speed)
         r = b[..., 2] + np.maximum(np.arange(1, L + 1) - known, 0)[:, None] * self.UNSURE * f.speed
-        self.P[i], self.H[i], self.W[i], self.R[i] = p, h, disc_centres(p, h, b), r
+        self.P[i], self.W[i], self.R[i] = p, disc_centres(p, h, b), r
         self.Q[i] = body_reach(b) + (r - b[..., 2]).max(axis=-1)
 
     def predict(self):
@@ -155,14 +154,14 @@ class Crowd:
         n, L = len(self.fish), self.lookahead
         k = self.fish[0].video_bodies.shape[1] if n else 1
         if self.P is None:
-            self.P, self.H = np.zeros((n, L, 2)), np.zeros((n, L))
+            self.P = np.zeros((n, L, 2))
             self.W, self.R, self.Q = np.zeros((n, L, k, 2)), np.zeros((n, L, k)), np.zeros((n, L))
             for i, f in enumerate(self.fish):
                 xy, h, b = f.pose()
-                self.P[i], self.H[i], self.W[i], self.R[i] = xy, h, disc_centres(xy, h, b), b[:, 2]
+                self.P[i], self.W[i], self.R[i] = xy, disc_centres(xy, h, b), b[:, 2]
                 self.Q[i] = body_reach(b)
         else:  # last frame's predictions, one frame on, until each fish's own is made
-            for a in (self.P, self.H, self.W, self.R, self.Q):
+            for a in (self.P, self.W, self.R, self.Q):
                 a[:, :-1] = a[:, 1:]
         for i in range(n):
             self.predict_one(i)

@@ -13,7 +13,7 @@ from ..engine.registry import task
 from ..errors import FishflowError
 from ..store import open_array
 from .render import encode, video_outputs
-from .world import make_planner
+from .world import make_planner, sprite_lookup
 
 SOURCE_INPUTS = ("graph", "motion", "loops", "table", "weights", "db_table", "info", "rgba", "db")
 
@@ -99,13 +99,12 @@ def build_tank(sources, ap, pp, *, delta, rotation, roi=None, shared=None):
 
 
 def _mask_of(play, sprites, n_fish):
-    """``masks(t, i)`` for :func:`fishflow.core.aquarium.overlap_frames`: fish i's turned sprite mask in frame t."""
+    """``masks(t, i)`` for :func:`fishflow.core.aquarium.overlap_frames`: fish i's turned sprite mask in frame t
+    (``sprites``: each source's :func:`~fishflow.tasks.world.sprite_lookup`)."""
 
     def masks(t, i):
         k = t * n_fish + i
-        kind, idx = str(play["node"][k]).split(":")
-        rgba, db = sprites[int(play["source"][k])]
-        sprite = rd.turn_sprite((rgba if kind == "v" else db)[int(idx)], float(play["rotation_deg"][k]))
+        sprite = rd.turn_sprite(sprites[int(play["source"][k])](str(play["node"][k])), float(play["rotation_deg"][k]))
         s = sprite.shape[0]
         return (sprite[..., 3] > 0, int(np.floor(play["y"][k] + 0.5)) - s // 2,
                 int(np.floor(play["x"][k] + 0.5)) - s // 2)
@@ -154,7 +153,7 @@ def aquarium(ctx):
     T = len(play["x"]) // N
     poses = np.column_stack([play["x"], play["y"]]).reshape(T, N, 2)
     reach = np.array([f.reach for f in fish])
-    sprites = [(s["rgba"], s["db"]) for s in sources]
+    sprites = [sprite_lookup(s["rgba"], s["db"]) for s in sources]
     bad = aq.overlap_frames(poses, _mask_of(play, sprites, N), body / 2, reach)
     per = [realism({k: np.asarray(play[k])[play["fish"] == i] for k in ("x", "y", "heading_deg", "mode")},
                    sources[fish[i].source]["motion"]) for i in range(N)]
@@ -177,14 +176,12 @@ def aquarium(ctx):
 
 
 def _render_tank(play, plate, rgba_locs, db_locs, fps, mp4_path, gif_path, crossfade, stride, scale, max_gif):
-    sprites = [(np.asarray(open_array(a, "r")[...]), np.asarray(open_array(b, "r")[...]))
+    lookups = [sprite_lookup(np.asarray(open_array(a, "r")[...]), np.asarray(open_array(b, "r")[...]))
                for a, b in zip(rgba_locs, db_locs)]
     source_of = dict(zip(np.asarray(play["fish"]).tolist(), np.asarray(play["source"]).tolist()))
 
     def get_sprite(fish, node):
-        kind, idx = node.split(":")
-        rgba, db = sprites[source_of[fish]]
-        return (rgba if kind == "v" else db)[int(idx)]
+        return lookups[source_of[fish]](node)
 
     return sum(1 for _ in encode(rd.render_tank(plate, play, get_sprite, crossfade=crossfade), plate.shape, fps,
                                  mp4_path, gif_path, stride=stride, scale=scale, max_gif=max_gif))
