@@ -339,7 +339,8 @@ class _Viewer(tornado.websocket.WebSocketHandler):
         most = self.opts["max_goals"] * self.world.fish
 
         def hand():  # on the planner thread, between two slices: the tank is not mid-step
-            if kind == "goal" and len(self.planner.goals()) + (self.world.fish if to == "all" else 1) > most:
+            add = min(self.planner.feed_k, self.world.fish) if kind == "feed" else self.world.fish if to == "all" else 1
+            if len(self.planner.goals()) + add > most:  # a feed opens a goal for each fish it draws
                 raise BadMessage(f"too many goals: at most {self.opts['max_goals']} per fish open")
             if kind == "feed":
                 self.planner.feed((x, y))
