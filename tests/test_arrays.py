@@ -70,7 +70,7 @@ def test_create_array_makes_an_empty_uncompressed_array_and_refuses_to_overwrite
     st.create_array(loc, (10, 6), "float32", (4, 6), fill_value=np.inf)
     a = zarr.open_array(loc, mode="r")
     assert a.shape == (10, 6) and a.chunks == (4, 6) and not a.compressors and np.isinf(a[...]).all()
-    with pytest.raises(Exception):
+    with pytest.raises(zarr.errors.ContainsArrayError):
         st.create_array(loc, (10, 6), "float32", (4, 6))
     st.create_array(loc, (2, 2), "uint8", (2, 2), overwrite=True)
     assert open_array(loc).shape == (2, 2)

@@ -5,13 +5,12 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import headless_chromium
 from fishflow.app.player import World
 from fishflow.app.tank_play import TankShow
 from fishflow.core import aquarium as aq
 from fishflow.core.geometry import unit_vector
 from test_aquarium import BODY, LEGAL, tank_of
-from test_player import Server, ask, click_at, connect, wait_for
+from test_player import Server, ask, browser, click_at, connect, wait_for  # noqa: F401 (browser: a fixture)
 
 FISH, S, FPS = 4, 31, 25.0
 COLOURS = [(40, 140, 255, 255), (60, 200, 60, 255), (200, 80, 200, 255), (30, 30, 220, 255)]
@@ -114,14 +113,8 @@ def test_a_click_goes_to_the_nearest_fish_shift_to_all_and_a_feed_to_the_k_neare
 
 # ---- headless Chromium --------------------------------------------------------------------------
 
-@pytest.fixture(scope="module")
-def browser(tmp_path_factory):
-    with headless_chromium(tmp_path_factory.mktemp("chromium"), (900, 700)) as driver:
-        yield driver
-
-
 @pytest.mark.browser
-def test_the_page_shows_every_fish_and_sends_clicks_and_feeds(tank_port, browser, tmp_path):
+def test_the_page_shows_every_fish_and_sends_clicks_and_feeds(tank_port, browser, tmp_path):  # noqa: F811
     from selenium.webdriver.common.action_chains import ActionChains
     from selenium.webdriver.common.keys import Keys
 
@@ -129,7 +122,8 @@ def test_the_page_shows_every_fish_and_sends_clicks_and_feeds(tank_port, browser
     st = wait_for(browser, lambda s: s.get("played", 0) > 10 and len(s.get("fish", [])) == FISH)
     canvas = browser.find_element("id", "tank")
     help_text = browser.find_element("css selector", ".help.tank").text
-    assert "shift-click" in help_text and "right-click" in help_text and "F" in help_text
+    assert "shift-click" in help_text and "right-click (or F with the pointer" in help_text
+    assert "the 2 nearest fish" in help_text  # the server's feed_k, not the page's default
     assert not browser.find_element("css selector", ".help.one").is_displayed()
     here = np.array([[f["x"], f["y"]] for f in st["fish"]])
     goal = (200.0, 150.0)
@@ -221,3 +215,19 @@ def test_the_player_of_an_aquarium_run_shows_each_sources_fish_with_its_own_spri
     # the dark fish and the koi look different: their sprites are their own
     mean = lambda s: s[..., :3][s[..., 3] > 0].mean()  # noqa: E731
     assert abs(mean(dark) - mean(koi)) > 20
+
+
+def test_feeds_count_against_the_open_goals(tank_port):
+    """A feed opens a goal for each fish it draws, so feeding without pause is refused like clicking is,
+    once ``max_goals`` per fish are open."""
+    async def run():
+        conn, hello = await connect(tank_port)
+        answers = [await ask(conn, {"type": "feed", "x": 200, "y": 150}) for _ in range(4 * hello["max_goals"])]
+        conn.close()
+        return hello, answers
+
+    hello, answers = asyncio.run(run())
+    most = hello["max_goals"] * FISH
+    refused = [a for a in answers if a["type"] == "error"]
+    assert refused and all("too many goals" in a["message"] for a in refused)
+    assert max(len(a["goals"]) for a in answers if a["type"] != "error") <= most

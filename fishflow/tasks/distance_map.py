@@ -36,7 +36,8 @@ def distance_map(ctx):
     centre, norms = np.asarray(ctx.input("mean")[...]), np.asarray(ctx.input("sq_norms")[...])
     ctx.compute(tiling.tiled_distance(ctx.input_location("x"), full, tile=tile, name=ctx.name, centre=centre,
                                      norms=norms, workers=ctx.runner.parallelism))
-    gate = gate_of(ctx.input("motion"), frames, p.area_threshold, rotation_invariant(ctx))
+    motion = ctx.input("motion")  # read from the store once: the gate and the threshold's scale use it
+    gate = gate_of(motion, frames, p.area_threshold, rotation_invariant(ctx))
     gtile = min(p.gated_tile, n)
     order, tiles, saved = tileplan.tile_plan(n, tile=gtile, gate=gate)
     gated = ctx.out.create_array("gated", (n, n), "float32", (gtile, gtile), fill_value=np.inf, compress=False,
@@ -53,7 +54,7 @@ def distance_map(ctx):
     pair_pass = np.isfinite(G).mean()
     ctx.metric("work_saved", saved)
     ctx.metric("pairs_passing_gate", pair_pass)
-    scale, _ = consecutive_scale(D, frames, ctx.input("motion"))
+    scale, _ = consecutive_scale(D, frames, motion)
     ctx.metric("typical_consecutive", scale)
     ctx.out.write_bytes("png_full", plots.map_png(D, title="Distance map D, Eq. 5 (Fig. 5a)"))
     ctx.out.write_bytes("png_gated", plots.map_png(G, title=f"Gated map, Eq. 6 (Fig. 5b): {saved:.0%} work saved"))

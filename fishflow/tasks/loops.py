@@ -134,12 +134,13 @@ def _knn_loops(ctx, p, dp, knn, frames):
     stats = {}
     heading = np.asarray(motion["heading_deg"], float)[frames]
     index, cost = knn["index"], knn["cost"]
-    full = kn.rows_at_k(cost, p.threshold_factor * typical)
-    ctx.metric("knn_rows_searched_again", int(full.sum()) if p.knn_k_max > index.shape[1] else 0)
-    if full.any() and p.knn_k_max > index.shape[1]:
-        index, cost = _search_again(ctx, p, dp, index, cost, full, p.threshold_factor * typical, frames, motion)
+    threshold = p.threshold_factor * typical
+    full = kn.rows_at_k(cost, threshold) if p.knn_k_max > index.shape[1] else np.zeros(len(index), bool)
+    ctx.metric("knn_rows_searched_again", int(full.sum()))
+    if full.any():
+        index, cost = _search_again(ctx, p, dp, index, cost, full, threshold, frames, motion)
     table = lp.find_loops_knn(index, cost, frames, min_length=p.min_length,
-                              threshold=p.threshold_factor * typical, alpha=p.alpha, p=p.p, heading=heading,
+                              threshold=threshold, alpha=p.alpha, p=p.p, heading=heading,
                               max_rotation_deg=p.max_rotation_deg, stats=stats)
     ctx.metric("knn_rows_at_k", stats["rows_at_k"])
     ctx.metric("knn_width", index.shape[1])
@@ -150,7 +151,7 @@ def _knn_loops(ctx, p, dp, knn, frames):
     table, dx, dy, loop = _write_transitions(ctx, table, motion, typical, cons)
     at = lambda t: np.searchsorted(frames, np.asarray(t, np.int64))  # feature row of library rows
     marks = np.stack([at(table["end"]) + 1, at(table["start"])], axis=1)
-    img, step = _table_image(knn["index"], knn["cost"])
+    img, step = _table_image(index, cost)  # the table the transitions came from, searched again or not
     what = "gated, filtered" if p.use_gate else "filtered"
     title = f"kNN table ({what}) with {len(table['id'])} transitions (Fig. 5): cheapest per {step} x {step} cells"
     ctx.out.write_bytes("plot_map", plots.map_png(img, extent=n, marks=marks / step, title=title))
