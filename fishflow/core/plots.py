@@ -15,6 +15,8 @@ class _Pyplot:
     _module = None
 
     def __getattr__(self, name):
+        if name.startswith("__"):  # probes (copy, inspect, hasattr(x, "__wrapped__")) import nothing
+            raise AttributeError(name)
         if _Pyplot._module is None:
             import matplotlib
 

@@ -47,23 +47,67 @@ def _constant(value, depth=0):
     return None
 
 
-class _Strip(ast.NodeTransformer):
-    """Drop docstrings: the first string expression of a module, class or function body."""
+_DEFS = (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)
 
-    def _body(self, node):
-        self.generic_visit(node)
-        body = node.body
-        if body and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant) \
-                and isinstance(body[0].value.value, str):
-            node.body = body[1:] or [ast.Pass()]
-        return node
 
-    visit_FunctionDef = visit_AsyncFunctionDef = visit_ClassDef = _body
+def _strip(stmts):
+    """Drop docstrings, in place: the first string expression of every class and function body among
+    ``stmts`` and nested in them. A definition is a statement, so only statement bodies are walked."""
+    for node in stmts:
+        for field in ("body", "orelse", "finalbody"):
+            _strip(getattr(node, field, ()))
+        for inner in (*getattr(node, "handlers", ()), *getattr(node, "cases", ())):  # except and case
+            _strip(inner.body)
+        if isinstance(node, _DEFS):
+            body = node.body
+            if body and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant) \
+                    and isinstance(body[0].value.value, str):
+                node.body = body[1:] or [ast.Pass()]
+    return stmts
+
+
+_MODULE_NODES: dict[str, tuple[ModuleType, dict]] = {}
+
+
+def _module_nodes(module):
+    """``{qualified name: syntax tree}`` of every function and class defined in ``module``, docstrings
+    dropped; the module's source is parsed once per process (inspecting each function alone tokenizes
+    its module again every time)."""
+    hit = _MODULE_NODES.get(module.__name__)
+    if hit is not None and hit[0] is module:
+        return hit[1]
+    nodes, dupes = {}, set()
+
+    def index(body, prefix):
+        for node in body:
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+                name = prefix + node.name
+                if name in nodes:
+                    dupes.add(name)
+                nodes[name] = node
+                inner = ".<locals>." if not isinstance(node, ast.ClassDef) else "."
+                index(node.body, name + inner)
+            elif isinstance(node, (ast.If, ast.Try, ast.With)):
+                index(getattr(node, "body", []) + getattr(node, "orelse", []) + getattr(node, "finalbody", [])
+                      + [s for h in getattr(node, "handlers", []) for s in h.body], prefix)
+
+    try:
+        index(_strip(ast.parse(inspect.getsource(module)).body), "")
+    except (OSError, TypeError, SyntaxError):
+        pass
+    for name in dupes:  # defined twice (under an if, say): which one runs is for inspect to say
+        del nodes[name]
+    _MODULE_NODES[module.__name__] = (module, nodes)
+    return nodes
 
 
 def _tree(obj):
-    source = textwrap.dedent(inspect.getsource(obj))
-    return _Strip().visit(ast.parse(source))
+    node = _module_nodes(sys.modules[obj.__module__]).get(obj.__qualname__)
+    if node is not None:
+        return ast.Module(body=[node], type_ignores=[])
+    tree = ast.parse(textwrap.dedent(inspect.getsource(obj)))
+    _strip(tree.body)
+    return tree
 
 
 def _references(tree):
@@ -125,6 +169,54 @@ def _key(obj):
     return f"{obj.__module__}.{obj.__qualname__}"
 
 
+_PARSED: dict[int, tuple] = {}
+
+
+def _parsed(obj):
+    """``(printed tree, names read, imports inside)`` of one function or class, or None when it has no
+    source; parsed once per process, since every task reaches many of the same functions."""
+    hit = _PARSED.get(id(obj))
+    if hit is not None and hit[0] is obj:
+        return hit[1]
+    try:
+        tree = _tree(obj)
+    except (OSError, TypeError):  # no source (a builtin, a generated class): nothing of ours to hash
+        return None
+    one = (ast.unparse(tree).encode(), *_references(tree))
+    _PARSED[id(obj)] = (obj, one)
+    return one
+
+
+def _version(obj):
+    """``(hash, the fishflow functions and classes it reaches)`` of one function or class, or None when it
+    has no source. The module-level values it reads are looked up at each call: they can be rebound."""
+    parsed = _parsed(obj)
+    if parsed is None:
+        return None
+    printed, names, imports = parsed
+    module = sys.modules[obj.__module__]
+    h, reached = hashlib.sha256(printed), []
+    scope = dict(vars(module))
+    for node in imports:
+        for bound, alias in zip(_imported(node, module), node.names):
+            scope[alias.asname or alias.name.split(".")[0]] = bound
+    for dotted in sorted(names):
+        target = _resolve(dotted, scope)
+        if target is None or target is getattr(builtins, dotted, object()):
+            continue
+        if isinstance(target, (FunctionType, type)) and _ours(target):
+            reached.append(target)
+        elif isinstance(target, ModuleType):
+            continue
+        elif hasattr(target, "__wrapped__") and _ours(target.__wrapped__):
+            reached.append(target.__wrapped__)
+        else:
+            value = _constant(target)
+            if value is not None and dotted.split(".")[0] in vars(module):
+                h.update(f"\0{dotted}={value}".encode())
+    return h.hexdigest()[:16], reached
+
+
 def code_versions(fn, *, skip=()) -> dict[str, str]:
     """``{qualified name: hash}`` of ``fn`` and every fishflow function and class it reaches.
 
@@ -151,31 +243,11 @@ def code_versions(fn, *, skip=()) -> dict[str, str]:
         module = sys.modules.get(obj.__module__)
         if module is None or any(obj.__module__ == s or obj.__module__.startswith(s + ".") for s in skip):
             continue
-        try:
-            tree = _tree(obj)
-        except (OSError, TypeError):  # no source (a builtin, a generated class): nothing of ours to hash
+        one = _version(obj)
+        if one is None:
             continue
-        h = hashlib.sha256(ast.unparse(tree).encode())
-        names, imports = _references(tree)
-        scope = dict(vars(module))
-        for node in imports:
-            for bound, alias in zip(_imported(node, module), node.names):
-                scope[alias.asname or alias.name.split(".")[0]] = bound
-        for dotted in sorted(names):
-            target = _resolve(dotted, scope)
-            if target is None or target is getattr(builtins, dotted, object()):
-                continue
-            if isinstance(target, (FunctionType, type)) and _ours(target):
-                todo.append(target)
-            elif isinstance(target, ModuleType):
-                continue
-            elif hasattr(target, "__wrapped__") and _ours(target.__wrapped__):
-                todo.append(target.__wrapped__)
-            else:
-                value = _constant(target)
-                if value is not None and dotted.split(".")[0] in vars(module):
-                    h.update(f"\0{dotted}={value}".encode())
-        versions[_key(obj)] = h.hexdigest()[:16]
+        versions[_key(obj)], reached = one
+        todo.extend(reached)
     return dict(sorted(versions.items()))
 
 
