@@ -334,8 +334,7 @@ def test_auto_tile_for_the_benchmark_sizes_on_two_workers():
 
 def test_tile_writers_skip_zarrs_emptiness_check(tmp_path):
     # zarr keeps runtime config out of the metadata, so each task's open must re-apply
-    # write_empty_chunks; without it zarr compares every tile with the fill value first (tiles that
-    # go through zarr: a remote or compressed map; a local map's tiles are written as chunk files)
+    # write_empty_chunks; without it zarr compares every tile with the fill value first
     from fishflow.runtime.tiling import _open
 
     out = str(tmp_path / "d.zarr")
@@ -344,15 +343,24 @@ def test_tile_writers_skip_zarrs_emptiness_check(tmp_path):
     assert _open((str(tmp_path), "d.zarr"), "r+").config.write_empty_chunks
 
 
+@st.composite
+def _rows_and_tile(draw):
+    """A map side and a tile side of at most 6 tiles a side (each tile is a dask task and a zarr write;
+    tile sides from 1 still come up with small maps)."""
+    n = draw(st.integers(2, 45))
+    return n, draw(st.integers(-(-n // 6), 50))
+
+
 @settings(max_examples=25, deadline=None)
-@given(n=st.integers(2, 45), f=st.integers(1, 20), tile=st.integers(1, 50), seed=st.integers(0, 2**16),
-       gated=st.booleans(), compress=st.booleans())
+@given(shape=_rows_and_tile(), f=st.integers(1, 20), seed=st.integers(0, 2**16), gated=st.booleans(),
+       compress=st.booleans())
 @pytest.mark.slow
-def test_tiled_zarr_map_does_not_depend_on_tile_size(n, f, tile, seed, gated, compress):
+def test_tiled_zarr_map_does_not_depend_on_tile_size(shape, f, seed, gated, compress):
     """The dask/zarr path (block sums, per-tile norms, upper tiles only, mirrored on read) at any tile
     side equals the float64 reference where Eq. 6 passes, and is +inf exactly where it fails."""
     import tempfile
 
+    n, tile = shape
     X = features(n, f, seed)
     gate = random_gate(n, seed) if gated else None
     with tempfile.TemporaryDirectory() as tmp:
