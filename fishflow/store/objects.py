@@ -1,6 +1,7 @@
 """An output being written (Staging) and a committed one (Committed), and what makes one damaged."""
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import json
 import os
@@ -12,6 +13,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import zarr
+from zarr.core.buffer import default_buffer_prototype
+from zarr.core.sync import sync
 
 from ..errors import FishflowError, short
 from .arrays import open_array, read_symmetric
@@ -88,13 +91,27 @@ class Staging:
             open_array(loc, "r+")[...] = data
         return loc
 
+    def _put_group(self, name, fill):
+        """A group of small arrays made by ``fill(group)`` in memory, then put into the attempt one object
+        per key at once: zarr checks each new array's parents where it creates it (four requests an
+        array on an object store), and in memory those checks cost nothing."""
+        mem = zarr.storage.MemoryStore()
+        fill(zarr.open_group(mem, mode="w", zarr_format=3))
+        dest = self.group.store_path / _safe(name, "output name")
+
+        async def copy():
+            keys = [k async for k in mem.list()]
+            bufs = await asyncio.gather(*(mem.get(k, default_buffer_prototype()) for k in keys))
+            await asyncio.gather(*((dest / k).set(b) for k, b in zip(keys, bufs)))
+
+        sync(copy())
+
     def write_table(self, name, table: dict):
         """A table as a zarr group of 1-D columns; strings as utf-8 byte matrices."""
         lengths = {k: len(v) for k, v in table.items()}
         if len(set(lengths.values())) > 1:
             raise ValueError(f"table {name}: columns differ in length {lengths}")
-        g = self.group.create_group(_safe(name, "output name"))
-        strings = []
+        strings, columns = [], {}
         for col, values in table.items():
             _safe(col, "column name")
             values = np.asarray(values)
@@ -105,23 +122,32 @@ class Staging:
                 for i, e in enumerate(enc):
                     values[i, :len(e)] = np.frombuffer(e, np.uint8)
                 strings.append(col)
-            g.create_array(col, shape=values.shape, dtype=values.dtype, chunks=values.shape or (1,),
-                           compressors=_compressor(values.dtype))
-            if values.size:
-                g[col][...] = values
-        g.attrs.update({"columns": list(table), "strings": strings})
+            columns[col] = values
+
+        def fill(g):
+            for col, values in columns.items():
+                a = g.create_array(col, shape=values.shape, dtype=values.dtype, chunks=values.shape or (1,),
+                                   compressors=_compressor(values.dtype))
+                if values.size:
+                    a[...] = values
+            g.attrs.update({"columns": list(table), "strings": strings})
+
+        self._put_group(name, fill)
         self.kinds[name] = "table"
 
     def write_arrays(self, name, arrays: dict):
         """Named arrays of any shapes as one zarr group (e.g. model weights): no pickles."""
-        g = self.group.create_group(_safe(name, "output name"))
-        for k, v in arrays.items():
-            v = np.asarray(v)
-            g.create_array(_safe(k, "array name"), shape=v.shape, dtype=v.dtype,
-                           chunks=tuple(max(1, s) for s in v.shape), compressors=None)
-            if v.size:
-                g[k][...] = v
-        g.attrs["names"] = list(arrays)
+        arrays = {_safe(k, "array name"): np.asarray(v) for k, v in arrays.items()}
+
+        def fill(g):
+            for k, v in arrays.items():
+                a = g.create_array(k, shape=v.shape, dtype=v.dtype, chunks=tuple(max(1, s) for s in v.shape),
+                                   compressors=None)
+                if v.size:
+                    a[...] = v
+            g.attrs["names"] = list(arrays)
+
+        self._put_group(name, fill)
         self.kinds[name] = "arrays"
 
     def file(self, name, kind) -> str:
