@@ -13,14 +13,23 @@ SHARED = ROOT.parent / "shared"
 REAL_CLIP = SHARED / "data" / "idtracker_test_A.avi"
 
 
-def fishflow(*args, store=None, check=None, timeout=600, env=None, process=False):
+def fishflow(*args, store=None, check=None, timeout=600, env=None, process=False, scheduler="threads"):
     """Run the fishflow CLI and return a CompletedProcess (text): in this process (``fishflow.app.cli.main``
     with its output captured, from the project's folder), or, with ``env`` or ``process=True``, in a
-    subprocess of its own (a clean interpreter; the exit status of the real command)."""
+    subprocess of its own (a clean interpreter; the exit status of the real command).
+
+    A ``run`` or ``sweep`` in this process that names no scheduler runs on ``scheduler``: dask's threads
+    unless a test asks for the CLI's default (``scheduler=None``, a LocalCluster whose workers each
+    import fishflow, torch and matplotlib again); the tests of the default and of clusters say so. A
+    subprocess runs the command as given."""
     argv = [*map(str, args)]
     if store is not None and args and args[0] in ("run", "status", "sweep", "export", "gc", "dag", "report", "play"):
         argv += ["--store", str(store)]
-    if env is not None or process:
+    in_process = env is None and not process
+    if in_process and scheduler and args[:1] in (("run",), ("sweep",)) \
+            and not {"--scheduler", "--dashboard", "--help"} & set(argv):
+        argv += ["--scheduler", scheduler]
+    if not in_process:
         p = subprocess.run([sys.executable, "-m", "fishflow", *argv], cwd=ROOT, capture_output=True, text=True,
                            timeout=timeout, env={**os.environ, **(env or {})})
     else:
@@ -89,7 +98,7 @@ def real_store(tmp_path_factory):
 def synthetic_store(tmp_path_factory):
     """The whole default flow (1200-frame synthetic clip, through ``render``) on the default scheduler."""
     store = tmp_path_factory.mktemp("synthetic") / "store"
-    fishflow("run", "render", store=store, check=0)
+    fishflow("run", "render", store=store, check=0, scheduler=None)
     return store
 
 

@@ -422,10 +422,11 @@ def test_page_fish_chases_a_clicked_goal_at_the_source_frame_rate(port, browser,
     canvas.send_keys(Keys.ARROW_UP)
     st = wait_for(browser, lambda s: s["answered"][0] > before["answered"][0])
     assert len(st["answered"][1]) == 1  # steering replaces the goals
-    # two body lengths from where the fish was when the key went down, up unless a wall is nearer (the
-    # fish moves on meanwhile: on a slow VM it went 17 px between the read before the key and the key)
+    # two body lengths from where the fish was when the key went down, up unless a wall is nearer; the
+    # fish swims on between the read before the key and the key, at most 3 px a frame of the page's clock
     fx, fy = st["steer"]["from"]
-    assert np.hypot(fx - before["x"], fy - before["y"]) <= 2 * BODY  # the key came soon after that read
+    frames = (st["now"] - before["now"]) / 1000 * FPS + 2
+    assert np.hypot(fx - before["x"], fy - before["y"]) <= 3.0 * frames + 1e-6  # where the fish was meanwhile
     gx, gy = st["steer"]["goal"]
     assert np.hypot(gx - fx, gy - fy) == pytest.approx(2 * BODY, abs=1e-6)
     assert LEGAL[0] <= gx <= LEGAL[2] and LEGAL[1] <= gy <= LEGAL[3]

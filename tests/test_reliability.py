@@ -526,7 +526,7 @@ def test_a_distance_map_does_not_depend_on_how_workers_were_started(tmp_path):
             key_dir = next((upstream / "objects" / tid).iterdir())
             shutil.copytree(key_dir, store / "objects" / tid / key_dir.name)
         if how == "local":
-            r = fishflow("run", "distance_map", *args, store=store, check=0)
+            r = fishflow("run", "distance_map", *args, store=store, check=0, scheduler="local")
         else:
             with _cluster(["--no-nanny"]) as (address, _):
                 r = fishflow("run", "distance_map", *args, "--scheduler", address, store=store, check=0)
