@@ -225,6 +225,13 @@ def _shared_fixtures(item):
 WHOLE_FLOWS = {"real_store", "synthetic_store", "short_flow"}
 
 
+def pytest_xdist_auto_num_workers(config):
+    """``-n auto``: one process more than the cores (``--maxprocesses`` still caps it). Many tests wait
+    on something (a browser drawing, a subprocess starting, a server), so a core would stand idle."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return cores + 1
+
+
 def pytest_collection_modifyitems(config, items):
     """With pytest-xdist (README's test command runs the suite on two processes), tests that share a
     module- or session-scoped fixture of this suite (a flow run, a server, a browser), directly or

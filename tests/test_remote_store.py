@@ -82,18 +82,19 @@ def test_flow_on_s3_store_with_separate_workers(s3, tmp_path):
     rec = remote.runs()[-1]
     assert rec["status"] == "ok" and rec["dask_report"] == f"runs/{rec['run']}-dask-report.html"  # in the store
     assert remote.has_file(rec["dask_report"]) and remote.fs.exists(remote.file_location(rec["dask_report"]))
-    # nothing changed: every task cached, no cluster needed; status reads the refs from the bucket
-    again = fishflow("run", "sprites", *SMALL, "--scheduler", "tcp://127.0.0.1:9", store=url, env=s3, check=0)
+    # nothing changed: every task cached, no cluster needed; status reads the refs from the bucket (these
+    # commands run in this process: the s3 fixture points boto at the server here too)
+    again = fishflow("run", "sprites", *SMALL, "--scheduler", "tcp://127.0.0.1:9", store=url, check=0)
     assert "none needed" in again.stdout and " ran" not in again.stdout.replace("0 ran", ""), again.stdout
-    st = fishflow("status", "sprites", *SMALL, "-S", "segment.threshold=31", store=url, env=s3, check=0)
+    st = fishflow("status", "sprites", *SMALL, "-S", "segment.threshold=31", store=url, check=0)
     assert "parameter segment.threshold changed: 25 -> 31" in st.stdout, st.stdout
     out = tmp_path / "track.csv"
-    fishflow("export", "track.fish", *SMALL, "--out", str(out), store=url, env=s3, check=0)
+    fishflow("export", "track.fish", *SMALL, "--out", str(out), store=url, check=0)
     fish = remote.committed("track", keys["track"]).table("fish")
     lines = out.read_text().splitlines()
     assert lines[0].split(",") == list(fish) and len(lines) == 1 + len(fish[lines[0].split(",")[0]])
     # the HTML report is built locally and uploaded beside the run records; its links stay in the bucket
-    rep = fishflow("report", "--run", rec["run"], store=url, env=s3, check=0)
+    rep = fishflow("report", "--run", rec["run"], store=url, check=0)
     page_url = rep.stdout.split("report: ", 1)[1].strip()
     assert page_url == f"{url}/reports/{rec['run']}/index.html", rep.stdout
     page = remote.fs.cat_file(page_url).decode()

@@ -55,7 +55,10 @@ def test_fishflow_run_works_from_any_folder(venv, tmp_path):
     """The default flow with the default params (a shorter, smaller synthetic clip to keep the suite quick),
     from a folder holding nothing of fishflow's: the store is made there."""
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH",)}
-    small = ["-S", "synthetic.frames=240", "-S", "synthetic.width=320", "-S", "synthetic.height=240"]
+    # dask's threads: the scheduler is not what this test is about, and a LocalCluster's workers would
+    # import everything again
+    small = ["-S", "synthetic.frames=240", "-S", "synthetic.width=320", "-S", "synthetic.height=240",
+             "--scheduler", "threads"]
     r = subprocess.run([str(venv / "bin" / "fishflow"), "run", *small], capture_output=True, text=True,
                        cwd=tmp_path, env=env, timeout=600)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
