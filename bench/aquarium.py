@@ -31,6 +31,7 @@ from fishflow.core import aquarium as aq  # noqa: E402
 from fishflow.core import render as rd  # noqa: E402
 from fishflow.store import Store, open_array  # noqa: E402
 from fishflow.tasks.aquarium import SOURCE_INPUTS, build_tank  # noqa: E402
+from fishflow.tasks.world import sprite_lookup  # noqa: E402
 
 
 def load_source(store):
@@ -81,11 +82,11 @@ def main(argv=None):
     play = tank.run(args.frames, events(args, legal))
     t_plan = time.perf_counter() - t0
     play["source"] = np.zeros(len(play["fish"]), np.int64)
-    rgba, db = source["rgba"], source["db"]
+    rgba = source["rgba"]
+    lookup = sprite_lookup(rgba, source["db"])
 
     def get_sprite(_, node):
-        kind, idx = node.split(":")
-        return (rgba if kind == "v" else db)[int(idx)]
+        return lookup(node)
 
     t0 = time.perf_counter()
     for _ in rd.render_tank(plate, play, get_sprite):
@@ -138,7 +139,7 @@ def quality(tank, play, source, legal):
     room = aq.slack(xy[:, a], h[:, a], body[:, a], xy[:, b], h[:, b], body[:, b],
                     np.maximum(tank.body[a], tank.body[b]) / 2, 0.0)
     by_body = int(np.sum((room < 0).any(axis=1)))
-    sprites = [(source["rgba"], source["db"])]
+    sprites = [sprite_lookup(source["rgba"], source["db"])]
     by_mask = int(aq.overlap_frames(xy, _mask_of(play, sprites, n), tank.body / 2, np.array([f.reach for f in fish])).sum())
     per = [realism({k: np.asarray(play[k])[play["fish"] == i] for k in ("x", "y", "heading_deg", "mode")},
                    source["motion"]) for i in range(n)]
