@@ -36,6 +36,7 @@ class Swimmer(HybridPlanner):
         self.video_bodies = np.array([self.body(m) for m in self.ix.names]).reshape(-1, *widest.shape)
         self.steer = None  # a point the network mode steers at instead of the goal, while giving way
         self.nn_clear = None  # where the network mode's moves keep clear of the others (the tank sets it)
+        self.shown_clear = None  # whether a pose (xy, heading, body) is clear of the others now (the tank sets it)
 
     @property
     def done(self):
@@ -171,6 +172,11 @@ class Swimmer(HybridPlanner):
         steers the fish clear of the others, move by move."""
         self._queue = deque([node])
         self._why_nn = "no way clear of the other fish"
+
+    def _may_show(self, v, theta):
+        # a switch back to the video shows the gateway's frame where the fish is: its body must be clear too
+        heading = float(np.mod(self.ix.heading[v] + theta, 360.0))
+        return self.shown_clear is None or self.shown_clear(self._xy, heading, self.video_bodies[v])
 
     def _nn_step(self, state, target):
         if self.nn_clear is None:

@@ -222,13 +222,16 @@ class HybridPlanner:
         heading = self._state["heading_deg"]
         for _, iv in self.ix.gw_in.get(self._node, [])[: self.max_gateways]:
             theta = float(angle_diff(heading, self.ix.heading[iv])) if self.ix.rotation else 0.0
-            if abs(float(angle_diff(self.ix.heading[iv] + theta, heading))) > self.max_turn_deg:
+            if abs(float(angle_diff(self.ix.heading[iv] + theta, heading))) > self.max_turn_deg or not self._may_show(iv, theta):
                 continue
             self.decisions += 1
             nodes, _ = self.search.video_plan(iv, self._xy, theta, goal, pace=self._pace())
             if nodes:
                 return iv, theta, nodes
         return None, 0.0, None
+
+    def _may_show(self, v, theta):  # whether video row v, turned by theta, may be shown here (a subclass may say no)
+        return True
 
     def _nn_step(self, state, target):
         """The network's next state from ``state`` toward ``target`` (a subclass may tell it more)."""
