@@ -14,11 +14,13 @@ with its searches), with its own start, seed and goals. A :class:`Tank` plays al
   (:func:`~fishflow.core.bodies.body_discs`: every pixel of its mask lies inside them). Every frame the tank
   knows ``lookahead`` frames of every fish's committed plan and checks all pairs at once (discs, and centroids
   at least half a body length apart). A plan is made clear of the others' known frames (a candidate that meets
-  one is left out of the search); where two fish's ways still meet, the one that yields (a wanderer before a
-  fish with a goal, a fish in video mode before one in the network mode, then the later fish) re-plans from
-  where it is: toward its target if a clear way serves, else a short detour anywhere clear, else, when the
-  meeting is near, the way that stays clear longest; a fish in the network mode steers at the clearest
-  direction. Every new plan starts from the frame playing, so nothing jumps.
+  one is left out of the search); where two fish's ways still meet, a fish in video mode yields (a wanderer
+  before a fish with a goal, then the later fish) and re-plans from where it is: toward its target if a clear
+  way serves, else a short detour anywhere clear, else, when the meeting is near, the way that stays clear
+  longest. A fish in the network mode steers every frame at its goal pushed away from the fish it would come
+  near and from the walls (:func:`~fishflow.core.crowd.steer_point`), so it turns away a body length before
+  a meeting rather than at it, where a fish that cannot swim backwards is pinned. Every new plan starts from
+  the frame playing, so nothing jumps.
 
 Coordinates follow :mod:`fishflow.core.geometry`: x right, y down, px; headings in degrees counter-clockwise
 on screen.
@@ -198,11 +200,12 @@ class Tank:
         self._deadline = np.zeros(n)
         self.crowd = Crowd(self.fish, self.body, self.lookahead, self.margin)
         self._pairs = np.triu_indices(n, 1)
-        self._steer_until, self._retry, self._held = np.zeros(n), np.zeros(n), np.zeros(n, np.int64)
+        self._retry, self._held = np.zeros(n), np.zeros(n, np.int64)
         self.steer = bool(steer)
         for i, f in enumerate(self.fish):
             f.search.avoid = self.crowd.avoider(i) if self.steer else None
             f.nn_clear = self.crowd.nn_clearer(i) if self.steer else None
+            f.shown_clear = (lambda xy, h, body, i=i: not self.crowd.blocked_now(i, xy, h, body)) if self.steer else None
             f.search.dense = self.lookahead
             # a fish in the network mode looks for a way back to the video less often (each look is a search)
             f.check_every, f.max_gateways = max(f.check_every, self.RETRY), min(f.max_gateways, 2)
@@ -257,7 +260,7 @@ class Tank:
     # ---- one frame ---------------------------------------------------------------------
     def _priority(self, i):
         """Who gives way first: the lowest of these."""
-        return (self._chasing[i] is not None, self.fish[i]._mode == "nn", -i)
+        return (self._chasing[i] is not None, -i)
 
     def step(self):
         """Play one frame of every fish; returns their rows (``TANK_COLUMNS``; ``goal`` is the id of the
@@ -279,9 +282,8 @@ class Tank:
                 if done or self.t < self._retry[y]:
                     continue
                 if self.fish[y]._mode == "nn" or self.fish[y]._pending is not None:
-                    done = self._steer_nn(y)
-                    self._retry[y] = self.t + self.RETRY
-                elif budget > 0:
+                    continue  # it steers away by itself (:meth:`Crowd.steer`), every frame
+                if budget > 0:
                     budget -= 1
                     done = self._replan(y, when)
             self.unresolved += not done
@@ -327,16 +329,6 @@ class Tank:
         self.crowd.predict_one(y)
         self._retry[y], self.detours = self.t, self.detours + 1
 
-    def _steer_nn(self, y):
-        """Steer fish ``y`` (in the network mode) for half a look-ahead where there is room
-        (:meth:`Crowd.clearest_way`); returns whether that way keeps clear over the whole look-ahead."""
-        f = self.fish[y]
-        direction, clear = self.crowd.clearest_way(y)
-        x0, y0, x1, y1 = f.legal
-        f.steer = np.clip(f.pose()[0] + 2 * self.body[y] * unit_vector(direction), [x0, y0], [x1, y1])
-        self._steer_until[y] = self.t + self.lookahead // 2
-        return clear
-
     def _play(self):
         """Every fish's next frame, fish by fish: each keeps clear of where the fish before it moved to and of
         where the fish after it are (they keep clear of it in turn). A fish in video mode whose next frame
@@ -344,11 +336,7 @@ class Tank:
         rows = []
         self.crowd.snapshot()
         for i, f in enumerate(self.fish):
-            if f.steer is not None and (self.t >= self._steer_until[i] or f._mode != "nn"):
-                f.steer = None
-            if self.steer and f._mode == "nn" and self.crowd.still[i] >= 2 and self.t >= self._retry[i]:
-                self._steer_nn(i)  # held up in the network mode: it heads where there is room
-                self._retry[i] = self.t + self.RETRY
+            f.steer = self.crowd.steer(i) if self.steer and f._mode == "nn" else None
             nxt = f.peek() if self.steer and len(self.fish) > 1 else None
             blocked = nxt is not None and self.crowd.blocked_now(i, *nxt)
             if blocked and self._held[i] and self.t >= self._retry[i]:

@@ -8,10 +8,66 @@ from __future__ import annotations
 import numpy as np
 
 from .bodies import body_reach, disc_centres, disc_gaps, slack
-from .geometry import angle_diff, orientation_bin, screen_angle, unit_vector
+from .geometry import orientation_bin, unit_vector
 from .swimmer import pad
 
-__all__ = ["Crowd"]
+__all__ = ["Crowd", "steer_point"]
+
+
+def steer_point(xy, heading, speed, goal, others, half, legal, reach, gain=4.0):
+    """Where a fish in the network mode steers: toward ``goal`` (None: straight on), pushed away from the
+    other fish it would come near and from the walls, the more the nearer and the sooner, so it turns away
+    well before it meets them (a fish that turns only at contact has nowhere to go but stand still).
+
+    Parameters
+    ----------
+    xy : ndarray of shape (2,)
+    heading, speed : float
+        The fish's heading (deg) and speed (px/frame): it is taken to swim straight on.
+    goal : ndarray of shape (2,) or None
+    others : ndarray of shape (m, L, 2)
+        The other fish's known positions over the next ``L`` frames.
+    half : ndarray of shape (m,)
+        Half the larger body length of the fish and each other one: centroids keep this apart.
+    legal : (x0, y0, x1, y1)
+    reach : float
+        Room (px, beyond ``half``; from a wall, at all) within which another fish or a wall pushes.
+    gain : float
+        Weight of a full push against the pull of the goal (1).
+
+    Returns
+    -------
+    ndarray of shape (2,) or None
+        A point ``reach`` px away the fish heads for, inside ``legal``; None when nothing pushes.
+
+    >>> p = steer_point(np.zeros(2), 0.0, 3.0, np.array([100.0, 0.0]), np.array([[[60.0, 0.0]] * 10]),
+    ...                 np.array([20.0]), (-200, -200, 200, 200), 50.0)
+    >>> bool(p is not None and abs(p[1]) > 0)   # a fish right ahead: it turns aside
+    True
+    """
+    L = others.shape[1] if len(others) else 1
+    k = np.arange(1, L + 1)
+    mine = np.asarray(xy, float) + k[:, None] * speed * unit_vector(heading)  # (L, 2), straight on
+    push = np.zeros(2)
+    if len(others):
+        rel = mine[None] - others
+        d = np.maximum(np.hypot(rel[..., 0], rel[..., 1]), 1e-6)
+        w = np.clip(1.0 - (d - half[:, None]) / reach, 0.0, 1.0) ** 2 * (1.0 - 0.5 * k / L)
+        j, at = np.arange(len(others)), np.argmax(w, axis=1)  # each other fish's nearest, soonest approach
+        push += (w[j, at][:, None] * rel[j, at] / d[j, at][:, None]).sum(axis=0)
+    x0, y0, x1, y1 = legal
+    walls = np.stack([mine[:, 0] - x0, x1 - mine[:, 0], mine[:, 1] - y0, y1 - mine[:, 1]])  # (4, L)
+    w = (np.clip(1.0 - walls / reach, 0.0, 1.0) ** 2 * (1.0 - 0.5 * k / L)).max(axis=1)
+    push += np.array([w[0] - w[1], w[2] - w[3]])
+    if not push.any():
+        return None
+    to_goal = np.zeros(2) if goal is None else np.asarray(goal, float) - xy
+    far = np.hypot(*to_goal)
+    pull = to_goal / far if far > 1e-6 else unit_vector(heading)
+    way = pull + gain * push
+    norm = np.hypot(*way)
+    way = way / norm if norm > 1e-6 else push / np.hypot(*push)
+    return np.clip(xy + reach * way, [x0, y0], [x1, y1])
 
 
 class Crowd:
@@ -30,7 +86,6 @@ class Crowd:
     """
 
     UNSURE = 0.15  # widening of a body per frame ahead that no plan knows, in its speed
-    SOON = 6  # frames ahead over which a fish steering in the network mode looks for the most room
 
     def __init__(self, fish, body_lengths, lookahead, margin):
         self.fish = fish
@@ -183,28 +238,13 @@ class Crowd:
         bad = room - self.margin < self.need[a, b][:, None]
         return np.where(bad.any(axis=1), np.argmax(bad, axis=1) + 1, 0)
 
-    def clearest_way(self, y):
-        """The direction (deg) fish ``y`` best heads for, swimming straight on: the one that keeps clear of the
-        others longest; among those, the one with the most room over the next few frames, then the nearest to
-        its goal's. Returns it and whether it keeps clear over the whole look-ahead."""
-        f, L = self.fish[y], self.lookahead
-        xy, h, body = f.pose()
-        goal = f.goal()
-        toward = h if goal is None else float(screen_angle(*(goal - xy)))
-        dirs = toward + np.arange(0, 360, 22.5)
-        others = self.others[y]
-        if not len(others):
-            return toward, True
-        p = xy + np.arange(1, L + 1)[None, :, None] * f.speed * unit_vector(dirs)[:, None, :]  # (dirs, L, 2)
-        x0, y0, x1, y1 = f.legal
-        inside = (p[..., 0] >= x0) & (p[..., 0] <= x1) & (p[..., 1] >= y0) & (p[..., 1] <= y1)
-        room = self.room_along(y, p, np.broadcast_to(dirs[:, None], p.shape[:2]), body, others)
-        room = room - self.need[y, others][None, :, None]
-        bad = (room < 0).any(axis=1) | ~inside
-        clear_for = np.where(bad.any(axis=1), np.argmax(bad, axis=1), L)
-        soon = np.where(inside[:, : self.SOON], room[..., : self.SOON].min(axis=1), -np.inf).min(axis=1)
-        best = np.lexsort((np.abs(angle_diff(dirs, toward)), -soon, -clear_for))[0]
-        return float(dirs[best]), bool(clear_for[best] == L)
+    def steer(self, i):
+        """Where fish ``i`` (in the network mode) steers now (:func:`steer_point`, within a body length of the
+        others' known frames and of the walls), or None: at its goal."""
+        f = self.fish[i]
+        xy, h, _ = f.pose()
+        o = self.others[i]
+        return steer_point(xy, h, f.speed, f.goal(), self.P[o], self.half[i, o], f.legal, f.body_length)
 
     def clear_entry(self, i):
         """A database image fish ``i`` (in video mode) may leave for where it is, at its heading, clear of the
@@ -216,11 +256,3 @@ class Crowd:
         bodies = np.array([f.body(m) for m in cand])
         ok = ~self.blocked(i, None, np.repeat(xy[None], len(cand), 0), np.full(len(cand), heading), bodies, now=True)
         return cand[int(np.argmax(ok))] if ok.any() else None
-
-    def room_along(self, y, p, heading, body, others):
-        """Room (dirs, others, L) between fish ``y`` swimming ways ``p`` (dirs, L, 2) at ``heading`` with its
-        ``body`` and the others' known frames."""
-        c = disc_centres(p, heading, body)  # (dirs, L, k, 2)
-        g = disc_gaps(c[:, None], body[..., 2], self.W[others][None], self.R[others][None])
-        d = np.hypot(*np.moveaxis(p[:, None] - self.P[others][None], -1, 0))
-        return np.minimum(g, d - self.half[y, others][None, :, None]) - self.margin
