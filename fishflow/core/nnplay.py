@@ -96,7 +96,8 @@ def _as_state(s):
     return {"x": float(s["x"]), "y": float(s["y"]), "heading_deg": float(s["heading_deg"]),
             "motion_area": float(s["motion_area"]), "mode": int(s["mode"]),
             "image": int(s.get("image", -1)), "snippet": int(s.get("snippet", -1)),
-            "mirror": 1 if s.get("mirror", 1) >= 0 else -1, "age": int(s.get("age", 0))}
+            "mirror": 1 if s.get("mirror", 1) >= 0 else -1, "age": int(s.get("age", 0)),
+            "spin": int(np.sign(s.get("spin", 0)))}
 
 
 class NNPlayer:
@@ -105,8 +106,7 @@ class NNPlayer:
     Parameters
     ----------
     weights : mapping of ndarray
-        Trained model (``fishflow.model.train``), inputs
-        ``(motion_area, mode, displacement, turn_deg)``.
+        Trained model (``fishflow.model.train``), inputs ``(motion_area, mode, displacement, turn_deg)``.
     db_table : dict of 1-D ndarray
         ``synth_db.table`` (``image, orientation_bin, mode, motion_area``).
     motion : dict of 1-D ndarray
@@ -158,8 +158,8 @@ class NNPlayer:
     tenth of the source's steps, and takes the candidate whose steps fall in the most
     under-shown bins. Steering alone favours the steps that suit it (in the shared clip the
     straighter snippets are the slower ones, so a fish chasing goals would glide more than
-    the source did); this keeps the played distributions on the source's. A move that would still leave the legal area is replaced by turning on the
-    spot, so a fish that starts inside never leaves.
+    the source did); this keeps the played distributions on the source's. A move that would still leave the
+    legal area is replaced by turning on the spot (with ``clear``: ``_clear_frame``), so a fish never leaves.
 
     Appearance: the model gets the state and the snippet's control over the next ``delta``
     frames (``disp_delta``, ``turn_delta``, turned by the mirror sign) and predicts the
@@ -335,20 +335,21 @@ class NNPlayer:
         heading = float(np.mod(s["heading_deg"] + sign * st["turn_deg"][k], 360.0))
         ux, uy = unit_vector(heading)
         x, y, nxt = s["x"] + st["speed"][k] * ux, s["y"] + st["speed"][k] * uy, k + 1 if st["left"][k] > 1 else -1
-        if not self.is_legal(x, y):
-            x, y, nxt = s["x"], s["y"], -1
+        legal, spin = self.is_legal(x, y), 0
         pred = predict(self.weights, np.array([s["motion_area"], s["mode"], st["disp_delta"][k],
                                                sign * st["turn_delta"][k]]))
         area = s["motion_area"] + (pred[0] - s["motion_area"]) / self.delta
         mode = int(np.clip(np.round(pred[1]), -1, 1))
         image = self.pick_image(heading, mode, area)
-        if clear is not None and s["image"] >= 0 and not bool(clear(x, y, heading, 1, image=image)):
-            x, y, heading, area, mode, image = _clear_frame(self, s, (x, y, heading, area, mode, image), sign, clear)
+        if clear is not None and s["image"] >= 0 and not (legal and bool(clear(x, y, heading, 1, image=image))):
+            (x, y, heading, area, mode, image), spin = _clear_frame(self, s, (x, y, heading, area, mode, image), legal, clear)
             nxt = -1 if (x, y) == (s["x"], s["y"]) else nxt
+        elif not legal:  # it turns on the spot as the snippet turns
+            x, y, nxt = s["x"], s["y"], -1
         self._shown[0, np.searchsorted(self._edges[0], math.hypot(x - s["x"], y - s["y"]), side="right")] += 1
         self._shown[1, np.searchsorted(self._edges[1], abs(st["turn_deg"][k]), side="right")] += 1
         return {"x": float(x), "y": float(y), "heading_deg": heading, "motion_area": float(area),
-                "mode": mode, "image": image, "snippet": int(nxt), "mirror": int(sign), "age": age + 1}
+                "mode": mode, "image": image, "snippet": int(nxt), "mirror": int(sign), "age": age + 1, "spin": spin}
 
 
 def _clear_move(steps, s, k, sign, clear):
@@ -359,22 +360,32 @@ def _clear_move(steps, s, k, sign, clear):
     return bool(clear(s["x"] + v * ux, s["y"] + v * uy, heading, 1))
 
 
-def _clear_frame(player, s, frame, sign, clear):
-    """The frame to show instead of ``frame`` (x, y, heading, area, mode, image), which is not clear of the
-    others: the move showing any image of its heading's bin, else a turn on the spot, one way or the other
-    (the fish turns away by and by), else the frame ``s`` as it was (nothing it shows comes nearer)."""
+def _clear_frame(player, s, frame, legal, clear):
+    """The frame to show instead of ``frame`` (x, y, heading, area, mode, image), whose move leaves the legal
+    area (``legal`` False) or is not ``clear`` of the others, and the way it turns on the spot (+1
+    counter-clockwise, -1, 0 not): the move showing any image of its heading's bin, else a turn on the spot
+    as hard as the source turns, the way the fish turned last (at first toward the legal area's centre), else
+    the other way, else the frame ``s`` as it was (nothing it shows comes nearer). A fish that turned a little
+    one way and then the other would stay pinned against a wall or another fish; one that keeps turning
+    comes free."""
     x, y, heading, area, mode, image = frame
-    turn = max(abs(float(angle_diff(heading, s["heading_deg"]))), player.turn_rate)
-    tries = [(x, y, heading)] + [(s["x"], s["y"], float(np.mod(s["heading_deg"] + a, 360.0)))
-                                 for a in (sign * turn, -sign * turn, sign * turn / 3, -sign * turn / 3)]
-    for tx, ty, th in tries:
+    if player.mask is None:
+        x0, y0, x1, y1 = player.rect
+        cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    else:
+        rows, cols = np.nonzero(player.mask)
+        cx, cy = cols.mean(), rows.mean()
+    way = s["spin"] or (1 if angle_diff(screen_angle(cx - s["x"], cy - s["y"]), s["heading_deg"]) >= 0 else -1)
+    tries = [(x, y, heading, 0)] if legal else []
+    tries += [(s["x"], s["y"], float(np.mod(s["heading_deg"] + w * player.turn_rate, 360.0)), w) for w in (way, -way)]
+    for tx, ty, th, w in tries:
         images = np.unique(np.r_[image, s["image"], np.concatenate(
             [player._cell(int(orientation_bin(th)), m)[1] for m in (-1, 0, 1)])]).astype(np.int64)
         n = len(images)
         fits = np.asarray(clear(np.full(n, tx), np.full(n, ty), np.full(n, th), 1, image=images), bool)
         if fits.any():
-            return tx, ty, th, area, mode, int(images[np.argmax(fits)])
-    return s["x"], s["y"], s["heading_deg"], s["motion_area"], s["mode"], s["image"]
+            return (tx, ty, th, area, mode, int(images[np.argmax(fits)])), w
+    return (s["x"], s["y"], s["heading_deg"], s["motion_area"], s["mode"], s["image"]), way
 
 
 def play(weights, db_table, start, goals, *, motion, legal, body_length, delta=1, seed=0,
