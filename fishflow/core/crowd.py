@@ -117,14 +117,16 @@ class Crowd:
         self.still[i] = self.still[i] + 1 if np.array_equal(xy, self.S[0][i]) else 0
         self.S[0][i], self.S[1][i], self.S[2][i], self.S[3][i] = xy, disc_centres(xy, h, body), body[:, 2], body_reach(body)
 
-    def blocked(self, i, k, p, h, body, *, now=False):
+    def blocked(self, i, k, p, h, body, *, now=False, touch=None):
         """Which of fish ``i``'s candidate frames (``k`` frames ahead less one, at positions ``p`` (M, 2),
         headings ``h`` (M,) with bodies ``body`` (M, discs, 3)) have less room from another fish's known frame
-        than they need: ``margin``, or, from a fish already nearer, no less than now. With ``now``, the others
-        are where they are this moment of the frame being played (``k`` is not read)."""
+        than they need: ``margin``, or, from a fish already nearer, no less than now (with ``touch``, default
+        ``now``: no touching, or no nearer than now). With ``now``, the others are where they are this moment of
+        the frame being played (``k`` is not read)."""
         others = self.others[i]
-        need = (self.need0 if now else self.need)[i, others][:, None]
-        margin = 0.0 if now else self.margin
+        touch = now if touch is None else touch
+        need = (self.need0 if touch else self.need)[i, others][:, None]
+        margin = 0.0 if touch else self.margin
         if now:
             P, W, R = self.S[0][others][:, None], self.S[1][others], self.S[2][others]
             at = lambda A, o, m: A[o]  # noqa: E731
@@ -165,7 +167,7 @@ class Crowd:
         now; beyond the look-ahead, the last known frames stand."""
         f = self.fish[i]
 
-        def clear(x, y, heading, frames, image=None):
+        def clear(x, y, heading, frames, image=None, ahead=False):
             x, y, heading, frames = np.broadcast_arrays(x, y, heading, frames)
             if not len(self.others[i]):
                 return np.ones(x.shape, bool)
@@ -174,12 +176,15 @@ class Crowd:
             body = np.broadcast_to(shown, (k.size, *shown.shape[1:]))
             p, h = np.column_stack([x.ravel(), y.ravel()]), heading.ravel().astype(float)
             # the next frame against where the others are as this frame is played (the fish after it keep
-            # clear of it in turn), the later ones against the others' known frames
+            # clear of it in turn), the later ones against the others' known frames. A snippet is chosen
+            # (``ahead``) to keep the margin from its first frame on; a frame about to be shown need only not
+            # touch, so a fish with no way that keeps the margin still moves: held to the margin it would stand
+            # still among the others, and let in frame by frame it ends touching, where it cannot even turn
             first = k == 0
             out = np.ones(k.shape, bool)
             for sel, now in ((first, True), (~first, False)):
                 if sel.any():
-                    out[sel] = ~self.blocked(i, k[sel], p[sel], h[sel], body[sel], now=now)
+                    out[sel] = ~self.blocked(i, k[sel], p[sel], h[sel], body[sel], now=now, touch=now and not ahead)
             return out.reshape(x.shape)
 
         return clear

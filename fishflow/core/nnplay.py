@@ -285,7 +285,7 @@ class NNPlayer:
         py = state["y"] + np.cumsum(speed * u[..., 1], axis=1)
         inside = self.legal_points(px, py)
         if clear is not None:
-            inside &= clear(px, py, heading, j + 1)
+            inside &= clear(px, py, heading, j + 1, ahead=True)
         inside |= ~live
         legal_for = np.where(inside.all(axis=1), H, np.argmin(inside, axis=1))
         gx, gy = float(goal[0]), float(goal[1])
@@ -321,10 +321,10 @@ class NNPlayer:
 
         ``state`` is a mapping with ``x, y, heading_deg, motion_area, mode`` (``image`` and
         the snippet cursor ``snippet, mirror, age`` optional: without them a new snippet is
-        chosen); returns a new dict with all these keys. ``clear(x, y, heading, frames, image=None)`` (arrays
-        that broadcast; ``frames`` from now; ``image``: database images shown, default the one shown now)
-        says where the fish keeps clear of the other fish of a tank: snippets are chosen as for the legal
-        area, and a next frame that is not clear is replaced (``_clear_frame``)."""
+        chosen); returns a new dict with all these keys. ``clear(x, y, heading, frames, image=None, ahead=False)``
+        (arrays that broadcast; ``frames`` from now; ``image``: database images shown, default the one shown now;
+        ``ahead``: choosing a snippet) says where the fish keeps clear of the other fish of a tank: snippets are
+        chosen as for the legal area, and a next frame that is not clear is replaced (``_clear_frame``)."""
         s = _as_state(state)
         st = self.steps
         k, sign, age = s["snippet"], s["mirror"], s["age"]
@@ -372,12 +372,17 @@ def _clear_frame(player, s, frame, legal, clear):
     if player.mask is None:
         x0, y0, x1, y1 = player.rect
         cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+        # against a wall of the tank the fish slides along it: facing the wall, a fish with another beside it
+        # could neither swim nor turn
+        x, y = float(np.clip(x, x0, np.nextafter(x1, x0))), float(np.clip(y, y0, np.nextafter(y1, y0)))
+        legal = legal or (x, y) != (s["x"], s["y"])
     else:
         rows, cols = np.nonzero(player.mask)
         cx, cy = cols.mean(), rows.mean()
     way = s["spin"] or (1 if angle_diff(screen_angle(cx - s["x"], cy - s["y"]), s["heading_deg"]) >= 0 else -1)
     tries = [(x, y, heading, 0)] if legal else []
-    tries += [(s["x"], s["y"], float(np.mod(s["heading_deg"] + w * player.turn_rate, 360.0)), w) for w in (way, -way)]
+    tries += [(s["x"], s["y"], float(np.mod(s["heading_deg"] + w * a * player.turn_rate, 360.0)), w)
+              for w in (way, -way) for a in (1.0, 1 / 3)]
     for tx, ty, th, w in tries:
         images = np.unique(np.r_[image, s["image"], np.concatenate(
             [player._cell(int(orientation_bin(th)), m)[1] for m in (-1, 0, 1)])]).astype(np.int64)
