@@ -284,3 +284,26 @@ def test_goal_trials_scores_each_chase(trained):
     assert len(one["x"]) == t["frames"][1]  # trial i uses seed + i
     with pytest.raises(ValueError, match="one goal per start"):
         nnplay.goal_trials(w, db, starts, goals[:1], legal=RECT, **kw)
+
+
+@pytest.mark.parametrize("side", [-1.0, 1.0])
+def test_a_fish_pinned_facing_a_wall_beside_another_comes_free(trained, side):
+    """In a tank (``clear`` given), a fish nose to the wall with another fish beside it can neither swim on nor
+    turn toward the other: it turns the other way, or slides along the wall, and swims off, not stands."""
+    player = _player(trained, seed=2)
+    other = np.array([160.0 + side * 24.0, 1.0])
+
+    def clear(x, y, heading, frames, image=None, ahead=False):  # centroid and head keep clear of the other
+        x, y, heading = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float), np.asarray(heading, float))
+        hx, hy = x + 10 * np.cos(np.radians(heading)), y - 10 * np.sin(np.radians(heading))
+        return (np.hypot(x - other[0], y - other[1]) >= 22.0) & (np.hypot(hx - other[0], hy - other[1]) >= 12.0)
+
+    state = dict(x=160.0, y=1.0, heading_deg=90.0, motion_area=100.0, mode=0)
+    xy = [(state["x"], state["y"])]
+    for _ in range(60):
+        state = player.step(state, (160.0, 200.0), clear=clear)
+        assert clear(state["x"], state["y"], state["heading_deg"], 1)
+        xy.append((state["x"], state["y"]))
+    moved = np.hypot(*np.diff(np.array(xy), axis=0).T) > 0
+    assert moved[-10:].all(), f"stood still in {np.count_nonzero(~moved[-10:])} of the last 10 frames"
+    assert state["y"] > 15.0  # it got away from the wall, toward its goal
