@@ -34,7 +34,7 @@ class Swimmer(HybridPlanner):
         self.bodies_v, self.bodies_d = (np.where(np.isfinite(b).all(axis=(1, 2))[:, None, None], b, widest)
                                         for b in (bodies_v, bodies_d))
         self.video_bodies = np.array([self.body(m) for m in self.ix.names]).reshape(-1, *widest.shape)
-        self.steer = None  # a point the network mode steers at instead of the goal, while giving way
+        self.steer = None  # a point the network mode steers at instead of the goal (the tank sets it each frame)
         self.nn_clear = None  # where the network mode's moves keep clear of the others (the tank sets it)
         self.shown_clear = None  # whether a pose (xy, heading, body) is clear of the others now (the tank sets it)
 
