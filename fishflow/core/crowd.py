@@ -176,10 +176,10 @@ class Crowd:
             body = np.broadcast_to(shown, (k.size, *shown.shape[1:]))
             p, h = np.column_stack([x.ravel(), y.ravel()]), heading.ravel().astype(float)
             # the next frame against where the others are as this frame is played (the fish after it keep
-            # clear of it in turn), the later ones against the others' known frames. A snippet is chosen
-            # (``ahead``) to keep the margin from its first frame on; a frame about to be shown need only not
-            # touch, so a fish with no way that keeps the margin still moves: held to the margin it would stand
-            # still among the others, and let in frame by frame it ends touching, where it cannot even turn
+            # clear of it in turn), the later ones against the others' known frames. With ``ahead`` (a snippet
+            # chosen, a move tried first) the first frame keeps the margin too; without, it need only not touch
+            # (the network mode turns on the spot, or at last moves, rather than stand still: see
+            # nnplay._clear_frame)
             first = k == 0
             out = np.ones(k.shape, bool)
             for sel, now in ((first, True), (~first, False)):

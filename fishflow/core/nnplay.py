@@ -341,8 +341,8 @@ class NNPlayer:
         area = s["motion_area"] + (pred[0] - s["motion_area"]) / self.delta
         mode = int(np.clip(np.round(pred[1]), -1, 1))
         image = self.pick_image(heading, mode, area)
-        if clear is not None and s["image"] >= 0 and not (legal and bool(clear(x, y, heading, 1, image=image))):
-            (x, y, heading, area, mode, image), spin = _clear_frame(self, s, (x, y, heading, area, mode, image), legal, clear)
+        if clear is not None and s["image"] >= 0 and not (legal and bool(clear(x, y, heading, 1, image=image, ahead=True))):
+            (x, y, heading, area, mode, image), spin = _clear_frame(self, s, (x, y, heading, area, mode, image), legal, clear, goal)
             nxt = -1 if (x, y) == (s["x"], s["y"]) else nxt
         elif not legal:  # it turns on the spot as the snippet turns
             x, y, nxt = s["x"], s["y"], -1
@@ -360,34 +360,30 @@ def _clear_move(steps, s, k, sign, clear):
     return bool(clear(s["x"] + v * ux, s["y"] + v * uy, heading, 1))
 
 
-def _clear_frame(player, s, frame, legal, clear):
+def _clear_frame(player, s, frame, legal, clear, goal):
     """The frame to show instead of ``frame`` (x, y, heading, area, mode, image), whose move leaves the legal
-    area (``legal`` False) or is not ``clear`` of the others, and the way it turns on the spot (+1
-    counter-clockwise, -1, 0 not): the move showing any image of its heading's bin, else a turn on the spot
-    as hard as the source turns, the way the fish turned last (at first toward the legal area's centre), else
-    the other way, else the frame ``s`` as it was (nothing it shows comes nearer). A fish that turned a little
-    one way and then the other would stay pinned against a wall or another fish; one that keeps turning
-    comes free."""
+    area (``legal`` False) or does not keep the room a snippet is chosen with (``clear`` with ``ahead``), and
+    the way it turns on the spot (+1 counter-clockwise, -1, 0 not). In turn: the move keeping that room
+    (showing any image of its heading's bin), a turn on the spot as hard as the source turns (or a third of
+    it) the way the fish turned last (at first toward ``goal``), the move that only does not touch, a turn the
+    other way, else the frame ``s`` as it was (nothing it shows comes nearer). A fish that swims on into the
+    margin of the others step by step ends touching them, where it can turn neither way; one that turns while
+    it has room, and keeps turning the same way, comes free. Against a wall of a rectangle the move slides
+    along it: facing the wall with another fish beside it, a fish could neither swim nor turn."""
     x, y, heading, area, mode, image = frame
     if player.mask is None:
         x0, y0, x1, y1 = player.rect
-        cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
-        # against a wall of the tank the fish slides along it: facing the wall, a fish with another beside it
-        # could neither swim nor turn
         x, y = float(np.clip(x, x0, np.nextafter(x1, x0))), float(np.clip(y, y0, np.nextafter(y1, y0)))
         legal = legal or (x, y) != (s["x"], s["y"])
-    else:
-        rows, cols = np.nonzero(player.mask)
-        cx, cy = cols.mean(), rows.mean()
-    way = s["spin"] or (1 if angle_diff(screen_angle(cx - s["x"], cy - s["y"]), s["heading_deg"]) >= 0 else -1)
-    tries = [(x, y, heading, 0)] if legal else []
-    tries += [(s["x"], s["y"], float(np.mod(s["heading_deg"] + w * a * player.turn_rate, 360.0)), w)
-              for w in (way, -way) for a in (1.0, 1 / 3)]
-    for tx, ty, th, w in tries:
+    way = s["spin"] or (1 if angle_diff(screen_angle(goal[0] - s["x"], goal[1] - s["y"]), s["heading_deg"]) >= 0 else -1)
+    spins = [(s["x"], s["y"], float(np.mod(s["heading_deg"] + w * a * player.turn_rate, 360.0)), w, False)
+             for w in (way, -way) for a in (1.0, 1 / 3)]
+    tries = [(x, y, heading, 0, True)] * legal + spins[:2] + [(x, y, heading, 0, False)] * legal + spins[2:]
+    for tx, ty, th, w, ahead in tries:
         images = np.unique(np.r_[image, s["image"], np.concatenate(
             [player._cell(int(orientation_bin(th)), m)[1] for m in (-1, 0, 1)])]).astype(np.int64)
         n = len(images)
-        fits = np.asarray(clear(np.full(n, tx), np.full(n, ty), np.full(n, th), 1, image=images), bool)
+        fits = np.asarray(clear(np.full(n, tx), np.full(n, ty), np.full(n, th), 1, image=images, ahead=ahead), bool)
         if fits.any():
             return (tx, ty, th, area, mode, int(images[np.argmax(fits)])), w
     return (s["x"], s["y"], s["heading_deg"], s["motion_area"], s["mode"], s["image"]), way
