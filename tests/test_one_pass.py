@@ -262,7 +262,15 @@ def test_the_sampled_frames_are_decoded_on_every_worker(tmp_path):
     assert all("one pass" in o.reason for o in done.values() if o.id in INGEST)
     samples = [t for t in ts.data if t["key"].startswith("source_sample-")]
     assert len(samples) == 2
-    assert len({t["worker"] for t in samples}) == 2, samples
+    workers = {t["worker"] for t in samples}
+    if len(workers) == 1:
+        # dask hands a task that needs nothing to an idle worker: both may go to one only while the
+        # other was busy (a loaded machine), never because one worker holds what both need
+        lo = min(t["startstops"][0]["start"] for t in samples)
+        hi = max(t["startstops"][-1]["stop"] for t in samples)
+        busy = [t["key"] for t in ts.data if t["worker"] not in workers
+                and any(ss["start"] < hi and ss["stop"] > lo for ss in t["startstops"])]
+        assert busy, samples
     # the plate's median is taken on the workers, a band of rows each, not on the driver
     assert len([t for t in ts.data if t["key"].startswith("source_median-")]) == 2
     # the polarity's evidence is counted where each sample task's frames lie

@@ -40,9 +40,17 @@ def steer_point(xy, heading, speed, goal, others, half, legal, reach, gain=4.0):
     ndarray of shape (2,) or None
         A point ``reach`` px away the fish heads for, inside ``legal``; None when nothing pushes.
 
-    >>> p = steer_point(np.zeros(2), 0.0, 3.0, np.array([100.0, 0.0]), np.array([[[60.0, 0.0]] * 10]),
+    A fish ahead, a little below the way to the goal (y down): the point lies above, away from it.
+
+    >>> p = steer_point(np.zeros(2), 0.0, 3.0, np.array([100.0, 0.0]), np.array([[[60.0, 8.0]] * 10]),
     ...                 np.array([20.0]), (-200, -200, 200, 200), 50.0)
-    >>> bool(p is not None and abs(p[1]) > 0)   # a fish right ahead: it turns aside
+    >>> bool(p[1] < 0)
+    True
+
+    Nothing near: no push, no point (the fish swims at its goal).
+
+    >>> steer_point(np.zeros(2), 0.0, 3.0, np.array([100.0, 0.0]), np.zeros((0, 10, 2)), np.zeros(0),
+    ...             (-200, -200, 200, 200), 50.0) is None
     True
     """
     L = others.shape[1] if len(others) else 1
