@@ -50,14 +50,20 @@ def _constant(value, depth=0):
 _DEFS = (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)
 
 
+def _inner_bodies(node):
+    """The statement lists right inside a statement: its body, else and finally, except and case bodies."""
+    for field in ("body", "orelse", "finalbody"):
+        yield getattr(node, field, ())
+    for inner in (*getattr(node, "handlers", ()), *getattr(node, "cases", ())):
+        yield inner.body
+
+
 def _strip(stmts):
     """Drop docstrings, in place: the first string expression of every class and function body among
     ``stmts`` and nested in them. A definition is a statement, so only statement bodies are walked."""
     for node in stmts:
-        for field in ("body", "orelse", "finalbody"):
-            _strip(getattr(node, field, ()))
-        for inner in (*getattr(node, "handlers", ()), *getattr(node, "cases", ())):  # except and case
-            _strip(inner.body)
+        for body in _inner_bodies(node):
+            _strip(body)
         if isinstance(node, _DEFS):
             body = node.body
             if body and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant) \
@@ -80,16 +86,15 @@ def _module_nodes(module):
 
     def index(body, prefix):
         for node in body:
-            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            if isinstance(node, _DEFS):
                 name = prefix + node.name
                 if name in nodes:
                     dupes.add(name)
                 nodes[name] = node
-                inner = ".<locals>." if not isinstance(node, ast.ClassDef) else "."
-                index(node.body, name + inner)
-            elif isinstance(node, (ast.If, ast.Try, ast.With)):
-                index(getattr(node, "body", []) + getattr(node, "orelse", []) + getattr(node, "finalbody", [])
-                      + [s for h in getattr(node, "handlers", []) for s in h.body], prefix)
+                index(node.body, name + ("." if isinstance(node, ast.ClassDef) else ".<locals>."))
+            else:  # a definition under an if, a try, a with or a loop keeps the qualified name around it
+                for inner in _inner_bodies(node):
+                    index(inner, prefix)
 
     try:
         index(_strip(ast.parse(inspect.getsource(module)).body), "")
