@@ -125,8 +125,7 @@ def events(args, legal):
 
 
 def quality(tank, play, source, legal):
-    from fishflow.core.realism import realism
-    from fishflow.tasks.aquarium import _mask_of
+    from fishflow.tasks.aquarium import tank_quality
 
     fish = tank.fish
     n = len(fish)
@@ -139,10 +138,8 @@ def quality(tank, play, source, legal):
     room = aq.slack(xy[:, a], h[:, a], body[:, a], xy[:, b], h[:, b], body[:, b],
                     np.maximum(tank.body[a], tank.body[b]) / 2, 0.0)
     by_body = int(np.sum((room < 0).any(axis=1)))
-    sprites = [sprite_lookup(source["rgba"], source["db"])]
-    by_mask = int(aq.overlap_frames(xy, _mask_of(play, sprites, n), tank.body / 2, np.array([f.reach for f in fish])).sum())
-    per = [realism({k: np.asarray(play[k])[play["fish"] == i] for k in ("x", "y", "heading_deg", "mode")},
-                   source["motion"]) for i in range(n)]
+    bad, per = tank_quality(play, fish, [source], tank.body)
+    by_mask = int(bad.sum())
     ks_s, ks_t = np.array([r["ks_speed"] for r in per]), np.array([r["ks_turn"] for r in per])
     reached = sum(g["reached"] is not None for g in tank.goals)
     x0, y0, x1, y1 = legal

@@ -15,6 +15,7 @@ import io
 
 import numpy as np
 
+from ..core import aquarium as aq
 from ..core import goals as gl
 
 __all__ = ["tank_section", "occupancy", "overlap"]
@@ -85,17 +86,15 @@ def paths_png(play, size, legal, *, plate=None, names=None, goals=None) -> bytes
 
 
 def _mapped(motion, tank_box):
-    """A source's valid positions mapped from their range onto ``tank_box`` (as Wander maps them)."""
+    """A source's valid positions mapped from their range onto ``tank_box``, as
+    :class:`~fishflow.core.aquarium.Wander` maps them."""
     v = np.asarray(motion["valid"], bool)
     mx, my = np.asarray(motion["x"], float)[v], np.asarray(motion["y"], float)[v]
     keep = np.isfinite(mx) & np.isfinite(my)
-    mx, my = mx[keep], my[keep]
-    if not len(mx):
-        return mx, my
-    tx0, ty0, tx1, ty1 = tank_box
-    u = np.clip((mx - mx.min()) / max(np.ptp(mx), 1e-9), 0, 1)
-    w = np.clip((my - my.min()) / max(np.ptp(my), 1e-9), 0, 1)
-    return tx0 + u * (tx1 - tx0), ty0 + w * (ty1 - ty0)
+    if not keep.any():
+        return mx[keep], my[keep]
+    xy = aq.map_onto(mx[keep], my[keep], aq.source_box(mx, my), tank_box)
+    return xy[:, 0], xy[:, 1]
 
 
 def occupancy_png(play, sources, size, legal):

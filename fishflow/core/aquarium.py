@@ -37,9 +37,30 @@ from .planner import PLAY_COLUMNS, turn_vectors
 from .crowd import Crowd
 from .swimmer import Swimmer, pad
 
-__all__ = ["Swimmer", "Tank", "Wander", "place", "slack", "body_discs", "body_gaps", "overlap_frames", "TANK_COLUMNS"]
+__all__ = ["Swimmer", "Tank", "Wander", "place", "map_onto", "source_box", "slack", "body_discs", "body_gaps", "overlap_frames", "TANK_COLUMNS"]
 
 TANK_COLUMNS = ("fish", *PLAY_COLUMNS)
+
+
+def source_box(x, y):
+    """``(x0, y0, x1, y1)``: the range of a source's finite positions, the box :class:`Wander` maps onto a
+    tank."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    keep = np.isfinite(x) & np.isfinite(y)
+    return float(x[keep].min()), float(y[keep].min()), float(x[keep].max()), float(y[keep].max())
+
+
+def map_onto(x, y, source_box, tank_box):
+    """Positions ``(n, 2)``: ``x, y`` mapped linearly from ``source_box`` onto ``tank_box``, clipped to it.
+
+    >>> map_onto([0.0, 10.0], [0.0, 5.0], (0, 0, 10, 10), (100, 100, 200, 300)).tolist()
+    [[100.0, 100.0], [200.0, 200.0]]
+    """
+    sx0, sy0, sx1, sy1 = source_box
+    tx0, ty0, tx1, ty1 = tank_box
+    u = np.clip((np.asarray(x, float) - sx0) / max(sx1 - sx0, 1e-9), 0, 1)
+    v = np.clip((np.asarray(y, float) - sy0) / max(sy1 - sy0, 1e-9), 0, 1)
+    return np.column_stack([tx0 + u * (tx1 - tx0), ty0 + v * (ty1 - ty0)])
 
 
 class Wander:
@@ -60,11 +81,8 @@ class Wander:
         x, y = np.asarray(x, float), np.asarray(y, float)
         keep = np.isfinite(x) & np.isfinite(y)
         self.frames = None if frames is None else np.asarray(frames, np.int64)[keep]
-        sx0, sy0, sx1, sy1 = source_box
+        self.points = map_onto(x[keep], y[keep], source_box, tank_box)
         tx0, ty0, tx1, ty1 = tank_box
-        u = np.clip((x[keep] - sx0) / max(sx1 - sx0, 1e-9), 0, 1)
-        v = np.clip((y[keep] - sy0) / max(sy1 - sy0, 1e-9), 0, 1)
-        self.points = np.column_stack([tx0 + u * (tx1 - tx0), ty0 + v * (ty1 - ty0)])
         if not len(self.points):
             self.points = np.array([[(tx0 + tx1) / 2, (ty0 + ty1) / 2]])
         self.rng = rng

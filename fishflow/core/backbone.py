@@ -34,9 +34,13 @@ _NEIGHBOURS = ((-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (-1, 1), (1, -1), (1,
 
 
 def arclength(points):
-    """Cumulative arc length (n,) at each point of the polyline ``points`` (n, 2), 0 at the first."""
-    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
-    return np.concatenate([[0.0], np.cumsum(seg)])
+    """Cumulative arc length (..., n) at each point of the polyline(s) ``points`` (..., n, 2), 0 at the first.
+
+    >>> arclength(np.array([[0.0, 0.0], [3.0, 4.0], [3.0, 5.0]])).tolist()
+    [0.0, 5.0, 6.0]
+    """
+    seg = np.linalg.norm(np.diff(points, axis=-2), axis=-1)
+    return np.concatenate([np.zeros((*seg.shape[:-1], 1)), np.cumsum(seg, axis=-1)], axis=-1)
 
 
 def along(points, fractions):

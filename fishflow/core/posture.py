@@ -14,7 +14,7 @@ import functools
 
 import numpy as np
 
-from fishflow.core.backbone import along
+from fishflow.core.backbone import along, arclength
 from fishflow.core.geometry import angle_diff, orientation_bin, screen_angle
 
 __all__ = ["CTRL_FRACTIONS", "bspline", "control_points", "controls", "heading", "heading_gate", "join_library",
@@ -151,8 +151,7 @@ def control_points(points):
 
 def _along_rows(points, fractions):
     """``backbone.along`` of each polyline of ``points`` (T, n, 2), the same values, in array passes."""
-    seg = np.linalg.norm(np.diff(points, axis=1), axis=2)
-    s = np.concatenate([np.zeros((len(points), 1)), np.cumsum(seg, axis=1)], axis=1)
+    s = arclength(points)
     target = np.asarray(fractions, float)[None, :] * s[:, -1:]
     return np.stack([_interp_rows(target, s, points[..., 0]), _interp_rows(target, s, points[..., 1])], -1)
 
@@ -224,8 +223,7 @@ def bspline(ctrl, n=64):
     ctrl = np.asarray(ctrl, float)
     if ctrl.ndim == 2:
         return bspline(ctrl[None], n)[0]
-    seg = np.linalg.norm(np.diff(ctrl, axis=1), axis=2)
-    u = np.concatenate([np.zeros((len(ctrl), 1)), np.cumsum(seg, axis=1)], axis=1)
+    u = arclength(ctrl)
     u = u / u[:, -1:]
     t = np.concatenate([np.repeat(u[:, :1], 4, 1), u[:, 2:-2], np.repeat(u[:, -1:], 4, 1)], axis=1)  # not-a-knot
     coef = np.linalg.solve(_bspline_basis(t, u), ctrl)
@@ -261,7 +259,7 @@ def motion_area(ctrl, n=64):
     curve = bspline(ctrl, n)
     x, y = curve[..., 0], curve[..., 1]
     area = 0.5 * np.sum(x * np.roll(y, -1, axis=1) - np.roll(x, -1, axis=1) * y, axis=1)
-    length = np.linalg.norm(np.diff(curve, axis=1), axis=2).cumsum(axis=1)[:, -1]
+    length = arclength(curve)[:, -1]
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(length > 0, area / length**2, np.nan)
 
@@ -422,7 +420,7 @@ def measure_sequence(points, thickness, centroid, valid, *, darkness=None, frame
     if len(good):
         ctrl[good] = control_points(backbone[good])
         area[good] = motion_area(ctrl[good])
-        length[good] = np.linalg.norm(np.diff(backbone[good], axis=1), axis=2).cumsum(axis=1)[:, -1]
+        length[good] = arclength(backbone[good])[:, -1]
     head = heading(backbone)
     jumped = heading_gate(head, valid, max_jump_deg=max_jump_deg)
     if jumped.any():

@@ -84,7 +84,7 @@ def build_tank(sources, ap, pp, *, delta, rotation, roi=None, shared=None):
         G, index, bodies_v, bodies_d = shared[k] if shared is not None else made
         valid = np.asarray(motion["valid"], bool)
         mx, my = np.asarray(motion["x"], float)[valid], np.asarray(motion["y"], float)[valid]
-        box = (float(mx.min()), float(my.min()), float(mx.max()), float(my.max()))
+        box = aq.source_box(mx, my)
         for _ in range(n):
             i = len(fish)
             f = make_planner(G, motion, s["loops"], s["table"], s["weights"], db_table, legal=legal, length=length,
@@ -110,6 +110,20 @@ def _mask_of(play, sprites, n_fish):
                 int(np.floor(play["x"][k] + 0.5)) - s // 2)
 
     return masks
+
+
+def tank_quality(play, fish, sources, body):
+    """What a tank's play is worth: per frame, whether two fish overlap (sprite masks meet, or centroids
+    nearer than half a body length: :func:`fishflow.core.aquarium.overlap_frames`), and each fish's
+    :func:`~fishflow.core.realism.realism` against its own source's motion."""
+    n = len(fish)
+    poses = np.column_stack([play["x"], play["y"]]).reshape(-1, n, 2)
+    sprites = [sprite_lookup(s["rgba"], s["db"]) for s in sources]
+    bad = aq.overlap_frames(poses, _mask_of(play, sprites, n), np.asarray(body) / 2,
+                            np.array([f.reach for f in fish]))
+    per = [realism({k: np.asarray(play[k])[play["fish"] == i] for k in ("x", "y", "heading_deg", "mode")},
+                   sources[fish[i].source]["motion"]) for i in range(n)]
+    return bad, per
 
 
 @task("aquarium", inputs=SOURCE_INPUTS, many=SOURCE_INPUTS,
@@ -151,12 +165,7 @@ def aquarium(ctx):
                                                size=(info["width"], info["height"]),
                                                goals=[g["xy"] for g in goals]))
     T = len(play["x"]) // N
-    poses = np.column_stack([play["x"], play["y"]]).reshape(T, N, 2)
-    reach = np.array([f.reach for f in fish])
-    sprites = [sprite_lookup(s["rgba"], s["db"]) for s in sources]
-    bad = aq.overlap_frames(poses, _mask_of(play, sprites, N), body / 2, reach)
-    per = [realism({k: np.asarray(play[k])[play["fish"] == i] for k in ("x", "y", "heading_deg", "mode")},
-                   sources[fish[i].source]["motion"]) for i in range(N)]
+    bad, per = tank_quality(play, fish, sources, body)
     ctx.metric("fish", N)
     ctx.metric("frames", T)
     ctx.metric("overlap_frames", int(bad.sum()))
