@@ -119,6 +119,15 @@ def short_flow(tmp_path_factory):
     return store, record
 
 
+@pytest.fixture(scope="session")
+def aquarium_store(tmp_path_factory):
+    """flows/aquarium.yaml (the dark fish and the koi) on 400-frame clips, through ``aquarium``."""
+    store = tmp_path_factory.mktemp("aquarium") / "store"
+    fishflow("run", "aquarium", "--flow", "flows/aquarium.yaml", "-S", "synthetic.frames=400",
+             "-S", "aquarium.fish=2", "-S", "aquarium.frames=20", store=store, check=0, timeout=900)
+    return store
+
+
 def assert_same_outputs(ca, cb):
     """Two committed outputs of one task hold equal tables, arrays and JSON (run times aside)."""
     import numpy as np
@@ -222,7 +231,7 @@ def _shared_fixtures(item):
 
 
 # session fixtures that run a whole flow: the tests that use them are slow (``pytest -m "not slow"``)
-WHOLE_FLOWS = {"real_store", "synthetic_store", "short_flow"}
+WHOLE_FLOWS = {"real_store", "synthetic_store", "short_flow", "aquarium_store"}
 
 
 def pytest_xdist_auto_num_workers(config):

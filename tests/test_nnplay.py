@@ -293,7 +293,7 @@ def test_a_fish_pinned_facing_a_wall_beside_another_comes_free(trained, side):
     player = _player(trained, seed=2)
     other = np.array([160.0 + side * 24.0, 1.0])
 
-    def clear(x, y, heading, frames, image=None, ahead=False):  # centroid and head keep clear of the other
+    def clear(x, y, heading, frames, image=None, keep=0.0):  # centroid and head keep clear of the other
         x, y, heading = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float), np.asarray(heading, float))
         hx, hy = x + 10 * np.cos(np.radians(heading)), y - 10 * np.sin(np.radians(heading))
         return (np.hypot(x - other[0], y - other[1]) >= 22.0) & (np.hypot(hx - other[0], hy - other[1]) >= 12.0)

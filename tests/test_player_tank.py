@@ -174,17 +174,6 @@ def test_play_on_an_aquarium_flow_that_has_not_run_says_what_to_run(tmp_path):
     assert "has not run with these parameters: run 'fishflow run aquarium --flow flows/aquarium.yaml'" in p.stderr
 
 
-@pytest.fixture(scope="module")
-def aquarium_store(tmp_path_factory):
-    """flows/aquarium.yaml (the dark fish and the koi) on 400-frame clips, through ``aquarium``."""
-    from conftest import fishflow
-
-    store = tmp_path_factory.mktemp("aquarium") / "store"
-    fishflow("run", "aquarium", "--flow", "flows/aquarium.yaml", "-S", "synthetic.frames=400",
-             "-S", "aquarium.fish=2", "-S", "aquarium.frames=20", store=store, check=0, timeout=900)
-    return store
-
-
 @pytest.mark.slow
 def test_the_player_of_an_aquarium_run_shows_each_sources_fish_with_its_own_sprites(aquarium_store):
     from fishflow.app.cli import build_parser

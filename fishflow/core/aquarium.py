@@ -365,7 +365,7 @@ class Tank:
                 self._held[i] += 1
                 entry = self.crowd.clear_entry(i) if self._held[i] > self.HOLD else None
                 if entry is not None:
-                    f.to_network(entry)
+                    f.to_network(*entry)
                 else:
                     f.hold()
                 self.holds += 1

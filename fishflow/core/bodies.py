@@ -83,8 +83,15 @@ def disc_gaps(ca, ra, cb, rb):
     """Clearance (px) between two bodies given as world disc centres ``ca`` (..., k, 2), ``cb`` (..., m, 2) and
     radii ``ra`` (..., k), ``rb`` (..., m): the least distance of two discs less their radii (negative where they
     overlap)."""
-    d = ca[..., :, None, :] - cb[..., None, :, :]
-    g = np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2) - ra[..., :, None] - rb[..., None, :]
+    # x and y apart and in place: every pair of fish near each other is measured here, every frame
+    g = ca[..., :, None, 0] - cb[..., None, :, 0]
+    dy = ca[..., :, None, 1] - cb[..., None, :, 1]
+    g *= g
+    dy *= dy
+    g += dy
+    np.sqrt(g, out=g)
+    g -= ra[..., :, None]
+    g -= rb[..., None, :]
     return g.min(axis=(-1, -2))
 
 

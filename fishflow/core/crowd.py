@@ -81,8 +81,8 @@ def steer_point(xy, heading, speed, goal, others, half, legal, reach, gain=4.0):
 class Crowd:
     """The fish of a tank seen together: every fish's known frames over ``lookahead`` (``P`` positions
     (N, L, 2), ``W`` world disc centres (N, L, discs, 2), ``R`` radii, ``Q`` reach), where each
-    is as the frame is played (``S``), and the room each needs from each other (``need`` in plans: ``margin``,
-    or no less than now; ``need0`` in a frame played: no touching, or no nearer than now).
+    is as the frame is played (``S``), and the room between every two as the frame started (``room``): plans keep ``margin`` of
+    room, or no less than that; a frame played need only not touch, or come no nearer.
 
     Parameters
     ----------
@@ -102,16 +102,14 @@ class Crowd:
         self.lookahead, self.margin = int(lookahead), float(margin)
         self.half = np.maximum.outer(body, body) / 2
         self.others = [np.flatnonzero(np.arange(n) != i) for i in range(n)]
-        self.need = self.need0 = np.zeros((n, n))
+        self.room = np.full((n, n), np.inf)
         self.still = np.zeros(n, np.int64)  # frames each fish has not moved
         self.P = self.S = None
 
     def set_needs(self):
-        """The room each fish needs from each other this frame, from where they are."""
-        room = self.now()
-        # plans keep ``margin`` of room, or no less than now; a frame played keeps the fish from touching, or
-        # from coming nearer than now: between the two, a fish held at the margin may still turn and move
-        self.need, self.need0 = np.minimum(room - self.margin, 0.0) - 1e-6, np.minimum(room, 0.0) - 1e-6
+        """The room between the fish as this frame starts, which what they need of each other is measured on
+        (:meth:`blocked`)."""
+        self.room = self.now()
 
     def snapshot(self):
         """Where every fish is as a frame starts to be played."""
@@ -125,16 +123,18 @@ class Crowd:
         self.still[i] = self.still[i] + 1 if np.array_equal(xy, self.S[0][i]) else 0
         self.S[0][i], self.S[1][i], self.S[2][i], self.S[3][i] = xy, disc_centres(xy, h, body), body[:, 2], body_reach(body)
 
-    def blocked(self, i, k, p, h, body, *, now=False, touch=None):
+    def blocked(self, i, k, p, h, body, *, now=False, keep=None):
         """Which of fish ``i``'s candidate frames (``k`` frames ahead less one, at positions ``p`` (M, 2),
         headings ``h`` (M,) with bodies ``body`` (M, discs, 3)) have less room from another fish's known frame
-        than they need: ``margin``, or, from a fish already nearer, no less than now (with ``touch``, default
-        ``now``: no touching, or no nearer than now). With ``now``, the others are where they are this moment of
-        the frame being played (``k`` is not read)."""
+        than they need: ``keep`` px (default: ``margin`` in plans, 0 in a frame played, i.e. no touching), or,
+        from a fish already nearer, no less than now. With ``now``, the others are where they are this moment of
+        the frame being played (``k`` is not read).
+
+        Between the two, a fish held at the margin may still turn and move: plans keep the margin, and a frame
+        played need only not touch."""
         others = self.others[i]
-        touch = now if touch is None else touch
-        need = (self.need0 if touch else self.need)[i, others][:, None]
-        margin = 0.0 if touch else self.margin
+        margin = (0.0 if now else self.margin) if keep is None else float(keep)
+        need = np.minimum(self.room[i, others] - margin, 0.0)[:, None] - 1e-6
         if now:
             P, W, R = self.S[0][others][:, None], self.S[1][others], self.S[2][others]
             at = lambda A, o, m: A[o]  # noqa: E731
@@ -175,7 +175,7 @@ class Crowd:
         now; beyond the look-ahead, the last known frames stand."""
         f = self.fish[i]
 
-        def clear(x, y, heading, frames, image=None, ahead=False):
+        def clear(x, y, heading, frames, image=None, keep=0.0):
             x, y, heading, frames = np.broadcast_arrays(x, y, heading, frames)
             if not len(self.others[i]):
                 return np.ones(x.shape, bool)
@@ -184,15 +184,15 @@ class Crowd:
             body = np.broadcast_to(shown, (k.size, *shown.shape[1:]))
             p, h = np.column_stack([x.ravel(), y.ravel()]), heading.ravel().astype(float)
             # the next frame against where the others are as this frame is played (the fish after it keep
-            # clear of it in turn), the later ones against the others' known frames. With ``ahead`` (a snippet
-            # chosen, a move tried first) the first frame keeps the margin too; without, it need only not touch
-            # (the network mode turns on the spot, or at last moves, rather than stand still: see
-            # nnplay._clear_frame)
+            # clear of it in turn), keeping ``keep`` of the margin (1 for a snippet chosen or a move tried first;
+            # less, down to 0, only not touching, where the network mode swims round a fish it met: see
+            # nnplay._clear_frame); the later ones against the others' known frames, keeping the margin
             first = k == 0
             out = np.ones(k.shape, bool)
             for sel, now in ((first, True), (~first, False)):
                 if sel.any():
-                    out[sel] = ~self.blocked(i, k[sel], p[sel], h[sel], body[sel], now=now, touch=now and not ahead)
+                    out[sel] = ~self.blocked(i, k[sel], p[sel], h[sel], body[sel], now=now,
+                                             keep=self.margin * (float(keep) if now else 1.0))
             return out.reshape(x.shape)
 
         return clear
@@ -248,7 +248,7 @@ class Crowd:
         (0: never)."""
         d = np.hypot(*np.moveaxis(self.P[a] - self.P[b], -1, 0))
         room = np.minimum(disc_gaps(self.W[a], self.R[a], self.W[b], self.R[b]), d - self.half[a, b][:, None])
-        bad = room - self.margin < self.need[a, b][:, None]
+        bad = room - self.margin < np.minimum(self.room[a, b] - self.margin, 0.0)[:, None] - 1e-6
         return np.where(bad.any(axis=1), np.argmax(bad, axis=1) + 1, 0)
 
     def steer(self, i):
@@ -260,12 +260,19 @@ class Crowd:
         return steer_point(xy, h, f.speed, f.goal(), self.P[o], self.half[i, o], f.legal, f.body_length)
 
     def clear_entry(self, i):
-        """A database image fish ``i`` (in video mode) may leave for where it is, at its heading, clear of the
-        others now (of its heading's bin and the bins beside it, any mode), or None."""
+        """Where fish ``i`` (in video mode) may leave for the network mode, clear of the others now: ``(node, xy)``,
+        a database image of its heading's bin or the bins beside it (any mode), shown where it is or a stride
+        on along its heading (a fish held with another at its tail swims off it), or None."""
         f = self.fish[i]
         node, xy, heading, _ = f.network_entry()
         bins = np.abs((f.ix.db_bins - int(orientation_bin(heading)) + 12) % 24 - 12) <= 1
         cand = [node] + [f.ix.db_names[k] for k in np.flatnonzero(bins)]
         bodies = np.array([f.body(m) for m in cand])
-        ok = ~self.blocked(i, None, np.repeat(xy[None], len(cand), 0), np.full(len(cand), heading), bodies, now=True)
-        return cand[int(np.argmax(ok))] if ok.any() else None
+        m = len(cand)
+        at = np.concatenate([np.repeat(xy[None], m, 0), np.repeat((xy + f.speed * unit_vector(heading))[None], m, 0)])
+        inside = f.search.inside(at)
+        ok = inside & ~self.blocked(i, None, at, np.full(2 * m, heading), np.concatenate([bodies, bodies]), now=True)
+        if not ok.any():
+            return None
+        k = int(np.argmax(ok))
+        return cand[k % m], at[k]

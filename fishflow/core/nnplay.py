@@ -285,7 +285,7 @@ class NNPlayer:
         py = state["y"] + np.cumsum(speed * u[..., 1], axis=1)
         inside = self.legal_points(px, py)
         if clear is not None:
-            inside &= clear(px, py, heading, j + 1, ahead=True)
+            inside &= clear(px, py, heading, j + 1, keep=1.0)
         inside |= ~live
         legal_for = np.where(inside.all(axis=1), H, np.argmin(inside, axis=1))
         gx, gy = float(goal[0]), float(goal[1])
@@ -321,9 +321,9 @@ class NNPlayer:
 
         ``state`` is a mapping with ``x, y, heading_deg, motion_area, mode`` (``image`` and
         the snippet cursor ``snippet, mirror, age`` optional: without them a new snippet is
-        chosen); returns a new dict with all these keys. ``clear(x, y, heading, frames, image=None, ahead=False)``
+        chosen); returns a new dict with all these keys. ``clear(x, y, heading, frames, image=None, keep=0.0)``
         (arrays that broadcast; ``frames`` from now; ``image``: database images shown, default the one shown now;
-        ``ahead``: choosing a snippet) says where the fish keeps clear of the other fish of a tank: snippets are
+        ``keep``: the share of the tank's margin kept, 1 choosing a snippet, 0 only not touching) says where the fish keeps clear of the other fish of a tank: snippets are
         chosen as for the legal area, and a next frame that is not clear is replaced (``_clear_frame``)."""
         s = _as_state(state)
         st = self.steps
@@ -341,7 +341,7 @@ class NNPlayer:
         area = s["motion_area"] + (pred[0] - s["motion_area"]) / self.delta
         mode = int(np.clip(np.round(pred[1]), -1, 1))
         image = self.pick_image(heading, mode, area)
-        if clear is not None and s["image"] >= 0 and not (legal and bool(clear(x, y, heading, 1, image=image, ahead=True))):
+        if clear is not None and s["image"] >= 0 and not (legal and bool(clear(x, y, heading, 1, image=image, keep=1.0))):
             (x, y, heading, area, mode, image), spin = _clear_frame(self, s, (x, y, heading, area, mode, image), legal, clear, goal)
             nxt = -1 if (x, y) == (s["x"], s["y"]) else nxt
         elif not legal:  # it turns on the spot as the snippet turns
@@ -362,30 +362,65 @@ def _clear_move(steps, s, k, sign, clear):
 
 def _clear_frame(player, s, frame, legal, clear, goal):
     """The frame to show instead of ``frame`` (x, y, heading, area, mode, image), whose move leaves the legal
-    area (``legal`` False) or does not keep the room a snippet is chosen with (``clear`` with ``ahead``), and
-    the way it turns on the spot (+1 counter-clockwise, -1, 0 not). In turn: the move keeping that room
-    (showing any image of its heading's bin), a turn on the spot as hard as the source turns (or a third of
-    it) the way the fish turned last (at first toward ``goal``), the move that only does not touch, a turn the
-    other way, else the frame ``s`` as it was (nothing it shows comes nearer). A fish that swims on into the
-    margin of the others step by step ends touching them, where it can turn neither way; one that turns while
-    it has room, and keeps turning the same way, comes free. Against a wall of a rectangle the move slides
-    along it: facing the wall with another fish beside it, a fish could neither swim nor turn."""
+    area (``legal`` False) or does not keep the margin a snippet is chosen with (``clear`` with ``keep=1``),
+    and the way it turns (+1 counter-clockwise, -1, 0 not). The first of these that fits, showing any image
+    of its heading's bin:
+
+    1. the move as the snippet has it, keeping the margin;
+    2. the same stride on a heading turned a third of, then as hard as, the source's sustained turn rate, the
+       way the fish turned last (at first toward ``goal``), then the other way, keeping the margin;
+    3. the move, then those strides, keeping half the margin;
+    4. a turn on the spot that way, as hard as the source turns or a third of it, only not touching;
+    5. the move that only does not touch;
+    6. a turn on the spot the other way;
+    7. else the frame ``s`` as it was (nothing it shows comes nearer).
+
+    ("Keeping" a room: that much, or from a fish already nearer, no less than now.) The source fish never
+    stood still: a fish that meets another swims round it, into half the margin if it must. A fish that
+    swims on into the margin step by step ends touching the others, where it can turn neither way; with half
+    the margin left it can still turn on the spot, and keeps turning the same way until it is free. Against a
+    wall of a rectangle the move slides along it: facing the wall with another fish beside it, a fish could
+    neither swim nor turn."""
     x, y, heading, area, mode, image = frame
+    stride = math.hypot(x - s["x"], y - s["y"])
     if player.mask is None:
         x0, y0, x1, y1 = player.rect
         x, y = float(np.clip(x, x0, np.nextafter(x1, x0))), float(np.clip(y, y0, np.nextafter(y1, y0)))
         legal = legal or (x, y) != (s["x"], s["y"])
     way = s["spin"] or (1 if angle_diff(screen_angle(goal[0] - s["x"], goal[1] - s["y"]), s["heading_deg"]) >= 0 else -1)
-    spins = [(s["x"], s["y"], float(np.mod(s["heading_deg"] + w * a * player.turn_rate, 360.0)), w, False)
-             for w in (way, -way) for a in (1.0, 1 / 3)]
-    tries = [(x, y, heading, 0, True)] * legal + spins[:2] + [(x, y, heading, 0, False)] * legal + spins[2:]
-    for tx, ty, th, w, ahead in tries:
-        images = np.unique(np.r_[image, s["image"], np.concatenate(
-            [player._cell(int(orientation_bin(th)), m)[1] for m in (-1, 0, 1)])]).astype(np.int64)
-        n = len(images)
-        fits = np.asarray(clear(np.full(n, tx), np.full(n, ty), np.full(n, th), 1, image=images, ahead=ahead), bool)
-        if fits.any():
-            return (tx, ty, th, area, mode, int(images[np.argmax(fits)])), w
+
+    def turned(w, a):
+        return float(np.mod(s["heading_deg"] + w * a * player.turn_rate, 360.0))
+
+    def spins(w, keep):
+        return [(s["x"], s["y"], turned(w, a), w, keep) for a in (1.0, 1 / 3)]
+
+    def swims(keep):
+        out = [(x, y, heading, 0, keep)] if legal else []
+        for w in (way, -way):
+            for a in (1 / 3, 1.0):
+                th = turned(w, a)
+                ux, uy = unit_vector(th)
+                tx, ty = s["x"] + stride * ux, s["y"] + stride * uy
+                if stride > 0 and player.is_legal(tx, ty):
+                    out.append((tx, ty, th, w, keep))
+        return out
+
+    touching = [(x, y, heading, 0, 0.0)] if legal else []
+    tries = swims(1.0) + swims(0.5) + spins(way, 0.0) + touching + spins(-way, 0.0)
+    # every try at once (one look at the others per room kept), the first that fits wins
+    images = [np.unique(np.r_[image, s["image"], np.concatenate(
+        [player._cell(int(orientation_bin(th)), m)[1] for m in (-1, 0, 1)])]).astype(np.int64) for _, _, th, _, _ in tries]
+    of = np.repeat(np.arange(len(tries)), [len(m) for m in images])
+    shown = np.concatenate(images)
+    tx, ty, th, keep = (np.array([t[c] for t in tries], float)[of] for c in (0, 1, 2, 4))
+    fits = np.zeros(len(of), bool)
+    for room in np.unique(keep):
+        sel = keep == room
+        fits[sel] = np.asarray(clear(tx[sel], ty[sel], th[sel], 1, image=shown[sel], keep=float(room)), bool)
+    if fits.any():
+        k = int(np.argmax(fits))
+        return (float(tx[k]), float(ty[k]), float(th[k]), area, mode, int(shown[k])), tries[of[k]][3]
     return (s["x"], s["y"], s["heading_deg"], s["motion_area"], s["mode"], s["image"]), way
 
 

@@ -5,13 +5,14 @@ headings in degrees counter-clockwise on screen.
 """
 from __future__ import annotations
 
+import math
 from collections import deque
 from itertools import islice
 
 import numpy as np
 
 from .bodies import body_reach
-from .geometry import angle_diff, screen_angle, unit_vector
+from .geometry import unit_vector
 from .planner import HybridPlanner, turn_vectors
 
 __all__ = ["Swimmer", "pad"]
@@ -37,6 +38,7 @@ class Swimmer(HybridPlanner):
         self.steer = None  # a point the network mode steers at instead of the goal (the tank sets it each frame)
         self.nn_clear = None  # where the network mode's moves keep clear of the others (the tank sets it)
         self.shown_clear = None  # whether a pose (xy, heading, body) is clear of the others now (the tank sets it)
+        self._look_at, self._look_wait = 0, 0  # when the network mode next looks for a way back to the video
 
     @property
     def done(self):
@@ -82,13 +84,20 @@ class Swimmer(HybridPlanner):
         turning at most the source's turn rate a frame, as the network steers on average."""
         xy, h, _ = self.pose()
         target = self.steer if self.steer is not None else self._goal()
-        pos, head = np.zeros((n, 2)), np.zeros(n)
+        # scalar math: this runs for every fish in the network mode every frame, n steps at a time
+        x, y, h = float(xy[0]), float(xy[1]), float(h)
+        rate, v = float(self.turn_rate), float(self.speed)
+        out = np.empty((n, 3))
         for k in range(n):
-            if target is not None and np.hypot(*(target - xy)) > 1e-6:
-                h = h + float(np.clip(angle_diff(screen_angle(*(target - xy)), h), -self.turn_rate, self.turn_rate))
-            xy = xy + self.speed * unit_vector(h)
-            pos[k], head[k] = xy, h
-        return pos, np.mod(head, 360.0)
+            if target is not None:
+                dx, dy = float(target[0]) - x, float(target[1]) - y
+                if math.hypot(dx, dy) > 1e-6:
+                    turn = (math.degrees(math.atan2(-dy, dx)) - h + 180.0) % 360.0 - 180.0
+                    h += min(max(turn, -rate), rate)
+            r = math.radians(h)
+            x, y = x + v * math.cos(r), y - v * math.sin(r)
+            out[k] = x, y, h
+        return out[:, :2], np.mod(out[:, 2], 360.0)
 
     def _plan_ahead(self, s):
         self._plan_from(s, self._xy, self._theta, 0)
@@ -167,11 +176,29 @@ class Swimmer(HybridPlanner):
         node = self.search.db_image(heading, self.ix.G.nodes[self._node]["mode"])
         return node, self._xy, heading, self.body(node)
 
-    def to_network(self, node):
-        """Leave the video now, onto database image ``node`` (from :meth:`network_entry`): the network then
-        steers the fish clear of the others, move by move."""
+    def to_network(self, node, xy=None):
+        """Leave the video now, onto database image ``node`` shown at ``xy`` (default where the fish is; see
+        :meth:`Crowd.clear_entry`): the network then steers the fish clear of the others, move by move."""
         self._queue = deque([node])
         self._why_nn = "no way clear of the other fish"
+        if xy is not None:
+            self._xy = np.asarray(xy, float).copy()
+
+    LOOK_MOST = 16  # most frames between two looks of the network mode for a way back to the video
+
+    def set_goals(self, goals):
+        super().set_goals(goals)
+        self._look_at = self._look_wait = 0  # a new goal may have a way back the old one had not
+
+    def _switch_back(self, goal):
+        # each look is a search; in a tank the crowd that left none seldom clears at once, so after a look that
+        # found none the next waits twice as long (up to LOOK_MOST frames)
+        if self._t < self._look_at:
+            return None, 0.0, None
+        found = super()._switch_back(goal)
+        self._look_wait = 0 if found[0] is not None else min(max(2 * self._look_wait, self.check_every), self.LOOK_MOST)
+        self._look_at = self._t + self._look_wait
+        return found
 
     def _may_show(self, v, theta):
         # a switch back to the video shows the gateway's frame where the fish is: its body must be clear too
