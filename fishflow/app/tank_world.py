@@ -100,7 +100,7 @@ def tank_world(sources, plate, ap, pp, *, delta, rotation, roi=None, feed_k=3):
         fish, wanders, body, legal = build_tank(sources, _Seeded(ap, seed), pp, delta=delta, rotation=rotation,
                                                 roi=roi, shared=shared)
         try:
-            aq.place(fish, wanders, np.random.default_rng(seed), clearance=2 * ap.margin)
+            aq.place(fish, wanders, np.random.default_rng(seed), clearance=0.0)  # as the aquarium task places them
         except ValueError as e:
             raise FishflowError(f"aquarium.fish: {e}") from None
         tank = aq.Tank(fish, wanders, body, lookahead=ap.lookahead, margin=ap.margin)

@@ -73,10 +73,15 @@ def body_discs(rgba, heading_deg, k=6):
 def disc_centres(xy, heading, discs):
     """World centres (..., k, 2) of bodies ``discs`` (..., k, 3) at positions ``xy`` (..., 2) and headings
     ``heading`` (...), deg."""
-    u = unit_vector(np.asarray(heading, float))[..., None, :]
-    left = np.stack([u[..., 1], -u[..., 0]], axis=-1)  # the heading turned 90 deg counter-clockwise on screen
-    discs = np.asarray(discs, float)
-    return np.asarray(xy, float)[..., None, :] + discs[..., 0:1] * u + discs[..., 1:2] * left
+    r = np.radians(np.asarray(heading, float))
+    c, s = np.cos(r)[..., None], np.sin(r)[..., None]
+    discs, xy = np.asarray(discs, float), np.asarray(xy, float)
+    a, b = discs[..., 0], discs[..., 1]
+    # along the heading (cos, -sin), and to its left, the heading turned 90 deg counter-clockwise on screen (-sin, -cos)
+    out = np.empty(np.broadcast_shapes(xy.shape[:-1] + (1,), c.shape, a.shape) + (2,))
+    out[..., 0] = xy[..., None, 0] + a * c - b * s
+    out[..., 1] = xy[..., None, 1] - a * s - b * c
+    return out
 
 
 def disc_gaps(ca, ra, cb, rb):

@@ -260,6 +260,12 @@ class NNPlayer:
                                       np.concatenate([self.db[k][1] for k in keys]))
         return self._cells[(b, mode)]
 
+    def _bin_images(self, b):
+        """The images of the cells nearest bin ``b`` of every mode (what a fish turned to that bin may show)."""
+        if ("any", b) not in self._cells:
+            self._cells[("any", b)] = np.unique(np.concatenate([self._cell(b, m)[1] for m in (-1, 0, 1)])).astype(np.int64)
+        return self._cells[("any", b)]
+
     def pick_image(self, heading_deg, mode, motion_area):
         """Database image of ``mode`` in the orientation bin nearest ``heading_deg`` closest in area."""
         areas, images = self._cell(int(orientation_bin(heading_deg)), int(mode))
@@ -408,19 +414,17 @@ def _clear_frame(player, s, frame, legal, clear, goal):
 
     touching = [(x, y, heading, 0, 0.0)] if legal else []
     tries = swims(1.0) + swims(0.5) + spins(way, 0.0) + touching + spins(-way, 0.0)
-    # every try at once (one look at the others per room kept), the first that fits wins
-    images = [np.unique(np.r_[image, s["image"], np.concatenate(
-        [player._cell(int(orientation_bin(th)), m)[1] for m in (-1, 0, 1)])]).astype(np.int64) for _, _, th, _, _ in tries]
-    of = np.repeat(np.arange(len(tries)), [len(m) for m in images])
-    shown = np.concatenate(images)
-    tx, ty, th, keep = (np.array([t[c] for t in tries], float)[of] for c in (0, 1, 2, 4))
-    fits = np.zeros(len(of), bool)
-    for room in np.unique(keep):
-        sel = keep == room
-        fits[sel] = np.asarray(clear(tx[sel], ty[sel], th[sel], 1, image=shown[sel], keep=float(room)), bool)
-    if fits.any():
-        k = int(np.argmax(fits))
-        return (float(tx[k]), float(ty[k]), float(th[k]), area, mode, int(shown[k])), tries[of[k]][3]
+    # the tries of one room at once (one look at the others), the rooms in turn: the first try that fits wins
+    for room in dict.fromkeys(t[4] for t in tries):
+        group = [t for t in tries if t[4] == room]
+        images = [np.unique(np.r_[image, s["image"], player._bin_images(int(orientation_bin(t[2])))]) for t in group]
+        of = np.repeat(np.arange(len(group)), [len(m) for m in images])
+        tx, ty, th = (np.array([t[c] for t in group], float)[of] for c in range(3))
+        shown = np.concatenate(images)
+        fits = np.asarray(clear(tx, ty, th, 1, image=shown, keep=float(room)), bool)
+        if fits.any():
+            k = int(np.argmax(fits))
+            return (float(tx[k]), float(ty[k]), float(th[k]), area, mode, int(shown[k])), group[of[k]][3]
     return (s["x"], s["y"], s["heading_deg"], s["motion_area"], s["mode"], s["image"]), way
 
 
