@@ -186,7 +186,7 @@ class Crowd:
             # the next frame against where the others are as this frame is played (the fish after it keep
             # clear of it in turn), keeping ``keep`` of the margin (1 for a snippet chosen or a move tried first;
             # less, down to 0, only not touching, where the network mode swims round a fish it met: see
-            # nnplay._clear_frame); the later ones against the others' known frames, keeping the margin
+            # nnroom.clear_frame); the later ones against the others' known frames, keeping the margin
             first = k == 0
             out = np.ones(k.shape, bool)
             for sel, now in ((first, True), (~first, False)):

@@ -22,6 +22,7 @@ import numpy as np
 
 from fishflow.core.geometry import N_BINS, angle_diff, orientation_bin, screen_angle, unit_vector
 from fishflow.core.model import check_weights, predict
+from fishflow.core.nnroom import clear_frame, clear_move
 
 GAIN = 0.5
 _N_SHARES = 10  # bins of equal source share the player balances its frames over
@@ -159,7 +160,7 @@ class NNPlayer:
     under-shown bins. Steering alone favours the steps that suit it (in the shared clip the
     straighter snippets are the slower ones, so a fish chasing goals would glide more than
     the source did); this keeps the played distributions on the source's. A move that would still leave the
-    legal area is replaced by turning on the spot (with ``clear``: ``_clear_frame``), so a fish never leaves.
+    legal area is replaced by turning on the spot (with ``clear``: ``nnroom.clear_frame``), so a fish never leaves.
 
     Appearance: the model gets the state and the snippet's control over the next ``delta``
     frames (``disp_delta``, ``turn_delta``, turned by the mirror sign) and predicts the
@@ -260,12 +261,6 @@ class NNPlayer:
                                       np.concatenate([self.db[k][1] for k in keys]))
         return self._cells[(b, mode)]
 
-    def _bin_images(self, b):
-        """The images of the cells nearest bin ``b`` of every mode (what a fish turned to that bin may show)."""
-        if ("any", b) not in self._cells:
-            self._cells[("any", b)] = np.unique(np.concatenate([self._cell(b, m)[1] for m in (-1, 0, 1)])).astype(np.int64)
-        return self._cells[("any", b)]
-
     def pick_image(self, heading_deg, mode, motion_area):
         """Database image of ``mode`` in the orientation bin nearest ``heading_deg`` closest in area."""
         areas, images = self._cell(int(orientation_bin(heading_deg)), int(mode))
@@ -330,13 +325,13 @@ class NNPlayer:
         chosen); returns a new dict with all these keys. ``clear(x, y, heading, frames, image=None, keep=0.0)``
         (arrays that broadcast; ``frames`` from now; ``image``: database images shown, default the one shown now;
         ``keep``: the share of the tank's margin kept, 1 choosing a snippet, 0 only not touching) says where the fish keeps clear of the other fish of a tank: snippets are
-        chosen as for the legal area, and a next frame that is not clear is replaced (``_clear_frame``)."""
+        chosen as for the legal area, and a next frame that is not clear is replaced (:func:`fishflow.core.nnroom.clear_frame`)."""
         s = _as_state(state)
         st = self.steps
         k, sign, age = s["snippet"], s["mirror"], s["age"]
         if not 0 <= k < len(st["speed"]):
             (k, sign), age = self._choose(s, goal, clear=clear), 0
-        elif age >= self.replan or (clear is not None and not _clear_move(st, s, k, sign, clear)):
+        elif age >= self.replan or (clear is not None and not clear_move(st, s, k, sign, clear)):
             (k, sign), age = self._choose(s, goal, going=(k, sign), clear=clear), 0
         heading = float(np.mod(s["heading_deg"] + sign * st["turn_deg"][k], 360.0))
         ux, uy = unit_vector(heading)
@@ -348,7 +343,7 @@ class NNPlayer:
         mode = int(np.clip(np.round(pred[1]), -1, 1))
         image = self.pick_image(heading, mode, area)
         if clear is not None and s["image"] >= 0 and not (legal and bool(clear(x, y, heading, 1, image=image, keep=1.0))):
-            (x, y, heading, area, mode, image), spin = _clear_frame(self, s, (x, y, heading, area, mode, image), legal, clear, goal)
+            (x, y, heading, area, mode, image), spin = clear_frame(self, s, (x, y, heading, area, mode, image), legal, clear, goal)
             nxt = -1 if (x, y) == (s["x"], s["y"]) else nxt
         elif not legal:  # it turns on the spot as the snippet turns
             x, y, nxt = s["x"], s["y"], -1
@@ -356,76 +351,6 @@ class NNPlayer:
         self._shown[1, np.searchsorted(self._edges[1], abs(st["turn_deg"][k]), side="right")] += 1
         return {"x": float(x), "y": float(y), "heading_deg": heading, "motion_area": float(area),
                 "mode": mode, "image": image, "snippet": int(nxt), "mirror": int(sign), "age": age + 1, "spin": spin}
-
-
-def _clear_move(steps, s, k, sign, clear):
-    """Whether the next move of snippet ``k`` of ``steps`` (mirrored by ``sign``) from state ``s`` keeps clear."""
-    heading = float(np.mod(s["heading_deg"] + sign * steps["turn_deg"][k], 360.0))
-    ux, uy = unit_vector(heading)
-    v = steps["speed"][k]
-    return bool(clear(s["x"] + v * ux, s["y"] + v * uy, heading, 1))
-
-
-def _clear_frame(player, s, frame, legal, clear, goal):
-    """The frame to show instead of ``frame`` (x, y, heading, area, mode, image), whose move leaves the legal
-    area (``legal`` False) or does not keep the margin a snippet is chosen with (``clear`` with ``keep=1``),
-    and the way it turns (+1 counter-clockwise, -1, 0 not). The first of these that fits, showing any image
-    of its heading's bin:
-
-    1. the move as the snippet has it, keeping the margin;
-    2. the same stride on a heading turned a third of, then as hard as, the source's sustained turn rate, the
-       way the fish turned last (at first toward ``goal``), then the other way, keeping the margin;
-    3. the move, then those strides, keeping half the margin;
-    4. a turn on the spot that way, as hard as the source turns or a third of it, only not touching;
-    5. the move that only does not touch;
-    6. a turn on the spot the other way;
-    7. else the frame ``s`` as it was (nothing it shows comes nearer).
-
-    ("Keeping" a room: that much, or from a fish already nearer, no less than now.) The source fish never
-    stood still: a fish that meets another swims round it, into half the margin if it must. A fish that
-    swims on into the margin step by step ends touching the others, where it can turn neither way; with half
-    the margin left it can still turn on the spot, and keeps turning the same way until it is free. Against a
-    wall of a rectangle the move slides along it: facing the wall with another fish beside it, a fish could
-    neither swim nor turn."""
-    x, y, heading, area, mode, image = frame
-    stride = math.hypot(x - s["x"], y - s["y"])
-    if player.mask is None:
-        x0, y0, x1, y1 = player.rect
-        x, y = float(np.clip(x, x0, np.nextafter(x1, x0))), float(np.clip(y, y0, np.nextafter(y1, y0)))
-        legal = legal or (x, y) != (s["x"], s["y"])
-    way = s["spin"] or (1 if angle_diff(screen_angle(goal[0] - s["x"], goal[1] - s["y"]), s["heading_deg"]) >= 0 else -1)
-
-    def turned(w, a):
-        return float(np.mod(s["heading_deg"] + w * a * player.turn_rate, 360.0))
-
-    def spins(w, keep):
-        return [(s["x"], s["y"], turned(w, a), w, keep) for a in (1.0, 1 / 3)]
-
-    def swims(keep):
-        out = [(x, y, heading, 0, keep)] if legal else []
-        for w in (way, -way):
-            for a in (1 / 3, 1.0):
-                th = turned(w, a)
-                ux, uy = unit_vector(th)
-                tx, ty = s["x"] + stride * ux, s["y"] + stride * uy
-                if stride > 0 and player.is_legal(tx, ty):
-                    out.append((tx, ty, th, w, keep))
-        return out
-
-    touching = [(x, y, heading, 0, 0.0)] if legal else []
-    tries = swims(1.0) + swims(0.5) + spins(way, 0.0) + touching + spins(-way, 0.0)
-    # the tries of one room at once (one look at the others), the rooms in turn: the first try that fits wins
-    for room in dict.fromkeys(t[4] for t in tries):
-        group = [t for t in tries if t[4] == room]
-        images = [np.unique(np.r_[image, s["image"], player._bin_images(int(orientation_bin(t[2])))]) for t in group]
-        of = np.repeat(np.arange(len(group)), [len(m) for m in images])
-        tx, ty, th = (np.array([t[c] for t in group], float)[of] for c in range(3))
-        shown = np.concatenate(images)
-        fits = np.asarray(clear(tx, ty, th, 1, image=shown, keep=float(room)), bool)
-        if fits.any():
-            k = int(np.argmax(fits))
-            return (float(tx[k]), float(ty[k]), float(th[k]), area, mode, int(shown[k])), group[of[k]][3]
-    return (s["x"], s["y"], s["heading_deg"], s["motion_area"], s["mode"], s["image"]), way
 
 
 def play(weights, db_table, start, goals, *, motion, legal, body_length, delta=1, seed=0,

@@ -1,0 +1,94 @@
+"""The network mode's moves in a tank: what a fish shows when its next move would come too near another.
+
+:class:`fishflow.core.nnplay.NNPlayer` steps a fish on the source's own motion; in a tank a ``clear`` callable
+(:meth:`fishflow.core.crowd.Crowd.nn_clearer`) says where it keeps clear of the others, and these choose the
+move that does when the snippet's does not. Coordinates follow :mod:`fishflow.core.geometry`: x right, y down,
+px; headings in degrees counter-clockwise on screen.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .geometry import angle_diff, orientation_bin, screen_angle, unit_vector
+
+__all__ = ["clear_frame", "clear_move"]
+
+
+def _bin_images(player, b):
+    """The database images of the cells nearest bin ``b`` of every mode (what a fish turned to that bin may show)."""
+    key = ("any", b)
+    if key not in player._cells:
+        player._cells[key] = np.unique(np.concatenate([player._cell(b, m)[1] for m in (-1, 0, 1)])).astype(np.int64)
+    return player._cells[key]
+
+
+def clear_move(steps, s, k, sign, clear):
+    """Whether the next move of snippet ``k`` of ``steps`` (mirrored by ``sign``) from state ``s`` keeps clear."""
+    heading = float(np.mod(s["heading_deg"] + sign * steps["turn_deg"][k], 360.0))
+    ux, uy = unit_vector(heading)
+    v = steps["speed"][k]
+    return bool(clear(s["x"] + v * ux, s["y"] + v * uy, heading, 1))
+
+
+def clear_frame(player, s, frame, legal, clear, goal):
+    """The frame to show instead of ``frame`` (x, y, heading, area, mode, image), whose move leaves the legal
+    area (``legal`` False) or does not keep the margin a snippet is chosen with (``clear`` with ``keep=1``),
+    and the way it turns (+1 counter-clockwise, -1, 0 not). The first of these that fits, showing any image
+    of its heading's bin:
+
+    1. the move as the snippet has it, keeping the margin;
+    2. the same stride on a heading turned a third of, then as hard as, the source's sustained turn rate, the
+       way the fish turned last (at first toward ``goal``), then the other way, keeping the margin;
+    3. the move, then those strides, keeping half the margin;
+    4. a turn on the spot that way, as hard as the source turns or a third of it, only not touching;
+    5. the move that only does not touch;
+    6. a turn on the spot the other way;
+    7. else the frame ``s`` as it was (nothing it shows comes nearer).
+
+    ("Keeping" a room: that much, or from a fish already nearer, no less than now.) The source fish never
+    stood still: a fish that meets another swims round it, into half the margin if it must. A fish that
+    swims on into the margin step by step ends touching the others, where it can turn neither way; with half
+    the margin left it can still turn on the spot, and keeps turning the same way until it is free. Against a
+    wall of a rectangle the move slides along it: facing the wall with another fish beside it, a fish could
+    neither swim nor turn."""
+    x, y, heading, area, mode, image = frame
+    stride = math.hypot(x - s["x"], y - s["y"])
+    if player.mask is None:
+        x0, y0, x1, y1 = player.rect
+        x, y = float(np.clip(x, x0, np.nextafter(x1, x0))), float(np.clip(y, y0, np.nextafter(y1, y0)))
+        legal = legal or (x, y) != (s["x"], s["y"])
+    way = s["spin"] or (1 if angle_diff(screen_angle(goal[0] - s["x"], goal[1] - s["y"]), s["heading_deg"]) >= 0 else -1)
+
+    def turned(w, a):
+        return float(np.mod(s["heading_deg"] + w * a * player.turn_rate, 360.0))
+
+    def spins(w, keep):
+        return [(s["x"], s["y"], turned(w, a), w, keep) for a in (1.0, 1 / 3)]
+
+    def swims(keep):
+        out = [(x, y, heading, 0, keep)] if legal else []
+        for w in (way, -way):
+            for a in (1 / 3, 1.0):
+                th = turned(w, a)
+                ux, uy = unit_vector(th)
+                tx, ty = s["x"] + stride * ux, s["y"] + stride * uy
+                if stride > 0 and player.is_legal(tx, ty):
+                    out.append((tx, ty, th, w, keep))
+        return out
+
+    touching = [(x, y, heading, 0, 0.0)] if legal else []
+    tries = swims(1.0) + swims(0.5) + spins(way, 0.0) + touching + spins(-way, 0.0)
+    # the tries of one room at once (one look at the others), the rooms in turn: the first try that fits wins
+    for room in dict.fromkeys(t[4] for t in tries):
+        group = [t for t in tries if t[4] == room]
+        images = [np.unique(np.r_[image, s["image"], _bin_images(player, int(orientation_bin(t[2])))]) for t in group]
+        of = np.repeat(np.arange(len(group)), [len(m) for m in images])
+        tx, ty, th = (np.array([t[c] for t in group], float)[of] for c in range(3))
+        shown = np.concatenate(images)
+        fits = np.asarray(clear(tx, ty, th, 1, image=shown, keep=float(room)), bool)
+        if fits.any():
+            k = int(np.argmax(fits))
+            return (float(tx[k]), float(ty[k]), float(th[k]), area, mode, int(shown[k])), group[of[k]][3]
+    return (s["x"], s["y"], s["heading_deg"], s["motion_area"], s["mode"], s["image"]), way
