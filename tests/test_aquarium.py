@@ -230,8 +230,8 @@ def _tank_of_the_run(store, n, seed):
         return np.asarray(open_array(c.location(out), "r")[...]) if name in ("rgba", "db") else c.load(out)
 
     source, p = {name: load(name) for name in SOURCE_INPUTS}, ref["params"]
-    section = lambda s: SimpleNamespace(**{k.split(".", 1)[1]: v for k, v in p.items() if k.startswith(s + ".")})  # noqa: E731
-    ap, pp = section("aquarium"), section("plan")
+    ap, pp = (SimpleNamespace(**{k.split(".", 1)[1]: v for k, v in p.items() if k.startswith(s + ".")})
+              for s in ("aquarium", "plan"))
     ap.fish, ap.seed = n, seed
     fish, wanders, body, legal = build_tank([source], ap, pp, delta=int(p["posture.delta"]),
                                             rotation=p["loops.max_rotation_deg"] > 0, roi=p["segment.roi"])

@@ -81,8 +81,8 @@ def steer_point(xy, heading, speed, goal, others, half, legal, reach, gain=4.0):
 class Crowd:
     """The fish of a tank seen together: every fish's known frames over ``lookahead`` (``P`` positions
     (N, L, 2), ``W`` world disc centres (N, L, discs, 2), ``R`` radii, ``Q`` reach), where each
-    is as the frame is played (``S``), and the room between every two as the frame started (``room``): plans keep ``margin`` of
-    room, or no less than that; a frame played need only not touch, or come no nearer.
+    is as the frame is played (``S``), and the room between every two as the frame started (``room``): plans
+    keep ``margin`` of room, or no less than that; a frame played need only not touch, or come no nearer.
 
     Parameters
     ----------

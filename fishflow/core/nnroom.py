@@ -59,7 +59,8 @@ def clear_frame(player, s, frame, legal, clear, goal):
         x0, y0, x1, y1 = player.rect
         x, y = float(np.clip(x, x0, np.nextafter(x1, x0))), float(np.clip(y, y0, np.nextafter(y1, y0)))
         legal = legal or (x, y) != (s["x"], s["y"])
-    way = s["spin"] or (1 if angle_diff(screen_angle(goal[0] - s["x"], goal[1] - s["y"]), s["heading_deg"]) >= 0 else -1)
+    toward = angle_diff(screen_angle(goal[0] - s["x"], goal[1] - s["y"]), s["heading_deg"])
+    way = s["spin"] or (1 if toward >= 0 else -1)
 
     def turned(w, a):
         return float(np.mod(s["heading_deg"] + w * a * player.turn_rate, 360.0))
