@@ -206,6 +206,7 @@ class Tank:
     RETRY = 4  # frames before a fish that found no clear way searches again (a fish held clear meanwhile)
     HOLD = 2  # frames a fish in video mode holds its frame before it leaves for the network mode
     STUCK = 3  # frames a wanderer stands held up before it picks another target
+    STUCK_AGAIN = 25  # and while it stands, every this many frames after (the way to the last one stays shut)
     SEARCHES = 2  # most searches a frame spends on meetings: the nearest meetings first, the others wait
 
     def __init__(self, fish, wanders, body_lengths, *, lookahead=25, margin=2.0, wander_budget=3.0,
@@ -382,7 +383,7 @@ class Tank:
                 if self._chasing[i] is not None:
                     self.goals[self._chasing[i]]["reached"] = self.t
                 self._retarget(i)
-            elif self._chasing[i] is None and (self.t >= self._deadline[i] or self.crowd.still[i] == self.STUCK):
+            elif self._chasing[i] is None and (self.t >= self._deadline[i] or self.crowd.still[i] % self.STUCK_AGAIN == self.STUCK):
                 self._retarget(i)  # a wanderer held up by the others goes somewhere else
         self.t += 1
         return rows
