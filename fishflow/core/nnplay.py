@@ -320,13 +320,12 @@ class NNPlayer:
     def step(self, state, goal, clear=None):
         """Advance one output frame toward ``goal`` (x, y).
 
-        ``state`` is a mapping with ``x, y, heading_deg, motion_area, mode`` (``image`` and
-        the snippet cursor ``snippet, mirror, age`` optional: without them a new snippet is
-        chosen); returns a new dict with all these keys. ``clear(x, y, heading, frames, image=None, keep=0.0)``
-        (arrays that broadcast; ``frames`` from now; ``image``: database images shown, default the one shown now;
-        ``keep``: the share of the tank's margin kept, 1 choosing a snippet, 0 only not touching) says where the
-        fish keeps clear of the other fish of a tank: snippets are chosen as for the legal area, and a next frame
-        that is not clear is replaced (:func:`fishflow.core.nnroom.clear_frame`)."""
+        ``state`` is a mapping with ``x, y, heading_deg, motion_area, mode`` (``image`` and the snippet cursor
+        ``snippet, mirror, age`` optional: without them a new snippet is chosen); returns a new dict with all these
+        keys. ``clear(x, y, heading, frames, image=None, keep=0.0)`` (arrays that broadcast; ``frames`` from now;
+        ``image``: database images shown, default the one shown now; ``keep``: the share of the tank's margin
+        kept, 1 choosing a snippet, 0 only not touching) says where the fish keeps clear of a tank's other fish:
+        snippets are chosen as for the legal area, a next frame not clear is replaced (``nnroom.clear_frame``)."""
         s = _as_state(state)
         st = self.steps
         k, sign, age = s["snippet"], s["mirror"], s["age"]
