@@ -22,37 +22,25 @@ import argparse
 import os
 import sys
 import time
-from types import SimpleNamespace
 
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from fishflow.core import aquarium as aq  # noqa: E402
 from fishflow.core import render as rd  # noqa: E402
-from fishflow.store import Store, open_array  # noqa: E402
-from fishflow.tasks.aquarium import SOURCE_INPUTS, build_tank  # noqa: E402
+from fishflow.store import Store  # noqa: E402
+from fishflow.tasks.aquarium import committed_run, make_tank  # noqa: E402
 from fishflow.tasks.world import sprite_lookup  # noqa: E402
 
 
-def load_source(store):
-    """The first source's committed inputs of the store's last ``aquarium`` run, the plate of its last
-    ``tank_render`` run, and the params the aquarium read."""
-    st = Store(store)
-    refs = {t: st.read_ref(t) for t in ("aquarium", "tank_render")}
-    if None in refs.values():
+def load_plate(store):
+    """The plate of the store's last ``tank_render`` run."""
+    st = Store(store, "e")
+    ref = st.read_ref("tank_render")
+    if ref is None:
         raise SystemExit(f"{store}: run `python -m fishflow run tank_render --flow flows/aquarium.yaml --store {store}` first")
-
-    def load(spec, array=False):
-        task, key, name = spec.split("/")
-        c = st.committed(task, key)
-        if c is None:
-            raise SystemExit(f"{store}: {task}/{key} is not committed")
-        return np.asarray(open_array(c.location(name), "r")[...]) if array else c.load(name)
-
-    inputs = refs["aquarium"]["material"]["inputs"]
-    source = {n: load(inputs[f"{n}[0]"], array=n in ("rgba", "db")) for n in SOURCE_INPUTS}
-    plate = np.asarray(load(refs["tank_render"]["material"]["inputs"]["plate"]))
-    return source, plate, refs["aquarium"]["material"]["params"]
+    task, key, name = ref["material"]["inputs"]["plate"].split("/")
+    return np.asarray(st.committed(task, key).load(name))
 
 
 def main(argv=None):
@@ -66,17 +54,13 @@ def main(argv=None):
     ap.add_argument("--quality", action="store_true")
     ap.add_argument("--margin", type=float, help="aquarium.margin (default: the one the aquarium ran with)")
     args = ap.parse_args(argv)
-    source, plate, params = load_source(args.store)
-    section = lambda name: SimpleNamespace(**{k.split(".", 1)[1]: v for k, v in params.items()  # noqa: E731
-                                              if k.startswith(name + ".")})
-    aqp, pp = section("aquarium"), section("plan")
+    sources, aqp, pp, kw = committed_run(args.store)
+    source, plate = sources[0], load_plate(args.store)
     aqp.fish, aqp.seed = args.fish, args.seed
     aqp.margin = aqp.margin if args.margin is None else args.margin
     t0 = time.perf_counter()
-    fish, wanders, body, legal = build_tank([source], aqp, pp, delta=int(params["posture.delta"]),
-                                            rotation=params["loops.max_rotation_deg"] > 0, roi=params["segment.roi"])
-    aq.place(fish, wanders, np.random.default_rng(args.seed), clearance=0.0)
-    tank = aq.Tank(fish, wanders, body, lookahead=aqp.lookahead, margin=aqp.margin)
+    tank, legal = make_tank([source], aqp, pp, **kw)
+    fish = tank.fish
     t_build = time.perf_counter() - t0
     t0 = time.perf_counter()
     play = tank.run(args.frames, events(args, legal))

@@ -214,40 +214,18 @@ def test_a_list_for_an_input_that_takes_one_is_refused(tmp_path):
         load_flow(write_flow(tmp_path, bad))
 
 
-def _tank_of_the_run(store, n, seed):
-    """``n`` fish of the first source of a finished aquarium run (its committed inputs), placed."""
-    from types import SimpleNamespace
-
-    from fishflow.store import Store, open_array
-    from fishflow.tasks.aquarium import SOURCE_INPUTS, build_tank
-
-    st = Store(store)
-    ref = st.read_ref("aquarium")["material"]
-
-    def load(name):
-        task, key, out = ref["inputs"][f"{name}[0]"].split("/")
-        c = st.committed(task, key)
-        return np.asarray(open_array(c.location(out), "r")[...]) if name in ("rgba", "db") else c.load(out)
-
-    source, p = {name: load(name) for name in SOURCE_INPUTS}, ref["params"]
-    ap, pp = (SimpleNamespace(**{k.split(".", 1)[1]: v for k, v in p.items() if k.startswith(s + ".")})
-              for s in ("aquarium", "plan"))
-    ap.fish, ap.seed = n, seed
-    fish, wanders, body, legal = build_tank([source], ap, pp, delta=int(p["posture.delta"]),
-                                            rotation=p["loops.max_rotation_deg"] > 0, roi=p["segment.roi"])
-    aq.place(fish, wanders, np.random.default_rng(seed), clearance=0.0)
-    return source, aq.Tank(fish, wanders, body, lookahead=ap.lookahead, margin=ap.margin), legal
-
-
 def test_a_crowded_tank_of_the_synthetic_fish_keeps_swimming_and_never_overlaps(aquarium_store):
     """Ten of the synthetic default's fish (87 px long) in its 640 x 480 tank with the default margin, four of
     them handed goals: over 300 frames no two overlap (sprite masks, and centroids half a body length apart),
     and none stands jammed: a fish that meets others swims round them or turns, and is never still for more
     than 3 s (a tank whose fish kept the margin by turning on the spot locked three fish in a corner)."""
-    from fishflow.tasks.aquarium import tank_quality
+    from fishflow.tasks.aquarium import committed_run, make_tank, tank_quality
 
     n, T = 10, 300
-    source, tank, (x0, y0, x1, y1) = _tank_of_the_run(aquarium_store, n, seed=0)
+    sources, ap, pp, kw = committed_run(aquarium_store)
+    source = sources[0]  # the dark fish alone
+    ap.fish, ap.seed = n, 0
+    tank, (x0, y0, x1, y1) = make_tank([source], ap, pp, **kw)
     rng = np.random.default_rng(1)
     events = [(int(t), "goal", (rng.uniform(x0, x1), rng.uniform(y0, y1)), 1) for t in np.linspace(10, 150, 4)]
     play = tank.run(T, events)

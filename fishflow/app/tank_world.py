@@ -1,7 +1,7 @@
 """The player's world for a tank (a flow with an ``aquarium`` task): each viewer gets a tank of its own fish.
 
 The sources' stored inputs of the aquarium task are loaded once; each viewer's tank is built from them as the
-task builds it (:func:`fishflow.tasks.aquarium.build_tank`), placed with a seed of its own, and played through
+task builds it (:func:`fishflow.tasks.aquarium.make_tank`), placed with a seed of its own, and played through
 :class:`~fishflow.app.tank_play.TankShow`. What the tank needs of the run is the aquarium's inputs, so
 ``fishflow play --flow flows/aquarium.yaml -S aquarium.fish=4`` plays four fish over a run of sixteen.
 """
@@ -11,12 +11,11 @@ import itertools
 
 import numpy as np
 
-from ..core import aquarium as aq
 from ..core import graph as gr
 from ..engine.run import plan as engine_plan
 from ..errors import FishflowError
 from ..store import open_array
-from ..tasks.aquarium import SOURCE_INPUTS, build_tank
+from ..tasks.aquarium import SOURCE_INPUTS, make_tank
 from ..tasks.world import sprite_lookup
 from .player import World
 from .tank_play import TankShow
@@ -89,7 +88,7 @@ def tank_world(sources, plate, ap, pp, *, delta, rotation, roi=None, feed_k=3):
         Each source's inputs of the aquarium task (``SOURCE_INPUTS``; ``rgba`` and ``db`` as arrays).
     plate : ndarray (H, W, 3) uint8
     ap, pp : params sections ``aquarium`` and ``plan`` (or objects with their attributes)
-    delta, rotation, roi : as :func:`fishflow.tasks.aquarium.build_tank` takes them
+    delta, rotation, roi : as :func:`fishflow.tasks.aquarium.make_tank` takes them
     feed_k : int
         Fish a feed draws.
     """
@@ -97,14 +96,9 @@ def tank_world(sources, plate, ap, pp, *, delta, rotation, roi=None, feed_k=3):
     first, shared = {}, {}  # shared: each source's graph, index and body discs, for every viewer's tank
 
     def build(seed):
-        fish, wanders, body, legal = build_tank(sources, _Seeded(ap, seed), pp, delta=delta, rotation=rotation,
-                                                roi=roi, shared=shared)
-        try:
-            aq.place(fish, wanders, np.random.default_rng(seed), clearance=0.0)  # as the aquarium task places them
-        except ValueError as e:
-            raise FishflowError(f"aquarium.fish: {e}") from None
-        tank = aq.Tank(fish, wanders, body, lookahead=ap.lookahead, margin=ap.margin)
-        return TankShow(tank, [f"{f.source}/" for f in fish], feed_k=feed_k), body, legal
+        tank, legal = make_tank(sources, _Seeded(ap, seed), pp, delta=delta, rotation=rotation, roi=roi,
+                                shared=shared)
+        return TankShow(tank, [f"{f.source}/" for f in tank.fish], feed_k=feed_k), tank.body, legal
 
     def make_planner():
         return first.pop("show", None) or build(next(seeds))[0]

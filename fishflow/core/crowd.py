@@ -111,6 +111,11 @@ class Crowd:
         (:meth:`blocked`)."""
         self.room = self.now()
 
+    def _need(self, a, b, keep):
+        """How far below ``keep`` px the room between fish ``a`` and ``b`` (column) may fall: none, or, for two
+        already nearer, down to where they are now."""
+        return np.minimum(self.room[a, b] - keep, 0.0)[:, None] - 1e-6
+
     def snapshot(self):
         """Where every fish is as a frame starts to be played."""
         poses = [f.pose() for f in self.fish]
@@ -134,7 +139,7 @@ class Crowd:
         played need only not touch."""
         others = self.others[i]
         margin = (0.0 if now else self.margin) if keep is None else float(keep)
-        need = np.minimum(self.room[i, others] - margin, 0.0)[:, None] - 1e-6
+        need = self._need(i, others, margin)
         if now:
             P, W, R = self.S[0][others][:, None], self.S[1][others], self.S[2][others]
             at = lambda A, o, m: A[o]  # noqa: E731
@@ -248,7 +253,7 @@ class Crowd:
         (0: never)."""
         d = np.hypot(*np.moveaxis(self.P[a] - self.P[b], -1, 0))
         room = np.minimum(disc_gaps(self.W[a], self.R[a], self.W[b], self.R[b]), d - self.half[a, b][:, None])
-        bad = room - self.margin < np.minimum(self.room[a, b] - self.margin, 0.0)[:, None] - 1e-6
+        bad = room - self.margin < self._need(a, b, self.margin)
         return np.where(bad.any(axis=1), np.argmax(bad, axis=1) + 1, 0)
 
     def steer(self, i):

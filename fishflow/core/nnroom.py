@@ -82,9 +82,17 @@ def clear_frame(player, s, frame, legal, clear, goal):
     touching = [(x, y, heading, 0, 0.0)] if legal else []
     tries = swims(1.0) + swims(0.5) + spins(way, 0.0) + touching + spins(-way, 0.0)
     # the tries of one room at once (one look at the others), the rooms in turn: the first try that fits wins
+    shows = {}  # bin -> the images a fish turned to it may show, found once (the rooms try the same headings)
+
+    def shown_in(heading):
+        b = int(orientation_bin(heading))
+        if b not in shows:
+            shows[b] = np.unique(np.r_[image, s["image"], _bin_images(player, b)])
+        return shows[b]
+
     for room in dict.fromkeys(t[4] for t in tries):
         group = [t for t in tries if t[4] == room]
-        images = [np.unique(np.r_[image, s["image"], _bin_images(player, int(orientation_bin(t[2])))]) for t in group]
+        images = [shown_in(t[2]) for t in group]
         of = np.repeat(np.arange(len(group)), [len(m) for m in images])
         tx, ty, th = (np.array([t[c] for t in group], float)[of] for c in range(3))
         shown = np.concatenate(images)

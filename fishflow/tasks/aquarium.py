@@ -98,6 +98,49 @@ def build_tank(sources, ap, pp, *, delta, rotation, roi=None, shared=None):
     return fish, wanders, np.array(body), legal
 
 
+def make_tank(sources, ap, pp, *, delta, rotation, roi=None, shared=None):
+    """The tank the aquarium task plays: the sources' fish (:func:`build_tank`) placed at their starts with the
+    seed ``ap.seed``, kept apart with ``ap.lookahead`` and ``ap.margin``. Returns ``(tank, legal)``."""
+    fish, wanders, body, legal = build_tank(sources, ap, pp, delta=delta, rotation=rotation, roi=roi, shared=shared)
+    try:
+        aq.place(fish, wanders, np.random.default_rng(ap.seed), clearance=0.0)
+    except ValueError as e:
+        raise FishflowError(f"aquarium.fish: {e}") from None
+    return aq.Tank(fish, wanders, body, lookahead=ap.lookahead, margin=ap.margin), legal
+
+
+def committed_run(store):
+    """What the last ``aquarium`` run of ``store`` (a store, or its path or URL) ran on, to
+    play its tank again: each source's committed inputs (``SOURCE_INPUTS``; ``rgba`` and ``db`` as arrays),
+    its params sections ``aquarium`` and ``plan`` (objects a caller may change), and the keyword arguments
+    of :func:`make_tank` (``delta``, ``rotation``, ``roi``)."""
+    from types import SimpleNamespace
+
+    from ..store import BaseStore, open_store
+
+    st = store if isinstance(store, BaseStore) else open_store(str(store), "e")  # it only reads
+    ref = st.read_ref("aquarium")
+    if ref is None:
+        raise FishflowError(f"{st.url_root}: no aquarium run; run 'fishflow run aquarium --flow flows/aquarium.yaml' "
+                            "first")
+    inputs, params = ref["material"]["inputs"], ref["material"]["params"]
+
+    def load(name, spec):
+        task_id, key, out = spec.split("/")
+        c = st.committed(task_id, key)
+        if c is None:
+            raise FishflowError(f"{st.url_root}: the aquarium's input {task_id}/{key} is not committed (collected?)")
+        return np.asarray(open_array(c.location(out), "r")[...]) if name in ("rgba", "db") else c.load(out)
+
+    n = sum(name.startswith("motion[") for name in inputs)
+    sources = [{name: load(name, inputs[f"{name}[{j}]"]) for name in SOURCE_INPUTS} for j in range(n)]
+    ap, pp = (SimpleNamespace(**{k.split(".", 1)[1]: v for k, v in params.items() if k.startswith(f"{sec}.")})
+              for sec in ("aquarium", "plan"))
+    kw = dict(delta=int(params["posture.delta"]), rotation=params["loops.max_rotation_deg"] > 0,
+              roi=params["segment.roi"])
+    return sources, ap, pp, kw
+
+
 def _mask_of(play, sprites, n_fish):
     """``masks(t, i)`` for :func:`fishflow.core.aquarium.overlap_frames`: fish i's turned sprite mask in frame t
     (``sprites``: each source's :func:`~fishflow.tasks.world.sprite_lookup`)."""
@@ -141,15 +184,9 @@ def aquarium(ctx):
         raise FishflowError("aquarium: every input must list the same sources in the same order; got "
                             + ", ".join(f"{k}: {len(v)}" for k, v in lists.items()))
     sources = [{k: v[j] for k, v in lists.items()} for j in range(n.pop())]
-    fish, wanders, body, legal = build_tank(sources, ap, pp, delta=ctx.params["posture"].delta,
-                                            rotation=ctx.params["loops"].max_rotation_deg > 0,
-                                            roi=ctx.params["segment"].roi)
-    rng = np.random.default_rng(ap.seed)
-    try:
-        aq.place(fish, wanders, rng, clearance=0.0)
-    except ValueError as e:
-        raise FishflowError(f"aquarium.fish: {e}") from None
-    tank = aq.Tank(fish, wanders, body, lookahead=ap.lookahead, margin=ap.margin)
+    tank, legal = make_tank(sources, ap, pp, delta=ctx.params["posture"].delta,
+                            rotation=ctx.params["loops"].max_rotation_deg > 0, roi=ctx.params["segment"].roi)
+    fish, body = tank.fish, tank.body
     play = tank.run(ap.frames, _events(ap, legal, ap.frames))
     N = len(fish)
     play["source"] = np.array([fish[i].source for i in play["fish"]], np.int64)
