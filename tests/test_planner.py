@@ -192,20 +192,27 @@ def check_reach(G, planner, sources, cost_bound):
     for source in sources:
         s = ix.vid[source]
         R = search.reach(s)
-        lo, hi = search._way_boxes(R, np.zeros(2), 0.0)
+        x0, y0, x1, y1 = search.legal
+        origins = np.array([[x0, y0], [(x0 + x1) / 2, (y0 + y1) / 2], [x1, (y0 + y1) / 2]])
+        v_all = np.array([ix.vid[n] for n in ix.names if n in G and np.isfinite(R["dist"][ix.vid[n]])])
+        legal = np.array([search._way_legal(R, o, 0.0, v_all) for o in origins])
+        seen = set()
         ref = nx.single_source_dijkstra_path_length(video, source, cutoff=cost_bound, weight="cost")
         got = {ix.names[i]: R["dist"][i] for i in np.flatnonzero(np.isfinite(R["dist"]))}
         assert set(got) == set(ref) and 10 < len(got) < len(ix.names)
         assert all(got[n] == pytest.approx(ref[n]) for n in ref)
-        for n in ref:  # offsets, rotations, frames and bounding box by walking the path edge by edge
+        for n in ref:  # offsets, rotations, frames and legality of the way by walking the path edge by edge
             path = [source] + [ix.names[i] for i in search.path(R, s, ix.vid[n])]
             xy, rot = walk(video, path)
             v = ix.vid[n]
             assert R["steps"][v] == len(path) - 1
             np.testing.assert_allclose(R["off"][v], xy[-1], atol=1e-9)
             np.testing.assert_allclose(R["phi"][v], rot[-1], atol=1e-9)
-            np.testing.assert_allclose(lo[v], xy.min(0), atol=1e-9)
-            np.testing.assert_allclose(hi[v], xy.max(0), atol=1e-9)
+            at = int(np.flatnonzero(v_all == v)[0])
+            for o, got_legal in zip(origins, legal[:, at]):
+                assert got_legal == search.inside(o + xy).all()
+                seen.add(bool(got_legal))
+        assert seen == {True, False}  # ways that stay in the legal area and ways that leave it
 
 
 def test_reach_matches_networkx_and_a_walk_of_the_path():

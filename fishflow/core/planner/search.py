@@ -111,11 +111,25 @@ class Search:
             off = off[anc] + turn_vectors(off, phi[anc])
             phi, steps, swum = phi[anc] + phi, steps + steps[anc], swum + swum[anc]
             anc = anc[anc]
-        out = {"dist": dist, "pred": pred, "par": par, "off": off, "phi": phi, "steps": steps, "swum": swum}
+        # the search tree alone (its nodes and each one's parent among them), which the climbs fold over
+        tree = np.flatnonzero(np.isfinite(dist))
+        where = np.full(ix.n, -1)
+        where[tree] = np.arange(len(tree))
+        out = {"dist": dist, "pred": pred, "par": par, "off": off, "phi": phi, "steps": steps, "swum": swum,
+               "tree": tree, "tree_par": where[par[tree]], "at": where}
         self._cache[s] = out
         if len(self._cache) > self._cache_size:
             self._cache.popitem(last=False)
         return out
+
+    def _scored(self):
+        """The segment lengths scored: every ``stride`` frames, the horizon, and every frame up to ``dense``."""
+        key = (self.stride, self.dense)
+        if getattr(self, "_ks", (None,))[0] != key:
+            h = self.ix.horizon
+            self._ks = key, np.unique(np.concatenate([np.arange(0, h + 1, self.stride), [h],
+                                                      np.arange(min(self.dense, h) + 1)]))
+        return self._ks[1]
 
     def path(self, R, s, v):
         """Video node indices of the way from ``s`` to ``v`` (excluding ``s``)."""
@@ -125,10 +139,11 @@ class Search:
             v = int(R["pred"][v])
         return path[::-1]
 
-    def _way_boxes(self, R, xy, theta):
-        """World bounding box of the way to every node (the fish's positions along it)."""
-        pts = xy + turn_vectors(R["off"], theta)
-        return _climb(R["par"], pts, np.minimum), _climb(R["par"], pts, np.maximum)
+    def _way_legal(self, R, xy, theta, v):
+        """Whether the way to each of nodes ``v`` (reached) keeps the fish legal at every frame of it."""
+        t = R["tree"]
+        ok = _climb(R["tree_par"], self.inside(xy + turn_vectors(R["off"][t], theta)), np.minimum)
+        return ok[R["at"][v]]
 
     def video_plan(self, s, xy, theta, goal, pace=None, avoid=None, soft=False):
         """Video node indices to play after ``s`` toward ``goal`` (None: anywhere legal), or (None, reason).
@@ -148,20 +163,28 @@ class Search:
         xy = np.asarray(xy, float)
         rows = np.flatnonzero(np.isfinite(R["dist"][ix.entries]))
         idx = ix.entries[rows]
-        rel, valid, calm, swum = (a[rows] for a in ix.segments)
-        if s not in idx:
-            one = ix.segments_from(np.array([s]))
-            idx = np.append(idx, s)
-            rel, valid, calm, swum = (np.concatenate([a, b]) for a, b in zip((rel, valid, calm, swum), one))
-        lo, hi = self._way_boxes(R, xy, theta)
-        base = xy + turn_vectors(R["off"][idx], theta)  # fish position at each entry
-        seg = turn_vectors(rel, (theta + R["phi"][idx])[:, None])  # segments in the world
-        path_ok = self.inside(lo[idx]) & self.inside(hi[idx])
-        legal = path_ok[:, None] & np.minimum.accumulate(self.inside(base[:, None, :] + seg), axis=1)
         # lengths are scored every few frames (the plan is cut at the goal anyway), legality at every frame
-        ks = np.unique(np.concatenate([np.arange(0, ix.horizon + 1, self.stride), [ix.horizon],
-                                       np.arange(min(self.dense, ix.horizon) + 1)]))
-        seg, valid, calm, legal, swum = seg[:, ks], valid[:, ks], calm[:, ks], legal[:, ks], swum[:, ks]
+        ks = self._scored()
+        if s in idx:
+            segs, rel = ix.segments, ix.segments[0][rows]
+        else:
+            segs = [np.concatenate([a[rows], b]) for a, b in zip(ix.segments, ix.segments_from(np.array([s])))]
+            idx, rows, rel = np.append(idx, s), np.arange(len(rows) + 1), segs[0]
+        valid, calm, swum = (a[rows[:, None], ks] for a in segs[1:])
+        base = xy + turn_vectors(R["off"][idx], theta)  # fish position at each entry
+        turn = (theta + R["phi"][idx])[:, None]
+        seg = turn_vectors(rel[:, ks], turn)  # segments in the world, at the scored frames
+
+        def legal_of(ok):
+            """Whether each candidate stays legal at every frame up to it (only the entries with one in ``ok``)."""
+            out = np.zeros(ok.shape, bool)
+            e = np.flatnonzero(ok.any(axis=1))
+            e = e[self._way_legal(R, xy, theta, idx[e])]
+            out_of = ~self.inside(base[e, None, :] + turn_vectors(rel[e], turn[e]))
+            first_out = np.where(out_of.any(axis=1), np.argmax(out_of, axis=1), ix.horizon + 1)
+            out[e] = ks[None, :] < first_out[:, None]
+            return out
+
         frames = R["steps"][idx][:, None] + ks[None, :]
         ok = valid & (frames <= ix.horizon) & (ks > 0)[None, :]
         free = goal is None
@@ -172,7 +195,7 @@ class Search:
         rem = np.maximum(np.hypot(disp[..., 0] - to_goal[0], disp[..., 1] - to_goal[1]) - self.body_length, 0.0)
         progress = d0 - rem
         if free:
-            ok &= legal
+            ok &= legal_of(ok)
             if not ok.any():
                 return None, "no legal segment within the cost bound"
         else:
@@ -189,7 +212,7 @@ class Search:
             ok &= calm
             if not ok.any():
                 return None, "every segment toward the goal turns the fish around"
-            ok &= legal
+            ok &= legal_of(ok)
             if not ok.any():
                 return None, "it would leave the legal area"
             # fast enough, or no slower than the network would be after turning toward the goal
@@ -215,7 +238,9 @@ class Search:
                 node = np.minimum(idx[e] + ks[k], ix.run_end[idx[e]])
                 heading = np.mod(ix.heading[node] + theta + R["phi"][idx[e]], 360.0)
                 met_seg[e, k] = np.where(avoid(frames[e, k], xy + disp[e, k], heading, node), np.inf, frames[e, k])
-            first = np.minimum(_climb(R["par"], met, np.minimum)[idx][:, None], np.minimum.accumulate(met_seg, axis=1))
+            t = R["tree"]
+            met_way = _climb(R["tree_par"], met[t], np.minimum)[R["at"][idx]]
+            first = np.minimum(met_way[:, None], np.minimum.accumulate(met_seg, axis=1))
             clear = ok & np.isinf(first)
             if clear.any():
                 ok = clear
@@ -256,8 +281,8 @@ class Search:
         xy = np.asarray(xy, float)
         if len(ix.gw_v):
             v = ix.gw_v
-            lo, hi = self._way_boxes(R, xy, theta)
-            ok = np.isfinite(R["dist"][v]) & self.inside(lo[v]) & self.inside(hi[v])
+            ok = np.isfinite(R["dist"][v])
+            ok[ok] = self._way_legal(R, xy, theta, v[ok])
             if ok.any():
                 target = self.centre() if goal is None else goal
                 rest = np.hypot(*(xy + turn_vectors(R["off"][v], theta) - target).T)
