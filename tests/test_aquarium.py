@@ -217,8 +217,10 @@ def test_a_list_for_an_input_that_takes_one_is_refused(tmp_path):
 def test_a_crowded_tank_of_the_synthetic_fish_keeps_swimming_and_never_overlaps(aquarium_store):
     """Ten of the synthetic default's fish (87 px long) in its 640 x 480 tank with the default margin, four of
     them handed goals: over 300 frames no two overlap (sprite masks, and centroids half a body length apart),
-    and none stands jammed: a fish that meets others swims round them or turns, and is never still for more
-    than 3 s (a tank whose fish kept the margin by turning on the spot locked three fish in a corner)."""
+    and none stands jammed: a fish that meets others swims round them, turns about its head or tail, or drifts
+    off, and is never still for more than half a second (a tank whose fish kept the margin by turning on the
+    spot locked three fish in a corner; one whose fish turned on the spot when nothing else fitted stood them
+    still in 17% of their frames, up to 20 on end)."""
     from fishflow.tasks.aquarium import committed_run, make_tank, tank_quality
 
     n, T = 10, 300
@@ -240,5 +242,5 @@ def test_a_crowded_tank_of_the_synthetic_fish_keeps_swimming_and_never_overlaps(
         run = np.where(row, run + 1, 0)
         longest = np.maximum(longest, run)
     fps = float(source["info"]["fps"])
-    assert longest.max() <= 3 * fps, f"fish {int(np.argmax(longest))} stood still {int(longest.max())} frames on end"
-    assert still.mean() < 0.25, f"the fish stood still in {still.mean():.0%} of their frames"
+    assert longest.max() <= fps / 2, f"fish {int(np.argmax(longest))} stood still {int(longest.max())} frames on end"
+    assert still.mean() < 0.1, f"the fish stood still in {still.mean():.0%} of their frames"

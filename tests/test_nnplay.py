@@ -289,7 +289,8 @@ def test_goal_trials_scores_each_chase(trained):
 @pytest.mark.parametrize("side", [-1.0, 1.0])
 def test_a_fish_pinned_facing_a_wall_beside_another_comes_free(trained, side):
     """In a tank (``clear`` given), a fish nose to the wall with another fish beside it can neither swim on nor
-    turn toward the other: it turns the other way, or slides along the wall, and swims off, not stands."""
+    turn toward the other: it turns away, about one end or on the spot, or slides along the wall, and swims off,
+    not stands."""
     player = _player(trained, seed=2)
     other = np.array([160.0 + side * 24.0, 1.0])
 
@@ -300,10 +301,12 @@ def test_a_fish_pinned_facing_a_wall_beside_another_comes_free(trained, side):
 
     state = dict(x=160.0, y=1.0, heading_deg=90.0, motion_area=100.0, mode=0)
     xy = [(state["x"], state["y"])]
-    for _ in range(60):
+    for _ in range(75):
         state = player.step(state, (160.0, 200.0), clear=clear)
         assert clear(state["x"], state["y"], state["heading_deg"], 1)
         xy.append((state["x"], state["y"]))
     moved = np.hypot(*np.diff(np.array(xy), axis=0).T) > 0
     assert moved[-10:].all(), f"stood still in {np.count_nonzero(~moved[-10:])} of the last 10 frames"
-    assert state["y"] > 15.0  # it got away from the wall, toward its goal
+    # it got off the wall and faces away from it, toward its goal (a turn about one end, hemmed in like this,
+    # goes a third of the source's turn rate a frame: it takes a while)
+    assert state["y"] > 3.0 and np.sin(np.radians(state["heading_deg"])) < -0.5, state

@@ -15,6 +15,8 @@ from .geometry import angle_diff, orientation_bin, screen_angle, unit_vector
 
 __all__ = ["clear_frame", "clear_move"]
 
+PIVOT = 1 / 3  # a turn that keeps one end in place pivots this share of a body length from the centroid
+
 
 def _bin_images(player, b):
     """The database images of the cells nearest bin ``b`` of every mode (what a fish turned to that bin may show)."""
@@ -22,6 +24,14 @@ def _bin_images(player, b):
     if key not in player._cells:
         player._cells[key] = np.unique(np.concatenate([player._cell(b, m)[1] for m in (-1, 0, 1)])).astype(np.int64)
     return player._cells[key]
+
+
+def _slow(player):
+    """The source's slow swimming (px/frame): its tenth percentile of speed while it swims."""
+    if "slow" not in player._cells:
+        v = np.asarray(player.steps["speed"], float)
+        player._cells["slow"] = float(np.percentile(v[v > 0], 10)) if (v > 0).any() else 1.0
+    return player._cells["slow"]
 
 
 def clear_move(steps, s, k, sign, clear):
@@ -42,17 +52,23 @@ def clear_frame(player, s, frame, legal, clear, goal):
     2. the same stride on a heading turned a third of, then as hard as, the source's sustained turn rate, the
        way the fish turned last (at first toward ``goal``), then the other way, keeping the margin;
     3. the move, then those strides, keeping half the margin;
-    4. a turn on the spot that way, as hard as the source turns or a third of it, only not touching;
-    5. the move that only does not touch;
-    6. a turn on the spot the other way;
-    7. else the frame ``s`` as it was (nothing it shows comes nearer).
+    4. a turn as hard as the source turns, or a third of it, that way then the other, about a point a third
+       of a body ahead of the centroid (the head stays, the tail swings), then behind it, keeping half the
+       margin;
+    5. a drift at the source's slow speed (its tenth percentile), toward ``goal`` first and then the other
+       ways round, turning a third of the rate that way or not, keeping half the margin;
+    6. the turns of 4, then the drifts of 5, only not touching;
+    7. a turn on the spot that way, only not touching; the move that only does not touch; a turn on the spot
+       the other way;
+    8. else the frame ``s`` as it was (nothing it shows comes nearer).
 
     ("Keeping" a room: that much, or from a fish already nearer, no less than now.) The source fish never
-    stood still: a fish that meets another swims round it, into half the margin if it must. A fish that
-    swims on into the margin step by step ends touching the others, where it can turn neither way; with half
-    the margin left it can still turn on the spot, and keeps turning the same way until it is free. Against a
-    wall of a rectangle the move slides along it: facing the wall with another fish beside it, a fish could
-    neither swim nor turn."""
+    stood still, and a frame on the spot is what the KS of speed counts against a tank: a fish that meets
+    another swims round it, into half the margin if it must, and where it cannot, turns about one end, as a
+    fish turns, or drifts off slowly. Turns on the spot alone lock fish in: two side by side facing a wall
+    sweep head or tail into each other whichever way they turn, and two nose to nose at the least distance
+    have no turn that does not meet; a turn about the far end, or a slow drift back or aside, frees them
+    (``docs/benchmarks.md``, the aquarium). Against a wall of a rectangle the move slides along it."""
     x, y, heading, area, mode, image = frame
     stride = math.hypot(x - s["x"], y - s["y"])
     if player.mask is None:
@@ -65,9 +81,6 @@ def clear_frame(player, s, frame, legal, clear, goal):
     def turned(w, a):
         return float(np.mod(s["heading_deg"] + w * a * player.turn_rate, 360.0))
 
-    def spins(w, keep):
-        return [(s["x"], s["y"], turned(w, a), w, keep) for a in (1.0, 1 / 3)]
-
     def swims(keep):
         out = [(x, y, heading, 0, keep)] if legal else []
         for w in (way, -way):
@@ -79,8 +92,41 @@ def clear_frame(player, s, frame, legal, clear, goal):
                     out.append((tx, ty, th, w, keep))
         return out
 
+    def spins(w, keep):
+        return [(s["x"], s["y"], turned(w, a), w, keep) for a in (1.0, 1 / 3)]
+
+    def pivots(keep):
+        # a turn about a point a third of a body ahead of the centroid (the head stays where it is, the tail
+        # swings), then behind it: a fish beside another turns away from it without its tail (or head)
+        # sweeping into it, as a turn on the spot would; the centroid moves by p * (u(h) - u(h'))
+        out = []
+        u0 = unit_vector(s["heading_deg"])
+        for w in (way, -way):
+            for a in (1.0, 1 / 3):
+                th = turned(w, a)
+                u1 = unit_vector(th)
+                for p in (PIVOT * player.body_length, -PIVOT * player.body_length):
+                    tx, ty = s["x"] + p * (u0[0] - u1[0]), s["y"] + p * (u0[1] - u1[1])
+                    if player.is_legal(tx, ty):
+                        out.append((tx, ty, th, w, keep))
+        return out
+
+    def slips(keep):
+        # a slow drift (the source's slow swimming) toward the steer point first, then the other ways round,
+        # as the fish turns a little or not: what frees a fish hemmed in beside a wall or another fish
+        aim = float(screen_angle(goal[0] - s["x"], goal[1] - s["y"]))
+        out = []
+        for d in sorted(np.arange(0.0, 360.0, 45.0), key=lambda d: abs(angle_diff(d, aim))):
+            ux, uy = unit_vector(d)
+            tx, ty = s["x"] + slow * ux, s["y"] + slow * uy
+            if player.is_legal(tx, ty):
+                out += [(tx, ty, turned(way, 1 / 3), way, keep), (tx, ty, s["heading_deg"], 0, keep)]
+        return out
+
+    slow = _slow(player)
     touching = [(x, y, heading, 0, 0.0)] if legal else []
-    tries = swims(1.0) + swims(0.5) + spins(way, 0.0) + touching + spins(-way, 0.0)
+    tries = (swims(1.0) + swims(0.5) + pivots(0.5) + slips(0.5) + pivots(0.0) + slips(0.0) + spins(way, 0.0)
+             + touching + spins(-way, 0.0))
     # the tries of one room at once (one look at the others), the rooms in turn: the first try that fits wins
     shows = {}  # bin -> the images a fish turned to it may show, found once (the rooms try the same headings)
 
