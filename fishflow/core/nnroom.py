@@ -26,6 +26,14 @@ def _bin_images(player, b):
     return player._cells[key]
 
 
+_NONE = (np.zeros(0),) * 4
+
+
+def _join(*parts):
+    """Tries (x, y, heading, way: arrays) one after another."""
+    return tuple(np.concatenate([p[c] for p in parts]) for c in range(4))
+
+
 def _slow(player):
     """The source's slow swimming (px/frame): its tenth percentile of speed while it swims."""
     if "slow" not in player._cells:
@@ -77,57 +85,56 @@ def clear_frame(player, s, frame, legal, clear, goal):
         legal = legal or (x, y) != (s["x"], s["y"])
     toward = angle_diff(screen_angle(goal[0] - s["x"], goal[1] - s["y"]), s["heading_deg"])
     way = s["spin"] or (1 if toward >= 0 else -1)
+    sx, sy, h0 = s["x"], s["y"], s["heading_deg"]
 
-    def turned(w, a):
-        return float(np.mod(s["heading_deg"] + w * a * player.turn_rate, 360.0))
+    def turned(w, a):  # headings turned by a share ``a`` of the turn rate, the way ``w`` (arrays)
+        return np.mod(h0 + np.asarray(w, float) * np.asarray(a, float) * player.turn_rate, 360.0)
 
-    def swims(keep):
-        out = [(x, y, heading, 0, keep)] if legal else []
-        for w in (way, -way):
-            for a in (1 / 3, 1.0):
-                th = turned(w, a)
-                ux, uy = unit_vector(th)
-                tx, ty = s["x"] + stride * ux, s["y"] + stride * uy
-                if stride > 0 and player.is_legal(tx, ty):
-                    out.append((tx, ty, th, w, keep))
-        return out
+    def legal_only(tx, ty, th, w):
+        ok = player.legal_points(tx, ty)
+        return tx[ok], ty[ok], th[ok], w[ok]
 
-    def spins(w, keep):
-        return [(s["x"], s["y"], turned(w, a), w, keep) for a in (1.0, 1 / 3)]
+    def moves():  # the move (if legal), then the strides turned that way (a third, all), then the other way
+        w, a = np.array([way, way, -way, -way], float), np.array([1 / 3, 1.0, 1 / 3, 1.0])
+        th = turned(w, a)
+        r = np.radians(th)
+        strides = legal_only(sx + stride * np.cos(r), sy - stride * np.sin(r), th, w) if stride > 0 else _NONE
+        return _join([np.array([x]), np.array([y]), np.array([heading]), np.zeros(1)] if legal else _NONE, strides)
 
-    def pivots(keep):
+    def pivots():
         # a turn about a point a third of a body ahead of the centroid (the head stays where it is, the tail
         # swings), then behind it: a fish beside another turns away from it without its tail (or head)
         # sweeping into it, as a turn on the spot would; the centroid moves by p * (u(h) - u(h'))
-        out = []
-        u0 = unit_vector(s["heading_deg"])
-        for w in (way, -way):
-            for a in (1.0, 1 / 3):
-                th = turned(w, a)
-                u1 = unit_vector(th)
-                for p in (PIVOT * player.body_length, -PIVOT * player.body_length):
-                    tx, ty = s["x"] + p * (u0[0] - u1[0]), s["y"] + p * (u0[1] - u1[1])
-                    if player.is_legal(tx, ty):
-                        out.append((tx, ty, th, w, keep))
-        return out
+        w = np.repeat([way, -way], 4).astype(float)
+        th = turned(w, np.tile(np.repeat([1.0, 1 / 3], 2), 2))
+        p = np.tile([PIVOT, -PIVOT], 4) * player.body_length
+        r0, r = math.radians(h0), np.radians(th)
+        return legal_only(sx + p * (math.cos(r0) - np.cos(r)), sy - p * (math.sin(r0) - np.sin(r)), th, w)
 
-    def slips(keep):
+    def slips():
         # a slow drift (the source's slow swimming) toward the steer point first, then the other ways round,
         # as the fish turns a little or not: what frees a fish hemmed in beside a wall or another fish
-        aim = float(screen_angle(goal[0] - s["x"], goal[1] - s["y"]))
-        out = []
-        for d in sorted(np.arange(0.0, 360.0, 45.0), key=lambda d: abs(angle_diff(d, aim))):
-            ux, uy = unit_vector(d)
-            tx, ty = s["x"] + slow * ux, s["y"] + slow * uy
-            if player.is_legal(tx, ty):
-                out += [(tx, ty, turned(way, 1 / 3), way, keep), (tx, ty, s["heading_deg"], 0, keep)]
-        return out
+        d = np.arange(0.0, 360.0, 45.0)
+        d = d[np.argsort(np.abs(angle_diff(d, screen_angle(goal[0] - sx, goal[1] - sy))), kind="stable")]
+        r = np.radians(np.repeat(d, 2))
+        w = np.tile([float(way), 0.0], len(d))
+        th = np.where(w != 0, turned(way, 1 / 3), h0)
+        return legal_only(sx + slow * np.cos(r), sy - slow * np.sin(r), th, w)
+
+    def spins(w):
+        th = turned([w, w], [1.0, 1 / 3])
+        return np.full(2, sx), np.full(2, sy), th, np.full(2, float(w))
 
     slow = _slow(player)
-    touching = [(x, y, heading, 0, 0.0)] if legal else []
-    tries = (swims(1.0) + swims(0.5) + pivots(0.5) + slips(0.5) + pivots(0.0) + slips(0.0) + spins(way, 0.0)
-             + touching + spins(-way, 0.0))
-    # the tries of one room at once (one look at the others), the rooms in turn: the first try that fits wins
+    touching = [np.array([x]), np.array([y]), np.array([heading]), np.zeros(1)] if legal else _NONE
+    # each room's tries are built when the rooms before it had none that fits (the pivots and drifts once)
+    once = {}
+
+    def cached(f):
+        return once.setdefault(f, f())
+
+    rooms = ((1.0, lambda: [moves()]), (0.5, lambda: [moves(), cached(pivots), cached(slips)]),
+             (0.0, lambda: [cached(pivots), cached(slips), spins(way), touching, spins(-way)]))
     shows = {}  # bin -> the images a fish turned to it may show, found once (the rooms try the same headings)
 
     def shown_in(heading):
@@ -136,14 +143,17 @@ def clear_frame(player, s, frame, legal, clear, goal):
             shows[b] = np.unique(np.r_[image, s["image"], _bin_images(player, b)])
         return shows[b]
 
-    for room in dict.fromkeys(t[4] for t in tries):
-        group = [t for t in tries if t[4] == room]
-        images = [shown_in(t[2]) for t in group]
-        of = np.repeat(np.arange(len(group)), [len(m) for m in images])
-        tx, ty, th = (np.array([t[c] for t in group], float)[of] for c in range(3))
+    # the tries of one room at once (one look at the others), the rooms in turn: the first try that fits wins
+    for room, build in rooms:
+        gx, gy, gh, gw = _join(*build())
+        if not len(gx):
+            continue
+        images = [shown_in(t) for t in gh]
+        of = np.repeat(np.arange(len(gx)), [len(m) for m in images])
+        tx, ty, th = gx[of], gy[of], gh[of]
         shown = np.concatenate(images)
-        fits = np.asarray(clear(tx, ty, th, 1, image=shown, keep=float(room)), bool)
+        fits = np.asarray(clear(tx, ty, th, 1, image=shown, keep=room), bool)
         if fits.any():
             k = int(np.argmax(fits))
-            return (float(tx[k]), float(ty[k]), float(th[k]), area, mode, int(shown[k])), group[of[k]][3]
+            return (float(tx[k]), float(ty[k]), float(th[k]), area, mode, int(shown[k])), int(gw[of[k]])
     return (s["x"], s["y"], s["heading_deg"], s["motion_area"], s["mode"], s["image"]), way
