@@ -12,9 +12,10 @@ same positions: copy the plate and alpha-blend N sprites, the least any renderer
 With ``--goals G --feeds K``, G random goals (handed to the nearest fish) and K feeds (of 3 fish each) are given
 at evenly spaced frames, as ``aquarium.random_goals`` does; ``--quality`` then prints what the play is worth:
 frames in which two fish overlap (their body discs meet or their centroids are nearer than half a body length,
-and their sprite masks meet or their centroids are that near), goals reached, each fish's KS of per-frame
-speed and |turn rate| against the source's, video share, and how far the tank's occupancy lies from the source
-fish's (total variation distance of 8 x 6 cell histograms over the tank, the source's mapped onto it).
+and their sprite masks meet or their centroids are that near), goals reached, the share of frames in which a fish
+did not move and its longest run of them, each fish's KS of per-frame speed and |turn rate| against the source's,
+video share, and how far the tank's occupancy lies from the source fish's (total variation distance of 8 x 6 cell
+histograms over the tank, the source's mapped onto it).
 """
 from __future__ import annotations
 
@@ -135,6 +136,12 @@ def quality(tank, play, source, legal):
     print(f"overlap frames: {by_body} by body discs / centroids, {by_mask} by sprite masks / centroids (of {T}); "
           f"least room {room.min():.1f} px")
     print(f"goals reached {reached} of {len(tank.goals)}")
+    still = np.all(np.diff(xy, axis=0) == 0, axis=-1)  # (T - 1, n): frames a fish did not move
+    run, longest = np.zeros(n, np.int64), np.zeros(n, np.int64)
+    for row in still:
+        run = np.where(row, run + 1, 0)
+        longest = np.maximum(longest, run)
+    print(f"still frames {still.mean():.3f} of all; longest still {int(longest.max())} frames on end")
     print(f"KS speed max {ks_s.max():.3f} median {np.median(ks_s):.3f}; KS |turn rate| max {ks_t.max():.3f} "
           f"median {np.median(ks_t):.3f}; fish over 0.2: {int(np.sum((ks_s > 0.2) | (ks_t > 0.2)))}")
     print(f"video share {np.mean(np.asarray(play['mode']) == 'video'):.3f}; occupancy vs the source's: total "
