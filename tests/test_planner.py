@@ -6,6 +6,7 @@ from fishflow.core.gateways import find_gateways
 from fishflow.core.geometry import angle_diff, orientation_bin, quadrant, screen_angle, unit_vector
 from fishflow.core.graph import build_graph, largest_scc
 from fishflow.core.planner import PLAY_COLUMNS, HybridPlanner
+from fishflow.core.planner.search import way_legal
 
 SPEED = 3.0
 
@@ -195,7 +196,7 @@ def check_reach(G, planner, sources, cost_bound):
         x0, y0, x1, y1 = search.legal
         origins = np.array([[x0, y0], [(x0 + x1) / 2, (y0 + y1) / 2], [x1, (y0 + y1) / 2]])
         v_all = np.array([ix.vid[n] for n in ix.names if n in G and np.isfinite(R["dist"][ix.vid[n]])])
-        legal = np.array([search._way_legal(R, o, 0.0, v_all) for o in origins])
+        legal = np.array([way_legal(R, search.inside, o, 0.0, v_all) for o in origins])
         seen = set()
         ref = nx.single_source_dijkstra_path_length(video, source, cutoff=cost_bound, weight="cost")
         got = {ix.names[i]: R["dist"][i] for i in np.flatnonzero(np.isfinite(R["dist"]))}

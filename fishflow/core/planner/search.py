@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from collections import OrderedDict
+from functools import lru_cache
 
 import numpy as np
 
@@ -23,6 +24,39 @@ def _climb(par, values, fold):
         if np.array_equal(anc, par[anc]):
             return out
         anc = anc[anc]
+
+
+@lru_cache(maxsize=None)
+def scored_lengths(horizon, stride, dense):
+    """The segment lengths scored: every ``stride`` frames, the horizon, and every frame up to ``dense``."""
+    return np.unique(np.concatenate([np.arange(0, horizon + 1, stride), [horizon], np.arange(min(dense, horizon) + 1)]))
+
+
+def way_legal(R, inside, xy, theta, v):
+    """Whether the way of search ``R`` (:meth:`Search.reach`) to each of nodes ``v`` (reached) keeps the fish,
+    at ``xy`` with rotation ``theta`` where it starts, ``inside`` the legal area at every frame of it."""
+    ok = _climb(R["tree_par"], inside(xy + turn_vectors(R["off"][R["tree"]], theta)), np.minimum)
+    return ok[R["at"][v]]
+
+
+def first_meeting(ix, R, avoid, xy, theta, idx, ks, frames, disp, ok, dense):
+    """For :meth:`Search.video_plan`'s candidates (entry ``idx``, scored length ``ks``; ``frames`` from now and
+    ``disp`` from ``xy`` at each), the first frame that meets what ``avoid`` keeps clear of (inf: none): on the
+    way to the entry (every node of the search tree, then its ancestors), then along the segment. Only the
+    frames that decide are looked at: up to ``dense`` when set, of the entries with a candidate left in ``ok``."""
+    reached = np.flatnonzero(np.isfinite(R["dist"]) & ((R["steps"] <= dense) | (dense <= 0)))
+    met = np.full(ix.n, np.inf)
+    met[reached] = np.where(avoid(R["steps"][reached], xy + turn_vectors(R["off"][reached], theta),
+                                  np.mod(ix.heading[reached] + theta + R["phi"][reached], 360.0),
+                                  reached), np.inf, R["steps"][reached])
+    met_seg = np.full(frames.shape, np.inf)
+    e, k = np.nonzero(ok.any(axis=1)[:, None] & ((frames <= dense) | (dense <= 0)))
+    if len(e):
+        node = np.minimum(idx[e] + ks[k], ix.run_end[idx[e]])
+        heading = np.mod(ix.heading[node] + theta + R["phi"][idx[e]], 360.0)
+        met_seg[e, k] = np.where(avoid(frames[e, k], xy + disp[e, k], heading, node), np.inf, frames[e, k])
+    met_way = _climb(R["tree_par"], met[R["tree"]], np.minimum)[R["at"][idx]]
+    return np.minimum(met_way[:, None], np.minimum.accumulate(met_seg, axis=1))
 
 
 class Search:
@@ -122,15 +156,6 @@ class Search:
             self._cache.popitem(last=False)
         return out
 
-    def _scored(self):
-        """The segment lengths scored: every ``stride`` frames, the horizon, and every frame up to ``dense``."""
-        key = (self.stride, self.dense)
-        if getattr(self, "_ks", (None,))[0] != key:
-            h = self.ix.horizon
-            self._ks = key, np.unique(np.concatenate([np.arange(0, h + 1, self.stride), [h],
-                                                      np.arange(min(self.dense, h) + 1)]))
-        return self._ks[1]
-
     def path(self, R, s, v):
         """Video node indices of the way from ``s`` to ``v`` (excluding ``s``)."""
         path = []
@@ -138,12 +163,6 @@ class Search:
             path.append(v)
             v = int(R["pred"][v])
         return path[::-1]
-
-    def _way_legal(self, R, xy, theta, v):
-        """Whether the way to each of nodes ``v`` (reached) keeps the fish legal at every frame of it."""
-        t = R["tree"]
-        ok = _climb(R["tree_par"], self.inside(xy + turn_vectors(R["off"][t], theta)), np.minimum)
-        return ok[R["at"][v]]
 
     def video_plan(self, s, xy, theta, goal, pace=None, avoid=None, soft=False):
         """Video node indices to play after ``s`` toward ``goal`` (None: anywhere legal), or (None, reason).
@@ -164,7 +183,7 @@ class Search:
         rows = np.flatnonzero(np.isfinite(R["dist"][ix.entries]))
         idx = ix.entries[rows]
         # lengths are scored every few frames (the plan is cut at the goal anyway), legality at every frame
-        ks = self._scored()
+        ks = scored_lengths(ix.horizon, self.stride, self.dense)
         if s in idx:
             segs, rel = ix.segments, ix.segments[0][rows]
         else:
@@ -179,7 +198,7 @@ class Search:
             """Whether each candidate stays legal at every frame up to it (only the entries with one in ``ok``)."""
             out = np.zeros(ok.shape, bool)
             e = np.flatnonzero(ok.any(axis=1))
-            e = e[self._way_legal(R, xy, theta, idx[e])]
+            e = e[way_legal(R, self.inside, xy, theta, idx[e])]
             out_of = ~self.inside(base[e, None, :] + turn_vectors(rel[e], turn[e]))
             first_out = np.where(out_of.any(axis=1), np.argmax(out_of, axis=1), ix.horizon + 1)
             out[e] = ks[None, :] < first_out[:, None]
@@ -224,23 +243,7 @@ class Search:
         avoid = self.avoid if avoid is None else avoid
         self.clear_for = np.inf
         if avoid is not None:
-            # the first frame that meets something: on the way to each entry (every node of the search tree,
-            # then its ancestors), then along the segment
-            # (only the frames that decide: up to ``dense`` when set, of the entries with a candidate left)
-            reached = np.flatnonzero(np.isfinite(R["dist"]) & ((R["steps"] <= self.dense) | (self.dense <= 0)))
-            met = np.full(ix.n, np.inf)
-            met[reached] = np.where(avoid(R["steps"][reached], xy + turn_vectors(R["off"][reached], theta),
-                                          np.mod(ix.heading[reached] + theta + R["phi"][reached], 360.0),
-                                          reached), np.inf, R["steps"][reached])
-            met_seg = np.full(frames.shape, np.inf)
-            e, k = np.nonzero(ok.any(axis=1)[:, None] & ((frames <= self.dense) | (self.dense <= 0)))
-            if len(e):
-                node = np.minimum(idx[e] + ks[k], ix.run_end[idx[e]])
-                heading = np.mod(ix.heading[node] + theta + R["phi"][idx[e]], 360.0)
-                met_seg[e, k] = np.where(avoid(frames[e, k], xy + disp[e, k], heading, node), np.inf, frames[e, k])
-            t = R["tree"]
-            met_way = _climb(R["tree_par"], met[t], np.minimum)[R["at"][idx]]
-            first = np.minimum(met_way[:, None], np.minimum.accumulate(met_seg, axis=1))
+            first = first_meeting(ix, R, avoid, xy, theta, idx, ks, frames, disp, ok, self.dense)
             clear = ok & np.isinf(first)
             if clear.any():
                 ok = clear
@@ -282,7 +285,7 @@ class Search:
         if len(ix.gw_v):
             v = ix.gw_v
             ok = np.isfinite(R["dist"][v])
-            ok[ok] = self._way_legal(R, xy, theta, v[ok])
+            ok[ok] = way_legal(R, self.inside, xy, theta, v[ok])
             if ok.any():
                 target = self.centre() if goal is None else goal
                 rest = np.hypot(*(xy + turn_vectors(R["off"][v], theta) - target).T)
