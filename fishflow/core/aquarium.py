@@ -129,8 +129,8 @@ def place(fish, wanders, rng, *, clearance, lookahead=8, draws=300):
         names = f.ix.names or f.ix.db_names
         x0, y0, x1, y1 = f.legal
         w = wanders[i]
-        best, best_room = None, -np.inf
-        for _ in range(draws):
+        tried = []
+        for _ in range(draws if placed else 1):
             k = int(rng.integers(len(w.points)))
             xy = np.clip(w.points[k], [x0, y0], [x1, y1])
             node, heading = (f"v:{int(w.frames[k])}", None) if w.frames is not None else (None, None)
@@ -138,16 +138,14 @@ def place(fish, wanders, rng, *, clearance, lookahead=8, draws=300):
                 node = names[int(rng.integers(len(names)))]
                 heading = float(rng.uniform(0, 360)) if f.ix.rotation else None
             f.reset(node, xy, heading_deg=heading)
-            path = _straight(f.pose(), lookahead, f.speed)
-            room = np.inf
-            if placed:  # against every fish placed before, at once
-                P, H, B = (np.stack([p[k] for p, _ in placed]) for k in range(3))
-                half = np.maximum(f.body_length, np.array([length for _, length in placed]))[:, None] / 2
-                room = float(slack(path[0][None], path[1][None], path[2][None], P, H, B, half, clearance).min())
-            if room > best_room:
-                best, best_room = (node, xy, heading, path), room
-            if not placed:
-                break
+            tried.append((node, xy, heading, _straight(f.pose(), lookahead, f.speed)))
+        rooms = np.full(len(tried), np.inf)
+        if placed:  # every draw against every fish placed before, at once
+            P, H, B = (np.stack([p[k] for p, _ in placed])[None] for k in range(3))
+            half = np.maximum(f.body_length, np.array([length for _, length in placed]))[None, :, None] / 2
+            p, h, b = (np.stack([t[3][k] for t in tried])[:, None] for k in range(3))
+            rooms = slack(p, h, b, P, H, B, half, clearance).min(axis=(1, 2))
+        best, best_room = tried[int(np.argmax(rooms))], float(rooms.max())
         if best_room < 0:
             raise ValueError(f"no place for fish {i + 1} of {len(fish)} with {clearance:.0f} px of room from the "
                              f"others (the best of {draws} draws lacks {-best_room:.0f} px): fewer or smaller fish fit")
