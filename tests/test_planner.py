@@ -190,14 +190,17 @@ def check_reach(G, planner, sources, cost_bound):
     video = G.subgraph([n for n in G if n.startswith("v:")]).copy()
     video.remove_edges_from(planner.refused_jumps)
     ix, search = planner.ix, planner.search
+    seen = set()  # (way legal, legal where it ends)
     for source in sources:
         s = ix.vid[source]
         R = search.reach(s)
+        # starts inside the legal area, near its walls and at its centre: ways that stay in, that end out, and
+        # that leave and come back (legal where they end, not on the way)
         x0, y0, x1, y1 = search.legal
-        origins = np.array([[x0, y0], [(x0 + x1) / 2, (y0 + y1) / 2], [x1, (y0 + y1) / 2]])
+        origins = np.array([(x0 + d, (y0 + y1) / 2) for d in (5, 15, 30)] + [((x0 + x1) / 2, y0 + d) for d in (5, 15)]
+                           + [(x1 - d, y1 - d) for d in (5, 15)] + [((x0 + x1) / 2, (y0 + y1) / 2)])
         v_all = np.array([ix.vid[n] for n in ix.names if n in G and np.isfinite(R["dist"][ix.vid[n]])])
         legal = np.array([way_legal(R, search.inside, o, 0.0, v_all) for o in origins])
-        seen = set()
         ref = nx.single_source_dijkstra_path_length(video, source, cutoff=cost_bound, weight="cost")
         got = {ix.names[i]: R["dist"][i] for i in np.flatnonzero(np.isfinite(R["dist"]))}
         assert set(got) == set(ref) and 10 < len(got) < len(ix.names)
@@ -211,9 +214,10 @@ def check_reach(G, planner, sources, cost_bound):
             np.testing.assert_allclose(R["phi"][v], rot[-1], atol=1e-9)
             at = int(np.flatnonzero(v_all == v)[0])
             for o, got_legal in zip(origins, legal[:, at]):
-                assert got_legal == search.inside(o + xy).all()
-                seen.add(bool(got_legal))
-        assert seen == {True, False}  # ways that stay in the legal area and ways that leave it
+                inside = search.inside(o + xy)
+                assert got_legal == inside.all()
+                seen.add((bool(got_legal), bool(inside[-1])))
+    assert seen == {(True, True), (False, False), (False, True)}
 
 
 def test_reach_matches_networkx_and_a_walk_of_the_path():

@@ -20,8 +20,8 @@ with its searches), with its own start, seed and goals. A :class:`Tank` plays al
   longest. A fish in the network mode steers every frame at its goal pushed away from the fish it would come
   near and from the walls (:func:`~fishflow.core.crowd.steer_point`), so it turns away a body length before
   a meeting rather than at it, where a fish that cannot swim backwards is pinned; a move that would still come
-  too near is replaced by a stride round the other fish, or a turn on the spot
-  (:func:`~fishflow.core.nnroom.clear_frame`). A fish in video mode whose next frame would touch holds it, and
+  too near is replaced by a stride round the other fish, a turn about its head or tail, a slow drift, or a
+  turn on the spot (:func:`~fishflow.core.nnroom.clear_frame`). A fish in video mode whose next frame would touch holds it, and
   after a few frames leaves for the network mode where it is or a stride on. Every new plan starts from the
   frame playing, so nothing jumps.
 

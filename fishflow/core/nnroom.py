@@ -60,9 +60,9 @@ def clear_frame(player, s, frame, legal, clear, goal):
     2. the same stride on a heading turned a third of, then as hard as, the source's sustained turn rate, the
        way the fish turned last (at first toward ``goal``), then the other way, keeping the margin;
     3. the move, then those strides, keeping half the margin;
-    4. a turn as hard as the source turns, or a third of it, that way then the other, about a point a third
-       of a body ahead of the centroid (the head stays, the tail swings), then behind it, keeping half the
-       margin;
+    4. a turn that way as hard as the source turns, then a third of it, then the same the other way, each
+       about a point a third of a body ahead of the centroid (the head stays, the tail swings), then about
+       one as far behind it, keeping half the margin;
     5. a drift at the source's slow speed (its tenth percentile), toward ``goal`` first and then the other
        ways round, turning a third of the rate that way or not, keeping half the margin;
     6. the turns of 4, then the drifts of 5, only not touching;
@@ -131,7 +131,9 @@ def clear_frame(player, s, frame, legal, clear, goal):
     once = {}
 
     def cached(f):
-        return once.setdefault(f, f())
+        if f not in once:
+            once[f] = f()
+        return once[f]
 
     rooms = ((1.0, lambda: [moves()]), (0.5, lambda: [moves(), cached(pivots), cached(slips)]),
              (0.0, lambda: [cached(pivots), cached(slips), spins(way), touching, spins(-way)]))

@@ -28,8 +28,11 @@ def _climb(par, values, fold):
 
 @lru_cache(maxsize=None)
 def scored_lengths(horizon, stride, dense):
-    """The segment lengths scored: every ``stride`` frames, the horizon, and every frame up to ``dense``."""
-    return np.unique(np.concatenate([np.arange(0, horizon + 1, stride), [horizon], np.arange(min(dense, horizon) + 1)]))
+    """The segment lengths scored: every ``stride`` frames, the horizon, and every frame up to ``dense`` (one
+    read-only array per setting, shared)."""
+    ks = np.unique(np.concatenate([np.arange(0, horizon + 1, stride), [horizon], np.arange(min(dense, horizon) + 1)]))
+    ks.setflags(write=False)
+    return ks
 
 
 def way_legal(R, inside, xy, theta, v):
@@ -123,7 +126,9 @@ class Search:
     def reach(self, s):
         """Cost-bounded Dijkstra from video node ``s``: ``dist``, ``pred``, ``steps`` (frames of the way),
         ``phi`` (rotation the way applies, deg) and ``off`` (where it leaves the fish, in the frame of
-        ``s``: turn it by the fish's rotation for the world). Cached per source."""
+        ``s``: turn it by the fish's rotation for the world); ``tree`` (the nodes reached), ``tree_par`` (each
+        one's parent, as a position in ``tree``) and ``at`` (each node's position in ``tree``, -1 if not
+        reached), which the climbs fold over. Cached per source."""
         if s in self._cache:
             self._cache.move_to_end(s)
             return self._cache[s]
