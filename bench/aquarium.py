@@ -29,6 +29,7 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from fishflow.core import aquarium as aq  # noqa: E402
 from fishflow.core import render as rd  # noqa: E402
+from fishflow.core.realism import still_runs  # noqa: E402
 from fishflow.store import Store  # noqa: E402
 from fishflow.tasks.aquarium import committed_run, make_tank  # noqa: E402
 from fishflow.tasks.world import sprite_lookup  # noqa: E402
@@ -136,11 +137,7 @@ def quality(tank, play, source, legal):
     print(f"overlap frames: {by_body} by body discs / centroids, {by_mask} by sprite masks / centroids (of {T}); "
           f"least room {room.min():.1f} px")
     print(f"goals reached {reached} of {len(tank.goals)}")
-    still = np.all(np.diff(xy, axis=0) == 0, axis=-1)  # (T - 1, n): frames a fish did not move
-    run, longest = np.zeros(n, np.int64), np.zeros(n, np.int64)
-    for row in still:
-        run = np.where(row, run + 1, 0)
-        longest = np.maximum(longest, run)
+    still, longest = still_runs(xy)
     print(f"still frames {still.mean():.3f} of all; longest still {int(longest.max())} frames on end")
     print(f"KS speed max {ks_s.max():.3f} median {np.median(ks_s):.3f}; KS |turn rate| max {ks_t.max():.3f} "
           f"median {np.median(ks_t):.3f}; fish over 0.2: {int(np.sum((ks_s > 0.2) | (ks_t > 0.2)))}")

@@ -221,6 +221,7 @@ def test_a_crowded_tank_of_the_synthetic_fish_keeps_swimming_and_never_overlaps(
     off, and is never still for more than half a second (a tank whose fish kept the margin by turning on the
     spot locked three fish in a corner; one whose fish turned on the spot when nothing else fitted stood them
     still in 17% of their frames, up to 20 on end)."""
+    from fishflow.core.realism import still_runs
     from fishflow.tasks.aquarium import committed_run, make_tank, tank_quality
 
     n, T = 10, 300
@@ -234,13 +235,7 @@ def test_a_crowded_tank_of_the_synthetic_fish_keeps_swimming_and_never_overlaps(
     play["source"] = np.zeros(len(play["fish"]), np.int64)
     bad, per = tank_quality(play, tank.fish, [source], tank.body)
     assert not bad.any(), f"two fish overlap in frames {np.flatnonzero(bad)[:10].tolist()}"
-    xy = np.column_stack([play["x"], play["y"]]).reshape(T, n, 2)
-    still = np.hypot(*np.diff(xy, axis=0).transpose(2, 0, 1)) < 0.05  # (T - 1, n)
-    longest = np.zeros(n, np.int64)
-    run = np.zeros(n, np.int64)
-    for row in still:
-        run = np.where(row, run + 1, 0)
-        longest = np.maximum(longest, run)
+    still, longest = still_runs(np.column_stack([play["x"], play["y"]]).reshape(T, n, 2), tol=0.05)
     fps = float(source["info"]["fps"])
     assert longest.max() <= fps / 2, f"fish {int(np.argmax(longest))} stood still {int(longest.max())} frames on end"
     assert still.mean() < 0.1, f"the fish stood still in {still.mean():.0%} of their frames"

@@ -14,8 +14,7 @@ import numpy as np
 from ..core import graph as gr
 from ..engine.run import plan as engine_plan
 from ..errors import FishflowError
-from ..store import open_array
-from ..tasks.aquarium import SOURCE_INPUTS, make_tank
+from ..tasks.aquarium import SOURCE_INPUTS, load_source_input, make_tank
 from ..tasks.world import sprite_lookup
 from .player import World
 from .tank_play import TankShow
@@ -53,8 +52,7 @@ def load_tank_world(store, flow, params):
             src = {}
             for name in SOURCE_INPUTS:
                 t, _, out = ups[f"{name}[{j}]"] if f"{name}[{j}]" in ups else ups[name]
-                c = got[t]
-                src[name] = np.asarray(open_array(c.location(out), "r")[...]) if name in ("rgba", "db") else c.load(out)
+                src[name] = load_source_input(got[t], name, out)
             sources.append(src)
         plate = _plate(flow, tid, inst, got, store)
     own = inst[tid].params

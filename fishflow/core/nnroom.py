@@ -83,9 +83,9 @@ def clear_frame(player, s, frame, legal, clear, goal):
         x0, y0, x1, y1 = player.rect
         x, y = float(np.clip(x, x0, np.nextafter(x1, x0))), float(np.clip(y, y0, np.nextafter(y1, y0)))
         legal = legal or (x, y) != (s["x"], s["y"])
-    toward = angle_diff(screen_angle(goal[0] - s["x"], goal[1] - s["y"]), s["heading_deg"])
-    way = s["spin"] or (1 if toward >= 0 else -1)
     sx, sy, h0 = s["x"], s["y"], s["heading_deg"]
+    aim = float(screen_angle(goal[0] - sx, goal[1] - sy))
+    way = s["spin"] or (1 if angle_diff(aim, h0) >= 0 else -1)
 
     def turned(w, a):  # headings turned by a share ``a`` of the turn rate, the way ``w`` (arrays)
         return np.mod(h0 + np.asarray(w, float) * np.asarray(a, float) * player.turn_rate, 360.0)
@@ -115,7 +115,7 @@ def clear_frame(player, s, frame, legal, clear, goal):
         # a slow drift (the source's slow swimming) toward the steer point first, then the other ways round,
         # as the fish turns a little or not: what frees a fish hemmed in beside a wall or another fish
         d = np.arange(0.0, 360.0, 45.0)
-        d = d[np.argsort(np.abs(angle_diff(d, screen_angle(goal[0] - sx, goal[1] - sy))), kind="stable")]
+        d = d[np.argsort(np.abs(angle_diff(d, aim)), kind="stable")]
         r = np.radians(np.repeat(d, 2))
         w = np.tile([float(way), 0.0], len(d))
         th = np.where(w != 0, turned(way, 1 / 3), h0)
@@ -127,7 +127,7 @@ def clear_frame(player, s, frame, legal, clear, goal):
 
     slow = _slow(player)
     touching = [np.array([x]), np.array([y]), np.array([heading]), np.zeros(1)] if legal else _NONE
-    # each room's tries are built when the rooms before it had none that fits (the pivots and drifts once)
+    # each room's tries are built when the rooms before it had none that fits, each kind once
     once = {}
 
     def cached(f):
@@ -135,7 +135,7 @@ def clear_frame(player, s, frame, legal, clear, goal):
             once[f] = f()
         return once[f]
 
-    rooms = ((1.0, lambda: [moves()]), (0.5, lambda: [moves(), cached(pivots), cached(slips)]),
+    rooms = ((1.0, lambda: [cached(moves)]), (0.5, lambda: [cached(moves), cached(pivots), cached(slips)]),
              (0.0, lambda: [cached(pivots), cached(slips), spins(way), touching, spins(-way)]))
     shows = {}  # bin -> the images a fish turned to it may show, found once (the rooms try the same headings)
 

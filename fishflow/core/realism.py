@@ -11,7 +11,7 @@ import numpy as np
 
 from .geometry import angle_diff
 
-__all__ = ["step_motion", "source_steps", "ks_statistic", "realism"]
+__all__ = ["step_motion", "source_steps", "ks_statistic", "realism", "still_runs"]
 
 
 def step_motion(x, y, heading_deg, linked=None):
@@ -96,3 +96,31 @@ def realism(play, motion):
             "ks_speed": ks_statistic(speed, s_speed), "ks_turn": ks_statistic(turn, s_turn),
             "speed_median": med(speed), "turn_median": med(turn),
             "source_speed_median": med(s_speed), "source_turn_median": med(s_turn)}
+
+
+def still_runs(xy, tol=0.0):
+    """Frames in which each of N fish did not move, and each fish's longest run of them.
+
+    Parameters
+    ----------
+    xy : ndarray of shape (T, N, 2)
+        Positions per frame.
+    tol : float
+        A move of at most this many px counts as none.
+
+    Returns
+    -------
+    still : ndarray of bool, shape (T - 1, N)
+    longest : ndarray of int, shape (N,)
+
+    >>> xy = np.array([[[0, 0]], [[0, 0]], [[0, 0]], [[1, 0]]], float)
+    >>> still, longest = still_runs(xy)
+    >>> still[:, 0].tolist(), longest.tolist()
+    ([True, True, False], [2])
+    """
+    still = np.hypot(*np.diff(np.asarray(xy, float), axis=0).transpose(2, 0, 1)) <= tol
+    run, longest = np.zeros(still.shape[1], np.int64), np.zeros(still.shape[1], np.int64)
+    for row in still:
+        run = np.where(row, run + 1, 0)
+        longest = np.maximum(longest, run)
+    return still, longest

@@ -18,6 +18,12 @@ from .world import make_planner, sprite_lookup
 SOURCE_INPUTS = ("graph", "motion", "loops", "table", "weights", "db_table", "info", "rgba", "db")
 
 
+def load_source_input(committed, name, out):
+    """Output ``out`` of a committed task, as the aquarium takes its input ``name``: the sprite stacks (``rgba``,
+    ``db``) as arrays in memory, the rest as the store loads them."""
+    return np.asarray(open_array(committed.location(out), "r")[...]) if name in ("rgba", "db") else committed.load(out)
+
+
 def fish_per_source(fish, n_sources):
     """How many fish each source gives: the list as given (one number per source), or a number dealt to the
     sources in turn.
@@ -130,7 +136,7 @@ def committed_run(store):
         c = st.committed(task_id, key)
         if c is None:
             raise FishflowError(f"{st.url_root}: the aquarium's input {task_id}/{key} is not committed (collected?)")
-        return np.asarray(open_array(c.location(out), "r")[...]) if name in ("rgba", "db") else c.load(out)
+        return load_source_input(c, name, out)
 
     n = sum(name.startswith("motion[") for name in inputs)
     sources = [{name: load(name, inputs[f"{name}[{j}]"]) for name in SOURCE_INPUTS} for j in range(n)]

@@ -154,7 +154,7 @@ class Search:
         tree = np.flatnonzero(np.isfinite(dist))
         where = np.full(ix.n, -1)
         where[tree] = np.arange(len(tree))
-        out = {"dist": dist, "pred": pred, "par": par, "off": off, "phi": phi, "steps": steps, "swum": swum,
+        out = {"dist": dist, "pred": pred, "off": off, "phi": phi, "steps": steps, "swum": swum,
                "tree": tree, "tree_par": where[par[tree]], "at": where}
         self._cache[s] = out
         if len(self._cache) > self._cache_size:
