@@ -131,6 +131,19 @@ def test_a_click_goes_to_the_nearest_fish_and_a_feed_to_the_k_nearest():
     assert len(tank.give((300.0, 200.0), to="all")) == 3
 
 
+@pytest.mark.parametrize("goal", [(50.0, 5.0), (200.0, 250.0), None])
+def test_a_crowd_never_steers_a_fish_into_the_wall_beside_it(goal):
+    """A fish swimming along the top wall with three fish just below it: whatever it heads for (along the wall,
+    away from it, or nowhere), it steers off the wall, not into it. Summed, the three pushes outweighed the
+    wall's, and fish driven out of a crowd were pinned along the walls and in the corners of a tank."""
+    from fishflow.core.crowd import steer_point
+
+    others = np.array([[[x, 25.0]] * 10 for x in (185.0, 200.0, 215.0)])  # (3 fish, 10 frames, xy): still
+    goal = None if goal is None else np.array(goal)
+    p = steer_point(np.array([200.0, 5.0]), 180.0, 3.0, goal, others, np.full(3, 7.5), LEGAL, 50.0)
+    assert p[1] > 5.0, f"steers at {p.round(1).tolist()}, into the wall"
+
+
 @pytest.mark.parametrize("seed", range(5))
 def test_body_discs_cover_the_mask_and_their_gaps_match_a_brute_force_distance(seed):
     rng = np.random.default_rng(seed)

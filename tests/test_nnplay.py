@@ -310,3 +310,25 @@ def test_a_fish_pinned_facing_a_wall_beside_another_comes_free(trained, side):
     # it got off the wall and faces away from it, toward its goal (a turn about one end, hemmed in like this,
     # goes a third of the source's turn rate a frame: it takes a while)
     assert state["y"] > 3.0 and np.sin(np.radians(state["heading_deg"])) < -0.5, state
+
+
+def test_the_turns_a_fish_is_shown_are_the_ones_it_counts(trained):
+    """The player balances the speeds and turns it shows against the source's by counting them; where the frame
+    played is not the snippet's (a fish hemmed in turns away instead), it counts the turn it made: counting the
+    snippet's left a crowded tank's fish short of gentle turns."""
+    player = _player(trained, seed=2)
+    other = np.array([183.0, 120.0])  # just ahead: the snippet's moves do not keep clear of it
+
+    def clear(x, y, heading, frames, image=None, keep=0.0):
+        x, y, heading = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float), np.asarray(heading, float))
+        hx, hy = x + 10 * np.cos(np.radians(heading)), y - 10 * np.sin(np.radians(heading))
+        return (np.hypot(x - other[0], y - other[1]) >= 22.0) & (np.hypot(hx - other[0], hy - other[1]) >= 12.0)
+
+    state = dict(x=160.0, y=120.0, heading_deg=0.0, motion_area=100.0, mode=0)
+    turns = []
+    for _ in range(40):
+        new = player.step(state, (300.0, 120.0), clear=clear)
+        turns.append(abs(float(angle_diff(new["heading_deg"], state["heading_deg"]))))
+        state = new
+    shown = np.bincount(np.searchsorted(player._edges[1], turns, side="right"), minlength=player._shown.shape[1])
+    assert np.array_equal(player._shown[1], shown)

@@ -63,9 +63,22 @@ def steer_point(xy, heading, speed, goal, others, half, legal, reach, gain=4.0):
         w = np.clip(1.0 - (d - half[:, None]) / reach, 0.0, 1.0) ** 2 * (1.0 - 0.5 * k / L)
         j, at = np.arange(len(others)), np.argmax(w, axis=1)  # each other fish's nearest, soonest approach
         push += (w[j, at][:, None] * rel[j, at] / d[j, at][:, None]).sum(axis=0)
+        # a crowd pushes no harder than the nearest fish of it would: summed, the pushes of a crowd drive a
+        # fish out of it, to the walls, where it is pinned
+        size = np.hypot(*push)
+        push *= min(1.0, float(w[j, at].max()) / max(size, 1e-12))
     x0, y0, x1, y1 = legal
     walls = np.stack([mine[:, 0] - x0, x1 - mine[:, 0], mine[:, 1] - y0, y1 - mine[:, 1]])  # (4, L)
     w = (np.clip(1.0 - walls / reach, 0.0, 1.0) ** 2 * (1.0 - 0.5 * k / L)).max(axis=1)
+    # and no fish pushes it into a wall it is near: the push turns along the wall
+    if push[0] < 0:
+        push[0] *= 1.0 - w[0]
+    elif push[0] > 0:
+        push[0] *= 1.0 - w[1]
+    if push[1] < 0:
+        push[1] *= 1.0 - w[2]
+    elif push[1] > 0:
+        push[1] *= 1.0 - w[3]
     push += np.array([w[0] - w[1], w[2] - w[3]])
     if not push.any():
         return None
