@@ -348,8 +348,7 @@ class NNPlayer:
         elif not legal:  # it turns on the spot as the snippet turns
             x, y, nxt = s["x"], s["y"], -1
         self._shown[0, np.searchsorted(self._edges[0], math.hypot(x - s["x"], y - s["y"]), side="right")] += 1
-        self._shown[1, np.searchsorted(self._edges[1], abs(float(angle_diff(heading, s["heading_deg"]))),
-                                       side="right")] += 1
+        self._shown[1, np.searchsorted(self._edges[1], abs(angle_diff(heading, s["heading_deg"])), side="right")] += 1
         return {"x": float(x), "y": float(y), "heading_deg": heading, "motion_area": float(area),
                 "mode": mode, "image": image, "snippet": int(nxt), "mirror": int(sign), "age": age + 1, "spin": spin}
 
