@@ -29,7 +29,7 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from fishflow.core import aquarium as aq  # noqa: E402
 from fishflow.core import render as rd  # noqa: E402
-from fishflow.core.realism import still_runs  # noqa: E402
+from fishflow.core.realism import REST_SECONDS, REST_SPEED, still_runs  # noqa: E402
 from fishflow.store import Store  # noqa: E402
 from fishflow.tasks.aquarium import committed_run, make_tank  # noqa: E402
 from fishflow.tasks.world import sprite_lookup  # noqa: E402
@@ -141,6 +141,9 @@ def quality(tank, play, source, legal):
     print(f"still frames {still.mean():.3f} of all; longest still {int(longest.max())} frames on end")
     print(f"KS speed max {ks_s.max():.3f} median {np.median(ks_s):.3f}; KS |turn rate| max {ks_t.max():.3f} "
           f"median {np.median(ks_t):.3f}; fish over 0.2: {int(np.sum((ks_s > 0.2) | (ks_t > 0.2)))}")
+    rs, src_rs = np.array([r["rest_share"] for r in per]), np.array([r["source_rest_share"] for r in per])
+    print(f"resting (bouts of {REST_SECONDS} s or more under {REST_SPEED} of the source's median speed): share of "
+          f"frames median {np.median(rs):.3f} max {rs.max():.3f}; the source's {src_rs[0]:.3f}")
     print(f"video share {np.mean(np.asarray(play['mode']) == 'video'):.3f}; occupancy vs the source's: total "
           f"variation {tv:.3f}")
 

@@ -257,3 +257,25 @@ def test_a_crowded_tank_of_the_synthetic_fish_keeps_swimming_and_never_overlaps(
     # drawn afresh each frame (turns of a few fixed sizes piled up at them: the worst fish's KS of speed was 0.203)
     ks = {k: max(r[k] for r in per) for k in ("ks_speed", "ks_turn")}
     assert max(ks.values()) <= 0.2, ks
+
+
+def test_rest_is_measured_in_bouts_against_the_source():
+    """A source fish that swims 3 px a frame and rests 10 frames in every 50 (here, with a frame where it was not
+    seen): a play that does the same rests as much, one that never stops rests not at all, and one that only
+    pauses a frame at a time does not rest either (a quarter of a second, at 25 fps, is 6 frames)."""
+    from fishflow.core.realism import rest
+
+    T = 500
+    speed = np.where(np.arange(T) % 50 < 40, 3.0, 0.0)
+    x = np.r_[0.0, np.cumsum(speed)]
+    motion = {"frame": np.arange(T + 1), "valid": np.ones(T + 1, bool), "x": x, "y": np.zeros(T + 1),
+              "heading_deg": np.zeros(T + 1)}
+    motion["valid"][25] = False  # mid-swim: the two steps either side are not the source's
+    same = rest({"x": x, "y": np.zeros(T + 1)}, motion, 25.0)
+    assert same["source_rest_share"] == pytest.approx(100 / 498)
+    assert same["rest_share"] == pytest.approx(0.2) and same["rest_bout_median"] == same["source_rest_bout_median"] == 10
+    never = rest({"x": 3.0 * np.arange(T + 1), "y": np.zeros(T + 1)}, motion, 25.0)
+    assert never["rest_share"] == 0.0 and never["rest_bout_median"] == 0.0
+    jerky = rest({"x": np.r_[0.0, np.cumsum(np.where(np.arange(T) % 5 == 0, 0.0, 3.0))], "y": np.zeros(T + 1)},
+                 motion, 25.0)
+    assert jerky["rest_share"] == 0.0

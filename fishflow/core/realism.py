@@ -98,6 +98,49 @@ def realism(play, motion):
             "source_speed_median": med(s_speed), "source_turn_median": med(s_turn)}
 
 
+REST_SPEED = 0.25  # a fish rests while it swims slower than this share of its source's median speed
+REST_SECONDS = 0.25  # for at least this long
+
+
+def rest_bouts(speed, slow, min_frames):
+    """Bouts of rest in a fish's steps: runs of at least ``min_frames`` steps slower than ``slow`` px/frame (a NaN
+    step, where the fish was not seen, ends a run). Returns the share of the finite steps that lie in a bout,
+    and the bouts' lengths.
+
+    >>> share, bouts = rest_bouts(np.array([3, 0, 0, 0, 3, 0, np.nan, 0, 0, 0, 0]), 1.0, 3)
+    >>> round(share, 2), bouts.tolist()
+    (0.7, [3, 4])
+    """
+    speed = np.asarray(speed, float)
+    slow_ = np.r_[False, np.where(np.isfinite(speed), speed < slow, False), False].astype(np.int8)
+    edges = np.flatnonzero(np.diff(slow_))
+    runs = edges[1::2] - edges[::2]
+    bouts = runs[runs >= int(min_frames)]
+    finite = int(np.isfinite(speed).sum())
+    return (float(bouts.sum()) / finite if finite else 0.0), bouts
+
+
+def rest(play, motion, fps):
+    """How much of its time a play list's fish rests, against the source fish: :func:`rest_bouts` slower than
+    ``REST_SPEED`` of the source's median speed for ``REST_SECONDS`` or more. Returns ``rest_share`` and
+    ``source_rest_share`` (of the steps), ``rest_bout_median`` and ``source_rest_bout_median`` (frames; 0 with no
+    bout)."""
+    frame = np.asarray(motion["frame"], np.int64)
+    valid = np.asarray(motion["valid"], bool)
+    linked = valid[1:] & valid[:-1] & (np.diff(frame) == 1)
+    s_speed = np.where(linked, np.hypot(np.diff(np.asarray(motion["x"], float)),
+                                        np.diff(np.asarray(motion["y"], float))), np.nan)
+    speed = np.hypot(np.diff(np.asarray(play["x"], float)), np.diff(np.asarray(play["y"], float)))
+    finite = s_speed[np.isfinite(s_speed)]
+    slow = REST_SPEED * (float(np.median(finite)) if len(finite) else 0.0)
+    frames = max(2, int(round(REST_SECONDS * float(fps))))
+    out = {}
+    for name, v in (("rest", speed), ("source_rest", s_speed)):
+        share, bouts = rest_bouts(v, slow, frames)
+        out[f"{name}_share"], out[f"{name}_bout_median"] = share, float(np.median(bouts)) if len(bouts) else 0.0
+    return out
+
+
 def still_runs(xy, tol=0.0):
     """Frames in which each of N fish did not move, and each fish's longest run of them.
 

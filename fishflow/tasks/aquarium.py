@@ -8,7 +8,7 @@ from ..core import goals as gl
 from ..core import graph as gr
 from ..core import plots, render as rd
 from ..core.planner import PlayIndex
-from ..core.realism import realism
+from ..core.realism import realism, rest
 from ..engine.registry import task
 from ..errors import FishflowError
 from ..store import open_array
@@ -164,14 +164,18 @@ def _mask_of(play, sprites, n_fish):
 def tank_quality(play, fish, sources, body):
     """What a tank's play is worth: per frame, whether two fish overlap (sprite masks meet, or centroids
     nearer than half a body length: :func:`fishflow.core.aquarium.overlap_frames`), and each fish's
-    :func:`~fishflow.core.realism.realism` against its own source's motion."""
+    :func:`~fishflow.core.realism.realism` and :func:`~fishflow.core.realism.rest` against its own source's
+    motion."""
     n = len(fish)
     poses = np.column_stack([play["x"], play["y"]]).reshape(-1, n, 2)
     sprites = [sprite_lookup(s["rgba"], s["db"]) for s in sources]
     bad = aq.overlap_frames(poses, _mask_of(play, sprites, n), np.asarray(body) / 2,
                             np.array([f.reach for f in fish]))
-    per = [realism({k: np.asarray(play[k])[play["fish"] == i] for k in ("x", "y", "heading_deg", "mode")},
-                   sources[fish[i].source]["motion"]) for i in range(n)]
+    per = []
+    for i in range(n):
+        own = {k: np.asarray(play[k])[play["fish"] == i] for k in ("x", "y", "heading_deg", "mode")}
+        src = sources[fish[i].source]
+        per.append({**realism(own, src["motion"]), **rest(own, src["motion"], float(src["info"]["fps"]))})
     return bad, per
 
 
@@ -219,6 +223,9 @@ def aquarium(ctx):
     ctx.metric("ks_speed_median", float(np.median([r["ks_speed"] for r in per])))
     ctx.metric("ks_turn_median", float(np.median([r["ks_turn"] for r in per])))
     ctx.metric("video_share", float(np.mean(np.asarray(play["mode"]) == "video")))
+    ctx.metric("rest_share_median", float(np.median([r["rest_share"] for r in per])))
+    ctx.metric("source_rest_share_median", float(np.median([r["source_rest_share"] for r in per])))
+    ctx.metric("rest_share_gap_max", max(abs(r["rest_share"] - r["source_rest_share"]) for r in per))
     ctx.metric("detours", tank.detours)
     ctx.metric("unresolved", tank.unresolved)
     ctx.metric("holds", tank.holds)
