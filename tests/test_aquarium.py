@@ -279,3 +279,52 @@ def test_rest_is_measured_in_bouts_against_the_source():
     jerky = rest({"x": np.r_[0.0, np.cumsum(np.where(np.arange(T) % 5 == 0, 0.0, 3.0))], "y": np.zeros(T + 1)},
                  motion, 25.0)
     assert jerky["rest_share"] == 0.0
+
+
+class _Drifter:
+    """A fish for :class:`Rests` alone: it swims ``speed`` px a frame along x, and rests (0 px) while told to."""
+
+    def __init__(self, speed):
+        self.speed, self.x, self._mode, self._pending, self.rests, self._left = speed, 0.0, "nn", None, [], 0
+
+    resting = property(lambda self: self._left > 0)
+
+    def pose(self):
+        return np.array([self.x, 0.0]), 0.0, None
+
+    def rest(self, step, frames):
+        self.rests.append((step, frames))
+        self._left = frames
+
+    def play(self):
+        self._left = max(self._left - 1, 0) if self._left else 0
+        self.x += 0.0 if self._left else self.speed
+
+
+@pytest.mark.parametrize("speed", [3.0, 0.1])
+def test_a_wanderer_rests_as_much_as_its_source_and_no_more(speed):
+    """The source rests in bouts (2-4 s) between swims: a fish that swims on by itself is given the source's bouts
+    until it has rested as large a share of its frames as the source did, and a fish slow enough by itself (a
+    crowded one) is given none; a fish that is handed a goal does not rest."""
+    rng = np.random.default_rng(0)
+    source = np.concatenate([np.r_[[3.0] * int(rng.integers(100, 250)), [0.05] * int(rng.integers(50, 100))]
+                             for _ in range(20)])
+    steps = {"speed": source, "left": np.arange(len(source), 0, -1)}
+    bouts = aq.rest_bouts_of(steps, 25.0)
+    assert len(bouts[0]) == 20 and bouts[4] == pytest.approx(np.mean(source < 0.75))
+    fish, rests = _Drifter(speed), aq.Rests(bouts, np.random.default_rng(1))
+    for _ in range(6000):
+        fish.play()
+        rests.tick(fish, lambda: None, True)
+    rested = sum(n for _, n in fish.rests) / 6000
+    if speed > 1:
+        assert set(s for s, _ in fish.rests) <= set(bouts[0].tolist()) and len(fish.rests) >= 10
+        assert rested == pytest.approx(bouts[4], abs=0.05)
+    else:
+        assert fish.rests == []
+    chasing = _Drifter(3.0)
+    rests = aq.Rests(bouts, np.random.default_rng(1))
+    for _ in range(2000):
+        chasing.play()
+        rests.tick(chasing, lambda: None, False)
+    assert chasing.rests == []

@@ -37,10 +37,11 @@ import numpy as np
 from .bodies import body_discs, body_gaps, overlap_frames, slack
 from .geometry import angle_diff, screen_angle, unit_vector
 from .planner import PLAY_COLUMNS, turn_vectors
+from .realism import REST_SECONDS, REST_SPEED
 from .crowd import Crowd
 from .swimmer import Swimmer, pad
 
-__all__ = ["Swimmer", "Tank", "Wander", "place", "map_onto", "source_box", "slack", "body_discs", "body_gaps", "overlap_frames", "TANK_COLUMNS"]
+__all__ = ["Rests", "Swimmer", "Tank", "Wander", "rest_bouts_of", "place", "map_onto", "source_box", "slack", "body_discs", "body_gaps", "overlap_frames", "TANK_COLUMNS"]
 
 TANK_COLUMNS = ("fish", *PLAY_COLUMNS)
 
@@ -116,6 +117,85 @@ class Wander:
         return (p if best is None else best).copy()
 
 
+def rest_bouts_of(steps, fps):
+    """The source fish's bouts of rest among the network mode's steps (``nnplay.motion_snippets``): runs of
+    ``REST_SECONDS`` or more of steps under ``REST_SPEED`` of its median speed within one run of steps (as
+    :func:`fishflow.core.realism.rest` counts them), and the swims between them. Returns ``(starts, lengths,
+    swims, slow, share)``: step indices and frames; none where the source never rests; the speed under which a
+    step counts as rest (px/frame) and the share of the steps under it.
+
+    >>> steps = {"speed": np.r_[[3.0] * 10, [0.1] * 8, [3.0] * 20, [0.2] * 6], "left": np.arange(44, 0, -1)}
+    >>> starts, lengths, swims, slow, share = rest_bouts_of(steps, 25.0)
+    >>> starts.tolist(), lengths.tolist(), swims.tolist(), slow, round(share, 3)
+    ([10, 38], [8, 6], [20], 0.75, 0.318)
+    """
+    speed, left = np.asarray(steps["speed"], float), np.asarray(steps["left"], np.int64)
+    slow = REST_SPEED * float(np.median(speed)) if len(speed) else 0.0
+    need = max(2, int(round(REST_SECONDS * float(fps))))
+    bouts, begin = [], None
+    for k in range(len(speed)):
+        if speed[k] < slow:
+            begin = k if begin is None else begin
+        elif begin is not None:
+            bouts.append((begin, k - begin))
+            begin = None
+        if left[k] == 1 and begin is not None:  # a run of steps ends here, and a bout with it
+            bouts.append((begin, k + 1 - begin))
+            begin = None
+    bouts = np.array([b for b in bouts if b[1] >= need], np.int64).reshape(-1, 2)
+    starts, lengths = bouts[:, 0], bouts[:, 1]
+    swims = starts[1:] - (starts[:-1] + lengths[:-1])
+    if len(starts) and not len(swims):
+        swims = np.array([len(speed) - int(lengths.sum())], np.int64)
+    return starts, lengths, swims, slow, float(np.mean(speed < slow)) if len(speed) else 0.0
+
+
+class Rests:
+    """When a wandering fish rests, and how long: the source's swims and bouts of rest (:func:`rest_bouts_of`)
+    drawn in turn, a swim's frames counted while the fish wanders; at a swim's end the fish rests only while it
+    has been slow in a smaller share of its frames than the source was (it slows by itself too, in the source's
+    own snippets and video, and where the others hem it in), so that over time it rests as much (:meth:`tick`)."""
+
+    def __init__(self, bouts, rng):
+        self.starts, self.lengths, self.swims, self.slow, self.share = bouts
+        self.rng = rng
+        # the first swim is part of one drawn, so that the fish of a tank do not rest in step
+        self.left = int(self.rng.integers(1, self._swim() + 1)) if len(self.starts) else 0
+        self.frames = self.slow_frames = 0
+        self._at = None
+
+    def _swim(self):
+        return max(int(self.swims[self.rng.integers(len(self.swims))]), 1)
+
+    def tick(self, fish, entry, wandering):
+        """Count ``fish``'s frame just played; where a wanderer's swim ends, it rests, playing a bout of the
+        source's steps in the network mode (:meth:`Swimmer.rest`). A fish in video mode leaves for it by
+        ``entry()`` (:meth:`Crowd.clear_entry`), or, where no way in is clear of the others, tries again next
+        frame."""
+        xy = fish.pose()[0]
+        if self._at is not None:
+            self.frames += 1
+            self.slow_frames += bool(np.hypot(*(xy - self._at)) < self.slow)
+        self._at = xy
+        if not len(self.starts) or not wandering or fish.resting:
+            return
+        self.left -= 1
+        if self.left > 0:
+            return
+        if self.slow_frames >= self.share * self.frames:  # slow enough of late without a rest: swim on
+            self.left = self._swim()
+            return
+        if fish._mode == "video":
+            way = entry() if fish._pending is None else None
+            if way is None:
+                self.left = 1
+                return
+            fish.to_network(*way)
+        j = int(self.rng.integers(len(self.starts)))
+        fish.rest(int(self.starts[j]), int(self.lengths[j]))
+        self.left = self._swim()
+
+
 def place(fish, wanders, rng, *, clearance, lookahead=8, draws=300):
     """Reset each fish at a start of its own, as far from the fish placed before it as a few hundred draws
     find: a source frame where the fish was (its wander's), at its place mapped into the tank and its own
@@ -184,6 +264,8 @@ class Tank:
         is given up for another.
     steer : bool
         Keep the fish apart (False: each plays as if alone, for comparison).
+    rests : list of Rests or None, optional
+        One per fish: when it rests while it wanders (None: never).
 
     Attributes
     ----------
@@ -208,8 +290,9 @@ class Tank:
     SEARCHES = 2  # most searches a frame spends on meetings: the nearest meetings first, the others wait
 
     def __init__(self, fish, wanders, body_lengths, *, lookahead=25, margin=2.0, wander_budget=3.0,
-                 steer=True):
+                 steer=True, rests=None):
         self.fish, self.wanders = list(fish), list(wanders)
+        self.rests = list(rests) if rests is not None else [None] * len(self.fish)
         self.body = np.asarray(body_lengths, float)
         self.lookahead, self.margin = int(lookahead), float(margin)
         self.wander_budget = float(wander_budget)
@@ -258,6 +341,7 @@ class Tank:
         return [int(i) for i in np.argsort(d, kind="stable")[:k]]
 
     def _hand(self, i, xy):
+        self.fish[i].rest(None, 0)  # a fish handed a goal leaves at once
         self.goals.append({"xy": xy, "fish": i, "given": self.t, "reached": None})
         self._user[i].append(len(self.goals) - 1)
         if self._chasing[i] is None:  # a wanderer leaves its target for the goal at once
@@ -383,6 +467,8 @@ class Tank:
                 self._retarget(i)
             elif self._chasing[i] is None and (self.t >= self._deadline[i] or self.crowd.still[i] % self.STUCK_AGAIN == self.STUCK):
                 self._retarget(i)  # a wanderer held up by the others goes somewhere else
+            if self.rests[i] is not None:
+                self.rests[i].tick(f, lambda i=i: self.crowd.clear_entry(i), self._chasing[i] is None)
         self.t += 1
         return rows
 

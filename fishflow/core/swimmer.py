@@ -39,6 +39,7 @@ class Swimmer(HybridPlanner):
         self.nn_clear = None  # where the network mode's moves keep clear of the others (the tank sets it)
         self.shown_clear = None  # whether a pose (xy, heading, body) is clear of the others now (the tank sets it)
         self._look_at, self._look_wait = 0, 0  # when the network mode next looks for a way back to the video
+        self._resting = None  # [step, frames left, first] of a rest in the network mode (:meth:`rest`)
 
     @property
     def done(self):
@@ -81,12 +82,12 @@ class Swimmer(HybridPlanner):
     def guess(self, n):
         """Positions (n, 2) and world headings (n,) the fish is expected at over the next ``n`` frames in the
         network mode: pure pursuit of the point it steers at (or its goal) at the source's median speed,
-        turning at most the source's turn rate a frame, as the network steers on average."""
+        turning at most the source's turn rate a frame, as the network steers on average (resting: where it is)."""
         xy, h, _ = self.pose()
         target = self.steer if self.steer is not None else self._goal()
         # scalar math: this runs for every fish in the network mode every frame, n steps at a time
         x, y, h = float(xy[0]), float(xy[1]), float(h)
-        rate, v = float(self.turn_rate), float(self.speed)
+        rate, v = float(self.turn_rate), 0.0 if self._resting is not None else float(self.speed)
         out = np.empty((n, 3))
         for k in range(n):
             if target is not None:
@@ -184,6 +185,16 @@ class Swimmer(HybridPlanner):
         if xy is not None:
             self._xy = np.asarray(xy, float).copy()
 
+    def rest(self, step, frames):
+        """Rest ``frames`` frames in the network mode, playing the source's own steps from ``step`` (a bout of
+        rest: :func:`fishflow.core.aquarium.rest_bouts_of`); a fish in video mode must be on its way into the
+        network mode (:meth:`to_network`). ``rest(None, 0)`` ends a rest."""
+        self._resting = None if step is None or frames < 1 else [int(step), int(frames), True]
+
+    @property
+    def resting(self):
+        return self._resting is not None
+
     LOOK_MOST = 16  # most frames between two looks of the network mode for a way back to the video
 
     def set_goals(self, goals):
@@ -191,6 +202,8 @@ class Swimmer(HybridPlanner):
         self._look_at = self._look_wait = 0  # a new goal may have a way back the old one had not
 
     def _switch_back(self, goal):
+        if self._resting is not None:  # a resting fish stays in the network mode
+            return None, 0.0, None
         # each look is a search; in a tank the crowd that left none seldom clears at once, so after a look that
         # found none the next waits twice as long (up to LOOK_MOST frames)
         if self._t < self._look_at:
@@ -206,6 +219,12 @@ class Swimmer(HybridPlanner):
         return self.shown_clear is None or self.shown_clear(self._xy, heading, self.video_bodies[v])
 
     def _nn_step(self, state, target):
+        if self._resting is not None:
+            # the rest's steps play on: the snippet is set at its first frame and never re-chosen for its age
+            # (a move that would not keep clear of the others still is)
+            step, left, first = self._resting
+            state = dict(state, age=0, **({"snippet": step, "mirror": 1} if first else {}))
+            self._resting = [step, left - 1, False] if left > 1 else None
         if self.nn_clear is None:
             return super()._nn_step(state, target)
         return self.nn_step(state, target, clear=self.nn_clear)

@@ -7,6 +7,7 @@ from ..core import aquarium as aq
 from ..core import goals as gl
 from ..core import graph as gr
 from ..core import plots, render as rd
+from ..core.nnplay import motion_snippets
 from ..core.planner import PlayIndex
 from ..core.realism import realism, rest
 from ..engine.registry import task
@@ -57,7 +58,7 @@ def _events(ap, legal, frames):
 
 
 def build_tank(sources, ap, pp, *, delta, rotation, roi=None, shared=None):
-    """The tank's swimmers, wanders and body lengths from each source's loaded inputs (``SOURCE_INPUTS``;
+    """The tank's swimmers, wanders, body lengths and rests from each source's loaded inputs (``SOURCE_INPUTS``;
     ``rgba`` and ``db`` as arrays): one play index per source, shared by its fish. The tank is the first
     source's frame (its ``roi``) less ``legal_margin`` body lengths of the largest fish. ``shared``: a dict
     that keeps each source's graph, index and body discs for the next tank built from the same sources
@@ -65,8 +66,9 @@ def build_tank(sources, ap, pp, *, delta, rotation, roi=None, shared=None):
 
     Returns
     -------
-    fish, wanders, body_lengths, legal
-        Each fish's source is ``fish[i].source``.
+    fish, wanders, body_lengths, legal, rests
+        Each fish's source is ``fish[i].source``; ``rests[i]`` when it rests as it wanders (:class:`Rests`, of
+        its source's bouts of rest: none where the source never rests).
     """
     counts = fish_per_source(ap.fish, len(sources))
     lengths = [gl.motion_limits(s["motion"])[0] for s in sources]
@@ -75,7 +77,7 @@ def build_tank(sources, ap, pp, *, delta, rotation, roi=None, shared=None):
         legal = gl.legal_area(info["width"], info["height"], roi=roi, margin=ap.legal_margin * max(lengths))
     except ValueError as e:
         raise FishflowError(f"aquarium.legal_margin: {e}") from None
-    fish, wanders, body = [], [], []
+    fish, wanders, body, rests = [], [], [], []
     for k, (s, n) in enumerate(zip(sources, counts)):
         motion, db_table = s["motion"], s["db_table"]
         length, speeds, turn = gl.motion_limits(motion)
@@ -91,28 +93,34 @@ def build_tank(sources, ap, pp, *, delta, rotation, roi=None, shared=None):
         valid = np.asarray(motion["valid"], bool)
         mx, my = np.asarray(motion["x"], float)[valid], np.asarray(motion["y"], float)[valid]
         box = aq.source_box(mx, my)
+        bouts = aq.rest_bouts_of(motion_snippets(motion, delta=delta), float(s["info"]["fps"]))
         for _ in range(n):
             i = len(fish)
             f = make_planner(G, motion, s["loops"], s["table"], s["weights"], db_table, legal=legal, length=length,
                              speeds=speeds, turn=turn, delta=delta, pp=pp, seed=ap.seed * 1000 + i,
                              rotation=rotation, index=index, cls=aq.Swimmer, bodies_v=bodies_v, bodies_d=bodies_d)
             f.source = k
+            if len(bouts[0]):  # the network mode rests in whole bouts (aq.Rests), and swims between them
+                player = f.nn_step.__self__
+                player.starts = np.setdiff1d(player.starts, np.concatenate([np.arange(a, a + m) for a, m in zip(*bouts[:2])]))
             fish.append(f)
             wanders.append(aq.Wander(mx, my, box, legal, np.random.default_rng([ap.seed, i]),
                                      frames=np.asarray(motion["frame"], np.int64)[valid]))
             body.append(length)
-    return fish, wanders, np.array(body), legal
+            rests.append(aq.Rests(bouts, np.random.default_rng([ap.seed, i, 1])))
+    return fish, wanders, np.array(body), legal, rests
 
 
 def make_tank(sources, ap, pp, *, delta, rotation, roi=None, shared=None):
     """The tank the aquarium task plays: the sources' fish (:func:`build_tank`) placed at their starts with the
     seed ``ap.seed``, kept apart with ``ap.lookahead`` and ``ap.margin``. Returns ``(tank, legal)``."""
-    fish, wanders, body, legal = build_tank(sources, ap, pp, delta=delta, rotation=rotation, roi=roi, shared=shared)
+    fish, wanders, body, legal, rests = build_tank(sources, ap, pp, delta=delta, rotation=rotation, roi=roi,
+                                                   shared=shared)
     try:
         aq.place(fish, wanders, np.random.default_rng(ap.seed), clearance=0.0)
     except ValueError as e:
         raise FishflowError(f"aquarium.fish: {e}") from None
-    return aq.Tank(fish, wanders, body, lookahead=ap.lookahead, margin=ap.margin), legal
+    return aq.Tank(fish, wanders, body, lookahead=ap.lookahead, margin=ap.margin, rests=rests), legal
 
 
 def committed_run(store):
