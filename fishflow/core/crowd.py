@@ -279,17 +279,22 @@ class Crowd:
 
     def clear_entry(self, i):
         """Where fish ``i`` (in video mode) may leave for the network mode, clear of the others now: ``(node, xy)``,
-        a database image of its heading's bin or the bins beside it (any mode), shown where it is or a stride
-        on along its heading (a fish held with another at its tail swims off it), or None."""
+        a database image of its heading's bin or the bins beside it (any mode), shown where it is, a stride
+        on along its heading (a fish held with another at its tail swims off it), or a stride back or aside, or
+        None."""
         f = self.fish[i]
         node, xy, heading, _ = f.network_entry()
         bins = np.abs((f.ix.db_bins - int(orientation_bin(heading)) + 12) % 24 - 12) <= 1
         cand = [node] + [f.ix.db_names[k] for k in np.flatnonzero(bins)]
         bodies = np.array([f.body(m) for m in cand])
         m = len(cand)
-        at = np.concatenate([np.repeat(xy[None], m, 0), np.repeat((xy + f.speed * unit_vector(heading))[None], m, 0)])
-        inside = f.search.inside(at)
-        ok = inside & ~self.blocked(i, None, at, np.full(2 * m, heading), np.concatenate([bodies, bodies]), now=True)
+        # where it is, a stride on, then a stride back or aside: two fish held touching, each waiting for the
+        # other, may have no image at all that shows either where it is without coming nearer
+        ways = np.r_[0.0, 0.0, 180.0, 90.0, -90.0, 135.0, -135.0, 45.0, -45.0]
+        steps = np.r_[0.0, np.full(len(ways) - 1, f.speed)][:, None] * unit_vector(heading + ways)
+        at = np.repeat(xy[None] + steps, m, axis=0)  # each place with every image
+        ok = f.search.inside(at) & ~self.blocked(i, None, at, np.full(len(at), heading),
+                                                 np.tile(bodies, (len(ways), 1, 1)), now=True)
         if not ok.any():
             return None
         k = int(np.argmax(ok))

@@ -71,7 +71,8 @@ def clear_frame(player, s, frame, legal, clear, goal):
     8. else the frame ``s`` as it was (nothing it shows comes nearer).
 
     ("Keeping" a room: that much, or from a fish already nearer, no less than now. "The source's turn rate": its
-    sustained rate, scaled by a draw from 0.5 to 1.5 each frame, with the player's generator.) The source fish never
+    sustained rate; the shares under all of it are scaled by a draw from 0.5 to 1.5 each frame, with the player's
+    generator.) The source fish never
     stood still, and a frame on the spot is what the KS of speed counts against a tank: a fish that meets
     another swims round it, into half the margin if it must, and where it cannot, turns about one end, as a
     fish turns, or drifts off slowly. Turns on the spot alone lock fish in: two side by side facing a wall
@@ -88,12 +89,14 @@ def clear_frame(player, s, frame, legal, clear, goal):
     aim = float(screen_angle(goal[0] - sx, goal[1] - sy))
     way = s["spin"] or (1 if angle_diff(aim, h0) >= 0 else -1)
 
-    # the turns tried are shares of the turn rate, scaled by one draw from 0.5 to 1.5 a frame: turns of one
-    # fixed size pile up at it, and the source's turns spread
-    rate = player.turn_rate * float(player.rng.uniform(0.5, 1.5))
+    # the gentle turns tried (shares under the whole rate) are scaled by one draw from 0.5 to 1.5 a frame: turns
+    # of one fixed size pile up at it, where the source's spread; the full turns stay full, as those are what
+    # free a fish hemmed in (scaled too, fish stayed hemmed in longer and swam slower)
+    gentle = float(player.rng.uniform(0.5, 1.5))
 
     def turned(w, a):  # headings turned by a share ``a`` of the turn rate, the way ``w`` (arrays)
-        return np.mod(h0 + np.asarray(w, float) * np.asarray(a, float) * rate, 360.0)
+        a = np.asarray(a, float)
+        return np.mod(h0 + np.asarray(w, float) * np.where(a < 1, a * gentle, a) * player.turn_rate, 360.0)
 
     def legal_only(tx, ty, th, w):
         ok = player.legal_points(tx, ty)
