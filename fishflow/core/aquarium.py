@@ -172,12 +172,14 @@ class Rests:
         source's steps in the network mode (:meth:`Swimmer.rest`). A fish in video mode leaves for it by
         ``entry()`` (:meth:`Crowd.clear_entry`), or, where no way in is clear of the others, tries again next
         frame."""
+        if not len(self.starts):  # a source that never rests: nothing to count
+            return
         xy = fish.pose()[0]
         if self._at is not None:
             self.frames += 1
             self.slow_frames += bool(np.hypot(*(xy - self._at)) < self.slow)
         self._at = xy
-        if not len(self.starts) or not wandering or fish.resting:
+        if not wandering or fish.resting:
             return
         self.left -= 1
         if self.left > 0:
