@@ -256,7 +256,7 @@ def test_a_crowded_tank_of_the_synthetic_fish_keeps_swimming_and_never_overlaps(
     # and they swim as the source fish does. Over 300 frames a fish's KS against the 400-frame source's steps reads
     # up to 0.10 off its long-run value by chance alone (the two-sample 5% critical value), so each fish may
     # read up to 0.25 and the tank's median at most 0.15 (before the crowd cap and the varied turns, the speeds
-    # read 0.314 and 0.156)
+    # read 0.314 at worst and 0.157 at the median)
     for k in ("ks_speed", "ks_turn"):
         v = np.array([r[k] for r in per])
         assert v.max() <= 0.25 and np.median(v) <= 0.15, (k, np.round(np.sort(v), 3).tolist())

@@ -37,7 +37,7 @@ import numpy as np
 from .bodies import body_discs, body_gaps, overlap_frames, slack
 from .geometry import angle_diff, screen_angle, unit_vector
 from .planner import PLAY_COLUMNS, turn_vectors
-from .realism import REST_SECONDS, REST_SPEED
+from .realism import rest_limits, slow_runs
 from .crowd import Crowd
 from .swimmer import Swimmer, pad
 
@@ -119,7 +119,7 @@ class Wander:
 
 def rest_bouts_of(steps, fps):
     """The source fish's bouts of rest among the network mode's steps (``nnplay.motion_snippets``): runs of
-    ``REST_SECONDS`` or more of steps under ``REST_SPEED`` of its median speed within one run of steps (as
+    steps slower than :func:`~fishflow.core.realism.rest_limits` has it within one run of steps (as
     :func:`fishflow.core.realism.rest` counts them), and the swims between them. Returns ``(starts, lengths,
     swims, slow, share)``: step indices and frames; none where the source never rests; the speed under which a
     step counts as rest (px/frame) and the share of the steps under it.
@@ -129,21 +129,9 @@ def rest_bouts_of(steps, fps):
     >>> starts.tolist(), lengths.tolist(), swims.tolist(), slow, round(share, 3)
     ([10, 38], [8, 6], [20], 0.75, 0.318)
     """
-    speed, left = np.asarray(steps["speed"], float), np.asarray(steps["left"], np.int64)
-    slow = REST_SPEED * float(np.median(speed)) if len(speed) else 0.0
-    need = max(2, int(round(REST_SECONDS * float(fps))))
-    bouts, begin = [], None
-    for k in range(len(speed)):
-        if speed[k] < slow:
-            begin = k if begin is None else begin
-        elif begin is not None:
-            bouts.append((begin, k - begin))
-            begin = None
-        if left[k] == 1 and begin is not None:  # a run of steps ends here, and a bout with it
-            bouts.append((begin, k + 1 - begin))
-            begin = None
-    bouts = np.array([b for b in bouts if b[1] >= need], np.int64).reshape(-1, 2)
-    starts, lengths = bouts[:, 0], bouts[:, 1]
+    speed = np.asarray(steps["speed"], float)
+    slow, need = rest_limits(speed, fps)
+    starts, lengths = slow_runs(speed, slow, need, ends=np.asarray(steps["left"]) == 1)
     swims = starts[1:] - (starts[:-1] + lengths[:-1])
     if len(starts) and not len(swims):
         swims = np.array([len(speed) - int(lengths.sum())], np.int64)
@@ -154,13 +142,16 @@ class Rests:
     """When a wandering fish rests, and how long: the source's swims and bouts of rest (:func:`rest_bouts_of`)
     drawn in turn, a swim's frames counted while the fish wanders; at a swim's end the fish rests only while it
     has been slow in a smaller share of its frames than the source was (it slows by itself too, in the source's
-    own snippets and video, and where the others hem it in), so that over time it rests as much (:meth:`tick`)."""
+    own snippets and video, and where the others hem it in), so that over time it rests as much (:meth:`tick`).
+    ``bouts`` must hold one bout at least (a source that never rests gives its fish no ``Rests``)."""
 
     def __init__(self, bouts, rng):
         self.starts, self.lengths, self.swims, self.slow, self.share = bouts
+        if not len(self.starts):
+            raise ValueError("Rests: the source has no bout of rest")
         self.rng = rng
         # the first swim is part of one drawn, so that the fish of a tank do not rest in step
-        self.left = int(self.rng.integers(1, self._swim() + 1)) if len(self.starts) else 0
+        self.left = int(self.rng.integers(1, self._swim() + 1))
         self.frames = self.slow_frames = 0
         self._at = None
 
@@ -172,8 +163,6 @@ class Rests:
         source's steps in the network mode (:meth:`Swimmer.rest`). A fish in video mode leaves for it by
         ``entry()`` (:meth:`Crowd.clear_entry`), or, where no way in is clear of the others, tries again next
         frame."""
-        if not len(self.starts):  # a source that never rests: nothing to count
-            return
         xy = fish.pose()[0]
         if self._at is not None:
             self.frames += 1

@@ -49,10 +49,14 @@ def source_steps(motion):
     Rows ``r`` and ``r + 1`` are consecutive when both are valid and their ``frame`` values differ
     by one (library rows of different tracks never do).
     """
+    return step_motion(motion["x"], motion["y"], motion["heading_deg"], _linked(motion))
+
+
+def _linked(motion):
+    """Which steps ``r -> r + 1`` of ``posture.motion`` join consecutive valid rows."""
     frame = np.asarray(motion["frame"], np.int64)
     valid = np.asarray(motion["valid"], bool)
-    linked = valid[1:] & valid[:-1] & (np.diff(frame) == 1)
-    return step_motion(motion["x"], motion["y"], motion["heading_deg"], linked)
+    return valid[1:] & valid[:-1] & (np.diff(frame) == 1)
 
 
 def ks_statistic(a, b):
@@ -102,38 +106,54 @@ REST_SPEED = 0.25  # a fish rests while it swims slower than this share of its s
 REST_SECONDS = 0.25  # for at least this long
 
 
+def rest_limits(speed, fps):
+    """What counts as rest for a source fish whose steps have ``speed`` (px/frame): slower than ``REST_SPEED`` of
+    its median speed (px/frame), for at least ``REST_SECONDS`` (frames at ``fps``, 2 or more)."""
+    speed = np.asarray(speed, float)
+    speed = speed[np.isfinite(speed)]
+    return REST_SPEED * (float(np.median(speed)) if len(speed) else 0.0), max(2, int(round(REST_SECONDS * float(fps))))
+
+
+def slow_runs(speed, slow, min_frames, ends=None):
+    """Runs of at least ``min_frames`` steps slower than ``slow`` px/frame: their first steps and lengths. A NaN
+    step (where the fish was not seen) is no part of a run, and a run ends at a step where ``ends`` is True.
+
+    >>> starts, lengths = slow_runs(np.array([3, 0, 0, 0, 3, 0, np.nan, 0, 0, 0, 0]), 1.0, 3)
+    >>> starts.tolist(), lengths.tolist()
+    ([1, 7], [3, 4])
+    >>> slow_runs(np.zeros(6), 1.0, 3, ends=np.array([0, 1, 0, 0, 0, 0], bool))[1].tolist()
+    [4]
+    """
+    speed = np.asarray(speed, float)
+    m = np.isfinite(speed) & (speed < slow)
+    go_on = m[:-1] & m[1:] & (True if ends is None else ~np.asarray(ends, bool)[:-1])  # step k's run takes k + 1
+    starts = np.flatnonzero(m & ~np.r_[False, go_on])
+    stops = np.flatnonzero(m & ~np.r_[go_on, False]) + 1
+    keep = stops - starts >= int(min_frames)
+    return starts[keep], (stops - starts)[keep]
+
+
 def rest_bouts(speed, slow, min_frames):
-    """Bouts of rest in a fish's steps: runs of at least ``min_frames`` steps slower than ``slow`` px/frame (a NaN
-    step, where the fish was not seen, ends a run). Returns the share of the finite steps that lie in a bout,
-    and the bouts' lengths.
+    """Bouts of rest in a fish's steps (:func:`slow_runs`): the share of the finite steps that lie in a bout, and
+    the bouts' lengths.
 
     >>> share, bouts = rest_bouts(np.array([3, 0, 0, 0, 3, 0, np.nan, 0, 0, 0, 0]), 1.0, 3)
     >>> round(share, 2), bouts.tolist()
     (0.7, [3, 4])
     """
-    speed = np.asarray(speed, float)
-    slow_ = np.r_[False, np.where(np.isfinite(speed), speed < slow, False), False].astype(np.int8)
-    edges = np.flatnonzero(np.diff(slow_))
-    runs = edges[1::2] - edges[::2]
-    bouts = runs[runs >= int(min_frames)]
-    finite = int(np.isfinite(speed).sum())
+    bouts = slow_runs(speed, slow, min_frames)[1]
+    finite = int(np.isfinite(np.asarray(speed, float)).sum())
     return (float(bouts.sum()) / finite if finite else 0.0), bouts
 
 
 def rest(play, motion, fps):
-    """How much of its time a play list's fish rests, against the source fish: :func:`rest_bouts` slower than
-    ``REST_SPEED`` of the source's median speed for ``REST_SECONDS`` or more. Returns ``rest_share`` and
-    ``source_rest_share`` (of the steps), ``rest_bout_median`` and ``source_rest_bout_median`` (frames; 0 with no
-    bout)."""
-    frame = np.asarray(motion["frame"], np.int64)
-    valid = np.asarray(motion["valid"], bool)
-    linked = valid[1:] & valid[:-1] & (np.diff(frame) == 1)
-    s_speed = np.where(linked, np.hypot(np.diff(np.asarray(motion["x"], float)),
-                                        np.diff(np.asarray(motion["y"], float))), np.nan)
+    """How much of its time a play list's fish rests, against the source fish: :func:`rest_bouts` as
+    :func:`rest_limits` has them for the source. Returns ``rest_share`` and ``source_rest_share`` (of the
+    steps), ``rest_bout_median`` and ``source_rest_bout_median`` (frames; 0 with no bout)."""
+    s_speed = np.where(_linked(motion), np.hypot(np.diff(np.asarray(motion["x"], float)),
+                                                 np.diff(np.asarray(motion["y"], float))), np.nan)
     speed = np.hypot(np.diff(np.asarray(play["x"], float)), np.diff(np.asarray(play["y"], float)))
-    finite = s_speed[np.isfinite(s_speed)]
-    slow = REST_SPEED * (float(np.median(finite)) if len(finite) else 0.0)
-    frames = max(2, int(round(REST_SECONDS * float(fps))))
+    slow, frames = rest_limits(s_speed, fps)
     out = {}
     for name, v in (("rest", speed), ("source_rest", s_speed)):
         share, bouts = rest_bouts(v, slow, frames)

@@ -68,7 +68,7 @@ def build_tank(sources, ap, pp, *, delta, rotation, roi=None, shared=None):
     -------
     fish, wanders, body_lengths, legal, rests
         Each fish's source is ``fish[i].source``; ``rests[i]`` when it rests as it wanders (:class:`Rests`, of
-        its source's bouts of rest: none where the source never rests).
+        its source's bouts of rest; None where the source never rests).
     """
     counts = fish_per_source(ap.fish, len(sources))
     lengths = [gl.motion_limits(s["motion"])[0] for s in sources]
@@ -94,20 +94,22 @@ def build_tank(sources, ap, pp, *, delta, rotation, roi=None, shared=None):
         mx, my = np.asarray(motion["x"], float)[valid], np.asarray(motion["y"], float)[valid]
         box = aq.source_box(mx, my)
         bouts = aq.rest_bouts_of(motion_snippets(motion, delta=delta), float(s["info"]["fps"]))
+        # the network mode rests in whole bouts (aq.Rests), and swims between them from the other steps
+        resting = np.concatenate([np.arange(a, a + m) for a, m in zip(*bouts[:2])]) if len(bouts[0]) else None
         for _ in range(n):
             i = len(fish)
             f = make_planner(G, motion, s["loops"], s["table"], s["weights"], db_table, legal=legal, length=length,
                              speeds=speeds, turn=turn, delta=delta, pp=pp, seed=ap.seed * 1000 + i,
                              rotation=rotation, index=index, cls=aq.Swimmer, bodies_v=bodies_v, bodies_d=bodies_d)
             f.source = k
-            if len(bouts[0]):  # the network mode rests in whole bouts (aq.Rests), and swims between them
-                player = f.nn_step.__self__
-                player.starts = np.setdiff1d(player.starts, np.concatenate([np.arange(a, a + m) for a, m in zip(*bouts[:2])]))
+            if resting is not None:
+                player = f.nn_step.__self__  # the fish's NNPlayer
+                player.starts = np.setdiff1d(player.starts, resting)
             fish.append(f)
             wanders.append(aq.Wander(mx, my, box, legal, np.random.default_rng([ap.seed, i]),
                                      frames=np.asarray(motion["frame"], np.int64)[valid]))
             body.append(length)
-            rests.append(aq.Rests(bouts, np.random.default_rng([ap.seed, i, 1])))
+            rests.append(aq.Rests(bouts, np.random.default_rng([ap.seed, i, 1])) if resting is not None else None)
     return fish, wanders, np.array(body), legal, rests
 
 
